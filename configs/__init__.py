@@ -1,0 +1,1 @@
+"""Built-in scenario configs (TOML), one per built-in robot scenario."""

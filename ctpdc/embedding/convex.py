@@ -1,0 +1,188 @@
+"""The exact convex (polytopic) model of the error system (shared/DESIGN.md §5).
+
+    d/dt ē = D(q) (A(θ) + B F) ē,   A(θ) = A_c + Σ_k θ_k G_k,   θ ∈ [lower, upper] (box)
+
+θ are the scheduling parameters. In the plain model (the paper's), θ_k is one
+non-constant entry z_k of −N1 or −N2 and G_k the unit matrix at its place in
+A = [[0, I], [−N1, −N2]]. In a reduced model, the scheduled entries are an
+affine function z = z0 + T θ of fewer parameters. Either way θ is computed
+from a factorization by the linear map θ = L z + c, with z the scheduled
+entries (``entries``) read from (N1, N2).
+
+Vertices: i ∈ {0, 1}^p, A_i = A(θ^i) with θ^i_k = lower_k if i_k = 0 else
+upper_k; vertex index j = Σ_k i_k 2^k (bit k ↔ parameter k). Membership
+w₀ᵏ = (upper_k − θ_k)/(upper_k − lower_k), w₁ᵏ = 1 − w₀ᵏ; w_i = Π_k wᵏ_{i_k}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["ConvexModel", "unit_basis", "vertex_bits"]
+
+#: Largest p for which :meth:`ConvexModel.vertices` / :meth:`weights` materialize 2^p items.
+MAX_VERTEX_PARAMETERS = 20
+
+
+def vertex_bits(p: int) -> np.ndarray:
+    """(2^p, p) array of 0/1: row j holds the bits of vertex j (bit k = (j >> k) & 1)."""
+    j = np.arange(2 ** p)[:, None]
+    return ((j >> np.arange(p)[None, :]) & 1).astype(np.int8)
+
+
+def unit_basis(n: int, entries: np.ndarray) -> np.ndarray:
+    """G_k for scheduled entries (matrix, row, col): the unit matrix at the place of
+    −N1[row, col] (matrix 0) or −N2[row, col] (matrix 1) in the 2n×2n A. Shape (p, 2n, 2n)."""
+    entries = np.asarray(entries, dtype=int).reshape(-1, 3)
+    G = np.zeros((len(entries), 2 * n, 2 * n))
+    for k, (m, i, j) in enumerate(entries):
+        G[k, n + i, (n if m else 0) + j] = 1.0
+    return G
+
+
+@dataclass(frozen=True, eq=False)
+class ConvexModel:
+    """A(θ) = A_c + Σ θ_k G_k over the box lower ≤ θ ≤ upper.
+
+    Attributes
+    ----------
+    n : int                   joints; the error state ē has 2n entries
+    A_const : (2n, 2n)        A_c (holds [[0, I], [·, ·]] and the constant entries)
+    G : (p, 2n, 2n)           basis matrices
+    lower, upper : (p,)       parameter bounds (safety margin included)
+    names : tuple[str]        one per parameter, e.g. "-N1[0,1]" or "theta3"
+    entries : (q, 3) int      scheduled raw entries (matrix 0|1, row, col) of N1|N2
+    L : (p, q), c : (p,)      θ = L z + c, z_k = −N{matrix}[row, col]
+    """
+
+    n: int
+    A_const: np.ndarray
+    G: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    names: tuple
+    entries: np.ndarray
+    L: np.ndarray
+    c: np.ndarray
+
+    def __post_init__(self):
+        p = len(self.names)
+        n2 = 2 * self.n
+        shapes = {"A_const": (self.A_const.shape, (n2, n2)), "G": (self.G.shape, (p, n2, n2)),
+                  "lower": (self.lower.shape, (p,)), "upper": (self.upper.shape, (p,)),
+                  "L": (self.L.shape, (p, len(self.entries))), "c": (self.c.shape, (p,))}
+        for what, (got, want) in shapes.items():
+            if tuple(got) != want:
+                raise InputError(f"ConvexModel: {what} has shape {tuple(got)}, expected {want}")
+        if np.any(~(self.lower < self.upper)):
+            raise InputError("ConvexModel: every parameter needs lower < upper")
+        for a in (self.A_const, self.G, self.lower, self.upper, self.L, self.c):
+            a.setflags(write=False)
+
+    @property
+    def p(self) -> int:
+        """Number of scheduling parameters."""
+        return len(self.names)
+
+    @property
+    def B(self) -> np.ndarray:
+        """B = [[0], [I]], shape (2n, n)."""
+        return np.vstack([np.zeros((self.n, self.n)), np.eye(self.n)])
+
+    def scheduled_values(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
+        """z = the scheduled raw entries −N{m}[i, j]; N1, N2 (..., n, n) → (..., q)."""
+        e = self.entries
+        stack = np.stack([N1, N2], axis=-3)  # (..., 2, n, n)
+        return -stack[..., e[:, 0], e[:, 1], e[:, 2]]
+
+    def parameters(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
+        """θ = L z + c from a factorization; (..., n, n) → (..., p)."""
+        return self.scheduled_values(N1, N2) @ self.L.T + self.c
+
+    def A(self, theta: np.ndarray) -> np.ndarray:
+        """A(θ) = A_c + Σ θ_k G_k; θ (..., p) → (..., 2n, 2n)."""
+        return self.A_const + np.tensordot(np.asarray(theta, float), self.G, axes=1)
+
+    def in_domain(self, theta: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        """True where every θ_k lies in [lower_k − tol·span, upper_k + tol·span]; (..., p) → (...)."""
+        span = self.upper - self.lower
+        th = np.asarray(theta, float)
+        return np.all((th >= self.lower - tol * span) & (th <= self.upper + tol * span), axis=-1)
+
+    def memberships(self, theta: np.ndarray) -> np.ndarray:
+        """(w₀ᵏ, w₁ᵏ) per parameter, clipped to [0, 1]; θ (..., p) → (..., p, 2)."""
+        th = np.asarray(theta, float)
+        w1 = np.clip((th - self.lower) / (self.upper - self.lower), 0.0, 1.0)
+        return np.stack([1.0 - w1, w1], axis=-1)
+
+    def weights(self, theta: np.ndarray) -> np.ndarray:
+        """Vertex weights w_j = Π_k wᵏ_{bit k of j} as a tensor product; θ (p,) → (2^p,).
+
+        Non-negative and summing to 1 (up to round-off); index order as :func:`vertex_bits`.
+        """
+        if self.p > MAX_VERTEX_PARAMETERS:
+            raise InputError(f"weights: p = {self.p} parameters means 2^{self.p} vertices; "
+                             "use an affine (cube) design for this many")
+        mu = self.memberships(theta)
+        w = np.ones(1)
+        for k in range(self.p):  # loop over p (not 2^p): w grows to 2^(k+1)
+            w = np.concatenate([w * mu[k, 0], w * mu[k, 1]])
+        return w
+
+    def vertex_parameters(self) -> np.ndarray:
+        """θ at every vertex, (2^p, p)."""
+        bits = vertex_bits(self.p)
+        return np.where(bits == 1, self.upper, self.lower)
+
+    def vertices(self) -> np.ndarray:
+        """A_i at every vertex, (2^p, 2n, 2n)."""
+        if self.p > MAX_VERTEX_PARAMETERS:
+            raise InputError(f"vertices: 2^{self.p} vertices is too many; use an affine (cube) design")
+        return self.A(self.vertex_parameters())
+
+    def center_radius(self) -> tuple[np.ndarray, np.ndarray]:
+        """θ = center + radius ⊙ δ with δ ∈ [−1, 1]^p: (center, radius), each (p,)."""
+        return 0.5 * (self.upper + self.lower), 0.5 * (self.upper - self.lower)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (lists of floats)."""
+        return {"n": self.n, "A_const": self.A_const.tolist(), "G": self.G.tolist(),
+                "lower": self.lower.tolist(), "upper": self.upper.tolist(), "names": list(self.names),
+                "entries": self.entries.tolist(), "L": self.L.tolist(), "c": self.c.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ConvexModel":
+        """Inverse of :meth:`to_dict` (shapes are validated)."""
+        n = int(d["n"])
+        p = len(d["names"])
+        ent = np.asarray(d["entries"], dtype=int).reshape(-1, 3)
+        return cls(n=n, A_const=np.asarray(d["A_const"], float),
+                   G=np.asarray(d["G"], float).reshape(p, 2 * n, 2 * n),
+                   lower=np.asarray(d["lower"], float), upper=np.asarray(d["upper"], float),
+                   names=tuple(d["names"]), entries=ent,
+                   L=np.asarray(d["L"], float).reshape(p, len(ent)), c=np.asarray(d["c"], float))
+
+    @classmethod
+    def from_entries(cls, n: int, entries, lower, upper, constants=None) -> "ConvexModel":
+        """The plain (unreduced) model: θ_k = z_k = −N{m}[i, j] for each scheduled entry.
+
+        ``constants``: optional (2, n, n) values of −N1, −N2 for the entries that
+        are not scheduled (0 where unknown).
+        """
+        ent = np.asarray(entries, dtype=int).reshape(-1, 3)
+        A_c = np.zeros((2 * n, 2 * n))
+        A_c[:n, n:] = np.eye(n)
+        if constants is not None:
+            C = np.asarray(constants, float).reshape(2, n, n).copy()
+            C[ent[:, 0], ent[:, 1], ent[:, 2]] = 0.0
+            A_c[n:, :n] = C[0]
+            A_c[n:, n:] = C[1]
+        names = tuple(f"-N{m + 1}[{i},{j}]" for m, i, j in ent)
+        p = len(ent)
+        return cls(n=n, A_const=A_c, G=unit_basis(n, ent), lower=np.asarray(lower, float).copy(),
+                   upper=np.asarray(upper, float).copy(), names=names, entries=ent,
+                   L=np.eye(p), c=np.zeros(p))

@@ -1,0 +1,267 @@
+"""Pipeline stage 2: the exact factorization of the nonlinear-effects difference.
+
+With x = (q, v), x_d = (q_d, v_d), e = q_d − q, ė = v_d − v and the segment
+x(s) = x + s (x_d − x), s ∈ [0, 1] (shared/DESIGN.md §4):
+
+    N(x_d) − N(x) = N1 e + N2 ė,
+    N1 = ∫₀¹ ∂N/∂q (x(s)) ds,   N2 = ∫₀¹ ∂N/∂v (x(s)) ds.
+
+The integrals are computed by Gauss–Legendre quadrature on Pinocchio's
+analytical RNEA derivatives. The error estimate compares the rules with m and
+2m nodes; m doubles until the estimate meets the tolerance, and the 2m-node
+result is returned (its own error is far below the estimate: the integrand is
+analytic, so the rule converges spectrally).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InputError
+
+__all__ = ["Factorization", "FactorizationBatch", "factorize", "factorize_batch", "gauss_legendre",
+           "initial_nodes"]
+
+#: Default relative tolerance of the quadrature error estimate.
+DEFAULT_TOL = 1e-11
+#: Largest number of nodes tried before giving up (the result then says so).
+MAX_NODES = 512
+
+
+@lru_cache(maxsize=64)
+def gauss_legendre(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre nodes and weights on [0, 1], each (m,). Cached (read-only)."""
+    x, w = np.polynomial.legendre.leggauss(m)
+    s, ws = 0.5 * (x + 1.0), 0.5 * w
+    s.setflags(write=False)
+    ws.setflags(write=False)
+    return s, ws
+
+
+def initial_nodes(dq: np.ndarray) -> int:
+    """First node count for a segment whose positions move by ``dq`` [rad].
+
+    The integrand is a trigonometric polynomial in s with frequencies up to
+    about 2 Σ|Δq_j| (inertia terms are quadratic in each joint rotation), so
+    the count grows with the segment length. Prismatic joints add little.
+    """
+    omega = 2.0 * float(np.abs(dq).sum())
+    return int(min(MAX_NODES // 2, max(4, math.ceil(0.5 * omega + 4))))
+
+
+@dataclass(frozen=True)
+class Factorization:
+    """N(q_d, v_d) − N(q, v) = N1 (q_d − q) + N2 (v_d − v).
+
+    Attributes
+    ----------
+    N1, N2 : (n, n)       the factors [N·m/rad, N·m·s/rad]
+    nodes : int           Gauss–Legendre nodes of the returned rule
+    error_estimate : float  max |rule(m) − rule(2m)| over the entries of N1, N2,
+                          relative to (max |entry| + 1); an upper estimate of the
+                          returned rule's error
+    converged : bool      error_estimate <= tol
+    residual : float      ‖N(x_d) − N(x) − N1 e − N2 ė‖₂ [N·m]
+    dN : (n,)             N(x_d) − N(x)
+    evaluations : int     derivative calls made
+    """
+
+    N1: np.ndarray
+    N2: np.ndarray
+    nodes: int
+    error_estimate: float
+    converged: bool
+    residual: float
+    dN: np.ndarray
+    evaluations: int
+
+    @property
+    def relative_residual(self) -> float:
+        """residual / (‖dN‖ + 1e-9): the identity's error relative to the difference."""
+        return self.residual / (float(np.linalg.norm(self.dN)) + 1e-9)
+
+
+@dataclass(frozen=True)
+class FactorizationBatch:
+    """Factorizations of B state pairs: N1, N2 (B, n, n); nodes, error_estimate,
+    residual (B,); converged (B,) bool; dN (B, n)."""
+
+    N1: np.ndarray
+    N2: np.ndarray
+    nodes: np.ndarray
+    error_estimate: np.ndarray
+    converged: np.ndarray
+    residual: np.ndarray
+    dN: np.ndarray
+
+    def __len__(self) -> int:
+        return self.N1.shape[0]
+
+    def __getitem__(self, i) -> Factorization:
+        return Factorization(self.N1[i], self.N2[i], int(self.nodes[i]), float(self.error_estimate[i]),
+                             bool(self.converged[i]), float(self.residual[i]), self.dN[i], -1)
+
+
+class _Integrator:
+    """Preallocated work space for one robot (not thread safe)."""
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.model = robot.model
+        self.data = robot.model.createData()
+        self.n = robot.n
+        self.zero = np.zeros(self.n)
+        self.cap = 0
+        self._grow(64)
+
+    def _grow(self, m):
+        if m > self.cap:
+            self.cap = max(m, 2 * self.cap)
+            self.bq = np.empty((self.cap, self.n, self.n))
+            self.bv = np.empty((self.cap, self.n, self.n))
+
+    def rule(self, q, v, dq, dv, m):
+        """Gauss–Legendre with m nodes: (N1, N2) without the damping term."""
+        self._grow(m)
+        s, w = gauss_legendre(m)
+        qs = q + s[:, None] * dq
+        vs = v + s[:, None] * dv
+        model, data, zero, bq, bv = self.model, self.data, self.zero, self.bq, self.bv
+        rnea_d = pin.computeRNEADerivatives
+        for k in range(m):
+            rnea_d(model, data, qs[k], vs[k], zero)
+            bq[k] = data.dtau_dq
+            bv[k] = data.dtau_dv
+        return np.tensordot(w, bq[:m], axes=1), np.tensordot(w, bv[:m], axes=1)
+
+    def nle(self, q, v):
+        return pin.rnea(self.model, self.data, q, v, self.zero).copy()
+
+    def factorize(self, q, v, q_d, v_d, tol, nodes, max_nodes, with_residual=True):
+        dq = q_d - q
+        dv = v_d - v
+        evals = 0
+        if nodes is not None:
+            N1, N2 = self.rule(q, v, dq, dv, nodes)
+            m, est, ok = nodes, math.nan, True
+            evals = nodes
+        else:
+            m = min(initial_nodes(dq), max_nodes)
+            A1, A2 = self.rule(q, v, dq, dv, m)
+            evals = m
+            while True:
+                m2 = 2 * m
+                N1, N2 = self.rule(q, v, dq, dv, m2)
+                evals += m2
+                scale = max(np.abs(N1).max(), np.abs(N2).max()) + 1.0
+                est = max(np.abs(N1 - A1).max(), np.abs(N2 - A2).max()) / scale
+                m = m2
+                ok = est <= tol
+                if ok or 2 * m > max_nodes:
+                    break
+                A1, A2 = N1, N2
+        robot = self.robot
+        if robot._has_damping:
+            N2 = N2 + robot._D
+        if with_residual:
+            dN = self.nle(q_d, v_d) - self.nle(q, v)
+            if robot._has_damping:
+                dN += robot.damping * dv
+            res = float(np.linalg.norm(dN - N1 @ dq - N2 @ dv))
+        else:
+            dN, res = np.full(self.n, np.nan), math.nan
+        return N1, N2, m, est, ok, res, dN, evals
+
+
+_CACHE: dict = {}
+
+
+def _integrator(robot) -> _Integrator:
+    key = id(robot)
+    it = _CACHE.get(key)
+    if it is None or it.robot is not robot:
+        if len(_CACHE) > 32:
+            _CACHE.clear()
+        it = _CACHE[key] = _Integrator(robot)
+    return it
+
+
+def _state(x, n, what):
+    a = np.ascontiguousarray(x, dtype=float)
+    if a.shape != (n,):
+        raise InputError(f"factorize: {what} must have shape ({n},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"factorize: {what} has non-finite values: {a}")
+    return a
+
+
+def _check_options(nodes, tol, max_nodes):
+    if nodes is not None and (int(nodes) != nodes or nodes < 1 or nodes > MAX_NODES):
+        raise InputError(f"factorize: nodes must be an integer in [1, {MAX_NODES}], got {nodes}")
+    if not (tol > 0):
+        raise InputError(f"factorize: tol must be positive, got {tol}")
+    if not (4 <= max_nodes <= MAX_NODES):
+        raise InputError(f"factorize: max_nodes must be in [4, {MAX_NODES}], got {max_nodes}")
+
+
+def factorize(robot, q, v, q_d, v_d, *, tol: float = DEFAULT_TOL, nodes: int | None = None,
+              max_nodes: int = MAX_NODES) -> Factorization:
+    """Factorize N(q_d, v_d) − N(q, v) = N1 (q_d − q) + N2 (v_d − v) exactly.
+
+    Parameters
+    ----------
+    robot : Robot
+    q, v, q_d, v_d : (n,)  measured and desired positions [rad|m] and velocities
+    tol : relative tolerance of the quadrature error estimate (see :class:`Factorization`)
+    nodes : fixed node count (no error estimate, ``error_estimate`` is NaN);
+        for hot loops where the count was chosen beforehand over the domain
+    max_nodes : largest node count tried; if not met, ``converged`` is False
+
+    The returned object reports ``nodes``, ``error_estimate`` and the identity
+    ``residual``. Not thread safe per robot (one work space per robot object).
+    """
+    _check_options(nodes, tol, max_nodes)
+    n = robot.n
+    args = [_state(x, n, w) for x, w in ((q, "q"), (v, "v"), (q_d, "q_d"), (v_d, "v_d"))]
+    N1, N2, m, est, ok, res, dN, evals = _integrator(robot).factorize(*args, tol, nodes, max_nodes)
+    return Factorization(N1, N2, m, est, ok, res, dN, evals)
+
+
+def factorize_batch(robot, q, v, q_d, v_d, *, tol: float = DEFAULT_TOL, nodes: int | None = None,
+                    max_nodes: int = MAX_NODES) -> FactorizationBatch:
+    """:func:`factorize` for B state pairs at once; inputs (B, n), results (B, ...).
+
+    Each pair gets its own node count (or the fixed ``nodes``).
+    """
+    _check_options(nodes, tol, max_nodes)
+    n = robot.n
+    arrs = []
+    for x, w in ((q, "q"), (v, "v"), (q_d, "q_d"), (v_d, "v_d")):
+        a = np.ascontiguousarray(x, dtype=float)
+        if a.ndim != 2 or a.shape[1] != n:
+            raise InputError(f"factorize_batch: {w} must have shape (B, {n}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"factorize_batch: {w} has non-finite values")
+        arrs.append(a)
+    B = arrs[0].shape[0]
+    if any(a.shape[0] != B for a in arrs):
+        raise InputError(f"factorize_batch: q, v, q_d, v_d must have the same number of rows, got "
+                         f"{[a.shape[0] for a in arrs]}")
+    it = _integrator(robot)
+    N1 = np.empty((B, n, n))
+    N2 = np.empty((B, n, n))
+    m = np.empty(B, dtype=int)
+    est = np.empty(B)
+    ok = np.empty(B, dtype=bool)
+    res = np.empty(B)
+    dN = np.empty((B, n))
+    Q, V, Qd, Vd = arrs
+    for b in range(B):
+        N1[b], N2[b], m[b], est[b], ok[b], res[b], dN[b], _ = it.factorize(
+            Q[b], V[b], Qd[b], Vd[b], tol, nodes, max_nodes)
+    return FactorizationBatch(N1, N2, m, est, ok, res, dN)

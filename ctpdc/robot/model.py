@@ -1,0 +1,303 @@
+"""The rigid-body model of a fully actuated manipulator (pipeline stage 1).
+
+    M(q) q̈ + N(q, v) = τ,   N(q, v) = C(q, v) v + g(q) + D v
+
+with D the URDF's viscous damping (``<dynamics damping=...>``). Coulomb
+friction (``friction=...``) is discontinuous in v, so it is not part of N; it
+is reported in :attr:`Robot.coulomb_friction` and the notes.
+Units: rad or m for q, rad/s or m/s for v, N·m or N for τ.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import InputError, ModelError, URDFError
+from .registry import builtin_robots, get_entry
+from .urdf import read_urdf
+
+__all__ = ["Robot", "load_robot", "LoadOptions"]
+
+
+def _vec(x, n, what):
+    a = np.asarray(x, dtype=float)
+    if a.shape != (n,):
+        raise InputError(f"{what}: expected shape ({n},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{what}: values must be finite, got {a}")
+    return a
+
+
+@dataclass(frozen=True)
+class LoadOptions:
+    """How a robot was loaded, so it can be rebuilt (pickling, parallel workers)."""
+
+    source: str
+    lock_joints: tuple = ()
+    position_limits: tuple | None = None
+    velocity_limits: tuple | None = None
+    gravity: tuple | None = None
+    continuous_range: tuple = (-math.pi, math.pi)
+    allow: tuple = ()
+    inertia_scale: float = 1.0
+
+
+class Robot:
+    """A Pinocchio model with the quantities ctpdc needs.
+
+    Attributes
+    ----------
+    name : str
+    n, nq, nv : int              number of joints (nq == nv == n always)
+    joint_names : tuple[str]
+    q_lower, q_upper : (n,)      position limits [rad or m]
+    v_limit : (n,)               velocity limits, |v| <= v_limit [rad/s or m/s]
+    effort_limit : (n,)          [N·m or N]
+    damping : (n,)               viscous damping in N [N·m·s/rad]
+    coulomb_friction : (n,)      not modelled in N (see module docstring)
+    gravity : (3,)               [m/s²], in the URDF's world frame
+    model, data                  the Pinocchio objects (data is not thread safe)
+
+    Instances are picklable: a worker rebuilds the model from the same source.
+    """
+
+    def __init__(self, model: pin.Model, *, name: str, options: LoadOptions, xml: str,
+                 notes: tuple = (), link_masses: dict | None = None):
+        self.model = model
+        self.data = model.createData()
+        self.name = name
+        self.options = options
+        self.xml = xml
+        self.notes = tuple(notes)
+        self.link_masses = dict(link_masses or {})
+        self.n = self.nq = self.nv = model.nv
+        self.joint_names = tuple(model.names[i] for i in range(1, model.njoints))
+        self.q_lower = np.array(model.lowerPositionLimit, dtype=float)
+        self.q_upper = np.array(model.upperPositionLimit, dtype=float)
+        self.v_limit = np.array(model.velocityLimit, dtype=float)
+        self.effort_limit = np.array(model.effortLimit, dtype=float)
+        self.damping = np.array(model.damping, dtype=float)
+        self.coulomb_friction = np.array(model.friction, dtype=float)
+        self.gravity = np.array(model.gravity.linear, dtype=float)
+        self._zero = np.zeros(self.n)
+        self._has_damping = bool(np.any(self.damping != 0.0))
+        self._D = np.diag(self.damping)
+
+    # -- pickling: rebuild from the source, never pickle Pinocchio objects ----
+    def __reduce__(self):
+        return (_rebuild, (self.options,))
+
+    def __repr__(self) -> str:
+        return f"Robot({self.name!r}, n={self.n})"
+
+    # -- dynamics ------------------------------------------------------------
+    def mass_matrix(self, q) -> np.ndarray:
+        """M(q), symmetric positive definite (n, n) [kg·m² or kg]."""
+        M = pin.crba(self.model, self.data, np.asarray(q, dtype=float))
+        M = np.triu(M) + np.triu(M, 1).T
+        return M
+
+    def nonlinear_effects(self, q, v) -> np.ndarray:
+        """N(q, v) = C(q, v) v + g(q) + D v, shape (n,) [N·m or N]."""
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        tau = pin.rnea(self.model, self.data, q, v, self._zero).copy()
+        if self._has_damping:
+            tau += self.damping * v
+        return tau
+
+    def gravity_torque(self, q) -> np.ndarray:
+        """g(q), shape (n,)."""
+        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=float)).copy()
+
+    def nonlinear_effects_derivatives(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """(∂N/∂q, ∂N/∂v) at (q, v), each (n, n), from Pinocchio's analytical RNEA derivatives."""
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        pin.computeRNEADerivatives(self.model, self.data, q, v, self._zero)
+        dq = np.array(self.data.dtau_dq)
+        dv = np.array(self.data.dtau_dv)
+        if self._has_damping:
+            dv += self._D
+        return dq, dv
+
+    def forward_dynamics(self, q, v, tau) -> np.ndarray:
+        """q̈ = M(q)⁻¹ (τ − N(q, v)) by Pinocchio's ABA, shape (n,)."""
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        tau = np.asarray(tau, dtype=float)
+        if self._has_damping:
+            tau = tau - self.damping * v
+        return pin.aba(self.model, self.data, q, v, tau).copy()
+
+    # -- checks and helpers --------------------------------------------------
+    def random_states(self, count: int, rng: np.random.Generator, *, velocity_scale: float = 1.0):
+        """``count`` states uniform over the limits: (q, v), each (count, n)."""
+        q = rng.uniform(self.q_lower, self.q_upper, size=(count, self.n))
+        v = rng.uniform(-self.v_limit, self.v_limit, size=(count, self.n)) * velocity_scale
+        return q, v
+
+    def check_mass_matrix(self, samples: int = 200, seed: int = 0, *, rcond: float = 1e-10) -> float:
+        """Check M(q) ≻ 0 at ``samples`` seeded random q within the limits.
+
+        Returns the smallest eigenvalue seen; raises :class:`ModelError` naming
+        the state when M is singular or indefinite there (e.g. a massless link).
+        """
+        rng = np.random.default_rng(seed)
+        q_all, _ = self.random_states(samples, rng)
+        worst = math.inf
+        for q in q_all:
+            M = self.mass_matrix(q)
+            lam = np.linalg.eigvalsh(M)
+            if lam[0] <= rcond * max(lam[-1], 1e-300):
+                raise ModelError(
+                    f"{self.name}: M(q) is singular at q = {np.array2string(q, precision=4)} "
+                    f"(eigenvalues {np.array2string(lam, precision=3)}); a moving link may have no "
+                    "mass or inertia: fix the URDF's <inertial> elements or lock that joint")
+            worst = min(worst, lam[0])
+        return worst
+
+    def with_inertia_scale(self, factor: float) -> "Robot":
+        """A copy whose link masses and inertias are scaled by ``factor`` (model mismatch)."""
+        if not (factor > 0 and math.isfinite(factor)):
+            raise InputError(f"inertia scale must be a positive finite number, got {factor}")
+        return _rebuild(_replace(self.options, inertia_scale=self.options.inertia_scale * factor))
+
+    def summary(self) -> str:
+        """A few lines: joints, limits, masses, gravity."""
+        lines = [f"robot {self.name}: n = {self.n} joints, gravity {self.gravity.tolist()} m/s^2"]
+        for i, jn in enumerate(self.joint_names):
+            lines.append(f"  {jn:<28s} q in [{self.q_lower[i]:+.4f}, {self.q_upper[i]:+.4f}]  "
+                         f"|v| <= {self.v_limit[i]:.3f}  effort {self.effort_limit[i]:.1f}  "
+                         f"damping {self.damping[i]:.3g}")
+        mass = sum(float(self.model.inertias[i].mass) for i in range(1, self.model.njoints))
+        lines.append(f"  moving mass {mass:.4f} kg")
+        lines.extend(f"  note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
+
+def _replace(opts: LoadOptions, **kw) -> LoadOptions:
+    import dataclasses
+    return dataclasses.replace(opts, **kw)
+
+
+def _rebuild(options: LoadOptions) -> Robot:
+    return _load(options)
+
+
+def load_robot(name_or_urdf, *, lock_joints=None, position_limits=None, velocity_limits=None,
+               gravity=None, continuous_range=(-math.pi, math.pi), allow=()) -> Robot:
+    """Load a built-in robot by name or a URDF file by path.
+
+    Parameters
+    ----------
+    name_or_urdf : str or path   a built-in name (see ``ctpdc robots``) or a .urdf file
+    lock_joints : list of names, or dict name -> value [rad or m]; joints held
+        fixed (default value 0 clipped into the joint's limits). For a built-in
+        robot, the registry's locked joints are used when this is None.
+    position_limits : (n, 2) array-like [[lower, upper], ...] overriding the file's
+    velocity_limits : (n,) overriding the file's |v| limits
+    gravity : (3,) [m/s²] overriding Pinocchio's default (0, 0, −9.81)
+    continuous_range : (lower, upper) [rad] given to continuous joints, which
+        become revolute angle coordinates so that e = q_d − q is a plain difference
+    allow : URDF-gate overrides (see :data:`ctpdc.robot.urdf.ALLOW`)
+
+    Raises :class:`~ctpdc.errors.UnknownRobotError` (lists valid names) for an
+    unknown name, :class:`~ctpdc.errors.URDFError` for a refused file.
+    """
+    src = str(name_or_urdf)
+    name = src
+    entry = None
+    if src in builtin_robots():
+        entry = get_entry(src)
+    elif not Path(src).exists():
+        get_entry(src)  # raises UnknownRobotError listing valid names
+    if entry is not None:
+        if lock_joints is None:
+            lock_joints = entry.lock
+        if position_limits is None and entry.position is not None:
+            position_limits = entry.position
+        if velocity_limits is None and entry.velocity is not None:
+            velocity_limits = entry.velocity
+        allow = tuple(sorted(set(allow) | set(entry.allow)))
+    if isinstance(lock_joints, dict):
+        lock = tuple(sorted((str(k), float(v)) for k, v in lock_joints.items()))
+    else:
+        lock = tuple((str(k), None) for k in (lock_joints or ()))
+    opts = LoadOptions(
+        source=src,
+        lock_joints=lock,
+        position_limits=None if position_limits is None else tuple(map(tuple, np.asarray(position_limits, float).tolist())),
+        velocity_limits=None if velocity_limits is None else tuple(np.asarray(velocity_limits, float).ravel().tolist()),
+        gravity=None if gravity is None else tuple(np.asarray(gravity, float).ravel().tolist()),
+        continuous_range=tuple(float(x) for x in continuous_range),
+        allow=tuple(allow),
+    )
+    return _load(opts)
+
+
+def _load(opts: LoadOptions) -> Robot:
+    builtin = builtin_robots()
+    entry = builtin.get(opts.source)
+    path = entry.path if entry is not None else Path(opts.source)
+    name = entry.name if entry is not None else path.stem
+    checked = read_urdf(path, allow=opts.allow, continuous_range=opts.continuous_range,
+                        lock=opts.lock_joints)
+    try:
+        full = pin.buildModelFromXML(checked.xml)
+    except (RuntimeError, ValueError) as exc:
+        raise URDFError(path, "robot", "", f"Pinocchio cannot build the model ({exc})",
+                        "check joint types and link names") from None
+    notes = []
+    if checked.continuous_joints:
+        lo, hi = opts.continuous_range
+        notes.append(f"continuous joints {', '.join(checked.continuous_joints)} are angles in [{lo:.4g}, {hi:.4g}] rad")
+    model = full
+    if checked.locked:
+        notes.append("locked: " + ", ".join(f"{k} = {x:.4g}" for k, x in checked.locked))
+    if model.nq != model.nv:
+        bad = [model.names[i] for i in range(1, model.njoints) if model.joints[i].nq != model.joints[i].nv]
+        raise URDFError(path, f"joint {bad[0]!r}" if bad else "robot", "type",
+                        "joint has more position than velocity coordinates (floating, planar or spherical)",
+                        "ctpdc supports revolute, continuous and prismatic joints; lock or remove this joint")
+    if model.nv == 0:
+        raise URDFError(path, "robot", "", "the model has no moving joint", "add revolute or prismatic joints")
+    n = model.nv
+    if opts.position_limits is not None:
+        pl = np.asarray(opts.position_limits, float)
+        if pl.shape != (n, 2) or not np.all(np.isfinite(pl)) or np.any(pl[:, 0] >= pl[:, 1]):
+            raise InputError(f"position_limits: expected {n} finite pairs [lower, upper] with lower < upper, got {pl.tolist()}")
+        model.lowerPositionLimit = pl[:, 0].copy()
+        model.upperPositionLimit = pl[:, 1].copy()
+    if opts.velocity_limits is not None:
+        vl = np.asarray(opts.velocity_limits, float)
+        if vl.shape != (n,) or not np.all(np.isfinite(vl)) or np.any(vl <= 0):
+            raise InputError(f"velocity_limits: expected {n} positive finite values, got {vl.tolist()}")
+        model.velocityLimit = vl.copy()
+    if opts.gravity is not None:
+        g = _vec(opts.gravity, 3, "gravity")
+        model.gravity = pin.Motion(g, np.zeros(3))
+    if opts.inertia_scale != 1.0:
+        for i in range(1, model.njoints):
+            I = model.inertias[i]
+            model.inertias[i] = pin.Inertia(I.mass * opts.inertia_scale, I.lever, I.inertia * opts.inertia_scale)
+    lo, hi, vmax = model.lowerPositionLimit, model.upperPositionLimit, model.velocityLimit
+    names = [model.names[i] for i in range(1, model.njoints)]
+    for i in range(n):
+        if not (np.isfinite(lo[i]) and np.isfinite(hi[i]) and lo[i] < hi[i]):
+            raise URDFError(path, f"joint {names[i]!r}", "limit/@lower, limit/@upper",
+                            f"no usable position limits ({lo[i]}, {hi[i]})",
+                            "give limits in the file or position_limits=[[lower, upper], ...]")
+        if not (np.isfinite(vmax[i]) and vmax[i] > 0):
+            raise URDFError(path, f"joint {names[i]!r}", "limit/@velocity",
+                            f"no usable velocity limit ({vmax[i]})",
+                            "give a positive velocity limit in the file or velocity_limits=[...]")
+    if np.any(model.friction != 0):
+        notes.append("Coulomb friction in the file is not modelled in N (discontinuous in v)")
+    return Robot(model, name=name, options=opts, xml=checked.xml, notes=tuple(notes),
+                 link_masses=checked.link_masses)

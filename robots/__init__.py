@@ -1,0 +1,1 @@
+"""Built-in robot data: ctpdc's own URDFs and the registry (registry.toml)."""
