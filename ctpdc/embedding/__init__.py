@@ -1,5 +1,6 @@
 """Pipeline stage 3: the convex embedding (domains, sector bounds, polytopic model)."""
 
 from .convex import ConvexModel, vertex_bits
+from .domain import Domain
 
-__all__ = ["ConvexModel", "vertex_bits"]
+__all__ = ["ConvexModel", "Domain", "vertex_bits"]

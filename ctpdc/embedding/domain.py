@@ -1,0 +1,164 @@
+"""Compact domains Ω of q̄ = (q, q_d, v, v_d) over which the convex model holds.
+
+Box (the default, from the robot's limits): q, q_d ∈ [q_lower, q_upper],
+v, v_d ∈ [v_lower, v_upper]. Over a box, the range of each entry of N1 (N2)
+equals the range of the same entry of ∂N/∂q (∂N/∂v) over the (q, v) box
+(shared/DESIGN.md §5).
+
+Tube (tighter, valid only while the closed loop stays in it): q_d, v_d within
+the range of a desired trajectory [qd_lower, qd_upper] × [vd_lower, vd_upper],
+and the error ē = (q_d − q, v_d − v) within |e| ≤ e_max, |ė| ≤ edot_max; q and
+v are then within the desired box widened by the error box and intersected
+with the limits box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["Domain"]
+
+
+def _arr(x, n, what):
+    a = np.array(x, dtype=float).reshape(-1)
+    if n is not None and a.shape != (n,):
+        raise InputError(f"Domain: {what} must have {n} values, got {a.shape[0]}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"Domain: {what} must be finite, got {a.tolist()}")
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Domain:
+    """A compact domain of (q, q_d, v, v_d), each (n,) [rad|m, rad/s|m/s].
+
+    ``q_lower, q_upper, v_lower, v_upper`` bound q and q_d, v and v_d (the box).
+    For a tube, ``qd_lower, qd_upper, vd_lower, vd_upper`` bound the desired
+    signals and ``e_max, edot_max`` the error; otherwise they are None.
+    """
+
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    v_lower: np.ndarray
+    v_upper: np.ndarray
+    qd_lower: np.ndarray | None = None
+    qd_upper: np.ndarray | None = None
+    vd_lower: np.ndarray | None = None
+    vd_upper: np.ndarray | None = None
+    e_max: np.ndarray | None = None
+    edot_max: np.ndarray | None = None
+
+    def __post_init__(self):
+        n = np.asarray(self.q_lower).reshape(-1).shape[0]
+        for f in ("q_lower", "q_upper", "v_lower", "v_upper"):
+            object.__setattr__(self, f, _arr(getattr(self, f), n, f))
+        tube = ("qd_lower", "qd_upper", "vd_lower", "vd_upper", "e_max", "edot_max")
+        given = [getattr(self, f) is not None for f in tube]
+        if any(given) and not all(given):
+            missing = [f for f, g in zip(tube, given) if not g]
+            raise InputError(f"Domain: a tube needs all of {', '.join(tube)}; missing {', '.join(missing)}")
+        for f in tube if all(given) else ():
+            object.__setattr__(self, f, _arr(getattr(self, f), n, f))
+        if np.any(self.q_lower >= self.q_upper) or np.any(self.v_lower >= self.v_upper):
+            raise InputError("Domain: need q_lower < q_upper and v_lower < v_upper for every joint")
+        if self.is_tube:
+            if np.any(self.qd_lower > self.qd_upper) or np.any(self.vd_lower > self.vd_upper):
+                raise InputError("Domain: tube needs qd_lower <= qd_upper and vd_lower <= vd_upper")
+            if np.any(self.e_max <= 0) or np.any(self.edot_max <= 0):
+                raise InputError("Domain: tube needs e_max > 0 and edot_max > 0")
+            if np.any(self.qd_lower < self.q_lower) or np.any(self.qd_upper > self.q_upper) \
+                    or np.any(self.vd_lower < self.v_lower) or np.any(self.vd_upper > self.v_upper):
+                raise InputError("Domain: the desired trajectory's range leaves the position/velocity box")
+
+    # -- constructors -----------------------------------------------------
+    @classmethod
+    def from_robot(cls, robot, *, q_lower=None, q_upper=None, v_lower=None, v_upper=None) -> "Domain":
+        """The box of the robot's joint limits × velocity limits, with optional overrides."""
+        return cls(robot.q_lower if q_lower is None else q_lower,
+                   robot.q_upper if q_upper is None else q_upper,
+                   -robot.v_limit if v_lower is None else v_lower,
+                   robot.v_limit if v_upper is None else v_upper)
+
+    def tube(self, q_d, v_d, e_max, edot_max) -> "Domain":
+        """A tube around a sampled desired trajectory q_d, v_d (T, n) with error box e_max, edot_max."""
+        q_d = np.atleast_2d(np.asarray(q_d, float))
+        v_d = np.atleast_2d(np.asarray(v_d, float))
+        n = self.n
+        e_max = np.broadcast_to(np.asarray(e_max, float), (n,))
+        edot_max = np.broadcast_to(np.asarray(edot_max, float), (n,))
+        return Domain(self.q_lower, self.q_upper, self.v_lower, self.v_upper,
+                      q_d.min(0), q_d.max(0), v_d.min(0), v_d.max(0), e_max, edot_max)
+
+    # -- queries ----------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return self.q_lower.shape[0]
+
+    @property
+    def is_tube(self) -> bool:
+        return self.e_max is not None
+
+    def state_box(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The (q, v) box every state of Ω lies in: (q_lo, q_hi, v_lo, v_hi), each (n,)."""
+        if not self.is_tube:
+            return self.q_lower, self.q_upper, self.v_lower, self.v_upper
+        return (np.maximum(self.q_lower, self.qd_lower - self.e_max),
+                np.minimum(self.q_upper, self.qd_upper + self.e_max),
+                np.maximum(self.v_lower, self.vd_lower - self.edot_max),
+                np.minimum(self.v_upper, self.vd_upper + self.edot_max))
+
+    def sample(self, count: int, rng: np.random.Generator):
+        """``count`` uniform samples of Ω: (q, v, q_d, v_d), each (count, n)."""
+        n = self.n
+        if not self.is_tube:
+            q = rng.uniform(self.q_lower, self.q_upper, (count, n))
+            qd = rng.uniform(self.q_lower, self.q_upper, (count, n))
+            v = rng.uniform(self.v_lower, self.v_upper, (count, n))
+            vd = rng.uniform(self.v_lower, self.v_upper, (count, n))
+            return q, v, qd, vd
+        qd = rng.uniform(self.qd_lower, self.qd_upper, (count, n))
+        vd = rng.uniform(self.vd_lower, self.vd_upper, (count, n))
+        ql, qh, vl, vh = self.state_box()
+        lo_q, hi_q = np.maximum(ql, qd - self.e_max), np.minimum(qh, qd + self.e_max)
+        lo_v, hi_v = np.maximum(vl, vd - self.edot_max), np.minimum(vh, vd + self.edot_max)
+        q = lo_q + rng.random((count, n)) * (hi_q - lo_q)
+        v = lo_v + rng.random((count, n)) * (hi_v - lo_v)
+        return q, v, qd, vd
+
+    def contains(self, q, v, q_d, v_d, tol: float = 0.0) -> np.ndarray:
+        """True where (q, v, q_d, v_d) (..., n) lies in Ω (widened by ``tol``)."""
+        q, v, q_d, v_d = (np.asarray(x, float) for x in (q, v, q_d, v_d))
+        ok = np.all((q >= self.q_lower - tol) & (q <= self.q_upper + tol), -1)
+        ok &= np.all((v >= self.v_lower - tol) & (v <= self.v_upper + tol), -1)
+        if not self.is_tube:
+            ok &= np.all((q_d >= self.q_lower - tol) & (q_d <= self.q_upper + tol), -1)
+            ok &= np.all((v_d >= self.v_lower - tol) & (v_d <= self.v_upper + tol), -1)
+            return ok
+        ok &= np.all((q_d >= self.qd_lower - tol) & (q_d <= self.qd_upper + tol), -1)
+        ok &= np.all((v_d >= self.vd_lower - tol) & (v_d <= self.vd_upper + tol), -1)
+        ok &= np.all(np.abs(q_d - q) <= self.e_max + tol, -1)
+        ok &= np.all(np.abs(v_d - v) <= self.edot_max + tol, -1)
+        return ok
+
+    def to_dict(self) -> dict:
+        d = {"kind": "tube" if self.is_tube else "box"}
+        for f in ("q_lower", "q_upper", "v_lower", "v_upper", "qd_lower", "qd_upper",
+                  "vd_lower", "vd_upper", "e_max", "edot_max"):
+            val = getattr(self, f)
+            if val is not None:
+                d[f] = val.tolist()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Domain":
+        keys = {"q_lower", "q_upper", "v_lower", "v_upper", "qd_lower", "qd_upper",
+                "vd_lower", "vd_upper", "e_max", "edot_max"}
+        extra = set(d) - keys - {"kind"}
+        if extra:
+            raise InputError(f"Domain: unknown field(s) {sorted(extra)}")
+        return cls(**{k: d[k] for k in keys if k in d})
