@@ -8,9 +8,10 @@ x(s) = x + s (x_d − x), s ∈ [0, 1] (shared/DESIGN.md §4):
 
 The integrals are computed by Gauss–Legendre quadrature on Pinocchio's
 analytical RNEA derivatives. The error estimate compares the rules with m and
-2m nodes; m doubles until the estimate meets the tolerance, and the 2m-node
-result is returned (its own error is far below the estimate: the integrand is
-analytic, so the rule converges spectrally).
+m' = m + max(4, m/2) nodes; while it misses the tolerance, m grows to m' and
+the comparison repeats. The m'-node result is returned: the integrand is
+analytic, so the rule converges spectrally and the error of the m'-node rule
+is far below the estimate, which is that of the m-node rule.
 """
 
 from __future__ import annotations
@@ -50,8 +51,13 @@ def initial_nodes(dq: np.ndarray) -> int:
     about 2 Σ|Δq_j| (inertia terms are quadratic in each joint rotation), so
     the count grows with the segment length. Prismatic joints add little.
     """
-    omega = 2.0 * float(np.abs(dq).sum())
-    return int(min(MAX_NODES // 2, max(4, math.ceil(0.5 * omega + 4))))
+    omega = 2.0 * float(np.abs(dq).sum()) if len(dq) > 8 else 2.0 * sum(map(abs, dq.tolist()))
+    # fitted on rr, ur5, panda, xarm7: m ≈ 0.2–0.3 ω + 5–7 reaches 1e-11
+    return int(min(MAX_NODES // 2, max(4, math.ceil(0.25 * omega + 6))))
+
+
+def _next_nodes(m: int) -> int:
+    return m + max(4, m // 2)
 
 
 @dataclass(frozen=True)
@@ -61,8 +67,8 @@ class Factorization:
     Attributes
     ----------
     N1, N2 : (n, n)       the factors [N·m/rad, N·m·s/rad]
-    nodes : int           Gauss–Legendre nodes of the returned rule
-    error_estimate : float  max |rule(m) − rule(2m)| over the entries of N1, N2,
+    nodes : int           Gauss–Legendre nodes of the returned rule (m')
+    error_estimate : float  max |rule(m) − rule(m')| over the entries of N1, N2,
                           relative to (max |entry| + 1); an upper estimate of the
                           returned rule's error
     converged : bool      error_estimate <= tol
@@ -108,7 +114,11 @@ class FactorizationBatch:
 
 
 class _Integrator:
-    """Preallocated work space for one robot (not thread safe)."""
+    """Preallocated work space for one robot (not thread safe).
+
+    ``data.dtau_dq`` / ``data.dtau_dv`` are views of Pinocchio's own buffers
+    (they do not move between calls), fetched once and copied from per node.
+    """
 
     def __init__(self, robot):
         self.robot = robot
@@ -116,63 +126,64 @@ class _Integrator:
         self.data = robot.model.createData()
         self.n = robot.n
         self.zero = np.zeros(self.n)
+        self.vq = self.data.dtau_dq
+        self.vv = self.data.dtau_dv
         self.cap = 0
         self._grow(64)
 
     def _grow(self, m):
         if m > self.cap:
             self.cap = max(m, 2 * self.cap)
-            self.bq = np.empty((self.cap, self.n, self.n))
-            self.bv = np.empty((self.cap, self.n, self.n))
+            self.buf = np.empty((self.cap, 2, self.n, self.n))
+            self.slots = [(self.buf[k, 0], self.buf[k, 1]) for k in range(self.cap)]
 
     def rule(self, q, v, dq, dv, m):
-        """Gauss–Legendre with m nodes: (N1, N2) without the damping term."""
-        self._grow(m)
+        """Gauss–Legendre with m nodes: (2, n, n) stack of (N1, N2) without damping."""
+        if m > self.cap:
+            self._grow(m)
         s, w = gauss_legendre(m)
-        qs = q + s[:, None] * dq
-        vs = v + s[:, None] * dv
-        model, data, zero, bq, bv = self.model, self.data, self.zero, self.bq, self.bv
+        qs = list(q + s[:, None] * dq)  # row views, contiguous
+        vs = list(v + s[:, None] * dv)
+        model, data, zero, vq, vv, copy = self.model, self.data, self.zero, self.vq, self.vv, np.copyto
         rnea_d = pin.computeRNEADerivatives
-        for k in range(m):
-            rnea_d(model, data, qs[k], vs[k], zero)
-            bq[k] = data.dtau_dq
-            bv[k] = data.dtau_dv
-        return np.tensordot(w, bq[:m], axes=1), np.tensordot(w, bv[:m], axes=1)
-
-    def nle(self, q, v):
-        return pin.rnea(self.model, self.data, q, v, self.zero).copy()
+        for qk, vk, (bq, bv) in zip(qs, vs, self.slots):
+            rnea_d(model, data, qk, vk, zero)
+            copy(bq, vq)
+            copy(bv, vv)
+        return (w @ self.buf[:m].reshape(m, -1)).reshape(2, self.n, self.n)
 
     def factorize(self, q, v, q_d, v_d, tol, nodes, max_nodes, with_residual=True):
         dq = q_d - q
         dv = v_d - v
-        evals = 0
         if nodes is not None:
-            N1, N2 = self.rule(q, v, dq, dv, nodes)
-            m, est, ok = nodes, math.nan, True
-            evals = nodes
+            R = self.rule(q, v, dq, dv, nodes)
+            m, est, ok, evals = nodes, math.nan, True, nodes
         else:
-            m = min(initial_nodes(dq), max_nodes)
-            A1, A2 = self.rule(q, v, dq, dv, m)
+            m = min(initial_nodes(dq), max(2, (2 * max_nodes) // 3))
+            A = self.rule(q, v, dq, dv, m)
             evals = m
             while True:
-                m2 = 2 * m
-                N1, N2 = self.rule(q, v, dq, dv, m2)
+                m2 = min(_next_nodes(m), max_nodes)
+                R = self.rule(q, v, dq, dv, m2)
                 evals += m2
-                scale = max(np.abs(N1).max(), np.abs(N2).max()) + 1.0
-                est = max(np.abs(N1 - A1).max(), np.abs(N2 - A2).max()) / scale
+                absR = np.abs(R)
+                est = float(np.abs(R - A).max() / (absR.max() + 1.0))
                 m = m2
                 ok = est <= tol
-                if ok or 2 * m > max_nodes:
+                if ok or m >= max_nodes:
                     break
-                A1, A2 = N1, N2
+                A = R
+        N1, N2 = R[0], R[1]
         robot = self.robot
         if robot._has_damping:
             N2 = N2 + robot._D
         if with_residual:
-            dN = self.nle(q_d, v_d) - self.nle(q, v)
+            model, data, zero = self.model, self.data, self.zero
+            dN = pin.rnea(model, data, q_d, v_d, zero) - pin.rnea(model, data, q, v, zero)
             if robot._has_damping:
                 dN += robot.damping * dv
-            res = float(np.linalg.norm(dN - N1 @ dq - N2 @ dv))
+            r = dN - N1 @ dq - N2 @ dv
+            res = math.sqrt(float(r @ r))
         else:
             dN, res = np.full(self.n, np.nan), math.nan
         return N1, N2, m, est, ok, res, dN, evals
@@ -191,13 +202,18 @@ def _integrator(robot) -> _Integrator:
     return it
 
 
-def _state(x, n, what):
-    a = np.ascontiguousarray(x, dtype=float)
-    if a.shape != (n,):
-        raise InputError(f"factorize: {what} must have shape ({n},), got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"factorize: {what} has non-finite values: {a}")
-    return a
+def _states(n, q, v, q_d, v_d):
+    out = []
+    for x, what in ((q, "q"), (v, "v"), (q_d, "q_d"), (v_d, "v_d")):
+        a = x if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous \
+            else np.ascontiguousarray(x, dtype=float)
+        if a.shape != (n,):
+            raise InputError(f"factorize: {what} must have shape ({n},), got {a.shape}")
+        out.append(a)
+    if not math.isfinite(float(out[0].sum() + out[1].sum() + out[2].sum() + out[3].sum())):
+        bad = [w for a, w in zip(out, ("q", "v", "q_d", "v_d")) if not np.all(np.isfinite(a))]
+        raise InputError(f"factorize: non-finite values in {', '.join(bad)}")
+    return out
 
 
 def _check_options(nodes, tol, max_nodes):
@@ -226,8 +242,7 @@ def factorize(robot, q, v, q_d, v_d, *, tol: float = DEFAULT_TOL, nodes: int | N
     ``residual``. Not thread safe per robot (one work space per robot object).
     """
     _check_options(nodes, tol, max_nodes)
-    n = robot.n
-    args = [_state(x, n, w) for x, w in ((q, "q"), (v, "v"), (q_d, "q_d"), (v_d, "v_d"))]
+    args = _states(robot.n, q, v, q_d, v_d)
     N1, N2, m, est, ok, res, dN, evals = _integrator(robot).factorize(*args, tol, nodes, max_nodes)
     return Factorization(N1, N2, m, est, ok, res, dN, evals)
 

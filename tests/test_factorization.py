@@ -1,0 +1,104 @@
+"""Stage 2: the exact factorization N(x_d) − N(x) = N1 e + N2 ė."""
+
+import numpy as np
+import pytest
+from scipy.integrate import quad_vec
+
+import ctpdc
+from conftest import ALL_ROBOTS
+
+
+@pytest.mark.parametrize("name", ALL_ROBOTS)
+def test_identity_residual_over_full_limits(robots, name):
+    robot = robots[name]
+    rng = np.random.default_rng(10)
+    q, v = robot.random_states(40, rng)
+    qd, vd = robot.random_states(40, rng)
+    for i in range(40):
+        f = ctpdc.factorize(robot, q[i], v[i], qd[i], vd[i])
+        # independent recomputation of the identity from N itself
+        dN = robot.nonlinear_effects(qd[i], vd[i]) - robot.nonlinear_effects(q[i], v[i])
+        err = np.linalg.norm(dN - f.N1 @ (qd[i] - q[i]) - f.N2 @ (vd[i] - v[i]))
+        assert err <= 1e-9 * (np.linalg.norm(dN) + 1e-6), (name, i, err, f.nodes)
+        assert f.converged
+        assert f.residual == pytest.approx(err, abs=1e-9 * (np.linalg.norm(dN) + 1e-6))
+
+
+def test_ur5_long_segments_need_and_get_more_nodes(robots):
+    ur5 = robots["ur5"]
+    q = np.full(6, -6.0)
+    qd = np.full(6, 6.0)
+    q[2], qd[2] = -3.0, 3.0
+    v, vd = -ur5.v_limit, ur5.v_limit
+    f = ctpdc.factorize(ur5, q, v, qd, vd)
+    assert f.nodes > 40 and f.converged
+    assert f.relative_residual < 1e-9
+    coarse = ctpdc.factorize(ur5, q, v, qd, vd, nodes=8)
+    assert coarse.relative_residual > 1e-4  # a fixed small rule is not enough here (DESIGN §4)
+
+
+@pytest.mark.parametrize("name", ["rr", "panda", "kinova"])
+def test_factors_equal_an_independent_adaptive_quadrature(robots, name):
+    robot = robots[name]
+    rng = np.random.default_rng(11)
+    q, v = robot.random_states(2, rng)
+    qd, vd = robot.random_states(2, rng)
+    for i in range(2):
+        def jac(s):
+            dq, dv = robot.nonlinear_effects_derivatives(q[i] + s * (qd[i] - q[i]), v[i] + s * (vd[i] - v[i]))
+            return np.concatenate([dq.ravel(), dv.ravel()])
+        ref, _ = quad_vec(jac, 0.0, 1.0, epsabs=1e-12, epsrel=1e-12)
+        f = ctpdc.factorize(robot, q[i], v[i], qd[i], vd[i])
+        got = np.concatenate([f.N1.ravel(), f.N2.ravel()])
+        np.testing.assert_allclose(got, ref, atol=1e-8 * (1 + np.abs(ref).max()))
+
+
+def test_factors_are_the_jacobians_on_the_diagonal(robots):
+    panda = robots["panda"]
+    q, v = panda.random_states(1, np.random.default_rng(12))
+    f = ctpdc.factorize(panda, q[0], v[0], q[0], v[0])
+    dq, dv = panda.nonlinear_effects_derivatives(q[0], v[0])
+    np.testing.assert_allclose(f.N1, dq, atol=1e-10)
+    np.testing.assert_allclose(f.N2, dv, atol=1e-10)
+    assert f.residual == 0.0 or f.residual < 1e-12
+
+
+def test_batch_equals_single(robots):
+    robot = robots["z1"]
+    rng = np.random.default_rng(13)
+    q, v = robot.random_states(6, rng)
+    qd, vd = robot.random_states(6, rng)
+    batch = ctpdc.factorize_batch(robot, q, v, qd, vd)
+    assert len(batch) == 6 and batch.N1.shape == (6, 6, 6)
+    for i in range(6):
+        f = ctpdc.factorize(robot, q[i], v[i], qd[i], vd[i])
+        np.testing.assert_array_equal(batch.N1[i], f.N1)
+        np.testing.assert_array_equal(batch.N2[i], f.N2)
+        assert batch.nodes[i] == f.nodes
+        assert batch[i].residual == pytest.approx(f.residual, abs=1e-15)
+
+
+def test_tolerance_drives_the_node_count(robots):
+    robot = robots["xarm7"]
+    rng = np.random.default_rng(14)
+    q, v = robot.random_states(1, rng)
+    qd, vd = robot.random_states(1, rng)
+    loose = ctpdc.factorize(robot, q[0], v[0], qd[0], vd[0], tol=1e-3)
+    tight = ctpdc.factorize(robot, q[0], v[0], qd[0], vd[0], tol=1e-13)
+    assert loose.nodes <= tight.nodes
+    assert loose.error_estimate <= 1e-3 and tight.error_estimate <= 1e-13
+    capped = ctpdc.factorize(robot, q[0], v[0], qd[0], vd[0], tol=1e-300, max_nodes=8)
+    assert not capped.converged and capped.nodes <= 8
+
+
+def test_bad_inputs_are_clear_errors(robots):
+    rr = robots["rr"]
+    z = np.zeros(2)
+    with pytest.raises(ctpdc.InputError, match="q_d must have shape"):
+        ctpdc.factorize(rr, z, z, np.zeros(3), z)
+    with pytest.raises(ctpdc.InputError, match="non-finite values in v"):
+        ctpdc.factorize(rr, z, np.array([np.nan, 0.0]), z, z)
+    with pytest.raises(ctpdc.InputError, match="nodes"):
+        ctpdc.factorize(rr, z, z, z, z, nodes=0)
+    with pytest.raises(ctpdc.InputError, match="same number of rows"):
+        ctpdc.factorize_batch(rr, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((2, 2)))
