@@ -26,6 +26,19 @@ __all__ = ["RobotEntry", "builtin_robots", "left_out", "get_entry", "example_rob
 _ENTRY_KEYS = {"source", "urdf", "description", "lock", "velocity", "position", "allow", "notes"}
 
 
+def data_dir(package: str, folder: str) -> Path:
+    """Folder of built-in data shipped as ``package`` (e.g. ctpdc.robots).
+
+    Installed, it is a package inside ctpdc; in a source checkout whose
+    ``ctpdc/`` shadows the installed package, it is the repository's top-level
+    ``folder`` (robots/, configs/).
+    """
+    try:
+        return Path(str(importlib.resources.files(package)))
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[2] / folder
+
+
 @dataclass(frozen=True)
 class RobotEntry:
     """One built-in robot: where its URDF is and the options it loads with."""
@@ -44,7 +57,7 @@ class RobotEntry:
     def path(self) -> Path:
         """Absolute path of the URDF file."""
         if self.source == "ctpdc":
-            return Path(str(importlib.resources.files("ctpdc.robots").joinpath(self.urdf)))
+            return data_dir("ctpdc.robots", "robots") / self.urdf
         return example_robot_data_dir() / self.urdf
 
 
@@ -66,7 +79,7 @@ def example_robot_data_dir() -> Path:
 
 @lru_cache(maxsize=1)
 def _registry() -> dict:
-    text = importlib.resources.files("ctpdc.robots").joinpath("registry.toml").read_text("utf-8")
+    text = (data_dir("ctpdc.robots", "robots") / "registry.toml").read_text("utf-8")
     return tomllib.loads(text)
 
 
