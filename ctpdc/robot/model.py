@@ -19,9 +19,9 @@ import pinocchio as pin
 
 from ..errors import InputError, ModelError, URDFError
 from .registry import builtin_robots, get_entry
-from .urdf import read_urdf
+from .urdf import check_built_model, read_urdf
 
-__all__ = ["Robot", "load_robot", "LoadOptions"]
+__all__ = ["Robot", "load_robot", "LoadOptions", "robot_from_options"]
 
 
 def _vec(x, n, what):
@@ -253,6 +253,7 @@ def _load(opts: LoadOptions) -> Robot:
     except (RuntimeError, ValueError) as exc:
         raise URDFError(path, "robot", "", f"Pinocchio cannot build the model ({exc})",
                         "check joint types and link names") from None
+    check_built_model(checked, full)  # masses, inertias, limits as in the file: nothing dropped
     notes = []
     if checked.continuous_joints:
         lo, hi = opts.continuous_range
@@ -301,3 +302,25 @@ def _load(opts: LoadOptions) -> Robot:
         notes.append("Coulomb friction in the file is not modelled in N (discontinuous in v)")
     return Robot(model, name=name, options=opts, xml=checked.xml, notes=tuple(notes),
                  link_masses=checked.link_masses)
+
+
+def robot_from_options(options: dict) -> Robot:
+    """Rebuild a robot from ``dataclasses.asdict(robot.options)`` (e.g. as stored in a design file).
+
+    Raises :class:`~ctpdc.errors.InputError` naming the field when the dict is not valid.
+    """
+    import dataclasses
+
+    if not isinstance(options, dict) or "source" not in options:
+        raise InputError("robot options: expected a dict with at least 'source' (the robot name or URDF path)")
+    valid = {f.name for f in dataclasses.fields(LoadOptions)}
+    extra = set(options) - valid
+    if extra:
+        raise InputError(f"robot options: unknown field(s) {sorted(extra)} (valid: {', '.join(sorted(valid))})")
+
+    def tup(x):
+        return tuple(tup(i) for i in x) if isinstance(x, (list, tuple)) else x
+
+    kw = {k: tup(v) for k, v in options.items()}
+    kw["source"] = str(options["source"])
+    return _load(LoadOptions(**kw))

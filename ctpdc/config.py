@@ -1,0 +1,852 @@
+"""Scenario configs: TOML files validated into small frozen dataclasses.
+
+A config gives every option of the command line (a flag overrides the file,
+see :meth:`Config.merged`). Loading parses TOML with :mod:`tomllib` (data
+only: nothing is executed), refuses unknown sections and keys (suggesting the
+closest valid one), and checks every value's type and range; an error is one
+line naming the file, the section and the key::
+
+    configs/x.toml: [design] alpha: must be a finite number >= 0 [1/s], got -1 (e.g. alpha = 0.5)
+
+Sections (all optional except [robot]; units: rad or m, rad/s or m/s, s, Hz):
+
+- top level: ``schema = 1``, ``name``, ``description``
+- [robot]: ``name`` (built-in) or ``urdf`` (path, relative to the config's
+  folder), ``lock`` (list of joints, or a table joint = value), ``position_limits``
+  ([[lower, upper], ...]), ``velocity_limits``, ``gravity`` (3 values),
+  ``allow`` (URDF-gate overrides), ``continuous_range`` ([lower, upper])
+- [domain]: ``kind`` ("box" | "tube"), ``q_lower``, ``q_upper``, ``v_lower``,
+  ``v_upper`` (overrides of the robot's limits), ``e_max``, ``edot_max`` (tube)
+- [bounds]: ``samples``, ``seed``, ``margin``, ``validate``
+- [design]: ``formulation`` ("auto" | "paper" | "vertex" | "cube"),
+  ``inertia`` ("descriptor" | "ignore"), ``alpha`` [1/s], ``mu``, ``e0``
+  ([e; ė], 2n values) or ``q0`` and ``v0`` (initial state), ``objective``
+  ("feasibility" | "min_mu" | "max_alpha"), ``solver`` ("CLARABEL" | "SCS")
+- [verify]: ``samples``, ``seed``, ``adversarial``
+- [simulate]: ``t_final``, ``dt``, ``control_rate`` [Hz], ``q0``, ``v0``,
+  ``mismatch`` (plant mass and inertia scale), ``saturation`` (false, true =
+  the URDF's effort limits, or a bound per joint); [simulate.trajectory]
+  ``kind`` = "paper" | "sines" (``center``, ``amplitude``, ``omega`` [rad/s],
+  ``phase``: q_d = center + amplitude sin(omega t + phase)) | "quintic"
+  (``q_start``, ``q_end``, ``duration``, ``back_and_forth``); [simulate.noise]
+  ``kind`` = "none" | "paper" | "gaussian", ``level``, ``seed``, ``start`` [s]
+- [bench]: ``alpha``, ``mu`` (the benchmark's per-robot choice), ``timeout`` [s]
+- [run]: ``out``, ``quiet``, ``n_jobs``, ``scheduler`` (Dask address)
+
+Vectors whose length is the robot's n are checked by :meth:`Config.check_robot`
+once the robot is known; :meth:`Config.for_robot` also fills in a default
+trajectory inside the robot's limits when the config gives none.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib.resources
+import math
+import os
+import stat
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+import numpy as np
+
+from .errors import ConfigError
+
+__all__ = [
+    "Config", "RobotConfig", "DomainConfig", "BoundsConfig", "DesignConfig", "VerifyConfig",
+    "TrajectoryConfig", "NoiseConfig", "SimulateConfig", "BenchConfig", "RunConfig",
+    "load_config", "parse_config", "builtin_configs", "default_trajectory", "trajectory_range",
+    "SCHEMA", "MAX_CONFIG_BYTES",
+]
+
+#: The config schema version this ctpdc reads.
+SCHEMA = 1
+#: Largest config file accepted [bytes].
+MAX_CONFIG_BYTES = 1024 * 1024
+
+Vec = tuple  # tuple of floats
+
+
+# --------------------------------------------------------------------------
+# dataclasses
+# --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Which robot and how it loads (the options of :func:`ctpdc.load_robot`).
+
+    ``lock`` is a tuple of names, or of (name, value) pairs when values are given.
+    """
+
+    name: str | None = None
+    urdf: str | None = None
+    lock: tuple | None = None
+    position_limits: tuple | None = None
+    velocity_limits: Vec | None = None
+    gravity: Vec | None = None
+    allow: tuple = ()
+    continuous_range: Vec = (-math.pi, math.pi)
+
+    @property
+    def source(self) -> str:
+        """What :func:`ctpdc.load_robot` takes: the built-in name or the URDF path."""
+        return self.name if self.name is not None else self.urdf
+
+    def load_kwargs(self) -> dict:
+        """Keyword arguments of :func:`ctpdc.load_robot` (besides the source)."""
+        lock = None
+        if self.lock is not None:
+            lock = dict(self.lock) if self.lock and isinstance(self.lock[0], tuple) else list(self.lock)
+        return {"lock_joints": lock, "position_limits": self.position_limits,
+                "velocity_limits": self.velocity_limits, "gravity": self.gravity,
+                "continuous_range": self.continuous_range, "allow": self.allow}
+
+
+@dataclass(frozen=True)
+class DomainConfig:
+    """The domain Ω: the robot's limits box (with overrides) or a tube."""
+
+    kind: str = "box"
+    q_lower: Vec | None = None
+    q_upper: Vec | None = None
+    v_lower: Vec | None = None
+    v_upper: Vec | None = None
+    e_max: float | Vec | None = None
+    edot_max: float | Vec | None = None
+
+
+@dataclass(frozen=True)
+class BoundsConfig:
+    """Sector-bound search (:func:`ctpdc.embedding.bounds.sector_bounds`)."""
+
+    samples: int = 100_000
+    seed: int = 0
+    margin: float = 0.01
+    validate: int = 100_000
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """LMI design options. ``e0`` = [q_d(0) − q(0); v_d(0) − v(0)] or the state ``q0``, ``v0``."""
+
+    formulation: str = "auto"
+    inertia: str = "descriptor"
+    alpha: float = 0.5
+    mu: float | None = None
+    e0: Vec | None = None
+    q0: Vec | None = None
+    v0: Vec | None = None
+    objective: str = "feasibility"
+    solver: str = "CLARABEL"
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """A-posteriori verification on the true closed loop."""
+
+    samples: int = 100_000
+    seed: int = 1
+    adversarial: bool = True
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """Desired trajectory. "paper": DESIGN.md §8 (n = 2). "sines": q_d = center + amplitude
+    sin(omega t + phase) per joint. "quintic": rest-to-rest q_start → q_end in ``duration``
+    [s] (then back again when ``back_and_forth``). Scalars apply to every joint."""
+
+    kind: str = "paper"
+    center: float | Vec | None = None
+    amplitude: float | Vec | None = None
+    omega: float | Vec | None = None
+    phase: float | Vec = 0.0
+    q_start: Vec | None = None
+    q_end: Vec | None = None
+    duration: float | None = None
+    back_and_forth: bool = True
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Measurement noise on [q; v] from ``start`` [s]: "paper" (eq. 18) or "gaussian"
+    with standard deviation ``level`` (scalar or 2n values)."""
+
+    kind: str = "none"
+    level: float | Vec | None = None
+    seed: int = 0
+    start: float = 4.0
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """Closed-loop simulation. ``saturation``: None (off), "effort_limits", or a bound per joint."""
+
+    t_final: float = 10.0
+    dt: float = 1e-4
+    control_rate: float = 1000.0
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    q0: Vec | None = None
+    v0: Vec | None = None
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    mismatch: float = 1.0
+    saturation: str | float | Vec | None = None
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """The benchmark's per-robot choices (None: use [design])."""
+
+    alpha: float | None = None
+    mu: float | None = None
+    timeout: float | None = None
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How a command runs: output path, quiet, parallel jobs, Dask scheduler address."""
+
+    out: str | None = None
+    quiet: bool = False
+    n_jobs: int | None = None
+    scheduler: str | None = None
+
+
+@dataclass(frozen=True)
+class Config:
+    """A validated scenario. ``source`` is the file (or "<overrides>"); ``raw`` the
+    normalized values as given (used by :meth:`merged`)."""
+
+    robot: RobotConfig
+    domain: DomainConfig = field(default_factory=DomainConfig)
+    bounds: BoundsConfig = field(default_factory=BoundsConfig)
+    design: DesignConfig = field(default_factory=DesignConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    simulate: SimulateConfig = field(default_factory=SimulateConfig)
+    bench: BenchConfig = field(default_factory=BenchConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    name: str = ""
+    description: str = ""
+    source: str = ""
+    raw: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def merged(self, overrides: dict) -> "Config":
+        """A copy with ``overrides`` applied (command-line flags win over the file).
+
+        ``overrides`` maps "section.key" (or "section.sub.key", e.g.
+        "simulate.trajectory.kind") to a value, or nests dicts the same way;
+        None values mean "not given" and are skipped. Values are validated
+        like the file's; an error names the key as a command-line option.
+        """
+        flat = {}
+        _flatten(overrides, "", flat)
+        raw = _deep_copy(self.raw)
+        base = Path.cwd()
+        for dotted, value in flat.items():
+            if value is None:
+                continue
+            parts = dotted.split(".")
+            where = _Where("command line", base)
+            section_schema = _SCHEMA
+            target = raw
+            for depth, part in enumerate(parts[:-1]):
+                sub = section_schema.get(part)
+                if not isinstance(sub, dict):
+                    valid = [k for k, v in section_schema.items() if isinstance(v, dict)]
+                    where.fail(".".join(parts[:depth]) or "", part, "unknown section", _suggest(part, valid))
+                section_schema = sub
+                target = target.setdefault(part, {})
+            key = parts[-1]
+            check = section_schema.get(key)
+            if key == "noise" and isinstance(check, dict) and isinstance(value, str):  # noise = "paper"
+                target[key] = {"kind": _noise_shorthand(value, where.at(".".join(parts[:-1]), key))}
+                continue
+            if check is None or isinstance(check, dict):
+                where.fail(".".join(parts[:-1]), key, "unknown option", _suggest(key, _leaf_keys(section_schema)))
+            target[key] = check(value, where.at(".".join(parts[:-1]), key))
+            if parts[0] == "robot" and key in ("name", "urdf"):  # one replaces the other
+                raw["robot"].pop("urdf" if key == "name" else "name", None)
+        return _build(raw, f"{self.source} + command line" if self.source else "command line")
+
+    def for_robot(self, robot) -> "Config":
+        """This config completed for ``robot`` and checked against it (:meth:`check_robot`).
+
+        When the config gives no [simulate.trajectory], the paper's trajectory
+        is kept for the paper's arm ("rr") and every other robot gets
+        :func:`default_trajectory` (sines inside its domain), so that a bare
+        URDF needs no config.
+        """
+        cfg = self
+        if "trajectory" not in self.raw.get("simulate", {}) and robot.name != "rr":
+            raw = _deep_copy(self.raw)
+            raw.setdefault("simulate", {})["trajectory"] = default_trajectory(robot, self.domain)
+            cfg = _build(raw, self.source)
+        cfg.check_robot(robot)
+        return cfg
+
+    def check_robot(self, robot) -> None:
+        """Check the vectors whose length is the robot's n, and the trajectory's range.
+
+        Raises :class:`ConfigError` naming the field. Sines and quintics are
+        checked analytically against the domain (or the robot's limits).
+        """
+        n = robot.n
+        src = self.source or "config"
+
+        def vec(section, key, value, length):
+            if value is None or isinstance(value, (int, float, str)):
+                return
+            if len(value) != length:
+                raise ConfigError(f"{src}: [{section}] {key}: needs {length} values for {robot.name} "
+                                  f"(n = {n}), got {len(value)}")
+
+        r, d, de, s, t = self.robot, self.domain, self.design, self.simulate, self.simulate.trajectory
+        if r.position_limits is not None:
+            vec("robot", "position_limits", r.position_limits, n)
+        vec("robot", "velocity_limits", r.velocity_limits, n)
+        for k in ("q_lower", "q_upper", "v_lower", "v_upper", "e_max", "edot_max"):
+            vec("domain", k, getattr(d, k), n)
+        vec("design", "e0", de.e0, 2 * n)
+        vec("design", "q0", de.q0, n)
+        vec("design", "v0", de.v0, n)
+        vec("simulate", "q0", s.q0, n)
+        vec("simulate", "v0", s.v0, n)
+        vec("simulate", "saturation", s.saturation, n)
+        vec("simulate.noise", "level", s.noise.level, 2 * n)
+        for k in ("center", "amplitude", "omega", "phase", "q_start", "q_end"):
+            vec("simulate.trajectory", k, getattr(t, k), n)
+        if t.kind == "paper" and n != 2:
+            raise ConfigError(f"{src}: [simulate.trajectory] kind: 'paper' is the paper's 2-joint trajectory, "
+                              f"{robot.name} has n = {n} (use kind = 'sines' or 'quintic')")
+        ql = np.broadcast_to(np.asarray(d.q_lower if d.q_lower is not None else robot.q_lower, float), (n,))
+        qh = np.broadcast_to(np.asarray(d.q_upper if d.q_upper is not None else robot.q_upper, float), (n,))
+        vl = np.broadcast_to(np.asarray(d.v_lower if d.v_lower is not None else -robot.v_limit, float), (n,))
+        vh = np.broadcast_to(np.asarray(d.v_upper if d.v_upper is not None else robot.v_limit, float), (n,))
+        if np.any(ql >= qh) or np.any(vl >= vh):
+            raise ConfigError(f"{src}: [domain] q_lower/q_upper, v_lower/v_upper: need lower < upper for every joint")
+        lo, hi, vmax = trajectory_range(t, n)
+        if lo is None:
+            return
+        tol = 1e-9
+        for name, bad in (("position", (lo < ql - tol) | (hi > qh + tol)),
+                          ("velocity", (vmax > np.minimum(-vl, vh) + tol))):
+            if np.any(bad):
+                j = int(np.argmax(bad))
+                raise ConfigError(
+                    f"{src}: [simulate.trajectory]: the desired {name} of joint {j + 1} ({robot.joint_names[j]}) "
+                    f"leaves the domain (q_d in [{lo[j]:.4g}, {hi[j]:.4g}], |v_d| <= {vmax[j]:.4g}; domain q in "
+                    f"[{ql[j]:.4g}, {qh[j]:.4g}], v in [{vl[j]:.4g}, {vh[j]:.4g}]) (shrink the amplitude or the speed)")
+
+    def to_dict(self) -> dict:
+        """The normalized values as nested dicts (TOML-like; None entries left out)."""
+        return _deep_copy(self.raw)
+
+
+def default_trajectory(robot, domain: DomainConfig | None = None) -> dict:
+    """One sine per joint inside the domain (default: the robot's limits), as [simulate.trajectory] values.
+
+    center = the middle of the position range, amplitude = min(0.3 × half range
+    (at most π), 0.6 rad), omega = min(1 rad/s, 0.4 × velocity limit / amplitude):
+    q_d stays in the middle 60 % of the range and |v_d| within 40 % of the limit.
+    """
+    n = robot.n
+    d = domain or DomainConfig()
+    lo = np.asarray(d.q_lower if d.q_lower is not None else robot.q_lower, float)
+    hi = np.asarray(d.q_upper if d.q_upper is not None else robot.q_upper, float)
+    vl = np.asarray(d.v_lower if d.v_lower is not None else -robot.v_limit, float)
+    vh = np.asarray(d.v_upper if d.v_upper is not None else robot.v_limit, float)
+    vmax = np.minimum(-vl, vh)
+    half = np.minimum(0.5 * (hi - lo), math.pi)
+    amp = np.minimum(0.3 * half, 0.6)
+    omega = np.minimum(1.0, 0.4 * np.maximum(vmax, 0.0) / np.maximum(amp, 1e-12))
+    return {"kind": "sines", "center": tuple(float(x) for x in 0.5 * (lo + hi)),
+            "amplitude": tuple(float(x) for x in amp), "omega": tuple(float(x) for x in omega),
+            "phase": tuple(0.0 for _ in range(n))}
+
+
+def trajectory_range(t: TrajectoryConfig, n: int):
+    """Analytic (q_lower, q_upper, |v| max), each (n,), of a sines or quintic trajectory.
+
+    Returns (None, None, None) for "paper" (its range is the paper's, inside its domain).
+    Quintic rest-to-rest s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ peaks in speed at τ = 1/2 with
+    ds/dτ = 15/8, so |v| ≤ 15 |q_end − q_start| / (8 duration).
+    """
+    if t.kind == "sines":
+        c = np.broadcast_to(np.asarray(t.center, float), (n,))
+        a = np.abs(np.broadcast_to(np.asarray(t.amplitude, float), (n,)))
+        w = np.abs(np.broadcast_to(np.asarray(t.omega, float), (n,)))
+        return c - a, c + a, a * w
+    if t.kind == "quintic":
+        q0 = np.asarray(t.q_start, float)
+        q1 = np.asarray(t.q_end, float)
+        return np.minimum(q0, q1), np.maximum(q0, q1), 15.0 * np.abs(q1 - q0) / (8.0 * t.duration)
+    return None, None, None
+
+
+# --------------------------------------------------------------------------
+# validators
+# --------------------------------------------------------------------------
+
+class _Where:
+    """Names the file, section and key of a value in error messages."""
+
+    def __init__(self, source: str, base: Path, section: str = "", key: str = ""):
+        self.source, self.base, self.section, self.key = source, base, section, key
+
+    def at(self, section, key):
+        return _Where(self.source, self.base, section, key)
+
+    def fail(self, section, key, problem, hint=""):
+        where = f"[{section}] {key}" if section else key
+        raise ConfigError(f"{self.source}: {where}: {problem}" + (f" ({hint})" if hint else ""))
+
+    def bad(self, problem, hint=""):
+        self.fail(self.section, self.key, problem, hint)
+
+
+def _suggest(word, valid) -> str:
+    close = difflib.get_close_matches(str(word), list(valid), n=1, cutoff=0.5)
+    lst = ", ".join(sorted(valid))
+    return f"did you mean {close[0]!r}? valid: {lst}" if close else f"valid: {lst}"
+
+
+def _fmt(v) -> str:
+    return repr(v) if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else str(v)
+
+
+def _num(v, w, what, example):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
+    x = float(v)
+    if not math.isfinite(x):
+        w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
+    return x
+
+
+def _real(lo=None, hi=None, strict_lo=False, unit="", example="1.0", optional=False):
+    what = "a finite number" + (f" > {lo:g}" if strict_lo and lo is not None else f" >= {lo:g}" if lo is not None else "") \
+        + (f" <= {hi:g}" if hi is not None else "") + (f" [{unit}]" if unit else "")
+
+    def check(v, w):
+        x = _num(v, w, what, example)
+        if lo is not None and (x < lo or (strict_lo and x == lo)) or hi is not None and x > hi:
+            w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
+        return x
+    return check
+
+
+def _int(lo=0, example="1"):
+    def check(v, w):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            w.bad(f"must be an integer >= {lo}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
+        return int(v)
+    return check
+
+
+def _bool(v, w):
+    if not isinstance(v, bool):
+        w.bad(f"must be true or false, got {_fmt(v)}")
+    return v
+
+
+def _text(v, w):
+    if not isinstance(v, str):
+        w.bad(f"must be a string, got {_fmt(v)}")
+    return v
+
+
+def _choice(*options, upper=False):
+    def check(v, w):
+        if isinstance(v, str) and (v.upper() if upper else v) in options:
+            return v.upper() if upper else v
+        w.bad(f"must be one of {', '.join(repr(o) for o in options)}, got {_fmt(v)}",
+              _suggest(v, options) if isinstance(v, str) else "")
+    return check
+
+
+def _vector(length=None, positive=False, nonneg=False, scalar_ok=False, unit="", example="[0.0, 0.0]"):
+    what = ("a positive number or " if positive and scalar_ok else "a number or " if scalar_ok else "") + \
+        "a list of " + (f"{length} " if length else "") + ("positive " if positive else "non-negative " if nonneg else "") \
+        + "finite numbers" + (f" [{unit}]" if unit else "")
+
+    def check(v, w):
+        if scalar_ok and not isinstance(v, (list, tuple)):
+            x = _num(v, w, what, example)
+            if (positive and x <= 0) or (nonneg and x < 0):
+                w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
+            return x
+        if not isinstance(v, (list, tuple)) or not v or (length is not None and len(v) != length):
+            w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
+        out = []
+        for i, x in enumerate(v):
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)) \
+                    or (positive and x <= 0) or (nonneg and x < 0):
+                w.bad(f"must be {what}; entry {i + 1} is {_fmt(x)}", f"e.g. {w.key} = {example}")
+            out.append(float(x))
+        return tuple(out)
+    return check
+
+
+def _pairs(v, w):
+    if not isinstance(v, (list, tuple)) or not v:
+        w.bad(f"must be a list of [lower, upper] pairs, got {_fmt(v)}", f"e.g. {w.key} = [[-3.14, 3.14], [-2.0, 2.0]]")
+    out = []
+    for i, p in enumerate(v):
+        ok = isinstance(p, (list, tuple)) and len(p) == 2 and all(
+            not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(float(x)) for x in p)
+        if not ok or not float(p[0]) < float(p[1]):
+            w.bad(f"entry {i + 1} must be [lower, upper] with finite lower < upper, got {_fmt(p)}",
+                  f"e.g. {w.key} = [[-3.14, 3.14], ...]")
+        out.append((float(p[0]), float(p[1])))
+    return tuple(out)
+
+
+def _range(v, w):
+    x = _vector(2, example="[-3.141592653589793, 3.141592653589793]")(v, w)
+    if not x[0] < x[1]:
+        w.bad(f"needs lower < upper, got {_fmt(list(v))}", f"e.g. {w.key} = [-3.141592653589793, 3.141592653589793]")
+    return x
+
+
+def _names(v, w):
+    if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) and x for x in v):
+        w.bad(f"must be a list of names, got {_fmt(v)}", f'e.g. {w.key} = ["gripper"]')
+    if len(set(v)) != len(v):
+        w.bad("names repeat", "list each once")
+    return tuple(v)
+
+
+def _lock(v, w):
+    if isinstance(v, dict):
+        out = []
+        for k, x in v.items():
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
+                w.bad(f"joint {k!r}: the lock value must be a finite number [rad or m], got {_fmt(x)}",
+                      f'e.g. {w.key} = {{ {k} = 0.0 }}')
+            out.append((str(k), float(x)))
+        return tuple(sorted(out))
+    return _names(v, w)
+
+
+def _allow(v, w):
+    from .robot.urdf import ALLOW
+
+    names = _names(v, w)
+    for x in names:
+        if x not in ALLOW:
+            w.bad(f"unknown override {x!r}", _suggest(x, ALLOW))
+    return names
+
+
+def _path(v, w):
+    s = _text(v, w)
+    if not s.strip():
+        w.bad("must be a non-empty path")
+    p = Path(s).expanduser()
+    return str(p if p.is_absolute() else (w.base / p))
+
+
+def _opt_text(v, w):
+    s = _text(v, w)
+    if not s.strip():
+        w.bad("must not be empty")
+    return s
+
+
+def _saturation(v, w):
+    if isinstance(v, bool):
+        return "effort_limits" if v else None
+    if isinstance(v, str):
+        return _choice("none", "effort_limits")(v, w) if v != "none" else None
+    return _vector(positive=True, scalar_ok=True, unit="N·m or N", example="[87.0, 87.0]")(v, w)
+
+
+def _noise_shorthand(v, w):
+    return _choice("none", "paper", "gaussian")(v, w)
+
+
+_TRAJECTORY = {
+    "kind": _choice("paper", "sines", "quintic"),
+    "center": _vector(scalar_ok=True, unit="rad or m", example="[0.0, 0.5]"),
+    "amplitude": _vector(scalar_ok=True, nonneg=True, unit="rad or m", example="[0.5, 0.3]"),
+    "omega": _vector(scalar_ok=True, nonneg=True, unit="rad/s", example="[1.0, 1.5]"),
+    "phase": _vector(scalar_ok=True, unit="rad", example="[0.0, 1.57]"),
+    "q_start": _vector(unit="rad or m", example="[0.0, 0.0]"),
+    "q_end": _vector(unit="rad or m", example="[0.5, -0.5]"),
+    "duration": _real(0, strict_lo=True, unit="s", example="4.0"),
+    "back_and_forth": _bool,
+}
+
+_NOISE = {
+    "kind": _choice("none", "paper", "gaussian"),
+    "level": _vector(scalar_ok=True, nonneg=True, example="0.01"),
+    "seed": _int(0, "0"),
+    "start": _real(0, unit="s", example="4.0"),
+}
+
+_SCHEMA = {
+    "schema": _int(1, "1"),
+    "name": _text,
+    "description": _text,
+    "robot": {
+        "name": _opt_text,
+        "urdf": _path,
+        "lock": _lock,
+        "position_limits": _pairs,
+        "velocity_limits": _vector(positive=True, unit="rad/s or m/s", example="[2.0, 2.0]"),
+        "gravity": _vector(3, unit="m/s^2", example="[0.0, 0.0, -9.81]"),
+        "allow": _allow,
+        "continuous_range": _range,
+    },
+    "domain": {
+        "kind": _choice("box", "tube"),
+        "q_lower": _vector(unit="rad or m", example="[-3.14, -3.14]"),
+        "q_upper": _vector(unit="rad or m", example="[3.14, 3.14]"),
+        "v_lower": _vector(unit="rad/s or m/s", example="[-5.0, -5.0]"),
+        "v_upper": _vector(unit="rad/s or m/s", example="[5.0, 5.0]"),
+        "e_max": _vector(positive=True, scalar_ok=True, unit="rad or m", example="0.5"),
+        "edot_max": _vector(positive=True, scalar_ok=True, unit="rad/s or m/s", example="2.0"),
+    },
+    "bounds": {
+        "samples": _int(1, "100000"),
+        "seed": _int(0, "0"),
+        "margin": _real(0, unit="fraction of each span", example="0.05"),
+        "validate": _int(0, "100000"),
+    },
+    "design": {
+        "formulation": _choice("auto", "paper", "vertex", "cube"),
+        "inertia": _choice("descriptor", "ignore"),
+        "alpha": _real(0, unit="1/s", example="0.5"),
+        "mu": _real(0, strict_lo=True, unit="N·m", example="200.0"),
+        "e0": _vector(example="[-1.0, -1.2121, -2.7268, -2.2272]"),
+        "q0": _vector(unit="rad or m", example="[1.0, 1.0]"),
+        "v0": _vector(unit="rad/s or m/s", example="[4.0, 4.0]"),
+        "objective": _choice("feasibility", "min_mu", "max_alpha"),
+        "solver": _choice("CLARABEL", "SCS", upper=True),
+    },
+    "verify": {
+        "samples": _int(1, "100000"),
+        "seed": _int(0, "1"),
+        "adversarial": _bool,
+    },
+    "simulate": {
+        "t_final": _real(0, strict_lo=True, unit="s", example="10.0"),
+        "dt": _real(0, strict_lo=True, unit="s", example="0.0001"),
+        "control_rate": _real(0, strict_lo=True, unit="Hz", example="1000.0"),
+        "q0": _vector(unit="rad or m", example="[1.0, 1.0]"),
+        "v0": _vector(unit="rad/s or m/s", example="[4.0, 4.0]"),
+        "mismatch": _real(0, strict_lo=True, unit="scale of the plant's masses and inertias", example="1.2"),
+        "saturation": _saturation,
+        "trajectory": _TRAJECTORY,
+        "noise": _NOISE,
+    },
+    "bench": {
+        "alpha": _real(0, unit="1/s", example="0.5"),
+        "mu": _real(0, strict_lo=True, unit="N·m", example="200.0"),
+        "timeout": _real(0, strict_lo=True, unit="s", example="600.0"),
+    },
+    "run": {
+        "out": _path,
+        "quiet": _bool,
+        "n_jobs": _int(1, "2"),
+        "scheduler": _opt_text,
+    },
+}
+
+
+def _leaf_keys(schema) -> list:
+    return list(schema)
+
+
+def _validate(data: dict, schema: dict, where: _Where, section: str = "") -> dict:
+    out = {}
+    for key, value in data.items():
+        check = schema.get(key)
+        if check is None:
+            kind = "section" if isinstance(value, dict) else "key"
+            where.fail(section, key, f"unknown {kind}", _suggest(key, schema))
+        if isinstance(check, dict):
+            if key == "noise" and isinstance(value, str):  # shorthand: noise = "paper"
+                out[key] = {"kind": _noise_shorthand(value, where.at(section, key))}
+                continue
+            if not isinstance(value, dict):
+                where.fail(section, key, f"must be a table [{(section + '.') if section else ''}{key}], got {_fmt(value)}")
+            out[key] = _validate(value, check, where, f"{section}.{key}" if section else key)
+        else:
+            out[key] = check(value, where.at(section, key))
+    return out
+
+
+# --------------------------------------------------------------------------
+# building the dataclasses, cross-field checks
+# --------------------------------------------------------------------------
+
+def _build(raw: dict, source: str) -> Config:
+    def fail(section, key, problem, hint=""):
+        _Where(source, Path.cwd()).fail(section, key, problem, hint)
+
+    if raw.get("schema", SCHEMA) != SCHEMA:
+        fail("", "schema", f"this ctpdc reads schema {SCHEMA}, the file has {raw['schema']}",
+             f"write schema = {SCHEMA} and check the file against the docs")
+    r = dict(raw.get("robot", {}))
+    if "robot" not in raw:
+        fail("", "robot", "missing section", "add [robot] with name = \"rr\" or urdf = \"path/to/robot.urdf\"")
+    if ("name" in r) == ("urdf" in r):
+        fail("robot", "name", "give exactly one of name (a built-in robot) and urdf (a file)",
+             "e.g. name = \"rr\"" if "name" not in r else "remove one of them")
+    if "name" in r:
+        from .robot.registry import builtin_robots
+
+        if r["name"] not in builtin_robots():
+            fail("robot", "name", f"unknown built-in robot {r['name']!r}",
+                 _suggest(r["name"], builtin_robots()) + "; or give urdf = \"path/to/robot.urdf\"")
+    robot = RobotConfig(**r)
+    d = raw.get("domain", {})
+    domain = DomainConfig(**d)
+    if domain.kind == "tube" and (domain.e_max is None or domain.edot_max is None):
+        fail("domain", "e_max" if domain.e_max is None else "edot_max", "a tube domain needs e_max and edot_max",
+             "e.g. e_max = 0.5, edot_max = 2.0")
+    if domain.kind == "box":
+        for k in ("e_max", "edot_max"):
+            if getattr(domain, k) is not None:
+                fail("domain", k, "only used by a tube domain", "set kind = \"tube\" or remove it")
+    for lo_k, hi_k in (("q_lower", "q_upper"), ("v_lower", "v_upper")):
+        lo, hi = getattr(domain, lo_k), getattr(domain, hi_k)
+        if lo is not None and hi is not None:
+            if len(lo) != len(hi):
+                fail("domain", hi_k, f"has {len(hi)} values, {lo_k} has {len(lo)}", "give one per joint in both")
+            bad = [i for i, (a, b) in enumerate(zip(lo, hi)) if not a < b]
+            if bad:
+                fail("domain", hi_k, f"entry {bad[0] + 1}: {lo_k} {lo[bad[0]]:g} >= {hi_k} {hi[bad[0]]:g}",
+                     f"need {lo_k} < {hi_k}")
+    bounds = BoundsConfig(**raw.get("bounds", {}))
+    de = raw.get("design", {})
+    design = DesignConfig(**de)
+    sim_raw = dict(raw.get("simulate", {}))
+    traj = TrajectoryConfig(**sim_raw.pop("trajectory", {}))
+    noise = NoiseConfig(**sim_raw.pop("noise", {}))
+    simulate = SimulateConfig(trajectory=traj, noise=noise, **sim_raw)
+    if design.e0 is not None and (design.q0 is not None or design.v0 is not None):
+        fail("design", "e0", "give either e0 or the initial state q0, v0, not both", "remove one")
+    if (design.q0 is None) != (design.v0 is None):
+        fail("design", "v0" if design.v0 is None else "q0", "q0 and v0 go together", "give both")
+    if (simulate.q0 is None) != (simulate.v0 is None):
+        fail("simulate", "v0" if simulate.v0 is None else "q0", "q0 and v0 go together", "give both")
+    has_e0 = design.e0 is not None or design.q0 is not None or simulate.q0 is not None
+    if (design.mu is not None or design.objective == "min_mu") and not has_e0:
+        fail("design", "mu" if design.mu is not None else "objective",
+             "an input bound needs the initial error: give e0, or q0 and v0 (in [design] or [simulate])",
+             "the bound holds on the ellipsoid through e0 (paper eq. 17)")
+    if design.formulation == "paper" and design.inertia == "descriptor":
+        fail("design", "formulation", "'paper' is Theorem 1 as printed, which ignores M(q)",
+             "set inertia = \"ignore\", or formulation = \"vertex\" for the descriptor design")
+    if simulate.dt >= simulate.t_final:
+        fail("simulate", "dt", f"step {simulate.dt:g} s is not smaller than t_final {simulate.t_final:g} s",
+             "e.g. dt = 0.0001")
+    if 1.0 / simulate.control_rate < simulate.dt * (1 - 1e-9):
+        fail("simulate", "control_rate", f"{simulate.control_rate:g} Hz is faster than the plant step dt = "
+             f"{simulate.dt:g} s", "lower control_rate or dt")
+    tk = "simulate.trajectory"
+    need = {"sines": ("center", "amplitude", "omega"), "quintic": ("q_start", "q_end", "duration"), "paper": ()}[traj.kind]
+    for k in need:
+        if getattr(traj, k) is None:
+            fail(tk, k, f"kind = {traj.kind!r} needs {k}", f"give {', '.join(need)}")
+    given = {k for k in _TRAJECTORY if k in raw.get("simulate", {}).get("trajectory", {})} - {"kind"}
+    allowed = {"sines": {"center", "amplitude", "omega", "phase"},
+               "quintic": {"q_start", "q_end", "duration", "back_and_forth"}, "paper": set()}[traj.kind]
+    extra = sorted(given - allowed)
+    if extra:
+        fail(tk, extra[0], f"not a parameter of kind = {traj.kind!r}",
+             f"its parameters: {', '.join(sorted(allowed)) or 'none'}")
+    if traj.kind == "quintic" and len(traj.q_start) != len(traj.q_end):
+        fail(tk, "q_end", f"has {len(traj.q_end)} values, q_start has {len(traj.q_start)}", "one per joint in both")
+    if noise.kind == "gaussian" and noise.level is None:
+        fail("simulate.noise", "level", "gaussian noise needs its standard deviation", "e.g. level = 0.01")
+    if noise.kind != "gaussian" and noise.level is not None:
+        fail("simulate.noise", "level", f"only used by kind = 'gaussian' (kind is {noise.kind!r})", "remove it")
+    bench = BenchConfig(**raw.get("bench", {}))
+    run = RunConfig(**raw.get("run", {}))
+    return Config(robot=robot, domain=domain, bounds=bounds, design=design, verify=VerifyConfig(**raw.get("verify", {})),
+                  simulate=simulate, bench=bench, run=run, name=raw.get("name", ""),
+                  description=raw.get("description", ""), source=source, raw=_deep_copy(raw))
+
+
+def _deep_copy(d):
+    return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in d.items()}
+
+
+def _flatten(d, prefix, out):
+    if not isinstance(d, dict):
+        raise ConfigError(f"command line: overrides must be a dict of option -> value, got {type(d).__name__}")
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict) and key not in ("robot.lock",):
+            _flatten(v, key, out)
+        else:
+            out[key] = v
+
+
+# --------------------------------------------------------------------------
+# loading
+# --------------------------------------------------------------------------
+
+def _read_text(path: Path) -> str:
+    where = str(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ConfigError(f"{where}: no such config file (check the path; built-in configs: "
+                          f"{', '.join(builtin_configs())})") from None
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read the config file ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"{where}: not a regular file (give the path of a .toml config)")
+    if st.st_size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{where}: {st.st_size} bytes, more than the {MAX_CONFIG_BYTES} accepted for a config")
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(f"{where}: not a regular file (give the path of a .toml config)")
+        data = os.read(fd, MAX_CONFIG_BYTES + 1)
+    finally:
+        os.close(fd)
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{where}: more than the {MAX_CONFIG_BYTES} bytes accepted for a config")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{where}: not valid UTF-8 at byte {exc.start} (save the file as UTF-8)") from None
+
+
+def parse_config(text: str, *, source: str = "<string>", base: str | os.PathLike | None = None) -> Config:
+    """Validate TOML ``text`` into a :class:`Config`; relative paths are taken from ``base`` (default: cwd)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {str(exc).splitlines()[0]} (fix the syntax)") from None
+    raw = _validate(data, _SCHEMA, _Where(source, Path(base) if base is not None else Path.cwd()))
+    return _build(raw, source)
+
+
+def load_config(path) -> Config:
+    """Read and validate the TOML config at ``path`` (:class:`ConfigError` on any problem)."""
+    path = Path(path)
+    return parse_config(_read_text(path), source=str(path), base=path.parent.resolve())
+
+
+def builtin_configs() -> dict:
+    """Built-in scenario configs by name (file stem) → path."""
+    from .robot.registry import data_dir
+
+    folder = data_dir("ctpdc.configs", "configs")  # also from a source checkout
+    out = {}
+    for entry in sorted(folder.iterdir(), key=lambda e: e.name):
+        if entry.name.endswith(".toml"):
+            out[entry.name[:-5]] = Path(str(entry))
+    return out
+
