@@ -22,14 +22,16 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from typing import Callable, Sequence
 
 from .errors import InputError
 
 __all__ = ["parallel_map", "cpu_count", "worker_robot"]
 
-_CLIENTS: dict = {}
-_ROBOTS: dict = {}
+#: Seconds to wait for a dask scheduler before giving up.
+DASK_CONNECT_TIMEOUT = 10.0
+_LOCAL = threading.local()   # per-thread robot cache: Pinocchio data is not thread safe
 
 
 def cpu_count() -> int:
@@ -43,18 +45,22 @@ def cpu_count() -> int:
 def worker_robot(robot_or_options):
     """A Robot from a Robot (returned as is) or its ``LoadOptions`` (rebuilt once per process).
 
-    Tasks send ``robot.options`` rather than the robot, so a worker process
-    loads each model once and reuses it across tasks.
+    Tasks send ``robot.options`` rather than the robot, so a worker loads each
+    model once and reuses it across tasks (one copy per thread: dask workers may
+    run tasks in threads, and Pinocchio's data is not thread safe).
     """
     from .robot.model import LoadOptions, _rebuild
     if not isinstance(robot_or_options, LoadOptions):
         return robot_or_options
+    cache = getattr(_LOCAL, "robots", None)
+    if cache is None:
+        cache = _LOCAL.robots = {}
     try:
-        robot = _ROBOTS.get(robot_or_options)
+        robot = cache.get(robot_or_options)
     except TypeError:  # unhashable options: rebuild every time
         return _rebuild(robot_or_options)
     if robot is None:
-        robot = _ROBOTS[robot_or_options] = _rebuild(robot_or_options)
+        robot = cache[robot_or_options] = _rebuild(robot_or_options)
     return robot
 
 
@@ -67,25 +73,22 @@ def _check_n_jobs(n_jobs):
 
 
 def _dask_client(backend: str):
+    """(client, close it after use?) for a dask back end."""
     try:
         import distributed
     except ImportError as exc:
         raise InputError(f"backend {backend!r} needs dask: pip install ctpdc[dask]") from exc
     if backend == "dask":
         try:
-            return distributed.get_client()
+            return distributed.get_client(), False
         except ValueError as exc:
             raise InputError("backend 'dask' needs a running distributed.Client; start one or pass "
                              "the scheduler address, e.g. backend='tcp://host:8786'") from exc
     address = "tcp://" + backend[len("dask://"):] if backend.startswith("dask://") else backend
-    client = _CLIENTS.get(address)
-    if client is None or client.status not in ("running", "connecting"):
-        try:
-            client = distributed.Client(address, set_as_default=False)
-        except OSError as exc:
-            raise InputError(f"backend {backend!r}: cannot reach the dask scheduler ({exc})") from exc
-        _CLIENTS[address] = client
-    return client
+    try:
+        return distributed.Client(address, set_as_default=False, timeout=DASK_CONNECT_TIMEOUT), True
+    except OSError as exc:
+        raise InputError(f"backend {backend!r}: cannot reach the dask scheduler ({exc})") from exc
 
 
 def _progress(total: int, description: str, progress: bool):
@@ -136,12 +139,16 @@ def parallel_map(fn: Callable, tasks: Sequence, *, n_jobs: int | None = None, ba
             par = joblib.Parallel(n_jobs=jobs, backend="loky", return_as="generator")
             gen = par(joblib.delayed(fn)(t) for t in tasks)
             return _collect(gen, bar)
-        client = _dask_client(backend)
-        with joblib.parallel_config(backend="dask", client=client):
-            jobs = -1 if n_jobs is None else n_jobs
-            par = joblib.Parallel(n_jobs=jobs, return_as="generator")
-            gen = par(joblib.delayed(fn)(t) for t in tasks)
-            return _collect(gen, bar)
+        client, owned = _dask_client(backend)
+        try:
+            with joblib.parallel_config(backend="dask", client=client):
+                jobs = -1 if n_jobs is None else n_jobs
+                par = joblib.Parallel(n_jobs=jobs, return_as="generator")
+                gen = par(joblib.delayed(fn)(t) for t in tasks)
+                return _collect(gen, bar)
+        finally:
+            if owned:
+                client.close()
     finally:
         if bar is not None:
             bar.stop()

@@ -1,6 +1,11 @@
 """Pipeline stage 3: the convex embedding (domains, sector bounds, polytopic model)."""
 
+from .bounds import SectorBounds, convex_model, sector_bounds
 from .convex import ConvexModel, vertex_bits
 from .domain import Domain
+from .mass import MassModel, mass_model
+from .reduction import Reduction, find_reduction, reduced_model
+from .report import TableOne, table_one
 
-__all__ = ["ConvexModel", "Domain", "vertex_bits"]
+__all__ = ["ConvexModel", "Domain", "vertex_bits", "SectorBounds", "sector_bounds", "convex_model",
+           "MassModel", "mass_model", "Reduction", "find_reduction", "reduced_model", "TableOne", "table_one"]
