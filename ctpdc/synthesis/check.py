@@ -1,0 +1,222 @@
+"""Independent numpy re-check of a design's LMIs, in the robot's own units.
+
+Nothing here uses the solver's values of expressions: every LMI is rebuilt from
+the returned X (P⁻¹), the gains K = F X and, where the formulation has them, the
+certificate multipliers (X3, X4 of the descriptor form, T_k and S_k of the
+matrix cube), and its extreme eigenvalue is computed with ``numpy.linalg.eigvalsh``.
+
+Cube multipliers are repaired before use: T_k' = T_k + τ_k I with
+τ_k = max(0, −λ_min(T_k ∓ L_k)) satisfies T_k' ⪰ ±L_k exactly, so the test
+λ_max(L_c + Σ T_k') < 0 is a rigorous proof of the cube condition whatever the
+solver's accuracy on the multiplier LMIs.
+
+Every entry of ``lmis`` reports ``max_eigenvalue`` of a matrix that must be
+negative (decay conditions: strictly; input-bound conditions, stated as
+−L ⪯ 0: non-strictly).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..embedding.convex import vertex_bits
+
+__all__ = ["check_certificate", "check_design"]
+
+
+def _blk(M):
+    n = M.shape[-1]
+    E = np.zeros(M.shape[:-2] + (2 * n, 2 * n))
+    E[..., :n, :n] = np.eye(n)
+    E[..., n:, n:] = M
+    return E
+
+
+def _he(Z):
+    return Z + np.swapaxes(Z, -1, -2)
+
+
+def _lmax(L):
+    return np.linalg.eigvalsh(0.5 * (L + np.swapaxes(L, -1, -2)))[..., -1]
+
+
+def _lmin(L):
+    return np.linalg.eigvalsh(0.5 * (L + np.swapaxes(L, -1, -2)))[..., 0]
+
+
+def _mass_vertices(mm, vertices=True):
+    lo = np.asarray(mm.lower, float).reshape(-1)
+    hi = np.asarray(mm.upper, float).reshape(-1)
+    M0 = np.asarray(mm.M_const, float)
+    H = np.asarray(mm.H, float).reshape(len(lo), *M0.shape)
+    if not vertices:
+        return None, M0, H, lo, hi
+    phi = np.where(vertex_bits(len(lo)) == 1, hi, lo)
+    return M0 + np.tensordot(phi, H, axes=1), M0, H, lo, hi
+
+
+def _desc(AXBK, E, X1, X3, X4, alpha):
+    """He([[X3, X4], [AXBK − E X3, −E X4]]) + 2α diag(X1, 0), batched."""
+    N = np.broadcast_shapes(AXBK.shape[:-2], E.shape[:-2])
+    n2 = X1.shape[0]
+    Z = np.zeros(N + (2 * n2, 2 * n2))
+    Z[..., :n2, :n2] = X3
+    Z[..., :n2, n2:] = X4
+    Z[..., n2:, :n2] = AXBK - E @ X3
+    Z[..., n2:, n2:] = -E @ X4
+    L = _he(Z)
+    L[..., :n2, :n2] += 2 * alpha * X1
+    return L
+
+
+def _desc_reduced(AXBK, M, X1, Y3, Y4, alpha):
+    """He([[A0 X1 + B Y3, B Y4], [S_b AXBK − M Y3, −M Y4]]) + 2α diag(X1, 0), batched (size 3n)."""
+    n2 = X1.shape[0]
+    n = n2 // 2
+    N = np.broadcast_shapes(AXBK.shape[:-2], M.shape[:-2])
+    Z = np.zeros(N + (n2 + n, n2 + n))
+    Z[..., :n, :n2] = X1[n:, :]          # A0 X1: rows 0..n of A0 X1 are the velocity rows of X1
+    Z[..., n:n2, :n2] = Y3               # B Y3
+    Z[..., n:n2, n2:] = Y4               # B Y4
+    Z[..., n2:, :n2] = AXBK[..., n:, :] - M @ Y3
+    Z[..., n2:, n2:] = -M @ Y4
+    L = _he(Z)
+    L[..., :n2, :n2] += 2 * alpha * X1
+    return L
+
+
+def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipliers, alpha, mu, e0) -> dict:
+    """Recompute every LMI of a design; returns {'lmis': [...], 'worst', 'passed', ...}.
+
+    ``worst`` is the largest eigenvalue over the decay LMIs (must be < 0); ``passed``
+    also needs X ≻ 0 and the input-bound conditions (≤ 0). ``mu_checked`` is the
+    bound ‖F(θ) ē‖ on {ēᵀ X⁻¹ ē ≤ 1} recomputed exactly at the vertex gains
+    (vertex/paper, or cube with p ≤ 12).
+    """
+    n, p = model.n, model.p
+    B = model.B
+    X = np.asarray(X, float)
+    F = np.asarray(F, float)
+    K = F @ X
+    out = []
+    desc = inertia == "descriptor"
+    reduced = desc and "Y3" in multipliers
+    X3 = X4 = None
+    if desc:
+        X3 = np.asarray(multipliers["Y3" if reduced else "X3"], float)
+        X4 = np.asarray(multipliers["Y4" if reduced else "X4"], float)
+        Mv, M0, H, lo, hi = _mass_vertices(mass_model, formulation != "cube")
+        Ev = (Mv if reduced else _blk(Mv)) if Mv is not None else None
+
+    def dlmi(AXBK, E):
+        return _desc_reduced(AXBK, E, X, X3, X4, alpha) if reduced else _desc(AXBK, E, X, X3, X4, alpha)
+    if formulation == "vertex":
+        Av = model.vertices()
+        AXBK = Av @ X + B @ K
+        if desc:
+            L = dlmi(AXBK[:, None], Ev[None, :])
+            out.append(("decay (vertex × mass vertex)", L.shape[0] * L.shape[1], L.shape[-1], float(_lmax(L).max())))
+        else:
+            L = _he(AXBK) + 2 * alpha * X
+            out.append(("decay (vertex)", L.shape[0], L.shape[-1], float(_lmax(L).max())))
+    elif formulation == "paper":
+        from .lmi import paper_classes
+        W, Ac, _ = paper_classes(model)
+        Kbar = (W @ K.reshape(K.shape[0], -1)).reshape(-1, *K.shape[1:])
+        L = _he(Ac @ X + B @ Kbar) + 2 * alpha * X
+        out.append(("decay (paper class)", L.shape[0], L.shape[-1], float(_lmax(L).max())))
+        Lv = _he(model.vertices() @ X + B @ K) + 2 * alpha * X
+        out.append(("decay (vertex, implied)", Lv.shape[0], Lv.shape[-1], float(_lmax(Lv).max())))
+    else:  # cube: K(θ) = K0 + Σ θ_k K_k; δ-coefficients K̂0 = K(center), K̂_k = r_k K_k
+        center, radius = model.center_radius()
+        Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
+        Khk = radius[:, None, None] * K[1:]
+        Ac = model.A(center)
+        Gk = radius[:, None, None] * model.G
+        if desc:
+            Mc = M0 + np.tensordot(0.5 * (lo + hi), H, axes=1)
+            Lc = dlmi(Ac @ X + B @ Kh0, Mc if reduced else _blk(Mc))
+            n2 = 2 * n
+            na = n if reduced else n2
+            Lk = []
+            if p:
+                Z = np.zeros((p, n2 + na, n2 + na))
+                Z[:, n2:, :n2] = (Gk @ X + B @ Khk)[:, n:, :] if reduced else Gk @ X + B @ Khk
+                Lk.append(_he(Z))
+            if len(lo):
+                rH = 0.5 * (hi - lo)[:, None, None] * H
+                if reduced:
+                    Hs = rH
+                else:
+                    Hs = np.zeros((len(lo), n2, n2))
+                    Hs[:, n:, n:] = rH  # diag(0, ρ_l H_l)
+                Z = np.zeros((len(lo), n2 + na, n2 + na))
+                Z[:, n2:, :n2] = -Hs @ X3
+                Z[:, n2:, n2:] = -Hs @ X4
+                Lk.append(_he(Z))
+            Lk = np.concatenate(Lk) if Lk else np.zeros((0, n2 + na, n2 + na))
+        else:
+            Lc = _he(Ac @ X + B @ Kh0) + 2 * alpha * X
+            Lk = _he(Gk @ X + B @ Khk)
+        d = Lc.shape[-1]
+        if len(Lk):
+            T = np.asarray(multipliers["T"], float).reshape(len(Lk), d, d)
+            raw = np.minimum(_lmin(T - Lk), _lmin(T + Lk))
+            tau = np.maximum(0.0, -raw)
+            Tsum = (T + tau[:, None, None] * np.eye(d)).sum(axis=0)
+            out.append(("cube multiplier T_k ⪰ ±L_k (before repair)", 2 * len(Lk), d, float(-raw.min())))
+        else:
+            Tsum = np.zeros((d, d))
+        out.append(("decay (cube center, repaired multipliers)", 1, d, float(_lmax(Lc + Tsum))))
+    decay = [o for o in out if o[0].startswith("decay")]
+    worst = max(o[3] for o in decay)
+    bounds = []
+    lam_X = float(np.linalg.eigvalsh(0.5 * (X + X.T))[0])
+    bounds.append(("X positive definite (−λ_min)", 1, 2 * n, -lam_X))
+    mu_checked = None
+    if e0 is not None:
+        e0 = np.asarray(e0, float)
+        level = float(e0 @ np.linalg.solve(X, e0))
+        bounds.append(("initial error in ellipsoid (e0ᵀPe0 − 1)", 1, 2 * n + 1, level - 1.0))
+    if mu is not None:
+        w, U = np.linalg.eigh(0.5 * (X + X.T))
+        Xh = (U * np.sqrt(np.clip(w, 0, None))) @ U.T  # X^{1/2}
+        if formulation in ("vertex", "paper"):
+            mu_checked = float(np.linalg.norm(F @ Xh, ord=2, axis=(1, 2)).max())
+        elif p <= 12:
+            Fv = F[0] + np.tensordot(model.vertex_parameters(), F[1:], axes=1)
+            mu_checked = float(np.linalg.norm(Fv @ Xh, ord=2, axis=(1, 2)).max())
+        if formulation == "cube":
+            center, radius = model.center_radius()
+            Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
+            Khk = radius[:, None, None] * K[1:]
+            m = 2 * n + n
+            Nc = np.zeros((m, m))
+            Nc[:2 * n, :2 * n] = X
+            Nc[2 * n:, :2 * n] = Kh0
+            Nc[:2 * n, 2 * n:] = Kh0.T
+            Nc[2 * n:, 2 * n:] = mu ** 2 * np.eye(n)
+            if p:
+                Nk = np.zeros((p, m, m))
+                Nk[:, 2 * n:, :2 * n] = Khk
+                Nk[:, :2 * n, 2 * n:] = np.swapaxes(Khk, 1, 2)
+                S = np.asarray(multipliers["S"], float).reshape(p, m, m)
+                raw = np.minimum(_lmin(S - Nk), _lmin(S + Nk))
+                sig = np.maximum(0.0, -raw)
+                Nc = Nc - (S + sig[:, None, None] * np.eye(m)).sum(axis=0)
+            bounds.append(("input bound (cube, repaired multipliers; −λ_min)", 1, m, -float(_lmin(Nc))))
+        else:
+            bounds.append(("input bound (vertex gains: max‖F_j X^½‖ − μ)", F.shape[0], 3 * n, mu_checked - mu))
+    passed = bool(worst < 0 and all(b[3] <= 0 for b in bounds))
+    if mu is not None and mu_checked is not None:
+        passed = passed and mu_checked <= mu * (1 + 1e-9)
+    lmis = [{"name": a, "count": int(b), "size": int(c), "max_eigenvalue": float(v)} for a, b, c, v in out + bounds]
+    return {"lmis": lmis, "worst": float(worst), "passed": passed, "mu_checked": mu_checked,
+            "lambda_min_X": lam_X}
+
+
+def check_design(design) -> dict:
+    """:func:`check_certificate` for a :class:`~ctpdc.synthesis.Design`."""
+    return check_certificate(formulation=design.formulation, inertia=design.inertia, model=design.model,
+                             mass_model=design.mass_model, X=design.X, F=design.F,
+                             multipliers=design.multipliers, alpha=design.alpha, mu=design.mu, e0=design.e0)

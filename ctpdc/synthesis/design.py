@@ -1,0 +1,346 @@
+"""The result of the synthesis stage: a frozen :class:`Design`, saved as versioned JSON.
+
+Sign convention: u = F(θ) ē with ē = [q_d − q; v_d − v] (2n,), and the closed loop
+d/dt ē = D(q) (A(θ) + B F(θ)) ē, D = diag(I, M(q)⁻¹). The certificate is
+V = ēᵀ P ē with V̇ ≤ −2αV (for inertia="descriptor" on the true loop with M(q)
+in its convex model; for inertia="ignore", the paper's, only with D = I).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .._io import atomic_write_text
+from ..embedding.convex import ConvexModel
+from ..embedding.domain import Domain
+from ..errors import DesignFileError, InputError
+
+__all__ = ["Design", "load_design", "StoredMassModel", "SCHEMA_VERSION"]
+
+SCHEMA_VERSION = 1
+FORMAT = "ctpdc-design"
+STATUSES = ("optimal", "optimal_inaccurate", "infeasible", "unknown")
+
+
+@dataclass(frozen=True, eq=False)
+class StoredMassModel:
+    """M(q) = M_const + Σ_l φ_l H_l with φ in the box [lower, upper] (r parameters).
+
+    The minimal form a design needs of :class:`ctpdc.embedding.mass.MassModel`; used
+    to rebuild a design's mass model when that class cannot read the stored data.
+    """
+
+    M_const: np.ndarray  # (n, n)
+    H: np.ndarray        # (r, n, n)
+    lower: np.ndarray    # (r,)
+    upper: np.ndarray    # (r,)
+    names: tuple = ()
+
+    def __post_init__(self):
+        M = np.asarray(self.M_const, float)
+        r = np.asarray(self.lower, float).reshape(-1).shape[0]
+        object.__setattr__(self, "M_const", M)
+        object.__setattr__(self, "H", np.asarray(self.H, float).reshape(r, *M.shape))
+        object.__setattr__(self, "lower", np.asarray(self.lower, float).reshape(-1))
+        object.__setattr__(self, "upper", np.asarray(self.upper, float).reshape(-1))
+        if not self.names:
+            object.__setattr__(self, "names", tuple(f"phi{l}" for l in range(r)))
+        if np.any(~(self.lower < self.upper)):
+            raise InputError("mass model: every parameter needs lower < upper")
+
+    def vertices(self) -> np.ndarray:
+        """M at the 2^r vertices of the φ box, (2^r, n, n); bit l of the index ↔ parameter l."""
+        r = len(self.lower)
+        bits = ((np.arange(2 ** r)[:, None] >> np.arange(r)[None, :]) & 1)
+        phi = np.where(bits == 1, self.upper, self.lower)
+        return self.M_const + np.tensordot(phi, self.H, axes=1)
+
+    def to_dict(self) -> dict:
+        return affine_mass_dict(self)
+
+
+def affine_mass_dict(mm) -> dict:
+    """The affine description of any mass model (M_const, H, lower, upper, names) as lists."""
+    lower = np.asarray(mm.lower, float).reshape(-1)
+    M = np.asarray(mm.M_const, float)
+    return {"M_const": M.tolist(), "H": np.asarray(mm.H, float).reshape(len(lower), *M.shape).tolist(),
+            "lower": lower.tolist(), "upper": np.asarray(mm.upper, float).reshape(-1).tolist(),
+            "names": [str(x) for x in getattr(mm, "names", ())]}
+
+
+@dataclass(frozen=True, eq=False)
+class Design:
+    """A PDC outer-loop design and its certificate.
+
+    formulation : 'paper' | 'vertex' | 'cube'
+    inertia : 'ignore' (paper) | 'descriptor' (certificate includes M(q))
+    status : 'optimal' | 'optimal_inaccurate' | 'infeasible' | 'unknown'
+    certified : status == 'optimal' and the numpy re-check passed
+    alpha : the decay rate α [1/s] the design certifies (V̇ ≤ −2αV)
+    mu : input bound ‖u‖ ≤ μ on {ēᵀ P ē ≤ 1} (None: no bound)
+    e0 : (2n,) initial error used for the bound, or None
+    X : (2n, 2n) = P⁻¹ (descriptor: X1); P : (2n, 2n), V = ēᵀ P ē
+    gain_kind : 'vertex' (F (2^p, n, 2n), F(θ) = Σ_j w_j(θ) F_j) |
+                'affine' (F (p+1, n, 2n), F(θ) = F[0] + Σ_k θ_k F[k+1])
+    multipliers : extra certificate matrices in robot units: 'X3', 'X4' (descriptor, full form;
+                  'Y3' (n, 2n), 'Y4' (n, n) for the reduced form),
+                  'T' (cube decay multipliers), 'S' (cube input-bound multipliers)
+    check, roa, verification, bounds_info, options : JSON-ready dicts
+    build_time, solve_time : [s]
+    """
+
+    formulation: str
+    inertia: str
+    status: str
+    certified: bool
+    message: str
+    alpha: float
+    mu: float | None
+    e0: np.ndarray | None
+    X: np.ndarray
+    P: np.ndarray
+    gain_kind: str
+    F: np.ndarray
+    model: ConvexModel
+    mass_model: object | None
+    domain: Domain
+    robot: dict
+    bounds_info: dict
+    check: dict
+    roa: dict
+    verification: dict | None = None
+    solver: str = "CLARABEL"
+    build_time: float = 0.0
+    solve_time: float = 0.0
+    options: dict = field(default_factory=dict)
+    multipliers: dict = field(default_factory=dict)
+
+    # -- gains ----------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return self.model.n
+
+    @property
+    def K(self) -> np.ndarray:
+        """The LMI gain variables K = F X, same leading shape as F."""
+        return self.F @ self.X
+
+    def gain(self, theta) -> np.ndarray:
+        """F(θ), θ (p,) or (..., p) → (n, 2n) or (..., n, 2n); u = F(θ) ē."""
+        th = np.asarray(theta, float)
+        if th.shape[-1:] != (self.model.p,):
+            raise InputError(f"gain: theta must have {self.model.p} values in its last axis, got shape {th.shape}")
+        if self.gain_kind == "affine":
+            return self.F[0] + np.tensordot(th, self.F[1:], axes=1)
+        mu = self.model.memberships(th)  # (..., p, 2)
+        w = np.ones(th.shape[:-1] + (1,))
+        for k in range(self.model.p):  # bit k ↔ 2^k, as ConvexModel.weights
+            w = np.concatenate([w * mu[..., k, 0:1], w * mu[..., k, 1:2]], axis=-1)
+        return np.tensordot(w, self.F, axes=1)
+
+    def with_verification(self, verification: dict) -> "Design":
+        """A copy with ``verification`` filled (by :func:`ctpdc.verify`)."""
+        return dataclasses.replace(self, verification=verification)
+
+    # -- persistence ----------------------------------------------------------
+    def to_dict(self) -> dict:
+        ok = np.all(np.isfinite(self.X))
+        mm = None
+        if self.mass_model is not None:
+            native = None
+            if hasattr(self.mass_model, "to_dict") and not isinstance(self.mass_model, StoredMassModel):
+                try:
+                    native = _jsonable(self.mass_model.to_dict())
+                except Exception:  # noqa: BLE001 - the affine form below is enough to rebuild
+                    native = None
+            mm = {"affine": affine_mass_dict(self.mass_model), "native": native}
+        return {
+            "format": FORMAT, "schema_version": SCHEMA_VERSION,
+            "formulation": self.formulation, "inertia": self.inertia, "status": self.status,
+            "certified": bool(self.certified), "message": self.message, "alpha": float(self.alpha),
+            "mu": None if self.mu is None else float(self.mu),
+            "e0": None if self.e0 is None else np.asarray(self.e0, float).tolist(),
+            "X": self.X.tolist() if ok else None, "P": self.P.tolist() if ok else None,
+            "gain_kind": self.gain_kind, "F": self.F.tolist() if ok else None,
+            "model": self.model.to_dict(), "mass_model": mm, "domain": self.domain.to_dict(),
+            "robot": _jsonable(self.robot), "bounds_info": _jsonable(self.bounds_info),
+            "check": _jsonable(self.check), "roa": _jsonable(self.roa),
+            "verification": _jsonable(self.verification), "solver": self.solver,
+            "build_time": float(self.build_time), "solve_time": float(self.solve_time),
+            "options": _jsonable(self.options),
+            "multipliers": {k: np.asarray(v, float).tolist() for k, v in self.multipliers.items()} if ok else {},
+        }
+
+    def save(self, path) -> Path:
+        """Write the design as JSON (atomically). Returns the path."""
+        text = json.dumps(self.to_dict(), allow_nan=False, separators=(",", ":"))
+        return atomic_write_text(path, text)
+
+    def summary(self) -> str:
+        """A few lines for people."""
+        lines = [f"design: formulation {self.formulation}, inertia {self.inertia}, status {self.status}, "
+                 f"certified {self.certified}",
+                 f"  alpha = {self.alpha:.6g} 1/s, mu = {self.mu if self.mu is None else f'{self.mu:.6g}'}, "
+                 f"{self.F.shape[0]} {self.gain_kind} gain matrices, p = {self.model.p}",
+                 f"  {self.message}"]
+        if self.check:
+            lines.append(f"  check: worst eigenvalue {self.check.get('worst', float('nan')):.3e}, "
+                         f"passed {self.check.get('passed')}")
+        if self.roa:
+            lines.append(f"  region of attraction: level c = {self.roa.get('level', float('nan')):.4g}, "
+                         f"e0 inside: {self.roa.get('e0_inside')}")
+        return "\n".join(lines)
+
+
+def _jsonable(x):
+    """Convert numpy containers to plain JSON types (NaN/inf → None)."""
+    if x is None or isinstance(x, (bool, str)):
+        return x
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if dataclasses.is_dataclass(x):
+        return _jsonable(dataclasses.asdict(x))
+    return str(x)
+
+
+# ---------------------------------------------------------------------------------------------
+def _fail(path, msg):
+    raise DesignFileError(f"{path}: {msg}")
+
+
+def _array(path, d, key, shape, allow_none=False):
+    v = d.get(key)
+    if v is None:
+        if allow_none:
+            return None
+        _fail(path, f"field '{key}' is missing")
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        _fail(path, f"field '{key}' is not a numeric array")
+    if shape is not None and a.shape != tuple(shape):
+        _fail(path, f"field '{key}' has shape {a.shape}, expected {tuple(shape)}")
+    if not np.all(np.isfinite(a)):
+        _fail(path, f"field '{key}' has non-finite values")
+    return a
+
+
+def _load_mass(path, d):
+    if d is None:
+        return None
+    try:
+        aff = StoredMassModel(**{k: d["affine"][k] for k in ("M_const", "H", "lower", "upper")},
+                              names=tuple(d["affine"].get("names", ())))
+    except (KeyError, TypeError, ValueError) as exc:
+        _fail(path, f"field 'mass_model' is invalid ({exc})")
+    native = d.get("native")
+    if native is not None:
+        try:
+            from ..embedding.mass import MassModel  # lazy: written by another stage
+            if hasattr(MassModel, "from_dict"):
+                return MassModel.from_dict(native)
+        except Exception:  # noqa: BLE001 - fall back to the affine form, which is all a design uses
+            pass
+    return aff
+
+
+def load_design(path) -> Design:
+    """Read a design file written by :meth:`Design.save`.
+
+    Raises :class:`~ctpdc.errors.DesignFileError` (one line, naming the field) for a file
+    that is not JSON, has another schema version, or has missing, misshaped or
+    non-finite fields.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise DesignFileError(f"{path}: cannot read the design file ({exc.strerror})") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DesignFileError(f"{path}: not a JSON design file (line {exc.lineno}: {exc.msg})") from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        _fail(path, f"field 'format' must be {FORMAT!r}; this is not a ctpdc design file")
+    if d.get("schema_version") != SCHEMA_VERSION:
+        _fail(path, f"field 'schema_version' is {d.get('schema_version')!r}; this ctpdc reads version "
+                    f"{SCHEMA_VERSION} (re-run the design with this version)")
+    for key, allowed in (("formulation", ("paper", "vertex", "cube")), ("inertia", ("ignore", "descriptor")),
+                         ("status", STATUSES), ("gain_kind", ("vertex", "affine"))):
+        if d.get(key) not in allowed:
+            _fail(path, f"field '{key}' is {d.get(key)!r}, expected one of {', '.join(allowed)}")
+    try:
+        model = ConvexModel.from_dict(d["model"])
+    except (KeyError, TypeError, ValueError) as exc:
+        _fail(path, f"field 'model' is invalid ({exc})")
+    try:
+        domain = Domain.from_dict(d["domain"])
+    except (KeyError, TypeError, ValueError) as exc:
+        _fail(path, f"field 'domain' is invalid ({exc})")
+    n, p = model.n, model.p
+    n2 = 2 * n
+    nf = 2 ** p if d["gain_kind"] == "vertex" else p + 1
+    certified = d.get("certified")
+    if not isinstance(certified, bool):
+        _fail(path, "field 'certified' must be true or false")
+    has = d.get("X") is not None
+    if certified and not has:
+        _fail(path, "field 'X' is missing for a certified design")
+    if has:
+        X = _array(path, d, "X", (n2, n2))
+        P = _array(path, d, "P", (n2, n2))
+        F = _array(path, d, "F", (nf, n, n2))
+    else:
+        X = np.full((n2, n2), np.nan)
+        P = np.full((n2, n2), np.nan)
+        F = np.full((nf, n, n2), np.nan)
+    e0 = _array(path, d, "e0", (n2,), allow_none=True)
+    alpha = d.get("alpha")
+    if not isinstance(alpha, (int, float)) or not math.isfinite(alpha) or alpha < 0:
+        _fail(path, f"field 'alpha' must be a finite number >= 0, got {alpha!r}")
+    mu = d.get("mu")
+    if mu is not None and (not isinstance(mu, (int, float)) or not math.isfinite(mu) or mu <= 0):
+        _fail(path, f"field 'mu' must be a positive number or null, got {mu!r}")
+    mult = {}
+    raw = d.get("multipliers") or {}
+    if not isinstance(raw, dict):
+        _fail(path, "field 'multipliers' must be an object")
+    for k, v in raw.items():
+        if k not in ("X3", "X4", "Y3", "Y4", "T", "S"):
+            _fail(path, f"field 'multipliers' has an unknown entry {k!r}")
+        a = _array(path, {f"multipliers.{k}": v}, f"multipliers.{k}", None)
+        want = {"X3": (n2, n2), "X4": (n2, n2), "Y3": (n, n2), "Y4": (n, n)}.get(k)
+        if want is not None and a.shape != want or want is None and (a.ndim != 3 or a.shape[1] != a.shape[2]):
+            _fail(path, f"field 'multipliers.{k}' has shape {a.shape}")
+        mult[k] = a
+    if has and d["inertia"] == "descriptor" and not ({"X3", "X4"} <= set(mult) or {"Y3", "Y4"} <= set(mult)):
+        _fail(path, "field 'multipliers' needs X3 and X4 (or Y3 and Y4) for an inertia='descriptor' design")
+    mass = _load_mass(path, d.get("mass_model"))
+    if d["inertia"] == "descriptor" and mass is None:
+        _fail(path, "field 'mass_model' is missing for an inertia='descriptor' design")
+    for key in ("robot", "bounds_info", "check", "roa", "options"):
+        if not isinstance(d.get(key, {}), dict):
+            _fail(path, f"field '{key}' must be an object")
+    return Design(formulation=d["formulation"], inertia=d["inertia"], status=d["status"], certified=certified,
+                  message=str(d.get("message", "")), alpha=float(alpha), mu=None if mu is None else float(mu),
+                  e0=e0, X=X, P=P, gain_kind=d["gain_kind"], F=F, model=model, mass_model=mass, domain=domain,
+                  robot=d.get("robot") or {}, bounds_info=d.get("bounds_info") or {}, check=d.get("check") or {},
+                  roa=d.get("roa") or {}, verification=d.get("verification"), solver=str(d.get("solver", "")),
+                  build_time=float(d.get("build_time", 0.0)), solve_time=float(d.get("solve_time", 0.0)),
+                  options=d.get("options") or {}, multipliers=mult)

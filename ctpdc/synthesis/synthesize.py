@@ -1,0 +1,422 @@
+"""``ctpdc.design``: convex model → LMIs → solve → unscale → numpy check → region of attraction.
+
+Automatic formulation (``formulation="auto"``): ``vertex`` when the number of
+vertex LMIs 2^(p + r) is at most 1024 (p scheduled parameters of A, r of M(q)
+for the descriptor form; r = 0 otherwise), else ``cube``. ``paper`` is never
+chosen automatically (it is equivalent to ``vertex`` and 1.5^p times larger).
+
+Default inertia: ``descriptor`` (the certificate includes M(q)), except for
+``formulation="paper"``, which is Theorem 1 as printed and uses ``ignore``.
+The descriptor form needs a mass model whose box holds only positive-definite
+M(φ) (checked: :class:`~ctpdc.errors.ModelError` otherwise).
+
+Objectives: ``feasibility`` (the paper), ``min_mu`` (μ is a variable; when the
+optimum is reached only at reduced accuracy, a feasibility solve at μ(1 + 1e-3)
+gives the certified design), ``max_alpha`` (bisection on α: α multiplies X, so
+the problem is quasi-convex, not convex). An infeasible request is diagnosed:
+the smallest feasible μ at the requested α (one solve) and the largest feasible
+α at the requested μ (a short bisection) go to ``options["diagnosis"]`` and the
+message says which option to relax. "Infeasible" is the solver's verdict on
+the posed problem (for the descriptor form that includes the entry bound
+``aux_bound`` on its multipliers, see :func:`~ctpdc.synthesis.lmi.build_problem`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+
+import numpy as np
+
+from ..embedding.domain import Domain
+from ..errors import InputError, ModelError
+from .check import check_certificate
+from .design import Design
+from .lmi import LMIProblem, build_problem, solve_problem
+from .roa import region_of_attraction
+
+__all__ = ["design", "AUTO_VERTEX_LIMIT"]
+
+#: ``auto`` picks ``vertex`` while 2^(p + r) ≤ this, else ``cube``.
+AUTO_VERTEX_LIMIT = 1024
+OBJECTIVES = ("feasibility", "min_mu", "max_alpha")
+#: relative increase of μ when the min-μ optimum is only reached at reduced accuracy
+MIN_MU_RELAX = 1e-3
+
+
+def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
+    """Solver vector → matrices in robot units (see :class:`~ctpdc.synthesis.lmi.Scaling`)."""
+    sc = problem.scaling
+    T, R = sc.T, sc.R
+    blk = problem.blocks
+    n = model.n
+
+    def get(name):
+        return x[blk[name]]
+
+    Xs = get("X1")
+    X1 = T[:, None] * Xs * T[None, :]
+    X1 = 0.5 * (X1 + X1.T)
+    out = {"X": X1, "multipliers": {}}
+    reduced = problem.info.get("descriptor_form") == "reduced"
+    if problem.inertia == "descriptor" and reduced:
+        # X3 (n, 2n) = ω X̃3 T, X4 (n, n) = ω² X̃4 R_v (robot units; see the congruence in check.py)
+        w = sc.omega
+        out["multipliers"]["Y3"] = w * get("X3") * T[None, :]
+        out["multipliers"]["Y4"] = w ** 2 * get("X4") * sc.row[None, :]
+    elif problem.inertia == "descriptor":
+        out["multipliers"]["X3"] = T[:, None] * get("X3") * T[None, :]
+        out["multipliers"]["X4"] = T[:, None] * get("X4") * (T / R)[None, :]
+    Su = sc.input
+    if problem.formulation in ("vertex", "paper"):
+        K = Su[None, :, None] * get("K") * T[None, None, :]
+        out["F"] = K @ np.linalg.inv(X1)
+        out["gain_kind"] = "vertex"
+    else:
+        center, radius = model.center_radius()
+        Kh0 = Su[:, None] * get("K0") * T[None, :]
+        Khk = Su[None, :, None] * get("Kd") * T[None, None, :]
+        Kk = Khk / radius[:, None, None] if model.p else Khk
+        K0 = Kh0 - np.tensordot(center, Kk, axes=1) if model.p else Kh0
+        Xi = np.linalg.inv(X1)
+        out["F"] = np.concatenate([(K0 @ Xi)[None], Kk @ Xi])
+        out["gain_kind"] = "affine"
+        if "T" in blk:
+            if problem.inertia == "descriptor":
+                C = np.concatenate([T, np.full(n, sc.omega) * sc.row]) if reduced else np.concatenate([T, T / R])
+            else:
+                C = T
+            out["multipliers"]["T"] = C[None, :, None] * get("T") * C[None, None, :]
+        if "S" in blk:
+            Cb = np.concatenate([T, np.full(n, sc.sigma)])
+            out["multipliers"]["S"] = Cb[None, :, None] * get("S") * Cb[None, None, :]
+    if "gamma" in blk:
+        out["mu"] = float(math.sqrt(max(float(get("gamma").ravel()[0]), 0.0)) * sc.sigma)
+    return out
+
+
+class _Attempt:
+    """One build + solve + unscale + check at a given (α, μ, objective)."""
+
+    def __init__(self, model, mm, formulation, inertia, alpha, mu, e0, objective, solver, margin, scaling,
+                 descriptor_form):
+        self.alpha, self.objective = alpha, objective
+        self.problem = build_problem(model, formulation=formulation, alpha=alpha, mu=mu, e0=e0, inertia=inertia,
+                                     mass_model=mm, objective=objective, margin=margin, scaling=scaling,
+                                     descriptor_form=descriptor_form)
+        self.result = solve_problem(self.problem, solver)
+        self.mu = mu
+        self.values = None
+        self.check = {}
+        if self.result.x is not None:
+            self.values = _unscale(self.problem, self.result.x, model)
+            self.mu = self.values.get("mu", mu)
+            try:
+                self.check = check_certificate(formulation=formulation, inertia=inertia, model=model,
+                                               mass_model=mm, X=self.values["X"], F=self.values["F"],
+                                               multipliers=self.values["multipliers"], alpha=alpha,
+                                               mu=self.mu, e0=e0)
+            except np.linalg.LinAlgError as exc:
+                self.check = {"passed": False, "worst": float("nan"), "lmis": [], "error": str(exc)}
+
+    @property
+    def status(self) -> str:
+        return self.result.status
+
+    @property
+    def ok(self) -> bool:
+        return self.result.status == "optimal" and bool(self.check.get("passed"))
+
+
+def _say(quiet, msg):
+    if not quiet and sys.stderr.isatty():
+        from rich.console import Console
+        Console(stderr=True).print(msg)
+
+
+def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto", inertia: str | None = None,
+           alpha: float = 0.5, mu: float | None = None, e0=None, objective: str = "feasibility",
+           solver: str = "CLARABEL", bounds=None, model=None, mass_model=None, desired_range=None,
+           margin: float = 1e-5, scaling: bool = True, samples: int | None = None, seed: int = 0,
+           alpha_tol: float = 1e-2, alpha_max: float = 100.0, diagnose: bool = True,
+           descriptor_form: str = "reduced", quiet: bool = True) -> Design:
+    """Design a PDC outer loop u = F(θ) ē and certify it.
+
+    Parameters
+    ----------
+    robot : Robot, or None when ``model`` (and for the descriptor form ``mass_model``) is given
+    domain : Domain (default: the robot's joint × velocity limits)
+    formulation : 'auto' | 'paper' | 'vertex' | 'cube' (see module docstring for 'auto')
+    inertia : 'descriptor' | 'ignore' | None (descriptor, or ignore for 'paper')
+    alpha : decay rate α [1/s]; for objective 'max_alpha' the starting guess
+    mu : input bound ‖u‖ ≤ μ [N·m] on the ellipsoid through ``e0`` (paper eq. 17), or None
+    e0 : (2n,) initial error ē(0) = [q_d(0) − q(0); v_d(0) − v(0)]
+    objective : 'feasibility' (the paper) | 'min_mu' (given α) | 'max_alpha' (given μ; bisection)
+    solver : 'CLARABEL' | 'SCS'
+    bounds : precomputed sector bounds (an object with ``.convex_model()``)
+    model : precomputed ConvexModel (takes precedence over ``bounds``)
+    mass_model : precomputed mass model (M_const, H, lower, upper) for inertia='descriptor'
+    desired_range : (qd_lower, qd_upper, vd_lower, vd_upper) for the region of attraction
+    margin : strictness margin of the decay LMIs and their cube multipliers (scaled units)
+    scaling : scale states/inputs for the solver (results are in robot units either way)
+    samples, seed : passed to ``ctpdc.sector_bounds`` when the bounds are computed here
+    alpha_tol, alpha_max : relative tolerance and cap of the α bisections
+    diagnose : on infeasibility, also compute the smallest feasible μ (at α) and the largest α (at μ)
+    descriptor_form : 'reduced' (LMIs of size 3n, the default) | 'full' (size 4n, DESIGN.md §7); see
+        :func:`~ctpdc.synthesis.lmi.build_problem`. Both certify the same condition; on the RR
+        example they give the same smallest μ and largest α, the reduced one 2-4× faster
+
+    Returns a :class:`Design`; ``certified`` only when the solver says optimal and the
+    numpy re-check of every LMI passes. Solver failures give status 'unknown'.
+    """
+    if objective not in OBJECTIVES:
+        raise InputError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
+    if formulation not in ("auto", "paper", "vertex", "cube"):
+        raise InputError(f"formulation must be auto, paper, vertex or cube, got {formulation!r}")
+    if inertia is None:
+        inertia = "ignore" if formulation == "paper" else "descriptor"
+    if inertia not in ("ignore", "descriptor"):
+        raise InputError(f"inertia must be 'ignore' or 'descriptor', got {inertia!r}")
+    if not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha >= 0):
+        raise InputError(f"alpha must be a finite number >= 0 [1/s], got {alpha!r}")
+    if descriptor_form not in ("full", "reduced"):
+        raise InputError(f"descriptor_form must be 'full' or 'reduced', got {descriptor_form!r}")
+    if not (0 < alpha_tol < 1):
+        raise InputError(f"alpha_tol must be in (0, 1), got {alpha_tol!r}")
+    t_start = time.perf_counter()
+    if domain is None:
+        if robot is None:
+            raise InputError("design: give a robot or a domain")
+        domain = Domain.from_robot(robot)
+    bounds_info = {}
+    if model is None:
+        if bounds is None:
+            if robot is None:
+                raise InputError("design: give a robot, bounds= or model=")
+            bounds = _sector_bounds(robot, domain, samples, seed)
+            bounds_info["source"] = "ctpdc.sector_bounds"
+        else:
+            bounds_info["source"] = "bounds given"
+        model = bounds.convex_model()
+        bounds_info.update(_small_dict(bounds))
+    else:
+        bounds_info["source"] = "model given"
+    if model.n != domain.n:
+        raise InputError(f"design: the model has n = {model.n} joints but the domain {domain.n}")
+    if inertia == "descriptor" and mass_model is None:
+        if robot is None:
+            raise InputError("design: inertia='descriptor' needs a robot or mass_model=")
+        from ..embedding.mass import mass_model as _mass_model  # lazy: another stage
+        mass_model = _mass_model(robot, domain)
+    mm = mass_model if inertia == "descriptor" else None
+    if mm is not None:
+        _require_pd(mm)
+    r = len(np.asarray(mm.lower).reshape(-1)) if mm is not None else 0
+    rule = None
+    if formulation == "auto":
+        formulation = "vertex" if 2 ** (model.p + r) <= AUTO_VERTEX_LIMIT else "cube"
+        rule = f"auto: 2^(p + r) = 2^{model.p + r} {'<=' if formulation == 'vertex' else '>'} {AUTO_VERTEX_LIMIT}"
+    if e0 is not None:
+        e0 = np.asarray(e0, float)
+    if objective == "max_alpha" and mu is not None and e0 is None:
+        raise InputError("objective 'max_alpha' with mu needs e0")
+    t_prep = time.perf_counter() - t_start
+    attempts = []
+
+    def attempt(a, m, obj):
+        _say(quiet, f"[synthesis] {formulation}/{inertia}: alpha = {a:.4g}, mu = {m}, objective {obj}")
+        at = _Attempt(model, mm, formulation, inertia, a, m, e0, obj, solver, margin, scaling, descriptor_form)
+        attempts.append(at)
+        return at
+
+    bisection = []
+    if objective == "max_alpha":
+        best, last = _max_alpha(attempt, alpha, mu, alpha_tol, alpha_max, bisection, steps=60)
+        final = best if best is not None else last
+    else:
+        final = attempt(alpha, mu, objective)
+        if objective == "min_mu" and not final.ok and final.values is not None and final.mu:
+            # the optimum sits on the boundary of the input-bound LMIs; when the solver only reaches
+            # reduced accuracy there, certify a design at a slightly larger μ (feasibility solve)
+            retry = attempt(alpha, final.mu * (1 + MIN_MU_RELAX), "feasibility")
+            if retry.ok:
+                final = retry
+                bisection.append({"min_mu_inaccurate": attempts[-2].mu, "certified_at_mu": retry.mu})
+    diagnosis = None
+    if not final.ok and diagnose and final.status == "infeasible":
+        diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, alpha_tol)
+    message = _message(final, mu, e0, diagnosis, objective, alpha_max)
+    build_time = sum(a.problem.build_time for a in attempts)
+    solve_time = sum(a.result.solve_time for a in attempts)
+    n2 = 2 * model.n
+    if final.values is not None:
+        X, F, kind = final.values["X"], final.values["F"], final.values["gain_kind"]
+        P = np.linalg.inv(X)
+        P = 0.5 * (P + P.T)
+        mult = final.values["multipliers"]
+    else:
+        X = P = np.full((n2, n2), np.nan)
+        kind = "affine" if formulation == "cube" else "vertex"
+        F = np.full(((model.p + 1) if kind == "affine" else 2 ** model.p, model.n, n2), np.nan)
+        mult = {}
+    roa = region_of_attraction(P, domain, desired_range, e0) if final.values is not None else \
+        {"level": None, "e0_inside": None, "e0_level": None, "source": "no certificate"}
+    info = final.problem.info
+    options = {"objective": objective, "descriptor_form": descriptor_form if inertia == "descriptor" else None,
+               "requested_alpha": float(alpha),
+               "requested_mu": None if mu is None else float(mu), "margin": margin, "scaling": info["scaling"],
+               "lmis": info["lmis"], "lmi_count": int(sum(g["count"] for g in info["lmis"])),
+               "variables": info["variables"], "p": model.p, "r": r, "auto_rule": rule,
+               "diagnosis": diagnosis, "bisection": bisection, "solves": len(attempts),
+               "solver_message": final.result.message, "iterations": final.result.iterations,
+               "prepare_time": t_prep, "desired_range": None if desired_range is None else
+               [np.asarray(x, float).tolist() for x in desired_range],
+               "total_time": time.perf_counter() - t_start}
+    robot_info = _robot_dict(robot)
+    return Design(formulation=formulation, inertia=inertia, status=final.status, certified=final.ok,
+                  message=message, alpha=float(final.alpha), mu=None if final.mu is None else float(final.mu),
+                  e0=e0, X=X, P=P, gain_kind=kind, F=F, model=model, mass_model=mm, domain=domain,
+                  robot=robot_info, bounds_info=bounds_info, check=final.check, roa=roa, verification=None,
+                  solver=final.result.solver, build_time=build_time, solve_time=solve_time, options=options,
+                  multipliers=mult)
+
+
+def _max_alpha(attempt, alpha0, mu, tol, alpha_max, log, steps):
+    """Bisection on α (the LMIs are not jointly convex in α and X). Returns (best ok attempt, last)."""
+    def run(a):
+        at = attempt(a, mu, "feasibility")
+        log.append({"alpha": float(a), "status": at.status, "certified": at.ok})
+        return at
+
+    a0 = max(float(alpha0), 1e-3)
+    first = run(a0)
+    if first.ok:
+        lo, best, hi = a0, first, None
+        a = a0
+        while hi is None and len(log) < steps:
+            a = min(2 * a, alpha_max)
+            at = run(a)
+            if at.ok:
+                lo, best = a, at
+                if a >= alpha_max:
+                    return best, at
+            else:
+                hi = a
+        last = best
+    else:
+        hi, best, last = a0, None, first
+        z = run(0.0)
+        if not z.ok:
+            return None, z
+        lo, best = 0.0, z
+    while hi is not None and (hi - lo) > tol * max(lo, 1e-3) and len(log) < steps:
+        mid = 0.5 * (lo + hi)
+        at = run(mid)
+        if at.ok:
+            lo, best = mid, at
+        else:
+            hi = mid
+    return best, last
+
+
+def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
+    """What would make an infeasible request feasible: smallest μ at α, largest α at μ."""
+    d = {"min_mu_at_alpha": None, "max_alpha_at_mu": None}
+    if e0 is not None:
+        at = attempt(alpha, None, "min_mu")
+        if at.ok:
+            d["min_mu_at_alpha"] = at.mu
+    if mu is not None or objective != "max_alpha":
+        log = []
+        best, _ = _max_alpha(attempt, alpha, mu, max(tol, 0.05), alpha, log, steps=8)
+        if best is not None:
+            d["max_alpha_at_mu"] = float(best.alpha)
+        d["alpha_bisection"] = log
+    return d
+
+
+def _message(final, mu, e0, diagnosis, objective, alpha_max) -> str:
+    st = final.status
+    if final.ok:
+        msg = f"certified: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"
+        if final.mu is not None:
+            msg += f", ‖u‖ ≤ μ = {final.mu:.6g} on the ellipsoid through e0"
+        if objective == "max_alpha" and final.alpha >= alpha_max:
+            msg += f" (α reached the cap alpha_max = {alpha_max})"
+        return msg
+    if st == "optimal":
+        return ("solver reports optimal but the numpy re-check failed (worst eigenvalue "
+                f"{final.check.get('worst', float('nan')):.3e}): not certified; try a larger margin or solver='SCS'")
+    if st == "optimal_inaccurate":
+        return (f"solver reached reduced accuracy only ({final.result.message}); not certified "
+                f"(numpy check {'passed' if final.check.get('passed') else 'failed'}); try the other solver")
+    if st == "unknown":
+        return f"no verdict: {final.result.message}; try solver='SCS' (or 'CLARABEL') or rescale the problem"
+    parts = [f"infeasible: no certificate for α = {final.alpha:.6g} 1/s"
+             + (f" with ‖u‖ ≤ μ = {mu:.6g} from e0" if mu is not None else "")]
+    fixes = []
+    if diagnosis:
+        if diagnosis.get("min_mu_at_alpha") is not None:
+            fixes.append(f"increase mu to at least {diagnosis['min_mu_at_alpha']:.6g} (smallest feasible at this α)")
+        if diagnosis.get("max_alpha_at_mu") is not None and mu is not None:
+            fixes.append(f"decrease alpha to {diagnosis['max_alpha_at_mu']:.4g} (largest feasible found at this μ)")
+        elif mu is not None and "alpha_bisection" in diagnosis:
+            fixes.append("no α ≥ 0 is feasible at this μ: increase mu")
+    fixes.append("or tighten the domain (smaller joint/velocity box or a tube), which narrows the bounds")
+    return parts[0] + ". Relax: " + "; ".join(fixes)
+
+
+def _require_pd(mm):
+    """The descriptor LMI needs E(φ) = diag(I, M(φ)) invertible over the whole φ box
+    (its block −He(M X4) ≺ 0); a box with a singular M(φ) makes it infeasible."""
+    pd = getattr(mm, "positive_definite", None)
+    lam = getattr(mm, "min_vertex_eigenvalue", None)
+    if pd is None and len(np.asarray(mm.lower).reshape(-1)) <= 16:
+        from .check import _mass_vertices
+        Mv = _mass_vertices(mm)[0]
+        lam = float(np.linalg.eigvalsh(0.5 * (Mv + np.swapaxes(Mv, 1, 2)))[:, 0].min())
+        pd = lam > 0
+    if pd is False:
+        raise ModelError(f"the mass model's box contains matrices M(φ) that are not positive definite "
+                         f"(smallest vertex eigenvalue {lam:.4g}): the descriptor LMI cannot be feasible; "
+                         "tighten the domain (smaller joint box or a tube) or use inertia='ignore' "
+                         "(no M(q) in the certificate)")
+
+
+def _sector_bounds(robot, domain, samples, seed):
+    import ctpdc
+    fn = getattr(ctpdc, "sector_bounds", None)
+    if fn is None:
+        raise InputError("design: ctpdc.sector_bounds is not available; pass bounds= or model=")
+    if samples is None:
+        return fn(robot, domain, seed=seed)
+    return fn(robot, domain, samples=samples, seed=seed)
+
+
+def _small_dict(bounds) -> dict:
+    """Short scalar facts about the bounds object for the design file."""
+    out = {}
+    d = None
+    if hasattr(bounds, "to_dict"):
+        try:
+            d = bounds.to_dict()
+        except Exception:  # noqa: BLE001 - informational only
+            d = None
+    elif dataclasses.is_dataclass(bounds):
+        d = {f.name: getattr(bounds, f.name) for f in dataclasses.fields(bounds)}
+    for k, v in (d or {}).items():
+        if isinstance(v, (bool, int, float, str)) or v is None:
+            out[str(k)] = v
+    return out
+
+
+def _robot_dict(robot) -> dict:
+    if robot is None:
+        return {"name": None}
+    d = {"name": getattr(robot, "name", None), "n": getattr(robot, "n", None)}
+    opts = getattr(robot, "options", None)
+    if opts is not None and dataclasses.is_dataclass(opts):
+        d["load_options"] = dataclasses.asdict(opts)
+    return d
