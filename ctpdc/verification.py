@@ -1,0 +1,854 @@
+"""Pipeline stage 5: a posteriori verification of a design on the TRUE closed loop.
+
+With u = F(θ) ē, θ = θ(N1, N2) the scheduled parameters, the real error system is
+(shared/DESIGN.md §5, §7; e = q_d − q, ē = [e; ė])
+
+    d/dt ē = D(q) (A(q̄) + B F(θ)) ē,   A = [[0, I], [−N1, −N2]],   D(q) = diag(I, M(q)⁻¹),
+
+with N1, N2 the exact factorization at q̄ = (q, v, q_d, v_d) and M the robot's
+mass matrix. V = ēᵀ P ē satisfies V̇ ≤ −2αV at q̄ for every ē iff
+
+    λ(q̄) = λ_max(He(P D (A + B F)) + 2αP) ≤ 0,     He(X) = X + Xᵀ.
+
+:func:`verify` samples Ω (``design.domain``), evaluates λ for the claimed α
+(``design.alpha``) and for α = 0 (plain V̇ < 0), on the true loop and on the
+design's model, counts θ outside the model's box, then maximizes λ by a
+bounded local search from the worst samples. The model check uses the
+design's model matrix A(θ) = ``design.model.A(θ)`` at the actual θ, with
+D = I for ``inertia="ignore"`` (what the paper's Theorem 1 certifies) and, for
+``inertia="descriptor"`` (whose LMIs include M(q)), D = diag(I, M̃⁻¹) with M̃ the
+mass model's reconstruction M_c + Σ φ_l H_l of M(q), φ counted when outside its
+box; so the gap between what the design assumed and what the robot does is visible.
+Each check also gives the decay rate V certifies at the state,
+rate = −½ λ_max(L⁻¹ H L⁻ᵀ) with P = L Lᵀ, H = He(P D (A + B F)): V̇ ≤ −2·rate·V,
+and the claimed condition holds there iff rate ≥ α (Sylvester's law of inertia).
+
+Sampling is split into fixed chunks of :data:`CHUNK` states; chunk c draws
+from ``numpy.random.default_rng([seed, c])``, so results do not depend on
+``n_jobs`` or the back end. N1, N2 use a fixed Gauss–Legendre node count
+chosen once per run on pilot states (random and extreme segments of Ω) by
+comparing m and 2m nodes; the adversarial worst state is re-evaluated with
+the adaptive :func:`ctpdc.factorize`. Per state the work is m calls of
+Pinocchio's RNEA derivatives and one crba; everything else is batched numpy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InputError
+from .factorization import factorize_batch, gauss_legendre
+from .parallel import cpu_count, parallel_map, worker_robot
+
+__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "StateValues", "verify", "evaluate",
+           "choose_nodes"]
+
+#: States per chunk: the unit of work and of seeding (never depends on n_jobs).
+CHUNK = 2000
+#: Worst states kept per chunk (starts for the adversarial search come from these).
+KEEP = 8
+#: Starts of the adversarial search.
+ADVERSARIAL_STARTS = 8
+#: Relative tolerance of the pilot comparison of m and 2m Gauss–Legendre nodes.
+NODE_TOL = 1e-10
+#: Node counts tried by :func:`choose_nodes`, in order.
+NODE_LADDER = (4, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48, 56, 64, 80, 96, 112, 128, 160, 192, 256)
+#: Largest rows (state × node) of derivative buffers held at once.
+_BLOCK_ROWS = 40000
+
+
+# ---------------------------------------------------------------- results
+@dataclass(frozen=True)
+class State:
+    """A point q̄ of Ω: q, v, q_d, v_d, each a tuple of n floats [rad|m, rad/s|m/s]."""
+
+    q: tuple
+    v: tuple
+    q_d: tuple
+    v_d: tuple
+
+    @classmethod
+    def of(cls, q, v, q_d, v_d) -> "State":
+        return cls(*(tuple(float(x) for x in np.asarray(a, float).reshape(-1)) for a in (q, v, q_d, v_d)))
+
+    def arrays(self) -> tuple:
+        return tuple(np.array(a, float) for a in (self.q, self.v, self.q_d, self.v_d))
+
+    def to_dict(self) -> dict:
+        return {"q": list(self.q), "v": list(self.v), "q_d": list(self.q_d), "v_d": list(self.v_d)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "State":
+        return cls.of(d["q"], d["v"], d["q_d"], d["v_d"])
+
+
+@dataclass(frozen=True)
+class ConditionCheck:
+    """λ_max(He(P D (A + B F)) + 2αP) over the sampled states, for one system and one α.
+
+    system : "true" (real M(q), exact N1, N2) or "model" (the design's model)
+    alpha : decay rate checked [1/s] (0: plain V̇ < 0)
+    worst : largest λ seen; worst_state : where
+    violations : states with λ > 0; samples : states checked
+    """
+
+    system: str
+    alpha: float
+    worst: float
+    worst_state: State
+    violations: int
+    samples: int
+
+    @property
+    def fraction(self) -> float:
+        """violations / samples."""
+        return self.violations / self.samples if self.samples else math.nan
+
+    def to_dict(self) -> dict:
+        return {"system": self.system, "alpha": self.alpha, "worst": self.worst,
+                "worst_state": self.worst_state.to_dict(), "violations": self.violations,
+                "samples": self.samples, "fraction": self.fraction}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ConditionCheck":
+        return cls(str(d["system"]), float(d["alpha"]), float(d["worst"]), State.from_dict(d["worst_state"]),
+                   int(d["violations"]), int(d["samples"]))
+
+
+@dataclass(frozen=True)
+class AdversarialSearch:
+    """Bounded local maximization of the claimed condition's λ on the true loop.
+
+    starts : local searches run (from the worst samples)
+    evaluations : λ evaluations made
+    worst : largest λ found, re-evaluated with the adaptive factorization
+    worst_state : where (inside Ω)
+    sampled_worst : the largest λ among the samples, for comparison
+    theta_inside : whether θ at worst_state lies in the model's box
+    """
+
+    starts: int
+    evaluations: int
+    worst: float
+    worst_state: State
+    sampled_worst: float
+    theta_inside: bool
+
+    def to_dict(self) -> dict:
+        return {"starts": self.starts, "evaluations": self.evaluations, "worst": self.worst,
+                "worst_state": self.worst_state.to_dict(), "sampled_worst": self.sampled_worst,
+                "theta_inside": self.theta_inside}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AdversarialSearch":
+        return cls(int(d["starts"]), int(d["evaluations"]), float(d["worst"]),
+                   State.from_dict(d["worst_state"]), float(d["sampled_worst"]), bool(d["theta_inside"]))
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Result of :func:`verify`.
+
+    alpha : the claimed decay rate [1/s]; the claimed condition is V̇ ≤ −2αV
+    true_decay, true_plain : checks of the real closed loop at α and at 0
+    model_decay, model_plain : the same for the design's model
+    true_rate, model_rate : the smallest decay rate V certifies over the sampled states,
+        min over states of max{r : V̇ ≤ −2rV at that state} [1/s]; the claimed
+        condition holds at the samples iff true_rate ≥ alpha (negative: V grows somewhere)
+    theta_outside : sampled states whose θ leaves the model's box
+    theta_excess : largest excursion beyond the box, in units of the parameter's span
+    mass_outside : descriptor designs with a mass model: sampled states whose M(q)
+        parameters φ leave the mass model's box (None otherwise)
+    adversarial : the local search (None when not run)
+    samples, seed : sampled states and seed
+    nodes : Gauss–Legendre nodes used for N1, N2; node_error : pilot estimate of their
+        relative error (max |rule(m) − rule(2m)| / (max |entry| + 1))
+    time : total wall time [s]; sampling_time : of the sampling stage [s]
+    throughput : sampled states per second of the sampling stage
+    n_jobs, backend : as requested
+    inertia, formulation, gain_kind : copied from the design
+    """
+
+    alpha: float
+    true_decay: ConditionCheck
+    true_plain: ConditionCheck
+    model_decay: ConditionCheck
+    model_plain: ConditionCheck
+    true_rate: float
+    model_rate: float
+    theta_outside: int
+    theta_excess: float
+    mass_outside: int | None
+    adversarial: AdversarialSearch | None
+    samples: int
+    seed: int
+    nodes: int
+    node_error: float
+    time: float
+    sampling_time: float
+    throughput: float
+    n_jobs: int | None
+    backend: str | None
+    inertia: str
+    formulation: str
+    gain_kind: str
+
+    @property
+    def worst_eigenvalue(self) -> float:
+        """Largest λ of the claimed condition on the true loop (samples and adversarial search)."""
+        w = self.true_decay.worst
+        if self.adversarial is not None:
+            w = max(w, self.adversarial.worst)
+        return w
+
+    @property
+    def worst_state(self) -> State:
+        """Where :attr:`worst_eigenvalue` occurs."""
+        if self.adversarial is not None and self.adversarial.worst > self.true_decay.worst:
+            return self.adversarial.worst_state
+        return self.true_decay.worst_state
+
+    @property
+    def violation_fraction(self) -> float:
+        """Fraction of sampled states violating the claimed condition on the true loop."""
+        return self.true_decay.fraction
+
+    @property
+    def holds(self) -> bool:
+        """True when no sampled or searched state violates the claimed condition."""
+        return self.worst_eigenvalue <= 0.0 and self.true_decay.violations == 0
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (plain floats, ints, strings, lists)."""
+        return {"alpha": self.alpha, "holds": self.holds, "worst_eigenvalue": self.worst_eigenvalue,
+                "violation_fraction": self.violation_fraction, "worst_state": self.worst_state.to_dict(),
+                "true_decay": self.true_decay.to_dict(), "true_plain": self.true_plain.to_dict(),
+                "model_decay": self.model_decay.to_dict(), "model_plain": self.model_plain.to_dict(),
+                "true_rate": self.true_rate, "model_rate": self.model_rate,
+                "theta_outside": self.theta_outside, "theta_excess": self.theta_excess,
+                "mass_outside": self.mass_outside,
+                "adversarial": None if self.adversarial is None else self.adversarial.to_dict(),
+                "samples": self.samples, "seed": self.seed, "nodes": self.nodes,
+                "node_error": self.node_error, "time": self.time, "sampling_time": self.sampling_time,
+                "throughput": self.throughput, "n_jobs": self.n_jobs, "backend": self.backend,
+                "inertia": self.inertia, "formulation": self.formulation, "gain_kind": self.gain_kind}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Verification":
+        """Inverse of :meth:`to_dict` (derived fields are recomputed, not read)."""
+        try:
+            adv = d["adversarial"]
+            return cls(float(d["alpha"]), ConditionCheck.from_dict(d["true_decay"]),
+                       ConditionCheck.from_dict(d["true_plain"]), ConditionCheck.from_dict(d["model_decay"]),
+                       ConditionCheck.from_dict(d["model_plain"]), float(d["true_rate"]),
+                       float(d["model_rate"]), int(d["theta_outside"]),
+                       float(d["theta_excess"]),
+                       None if d["mass_outside"] is None else int(d["mass_outside"]),
+                       None if adv is None else AdversarialSearch.from_dict(adv),
+                       int(d["samples"]), int(d["seed"]), int(d["nodes"]), float(d["node_error"]),
+                       float(d["time"]), float(d["sampling_time"]), float(d["throughput"]),
+                       d["n_jobs"], d["backend"], str(d["inertia"]), str(d["formulation"]),
+                       str(d["gain_kind"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"verification record: missing or malformed field ({exc}); "
+                             "re-run `ctpdc verify` to regenerate it") from exc
+
+    def summary(self) -> str:
+        """A one-screen text report."""
+        def line(c: ConditionCheck) -> str:
+            return (f"  {c.system:<5s} α = {c.alpha:<6.3g} worst λ = {c.worst:+.4e}   violations "
+                    f"{c.violations:>7d} / {c.samples} ({100 * c.fraction:.2f} %)")
+
+        def st(s: State) -> str:
+            f = lambda t: "[" + ", ".join(f"{x:+.3f}" for x in t) + "]"  # noqa: E731
+            return f"q = {f(s.q)}  v = {f(s.v)}\n    q_d = {f(s.q_d)}  v_d = {f(s.v_d)}"
+
+        verdict = "HOLDS" if self.holds else "VIOLATED"
+        out = [f"verification ({self.formulation}, inertia={self.inertia}, {self.gain_kind} gains): "
+               f"V̇ ≤ −2αV with α = {self.alpha:g} {verdict} on the true closed loop",
+               f"  worst λ_max(He(P D (A+BF)) + 2αP) = {self.worst_eigenvalue:+.4e}, "
+               f"violating fraction {100 * self.violation_fraction:.3f} %",
+               f"  worst state: {st(self.worst_state)}",
+               "checks over the sampled states (λ > 0 is a violation):",
+               line(self.true_decay), line(self.true_plain), line(self.model_decay), line(self.model_plain),
+               f"  certified decay rate over the samples: true loop {self.true_rate:+.4g} 1/s, "
+               f"model {self.model_rate:+.4g} 1/s (claimed {self.alpha:g})",
+               f"  θ outside the model's box at {self.theta_outside} / {self.samples} states "
+               f"(largest excursion {self.theta_excess:.3g} × span)"]
+        if self.mass_outside is not None:
+            out.append(f"  M(q) outside the mass model's box at {self.mass_outside} / {self.samples} states")
+        if self.adversarial is not None:
+            a = self.adversarial
+            out.append(f"adversarial search: {a.starts} starts, {a.evaluations} evaluations, worst λ = "
+                       f"{a.worst:+.4e} (sampled worst {a.sampled_worst:+.4e})"
+                       + ("" if a.theta_inside else ", θ outside the box there"))
+        out.append(f"{self.samples} states, seed {self.seed}, {self.nodes} Gauss–Legendre nodes "
+                   f"(pilot error {self.node_error:.1e}); {self.time:.2f} s total, "
+                   f"{self.throughput:,.0f} states/s sampling")
+        return "\n".join(out)
+
+
+@dataclass(frozen=True)
+class StateValues:
+    """Per-state values from :func:`evaluate`; every array has leading dimension B.
+
+    true_decay, true_plain, model_decay, model_plain : (B,) λ_max values
+    theta : (B, p) scheduled parameters; inside : (B,) bool, θ within the model's box
+    mass_inside : (B,) bool, φ(M(q)) within the mass model's box (descriptor designs), else None
+    true_rate, model_rate : (B,) the decay rate V certifies at the state: V̇ ≤ −2·rate·V
+        [1/s] (the claimed condition holds there iff rate ≥ alpha)
+    """
+
+    true_decay: np.ndarray
+    true_plain: np.ndarray
+    model_decay: np.ndarray
+    model_plain: np.ndarray
+    theta: np.ndarray
+    inside: np.ndarray
+    mass_inside: np.ndarray | None = None
+    true_rate: np.ndarray | None = None
+    model_rate: np.ndarray | None = None
+
+
+# ---------------------------------------------------------------- kernel
+class _Kernel:
+    """What a worker needs from a design: picklable arrays and the model, domain."""
+
+    def __init__(self, design, robot):
+        missing = [f for f in ("P", "alpha", "gain_kind", "F", "model", "domain", "inertia")
+                   if not hasattr(design, f)]
+        if missing:
+            raise InputError(f"verify: design lacks {', '.join(missing)}; pass a ctpdc Design")
+        model = design.model
+        n = int(model.n)
+        if robot.n != n:
+            raise InputError(f"verify: the design is for n = {n} joints, the robot {robot.name!r} has "
+                             f"{robot.n}; load the robot the design was made for")
+        P = np.array(design.P, dtype=float)
+        if P.shape != (2 * n, 2 * n):
+            raise InputError(f"verify: design.P must have shape ({2 * n}, {2 * n}), got {P.shape}")
+        if not np.all(np.isfinite(P)):
+            status = getattr(design, "status", None)
+            raise InputError("verify: design.P has non-finite entries: the design has no solution"
+                             + (f" (status {status!r})" if status else "") + "; fix the synthesis first")
+        if np.max(np.abs(P - P.T)) > 1e-9 * max(1.0, np.max(np.abs(P))):
+            raise InputError("verify: design.P is not symmetric; the design file is corrupt")
+        P = 0.5 * (P + P.T)
+        if np.linalg.eigvalsh(P)[0] <= 0:
+            raise InputError("verify: design.P is not positive definite, so V = ēᵀPē is no Lyapunov "
+                             "candidate; re-run the synthesis")
+        alpha = float(design.alpha)
+        if not (math.isfinite(alpha) and alpha >= 0):
+            raise InputError(f"verify: design.alpha must be finite and >= 0, got {design.alpha}")
+        kind = design.gain_kind
+        F = np.array(design.F, dtype=float)
+        p = model.p
+        want = {"vertex": (2 ** p, n, 2 * n), "affine": (p + 1, n, 2 * n)}
+        if kind not in want:
+            raise InputError(f"verify: design.gain_kind must be 'vertex' or 'affine', got {kind!r}")
+        if F.shape != want[kind]:
+            raise InputError(f"verify: design.F has shape {F.shape}, expected {want[kind]} for "
+                             f"{kind} gains over p = {p} parameters")
+        if design.inertia not in ("ignore", "descriptor"):
+            raise InputError(f"verify: design.inertia must be 'ignore' or 'descriptor', "
+                             f"got {design.inertia!r}")
+        self.n, self.p, self.P, self.alpha, self.kind = n, p, P, alpha, kind
+        self.Linv = np.linalg.inv(np.linalg.cholesky(P))
+        ev = np.linalg.eigvalsh(P)
+        self.p_min, self.p_max = float(ev[0]), float(ev[-1])
+        self.F = F.reshape(F.shape[0], n * 2 * n)
+        self.model, self.domain = model, design.domain
+        self.inertia = design.inertia
+        self.mass_model = getattr(design, "mass_model", None) if design.inertia == "descriptor" else None
+        if self.mass_model is not None:
+            self.M_const = np.asarray(self.mass_model.M_const, float).reshape(n, n)
+            self.H = np.asarray(self.mass_model.H, float).reshape(-1, n, n)
+            self.H_pinv = np.linalg.pinv(self.H.reshape(len(self.H), -1))
+        self.damping = np.array(robot.damping, float) if np.any(robot.damping != 0) else None
+        self.nodes = None  # set by verify / evaluate
+
+    # -- gains ----------------------------------------------------------
+    def gains(self, theta: np.ndarray) -> np.ndarray:
+        """F(θ) for a batch θ (B, p) → (B, n, 2n)."""
+        B = theta.shape[0]
+        if self.kind == "affine":
+            G = self.F[0] + theta @ self.F[1:]
+        else:
+            mu = self.model.memberships(theta)  # (B, p, 2), clipped
+            G = np.empty((B, self.F.shape[1]))
+            per = max(1, (1 << 22) >> self.p)  # at most ~4M weights held at once
+            for b0 in range(0, B, per):
+                m = mu[b0:b0 + per]
+                w = np.ones((len(m), 1))
+                for k in range(self.p):  # loop over p, never 2^p; bit k ↔ parameter k
+                    w = np.concatenate([w * m[:, k, 0, None], w * m[:, k, 1, None]], axis=1)
+                G[b0:b0 + per] = w @ self.F
+        return G.reshape(B, self.n, 2 * self.n)
+
+    # -- Pinocchio part: N1, N2 by fixed-node Gauss–Legendre, and M ------
+    def dynamics(self, robot, Q, V, Qd, Vd):
+        """(N1, N2, M), each (B, n, n), for states (B, n).
+
+        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. Results are
+        copied out of Pinocchio's own buffers through flat memoryviews (the cheapest copy
+        from Python); the quadrature sum and the symmetrization of M are batched.
+        """
+        m = self.nodes
+        B, n = Q.shape
+        nn = n * n
+        s, w = gauss_legendre(m)
+        model = robot.model
+        data = self._data(robot)
+        zero = np.zeros(n)
+        rnea_d, crba = pin.computeRNEADerivatives, pin.crba
+        rnea_d(model, data, Q[0], V[0], zero) if B else None
+        crba(model, data, Q[0]) if B else None
+        srcs = [_flat_view(x) for x in (data.dtau_dq, data.dtau_dv, data.M)]
+        if any(v is None for v, _ in srcs):  # pragma: no cover - buffers not viewable: plain copies
+            return self._dynamics_copy(robot, Q, V, Qd, Vd)
+        (sq, tq), (sv, tv), (sm, tm) = srcs
+        N = np.empty((B, 2, n, n))
+        Mt = np.empty(B * nn)
+        mm = memoryview(Mt)
+        per = max(1, _BLOCK_ROWS // m)
+        for b0 in range(0, B, per):
+            b1 = min(B, b0 + per)
+            nb = b1 - b0
+            dq, dv = Qd[b0:b1] - Q[b0:b1], Vd[b0:b1] - V[b0:b1]
+            qs = list((Q[b0:b1, None, :] + s[None, :, None] * dq[:, None, :]).reshape(nb * m, n))
+            vs = list((V[b0:b1, None, :] + s[None, :, None] * dv[:, None, :]).reshape(nb * m, n))
+            buf = np.empty(nb * m * 2 * nn)
+            mb = memoryview(buf)
+            o = 0
+            for r in range(nb * m):
+                rnea_d(model, data, qs[r], vs[r], zero)
+                mb[o:o + nn] = sq
+                o += nn
+                mb[o:o + nn] = sv
+                o += nn
+            blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
+            if tq:
+                blk[:, 0] = np.swapaxes(blk[:, 0], 1, 2)
+            if tv:
+                blk[:, 1] = np.swapaxes(blk[:, 1], 1, 2)
+            N[b0:b1] = blk
+            qm = list(Q[b0:b1])
+            o = b0 * nn
+            for r in range(nb):
+                crba(model, data, qm[r])
+                mm[o:o + nn] = sm
+                o += nn
+        M = Mt.reshape(B, n, n)
+        if tm:
+            M = np.swapaxes(M, 1, 2)
+        M = np.triu(M) + np.swapaxes(np.triu(M, 1), 1, 2)  # crba fills the upper triangle
+        N1, N2 = N[:, 0], N[:, 1]
+        if self.damping is not None:
+            N2 = N2 + np.diag(self.damping)
+        return N1, N2, M
+
+    def _dynamics_copy(self, robot, Q, V, Qd, Vd):  # pragma: no cover - fallback
+        m = self.nodes
+        B, n = Q.shape
+        s, w = gauss_legendre(m)
+        data = robot.model.createData()
+        zero = np.zeros(n)
+        N = np.zeros((B, 2, n, n))
+        M = np.empty((B, n, n))
+        for b in range(B):
+            for k in range(m):
+                pin.computeRNEADerivatives(robot.model, data, Q[b] + s[k] * (Qd[b] - Q[b]),
+                                           V[b] + s[k] * (Vd[b] - V[b]), zero)
+                N[b, 0] += w[k] * data.dtau_dq
+                N[b, 1] += w[k] * data.dtau_dv
+            M[b] = pin.crba(robot.model, data, Q[b])
+        M = np.triu(M) + np.swapaxes(np.triu(M, 1), 1, 2)
+        N2 = N[:, 1] + np.diag(self.damping) if self.damping is not None else N[:, 1]
+        return N[:, 0], N2, M
+
+    def _data(self, robot):
+        """One Pinocchio Data per robot object, kept (not pickled) across calls."""
+        cache = self.__dict__.setdefault("_datas", {})
+        got = cache.get(id(robot))
+        if got is None or got[0] is not robot:
+            got = cache[id(robot)] = (robot, robot.model.createData())
+        return got[1]
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_datas", None)
+        return state
+
+    def claimed(self, N1, N2, M) -> np.ndarray:
+        """λ_max(He(P D (A + B F)) + 2αP) on the true loop only, (B,)."""
+        Ht = self.matrices(N1, N2, M, model=False)[0]
+        return np.linalg.eigvalsh(Ht + 2.0 * self.alpha * self.P)[:, -1]
+
+    # -- numpy part ---------------------------------------------------------
+    def matrices(self, N1, N2, M, model: bool = True):
+        """He(P D (A + B F)) for the true loop and the model (None when ``model`` is
+        False), (B, 2n, 2n) each, and θ, θ inside the box, φ(M) inside the mass box."""
+        n, P = self.n, self.P
+        B = N1.shape[0]
+        theta = self.model.parameters(N1, N2)
+        inside = self.model.in_domain(theta)
+        BF = self.gains(theta)
+        A = np.zeros((B, 2 * n, 2 * n))
+        A[:, :n, n:] = np.eye(n)
+        A[:, n:, :n] = -N1
+        A[:, n:, n:] = -N2
+        A[:, n:, :] += BF
+        A[:, n:, :] = np.linalg.solve(M, A[:, n:, :])
+
+        def he(X):
+            H = P @ X
+            return H + np.swapaxes(H, 1, 2)
+
+        if not model:
+            return he(A), None, theta, inside, None
+        Am = np.array(self.model.A(theta), dtype=float).reshape(B, 2 * n, 2 * n)
+        Am[:, n:, :] += BF
+        mass_inside = None
+        if self.inertia == "descriptor":
+            Mm = M  # the design's model of M(q): its polytope's reconstruction, when it has one
+            mm = self.mass_model
+            if mm is not None:
+                if hasattr(mm, "parameters"):
+                    phi = np.asarray(mm.parameters(M), float)
+                else:  # affine form only: φ by least squares on M − M_c = Σ φ_l H_l
+                    phi = (M - self.M_const).reshape(B, -1) @ self.H_pinv
+                lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
+                mass_inside = np.all((phi >= lo) & (phi <= hi), axis=-1)
+                Mm = self.M_const + np.tensordot(phi, self.H, axes=1)
+            Am[:, n:, :] = np.linalg.solve(Mm, Am[:, n:, :])
+        return he(A), he(Am), theta, inside, mass_inside
+
+    def rate(self, H):
+        """μ = max over ē of (ēᵀHē)/(ēᵀPē) = λ_max(L⁻¹ H L⁻ᵀ), P = L Lᵀ; (B,). V̇ ≤ μ V at the state,
+        and λ_max(H + 2αP) > 0 exactly when μ > −2α (Sylvester's law of inertia)."""
+        Li = self.Linv
+        return np.linalg.eigvalsh(Li @ H @ Li.T)[:, -1]
+
+    def values(self, N1, N2, M) -> StateValues:
+        """Every λ at every state (full eigenvalue computations)."""
+        Ht, Hm, theta, inside, mass_inside = self.matrices(N1, N2, M)
+        P, a2 = self.P, 2.0 * self.alpha
+        lam = lambda H, c: np.linalg.eigvalsh(H + c * P)[:, -1]  # noqa: E731
+        return StateValues(lam(Ht, a2), lam(Ht, 0.0), lam(Hm, a2), lam(Hm, 0.0), theta, inside, mass_inside,
+                           -0.5 * self.rate(Ht), -0.5 * self.rate(Hm))
+
+    def worst(self, H, mu, shift):
+        """(worst λ_max(H + shift·P), its index, violations) from μ: λ lies in
+        [c·p_min, c·p_max] (c = μ + shift > 0; reversed for c < 0), so λ is computed
+        only where its upper bound reaches the largest lower bound."""
+        c = mu + shift
+        lo = np.where(c > 0, c * self.p_min, c * self.p_max)
+        hi = np.where(c > 0, c * self.p_max, c * self.p_min)
+        top = lo.max()
+        cand = np.flatnonzero(hi >= top - 1e-9 * (abs(top) + np.abs(hi).max()))
+        lam = np.linalg.eigvalsh(H[cand] + shift * self.P)[:, -1]
+        i = int(np.argmax(lam))
+        return float(lam[i]), int(cand[i]), int(np.count_nonzero(c > 0))
+
+
+def _flat_view(x: np.ndarray):
+    """(flat memoryview of x's own memory, transposed?) or (None, False) when not contiguous."""
+    for arr, t in ((x, False), (x.T, True)):
+        if arr.flags.c_contiguous:
+            flat = arr.reshape(-1)
+            if np.shares_memory(flat, x):
+                return memoryview(flat), t
+    return None, False
+
+
+def _excess(model, theta: np.ndarray) -> np.ndarray:
+    """Per state, the largest excursion of θ beyond the box in units of the span (0 inside)."""
+    span = model.upper - model.lower
+    e = np.maximum(theta - model.upper, model.lower - theta) / span
+    return np.maximum(e.max(axis=-1), 0.0) if theta.shape[-1] else np.zeros(theta.shape[:-1])
+
+
+# ---------------------------------------------------------------- node count
+def _pilot_states(domain, count: int, rng: np.random.Generator):
+    """Random states of Ω plus extreme segments (long |q_d − q|), all inside Ω."""
+    q, v, qd, vd = domain.sample(count, rng)
+    n = domain.n
+    k = max(8, count // 4)
+    signs = rng.integers(0, 2, (k, n)).astype(bool)
+    if domain.is_tube:
+        qd2 = rng.uniform(domain.qd_lower, domain.qd_upper, (k, n))
+        vd2 = rng.uniform(domain.vd_lower, domain.vd_upper, (k, n))
+        ql, qh, vl, vh = domain.state_box()
+        q2 = np.clip(np.where(signs, qd2 - domain.e_max, qd2 + domain.e_max), ql, qh)
+        v2 = np.clip(np.where(signs, vd2 - domain.edot_max, vd2 + domain.edot_max), vl, vh)
+    else:
+        lo, hi = domain.q_lower, domain.q_upper
+        q2, qd2 = np.where(signs, lo, hi), np.where(signs, hi, lo)
+        vs = rng.integers(0, 2, (k, n)).astype(bool)
+        v2 = np.where(vs, domain.v_lower, domain.v_upper)
+        vd2 = np.where(vs, domain.v_upper, domain.v_lower)
+    return (np.vstack([q, q2]), np.vstack([v, v2]), np.vstack([qd, qd2]), np.vstack([vd, vd2]))
+
+
+def _rule(robot, Q, V, Qd, Vd, m):
+    """(B, 2, n, n) Gauss–Legendre m-node N1, N2 (without damping) for states (B, n)."""
+    s, w = gauss_legendre(m)
+    model, data = robot.model, robot.model.createData()
+    n = Q.shape[1]
+    zero = np.zeros(n)
+    out = np.zeros((Q.shape[0], 2, n, n))
+    for b in range(Q.shape[0]):
+        dq, dv = Qd[b] - Q[b], Vd[b] - V[b]
+        for k in range(m):
+            pin.computeRNEADerivatives(model, data, Q[b] + s[k] * dq, V[b] + s[k] * dv, zero)
+            out[b, 0] += w[k] * data.dtau_dq
+            out[b, 1] += w[k] * data.dtau_dv
+    return out
+
+
+def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96,
+                 seed: int = 0) -> tuple[int, float]:
+    """The smallest node count m of :data:`NODE_LADDER` whose rule agrees with the 2m-node
+    rule to ``tol`` (relative to max |entry| + 1) on pilot states of Ω, including its
+    longest segments. Returns (m, estimate)."""
+    rng = np.random.default_rng([int(seed), 7919])
+    Q, V, Qd, Vd = _pilot_states(domain, pilot, rng)
+    prev_m, prev = None, None
+    for m in NODE_LADDER:
+        a = prev if prev_m == m else _rule(robot, Q, V, Qd, Vd, m)
+        b = _rule(robot, Q, V, Qd, Vd, 2 * m)
+        scale = np.abs(b).reshape(len(Q), -1).max(axis=1) + 1.0
+        est = float((np.abs(a - b).reshape(len(Q), -1).max(axis=1) / scale).max())
+        if est <= tol:
+            return m, est
+        prev_m, prev = 2 * m, b
+    raise InputError(f"verify: no Gauss–Legendre rule up to {2 * NODE_LADDER[-1]} nodes reaches {tol:g} "
+                     "over the domain; shrink the domain (its segments are too long)")
+
+
+# ---------------------------------------------------------------- public API
+def evaluate(design, robot, q, v, q_d, v_d, *, nodes: int | None = None) -> StateValues:
+    """λ_max of the four checks at given states (B, n) (or one state (n,)).
+
+    ``nodes=None`` uses the adaptive :func:`ctpdc.factorize_batch`; an integer fixes the
+    Gauss–Legendre node count (as :func:`verify` does after choosing it).
+    """
+    k = _Kernel(design, robot)
+    arrs = [np.atleast_2d(np.asarray(x, float)) for x in (q, v, q_d, v_d)]
+    if any(a.ndim != 2 or a.shape[1] != k.n for a in arrs) or len({a.shape[0] for a in arrs}) != 1:
+        raise InputError(f"evaluate: q, v, q_d, v_d must all have shape (B, {k.n}) or ({k.n},)")
+    if nodes is None:
+        fb = factorize_batch(robot, *arrs)
+        N1, N2 = fb.N1, fb.N2
+        M = np.stack([robot.mass_matrix(x) for x in arrs[0]])
+    else:
+        if int(nodes) != nodes or nodes < 1:
+            raise InputError(f"evaluate: nodes must be a positive integer or None, got {nodes}")
+        k.nodes = int(nodes)
+        N1, N2, M = k.dynamics(robot, *arrs)
+    return k.values(N1, N2, M)
+
+
+def _chunk_task(task):
+    """Sample and check the chunks ``task[3]``; returns per-chunk partial statistics."""
+    kernel, robot_ref, seed, chunks = task
+    robot = worker_robot(robot_ref)
+    out = []
+    for c, count in chunks:
+        rng = np.random.default_rng([seed, c])
+        Q, V, Qd, Vd = (np.ascontiguousarray(x) for x in kernel.domain.sample(count, rng))
+        Ht, Hm, theta, inside, mass_inside = kernel.matrices(*kernel.dynamics(robot, Q, V, Qd, Vd))
+        X = np.concatenate([Q, V, Qd, Vd], axis=1)
+        mu_t, mu_m = kernel.rate(Ht), kernel.rate(Hm)
+        part = {}
+        a2 = 2.0 * kernel.alpha
+        for name, H, mu, shift in (("true_decay", Ht, mu_t, a2), ("true_plain", Ht, mu_t, 0.0),
+                                   ("model_decay", Hm, mu_m, a2), ("model_plain", Hm, mu_m, 0.0)):
+            lam, i, viol = kernel.worst(H, mu, shift)
+            part[name] = (lam, X[i], viol)
+        part["rate"] = (float(-0.5 * mu_t.max()), float(-0.5 * mu_m.max()))
+        top = np.argpartition(mu_t, -KEEP)[-KEEP:] if len(mu_t) > KEEP else np.arange(len(mu_t))
+        # (largest μ = smallest certified rate: starts of the adversarial search)
+        part["top"] = (mu_t[top], X[top])
+        part["outside"] = int(np.count_nonzero(~inside))
+        part["mass_outside"] = None if mass_inside is None else int(np.count_nonzero(~mass_inside))
+        part["excess"] = float(_excess(kernel.model, theta).max())
+        out.append(part)
+    return out
+
+
+class _Box:
+    """Unit-cube parametrization u ∈ [0, 1]^{4n} of Ω (exact for boxes; for a tube,
+    (q_d, v_d, e, ė) with q = clip(q_d − e) into the state box, which stays in Ω)."""
+
+    def __init__(self, domain):
+        self.d, n = domain, domain.n
+        self.n = n
+        if domain.is_tube:
+            self.lo = np.concatenate([domain.qd_lower, domain.vd_lower, -domain.e_max, -domain.edot_max])
+            self.hi = np.concatenate([domain.qd_upper, domain.vd_upper, domain.e_max, domain.edot_max])
+        else:
+            self.lo = np.concatenate([domain.q_lower, domain.v_lower, domain.q_lower, domain.v_lower])
+            self.hi = np.concatenate([domain.q_upper, domain.v_upper, domain.q_upper, domain.v_upper])
+        self.span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
+
+    def state(self, u):
+        x = self.lo + np.clip(u, 0.0, 1.0) * (self.hi - self.lo)
+        n = self.n
+        if not self.d.is_tube:
+            return x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
+        qd, vd, e, ed = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:]
+        ql, qh, vl, vh = self.d.state_box()
+        return np.clip(qd - e, ql, qh), np.clip(vd - ed, vl, vh), qd, vd
+
+    def unit(self, q, v, qd, vd):
+        x = np.concatenate([qd, vd, qd - q, vd - v] if self.d.is_tube else [q, v, qd, vd])
+        return np.clip((x - self.lo) / self.span, 0.0, 1.0)
+
+
+def _adversarial_task(task):
+    """One bounded local search maximizing the claimed λ from one start; returns (λ, x, evaluations).
+
+    L-BFGS-B on the unit cube with forward-difference gradients evaluated as one batch of
+    4n + 1 states, then a derivative-free Powell polish (λ_max is not smooth where the
+    largest eigenvalue is multiple)."""
+    from scipy.optimize import minimize
+    kernel, robot_ref, x0, budget = task
+    robot = worker_robot(robot_ref)
+    box = _Box(kernel.domain)
+    n = kernel.n
+    dim = 4 * n
+    count = [0]
+    h = 1e-6
+
+    def lam(U):
+        count[0] += len(U)
+        st = [np.stack(a) for a in zip(*(box.state(u) for u in U))]
+        return kernel.claimed(*kernel.dynamics(robot, *st))
+
+    def f_grad(u):
+        u = np.clip(u, 0.0, 1.0)
+        step = np.where(u + h <= 1.0, h, -h)
+        U = np.vstack([u, u + np.diag(step)])
+        val = lam(U)
+        return -val[0], -(val[1:] - val[0]) / step
+
+    def f(u):
+        return -float(lam(np.clip(u, 0.0, 1.0)[None, :])[0])
+
+    u0 = box.unit(x0[:n], x0[n:2 * n], x0[2 * n:3 * n], x0[3 * n:])
+    best_u, best = u0, f(u0)
+    res = minimize(f_grad, u0, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * dim,
+                   options={"maxfun": max(10, budget // (2 * (dim + 1)))})
+    if res.fun < best:
+        best_u, best = np.clip(res.x, 0.0, 1.0), float(res.fun)
+    rest = max(budget - count[0], 4 * dim)
+    res = minimize(f, best_u, method="Powell", bounds=[(0.0, 1.0)] * dim,
+                   options={"maxfev": rest, "xtol": 1e-6, "ftol": 1e-12})
+    if res.fun < best:
+        best_u, best = np.clip(res.x, 0.0, 1.0), float(res.fun)
+    return -best, np.concatenate(box.state(best_u)), count[0]
+
+
+def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial: bool = True,
+           n_jobs: int | None = None, backend: str | None = None, progress: bool = False) -> Verification:
+    """Check a design on the true closed loop d/dt ē = D(q)(A + B F) ē (module docstring).
+
+    Parameters
+    ----------
+    design : a ctpdc Design (P, alpha, gain_kind, F, model, domain, inertia, formulation)
+    robot : the Robot the design is for (its real M(q) and N(q, v) are used)
+    samples : uniform states of ``design.domain`` to check (≥ 1)
+    seed : non-negative integer; chunk c uses ``default_rng([seed, c])``
+    adversarial : run the bounded local search from the worst samples
+    n_jobs, backend : parallel execution (:func:`ctpdc.parallel.parallel_map`); results
+        do not depend on them
+    progress : show a progress bar on a terminal
+
+    Returns a :class:`Verification`; ``worst_eigenvalue`` and ``violation_fraction``
+    refer to the claimed condition V̇ ≤ −2·design.alpha·V on the true loop.
+    """
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise InputError(f"verify: samples must be a positive integer, got {samples!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"verify: seed must be a non-negative integer, got {seed!r}")
+    if not isinstance(adversarial, bool):
+        raise InputError(f"verify: adversarial must be True or False, got {adversarial!r}")
+    samples, seed = int(samples), int(seed)
+    t0 = time.perf_counter()
+    kernel = _Kernel(design, robot)
+    _check_gains(kernel, design, robot, seed)
+    kernel.nodes, node_error = choose_nodes(robot, kernel.domain, seed=seed)
+    ref = robot.options
+
+    chunks = [(c, min(CHUNK, samples - c * CHUNK)) for c in range(-(-samples // CHUNK))]
+    workers = cpu_count() if n_jobs in (None, -1) else int(n_jobs) if isinstance(n_jobs, int) else 1
+    per = max(1, math.ceil(len(chunks) / max(1, 4 * workers)))
+    tasks = [(kernel, ref, seed, chunks[i:i + per]) for i in range(0, len(chunks), per)]
+    t1 = time.perf_counter()
+    parts = [p for r in parallel_map(_chunk_task, tasks, n_jobs=n_jobs, backend=backend, progress=progress,
+                                               description="verify: sampling") for p in r]
+    t_sampling = time.perf_counter() - t1
+
+    n = kernel.n
+    checks = {}
+    for name, system, alpha in (("true_decay", "true", kernel.alpha), ("true_plain", "true", 0.0),
+                                ("model_decay", "model", kernel.alpha), ("model_plain", "model", 0.0)):
+        worst = max(parts, key=lambda p: p[name][0])[name]
+        x = worst[1]
+        checks[name] = ConditionCheck(system, alpha, worst[0], State.of(x[:n], x[n:2 * n], x[2 * n:3 * n],
+                                                                         x[3 * n:]),
+                                      sum(p[name][2] for p in parts), samples)
+    outside = sum(p["outside"] for p in parts)
+    excess = max(p["excess"] for p in parts)
+    mass_outside = None if parts[0]["mass_outside"] is None else sum(p["mass_outside"] for p in parts)
+    true_rate = min(p["rate"][0] for p in parts)
+    model_rate = min(p["rate"][1] for p in parts)
+
+    adv = None
+    if adversarial:
+        mu = np.concatenate([p["top"][0] for p in parts])
+        X = np.concatenate([p["top"][1] for p in parts])
+        starts = [np.concatenate(checks["true_decay"].worst_state.arrays())]  # the worst λ, then the
+        for i in np.argsort(mu)[::-1]:                                         # smallest certified rates
+            if len(starts) >= ADVERSARIAL_STARTS:
+                break
+            if not any(np.array_equal(X[i], x) for x in starts):
+                starts.append(X[i])
+        budget = 60 * 4 * n
+        found = parallel_map(_adversarial_task, [(kernel, ref, x, budget) for x in starts], n_jobs=n_jobs,
+                             backend=backend, progress=progress, description="verify: adversarial search")
+        best = max(found, key=lambda r: r[0])
+        x = best[1]
+        st = State.of(x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:])
+        ev = evaluate(design, robot, *st.arrays())  # adaptive factorization
+        adv = AdversarialSearch(len(starts), sum(r[2] for r in found), float(ev.true_decay[0]), st,
+                                checks["true_decay"].worst, bool(ev.inside[0]))
+    total = time.perf_counter() - t0
+    return Verification(kernel.alpha, checks["true_decay"], checks["true_plain"], checks["model_decay"],
+                        checks["model_plain"], true_rate, model_rate, outside, excess, mass_outside, adv,
+                        samples, seed, kernel.nodes, node_error, total, t_sampling,
+                        samples / t_sampling if t_sampling > 0 else math.inf, n_jobs, backend,
+                        str(design.inertia), str(getattr(design, "formulation", "")), kernel.kind)
+
+
+def _check_gains(kernel: _Kernel, design, robot, seed: int) -> None:
+    """The batched gains must equal ``design.gain(θ)`` (a few random θ in and around the box)."""
+    if not hasattr(design, "gain"):
+        return
+    rng = np.random.default_rng([seed, 104729])
+    lo, hi = kernel.model.lower, kernel.model.upper
+    span = hi - lo
+    theta = rng.uniform(lo - 0.1 * span, hi + 0.1 * span, (4, kernel.p))
+    theta[0] = 0.5 * (lo + hi)
+    mine = kernel.gains(theta)
+    for t, g in zip(theta, mine):
+        ref = np.asarray(design.gain(t), float)
+        if ref.shape != g.shape or not np.allclose(ref, g, rtol=1e-9, atol=1e-9 * (1 + np.abs(ref).max())):
+            raise InputError("verify: design.gain(θ) disagrees with the gain formula for "
+                             f"gain_kind={kernel.kind!r}; the design object is inconsistent")

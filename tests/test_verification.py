@@ -1,0 +1,374 @@
+"""Verification on the true closed loop (issue 5): the check can fail, it agrees with an
+independent recomputation, its counts and seeding are reproducible, and on the paper's
+example it shows the M(q) gap of Theorem 1 while the descriptor design holds."""
+
+import dataclasses
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+import ctpdc
+from ctpdc.embedding import ConvexModel, Domain
+from ctpdc.embedding.mass import mass_model
+from ctpdc.errors import InputError
+from ctpdc.verification import CHUNK, Verification, choose_nodes, evaluate, verify
+
+import rr_closed_form as rr_cf
+
+
+# ------------------------------------------------------------------ stand-in designs
+def _plain_model(robot, domain, *, count=3000, margin=0.05, seed=1, shrink=None):
+    """A plain ConvexModel whose bounds come from sampled Jacobians over the (q, v) box."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(domain.q_lower, domain.q_upper, (count, robot.n))
+    v = rng.uniform(domain.v_lower, domain.v_upper, (count, robot.n))
+    Z = -np.array([np.stack(robot.nonlinear_effects_derivatives(a, b)) for a, b in zip(q, v)])
+    lo, hi = Z.min(0), Z.max(0)
+    ent = np.array([(m, i, j) for m in range(2) for i in range(robot.n) for j in range(robot.n)
+                    if hi[m, i, j] - lo[m, i, j] > 1e-9])
+    lo, hi = lo[tuple(ent.T)], hi[tuple(ent.T)]
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * (1 + 2 * margin)
+    if shrink is not None:
+        half = half * shrink
+    return ConvexModel.from_entries(robot.n, ent, mid - half, mid + half, constants=Z.mean(0))
+
+
+def cancelling_design(robot, *, alpha=0.5, scale=1.0, shrink=None, domain=None):
+    """Affine gain that cancels the model exactly: A(θ) + B F(θ) = A0 + B F0 for every θ,
+    and P with He(P (A0 + B F0)) + 2αP = −I. So the model check is −1 at every state
+    (closed form), and the true loop differs from it only through M(q)⁻¹."""
+    domain = Domain.from_robot(robot) if domain is None else domain
+    model = _plain_model(robot, domain, shrink=shrink)
+    n, p = robot.n, model.p
+    F0 = -np.hstack([16.0 * np.eye(n), 8.0 * np.eye(n)])
+    F = np.zeros((p + 1, n, 2 * n))
+    F[0] = F0 - model.A_const[n:]
+    F[1:] = -model.G[:, n:, :]
+    F *= scale
+    Acl0 = np.zeros((2 * n, 2 * n))
+    Acl0[:n, n:] = np.eye(n)
+    Acl0[n:] = F0
+    P = sla.solve_continuous_lyapunov((Acl0 + alpha * np.eye(2 * n)).T, -np.eye(2 * n))
+    return SimpleNamespace(P=0.5 * (P + P.T), alpha=alpha, gain_kind="affine", F=F, model=model, domain=domain,
+                           inertia="ignore", formulation="standin",
+                           gain=lambda th: F[0] + np.tensordot(th, F[1:], axes=1))
+
+
+def vertex_design(robot, *, seed=3):
+    """Vertex gains (random around a PD gain) over a plain model, for the gain-formula check."""
+    d = cancelling_design(robot)
+    model = d.model
+    rng = np.random.default_rng(seed)
+    F = d.F[0] + rng.normal(size=(2 ** model.p, robot.n, 2 * robot.n))
+    return SimpleNamespace(**{**vars(d), "gain_kind": "vertex", "F": F,
+                              "gain": lambda th: np.tensordot(model.weights(th), F, axes=1)})
+
+
+def _by_hand(design, robot, q, v, q_d, v_d, M=None):
+    """λ_max(He(P D (A + B F)) + 2αP) rebuilt from scratch: ctpdc.factorize (adaptive),
+    M from ``M`` or robot.mass_matrix, F from design.gain, eigenvalues by numpy."""
+    n = robot.n
+    f = ctpdc.factorize(robot, q, v, q_d, v_d)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-f.N1, -f.N2]])
+    theta = design.model.parameters(f.N1, f.N2)
+    Bm = np.vstack([np.zeros((n, n)), np.eye(n)])
+    Acl = A + Bm @ np.asarray(design.gain(theta))
+    Mq = robot.mass_matrix(q) if M is None else M
+    D = sla.block_diag(np.eye(n), np.linalg.inv(Mq))
+    out = {}
+    for name, X in (("true", D @ Acl), ("model", Acl)):
+        H = design.P @ X + (design.P @ X).T
+        out[name + "_decay"] = np.linalg.eigvalsh(H + 2 * design.alpha * design.P).max()
+        out[name + "_plain"] = np.linalg.eigvalsh(H).max()
+    return out
+
+
+@pytest.fixture(scope="module")
+def rr():
+    return ctpdc.load_robot("rr")
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return ctpdc.load_robot("panda")
+
+
+def _paper_e0():
+    """ē(0) of the paper's example: q(0) = [1, 1], v(0) = [4, 4] (DESIGN.md §8)."""
+    qd0 = np.array([0.0, -0.3 * np.cos(np.pi / 4)])
+    vd0 = np.array([2 / np.pi + 2 / np.pi, 0.5 + 1.8 * np.sin(np.pi / 4)])
+    return np.concatenate([qd0 - 1.0, vd0 - 4.0])
+
+
+@pytest.fixture(scope="module")
+def rr_designs(rr):
+    """The paper's example designed two ways: Theorem 1 in its exact vertex form (ignores
+    M(q)) and the rigorous descriptor form; α = 0.5, μ = 200, ē(0) of the paper."""
+    e0 = _paper_e0()
+    assert np.allclose(e0, [-1, -1.2121, -2.7268, -2.2272], atol=1e-4)
+    dom = Domain.from_robot(rr)
+    bounds = ctpdc.sector_bounds(rr, dom, samples=5000, validate=5000, n_jobs=1)
+    masses = mass_model(rr, dom, samples=5000, validate=5000, n_jobs=1)
+    out = {}
+    for inertia in ("ignore", "descriptor"):
+        d = ctpdc.design(rr, formulation="vertex", inertia=inertia, alpha=0.5, mu=200.0, e0=e0, bounds=bounds,
+                         mass_model=masses if inertia == "descriptor" else None)
+        assert d.certified, d.message
+        out[inertia] = d
+    return out
+
+
+# ------------------------------------------------------------------ the paper's example (issue 5)
+def test_theorem1_design_violates_on_the_true_loop_but_not_on_its_model(rr, rr_designs):
+    """DESIGN.md §7: the Theorem-1 certificate drops M(q)⁻¹; on the real arm V̇ ≤ −2αV
+    fails at a large fraction of states (~28 % reported there), while the model it was
+    designed for shows none."""
+    d = rr_designs["ignore"]
+    v = verify(d, rr, samples=4000, seed=1, adversarial=False, n_jobs=1)
+    assert v.violation_fraction > 0.1 and v.true_plain.fraction > 0.05 and not v.holds
+    assert v.model_decay.violations == 0 and v.model_plain.violations == 0
+    assert v.model_decay.worst < 0 and v.model_rate >= d.alpha
+    assert v.true_rate < 0  # V even grows somewhere
+
+
+def test_descriptor_design_holds_on_fresh_states_and_adversarially(rr, rr_designs):
+    d = rr_designs["descriptor"]
+    v = verify(d, rr, samples=5000, seed=2, adversarial=True, n_jobs=1)
+    assert v.true_decay.violations == 0 and v.true_plain.violations == 0
+    assert v.adversarial is not None and v.adversarial.worst < 0 and v.worst_eigenvalue < 0
+    assert v.holds and v.true_rate >= d.alpha
+    assert v.mass_outside == 0
+    # stored in the design file and read back
+    stored = d.with_verification(v.to_dict())
+    text = json.dumps(stored.to_dict(), allow_nan=False)
+    assert Verification.from_dict(json.loads(text)["verification"]) == v
+
+
+def test_loaded_design_verifies_identically(rr, rr_designs, tmp_path):
+    d = rr_designs["descriptor"]
+    path = d.save(tmp_path / "design.json")
+    loaded = ctpdc.load_design(path)
+    a = verify(d, rr, samples=600, seed=4, adversarial=False, n_jobs=1).to_dict()
+    b = verify(loaded, rr, samples=600, seed=4, adversarial=False, n_jobs=1).to_dict()
+    for x in (a, b):
+        for k in ("time", "sampling_time", "throughput"):
+            x.pop(k)
+    assert a == b
+
+
+def test_real_design_with_gains_cut_by_100_is_caught(rr, rr_designs):
+    d = rr_designs["descriptor"]
+    bad = dataclasses.replace(d, F=d.F / 100.0)
+    v = verify(bad, rr, samples=1000, seed=3, adversarial=False, n_jobs=1)
+    assert v.violation_fraction > 0.5 and not v.holds and v.model_decay.violations > 0
+
+
+def test_real_design_values_match_hand_recomputation(rr, rr_designs):
+    rng = np.random.default_rng(17)
+    for d in rr_designs.values():
+        q, v, qd, vd = d.domain.sample(3, rng)
+        vals = evaluate(d, rr, q, v, qd, vd)
+        for b in range(3):
+            ref = _by_hand(d, rr, q[b], v[b], qd[b], vd[b], M=rr_cf.mass_matrix(q[b]))
+            for key in ("true_decay", "true_plain"):
+                assert getattr(vals, key)[b] == pytest.approx(ref[key], abs=1e-9 * (1 + abs(ref[key])))
+            if d.inertia == "ignore":  # the model check is the same loop without M(q)⁻¹
+                assert vals.model_decay[b] == pytest.approx(ref["model_decay"], abs=1e-9)
+            else:  # the descriptor model includes M(q) (exact for the RR arm: affine in cos q2)
+                assert vals.model_decay[b] == pytest.approx(ref["true_decay"], abs=1e-8)
+
+
+# ------------------------------------------------------------------ the check can fail
+def test_wrong_design_reports_violations(rr):
+    """Gains scaled down by 100: the nearly open loop cannot decay at α = 0.5."""
+    good = cancelling_design(rr)
+    bad = cancelling_design(rr, scale=0.01)
+    vb = verify(bad, rr, samples=1500, seed=1, adversarial=False, n_jobs=1)
+    assert vb.violation_fraction > 0.5 and vb.worst_eigenvalue > 0 and not vb.holds
+    assert vb.model_decay.violations > 0
+    vg = verify(good, rr, samples=1500, seed=1, adversarial=False, n_jobs=1)
+    # the exact model check of the good design is −1 everywhere (closed form)
+    assert vg.model_decay.worst == pytest.approx(-1.0, abs=1e-8)
+    lam_min_P = np.linalg.eigvalsh(good.P)[0]
+    assert vg.model_plain.worst == pytest.approx(-1.0 - 2 * good.alpha * lam_min_P, abs=1e-8)
+    assert vg.model_decay.violations == 0
+
+
+# ------------------------------------------------------------------ independent recomputation
+@pytest.mark.parametrize("name", ["rr", "panda"])
+def test_per_state_values_match_hand_recomputation(name, rr, panda):
+    robot = {"rr": rr, "panda": panda}[name]
+    design = cancelling_design(robot)
+    rng = np.random.default_rng(7)
+    q, v, qd, vd = design.domain.sample(4, rng)
+    nodes, _ = choose_nodes(robot, design.domain)
+    fixed = evaluate(design, robot, q, v, qd, vd, nodes=nodes)
+    adaptive = evaluate(design, robot, q, v, qd, vd)
+    for b in range(4):
+        M = rr_cf.mass_matrix(q[b]) if name == "rr" else None
+        ref = _by_hand(design, robot, q[b], v[b], qd[b], vd[b], M=M)
+        scale = 1.0 + abs(ref["true_decay"])
+        for key in ("true_decay", "true_plain", "model_decay", "model_plain"):
+            assert getattr(fixed, key)[b] == pytest.approx(ref[key], abs=1e-7 * scale), key
+            assert getattr(adaptive, key)[b] == pytest.approx(ref[key], abs=1e-9 * scale), key
+
+
+def test_reported_worst_matches_hand_recomputation(rr):
+    design = cancelling_design(rr)
+    res = verify(design, rr, samples=800, seed=3, adversarial=True, n_jobs=1)
+    for check in (res.true_decay, res.true_plain):
+        ref = _by_hand(design, rr, *check.worst_state.arrays())
+        key = "true_decay" if check.alpha else "true_plain"
+        assert check.worst == pytest.approx(ref[key], abs=1e-8 * (1 + abs(ref[key])))
+    adv = res.adversarial
+    ref = _by_hand(design, rr, *adv.worst_state.arrays())
+    assert adv.worst == pytest.approx(ref["true_decay"], abs=1e-9 * (1 + abs(ref["true_decay"])))
+    assert adv.worst >= adv.sampled_worst - 1e-9  # the search starts at the sampled worst
+    assert design.domain.contains(*adv.worst_state.arrays(), tol=1e-12)
+    assert res.worst_eigenvalue == max(res.true_decay.worst, adv.worst)
+
+
+def test_certified_rate_is_the_generalized_eigenvalue(rr):
+    """rate = −½ max eig(H, P) (scipy's generalized symmetric solver), and the claimed
+    condition holds at a state exactly when rate ≥ α."""
+    design = cancelling_design(rr)
+    rng = np.random.default_rng(4)
+    q, v, qd, vd = design.domain.sample(40, rng)
+    vals = evaluate(design, rr, q, v, qd, vd)
+    n = rr.n
+    for b in range(0, 40, 8):
+        f = ctpdc.factorize(rr, q[b], v[b], qd[b], vd[b])
+        th = design.model.parameters(f.N1, f.N2)
+        A = np.block([[np.zeros((n, n)), np.eye(n)], [-f.N1, -f.N2 + design.gain(th)[:, n:]]])
+        A[n:, :n] += design.gain(th)[:, :n]
+        X = sla.block_diag(np.eye(n), np.linalg.inv(rr_cf.mass_matrix(q[b]))) @ A
+        H = design.P @ X + X.T @ design.P
+        mu = sla.eigh(H, design.P, eigvals_only=True).max()
+        assert vals.true_rate[b] == pytest.approx(-0.5 * mu, rel=1e-9, abs=1e-9)
+    assert np.array_equal(vals.true_rate >= design.alpha, vals.true_decay <= 0)
+
+
+def test_vertex_gains_batched_equal_model_weights(rr):
+    """verify's batched tensor-product gains equal Σ_j w_j(θ) F_j from ConvexModel.weights."""
+    design = vertex_design(rr)
+    rng = np.random.default_rng(11)
+    q, v, qd, vd = design.domain.sample(3, rng)
+    vals = evaluate(design, rr, q, v, qd, vd)
+    for b in range(3):
+        ref = _by_hand(design, rr, q[b], v[b], qd[b], vd[b])
+        assert vals.true_decay[b] == pytest.approx(ref["true_decay"], abs=1e-9 * (1 + abs(ref["true_decay"])))
+    # and verify refuses a design whose gain() disagrees with its F
+    broken = SimpleNamespace(**{**vars(design), "gain": lambda th: np.zeros((2, 4))})
+    with pytest.raises(InputError, match="disagrees"):
+        verify(broken, rr, samples=10, adversarial=False, n_jobs=1)
+
+
+# ------------------------------------------------------------------ counts, seeding, determinism
+def test_theta_outside_count_matches_independent_count(rr):
+    """A model with bounds shrunk to 60 %: the count of θ outside the box equals a count
+    made from the same per-chunk seeds with ctpdc.factorize."""
+    design = cancelling_design(rr, shrink=0.6)
+    samples, seed = CHUNK + 300, 5
+    res = verify(design, rr, samples=samples, seed=seed, adversarial=False, n_jobs=1)
+    count, viol, worst, rate = 0, 0, {}, np.inf
+    for c, size in ((0, CHUNK), (1, 300)):
+        q, v, qd, vd = design.domain.sample(size, np.random.default_rng([seed, c]))
+        for b in range(0, size, 7):  # every 7th state recomputed fully: same decisions
+            f = ctpdc.factorize(rr, q[b], v[b], qd[b], vd[b])
+            th = design.model.parameters(f.N1, f.N2)
+            assert bool(design.model.in_domain(th)) == bool(
+                evaluate(design, rr, q[b], v[b], qd[b], vd[b]).inside[0])
+        N = ctpdc.factorize_batch(rr, q, v, qd, vd)
+        th = design.model.parameters(N.N1, N.N2)
+        count += int(np.count_nonzero(~design.model.in_domain(th)))
+        vals = evaluate(design, rr, q, v, qd, vd)
+        viol += int(np.count_nonzero(vals.true_decay > 0))
+        for key in ("true_decay", "true_plain", "model_decay", "model_plain"):
+            worst[key] = max(worst.get(key, -np.inf), getattr(vals, key).max())
+        rate = min(rate, vals.true_rate.min())
+    assert res.theta_outside == count > 0
+    assert res.true_decay.violations == viol
+    for key, val in worst.items():  # verify's shortcut (λ bounds from μ) finds the same maxima
+        assert getattr(res, key).worst == pytest.approx(val, abs=1e-9 * (1 + abs(val))), key
+    assert res.true_rate == pytest.approx(rate, abs=1e-9)
+    assert res.theta_excess > 0
+
+
+def test_results_do_not_depend_on_n_jobs(rr):
+    design = cancelling_design(rr)
+    a = verify(design, rr, samples=2 * CHUNK + 100, seed=9, adversarial=False, n_jobs=1).to_dict()
+    b = verify(design, rr, samples=2 * CHUNK + 100, seed=9, adversarial=False, n_jobs=2).to_dict()
+    for d in (a, b):
+        for k in ("time", "sampling_time", "throughput", "n_jobs"):
+            d.pop(k)
+    assert a == b
+    c = verify(design, rr, samples=2 * CHUNK + 100, seed=10, adversarial=False, n_jobs=1).to_dict()
+    assert c["true_decay"]["worst"] != a["true_decay"]["worst"]
+
+
+def test_to_dict_is_json_and_round_trips(rr):
+    design = cancelling_design(rr)
+    res = verify(design, rr, samples=300, seed=2, adversarial=True, n_jobs=1)
+    d = json.loads(json.dumps(res.to_dict()))
+    back = Verification.from_dict(d)
+    assert back == res
+    assert back.to_dict() == d
+    text = res.summary()
+    assert "worst" in text and str(res.samples) in text and len(text.splitlines()) < 25
+    with pytest.raises(InputError, match="malformed"):
+        Verification.from_dict({"alpha": 0.5})
+
+
+def test_tube_domain_states_stay_inside(rr):
+    box = Domain.from_robot(rr)
+    t = np.linspace(0, 6.3, 200)
+    qd = np.stack([(2 / np.pi) * np.sin(t), 0.1 * np.sin(5 * t) - 0.3 * np.cos(6 * t + np.pi / 4)], 1)
+    vd = np.gradient(qd, t, axis=0)
+    tube = box.tube(qd, vd, 0.5, 1.0)
+    design = cancelling_design(rr, domain=tube)
+    res = verify(design, rr, samples=400, seed=0, adversarial=True, n_jobs=1)
+    for st in (res.true_decay.worst_state, res.model_decay.worst_state, res.adversarial.worst_state):
+        assert tube.contains(*st.arrays(), tol=1e-12)
+
+
+# ------------------------------------------------------------------ node count
+@pytest.mark.parametrize("name", ["rr", "panda"])
+def test_chosen_node_count_makes_the_identity_exact(name, rr, panda):
+    """With the chosen fixed node count, N(x_d) − N(x) = N1 e + N2 ė holds to round-off
+    on fresh states of the domain, including its longest segments (checked with rnea)."""
+    robot = {"rr": rr, "panda": panda}[name]
+    dom = Domain.from_robot(robot)
+    m, est = choose_nodes(robot, dom)
+    assert est <= 1e-10
+    design = cancelling_design(robot)
+    rng = np.random.default_rng(21)
+    q, v, qd, vd = dom.sample(20, rng)
+    q[:5], qd[:5] = dom.q_lower, dom.q_upper  # the longest segments
+    k = __import__("ctpdc.verification", fromlist=["_Kernel"])._Kernel(design, robot)
+    k.nodes = m
+    N1, N2, M = k.dynamics(robot, q, v, qd, vd)
+    for b in range(20):
+        dN = robot.nonlinear_effects(qd[b], vd[b]) - robot.nonlinear_effects(q[b], v[b])
+        res = dN - N1[b] @ (qd[b] - q[b]) - N2[b] @ (vd[b] - v[b])
+        assert np.linalg.norm(res) <= 1e-8 * (1 + np.linalg.norm(dN))
+        assert np.allclose(M[b], robot.mass_matrix(q[b]), atol=1e-12)
+
+
+# ------------------------------------------------------------------ validation
+def test_invalid_inputs_raise(rr, panda):
+    design = cancelling_design(rr)
+    for kw, match in (({"samples": 0}, "samples"), ({"samples": 2.5}, "samples"), ({"seed": -1}, "seed"),
+                      ({"adversarial": "yes"}, "adversarial")):
+        with pytest.raises(InputError, match=match):
+            verify(design, rr, **kw)
+    with pytest.raises(InputError, match="joints"):
+        verify(design, panda, samples=10)
+    with pytest.raises(InputError, match="lacks"):
+        verify(SimpleNamespace(P=design.P), rr, samples=10)
+    with pytest.raises(InputError, match="positive definite"):
+        verify(SimpleNamespace(**{**vars(design), "P": -design.P}), rr, samples=10)
+    with pytest.raises(InputError, match="shape"):
+        verify(SimpleNamespace(**{**vars(design), "F": design.F[:2]}), rr, samples=10)
