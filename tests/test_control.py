@@ -1,0 +1,250 @@
+"""Controllers: pole placement, the two inner-loop identities, scheduling, validation."""
+
+import numpy as np
+import pytest
+
+import ctpdc
+from ctpdc.control import (PAPER_CLASSICAL_K, ComputedTorque, PDCComputedTorque, cancelling_design, choose_nodes,
+                           error_system, paper_classical_gain)
+from ctpdc.embedding import Domain
+from ctpdc.errors import InputError
+
+ROBOTS = ["rr", "double_pendulum", "ur5", "panda"]
+
+
+def _states(robot, rng, count, scale=0.5):
+    """Random (q, v, q_d, v_d, a_d) inside the limits (velocities at ``scale`` of the limit)."""
+    q, v = robot.random_states(count, rng, velocity_scale=scale)
+    qd, vd = robot.random_states(count, rng, velocity_scale=scale)
+    ad = rng.uniform(-2, 2, (count, robot.n))
+    return q, v, qd, vd, ad
+
+
+def _poles(n, rng):
+    """2n distinct stable poles, complex ones in conjugate pairs."""
+    out = []
+    while len(out) < 2 * n:
+        if len(out) <= 2 * n - 2 and rng.random() < 0.5:
+            re, im = -rng.uniform(1, 10), rng.uniform(0.5, 8)
+            out += [complex(re, im), complex(re, -im)]
+        else:
+            out.append(complex(-rng.uniform(1, 10), 0))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_from_poles_places_exactly_the_requested_poles(robots, rng, name):
+    robot = robots[name]
+    n = robot.n
+    A0, B = error_system(n)
+    for _ in range(3):
+        poles = _poles(n, rng)
+        ct = ComputedTorque.from_poles(robot, poles)
+        eig = np.linalg.eigvals(A0 + B @ ct.F)      # recomputed in numpy, independently of scipy
+        assert np.allclose(np.sort_complex(eig), np.sort_complex(poles), atol=1e-7 * np.abs(poles).max())
+
+
+def test_paper_gain_has_the_paper_poles(robots):
+    F = paper_classical_gain()
+    assert np.array_equal(F, -PAPER_CLASSICAL_K) and np.array_equal(ComputedTorque.paper_gain(), F)
+    A0, B = error_system(2)
+    eig = np.sort_complex(np.linalg.eigvals(A0 + B @ F))
+    want = np.sort_complex(np.array([-6 + 6j, -6 - 6j, -3 + 3j, -3 - 3j]))
+    assert np.allclose(eig, want, atol=2e-3)        # the paper prints K to 4 decimals
+    assert np.allclose(ComputedTorque.paper(robots["rr"]).F, F)
+    with pytest.raises(InputError, match="n = 2"):
+        ComputedTorque.paper(robots["ur5"])
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_classical_law_gives_edd_equal_u(robots, rng, name):
+    """τ = M(a_d − u) + N ⇒ M q̈ + N = τ with q̈ = a_d − u, i.e. ë = u (checked with the
+    independently assembled M(q), N(q, v) and Pinocchio's ABA)."""
+    robot = robots[name]
+    ct = ComputedTorque.from_poles(robot, _poles(robot.n, rng))
+    for q, v, qd, vd, ad in zip(*_states(robot, rng, 5)):
+        tau = ct.torque(q, v, qd, vd, ad).copy()
+        u = ct.last_u.copy()
+        assert np.allclose(u, ct.F @ np.r_[qd - q, vd - v], rtol=1e-12, atol=1e-12)
+        M, N = robot.mass_matrix(q), robot.nonlinear_effects(q, v)
+        assert np.allclose(M @ (ad - u) + N, tau, rtol=1e-10, atol=1e-9)
+        qdd = robot.forward_dynamics(q, v, tau)
+        edd = ad - qdd
+        assert np.allclose(edd, u, rtol=1e-8, atol=1e-8 * (1 + np.abs(u).max()))
+
+
+def _box(robot):
+    return Domain.from_robot(robot)
+
+
+@pytest.fixture(scope="module")
+def standins(robots):
+    """Affine stand-in designs (exact cancellation) for several robots, vertex for rr."""
+    out = {}
+    rng = np.random.default_rng(7)
+    for name in ROBOTS:
+        r = robots[name]
+        F = ComputedTorque.from_poles(r, _poles(r.n, rng)).F
+        out[name] = cancelling_design(r, _box(r), F, kind="affine", samples=1500, seed=1)
+    out["rr-vertex"] = cancelling_design(robots["rr"], _box(robots["rr"]), paper_classical_gain(), kind="vertex")
+    return out
+
+
+@pytest.mark.parametrize("name", ROBOTS + ["rr-vertex"])
+def test_proposed_law_error_identity(robots, standins, rng, name):
+    """τ = M a_d − u + N(x_d) ⇒ M(q) ë = u − (N(q_d, v_d) − N(q, v)), with q̈ from ABA."""
+    robot = robots[name.split("-")[0]]
+    design = standins[name]
+    ctrl = PDCComputedTorque(robot, design)
+    q, v, qd, vd, ad = _states(robot, rng, 4, scale=0.3)
+    for k in range(4):
+        tau = ctrl.torque(q[k], v[k], qd[k], vd[k], ad[k]).copy()
+        u = ctrl.last_u.copy()
+        edd = ad[k] - robot.forward_dynamics(q[k], v[k], tau)
+        M = robot.mass_matrix(q[k])
+        dN = robot.nonlinear_effects(qd[k], vd[k]) - robot.nonlinear_effects(q[k], v[k])
+        lhs, rhs = M @ edd, u - dN
+        assert np.allclose(lhs, rhs, rtol=1e-8, atol=1e-8 * (1 + np.abs(rhs).max()))
+        # θ is the factorization's, and the stand-in cancels: M ë = F_lin ē
+        fac = ctpdc.factorize(robot, q[k], v[k], qd[k], vd[k])
+        theta = design.model.parameters(fac.N1, fac.N2)
+        span = design.model.upper - design.model.lower
+        assert np.max(np.abs(ctrl.last_theta - theta) / span) < 1e-8
+        if not ctrl.out_of_domain:
+            eb = np.r_[qd[k] - q[k], vd[k] - v[k]]
+            assert np.allclose(lhs, design.F_lin @ eb, rtol=1e-7, atol=1e-7 * (1 + np.abs(lhs).max()))
+
+
+def test_vertex_weights_and_gain_match_plain_sums(robots, standins, rng):
+    robot = robots["rr"]
+    vd_design, aff_design = standins["rr-vertex"], standins["rr"]
+    ctrl = PDCComputedTorque(robot, vd_design)
+    model = vd_design.model
+    # same F_lin for an affine stand-in on rr: both cancel exactly, so torques agree
+    aff = cancelling_design(robot, _box(robot), paper_classical_gain(), kind="affine")
+    ctrl_aff = PDCComputedTorque(robot, aff)
+    assert aff_design is not aff
+    for q, v, qd, vd, ad in zip(*_states(robot, rng, 6, scale=0.5)):
+        F = ctrl.gain(q, v, qd, vd)
+        theta = ctrl.last_theta.copy()
+        w = model.weights(theta)
+        assert np.allclose(ctrl.last_weights, w, atol=1e-13)
+        assert abs(w.sum() - 1) < 1e-12 and np.all(w >= 0)
+        plain = sum(w[j] * vd_design.F[j] for j in range(len(w)))     # plain loop over vertices
+        assert np.allclose(F, plain, atol=1e-10)
+        tau = ctrl.torque(q, v, qd, vd, ad).copy()
+        assert np.allclose(ctrl.last_u, F @ np.r_[qd - q, vd - v], atol=1e-10)
+        tau_aff = ctrl_aff.torque(q, v, qd, vd, ad).copy()
+        assert np.allclose(tau, tau_aff, rtol=1e-9, atol=1e-9)
+        # affine gain: F(θ) = F[0] + Σ θ_k F[k+1]
+        Fa = ctrl_aff.gain(q, v, qd, vd)
+        th = ctrl_aff.last_theta
+        assert np.allclose(Fa, aff.F[0] + np.tensordot(th, aff.F[1:], axes=1), atol=1e-10)
+
+
+def test_out_of_domain_flag(robots, standins):
+    robot = robots["rr"]
+    ctrl = PDCComputedTorque(robot, standins["rr-vertex"])
+    z, a = np.zeros(2), np.zeros(2)
+    ctrl.torque(np.array([0.3, -0.2]), np.array([1.0, 0.5]), np.array([0.1, 0.2]), z, a)
+    assert not ctrl.out_of_domain
+    ctrl.torque(np.array([0.3, -0.2]), np.array([6.0, 0.5]), np.array([0.1, 0.2]), z, a)  # |v| > 5
+    assert ctrl.out_of_domain
+    assert np.all(np.isfinite(ctrl.last_u)) and np.all(np.isfinite(ctrl.last_weights))
+    # a tube: the error box is part of the domain
+    dom = _box(robot)
+    tube = dom.tube(np.array([[-0.5, -0.5], [0.5, 0.5]]), np.array([[-1, -1], [1, 1]]), 0.3, 1.0)
+    d = standins["rr-vertex"]
+    tdesign = type(d)(d.gain_kind, d.F, d.model, d.P, tube, d.F_lin)
+    tc = ctrl.__class__(robot, tdesign, nodes=ctrl.nodes)
+    tc.torque(np.array([0.1, 0.1]), z, np.array([0.2, 0.2]), z, a)
+    assert not tc.out_of_domain
+    tc.torque(np.array([0.1, 0.1]), z, np.array([0.45, 0.2]), z, a)   # |e1| = 0.35 > 0.3
+    assert tc.out_of_domain
+
+
+def test_choose_nodes_meets_its_tolerance_on_fresh_states(robots, standins):
+    robot = robots["ur5"]
+    d = standins["ur5"]
+    m, err = choose_nodes(robot, d.model, d.domain, tol=1e-7, samples=60, seed=3)
+    assert err <= 1e-7
+    rng = np.random.default_rng(99)
+    q, v, qd, vd = d.domain.sample(40, rng)
+    ref = ctpdc.factorize_batch(robot, q, v, qd, vd)
+    fix = ctpdc.factorize_batch(robot, q, v, qd, vd, nodes=m)
+    span = d.model.upper - d.model.lower
+    e = np.abs(d.model.parameters(fix.N1, fix.N2) - d.model.parameters(ref.N1, ref.N2)) / span
+    assert e.max() < 1e-5          # held-out states: within a small factor of the tolerance
+    if m > 4:                      # and the next smaller candidate would not have met it
+        from ctpdc.control.pdc import NODE_CANDIDATES
+        smaller = NODE_CANDIDATES[NODE_CANDIDATES.index(m) - 1]
+        q, v, qd, vd = d.domain.sample(60, np.random.default_rng(3))
+        ref = ctpdc.factorize_batch(robot, q, v, qd, vd)
+        fs = ctpdc.factorize_batch(robot, q, v, qd, vd, nodes=smaller)
+        es = np.abs(d.model.parameters(fs.N1, fs.N2) - d.model.parameters(ref.N1, ref.N2)) / span
+        assert es.max() > 1e-7
+
+
+@pytest.mark.parametrize("kind", ["classical", "pdc"])
+def test_non_finite_or_misshaped_input_raises(robots, standins, kind):
+    robot = robots["rr"]
+    ctrl = ComputedTorque.paper(robot) if kind == "classical" else PDCComputedTorque(robot, standins["rr"])
+    ok = np.zeros(2)
+    for bad_at in range(5):
+        args = [ok.copy() for _ in range(5)]
+        args[bad_at][1] = np.nan if bad_at % 2 else np.inf
+        with pytest.raises(InputError, match="non-finite"):
+            ctrl.torque(*args)
+    with pytest.raises(InputError, match="shape"):
+        ctrl.torque(np.zeros(3), ok, ok, ok, ok)
+    with pytest.raises(InputError, match="shape"):
+        ctrl.torque(0.0, ok, ok, ok, ok)
+    tau = ctrl.torque([0.1, 0.2], ok, ok, ok, ok)      # lists are accepted
+    assert tau.shape == (2,) and np.all(np.isfinite(tau))
+
+
+def test_gain_validation(robots, standins):
+    robot = robots["rr"]
+    with pytest.raises(InputError, match="Hurwitz"):
+        ComputedTorque(robot, PAPER_CLASSICAL_K)            # the paper's sign: unstable with e = q_d − q
+    with pytest.raises(InputError, match="shape"):
+        ComputedTorque(robot, np.zeros((2, 2)))
+    with pytest.raises(InputError, match="poles"):
+        ComputedTorque.from_poles(robot, [-1, -2, -3])
+    with pytest.raises(InputError, match="negative real part"):
+        ComputedTorque.from_poles(robot, [-1, -2, -3, 1])
+    d = standins["rr"]
+    bad = type(d)("vertex", d.F, d.model, d.P, d.domain, d.F_lin)   # affine F declared as vertex
+    with pytest.raises(InputError, match="vertex design needs F of shape"):
+        PDCComputedTorque(robot, bad)
+    with pytest.raises(InputError, match="gain_kind"):
+        PDCComputedTorque(robot, type(d)("spline", d.F, d.model, d.P, d.domain, d.F_lin))
+    with pytest.raises(InputError, match="n = 2 joints"):
+        PDCComputedTorque(robots["ur5"], d)
+
+
+def test_reduced_model_parameters_and_affine_gain(robots, standins, rng):
+    """θ = L z + c with a general L (fewer parameters than scheduled entries) and c ≠ 0."""
+    from ctpdc.embedding import ConvexModel
+
+    robot = robots["ur5"]
+    base = standins["ur5"].model
+    q_ent = len(base.entries)
+    p = 5
+    L = rng.standard_normal((p, q_ent)) / q_ent
+    c = rng.standard_normal(p)
+    z_lo, z_hi = base.lower, base.upper
+    mid, rad = L @ (0.5 * (z_lo + z_hi)) + c, np.abs(L) @ (0.5 * (z_hi - z_lo))
+    G = rng.standard_normal((p, 2 * robot.n, 2 * robot.n))
+    model = ConvexModel(n=robot.n, A_const=base.A_const.copy(), G=G, lower=mid - rad, upper=mid + rad,
+                        names=tuple(f"theta{k}" for k in range(p)), entries=base.entries.copy(), L=L, c=c)
+    F = rng.standard_normal((p + 1, robot.n, 2 * robot.n))
+    d = type(standins["ur5"])("affine", F, model, np.eye(2 * robot.n), standins["ur5"].domain, None)
+    ctrl = PDCComputedTorque(robot, d)
+    for qq, vv, qd, vd, _ in zip(*_states(robot, rng, 4, scale=0.3)):
+        Fg = ctrl.gain(qq, vv, qd, vd)
+        fac = ctpdc.factorize(robot, qq, vv, qd, vd)
+        th = model.parameters(fac.N1, fac.N2)
+        assert not ctrl.out_of_domain
+        assert np.allclose(ctrl.last_theta, th, atol=1e-9 * (1 + np.abs(th).max()))
+        assert np.allclose(Fg, F[0] + np.tensordot(th, F[1:], axes=1), atol=1e-8)
