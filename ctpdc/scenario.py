@@ -1,0 +1,232 @@
+"""Scenarios: a validated config turned into the pipeline's objects.
+
+This is the glue the CLI and the benchmark suite share (no logic lives only in
+the CLI): config → robot, domain, trajectory, noise → bounds → design →
+verification → closed-loop comparison of classical computed torque and the
+PDC law.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import Config, builtin_configs, load_config, parse_config
+from .errors import ConfigError, InputError
+
+__all__ = ["Scenario", "load_scenario", "default_config_name", "Comparison", "classical_controller",
+           "run_design", "run_verify", "run_comparison"]
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A config with the objects it describes: robot (Robot), domain (Domain),
+    trajectory (Trajectory), noise (Noise or None) and e0 ((2n,) initial error or None)."""
+
+    config: Config
+    robot: object
+    domain: object
+    trajectory: object
+    noise: object
+    e0: np.ndarray | None
+    q0: np.ndarray | None
+    v0: np.ndarray | None
+
+
+def default_config_name(robot_name: str) -> str | None:
+    """The built-in config of a built-in robot: ``<name>`` or ``<name>_paper``."""
+    configs = builtin_configs()
+    for stem in (robot_name, f"{robot_name}_paper"):
+        if stem in configs:
+            return stem
+    return None
+
+
+def load_scenario(target: str | None = None, *, config: str | None = None, overrides: dict | None = None) -> Scenario:
+    """Build a :class:`Scenario`.
+
+    ``target``: a built-in robot name or a URDF path (wins over the config's robot);
+    ``config``: a TOML path or a built-in config name (default: the target's built-in
+    config if it has one); ``overrides``: {"section.key": value} from the command line.
+    """
+    if config is not None:
+        builtin = builtin_configs()
+        cfg = load_config(builtin[config] if config in builtin and not Path(config).exists() else config)
+    elif target is not None and default_config_name(str(target)) is not None:
+        cfg = load_config(builtin_configs()[default_config_name(str(target))])
+    elif target is not None:
+        key = "name" if not str(target).endswith(".urdf") and not Path(str(target)).exists() else "urdf"
+        cfg = parse_config(f'schema = 1\n[robot]\n{key} = {str(target)!r}\n'.replace("'", '"'),
+                           source="defaults", base=Path.cwd())
+    else:
+        raise InputError("give a robot (built-in name or URDF path) or --config FILE")
+    ov = dict(overrides or {})
+    if target is not None and config is not None:
+        is_path = str(target).endswith(".urdf") or Path(str(target)).exists()
+        ov["robot.urdf" if is_path else "robot.name"] = str(Path(target).resolve()) if is_path else str(target)
+    if ov:
+        cfg = cfg.merged(ov)
+    return _materialize(cfg)
+
+
+def _materialize(cfg: Config) -> Scenario:
+    from .embedding import Domain
+    from .robot import load_robot
+
+    robot = load_robot(cfg.robot.source, **cfg.robot.load_kwargs())
+    cfg = cfg.for_robot(robot)
+    n = robot.n
+    trajectory = _trajectory(cfg, robot)
+    d = cfg.domain
+    box = Domain.from_robot(robot, q_lower=d.q_lower, q_upper=d.q_upper, v_lower=d.v_lower, v_upper=d.v_upper)
+    if d.kind == "tube":
+        t = np.linspace(0.0, cfg.simulate.t_final, 4001)
+        qd, vd, _ = trajectory.evaluate(t)
+        box = box.tube(qd, vd, d.e_max, d.edot_max)
+    q0 = _vec(cfg.design.q0 if cfg.design.q0 is not None else cfg.simulate.q0, n)
+    v0 = _vec(cfg.design.v0 if cfg.design.v0 is not None else cfg.simulate.v0, n)
+    if cfg.design.e0 is not None:
+        e0 = np.asarray(cfg.design.e0, float)
+    elif q0 is not None or v0 is not None:
+        qd0, vd0, _ = trajectory.evaluate(0.0)
+        e0 = np.concatenate([qd0 - (q0 if q0 is not None else qd0), vd0 - (v0 if v0 is not None else vd0)])
+    else:
+        e0 = None
+    sq0 = _vec(cfg.simulate.q0, n)
+    sv0 = _vec(cfg.simulate.v0, n)
+    return Scenario(cfg, robot, box, trajectory, _noise(cfg, n), e0,
+                    sq0 if sq0 is not None else q0, sv0 if sv0 is not None else v0)
+
+
+def _vec(x, n):
+    return None if x is None else np.broadcast_to(np.asarray(x, float), (n,)).copy()
+
+
+def _trajectory(cfg: Config, robot):
+    from .simulation import QuinticTrajectory, SineTrajectory, paper_trajectory
+
+    t = cfg.simulate.trajectory
+    n = robot.n
+    if t.kind == "paper":
+        return paper_trajectory()
+    if t.kind == "sines":
+        return SineTrajectory(offset=_vec(t.center, n), amplitude=_vec(t.amplitude, n),
+                              frequency=_vec(t.omega, n), phase=_vec(t.phase, n))
+    if t.kind == "quintic":
+        a, b = _vec(t.q_start, n), _vec(t.q_end, n)
+        pts = [a, b, a] if t.back_and_forth else [a, b]
+        return QuinticTrajectory(np.array(pts), float(t.duration))
+    raise ConfigError(f"{cfg.source}: [simulate.trajectory] kind: unknown {t.kind!r}")  # validated before
+
+
+def _noise(cfg: Config, n: int):
+    from .simulation import GaussianNoise, PaperNoise
+
+    nz = cfg.simulate.noise
+    if nz.kind == "none":
+        return None
+    if nz.kind == "paper":
+        return PaperNoise(start=nz.start)
+    lev = np.broadcast_to(np.asarray(nz.level if nz.level is not None else 0.0, float), (2 * n,))
+    return GaussianNoise(std_q=lev[:n].copy(), std_v=lev[n:].copy(), start=nz.start)
+
+
+# -- stages -------------------------------------------------------------------
+
+def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=None):
+    """Sector bounds and the LMI design of a scenario: (bounds, design)."""
+    from .embedding import sector_bounds
+    from .synthesis import design
+
+    c = sc.config
+    bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
+                           margin=c.bounds.margin, validate=c.bounds.validate, n_jobs=n_jobs,
+                           backend=backend, progress=progress)
+    mm = None
+    if c.design.inertia == "descriptor":  # here, so that n_jobs/backend reach the M(q) model too
+        from .embedding import mass_model
+        mm = mass_model(sc.robot, sc.domain, n_jobs=n_jobs, backend=backend, progress=progress)
+    d = design(sc.robot, domain=sc.domain, formulation=c.design.formulation, inertia=c.design.inertia,
+               alpha=c.design.alpha, mu=c.design.mu, e0=sc.e0, mass_model=mm,
+               objective=c.design.objective, solver=c.design.solver, bounds=bounds,
+               desired_range=_desired_range(sc), quiet=not progress)
+    return bounds, d
+
+
+def _desired_range(sc: Scenario):
+    t = np.linspace(0.0, sc.config.simulate.t_final, 4001)
+    qd, vd, _ = sc.trajectory.evaluate(t)
+    return qd.min(0), qd.max(0), vd.min(0), vd.max(0)
+
+
+def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, backend=None, samples=None):
+    """Verify ``design`` on the scenario's robot; returns the Verification."""
+    from .verification import verify
+
+    c = sc.config.verify
+    return verify(design, sc.robot, samples=int(samples or c.samples), seed=c.seed, adversarial=c.adversarial,
+                  n_jobs=n_jobs, backend=backend, progress=progress)
+
+
+def classical_controller(robot):
+    """The classical baseline: the paper's gain for the RR arm (F = −K), otherwise
+    closed-loop poles −6 ± 6i and −3 ± 3i alternating over the joints."""
+    from .control import ComputedTorque
+
+    if robot.name == "rr":
+        return ComputedTorque.paper(robot)
+    poles = []
+    for i in range(robot.n):
+        a = 6.0 if i % 2 == 0 else 3.0
+        poles += [complex(-a, a), complex(-a, -a)]
+    return ComputedTorque.from_poles(robot, poles)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Classical vs proposed on one scenario: logs and metrics by controller name
+    ("classical", "proposed"), with the settings used."""
+
+    logs: dict
+    metrics: dict
+    errors: dict = field(default_factory=dict)
+    noise: str = "none"
+    mismatch: float = 1.0
+    wall_time: float = 0.0
+
+
+def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None = None,
+                   progress: bool = False, t_final: float | None = None) -> Comparison:
+    """Simulate classical CT and the PDC law on the scenario's plant (scaled by
+    ``mismatch``) tracking its trajectory; a run that diverges is kept as an error."""
+    from .control import PDCComputedTorque
+    from .errors import SimulationError
+    from .simulation import simulate, tracking_metrics
+
+    s = sc.config.simulate
+    mismatch = s.mismatch if mismatch is None else mismatch
+    noise = sc.noise if noise is None else (None if noise is False else noise)
+    plant = sc.robot if mismatch == 1.0 else sc.robot.with_inertia_scale(mismatch)
+    ctrls = {"classical": classical_controller(sc.robot), "proposed": PDCComputedTorque(sc.robot, design)}
+    logs, metrics, errors = {}, {}, {}
+    t0 = time.perf_counter()
+    tf = float(t_final or s.t_final)
+    sat = s.saturation
+    if sat == "effort_limits":
+        sat = "effort"
+    for name, ctrl in ctrls.items():
+        try:
+            log = simulate(plant, ctrl, sc.trajectory, t_final=tf, dt=s.dt, control_rate=s.control_rate,
+                           q0=sc.q0, v0=sc.v0, noise=noise, saturation=sat, seed=s.noise.seed, progress=progress)
+        except SimulationError as exc:
+            errors[name] = str(exc)
+            continue
+        logs[name] = log
+        metrics[name] = tracking_metrics(log, noise_start=getattr(noise, "start", None),
+                                         tail_start=min(5.0, 0.5 * tf))
+    return Comparison(logs, metrics, errors, "none" if noise is None else type(noise).__name__, mismatch,
+                      time.perf_counter() - t0)
