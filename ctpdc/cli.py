@@ -108,12 +108,28 @@ def _cmd_design(args) -> int:
         v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args))
         design = design.with_verification(v.to_dict())
     out = Path(args.out)
+    good = design.certified and _verification_ok(design)
+    if not good and _holds_certified_design(out):
+        out = out.with_name(out.stem + ".failed.json")  # never replace a good design with a failed one
+        console.print(f"{args.out} holds a certified design: this failed one goes to {out} instead")
     design.save(out)
     console.print(design.summary())
     if design.verification is not None:
         console.print(_verification_line(design.verification))
     console.print(f"design written to {out}")
-    return 0 if design.certified and _verification_ok(design) else 1
+    return 0 if good else 1
+
+
+def _holds_certified_design(path: Path) -> bool:
+    from .synthesis import load_design
+
+    if not path.is_file():
+        return False
+    try:
+        old = load_design(path)
+    except CtpdcError:
+        return False
+    return bool(old.certified) and _verification_ok(old)
 
 
 def _verification_line(v: dict) -> str:
@@ -205,9 +221,15 @@ def _cmd_simulate(args) -> int:
 def _cmd_demo(args) -> int:
     from .simulation.demo import run_demo
 
+    console = _console()
     res = run_demo(args.out_dir, quick=args.quick, progress=_progress(args))
-    print(getattr(res, "summary", lambda: f"demo written to {args.out_dir}")())
-    return 0
+    console.print(f"paper's RR example end to end ({'quick' if args.quick else 'full'} run, {res.wall_time:.1f} s); "
+                  f"PDC design: {res.design_source}")
+    for scenario in res.less_energy:
+        console.print(f"  {scenario:>10s}: proposed law used {'LESS' if res.less_energy[scenario] else 'MORE'} "
+                      f"torque energy than classical CT, {'lower' if res.less_peak[scenario] else 'higher'} peak torque")
+    console.print(f"report: {res.report}  (figures beside it)")
+    return 0 if res.certified else 1
 
 
 def _cmd_bench(args) -> int:
