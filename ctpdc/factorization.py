@@ -60,6 +60,21 @@ def _next_nodes(m: int) -> int:
     return m + max(4, m // 2)
 
 
+@lru_cache(maxsize=128)
+def _stacked_rules(ms: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes of several rules end to end (T,), and the block weight matrix (len(ms), T)."""
+    parts = [gauss_legendre(m) for m in ms]
+    s = np.concatenate([p[0] for p in parts])
+    W = np.zeros((len(ms), s.shape[0]))
+    o = 0
+    for i, (_, w) in enumerate(parts):
+        W[i, o:o + w.shape[0]] = w
+        o += w.shape[0]
+    s.setflags(write=False)
+    W.setflags(write=False)
+    return s, W
+
+
 @dataclass(frozen=True)
 class Factorization:
     """N(q_d, v_d) − N(q, v) = N1 (q_d − q) + N2 (v_d − v).
@@ -113,11 +128,22 @@ class FactorizationBatch:
                              bool(self.converged[i]), float(self.residual[i]), self.dN[i], -1)
 
 
+def _flat_view(x: np.ndarray):
+    """(flat memoryview of x's own memory, stored transposed?) or (None, False)."""
+    for arr, t in ((x, False), (x.T, True)):
+        if arr.flags.c_contiguous:
+            flat = arr.reshape(-1)
+            if np.shares_memory(flat, x):
+                return memoryview(flat), t
+    return None, False
+
+
 class _Integrator:
     """Preallocated work space for one robot (not thread safe).
 
     ``data.dtau_dq`` / ``data.dtau_dv`` are views of Pinocchio's own buffers
-    (they do not move between calls), fetched once and copied from per node.
+    (they do not move between calls); each node copies them through flat
+    memoryviews, the cheapest copy there is from Python.
     """
 
     def __init__(self, robot):
@@ -125,32 +151,44 @@ class _Integrator:
         self.model = robot.model
         self.data = robot.model.createData()
         self.n = robot.n
+        self.nn = robot.n * robot.n
         self.zero = np.zeros(self.n)
-        self.vq = self.data.dtau_dq
-        self.vv = self.data.dtau_dv
+        (self.sq, tq), (self.sv, tv) = _flat_view(self.data.dtau_dq), _flat_view(self.data.dtau_dv)
+        if self.sq is None or self.sv is None or tq != tv:  # pragma: no cover - layout not viewable
+            raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
+        self.transposed = tq
         self.cap = 0
         self._grow(64)
 
     def _grow(self, m):
         if m > self.cap:
             self.cap = max(m, 2 * self.cap)
-            self.buf = np.empty((self.cap, 2, self.n, self.n))
-            self.slots = [(self.buf[k, 0], self.buf[k, 1]) for k in range(self.cap)]
+            self.buf = np.empty(self.cap * 2 * self.nn)
+            self.mbuf = memoryview(self.buf)
 
     def rule(self, q, v, dq, dv, m):
         """Gauss–Legendre with m nodes: (2, n, n) stack of (N1, N2) without damping."""
-        if m > self.cap:
-            self._grow(m)
-        s, w = gauss_legendre(m)
+        return self.rules(q, v, dq, dv, (m,))[0]
+
+    def rules(self, q, v, dq, dv, ms):
+        """Several Gauss–Legendre rules in one pass over their nodes: (len(ms), 2, n, n)."""
+        s, W = _stacked_rules(ms)
+        total = s.shape[0]
+        if total > self.cap:
+            self._grow(total)
         qs = list(q + s[:, None] * dq)  # row views, contiguous
         vs = list(v + s[:, None] * dv)
-        model, data, zero, vq, vv, copy = self.model, self.data, self.zero, self.vq, self.vv, np.copyto
+        model, data, zero, sq, sv, mb, nn = self.model, self.data, self.zero, self.sq, self.sv, self.mbuf, self.nn
         rnea_d = pin.computeRNEADerivatives
-        for qk, vk, (bq, bv) in zip(qs, vs, self.slots):
+        o = 0
+        for qk, vk in zip(qs, vs):
             rnea_d(model, data, qk, vk, zero)
-            copy(bq, vq)
-            copy(bv, vv)
-        return (w @ self.buf[:m].reshape(m, -1)).reshape(2, self.n, self.n)
+            mb[o:o + nn] = sq
+            o += nn
+            mb[o:o + nn] = sv
+            o += nn
+        R = (W @ self.buf[:o].reshape(total, -1)).reshape(len(ms), 2, self.n, self.n)
+        return R.transpose(0, 1, 3, 2) if self.transposed else R
 
     def factorize(self, q, v, q_d, v_d, tol, nodes, max_nodes, with_residual=True):
         dq = q_d - q
@@ -160,12 +198,10 @@ class _Integrator:
             m, est, ok, evals = nodes, math.nan, True, nodes
         else:
             m = min(initial_nodes(dq), max(2, (2 * max_nodes) // 3))
-            A = self.rule(q, v, dq, dv, m)
-            evals = m
+            m2 = min(_next_nodes(m), max_nodes)
+            A, R = self.rules(q, v, dq, dv, (m, m2))  # first pair in one pass
+            evals = m + m2
             while True:
-                m2 = min(_next_nodes(m), max_nodes)
-                R = self.rule(q, v, dq, dv, m2)
-                evals += m2
                 absR = np.abs(R)
                 est = float(np.abs(R - A).max() / (absR.max() + 1.0))
                 m = m2
@@ -173,6 +209,9 @@ class _Integrator:
                 if ok or m >= max_nodes:
                     break
                 A = R
+                m2 = min(_next_nodes(m), max_nodes)
+                R = self.rule(q, v, dq, dv, m2)
+                evals += m2
         N1, N2 = R[0], R[1]
         robot = self.robot
         if robot._has_damping:
