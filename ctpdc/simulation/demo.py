@@ -171,9 +171,15 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
     # 2–3. design -----------------------------------------------------------
     _progress(progress, "design (vertex, descriptor, alpha = 0.5, mu = 200)")
     design_source, certified, design, design_thm1, t_design = "", False, None, None, math.nan
+    table = None
     try:
+        nb = 20_000 if quick else 100_000
+        bounds = ctpdc.sector_bounds(robot, domain, samples=nb, validate=nb, seed=0, progress=progress)
+        from ..embedding.report import table_one
+        table = table_one(bounds, paper=True)
         t0 = time.perf_counter()
-        design = ctpdc.design(robot, domain=domain, formulation="vertex", alpha=0.5, mu=200.0, e0=e0)
+        design = ctpdc.design(robot, domain=domain, formulation="vertex", alpha=0.5, mu=200.0, e0=e0,
+                              bounds=bounds)
         t_design = time.perf_counter() - t0
         certified = bool(design.certified)
         design_source = (f"ctpdc.design: vertex, inertia={design.inertia}, α = {design.alpha:g}, "
@@ -181,7 +187,7 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         if not quick:
             _progress(progress, "design (Theorem 1 as printed: inertia ignored)")
             design_thm1 = ctpdc.design(robot, domain=domain, formulation="vertex", inertia="ignore",
-                                       alpha=0.5, mu=200.0, e0=e0)
+                                       alpha=0.5, mu=200.0, e0=e0, bounds=bounds)
     except Exception as exc:  # noqa: BLE001 - the demo reports what failed and carries on
         from ..control.computed_torque import paper_classical_gain
         from ..control.pdc import cancelling_design
@@ -205,6 +211,10 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         add(f"| {z} | {entry} | {lo:.4f} | {hi:.4f} | {ol} | {oh} |")
     extra = [nm for nm in names if nm not in {e for _, e, _, _ in PAPER_TABLE_I}]
     add(f"\n{design.model.p} scheduled parameters" + (f" (also {', '.join(extra)})" if extra else "") + ".\n")
+    if table is not None:
+        add("The bounds stage's own report (reached = refined extremes attained in the domain; "
+            "it says where the paper's Table I excludes values the arm reaches):\n")
+        add("```\n" + table.text + "\n```\n")
 
     add("## 3. Design\n")
     add(f"- Proposed law's outer loop: {design_source}" +
