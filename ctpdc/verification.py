@@ -19,6 +19,9 @@ D = I for ``inertia="ignore"`` (what the paper's Theorem 1 certifies) and, for
 ``inertia="descriptor"`` (whose LMIs include M(q)), D = diag(I, M̃⁻¹) with M̃ the
 mass model's reconstruction M_c + Σ φ_l H_l of M(q), φ counted when outside its
 box; so the gap between what the design assumed and what the robot does is visible.
+For the norm-bounded mass ball (:class:`~ctpdc.embedding.MassBall`) the model's set
+contains the real M(q) wherever ‖M0^{-1/2}(M(q) − M0)M0^{-1/2}‖₂ ≤ δ, so the model
+check uses the real M, and ``mass_outside`` counts the states where that norm exceeds δ.
 Each check also gives the decay rate V certifies at the state,
 rate = −½ λ_max(L⁻¹ H L⁻ᵀ) with P = L Lᵀ, H = He(P D (A + B F)): V̇ ≤ −2·rate·V,
 and the claimed condition holds there iff rate ≥ α (Sylvester's law of inertia).
@@ -163,7 +166,8 @@ class Verification:
     theta_outside : sampled states whose θ leaves the model's box
     theta_excess : largest excursion beyond the box, in units of the parameter's span
     mass_outside : descriptor designs with a mass model: sampled states whose M(q)
-        parameters φ leave the mass model's box (None otherwise)
+        parameters φ leave the mass model's box, or for the mass ball whose
+        ‖M0^{-1/2}(M(q) − M0)M0^{-1/2}‖₂ exceeds δ (None otherwise)
     adversarial : the local search (None when not run)
     samples, seed : sampled states and seed
     nodes : Gauss–Legendre nodes used for N1, N2; node_error : pilot estimate of their
@@ -281,7 +285,8 @@ class Verification:
                f"  θ outside the model's box at {self.theta_outside} / {self.samples} states "
                f"(largest excursion {self.theta_excess:.3g} × span)"]
         if self.mass_outside is not None:
-            out.append(f"  M(q) outside the mass model's box at {self.mass_outside} / {self.samples} states")
+            out.append(f"  M(q) outside the mass model (polytope box, or ball ‖Δ‖ > δ) at {self.mass_outside} / "
+                       f"{self.samples} states")
         if self.adversarial is not None:
             a = self.adversarial
             out.append(f"adversarial search: {a.starts} starts, {a.evaluations} evaluations, worst λ = "
@@ -299,7 +304,8 @@ class StateValues:
 
     true_decay, true_plain, model_decay, model_plain : (B,) λ_max values
     theta : (B, p) scheduled parameters; inside : (B,) bool, θ within the model's box
-    mass_inside : (B,) bool, φ(M(q)) within the mass model's box (descriptor designs), else None
+    mass_inside : (B,) bool, φ(M(q)) within the mass model's box, or M(q) within the mass ball
+        (descriptor designs), else None
     true_rate, model_rate : (B,) the decay rate V certifies at the state: V̇ ≤ −2·rate·V
         [1/s] (the claimed condition holds there iff rate ≥ alpha)
     """
@@ -365,7 +371,12 @@ class _Kernel:
         self.model, self.domain = model, design.domain
         self.inertia = design.inertia
         self.mass_model = getattr(design, "mass_model", None) if design.inertia == "descriptor" else None
-        if self.mass_model is not None:
+        self.ball = getattr(self.mass_model, "kind", None) == "ball"
+        if self.ball:  # ‖M0^{-1/2} (M − M0) M0^{-1/2}‖ ≤ δ
+            self.ball_M0 = np.asarray(self.mass_model.M0, float).reshape(n, n)
+            self.ball_Wi = np.asarray(self.mass_model.inv_sqrt(), float)
+            self.ball_delta = float(self.mass_model.delta)
+        elif self.mass_model is not None:
             self.M_const = np.asarray(self.mass_model.M_const, float).reshape(n, n)
             self.H = np.asarray(self.mass_model.H, float).reshape(-1, n, n)
             self.H_pinv = np.linalg.pinv(self.H.reshape(len(self.H), -1))
@@ -517,7 +528,11 @@ class _Kernel:
         if self.inertia == "descriptor":
             Mm = M  # the design's model of M(q): its polytope's reconstruction, when it has one
             mm = self.mass_model
-            if mm is not None:
+            if self.ball:  # the ball contains the real M(q) where mass_inside: the model check uses it
+                D = self.ball_Wi @ (M - self.ball_M0) @ self.ball_Wi
+                ev = np.linalg.eigvalsh(0.5 * (D + np.swapaxes(D, 1, 2)))
+                mass_inside = np.maximum(-ev[:, 0], ev[:, -1]) <= self.ball_delta
+            elif mm is not None:
                 if hasattr(mm, "parameters"):
                     phi = np.asarray(mm.parameters(M), float)
                 else:  # affine form only: φ by least squares on M − M_c = Σ φ_l H_l

@@ -369,9 +369,6 @@ def test_interrupted_run_keeps_the_old_design(designed, capsys, tmp_path, monkey
 
 # -- infeasible and non-2-dof designs ---------------------------------------------------------
 
-@pytest.mark.xfail(raises=TypeError, strict=True,
-                   reason="ctpdc/synthesis/design.py Design.summary(): roa['level'] is None for an "
-                          "uncertified design and is formatted with :.4g (TypeError); remove this mark once fixed")
 def test_infeasible_design_exits_1_and_says_what_to_relax(capsys, tmp_path):
     path = tmp_path / "inf.json"
     rc, out, err = run(capsys, ["design", "rr", "--mu", "1e-3", "--formulation", "cube", "--no-verify",
@@ -431,10 +428,6 @@ def test_simulate_a_design_file(designed, arm3_design, capsys, tmp_path, which):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="with the default inertia='descriptor' over the joint-limit box, M(phi)'s box is not "
-                          "positive definite for these 3-joint arms; synthesis raises ModelError (exit 2, 'bad "
-                          "input') where the spec asks 1 (infeasible, with what to relax): the lead decides")
 @pytest.mark.parametrize("which", ["arm3", "finger_edu"])
 def test_design_bare_urdf_non_2dof_default(capsys, tmp_path, which):
     """`ctpdc design some.urdf` with no config and no options: a certified or a clearly

@@ -15,9 +15,11 @@ say whether they are. Units: kg·m² (revolute), kg (prismatic).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
 from ..errors import InputError
 from .bounds import (DEFAULT_CONST_TOL, DEFAULT_MARGIN, _features, _one_blas_thread, _search, _seed_stream,
@@ -26,7 +28,7 @@ from .convex import MAX_VERTEX_PARAMETERS, vertex_bits
 from .domain import Domain
 from .reduction import find_reduction
 
-__all__ = ["MassModel", "mass_model"]
+__all__ = ["MassModel", "mass_model", "MassBall", "mass_ball", "is_ball"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,3 +251,329 @@ def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, 
                      refined_upper=r_hi, margin=float(margin), validation_outside=outside,
                      validate=int(validate), reduction_residual=float(resid), min_vertex_eigenvalue=lam,
                      positive_definite=bool(lam > 0))
+
+
+# =============================================================================================
+# the norm-bounded (ball) model: M(q) = M0 + M0^{1/2} Δ(q) M0^{1/2}, ‖Δ‖₂ ≤ δ < 1
+# =============================================================================================
+#: Bisection tolerance on log κ when choosing M0 (relative, ~1 %).
+BALL_KAPPA_TOL = 5e-2
+#: Samples (of ``samples``) used by the SDP that chooses M0.
+BALL_SDP_SAMPLES = 128
+#: Extreme samples added per side and round, and the rounds of the cutting-plane loop.
+BALL_SDP_EXTREMES = 16
+BALL_SDP_ROUNDS = 2
+
+
+@dataclass(frozen=True, eq=False)
+class MassBall:
+    """A congruence-scaled norm-bounded model of M(q) over the q box of a domain:
+
+        M(q) = M0 + M0^{1/2} Δ(q) M0^{1/2},   Δ symmetric,   ‖Δ(q)‖₂ ≤ δ < 1,
+
+    equivalently the generalized eigenvalues of (M(q), M0) lie in [1 − δ, 1 + δ]. Every
+    matrix of the set is positive definite (δ < 1), however badly M(q) is conditioned.
+    Built by :func:`mass_ball`; used by the descriptor LMI through the Petersen lemma
+    (:mod:`ctpdc.synthesis.lmi`). Units of M0: kg·m² (revolute), kg (prismatic).
+
+    Attributes
+    ----------
+    n : int
+    M0 : (n, n)                 the centre, symmetric positive definite
+    delta : float               the radius δ = (b − a)/(b + a) < 1 (margin included)
+    lower, upper : float        1 − δ and 1 + δ: bounds of the generalized eigenvalues of (M(q), M0)
+    sampled_lower, sampled_upper : float   their extremes over the sampled q (relative to M0)
+    refined_lower, refined_upper : float   after bounded local optimization (≤ / ≥ the sampled ones)
+    margin : float              safety margin, a fraction of log(refined_upper / refined_lower)
+                                added on both sides (multiplicatively, so lower stays > 0)
+    samples : int               q samples of the search
+    center : str                how M0 was chosen: 'sdp' (min κ over the samples) or 'mean'
+    validate : int              held-out q samples
+    validation_outside : int    held-out samples with ‖Δ(q)‖₂ > δ
+    validation_max : float      largest held-out ‖Δ(q)‖₂
+    """
+
+    n: int
+    M0: np.ndarray
+    delta: float
+    lower: float
+    upper: float
+    sampled_lower: float
+    sampled_upper: float
+    refined_lower: float
+    refined_upper: float
+    margin: float
+    samples: int
+    center: str
+    validate: int
+    validation_outside: int
+    validation_max: float
+
+    kind = "ball"
+
+    def __post_init__(self):
+        M0 = np.asarray(self.M0, float)
+        if M0.shape != (self.n, self.n) or not np.all(np.isfinite(M0)):
+            raise InputError(f"MassBall: M0 must be a finite ({self.n}, {self.n}) matrix, got shape {M0.shape}")
+        if np.max(np.abs(M0 - M0.T)) > 1e-12 * max(1.0, np.max(np.abs(M0))):
+            raise InputError("MassBall: M0 must be symmetric")
+        object.__setattr__(self, "M0", 0.5 * (M0 + M0.T))
+        if np.linalg.eigvalsh(self.M0)[0] <= 0:
+            raise InputError("MassBall: M0 must be positive definite")
+        if not (math.isfinite(self.delta) and 0 <= self.delta < 1):
+            raise InputError(f"MassBall: delta must lie in [0, 1), got {self.delta!r}")
+
+    @property
+    def positive_definite(self) -> bool:
+        """Every matrix of the ball is positive definite (δ < 1): always True."""
+        return True
+
+    @property
+    def kappa(self) -> float:
+        """(1 + δ)/(1 − δ): the spread of M(q) relative to M0 the ball covers."""
+        return (1 + self.delta) / (1 - self.delta)
+
+    def sqrt(self) -> np.ndarray:
+        """M0^{1/2} (symmetric), (n, n)."""
+        w, U = np.linalg.eigh(self.M0)
+        return (U * np.sqrt(w)) @ U.T
+
+    def inv_sqrt(self) -> np.ndarray:
+        """M0^{−1/2} (symmetric), (n, n)."""
+        w, U = np.linalg.eigh(self.M0)
+        return (U / np.sqrt(w)) @ U.T
+
+    def deviation(self, M) -> np.ndarray:
+        """‖M0^{−1/2} (M − M0) M0^{−1/2}‖₂ for mass matrices M (..., n, n) → (...)."""
+        Wi = self.inv_sqrt()
+        D = Wi @ (np.asarray(M, float) - self.M0) @ Wi
+        ev = np.linalg.eigvalsh(0.5 * (D + np.swapaxes(D, -1, -2)))
+        return np.maximum(-ev[..., 0], ev[..., -1])
+
+    def contains(self, M) -> np.ndarray:
+        """Whether M (..., n, n) lies in the ball (‖Δ‖₂ ≤ δ) → bool (...)."""
+        return self.deviation(M) <= self.delta
+
+    def summary(self) -> str:
+        return (f"mass model: norm-bounded ball M0 + M0^½ Δ M0^½, ‖Δ‖ ≤ δ = {self.delta:.4g} "
+                f"(κ = {self.kappa:.4g}, M0 by {self.center}, margin {self.margin:g}; "
+                f"held-out {self.validation_outside} / {self.validate} outside, max ‖Δ‖ {self.validation_max:.4g})")
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in ("n", "delta", "lower", "upper", "sampled_lower", "sampled_upper",
+                                             "refined_lower", "refined_upper", "margin", "samples", "center",
+                                             "validate", "validation_outside", "validation_max")}
+        d["kind"] = "ball"
+        d["M0"] = self.M0.tolist()
+        return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MassBall":
+        try:
+            n = int(d["n"])
+            f = {k: float(d[k]) for k in ("delta", "lower", "upper", "sampled_lower", "sampled_upper",
+                                           "refined_lower", "refined_upper", "margin", "validation_max")}
+            return cls(n=n, M0=np.asarray(d["M0"], float).reshape(n, n), samples=int(d["samples"]),
+                       center=str(d["center"]), validate=int(d["validate"]),
+                       validation_outside=int(d["validation_outside"]), **f)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"MassBall: malformed record ({exc})") from None
+
+
+def is_ball(mm) -> bool:
+    """Whether a mass model is the norm-bounded ball (:class:`MassBall`)."""
+    return getattr(mm, "kind", None) == "ball"
+
+
+def _mass_batch(robot, Q) -> np.ndarray:
+    """M(q) (symmetrized) at the rows of Q (B, n) → (B, n, n)."""
+    model, data = robot.model, robot.model.createData()
+    out = np.empty((len(Q), robot.n, robot.n))
+    for b, q in enumerate(Q):
+        out[b] = pin.crba(model, data, q)
+    return np.triu(out) + np.swapaxes(np.triu(out, 1), 1, 2)
+
+
+def _gen_eigs(M, Wi) -> np.ndarray:
+    """Eigenvalues of Wi M Wi (Wi = M0^{−1/2}), (B, n)."""
+    G = Wi @ M @ Wi
+    return np.linalg.eigvalsh(0.5 * (G + np.swapaxes(G, 1, 2)))
+
+
+def _isqrt(M0):
+    w, U = np.linalg.eigh(0.5 * (M0 + M0.T))
+    return (U / np.sqrt(w)) @ U.T
+
+
+def _kappa_of(M, M0) -> float:
+    ev = _gen_eigs(M, _isqrt(M0))
+    return float(ev[:, -1].max() / ev[:, 0].min())
+
+
+def _min_kappa_center(Ms: np.ndarray, kappa_hi: float, tol: float = BALL_KAPPA_TOL):
+    """M0 minimizing κ = b/a with a M0 ⪯ M_s ⪯ b M0 over the samples M_s: bisection on κ of the
+    convex feasibility problem Y ⪯ M_s ⪯ κ Y (Clarabel, assembled directly). Returns Y or None."""
+    import clarabel
+    import scipy.sparse as sp
+
+    S, n = Ms.shape[0], Ms.shape[1]
+    d = 1.0 / np.sqrt(np.mean(np.diagonal(Ms, axis1=1, axis2=2), axis=0))  # diagonal normalization
+    Mh = d[None, :, None] * Ms * d[None, None, :]
+    iu, ju = np.triu_indices(n)
+    nv = len(iu)
+    tri = ju * (ju + 1) // 2 + iu                      # Clarabel: upper triangle by columns
+    w = np.where(iu == ju, 1.0, math.sqrt(2.0))
+    ntri = nv
+    sv = Mh[:, iu, ju] * w[None, :]                     # (S, ntri) in variable order
+    bM = np.zeros((S, ntri))
+    bM[:, tri] = sv
+    rows = (np.arange(S)[:, None] * ntri + tri[None, :]).ravel()
+    cols = np.tile(np.arange(nv), S)
+    vals = np.tile(w, S)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    cones = [clarabel.PSDTriangleConeT(n)] * (2 * S)
+    P = sp.csc_matrix((nv, nv))
+    c = np.zeros(nv)
+
+    def feasible(kappa):
+        # M_s − Y ⪰ 0: s = svec(M_s) − svec(Y);  κY − M_s ⪰ 0: s = −svec(M_s) + κ svec(Y)
+        A = sp.csc_matrix((np.concatenate([vals, -kappa * vals]),
+                           (np.concatenate([rows, S * ntri + rows]), np.concatenate([cols, cols]))),
+                          shape=(2 * S * ntri, nv))
+        b = np.concatenate([bM.ravel(), -bM.ravel()])
+        sol = clarabel.DefaultSolver(P, c, A, b, cones, settings).solve()
+        if str(sol.status).split(".")[-1] != "Solved":
+            return None
+        y = np.asarray(sol.x)
+        Y = np.zeros((n, n))
+        Y[iu, ju] = y
+        Y[ju, iu] = y
+        return Y
+
+    hi = math.log(max(kappa_hi, 1.0 + 1e-9))
+    lo = max(0.0, hi - math.log(8.0))  # search κ in [κ_hi / 8, κ_hi] (any feasible point is a valid M0)
+    best = feasible(math.exp(hi) * (1 + tol))
+    if best is None:
+        return None
+    hi = math.log(math.exp(hi) * (1 + tol))
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        Y = feasible(math.exp(mid))
+        if Y is None:
+            lo = mid
+        else:
+            hi, best = mid, Y
+    Y = best / d[:, None] / d[None, :]
+    Y = 0.5 * (Y + Y.T)
+    return Y if np.linalg.eigvalsh(Y)[0] > 0 else None
+
+
+def _sdp_center(Ms, Mmean, k_mean, rounds: int = BALL_SDP_ROUNDS):
+    """Cutting planes for the min-κ centre: solve on a subset of the samples (spread ones and the
+    extremes for the current centre), add the extremes for the new centre, repeat; keep the best
+    centre measured on all samples. Returns (M0, 'sdp' | 'mean')."""
+    step = max(1, len(Ms) // BALL_SDP_SAMPLES)
+    idx = set(range(0, len(Ms), step))
+    best, best_k, how = Mmean, k_mean, "mean"
+    cur = Mmean
+    for _ in range(rounds):
+        ev = _gen_eigs(Ms, _isqrt(cur))
+        idx |= set(np.argsort(ev[:, 0])[:BALL_SDP_EXTREMES].tolist())
+        idx |= set(np.argsort(ev[:, -1])[-BALL_SDP_EXTREMES:].tolist())
+        Y = _min_kappa_center(Ms[sorted(idx)], best_k)
+        if Y is None:
+            break
+        k = _kappa_of(Ms, Y)
+        if k < best_k:
+            best, best_k, how = Y, k, "sdp"
+        cur = Y
+    return best, how
+
+
+def _refine_gen(robot, ql, qh, Wi, starts, sign, maxiter=60):
+    """Bounded local optimization of λ_min (sign +1: minimize) or −λ_max (sign −1) of
+    M0^{−1/2} M(q) M0^{−1/2} from the given q starts; returns the best value found."""
+    from scipy.optimize import minimize
+
+    data = robot.model.createData()
+    fixed = ql == qh
+
+    def f(q):
+        q = np.clip(q, ql, qh)
+        M = pin.crba(robot.model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        ev = np.linalg.eigvalsh(Wi @ M @ Wi)
+        return float(ev[0]) if sign > 0 else float(-ev[-1])
+
+    best = math.inf
+    bounds = [(a, b) for a, b in zip(ql, qh)]
+    for q0 in starts:
+        best = min(best, f(q0))
+        if np.all(fixed):
+            continue
+        res = minimize(f, q0, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
+        best = min(best, float(res.fun), f(np.clip(res.x, ql, qh)))
+    return best if sign > 0 else -best
+
+
+def mass_ball(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, margin: float = DEFAULT_MARGIN,
+              refine: bool = True, validate: int = 20_000, refine_starts: int = 4,
+              center: str = "sdp") -> MassBall:
+    """The norm-bounded model :class:`MassBall` of M(q) over the q box of ``domain`` (a tube:
+    its state box, a valid over-approximation).
+
+    1. M(q) at ``samples`` scrambled-Sobol q of the box;
+    2. M0: ``center='sdp'`` minimizes κ = b/a with a M0 ⪯ M(q_s) ⪯ b M0 over a subset of the
+       samples (bisection on κ, convex feasibility in M0), kept only if it beats the sample
+       mean on all samples; ``'mean'`` takes the sample mean;
+    3. a, b: the extreme generalized eigenvalues of (M(q), M0) over the samples, widened by a
+       bounded local optimization (L-BFGS-B over the q box from the ``refine_starts`` most
+       extreme samples), then by the safety margin ``margin`` (fraction of log(b/a), on both
+       sides); M0 ← ((a + b)/2) M0, δ = (b − a)/(b + a);
+    4. held-out Sobol samples (another stream) count ‖Δ(q)‖₂ > δ (reported, not used).
+    """
+    check_search_options(samples, seed, margin, validate, 0.0, refine_starts)
+    if not isinstance(domain, Domain):
+        raise InputError(f"domain must be a ctpdc.Domain, got {type(domain).__name__}")
+    if domain.n != robot.n:
+        raise InputError(f"domain has {domain.n} joints but robot {robot.name!r} has {robot.n}")
+    if center not in ("sdp", "mean"):
+        raise InputError(f"mass_ball: center must be 'sdp' or 'mean', got {center!r}")
+    ql, qh, _, _ = domain.state_box()
+    ql, qh = np.asarray(ql, float), np.asarray(qh, float)
+    with _one_blas_thread():
+        Q = sobol_points(ql, qh, _seed_stream(seed, 20), 0, samples)
+        Ms = _mass_batch(robot, Q)
+        lam_min = float(np.linalg.eigvalsh(Ms)[:, 0].min())
+        if not lam_min > 0:
+            raise InputError(f"mass_ball: M(q) of {robot.name!r} is not positive definite at a sample "
+                             f"(λ_min = {lam_min:.3g}); check the URDF inertias")
+        Mmean = Ms.mean(axis=0)
+        M0, how = Mmean, "mean"
+        k_mean = _kappa_of(Ms, Mmean)
+        if center == "sdp" and k_mean > 1 + 1e-12:
+            M0, how = _sdp_center(Ms, Mmean, k_mean)
+        Wi = _isqrt(M0)
+        ev = _gen_eigs(Ms, Wi)
+        s_lo, s_hi = float(ev[:, 0].min()), float(ev[:, -1].max())
+        r_lo, r_hi = s_lo, s_hi
+        if refine:
+            k = min(refine_starts, samples)
+            r_lo = min(r_lo, _refine_gen(robot, ql, qh, Wi, list(Q[np.argsort(ev[:, 0])[:k]]), +1))
+            r_hi = max(r_hi, _refine_gen(robot, ql, qh, Wi, list(Q[np.argsort(ev[:, -1])[::-1][:k]]), -1))
+        span = math.log(r_hi / r_lo)
+        a, b = r_lo * math.exp(-margin * span), r_hi * math.exp(margin * span)
+        c = 0.5 * (a + b)
+        M0 = c * M0
+        delta = (b - a) / (b + a)
+        outside, vmax = 0, 0.0
+        if validate:
+            Qv = sobol_points(ql, qh, _seed_stream(seed, 21), 0, validate)
+            Wi0 = _isqrt(M0)
+            dev = np.abs(_gen_eigs(_mass_batch(robot, Qv), Wi0) - 1.0).max(axis=1)
+            outside, vmax = int(np.count_nonzero(dev > delta)), float(dev.max())
+    return MassBall(n=robot.n, M0=M0, delta=float(delta), lower=1.0 - delta, upper=1.0 + delta,
+                    sampled_lower=s_lo / c, sampled_upper=s_hi / c, refined_lower=r_lo / c,
+                    refined_upper=r_hi / c, margin=float(margin), samples=int(samples), center=how,
+                    validate=int(validate), validation_outside=outside, validation_max=vmax)

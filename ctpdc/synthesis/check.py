@@ -5,6 +5,10 @@ the returned X (P⁻¹), the gains K = F X and, where the formulation has them, 
 certificate multipliers (X3, X4 of the descriptor form, T_k and S_k of the
 matrix cube), and its extreme eigenvalue is computed with ``numpy.linalg.eigvalsh``.
 
+With the norm-bounded mass ball the decay LMIs are the Petersen-augmented ones
+(:func:`petersen_matrix`), rebuilt from X, the multipliers and ε; λ_max < 0 of those
+proves the descriptor LMI for every M(q) in the ball.
+
 Cube multipliers are repaired before use: T_k' = T_k + τ_k I with
 τ_k = max(0, −λ_min(T_k ∓ L_k)) satisfies T_k' ⪰ ±L_k exactly, so the test
 λ_max(L_c + Σ T_k') < 0 is a rigorous proof of the cube condition whatever the
@@ -20,8 +24,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..embedding.convex import vertex_bits
+from ..embedding.mass import is_ball
 
-__all__ = ["check_certificate", "check_design"]
+__all__ = ["check_certificate", "check_design", "petersen_matrix"]
 
 
 def _blk(M):
@@ -85,6 +90,28 @@ def _desc_reduced(AXBK, M, X1, Y3, Y4, alpha):
     return L
 
 
+def petersen_matrix(L, ball, Y, eps):
+    """[[L + ε U Uᵀ, δ Vᵀ], [δ V, −ε I]] in robot units, batched over L (N, d, d) and ε (N,):
+    U = −J M0^½ (J: the last n rows, where M multiplies the multipliers), V = M0^½ Y, Y (n, d)
+    the multiplier rows M multiplies ([Y3, Y4] reduced; the bottom rows of [X3, X4] full).
+    λ_max < 0 proves L(M) ≺ 0 for every M = M0 + M0^½ Δ M0^½, ‖Δ‖₂ ≤ δ (Petersen's lemma:
+    He(U Δ V) ⪯ ε U Uᵀ + ε⁻¹ δ² Vᵀ V, then a Schur complement)."""
+    L = np.asarray(L, float)
+    N, d = L.shape[0], L.shape[-1]
+    n = ball.n
+    W = ball.sqrt()
+    U = np.zeros((d, n))
+    U[d - n:] = -W
+    V = W @ Y
+    eps = np.asarray(eps, float).reshape(-1)
+    out = np.zeros((N, d + n, d + n))
+    out[:, :d, :d] = L + eps[:, None, None] * (U @ U.T)
+    out[:, :d, d:] = ball.delta * V.T
+    out[:, d:, :d] = ball.delta * V
+    out[:, d:, d:] = -eps[:, None, None] * np.eye(n)
+    return out
+
+
 def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipliers, alpha, mu, e0) -> dict:
     """Recompute every LMI of a design; returns {'lmis': [...], 'worst', 'passed', ...}.
 
@@ -105,15 +132,29 @@ def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipli
     if desc:
         X3 = np.asarray(multipliers["Y3" if reduced else "X3"], float)
         X4 = np.asarray(multipliers["Y4" if reduced else "X4"], float)
-        Mv, M0, H, lo, hi = _mass_vertices(mass_model, formulation != "cube")
+        if is_ball(mass_model):
+            Mv = None
+        else:
+            Mv, M0, H, lo, hi = _mass_vertices(mass_model, formulation != "cube")
         Ev = (Mv if reduced else _blk(Mv)) if Mv is not None else None
 
     def dlmi(AXBK, E):
         return _desc_reduced(AXBK, E, X, X3, X4, alpha) if reduced else _desc(AXBK, E, X, X3, X4, alpha)
+    ball = desc and is_ball(mass_model)
+    if ball:
+        eps = np.asarray(multipliers["eps"], float).reshape(-1)
+        Y = np.concatenate([X3, X4], axis=1) if reduced else np.concatenate([X3[n:], X4[n:]], axis=1)
+
+        def pet(L, e):
+            return petersen_matrix(L, mass_model, Y, e)
     if formulation == "vertex":
         Av = model.vertices()
         AXBK = Av @ X + B @ K
-        if desc:
+        if ball:
+            L = dlmi(AXBK, mass_model.M0 if reduced else _blk(mass_model.M0))
+            out.append(("decay (vertex, mass ball: Petersen)", L.shape[0], L.shape[-1] + n,
+                        float(_lmax(pet(L, eps)).max())))
+        elif desc:
             L = dlmi(AXBK[:, None], Ev[None, :])
             out.append(("decay (vertex × mass vertex)", L.shape[0] * L.shape[1], L.shape[-1], float(_lmax(L).max())))
         else:
@@ -134,7 +175,7 @@ def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipli
         Ac = model.A(center)
         Gk = radius[:, None, None] * model.G
         if desc:
-            Mc = M0 + np.tensordot(0.5 * (lo + hi), H, axes=1)
+            Mc = mass_model.M0 if ball else M0 + np.tensordot(0.5 * (lo + hi), H, axes=1)
             Lc = dlmi(Ac @ X + B @ Kh0, Mc if reduced else _blk(Mc))
             n2 = 2 * n
             na = n if reduced else n2
@@ -143,7 +184,7 @@ def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipli
                 Z = np.zeros((p, n2 + na, n2 + na))
                 Z[:, n2:, :n2] = (Gk @ X + B @ Khk)[:, n:, :] if reduced else Gk @ X + B @ Khk
                 Lk.append(_he(Z))
-            if len(lo):
+            if not ball and len(lo):
                 rH = 0.5 * (hi - lo)[:, None, None] * H
                 if reduced:
                     Hs = rH
@@ -167,7 +208,11 @@ def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipli
             out.append(("cube multiplier T_k ⪰ ±L_k (before repair)", 2 * len(Lk), d, float(-raw.min())))
         else:
             Tsum = np.zeros((d, d))
-        out.append(("decay (cube center, repaired multipliers)", 1, d, float(_lmax(Lc + Tsum))))
+        if ball:
+            out.append(("decay (cube center, repaired multipliers, mass ball: Petersen)", 1, d + n,
+                        float(_lmax(pet((Lc + Tsum)[None], eps[:1]))[0])))
+        else:
+            out.append(("decay (cube center, repaired multipliers)", 1, d, float(_lmax(Lc + Tsum))))
     decay = [o for o in out if o[0].startswith("decay")]
     worst = max(o[3] for o in decay)
     bounds = []

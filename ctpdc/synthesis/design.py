@@ -89,7 +89,8 @@ class Design:
     gain_kind : 'vertex' (F (2^p, n, 2n), F(θ) = Σ_j w_j(θ) F_j) |
                 'affine' (F (p+1, n, 2n), F(θ) = F[0] + Σ_k θ_k F[k+1])
     multipliers : extra certificate matrices in robot units: 'X3', 'X4' (descriptor, full form;
-                  'Y3' (n, 2n), 'Y4' (n, n) for the reduced form),
+                  'Y3' (n, 2n), 'Y4' (n, n) for the reduced form), 'eps' (Petersen multipliers
+                  ε > 0 of the mass ball: one per vertex LMI, or one for the cube),
                   'T' (cube decay multipliers), 'S' (cube input-bound multipliers)
     check, roa, verification, bounds_info, options : JSON-ready dicts
     build_time, solve_time : [s]
@@ -152,14 +153,16 @@ class Design:
     def to_dict(self) -> dict:
         ok = np.all(np.isfinite(self.X))
         mm = None
-        if self.mass_model is not None:
+        if getattr(self.mass_model, "kind", None) == "ball":
+            mm = {"kind": "ball", "ball": _jsonable(self.mass_model.to_dict())}
+        elif self.mass_model is not None:
             native = None
             if hasattr(self.mass_model, "to_dict") and not isinstance(self.mass_model, StoredMassModel):
                 try:
                     native = _jsonable(self.mass_model.to_dict())
                 except Exception:  # noqa: BLE001 - the affine form below is enough to rebuild
                     native = None
-            mm = {"affine": affine_mass_dict(self.mass_model), "native": native}
+            mm = {"kind": "polytope", "affine": affine_mass_dict(self.mass_model), "native": native}
         return {
             "format": FORMAT, "schema_version": SCHEMA_VERSION,
             "formulation": self.formulation, "inertia": self.inertia, "status": self.status,
@@ -189,13 +192,32 @@ class Design:
                  f"  alpha = {self.alpha:.6g} 1/s, mu = {self.mu if self.mu is None else f'{self.mu:.6g}'}, "
                  f"{self.F.shape[0]} {self.gain_kind} gain matrices, p = {self.model.p}",
                  f"  {self.message}"]
+        if self.inertia == "descriptor":
+            info = (self.options or {}).get("mass_model") or {}
+            if getattr(self.mass_model, "kind", None) == "ball":
+                mline = (f"  M(q) model: norm-bounded ball, ‖M0^-½ (M − M0) M0^-½‖ ≤ δ = {self.mass_model.delta:.4g}"
+                         f" (κ = {self.mass_model.kappa:.4g})")
+            elif self.mass_model is not None:
+                mline = f"  M(q) model: polytope, {len(np.asarray(self.mass_model.lower).reshape(-1))} parameter(s)"
+            else:
+                mline = "  M(q) model: none"
+            if info.get("reason"):
+                mline += f"; {info['reason']}"
+            lines.append(mline)
         if self.check:
-            lines.append(f"  check: worst eigenvalue {self.check.get('worst', float('nan')):.3e}, "
-                         f"passed {self.check.get('passed')}")
+            w = self.check.get("worst")
+            lines.append(f"  check: worst eigenvalue {_fmt(w, '.3e')}, passed {self.check.get('passed')}")
         if self.roa:
-            lines.append(f"  region of attraction: level c = {self.roa.get('level', float('nan')):.4g}, "
+            lines.append(f"  region of attraction: level c = {_fmt(self.roa.get('level'), '.4g')}, "
                          f"e0 inside: {self.roa.get('e0_inside')}")
         return "\n".join(lines)
+
+
+def _fmt(x, spec) -> str:
+    """A number formatted with ``spec``, or 'n/a' for None / non-numbers (uncertified designs)."""
+    if isinstance(x, (int, float, np.floating)) and not isinstance(x, bool):
+        return format(float(x), spec)
+    return "n/a"
 
 
 def _jsonable(x):
@@ -244,6 +266,14 @@ def _array(path, d, key, shape, allow_none=False):
 def _load_mass(path, d):
     if d is None:
         return None
+    if not isinstance(d, dict):
+        _fail(path, "field 'mass_model' must be an object")
+    if d.get("kind") == "ball":
+        from ..embedding.mass import MassBall
+        try:
+            return MassBall.from_dict(d.get("ball") or {})
+        except (InputError, TypeError, ValueError) as exc:
+            _fail(path, f"field 'mass_model' (ball) is invalid ({exc})")
     try:
         aff = StoredMassModel(**{k: d["affine"][k] for k in ("M_const", "H", "lower", "upper")},
                               names=tuple(d["affine"].get("names", ())))
@@ -322,17 +352,22 @@ def load_design(path) -> Design:
     if not isinstance(raw, dict):
         _fail(path, "field 'multipliers' must be an object")
     for k, v in raw.items():
-        if k not in ("X3", "X4", "Y3", "Y4", "T", "S"):
+        if k not in ("X3", "X4", "Y3", "Y4", "T", "S", "eps"):
             _fail(path, f"field 'multipliers' has an unknown entry {k!r}")
         a = _array(path, {f"multipliers.{k}": v}, f"multipliers.{k}", None)
         want = {"X3": (n2, n2), "X4": (n2, n2), "Y3": (n, n2), "Y4": (n, n)}.get(k)
-        if want is not None and a.shape != want or want is None and (a.ndim != 3 or a.shape[1] != a.shape[2]):
+        if k == "eps":
+            if a.ndim != 1 or a.size < 1 or np.any(a <= 0):
+                _fail(path, f"field 'multipliers.eps' must be a non-empty list of positive numbers")
+        elif want is not None and a.shape != want or want is None and (a.ndim != 3 or a.shape[1] != a.shape[2]):
             _fail(path, f"field 'multipliers.{k}' has shape {a.shape}")
         mult[k] = a
     if has and d["inertia"] == "descriptor" and not ({"X3", "X4"} <= set(mult) or {"Y3", "Y4"} <= set(mult)):
         _fail(path, "field 'multipliers' needs X3 and X4 (or Y3 and Y4) for an inertia='descriptor' design")
     mass = _load_mass(path, d.get("mass_model"))
-    if d["inertia"] == "descriptor" and mass is None:
+    if has and getattr(mass, "kind", None) == "ball" and "eps" not in mult:
+        _fail(path, "field 'multipliers' needs eps for a design with the mass ball")
+    if has and d["inertia"] == "descriptor" and mass is None:
         _fail(path, "field 'mass_model' is missing for an inertia='descriptor' design")
     for key in ("robot", "bounds_info", "check", "roa", "options"):
         if not isinstance(d.get(key, {}), dict):

@@ -38,8 +38,21 @@ congruence with 𝒫 = 𝒳⁻¹ = [[P, 0], [P3, P4]] (P = X1⁻¹) gives
 He(𝒫ᵀ Â) + 2α diag(P, 0) ≺ 0, and on the constraint set Â ξ = [d/dt ē; 0] the
 quadratic form in ξ is exactly V̇ + 2αV, so V̇ < −2αV for ē ≠ 0. Both are affine
 in (A, M): imposed at every (A vertex, M vertex) pair (vertex) or by the matrix
-cube over (θ, φ) (cube). Every M(φ) of the box must be invertible, which needs a
-mass model whose vertices are positive definite.
+cube over (θ, φ) (cube) for a polytopic mass model, whose vertices must then be
+positive definite; or over a norm-bounded mass ball (below).
+
+Mass ball (:class:`~ctpdc.embedding.MassBall`: M = M0 + W Δ W, W = M0^½, Δ symmetric,
+‖Δ‖₂ ≤ δ < 1). M enters both forms only through the last n rows (−M Y, Y = [X3, X4]
+reduced, the bottom rows of [X3, X4] full), so L(M) = L(M0) + He(U Δ V) with U = −J W
+(J: the last n rows) constant and V = W Y linear in the variables. Since
+He(U Δ V) ⪯ ε U Uᵀ + ε⁻¹ δ² Vᵀ V for every ‖Δ‖ ≤ δ, ε > 0 (Petersen's lemma), the Schur
+complement condition [[L(M0) + ε U Uᵀ, δ Vᵀ], [δ V, −ε I]] ≺ 0 (linear in the variables and ε)
+implies L(M) ≺ 0 on the whole ball. ``vertex``: one such LMI per A vertex with its own ε_i;
+``cube``: L(M0) is the cube centre L_c + Σ T_k (the T_k ⪰ ±L_k of θ as before) with one ε.
+In scaled coordinates (where M appears as R_v⁻¹ M) Ũ = −g J R_v⁻¹ W, Ṽ = W Ỹ / g with g
+chosen so that ‖Ũ‖₂ = 1; the unscaling congruence C (see :mod:`.synthesize`) satisfies
+C Ũ = g ω U and Ṽ C = V / (g ω), so diag(C, g ω I) maps the scaled augmented LMI to the
+robot-units one with ε = ε̃ g² ω² (what :mod:`.check` re-checks).
 
 Input bound (paper eq. 17): [[1, ē0ᵀ], [ē0, X]] ⪰ 0 and [[X, K_jᵀ], [K_j, μ² I]] ⪰ 0
 for every vertex gain; for the affine gain the second LMI is affine in δ and
@@ -58,6 +71,7 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..embedding.convex import vertex_bits
+from ..embedding.mass import is_ball
 
 __all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem",
            "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
@@ -319,6 +333,8 @@ class Scaling:
 
 
 def _mass_center(mass_model) -> np.ndarray:
+    if is_ball(mass_model):
+        return np.asarray(mass_model.M0, float)
     lo = np.asarray(mass_model.lower, float)
     hi = np.asarray(mass_model.upper, float)
     H = np.asarray(mass_model.H, float).reshape(len(lo), *np.shape(mass_model.M_const))
@@ -471,7 +487,8 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
     alpha : decay rate α ≥ 0 [1/s] (V̇ ≤ −2αV)
     mu : input bound ‖u‖ ≤ μ [N·m] (with ``e0``), or None (no bound; X normalized, see COND_LIMIT)
     e0 : (2n,) initial error ē(0) = [q_d − q; v_d − v]
-    inertia : 'ignore' (the paper) | 'descriptor' (needs ``mass_model``, M(q) = M_c + Σ φ_l H_l)
+    inertia : 'ignore' (the paper) | 'descriptor' (needs ``mass_model``: a polytope M(q) = M_c + Σ φ_l H_l,
+        or a :class:`~ctpdc.embedding.MassBall`, handled by Petersen's lemma)
     objective : 'feasibility' | 'min_mu' (then μ is a variable; ``mu`` is ignored)
     margin, bound_margin : strictness margins in scaled units (decay LMIs and their cube
         multipliers; input-bound LMIs and theirs), so that solver round-off cannot flip the numpy check
@@ -513,9 +530,10 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
 
     I2 = np.eye(n2)
     reduced = desc and descriptor_form == "reduced"
+    ball = desc and is_ball(mass_model)
     na = n if reduced else n2  # size of the extra (derivative) block of the descriptor LMI
     if desc:
-        Ev = _mass_vertices(mass_model) if formulation != "cube" else None
+        Ev = _mass_vertices(mass_model) if formulation != "cube" and not ball else None
         X1i = V.add("X1", (n2, n2), symmetric=True)
         X3i = V.add("X3", (na, n2))
         X4i = V.add("X4", (na, na))
@@ -549,6 +567,31 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
         dX = _Aff.block([[X1, None], [None, _Aff.zeros(1, na, na)]])
         return full.he() + dX.scale(2 * alpha).broadcast(N)
 
+    if ball:
+        # M = M0 + W Δ W (W = M0^½, ‖Δ‖ ≤ δ): the scaled LMI is L̃(M0) + He(Ũ Δ Ṽ) with
+        # Ũ = −g J R_v⁻¹ W (J: the last n rows) and Ṽ = W Y / g, Y the rows of the multipliers that
+        # M multiplies; g balances ‖Ũ‖ = 1 (the Petersen condition does not depend on it)
+        W = mass_model.sqrt()
+        dball = float(mass_model.delta)
+        RW = Rv[n:, None] * W
+        g = 1.0 / float(np.linalg.norm(RW, 2))
+        dtot = n2 + na
+        Ut = np.zeros((dtot, n))
+        Ut[dtot - n:] = -g * RW
+        UUt = Ut @ Ut.T
+
+        def vball(X3, X4):
+            """Ṽ = W Y / g (n, n2 + na), batch 1."""
+            Y = _Aff.block([[X3, X4]]) if reduced else _Aff.block([[X3.lmul(Sb), X4.lmul(Sb)]])
+            return Y.lmul(W / g)
+
+        def petersen(L, Vt, epsi):
+            """[[L + ε Ũ Ũᵀ, δ Ṽᵀ], [δ Ṽ, −ε I]] for a batch L (N, d, d), ε = x[epsi] (N,)."""
+            N = L.N
+            top = L + _scalar_mat(epsi, UUt)
+            return _Aff.block([[top, Vt.T.scale(dball).broadcast(N)],
+                               [Vt.scale(dball).broadcast(N), -_scalar_mat(epsi, np.eye(n))]])
+
     if desc and aux_bound:
         # |X3_ij|, |X4_ij| ≤ aux_bound (scaled units): keeps the feasible set bounded, so that the
         # interior-point solver can certify infeasibility (without it Clarabel stalls numerically)
@@ -566,7 +609,13 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
         K = _Aff.var(Ki)
         Av = sA(model.vertices())
         if formulation == "vertex":
-            if desc:
+            if ball:
+                X3, X4 = _Aff.var(X3i), _Aff.var(X4i)
+                L = desc_lmi(X1.lmul(Av) + K.lmul(Bs), emat(_mass_center(mass_model)), X3, X4)
+                ei = V.add("eps", (Nv,))
+                Aug = petersen(L, vball(X3, X4), ei)
+                add("decay (vertex, mass ball: Petersen)", -Aug - _Aff.constant(margin * np.eye(dtot + n)))
+            elif desc:
                 Nk = Ev.shape[0]
                 Es = np.stack([emat(Mk) for Mk in Ev])
                 X3, X4 = _Aff.var(X3i), _Aff.var(X4i)
@@ -593,10 +642,13 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
         Gs = np.stack([sA(radius[k] * model.G[k]) for k in range(p)]) if p else np.zeros((0, n2, n2))
         if desc:
             X3, X4 = _Aff.var(X3i), _Aff.var(X4i)
-            lo = np.asarray(mass_model.lower, float)
-            hi = np.asarray(mass_model.upper, float)
-            r = len(lo)
-            Hm = np.asarray(mass_model.H, float).reshape(r, n, n)
+            if ball:
+                r = 0
+            else:
+                lo = np.asarray(mass_model.lower, float)
+                hi = np.asarray(mass_model.upper, float)
+                r = len(lo)
+                Hm = np.asarray(mass_model.H, float).reshape(r, n, n)
             Ec = emat(_mass_center(mass_model))
             Lc = desc_lmi(X1.lmul(Ac) + K0.lmul(Bs), Ec, X3, X4)
             parts = []
@@ -626,7 +678,12 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
             add("cube multiplier T_k - L_k", Tk - Lk - mI)
             add("cube multiplier T_k + L_k", Tk + Lk - mI)
             Lc = Lc + Tk.sum_batch()
-        add("decay (cube center)", -Lc - _Aff.constant(margin * np.eye(d)))
+        if ball:
+            ei = V.add("eps", (1,))
+            Aug = petersen(Lc, vball(X3, X4), ei)
+            add("decay (cube center, mass ball: Petersen)", -Aug - _Aff.constant(margin * np.eye(d + n)))
+        else:
+            add("decay (cube center)", -Lc - _Aff.constant(margin * np.eye(d)))
         gain_blocks = None
 
     # input bound (paper eq. 17), in scaled units: ẽ0 = T⁻¹ e0, γ = (μ/σ)²
@@ -672,7 +729,9 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
     if objective == "min_mu":
         c[V.blocks["gamma"].ravel()] = 1.0
     info = {"descriptor_form": descriptor_form if desc else None, "p": p, "n": n,
-            "r": len(np.asarray(mass_model.lower).reshape(-1)) if desc else 0,
+            "r": len(np.asarray(mass_model.lower).reshape(-1)) if desc and not ball else 0,
+            "mass": None if not desc else ("ball" if ball else "polytope"),
+            "ball": {"g": g, "delta": dball} if ball else None,
             "lmis": [{"name": nm, "count": int(N), "size": int(d)} for nm, N, d in cones],
             "variables": int(V.nx), "scaling": sc.to_dict()}
     prob = LMIProblem(formulation=formulation, inertia=inertia, alpha=float(alpha), mu=mu, objective=objective,
@@ -685,6 +744,16 @@ def _gamma_diag(gidx: int, n: int) -> _Aff:
     """γ I_n with γ = x[gidx]."""
     ar = np.arange(n)
     return _Aff(1, n, n, np.zeros(n, dtype=np.int64), ar, ar, np.full(n, gidx, dtype=np.int64), np.ones(n))
+
+
+def _scalar_mat(idx: np.ndarray, C: np.ndarray) -> _Aff:
+    """The batch x[idx[b]] · C (b = 0..N−1) for a constant matrix C (d1, d2)."""
+    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+    N = idx.size
+    r, c = np.nonzero(C)
+    m = r.size
+    return _Aff(N, C.shape[0], C.shape[1], np.repeat(np.arange(N), m), np.tile(r, N), np.tile(c, N),
+                np.repeat(idx, m), np.tile(C[r, c], N))
 
 
 def _concat_batch(parts: list) -> _Aff:

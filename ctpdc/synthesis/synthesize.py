@@ -7,8 +7,13 @@ chosen automatically (it is equivalent to ``vertex`` and 1.5^p times larger).
 
 Default inertia: ``descriptor`` (the certificate includes M(q)), except for
 ``formulation="paper"``, which is Theorem 1 as printed and uses ``ignore``.
-The descriptor form needs a mass model whose box holds only positive-definite
-M(φ) (checked: :class:`~ctpdc.errors.ModelError` otherwise).
+The descriptor form needs a convex model of M(q) whose matrices are all positive
+definite. ``mass="auto"`` (default) uses the polytope of :func:`~ctpdc.embedding.mass_model`
+when all its vertices are positive definite (tighter; typical for 2-joint arms), else the
+norm-bounded ball of :func:`~ctpdc.embedding.mass_ball` (M0 + M0^½ Δ M0^½, ‖Δ‖ ≤ δ < 1,
+always positive definite), handled by Petersen's lemma in the LMIs. Which one, and why, is
+``options["mass_model"]``. When no model can be built the design is returned uncertified
+(status 'unknown', the reason in its message) instead of raising.
 
 Objectives: ``feasibility`` (the paper), ``min_mu`` (μ is a variable; when the
 optimum is reached only at reduced accuracy, a feasibility solve at μ(1 + 1e-3)
@@ -31,6 +36,7 @@ import time
 import numpy as np
 
 from ..embedding.domain import Domain
+from ..embedding.mass import is_ball
 from ..errors import InputError, ModelError
 from .check import check_certificate
 from .design import Design
@@ -69,6 +75,10 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
     elif problem.inertia == "descriptor":
         out["multipliers"]["X3"] = T[:, None] * get("X3") * T[None, :]
         out["multipliers"]["X4"] = T[:, None] * get("X4") * (T / R)[None, :]
+    if "eps" in blk:
+        # Petersen multipliers of the mass ball: ε = ε̃ g² ω² (congruence diag(C, g ω I), see lmi.py)
+        g = problem.info["ball"]["g"]
+        out["multipliers"]["eps"] = np.asarray(get("eps"), float).reshape(-1) * (g * sc.omega) ** 2
     Su = sc.input
     if problem.formulation in ("vertex", "paper"):
         K = Su[None, :, None] * get("K") * T[None, None, :]
@@ -141,7 +151,7 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
            solver: str = "CLARABEL", bounds=None, model=None, mass_model=None, desired_range=None,
            margin: float = 1e-5, scaling: bool = True, samples: int | None = None, seed: int = 0,
            alpha_tol: float = 1e-2, alpha_max: float = 100.0, diagnose: bool = True,
-           descriptor_form: str = "reduced", quiet: bool = True) -> Design:
+           descriptor_form: str = "reduced", mass: str = "auto", quiet: bool = True) -> Design:
     """Design a PDC outer loop u = F(θ) ē and certify it.
 
     Parameters
@@ -157,7 +167,13 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
     solver : 'CLARABEL' | 'SCS'
     bounds : precomputed sector bounds (an object with ``.convex_model()``)
     model : precomputed ConvexModel (takes precedence over ``bounds``)
-    mass_model : precomputed mass model (M_const, H, lower, upper) for inertia='descriptor'
+    mass_model : precomputed mass model for inertia='descriptor': a polytope
+        (:class:`~ctpdc.embedding.MassModel`, M_const, H, lower, upper) or a norm-bounded ball
+        (:class:`~ctpdc.embedding.MassBall`)
+    mass : 'auto' (the polytope when all its vertices are positive definite, else the ball) |
+        'polytope' | 'ball': which convex model of M(q) the descriptor design uses when
+        ``mass_model`` is not given (a given model is used as it is; a given polytope that is
+        not positive definite is replaced by the ball under 'auto')
     desired_range : (qd_lower, qd_upper, vd_lower, vd_upper) for the region of attraction
     margin : strictness margin of the decay LMIs and their cube multipliers (scaled units)
     scaling : scale states/inputs for the solver (results are in robot units either way)
@@ -183,6 +199,8 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
         raise InputError(f"alpha must be a finite number >= 0 [1/s], got {alpha!r}")
     if descriptor_form not in ("full", "reduced"):
         raise InputError(f"descriptor_form must be 'full' or 'reduced', got {descriptor_form!r}")
+    if mass not in ("auto", "polytope", "ball"):
+        raise InputError(f"mass must be 'auto', 'polytope' or 'ball', got {mass!r}")
     if not (0 < alpha_tol < 1):
         raise InputError(f"alpha_tol must be in (0, 1), got {alpha_tol!r}")
     t_start = time.perf_counter()
@@ -205,15 +223,16 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
         bounds_info["source"] = "model given"
     if model.n != domain.n:
         raise InputError(f"design: the model has n = {model.n} joints but the domain {domain.n}")
-    if inertia == "descriptor" and mass_model is None:
-        if robot is None:
-            raise InputError("design: inertia='descriptor' needs a robot or mass_model=")
-        from ..embedding.mass import mass_model as _mass_model  # lazy: another stage
-        mass_model = _mass_model(robot, domain)
-    mm = mass_model if inertia == "descriptor" else None
-    if mm is not None:
-        _require_pd(mm)
-    r = len(np.asarray(mm.lower).reshape(-1)) if mm is not None else 0
+    mm, mass_info = None, None
+    if inertia == "descriptor":
+        try:
+            mm, mass_info = _choose_mass(robot, domain, mass_model, mass, seed)
+        except (InputError, ModelError) as exc:
+            if mass_model is not None or robot is None or mass != "auto":
+                raise
+            return _no_mass_design(robot, model, domain, formulation, alpha, mu, e0, bounds_info, objective,
+                                   f"no convex model of M(q) could be built ({exc})", t_start)
+    r = len(np.asarray(mm.lower).reshape(-1)) if mm is not None and not is_ball(mm) else 0
     rule = None
     if formulation == "auto":
         formulation = "vertex" if 2 ** (model.p + r) <= AUTO_VERTEX_LIMIT else "cube"
@@ -271,7 +290,7 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
                "variables": info["variables"], "p": model.p, "r": r, "auto_rule": rule,
                "diagnosis": diagnosis, "bisection": bisection, "solves": len(attempts),
                "solver_message": final.result.message, "iterations": final.result.iterations,
-               "prepare_time": t_prep, "desired_range": None if desired_range is None else
+               "prepare_time": t_prep, "mass_model": mass_info, "desired_range": None if desired_range is None else
                [np.asarray(x, float).tolist() for x in desired_range],
                "total_time": time.perf_counter() - t_start}
     robot_info = _robot_dict(robot)
@@ -366,6 +385,79 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max) -> str:
             fixes.append("no α ≥ 0 is feasible at this μ: increase mu")
     fixes.append("or tighten the domain (smaller joint/velocity box or a tube), which narrows the bounds")
     return parts[0] + ". Relax: " + "; ".join(fixes)
+
+
+def _mass_pd(mm):
+    """(positive definite?, smallest vertex eigenvalue) of a polytopic mass model."""
+    pd = getattr(mm, "positive_definite", None)
+    lam = getattr(mm, "min_vertex_eigenvalue", None)
+    if pd is None and len(np.asarray(mm.lower).reshape(-1)) <= 16:
+        from .check import _mass_vertices
+        Mv = _mass_vertices(mm)[0]
+        lam = float(np.linalg.eigvalsh(0.5 * (Mv + np.swapaxes(Mv, 1, 2)))[:, 0].min())
+        pd = lam > 0
+    return pd, lam
+
+
+def _choose_mass(robot, domain, given, mass, seed):
+    """(mass model, info dict) for the descriptor design: the polytope when its vertices are
+    positive definite, else the norm-bounded ball (module docstring)."""
+    from ..embedding.mass import mass_ball, mass_model as _mass_model  # lazy: another stage
+    if given is not None:
+        if is_ball(given):
+            return given, {"kind": "ball", "reason": "given", "delta": float(given.delta)}
+        pd, lam = _mass_pd(given)
+        if pd is not False or mass == "polytope":
+            if pd is False:
+                _require_pd(given)
+            return given, {"kind": "polytope", "reason": "given", "min_vertex_eigenvalue": lam}
+        if robot is None:
+            _require_pd(given)
+        ball = mass_ball(robot, domain, seed=seed)
+        return ball, {"kind": "ball", "delta": float(ball.delta),
+                      "reason": f"the given polytope has a vertex that is not positive definite "
+                                f"(smallest vertex eigenvalue {lam:.4g})"}
+    if robot is None:
+        raise InputError("design: inertia='descriptor' needs a robot or mass_model=")
+    if mass == "ball":
+        ball = mass_ball(robot, domain, seed=seed)
+        return ball, {"kind": "ball", "reason": "requested (mass='ball')", "delta": float(ball.delta)}
+    try:
+        poly = _mass_model(robot, domain, seed=seed)
+    except InputError as exc:  # e.g. M constant over the domain
+        if mass == "polytope":
+            raise
+        poly, why = None, f"no polytope ({exc})"
+    if poly is not None:
+        pd, lam = _mass_pd(poly)
+        if pd is not False or mass == "polytope":
+            if pd is False:
+                _require_pd(poly)
+            return poly, {"kind": "polytope", "reason": "its vertices are positive definite",
+                          "min_vertex_eigenvalue": lam}
+        why = f"the polytope has a vertex that is not positive definite (smallest vertex eigenvalue {lam:.4g})"
+    ball = mass_ball(robot, domain, seed=seed)
+    return ball, {"kind": "ball", "reason": why, "delta": float(ball.delta)}
+
+
+def _no_mass_design(robot, model, domain, formulation, alpha, mu, e0, bounds_info, objective, reason, t_start):
+    """An uncertified design (status 'unknown') when no mass model exists for the descriptor form."""
+    n2 = 2 * model.n
+    if formulation == "auto":
+        formulation = "vertex" if 2 ** model.p <= AUTO_VERTEX_LIMIT else "cube"
+    kind = "affine" if formulation == "cube" else "vertex"
+    F = np.full(((model.p + 1) if kind == "affine" else 2 ** model.p, model.n, n2), np.nan)
+    X = np.full((n2, n2), np.nan)
+    msg = (f"no verdict: {reason}; use inertia='ignore' (no M(q) in the certificate) "
+           "or tighten the domain")
+    return Design(formulation=formulation, inertia="descriptor", status="unknown", certified=False, message=msg,
+                  alpha=float(alpha), mu=None if mu is None else float(mu), e0=e0, X=X, P=X.copy(),
+                  gain_kind=kind, F=F, model=model, mass_model=None, domain=domain, robot=_robot_dict(robot),
+                  bounds_info=bounds_info, check={}, roa={"level": None, "e0_inside": None, "e0_level": None,
+                                                         "source": "no certificate"},
+                  verification=None, options={"objective": objective, "mass_model": {"kind": None,
+                                                                                      "reason": reason},
+                                              "total_time": time.perf_counter() - t_start})
 
 
 def _require_pd(mm):
