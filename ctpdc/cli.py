@@ -81,7 +81,8 @@ def _cmd_info(args) -> int:
 
 # -- design / verify --------------------------------------------------------------
 
-_DESIGN_FLAGS = {"formulation": "design.formulation", "inertia": "design.inertia", "alpha": "design.alpha",
+_DESIGN_FLAGS = {"formulation": "design.formulation", "inertia": "design.inertia", "mass": "design.mass",
+                 "alpha": "design.alpha",
                  "mu": "design.mu", "objective": "design.objective", "solver": "design.solver",
                  "samples": "bounds.samples", "seed": "bounds.seed", "margin": "bounds.margin",
                  "verify_samples": "verify.samples"}
@@ -281,6 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="design.json", help="design file to write (default design.json)")
     d.add_argument("--formulation", choices=["auto", "paper", "vertex", "cube"])
     d.add_argument("--inertia", choices=["descriptor", "ignore"], help="descriptor: certificate includes M(q)")
+    d.add_argument("--mass", choices=["auto", "polytope", "ball"],
+                   help="descriptor model of M(q): boxed entries (needs PD vertices), norm ball (any arm), auto")
     d.add_argument("--alpha", type=float, help="decay rate [1/s]")
     d.add_argument("--mu", type=float, help="input bound |u| <= mu on the ellipsoid through e0")
     d.add_argument("--objective", choices=["feasibility", "min_mu", "max_alpha"])

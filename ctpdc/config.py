@@ -133,10 +133,13 @@ class BoundsConfig:
 
 @dataclass(frozen=True)
 class DesignConfig:
-    """LMI design options. ``e0`` = [q_d(0) − q(0); v_d(0) − v(0)] or the state ``q0``, ``v0``."""
+    """LMI design options. ``e0`` = [q_d(0) − q(0); v_d(0) − v(0)] or the state ``q0``, ``v0``.
+    ``mass``: the descriptor form's model of M(q): "polytope" (boxed entries; needs PD
+    vertices), "ball" (congruence-scaled norm ball, any arm) or "auto" (polytope when PD)."""
 
     formulation: str = "auto"
     inertia: str = "descriptor"
+    mass: str = "auto"
     alpha: float = 0.5
     mu: float | None = None
     e0: Vec | None = None
@@ -621,6 +624,7 @@ _SCHEMA = {
     "design": {
         "formulation": _choice("auto", "paper", "vertex", "cube"),
         "inertia": _choice("descriptor", "ignore"),
+        "mass": _choice("auto", "polytope", "ball"),
         "alpha": _real(0, unit="1/s", example="0.5"),
         "mu": _real(0, strict_lo=True, unit="N·m", example="200.0"),
         "e0": _vector(example="[-1.0, -1.2121, -2.7268, -2.2272]"),

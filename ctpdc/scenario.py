@@ -147,12 +147,12 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
                            margin=c.bounds.margin, validate=c.bounds.validate, n_jobs=n_jobs,
                            backend=backend, progress=progress)
     mm = None
-    if c.design.inertia == "descriptor":  # here, so that n_jobs/backend reach the M(q) model too
+    if c.design.inertia == "descriptor" and c.design.mass != "ball":  # here: n_jobs/backend reach it
         from .embedding import mass_model
         mm = mass_model(sc.robot, sc.domain, n_jobs=n_jobs, backend=backend, progress=progress)
     d = design(sc.robot, domain=sc.domain, formulation=c.design.formulation, inertia=c.design.inertia,
                alpha=c.design.alpha, mu=c.design.mu, e0=sc.e0, mass_model=mm,
-               objective=c.design.objective, solver=c.design.solver, bounds=bounds,
+               objective=c.design.objective, solver=c.design.solver, bounds=bounds, mass=c.design.mass,
                desired_range=_desired_range(sc), quiet=not progress)
     return bounds, d
 

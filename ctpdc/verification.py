@@ -45,7 +45,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import InputError
-from .factorization import factorize_batch, gauss_legendre
+from .factorization import _flat_view, factorize_batch, gauss_legendre
 from .parallel import cpu_count, parallel_map, worker_robot
 
 __all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "StateValues", "verify", "evaluate",
@@ -569,16 +569,6 @@ class _Kernel:
         lam = np.linalg.eigvalsh(H[cand] + shift * self.P)[:, -1]
         i = int(np.argmax(lam))
         return float(lam[i]), int(cand[i]), int(np.count_nonzero(c > 0))
-
-
-def _flat_view(x: np.ndarray):
-    """(flat memoryview of x's own memory, transposed?) or (None, False) when not contiguous."""
-    for arr, t in ((x, False), (x.T, True)):
-        if arr.flags.c_contiguous:
-            flat = arr.reshape(-1)
-            if np.shares_memory(flat, x):
-                return memoryview(flat), t
-    return None, False
 
 
 def _excess(model, theta: np.ndarray) -> np.ndarray:
