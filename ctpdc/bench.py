@@ -6,6 +6,12 @@ goes through bounds, design (formulation chosen automatically), verification
 and a closed-loop comparison with classical computed torque. Every number in
 the table is produced by the run that writes it; a robot that fails at some
 stage stays in the table with the stage and the reason.
+
+The certificate is for continuous time. The PDC law applies u as a torque, so
+on arms with light links (small eigenvalues of M(q)) its closed loop has fast
+modes; the comparison runs the controllers at the config's rate raised to an
+integer multiple that keeps |λ|max · T ≤ 0.5 (columns "fastest mode" and
+"control Hz"), with the simulated time cut to at most 100,000 control steps.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ __all__ = ["BenchRow", "BenchResult", "bench_robot", "run_bench", "COLUMNS"]
 
 COLUMNS = ["robot", "dof", "p", "formulation", "inertia", "lmi_count", "lmi_max_size", "bounds_s", "design_s",
            "verify_s", "simulate_s", "certified", "verified", "worst_eigenvalue", "violation_fraction",
+           "fastest_mode", "control_hz", "sim_time",
            "rms_classical", "rms_proposed", "energy_classical", "energy_proposed", "stage", "reason"]
 
 #: Settings of a quick run (``--quick``) and of the standard run.
@@ -53,6 +60,9 @@ class BenchRow:
     verified: bool | None = None
     worst_eigenvalue: float = math.nan
     violation_fraction: float = math.nan
+    fastest_mode: float = math.nan
+    control_hz: float = math.nan
+    sim_time: float = math.nan
     rms_classical: float = math.nan
     rms_proposed: float = math.nan
     energy_classical: float = math.nan
@@ -73,14 +83,17 @@ class BenchResult:
     @property
     def markdown(self) -> str:
         head = ("| robot | dof | p | formulation | LMIs (max size) | bounds s | design s | verify s | "
-                "certified | verified | worst λ | RMS e CT | RMS e PDC | ∫τ² CT | ∫τ² PDC | stage: reason |")
-        lines = [head, "|" + "---|" * 16]
+                "certified | verified | worst λ | fastest mode 1/s | control Hz (sim s) | RMS e CT | RMS e PDC | "
+                "∫τ² CT | ∫τ² PDC | stage: reason |")
+        lines = [head, "|" + "---|" * 18]
         for r in self.rows:
             lines.append(
                 f"| {r.robot} | {r.dof} | {r.p} | {r.formulation} {r.inertia} | {r.lmi_count} ({r.lmi_max_size}) | "
                 f"{_f(r.bounds_s, '.1f')} | {_f(r.design_s, '.1f')} | {_f(r.verify_s, '.1f')} | "
                 f"{'yes' if r.certified else 'no'} | {'-' if r.verified is None else ('yes' if r.verified else 'NO')} | "
-                f"{_f(r.worst_eigenvalue, '.3g')} | {_f(r.rms_classical, '.3g')} | {_f(r.rms_proposed, '.3g')} | "
+                f"{_f(r.worst_eigenvalue, '.3g')} | {_f(r.fastest_mode, '.4g')} | "
+                f"{_f(r.control_hz, '.0f')} ({_f(r.sim_time, '.2g')}) | "
+                f"{_f(r.rms_classical, '.3g')} | {_f(r.rms_proposed, '.3g')} | "
                 f"{_f(r.energy_classical, '.4g')} | {_f(r.energy_proposed, '.4g')} | "
                 f"{r.stage}{': ' + r.reason if r.reason else ''} |")
         lines.append("")
@@ -138,8 +151,9 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         row.violation_fraction = float(v.violation_fraction)
         stage = "simulate"
         t0 = time.perf_counter()
-        cmp = run_comparison(sc, design, progress=progress)
+        cmp = run_comparison(sc, design, progress=progress, rate="auto")
         row.simulate_s = time.perf_counter() - t0
+        row.fastest_mode, row.control_hz, row.sim_time = cmp.fastest_mode, cmp.control_rate, cmp.t_final
         for ctrl in ("classical", "proposed"):
             m = cmp.metrics.get(ctrl)
             if m is not None:

@@ -186,10 +186,39 @@ def classical_controller(robot):
     return ComputedTorque.from_poles(robot, poles)
 
 
+def closed_loop_speed(sc: Scenario, design, *, points: int = 41) -> float:
+    """Largest |λ| [1/s] of the true closed loop D(q)(A + B F) on the desired trajectory (ē = 0).
+
+    The certificate is for continuous time; a controller held for T seconds
+    (zero-order hold) only reproduces it when |λ|·T is well below 1. The PDC law
+    applies u as a torque, so light links (small eigenvalues of M) give fast modes.
+    """
+    from .control import PDCComputedTorque
+    from .factorization import factorize
+
+    robot, n = sc.robot, sc.robot.n
+    ctrl = PDCComputedTorque(robot, design)
+    t = np.linspace(0.0, sc.config.simulate.t_final, points)
+    qd, vd, _ = sc.trajectory.evaluate(t)
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    B = np.vstack([np.zeros((n, n)), np.eye(n)])
+    worst = 0.0
+    for q, v in zip(qd, vd):
+        f = factorize(robot, q, v, q, v)
+        A[n:, :n], A[n:, n:] = -f.N1, -f.N2
+        Minv = np.linalg.inv(robot.mass_matrix(q))
+        Acl = A + B @ ctrl.gain(q, v, q, v)
+        Acl[n:] = Minv @ Acl[n:]
+        worst = max(worst, float(np.abs(np.linalg.eigvals(Acl)).max()))
+    return worst
+
+
 @dataclass(frozen=True)
 class Comparison:
     """Classical vs proposed on one scenario: logs and metrics by controller name
-    ("classical", "proposed"), with the settings used."""
+    ("classical", "proposed"), with the settings used (control rate [Hz], plant
+    step [s], simulated time [s], and the design's fastest closed-loop mode [1/s])."""
 
     logs: dict
     metrics: dict
@@ -197,12 +226,27 @@ class Comparison:
     noise: str = "none"
     mismatch: float = 1.0
     wall_time: float = 0.0
+    control_rate: float = 0.0
+    dt: float = 0.0
+    t_final: float = 0.0
+    fastest_mode: float = math.nan
+
+
+#: With rate="auto", the control rate makes |λ|max · T at most this.
+HOLD_RATIO = 0.5
+#: With rate="auto", simulated time is cut so that a run has at most this many control steps.
+MAX_CONTROL_STEPS = 100_000
 
 
 def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None = None,
-                   progress: bool = False, t_final: float | None = None) -> Comparison:
+                   progress: bool = False, t_final: float | None = None, rate: str = "config") -> Comparison:
     """Simulate classical CT and the PDC law on the scenario's plant (scaled by
-    ``mismatch``) tracking its trajectory; a run that diverges is kept as an error."""
+    ``mismatch``) tracking its trajectory; a run that diverges is kept as an error.
+
+    ``rate``: "config" uses the config's control rate; "auto" raises it (an integer
+    multiple) until |λ|max · T ≤ HOLD_RATIO for the design's fastest closed-loop mode
+    (:func:`closed_loop_speed`), shortening the run to MAX_CONTROL_STEPS steps if needed.
+    """
     from .control import PDCComputedTorque
     from .errors import SimulationError
     from .simulation import simulate, tracking_metrics
@@ -215,12 +259,22 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
     logs, metrics, errors = {}, {}, {}
     t0 = time.perf_counter()
     tf = float(t_final or s.t_final)
+    control_rate, dt = float(s.control_rate), float(s.dt)
+    fastest = math.nan
+    if rate == "auto":
+        fastest = closed_loop_speed(sc, design)
+        k = max(1, math.ceil(fastest / (HOLD_RATIO * control_rate)))
+        control_rate *= k
+        dt = min(dt, 1.0 / control_rate)
+        tf = min(tf, MAX_CONTROL_STEPS / control_rate)
+    elif rate != "config":
+        raise InputError(f"run_comparison: rate must be 'config' or 'auto', got {rate!r}")
     sat = s.saturation
     if sat == "effort_limits":
         sat = "effort"
     for name, ctrl in ctrls.items():
         try:
-            log = simulate(plant, ctrl, sc.trajectory, t_final=tf, dt=s.dt, control_rate=s.control_rate,
+            log = simulate(plant, ctrl, sc.trajectory, t_final=tf, dt=dt, control_rate=control_rate,
                            q0=sc.q0, v0=sc.v0, noise=noise, saturation=sat, seed=s.noise.seed, progress=progress)
         except SimulationError as exc:
             errors[name] = str(exc)
@@ -229,4 +283,4 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
         metrics[name] = tracking_metrics(log, noise_start=getattr(noise, "start", None),
                                          tail_start=min(5.0, 0.5 * tf))
     return Comparison(logs, metrics, errors, "none" if noise is None else type(noise).__name__, mismatch,
-                      time.perf_counter() - t0)
+                      time.perf_counter() - t0, control_rate, dt, tf, fastest)
