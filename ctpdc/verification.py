@@ -45,7 +45,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import InputError
-from .factorization import _flat_view, factorize_batch, gauss_legendre
+from .factorization import _flat_view, _integrator, factorize_batch, gauss_legendre
 from .parallel import cpu_count, parallel_map, worker_robot
 
 __all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "StateValues", "verify", "evaluate",
@@ -602,18 +602,8 @@ def _pilot_states(domain, count: int, rng: np.random.Generator):
 
 def _rule(robot, Q, V, Qd, Vd, m):
     """(B, 2, n, n) Gauss–Legendre m-node N1, N2 (without damping) for states (B, n)."""
-    s, w = gauss_legendre(m)
-    model, data = robot.model, robot.model.createData()
-    n = Q.shape[1]
-    zero = np.zeros(n)
-    out = np.zeros((Q.shape[0], 2, n, n))
-    for b in range(Q.shape[0]):
-        dq, dv = Qd[b] - Q[b], Vd[b] - V[b]
-        for k in range(m):
-            pin.computeRNEADerivatives(model, data, Q[b] + s[k] * dq, V[b] + s[k] * dv, zero)
-            out[b, 0] += w[k] * data.dtau_dq
-            out[b, 1] += w[k] * data.dtau_dv
-    return out
+    it = _integrator(robot)
+    return np.stack([it.rule(Q[b], V[b], Qd[b] - Q[b], Vd[b] - V[b], m) for b in range(Q.shape[0])])
 
 
 def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96,
