@@ -100,13 +100,12 @@ class Controller:
 
     def _load(self, q, v, q_d, v_d, a_d):
         """Copy the inputs into the work buffer; raise InputError on bad shape or non-finite values."""
-        n = self.n
-        X = self._X
-        shape = (n,)
-        for i, x in enumerate((q, v, q_d, v_d, a_d)):
+        shape = (self.n,)
+        xs = (q, v, q_d, v_d, a_d)
+        for i, x in enumerate(xs):
             if type(x) is not np.ndarray or x.shape != shape:
-                x = self._coerce(x, i)
-            X[i] = x
+                xs = tuple(self._coerce(y, j) if j == i else y for j, y in enumerate(xs))
+        np.concatenate(xs, out=self._Xflat)                       # one copy into the work buffer
         if not math.isfinite(np.dot(self._ones, self._Xflat)):   # one product catches NaN and inf
             self._raise_if_non_finite()
         return self._rows
