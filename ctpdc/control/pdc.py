@@ -27,7 +27,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InputError
-from ..factorization import factorize_batch, gauss_legendre
+from ..factorization import _flat_view, factorize_batch, gauss_legendre
 from .computed_torque import Controller
 
 __all__ = ["PDCComputedTorque", "choose_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
@@ -168,9 +168,15 @@ class PDCComputedTorque(Controller):
         self._QVflat = self._QV.reshape(m + 1, 2 * n)
         self._X4 = self._X[:4].reshape(2, 2 * n)
         self._ebar = self._QVflat[m]                 # [q_d − q; v_d − v] (2n,)
-        self._datas = [robot.model.createData() for _ in range(m)]
-        self._jobs = [(d, self._QV[k, 0], self._QV[k, 1]) for k, d in enumerate(self._datas)]
-        self._views = [d.dtau_dq for d in self._datas] + [d.dtau_dv for d in self._datas]
+        # one Data; each node's dtau_dq, dtau_dv are copied into the stack through flat
+        # memoryviews (blocks k and m + k), in Pinocchio's storage order
+        self._data1 = robot.model.createData()
+        (self._sq, tq), (self._sv, tv) = _flat_view(self._data1.dtau_dq), _flat_view(self._data1.dtau_dv)
+        if self._sq is None or self._sv is None or tq != tv:  # pragma: no cover - layout not viewable
+            raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
+        mv = memoryview(self._buf)
+        self._jobs = [(self._QV[k, 0], self._QV[k, 1], mv[k * n2:(k + 1) * n2], mv[(m + k) * n2:(m + k + 1) * n2])
+                      for k in range(m)]
         Lfull, c = _theta_map(model, n, self._damping)
         lo = np.array(model.lower, dtype=float)
         span = np.array(model.upper, dtype=float) - lo
@@ -197,6 +203,9 @@ class PDCComputedTorque(Controller):
             Tk1[:, -1] += 1.0
             rows.append(Tk1)
         T = np.concatenate(rows, axis=0)
+        if tq:  # stack blocks hold each matrix transposed (column-major storage): permute T's columns
+            perm = np.arange(n2).reshape(n, n).T.ravel()
+            T[:, :ns] = T[:, :ns].reshape(-1, 2, n2)[:, :, perm].reshape(-1, ns)
         self._fused = T.shape[0] * (nst + T.shape[1]) <= 40000
         if self._fused:   # T_f[:, node part] = T[:, NN part] ∘ (W2 ⊗ I), acting on the whole buffer
             Tf = np.einsum("rac,ak->rkc", T[:, :ns].reshape(-1, 2, n2), W2).reshape(T.shape[0], nst)
@@ -245,10 +254,11 @@ class PDCComputedTorque(Controller):
     def _schedule(self):
         """r = (θ − lower)/span at the buffered state; returns True if outside the domain."""
         np.dot(self._S2, self._X4, out=self._QVflat)
-        model, drnea, zero = self.model, pin.computeRNEADerivatives, self._zero
-        for d, qk, vk in self._jobs:
-            drnea(model, d, qk, vk, zero)
-        np.concatenate(self._views, axis=0, out=self._stack)
+        model, data, drnea, zero, sq, sv = self.model, self._data1, pin.computeRNEADerivatives, self._zero, self._sq, self._sv
+        for qk, vk, dst_q, dst_v in self._jobs:
+            drnea(model, data, qk, vk, zero)
+            dst_q[:] = sq
+            dst_v[:] = sv
         if self._fused:
             R = np.dot(self._T, self._buf, out=self._R)
         else:
