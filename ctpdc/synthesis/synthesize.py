@@ -463,13 +463,7 @@ def _no_mass_design(robot, model, domain, formulation, alpha, mu, e0, bounds_inf
 def _require_pd(mm):
     """The descriptor LMI needs E(φ) = diag(I, M(φ)) invertible over the whole φ box
     (its block −He(M X4) ≺ 0); a box with a singular M(φ) makes it infeasible."""
-    pd = getattr(mm, "positive_definite", None)
-    lam = getattr(mm, "min_vertex_eigenvalue", None)
-    if pd is None and len(np.asarray(mm.lower).reshape(-1)) <= 16:
-        from .check import _mass_vertices
-        Mv = _mass_vertices(mm)[0]
-        lam = float(np.linalg.eigvalsh(0.5 * (Mv + np.swapaxes(Mv, 1, 2)))[:, 0].min())
-        pd = lam > 0
+    pd, lam = _mass_pd(mm)
     if pd is False:
         raise ModelError(f"the mass model's box contains matrices M(φ) that are not positive definite "
                          f"(smallest vertex eigenvalue {lam:.4g}): the descriptor LMI cannot be feasible; "
