@@ -72,9 +72,9 @@ def real_design(robot):
     return ctpdc.design(robot, formulation=form, inertia="descriptor")
 
 
-def _bare_task(task):
-    """Exactly the Pinocchio calls verify makes for ``count`` states: m derivative calls + crba.
-    Returns (CPU seconds, wall seconds) of the loop."""
+def _node_inputs(task):
+    """(robot, count, node positions, node velocities, positions, data, zero) of a bench task:
+    the same seeded states and Gauss–Legendre nodes verify uses."""
     ref, domain, m, seed, count = task
     robot = worker_robot(ref)
     Q, V, Qd, Vd = domain.sample(count, np.random.default_rng([seed, 1]))
@@ -82,8 +82,14 @@ def _bare_task(task):
     n = robot.n
     qs = list((Q[:, None, :] + s[None, :, None] * (Qd - Q)[:, None, :]).reshape(-1, n))
     vs = list((V[:, None, :] + s[None, :, None] * (Vd - V)[:, None, :]).reshape(-1, n))
-    ql = list(Q)
-    model, data, zero = robot.model, robot.model.createData(), np.zeros(n)
+    return robot, count, qs, vs, list(Q), robot.model.createData(), np.zeros(n)
+
+
+def _bare_task(task):
+    """Exactly the Pinocchio calls verify makes for ``count`` states: m derivative calls + crba.
+    Returns (CPU seconds, wall seconds) of the loop."""
+    robot, count, qs, vs, ql, data, zero = _node_inputs(task)
+    model = robot.model
     f, crba = pin.computeRNEADerivatives, pin.crba
     c, t = time.process_time(), time.perf_counter()
     for i in range(len(qs)):
@@ -95,15 +101,8 @@ def _bare_task(task):
 
 def _read_task(task):
     """The same calls, each followed by copying its results out (what any use of them needs)."""
-    ref, domain, m, seed, count = task
-    robot = worker_robot(ref)
-    Q, V, Qd, Vd = domain.sample(count, np.random.default_rng([seed, 1]))
-    s, _ = gauss_legendre(m)
-    n = robot.n
-    qs = list((Q[:, None, :] + s[None, :, None] * (Qd - Q)[:, None, :]).reshape(-1, n))
-    vs = list((V[:, None, :] + s[None, :, None] * (Vd - V)[:, None, :]).reshape(-1, n))
-    ql = list(Q)
-    model, data, zero = robot.model, robot.model.createData(), np.zeros(n)
+    robot, count, qs, vs, ql, data, zero = _node_inputs(task)
+    model, n = robot.model, robot.n
     f, crba = pin.computeRNEADerivatives, pin.crba
     out = np.empty((len(qs), 2, n, n))
     outm = np.empty((count, n, n))

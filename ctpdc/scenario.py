@@ -8,6 +8,7 @@ PDC law.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -60,7 +61,8 @@ def load_scenario(target: str | None = None, *, config: str | None = None, overr
         cfg = load_config(builtin_configs()[default_config_name(str(target))])
     elif target is not None:
         key = "name" if not str(target).endswith(".urdf") and not Path(str(target)).exists() else "urdf"
-        cfg = parse_config(f'schema = 1\n[robot]\n{key} = {str(target)!r}\n'.replace("'", '"'),
+        # json.dumps gives a valid TOML basic string (quotes and backslashes escaped)
+        cfg = parse_config(f"schema = 1\n[robot]\n{key} = {json.dumps(str(target))}\n",
                            source="defaults", base=Path.cwd())
     else:
         raise InputError("give a robot (built-in name or URDF path) or --config FILE")

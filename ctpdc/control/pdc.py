@@ -150,7 +150,6 @@ class PDCComputedTorque(Controller):
         nst = 2 * m * n2
         # buffer = [stack (2m n²) | flat]; small robots fold W2 into T and multiply the whole buffer
         self._buf = np.zeros(nst + ns + 5 * n + 1)
-        self._stack = self._buf[:nst].reshape(2 * m * n, n)
         self._stack2 = self._buf[:nst].reshape(2 * m, n2)
         W2 = np.zeros((2, 2 * m))
         W2[0, :m] = w
