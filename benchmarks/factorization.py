@@ -2,9 +2,14 @@
 
 For each built-in robot, seeded random pairs (x, x_d) over the full joint and
 velocity limits. "raw" replays exactly the Pinocchio calls factorize made for
-each pair (computeRNEADerivatives at the same nodes, rnea at both ends) in a
-bare loop over precomputed inputs, in the same run. Prints time per call,
-the ratio, node counts and the worst relative identity residual.
+each pair (computeRNEADerivatives at the same nodes on the same pin.Data
+objects, rnea at both ends) in a bare loop over precomputed inputs, in the same
+run. factorize evaluates node k of a pass in its own Data (so it never copies a
+derivative matrix inside the loop); "1-Data" replays the same calls on a single
+Data, which is cheaper by the cache misses of touching T Data objects, and its
+ratio is printed too. Ratios are medians over interleaved blocks (ours, then
+raw, on the same pairs), so that machine noise hits both sides alike. Prints
+time per call, both ratios, node counts and the worst relative identity residual.
 
     python benchmarks/factorization.py [--pairs 200] [--robots rr ur5 ...]
 """
@@ -18,11 +23,12 @@ import numpy as np
 import pinocchio as pin
 
 import ctpdc
-from ctpdc.factorization import gauss_legendre, initial_nodes, _next_nodes
+from ctpdc.factorization import _integrator, _next_nodes, gauss_legendre, initial_nodes
 
 
-def raw_inputs(robot, f, q, v, qd, vd):
-    """The node points of every rule factorize evaluated for this pair."""
+def raw_inputs(robot, f, q, v, qd, vd, datas):
+    """(Data, q, v) of every node factorize evaluated for this pair: the first
+    pass runs rules m and m' on datas[0:m+m'], each later pass on datas[0:m'']."""
     dq, dv = qd - q, vd - v
     m = initial_nodes(dq)
     pts = []
@@ -31,51 +37,66 @@ def raw_inputs(robot, f, q, v, qd, vd):
         counts.append(_next_nodes(counts[-1]))
         if counts[-1] > f.nodes:
             raise RuntimeError("node sequence mismatch")
-    for c in counts:
-        s, _ = gauss_legendre(c)
-        pts.extend(zip(q + s[:, None] * dq, v + s[:, None] * dv))
-    return [(np.ascontiguousarray(a), np.ascontiguousarray(b)) for a, b in pts]
+    passes = [counts[:2]] + [[c] for c in counts[2:]]
+    for p in passes:
+        s = np.concatenate([gauss_legendre(c)[0] for c in p])
+        pts.extend(zip(datas, q + s[:, None] * dq, v + s[:, None] * dv))
+    return [(d, np.ascontiguousarray(a), np.ascontiguousarray(b)) for d, a, b in pts]
 
 
-def bench(name, pairs, seed=0, repeats=3):
+def bench(name, pairs, seed=0, blocks=15):
     robot = ctpdc.load_robot(name)
     rng = np.random.default_rng(seed)
     Q, V = robot.random_states(pairs, rng)
     Qd, Vd = robot.random_states(pairs, rng)
     fs = [ctpdc.factorize(robot, Q[i], V[i], Qd[i], Vd[i]) for i in range(pairs)]
-    inputs = [raw_inputs(robot, fs[i], Q[i], V[i], Qd[i], Vd[i]) for i in range(pairs)]
+    datas = _integrator(robot).datas
+    inputs = [raw_inputs(robot, fs[i], Q[i], V[i], Qd[i], Vd[i], datas) for i in range(pairs)]
     model, data, zero = robot.model, robot.model.createData(), np.zeros(robot.n)
-    t_ours, t_raw = np.inf, np.inf
-    for _ in range(repeats):
+    factorize, rnea_d, rnea = ctpdc.factorize, pin.computeRNEADerivatives, pin.rnea
+    ours, raw, raw1 = [], [], []
+    for _ in range(blocks):
         t0 = time.perf_counter()
         for i in range(pairs):
-            ctpdc.factorize(robot, Q[i], V[i], Qd[i], Vd[i])
-        t_ours = min(t_ours, time.perf_counter() - t0)
-        t0 = time.perf_counter()
+            factorize(robot, Q[i], V[i], Qd[i], Vd[i])
+        t1 = time.perf_counter()
         for i in range(pairs):
-            for qs, vs in inputs[i]:
-                pin.computeRNEADerivatives(model, data, qs, vs, zero)
-            pin.rnea(model, data, Qd[i], Vd[i], zero)
-            pin.rnea(model, data, Q[i], V[i], zero)
-        t_raw = min(t_raw, time.perf_counter() - t0)
+            for d, qs, vs in inputs[i]:
+                rnea_d(model, d, qs, vs, zero)
+            rnea(model, data, Qd[i], Vd[i], zero)
+            rnea(model, data, Q[i], V[i], zero)
+        t2 = time.perf_counter()
+        for i in range(pairs):
+            for _, qs, vs in inputs[i]:
+                rnea_d(model, data, qs, vs, zero)
+            rnea(model, data, Qd[i], Vd[i], zero)
+            rnea(model, data, Q[i], V[i], zero)
+        t3 = time.perf_counter()
+        ours.append(t1 - t0)
+        raw.append(t2 - t1)
+        raw1.append(t3 - t2)
+    ours, raw, raw1 = map(np.array, (ours, raw, raw1))
     nodes = np.array([f.nodes for f in fs])
     evals = np.array([f.evaluations for f in fs])
     rel = max(f.residual / (np.linalg.norm(f.dN) + 1e-6) for f in fs)
-    return dict(robot=name, n=robot.n, us_ours=1e6 * t_ours / pairs, us_raw=1e6 * t_raw / pairs,
-                ratio=t_ours / t_raw, nodes_med=int(np.median(nodes)), nodes_max=int(nodes.max()),
+    return dict(robot=name, n=robot.n, us_ours=1e6 * ours.min() / pairs, us_raw=1e6 * raw.min() / pairs,
+                ratio=float(np.median(ours / raw)), ratio_1data=float(np.median(ours / raw1)),
+                nodes_med=int(np.median(nodes)), nodes_max=int(nodes.max()),
                 evals_med=int(np.median(evals)), rel_residual=rel)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=200)
+    ap.add_argument("--blocks", type=int, default=15, help="interleaved timing blocks per robot")
     ap.add_argument("--robots", nargs="*", default=list(ctpdc.builtin_robots()))
     args = ap.parse_args()
-    print(f"{'robot':16s} {'n':>2s} {'factorize us':>13s} {'raw pin us':>11s} {'ratio':>6s} "
+    print(f"{'robot':16s} {'n':>2s} {'factorize us':>13s} {'raw pin us':>11s} {'ratio':>6s} {'1-Data':>6s} "
           f"{'nodes med/max':>14s} {'calls med':>9s} {'max rel resid':>13s}")
     for name in args.robots:
-        r = bench(name, args.pairs)
+        r = bench(name, args.pairs, blocks=args.blocks)
         print(f"{r['robot']:16s} {r['n']:2d} {r['us_ours']:13.1f} {r['us_raw']:11.1f} {r['ratio']:6.2f} "
+              f"{r['ratio_1data']:6.2f} "
               f"{r['nodes_med']:>6d}/{r['nodes_max']:<7d} {r['evals_med']:9d} {r['rel_residual']:13.1e}")
 
 

@@ -17,6 +17,7 @@ is far below the estimate, which is that of the m-node rule.
 from __future__ import annotations
 
 import math
+from operator import sub
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -75,7 +76,6 @@ def _stacked_rules(ms: tuple) -> tuple[np.ndarray, np.ndarray]:
     return s, W
 
 
-@dataclass(frozen=True)
 class Factorization:
     """N(q_d, v_d) − N(q, v) = N1 (q_d − q) + N2 (v_d − v).
 
@@ -92,14 +92,22 @@ class Factorization:
     evaluations : int     derivative calls made
     """
 
-    N1: np.ndarray
-    N2: np.ndarray
-    nodes: int
-    error_estimate: float
-    converged: bool
-    residual: float
-    dN: np.ndarray
-    evaluations: int
+    __slots__ = ("N1", "N2", "nodes", "error_estimate", "converged", "residual", "dN", "evaluations")
+
+    def __init__(self, N1, N2, nodes, error_estimate, converged, residual, dN, evaluations):
+        # a plain slotted class: a frozen dataclass's __init__ costs 3x more in the hot loop
+        self.N1 = N1
+        self.N2 = N2
+        self.nodes = nodes
+        self.error_estimate = error_estimate
+        self.converged = converged
+        self.residual = residual
+        self.dN = dN
+        self.evaluations = evaluations
+
+    def __repr__(self) -> str:
+        return (f"Factorization(n={self.N1.shape[0]}, nodes={self.nodes}, error_estimate={self.error_estimate:.2e}, "
+                f"converged={self.converged}, residual={self.residual:.2e})")
 
     @property
     def relative_residual(self) -> float:
@@ -141,91 +149,195 @@ def _flat_view(x: np.ndarray):
 class _Integrator:
     """Preallocated work space for one robot (not thread safe).
 
-    ``data.dtau_dq`` / ``data.dtau_dv`` are views of Pinocchio's own buffers
-    (they do not move between calls); each node copies them through flat
-    memoryviews, the cheapest copy there is from Python.
+    The four input vectors are copied into one buffer ``x`` = (q, v, q_d, v_d),
+    so dx = x_d − x and the node states (1 − s) x + s x_d come from one matmul
+    into a (cap + 1, 2n) buffer whose row halves are prebuilt views handed to
+    Pinocchio. Node k of a pass runs in its own ``pin.Data`` (cap of them, about
+    40 kB each for a 2-joint arm and 110 kB for Panda), so the loop makes nothing
+    but Pinocchio calls; the derivative matrices of all nodes are then gathered
+    in one ``bytes.join`` of flat memoryviews of Pinocchio's own buffers (they do
+    not move between calls). Measured on rr this beats copying out of one Data
+    after each call (benchmarks/factorization.py).
     """
 
     def __init__(self, robot):
         self.robot = robot
         self.model = robot.model
         self.data = robot.model.createData()
-        self.n = robot.n
-        self.nn = robot.n * robot.n
-        self.zero = np.zeros(self.n)
-        (self.sq, tq), (self.sv, tv) = _flat_view(self.data.dtau_dq), _flat_view(self.data.dtau_dv)
-        if self.sq is None or self.sv is None or tq != tv:  # pragma: no cover - layout not viewable
-            raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
-        self.transposed = tq
+        n = self.n = robot.n
+        self.nn = n * n
+        self.nn2 = 2 * n * n
+        self.damped = robot._has_damping
+        self.shape = (n,)
+        self.zero = np.zeros(n)
+        self.x = np.empty(4 * n)
+        self.x2 = self.x.reshape(2, 2 * n)
+        # b @ G = N1 dq + N2 dv for a record b = (vec N1, vec N2), rows first:
+        # G[k n² + i n + j, i] = dx[k n + j], written through one strided view
+        self.G = np.zeros((2 * self.nn, n))
+        self.Gv = np.lib.stride_tricks.as_strided(
+            self.G, shape=(2, n, n), strides=(8 * self.nn * n, 8 * (self.nn + 1), 8 * n))
+        self.q, self.v, self.q_d, self.v_d = (self.x[i * n:(i + 1) * n] for i in range(4))
+        self.m_cap = min(MAX_NODES // 2, (2 * MAX_NODES) // 3)
         self.cap = 0
-        self._grow(64)
+        self.datas: list = []
+        self.views: list = []
+        self._plans: dict = {}
+        self._grow(32)
 
     def _grow(self, m):
         if m > self.cap:
+            n = self.n
             self.cap = max(m, 2 * self.cap)
-            self.buf = np.empty(self.cap * 2 * self.nn)
-            self.mbuf = memoryview(self.buf)
+            while len(self.datas) < self.cap:
+                d = self.model.createData()
+                (sq, tq), (sv, tv) = _flat_view(d.dtau_dq), _flat_view(d.dtau_dv)
+                if sq is None or sv is None or tq != tv:  # pragma: no cover - layout not viewable
+                    raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
+                self.transposed = tq
+                self.datas.append(d)
+                self.views += (sq, sv)
+            # row 0: dx = x_d − x; row 1 + k: node k's state (q_k, v_k)
+            self.X = np.empty((self.cap + 1, 2 * n))
+            self.dx = self.X[0]
+            self.dq, self.dv, self.dxb = self.dx[:n], self.dx[n:], self.dx.reshape(2, 1, n)
+            self.qs = [self.X[k + 1, :n] for k in range(self.cap)]
+            self.vs = [self.X[k + 1, n:] for k in range(self.cap)]
+            self._plans.clear()
+            self._pairs = [None] * (self.m_cap + 1)
+
+    def _pair(self, m):
+        """:meth:`_plan` of the first pair (m, m + max(4, m/2)) under the default
+        ``max_nodes``, kept in a list indexed by m."""
+        p = self._pairs[m] = self._plan((m, _next_nodes(m)))
+        return p
+
+    def _plan(self, ms):
+        """Nodes and weights of the rules ``ms`` evaluated in one pass, with views of
+        the work buffers. Two rules (m, m2) get the weight rows of m2 and m2 − m."""
+        p = self._plans.get(ms)
+        if p is None:
+            s, W = _stacked_rules(ms)
+            T = s.shape[0]
+            self._grow(T)
+            if len(ms) == 2:
+                W = np.vstack([W[1], W[1] - W[0]])
+            S = np.vstack([[-1.0, 1.0], np.column_stack((1.0 - s, s))])  # dx, then the nodes
+            p = self._plans[ms] = (S, W, T, self.X[:T + 1], self.datas[:T], self.qs[:T], self.vs[:T],
+                                   self.views[:2 * T])
+        return p
+
+    def _run(self, plan):
+        """Weighted sums of the node records vec(∂N/∂q), vec(∂N/∂v) along the
+        segment from x[:2n] to x[2n:]: (rows of W, 2n²)."""
+        S, W, T, X, datas, qs, vs, views = plan
+        np.matmul(S, self.x2, out=X)
+        model, zero = self.model, self.zero
+        rnea_d = pin.computeRNEADerivatives
+        for data, qk, vk in zip(datas, qs, vs):
+            rnea_d(model, data, qk, vk, zero)
+        return W @ np.ndarray((T, self.nn2), buffer=b"".join(views))
+
+    def _split(self, b):
+        """One rule's record (2n²,) → N1, N2 (n, n) views."""
+        n = self.n
+        if self.transposed:  # column-major storage (not seen with eigenpy 3)
+            N1T, N2T = b.reshape(2, n, n)
+            return N1T.T, N2T.T
+        return b.reshape(2, n, n)
 
     def rule(self, q, v, dq, dv, m):
         """Gauss–Legendre with m nodes: (2, n, n) stack of (N1, N2) without damping."""
-        return self.rules(q, v, dq, dv, (m,))[0]
+        n = self.n
+        x = self.x
+        x[:n], x[n:2 * n] = q, v
+        np.add(q, dq, out=x[2 * n:3 * n])
+        np.add(v, dv, out=x[3 * n:])
+        N1, N2 = self._split(self._run(self._plan((m,)))[0])
+        return np.stack((N1, N2))
 
-    def rules(self, q, v, dq, dv, ms):
-        """Several Gauss–Legendre rules in one pass over their nodes: (len(ms), 2, n, n)."""
-        s, W = _stacked_rules(ms)
-        total = s.shape[0]
-        if total > self.cap:
-            self._grow(total)
-        qs = list(q + s[:, None] * dq)  # row views, contiguous
-        vs = list(v + s[:, None] * dv)
-        model, data, zero, sq, sv, mb, nn = self.model, self.data, self.zero, self.sq, self.sv, self.mbuf, self.nn
-        rnea_d = pin.computeRNEADerivatives
-        o = 0
-        for qk, vk in zip(qs, vs):
-            rnea_d(model, data, qk, vk, zero)
-            mb[o:o + nn] = sq
-            o += nn
-            mb[o:o + nn] = sv
-            o += nn
-        R = (W @ self.buf[:o].reshape(total, -1)).reshape(len(ms), 2, self.n, self.n)
-        return R.transpose(0, 1, 3, 2) if self.transposed else R
+    def load(self, q, v, q_d, v_d):
+        """Copy the inputs into ``x`` after checking their shapes (not finiteness)."""
+        try:
+            fast = q.shape == v.shape == q_d.shape == v_d.shape == self.shape
+        except AttributeError:
+            fast = False
+        if not fast:
+            q, v, q_d, v_d = _states(self.n, q, v, q_d, v_d)
+        try:
+            np.concatenate((q, v, q_d, v_d), out=self.x)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"factorize: q, v, q_d, v_d must be real vectors of shape ({self.n},): {exc}") from None
 
-    def factorize(self, q, v, q_d, v_d, tol, nodes, max_nodes, with_residual=True):
-        dq = q_d - q
-        dv = v_d - v
+    def _name_non_finite(self):
+        bad = [w for a, w in zip((self.q, self.v, self.q_d, self.v_d), ("q", "v", "q_d", "v_d"))
+               if not np.all(np.isfinite(a))]
+        if bad:
+            raise InputError(f"factorize: non-finite values in {', '.join(bad)}")
+
+    def factorize(self, q, v, q_d, v_d, tol, nodes, max_nodes, with_residual=True) -> Factorization:
+        """One straight-line pass in the common case (the first pair of rules meets
+        ``tol``): this is the hot path."""
+        self.load(q, v, q_d, v_d)
+        xl = self.x.tolist()
+        if not math.isfinite(sum(xl)):  # inf − inf and nan are caught; an overflow is checked again
+            self._name_non_finite()
+        n = self.n
         if nodes is not None:
-            R = self.rule(q, v, dq, dv, nodes)
-            m, est, ok, evals = nodes, math.nan, True, nodes
+            b = self._run(self._plan((nodes,)))[0]
+            m, est, evals = nodes, math.nan, nodes
         else:
-            m = min(initial_nodes(dq), max(2, (2 * max_nodes) // 3))
-            m2 = min(_next_nodes(m), max_nodes)
-            A, R = self.rules(q, v, dq, dv, (m, m2))  # first pair in one pass
-            evals = m + m2
-            while True:
-                absR = np.abs(R)
-                est = float(np.abs(R - A).max() / (absR.max() + 1.0))
-                m = m2
-                ok = est <= tol
-                if ok or m >= max_nodes:
-                    break
-                A = R
+            # initial_nodes(dq) and _next_nodes(m), inlined
+            m = math.ceil(0.5 * sum(map(abs, map(sub, xl[2 * n:3 * n], xl[:n]))) + 6.0)
+            if m < self.m_cap and max_nodes == MAX_NODES:
+                S, W, T, X, datas, qs, vs, views = self._pairs[m] or self._pair(m)
+                m2 = m + (m // 2 if m >= 8 else 4)
+            else:
+                m = min(m, MAX_NODES // 2, max(2, (2 * max_nodes) // 3))
+                m2 = min(m + (m // 2 if m >= 8 else 4), max_nodes)
+                S, W, T, X, datas, qs, vs, views = self._plan((m, m2))
+            np.matmul(S, self.x2, out=X)
+            model, zero, rnea_d = self.model, self.zero, pin.computeRNEADerivatives
+            for data, qk, vk in zip(datas, qs, vs):
+                rnea_d(model, data, qk, vk, zero)
+            R = W @ np.ndarray((T, self.nn2), buffer=b"".join(views))  # rows: rule m2, rule m2 − rule m
+            if self.nn2 <= 32:  # Python's max beats two numpy reductions on short rows
+                rb, rdiff = R.tolist()
+                est = max(map(abs, rdiff)) / (max(map(abs, rb)) + 1.0)
+            else:
+                d, a = np.abs(R).max(1).tolist()
+                est = a / (d + 1.0)
+            b, m, evals = R[0], m2, m + m2
+            while est > tol and m < max_nodes:
                 m2 = min(_next_nodes(m), max_nodes)
-                R = self.rule(q, v, dq, dv, m2)
+                c = self._run(self._plan((m2,)))[0]
                 evals += m2
-        N1, N2 = R[0], R[1]
-        robot = self.robot
-        if robot._has_damping:
-            N2 = N2 + robot._D
+                est = float(np.abs(c - b).max() / (np.abs(c).max() + 1.0))
+                b, m = c, m2
+        ok = nodes is not None or est <= tol
+        dq, dv = self.dq, self.dv  # row 0 of the states matmul
+        if self.transposed:
+            N1, N2 = self._split(b)
+        else:
+            NN = b.reshape(2, n, n)
+            N1, N2 = NN[0], NN[1]
+        damped = self.damped
+        if damped:
+            N2 = N2 + self.robot._D
         if with_residual:
-            model, data, zero = self.model, self.data, self.zero
-            dN = pin.rnea(model, data, q_d, v_d, zero) - pin.rnea(model, data, q, v, zero)
-            if robot._has_damping:
-                dN += robot.damping * dv
-            r = dN - N1 @ dq - N2 @ dv
-            res = math.sqrt(float(r @ r))
+            model, data, zero, rnea = self.model, self.data, self.zero, pin.rnea
+            dN = rnea(model, data, self.q_d, self.v_d, zero) - rnea(model, data, self.q, self.v, zero)
+            if self.transposed:
+                r = dN - N1 @ dq - (N2 - self.robot._D) @ dv
+            else:
+                self.Gv[...] = self.dxb
+                r = dN - b @ self.G  # the damping D dv, in both dN and N2 dv, cancels
+            res = math.hypot(*r.tolist())
+            if damped:
+                dN += self.robot.damping * dv
         else:
             dN, res = np.full(self.n, np.nan), math.nan
-        return N1, N2, m, est, ok, res, dN, evals
+        return Factorization(N1, N2, m, est, ok, res, dN, evals)
 
 
 _CACHE: dict = {}
@@ -281,9 +393,7 @@ def factorize(robot, q, v, q_d, v_d, *, tol: float = DEFAULT_TOL, nodes: int | N
     ``residual``. Not thread safe per robot (one work space per robot object).
     """
     _check_options(nodes, tol, max_nodes)
-    args = _states(robot.n, q, v, q_d, v_d)
-    N1, N2, m, est, ok, res, dN, evals = _integrator(robot).factorize(*args, tol, nodes, max_nodes)
-    return Factorization(N1, N2, m, est, ok, res, dN, evals)
+    return _integrator(robot).factorize(q, v, q_d, v_d, tol, nodes, max_nodes)
 
 
 def factorize_batch(robot, q, v, q_d, v_d, *, tol: float = DEFAULT_TOL, nodes: int | None = None,
@@ -316,6 +426,7 @@ def factorize_batch(robot, q, v, q_d, v_d, *, tol: float = DEFAULT_TOL, nodes: i
     dN = np.empty((B, n))
     Q, V, Qd, Vd = arrs
     for b in range(B):
-        N1[b], N2[b], m[b], est[b], ok[b], res[b], dN[b], _ = it.factorize(
-            Q[b], V[b], Qd[b], Vd[b], tol, nodes, max_nodes)
+        f = it.factorize(Q[b], V[b], Qd[b], Vd[b], tol, nodes, max_nodes)
+        N1[b], N2[b], m[b], est[b], ok[b], res[b], dN[b] = (f.N1, f.N2, f.nodes, f.error_estimate,
+                                                             f.converged, f.residual, f.dN)
     return FactorizationBatch(N1, N2, m, est, ok, res, dN)

@@ -102,3 +102,66 @@ def test_bad_inputs_are_clear_errors(robots):
         ctpdc.factorize(rr, z, z, z, z, nodes=0)
     with pytest.raises(ctpdc.InputError, match="same number of rows"):
         ctpdc.factorize_batch(rr, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((2, 2)))
+
+
+def test_one_joint_robot_and_other_input_forms(robots):
+    """n = 1 (rr with its elbow locked): Pinocchio's (1, 1) derivative buffers are
+    both C- and F-ordered. Lists and integer arrays give the float result."""
+    one = ctpdc.load_robot("rr", lock_joints={"q2": 0.7})
+    assert one.n == 1
+    rng = np.random.default_rng(3)
+    q, v = one.random_states(20, rng)
+    qd, vd = one.random_states(20, rng)
+    for i in range(20):
+        f = ctpdc.factorize(one, q[i], v[i], qd[i], vd[i])
+        dN = one.nonlinear_effects(qd[i], vd[i]) - one.nonlinear_effects(q[i], v[i])
+        err = np.linalg.norm(dN - f.N1 @ (qd[i] - q[i]) - f.N2 @ (vd[i] - v[i]))
+        assert f.N1.shape == f.N2.shape == (1, 1)
+        assert err <= 1e-9 * (np.linalg.norm(dN) + 1e-6)
+    rr = robots["rr"]
+    ref = ctpdc.factorize(rr, np.array([0.0, 1.0]), np.array([1.0, 0.0]), np.array([2.0, 0.0]),
+                          np.array([0.0, -1.0]))
+    for args in (([0, 1], [1, 0], [2, 0], [0, -1]),
+                 (np.array([0, 1]), np.array([1, 0]), np.array([2, 0]), np.array([0, -1]))):
+        f = ctpdc.factorize(rr, *args)
+        np.testing.assert_array_equal(f.N1, ref.N1)
+        np.testing.assert_array_equal(f.N2, ref.N2)
+    with pytest.raises(ctpdc.InputError, match="real vectors"):
+        ctpdc.factorize(rr, np.array([1j, 0]), np.zeros(2), np.zeros(2), np.zeros(2))
+    with pytest.raises(ctpdc.InputError, match="non-finite values in q_d"):
+        ctpdc.factorize(rr, np.zeros(2), np.zeros(2), np.array([np.inf, 0.0]), np.zeros(2))
+
+
+@pytest.mark.parametrize("name", ["rr", "ur5", "panda"])
+def test_results_do_not_share_the_work_space(robots, name):
+    """factorize reuses preallocated buffers; what it returns must not change on the next call."""
+    robot = robots[name]
+    rng = np.random.default_rng(4)
+    q, v = robot.random_states(2, rng)
+    qd, vd = robot.random_states(2, rng)
+    a = ctpdc.factorize(robot, q[0], v[0], qd[0], vd[0])
+    kept = [x.copy() for x in (a.N1, a.N2, a.dN)]
+    ctpdc.factorize(robot, q[1], v[1], qd[1], vd[1])
+    ctpdc.factorize(robot, q[1], v[1], qd[1], vd[1], tol=1e-14)  # a longer, multi-pass call
+    for x, y in zip((a.N1, a.N2, a.dN), kept):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("name", ["rr", "ur5", "panda"])
+def test_first_pass_uses_the_documented_node_counts(robots, name):
+    """The hot path inlines initial_nodes and the next-rule count; they must agree."""
+    from ctpdc.factorization import _next_nodes, initial_nodes
+    robot = robots[name]
+    rng = np.random.default_rng(5)
+    q, v = robot.random_states(30, rng)
+    qd, vd = robot.random_states(30, rng)
+    first_pass = 0
+    for i in range(30):
+        f = ctpdc.factorize(robot, q[i], v[i], qd[i], vd[i])
+        m = initial_nodes(qd[i] - q[i])
+        counts = [m, _next_nodes(m)]
+        while counts[-1] < f.nodes:
+            counts.append(_next_nodes(counts[-1]))
+        assert counts[-1] == f.nodes and f.evaluations == sum(counts), (i, counts, f.nodes, f.evaluations)
+        first_pass += len(counts) == 2
+    assert first_pass >= 15  # the common case is the one-pass path
