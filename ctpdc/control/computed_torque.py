@@ -90,6 +90,7 @@ class Controller:
         self._X = np.zeros((5, n))          # rows: q, v, q_d, v_d, a_d
         self._Xflat = self._X.reshape(-1)
         self._ones = np.ones(5 * n)
+        self._shape = (n,)
         self._rows = tuple(self._X[i] for i in range(5))
         self._zero = np.zeros(n)
         self._damping = np.array(robot.damping, dtype=float)
@@ -100,12 +101,18 @@ class Controller:
 
     def _load(self, q, v, q_d, v_d, a_d):
         """Copy the inputs into the work buffer; raise InputError on bad shape or non-finite values."""
-        shape = (self.n,)
         xs = (q, v, q_d, v_d, a_d)
-        for i, x in enumerate(xs):
-            if type(x) is not np.ndarray or x.shape != shape:
-                xs = tuple(self._coerce(y, j) if j == i else y for j, y in enumerate(xs))
-        np.concatenate(xs, out=self._Xflat)                       # one copy into the work buffer
+        try:
+            fast = q.shape == v.shape == q_d.shape == v_d.shape == a_d.shape == self._shape
+        except AttributeError:
+            fast = False
+        if not fast:
+            xs = tuple(self._coerce(x, i) for i, x in enumerate(xs))
+        try:
+            np.concatenate(xs, out=self._Xflat)                   # one copy into the work buffer
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"{type(self).__name__}.torque: q, v, q_d, v_d, a_d must be real vectors of "
+                             f"shape ({self.n},): {exc}") from None
         if not math.isfinite(np.dot(self._ones, self._Xflat)):   # one product catches NaN and inf
             self._raise_if_non_finite()
         return self._rows
@@ -119,7 +126,10 @@ class Controller:
                              "check the sensor signal or the trajectory")
 
     def _coerce(self, x, i):
-        a = np.asarray(x, dtype=float)
+        try:
+            a = np.asarray(x, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"{type(self).__name__}.torque: {_NAMES[i]} is not a real vector: {exc}") from None
         if a.shape != (self.n,):
             raise InputError(f"{type(self).__name__}.torque: {_NAMES[i]} must have shape ({self.n},), "
                              f"got {a.shape}")

@@ -167,15 +167,20 @@ class PDCComputedTorque(Controller):
         self._QVflat = self._QV.reshape(m + 1, 2 * n)
         self._X4 = self._X[:4].reshape(2, 2 * n)
         self._ebar = self._QVflat[m]                 # [q_d − q; v_d − v] (2n,)
-        # one Data; each node's dtau_dq, dtau_dv are copied into the stack through flat
-        # memoryviews (blocks k and m + k), in Pinocchio's storage order
-        self._data1 = robot.model.createData()
-        (self._sq, tq), (self._sv, tv) = _flat_view(self._data1.dtau_dq), _flat_view(self._data1.dtau_dv)
-        if self._sq is None or self._sv is None or tq != tv:  # pragma: no cover - layout not viewable
-            raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
-        mv = memoryview(self._buf)
-        self._jobs = [(self._QV[k, 0], self._QV[k, 1], mv[k * n2:(k + 1) * n2], mv[(m + k) * n2:(m + k + 1) * n2])
-                      for k in range(m)]
+        # node k runs in its own Data (no copy inside the loop); then one bytes.join of flat
+        # memoryviews of their dtau_dq (blocks k) and dtau_dv (blocks m + k), in Pinocchio's
+        # storage order, is copied into the stack
+        self._datas = [robot.model.createData() for _ in range(m)]
+        vq, vv = [], []
+        for d in self._datas:
+            (sq, tq), (sv, tv) = _flat_view(d.dtau_dq), _flat_view(d.dtau_dv)
+            if sq is None or sv is None or tq != tv:  # pragma: no cover - layout not viewable
+                raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
+            vq.append(sq)
+            vv.append(sv)
+        self._views = vq + vv
+        self._bstack = memoryview(self._buf).cast("B")[:8 * nst]
+        self._jobs = [(self._datas[k], self._QV[k, 0], self._QV[k, 1]) for k in range(m)]
         Lfull, c = _theta_map(model, n, self._damping)
         lo = np.array(model.lower, dtype=float)
         span = np.array(model.upper, dtype=float) - lo
@@ -253,17 +258,16 @@ class PDCComputedTorque(Controller):
     def _schedule(self):
         """r = (θ − lower)/span at the buffered state; returns True if outside the domain."""
         np.dot(self._S2, self._X4, out=self._QVflat)
-        model, data, drnea, zero, sq, sv = self.model, self._data1, pin.computeRNEADerivatives, self._zero, self._sq, self._sv
-        for qk, vk, dst_q, dst_v in self._jobs:
+        model, drnea, zero = self.model, pin.computeRNEADerivatives, self._zero
+        for data, qk, vk in self._jobs:
             drnea(model, data, qk, vk, zero)
-            dst_q[:] = sq
-            dst_v[:] = sv
+        self._bstack[:] = b"".join(self._views)
         if self._fused:
             R = np.dot(self._T, self._buf, out=self._R)
         else:
             np.dot(self._W2, self._stack2, out=self._NN)
             R = np.dot(self._T, self._flat, out=self._R)
-        if R.min() > 0.0:                            # strictly inside: no clipping
+        if min(R.tolist()) > 0.0:                    # strictly inside: no clipping
             self._last_r = self._r
             return False
         r = self._r
