@@ -145,6 +145,26 @@ def verify_rate(design, robot, m, samples, n_jobs):
     return res.throughput, res.throughput
 
 
+def interleaved_ratio(design, robot, m, samples, repeat):
+    """1 core: for each chunk, the bare calls then verify's chunk task on the same
+    seeded states, CPU time each; returns (median of the per-chunk rate ratios,
+    bare states/s, verify states/s) over ``repeat`` passes. Interleaving chunk by
+    chunk lets machine noise hit both sides alike."""
+    kernel = _Kernel(design, robot)
+    kernel.nodes = m
+    ratios, tb, tv = [], 0.0, 0.0
+    for _ in range(repeat):
+        for c, k in _chunks(samples):
+            b = _bare_task((robot.options, design.domain, m, c, k))[0]
+            t = time.process_time()
+            _chunk_task((kernel, robot.options, 0, [(c, k)]))
+            v = time.process_time() - t
+            ratios.append(b / v)
+            tb, tv = tb + b, tv + v
+    n = repeat * samples
+    return float(np.median(ratios)), n / tb, n / tv
+
+
 def throughput(args):
     print(f"ctpdc {ctpdc.__version__}, pinocchio {pin.__version__}, {args.samples} states per run, "
           f"best of {args.repeat}")
@@ -168,6 +188,9 @@ def throughput(args):
                 print(f"{name:<7} {robot.n:>2} {m:>5} {jobs:>4} {clock:>5} {bare[i]:>14,.0f} {ver[i]:>16,.0f} "
                       f"{ver[i] / bare[i]:>6.2f}")
             if jobs == 1:
+                med, b, v = interleaved_ratio(design, robot, m, args.samples, args.repeat)
+                print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {b:>14,.0f} {v:>16,.0f} {med:>6.2f}   "
+                      "(median over chunks, bare and verify interleaved)")
                 tasks = [(robot.options, design.domain, m, c, k) for c, k in _chunks(args.samples)]
                 read = max(args.samples / sum(_read_task(t) for t in tasks) for _ in range(args.repeat))
                 print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {read:>14,.0f} {'':>16} "

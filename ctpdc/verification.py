@@ -63,6 +63,13 @@ NODE_TOL = 1e-10
 NODE_LADDER = (4, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48, 56, 64, 80, 96, 112, 128, 160, 192, 256)
 #: Largest rows (state × node) of derivative buffers held at once.
 _BLOCK_ROWS = 40000
+#: Data objects per robot that verify's loops cycle through (one call per Data per round).
+_POOL = 16
+#: From this many joints on, one Data with copies after each call beats the pool (measured:
+#: rr 0.87 vs 0.80 of the bare calls, ur5 0.84 both, panda 0.86 vs 0.83).
+_ONE_DATA_N = 6
+#: States per eigenvalue batch in the search for the worst λ.
+_WORST_BATCH = 32
 
 
 # ---------------------------------------------------------------- results
@@ -382,6 +389,7 @@ class _Kernel:
             self.H_pinv = np.linalg.pinv(self.H.reshape(len(self.H), -1))
         self.damping = np.array(robot.damping, float) if np.any(robot.damping != 0) else None
         self.nodes = None  # set by verify / evaluate
+        self._one_data = robot.n >= _ONE_DATA_N
 
     # -- gains ----------------------------------------------------------
     def gains(self, theta: np.ndarray) -> np.ndarray:
@@ -405,56 +413,69 @@ class _Kernel:
     def dynamics(self, robot, Q, V, Qd, Vd):
         """(N1, N2, M), each (B, n, n), for states (B, n).
 
-        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. Results are
-        copied out of Pinocchio's own buffers through flat memoryviews (the cheapest copy
-        from Python); the quadrature sum and the symmetrization of M are batched.
+        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The calls run
+        over a pool of ``_POOL`` Data objects, one call per Data, and after each round the
+        results are gathered with one ``bytes.join`` of flat memoryviews of Pinocchio's own
+        buffers (no per-call copy from Python); the quadrature sum and the symmetrization
+        of M are batched.
         """
         m = self.nodes
         B, n = Q.shape
         nn = n * n
         s, w = gauss_legendre(m)
         model = robot.model
-        data = self._data(robot)
-        zero = np.zeros(n)
-        rnea_d, crba = pin.computeRNEADerivatives, pin.crba
-        rnea_d(model, data, Q[0], V[0], zero) if B else None
-        crba(model, data, Q[0]) if B else None
-        srcs = [_flat_view(x) for x in (data.dtau_dq, data.dtau_dv, data.M)]
-        if any(v is None for v, _ in srcs):  # pragma: no cover - buffers not viewable: plain copies
+        pool = self._pool(robot)
+        if pool is None:  # pragma: no cover - buffers not viewable: plain copies
             return self._dynamics_copy(robot, Q, V, Qd, Vd)
-        (sq, tq), (sv, tv), (sm, tm) = srcs
+        datas, vqv, vm, tq, tm, Xk, qk_views, vk_views = pool
+        K = len(datas)
+        zero = np.zeros(n)
+        rnea_d, crba, join = pin.computeRNEADerivatives, pin.crba, b"".join
         N = np.empty((B, 2, n, n))
-        Mt = np.empty(B * nn)
-        mm = memoryview(Mt)
+        Mparts = []
         per = max(1, _BLOCK_ROWS // m)
+        S = np.stack([1.0 - s, s], axis=1)  # node k of state b: (1 − s_k) x_b + s_k x_d,b
         for b0 in range(0, B, per):
             b1 = min(B, b0 + per)
             nb = b1 - b0
-            dq, dv = Qd[b0:b1] - Q[b0:b1], Vd[b0:b1] - V[b0:b1]
-            qs = list((Q[b0:b1, None, :] + s[None, :, None] * dq[:, None, :]).reshape(nb * m, n))
-            vs = list((V[b0:b1, None, :] + s[None, :, None] * dv[:, None, :]).reshape(nb * m, n))
-            buf = np.empty(nb * m * 2 * nn)
-            mb = memoryview(buf)
-            o = 0
-            for r in range(nb * m):
-                rnea_d(model, data, qs[r], vs[r], zero)
-                mb[o:o + nn] = sq
-                o += nn
-                mb[o:o + nn] = sv
-                o += nn
+            X0 = np.concatenate([Q[b0:b1], V[b0:b1]], axis=1)
+            X1 = np.concatenate([Qd[b0:b1], Vd[b0:b1]], axis=1)
+            states = (S[None, :, 0, None] * X0[:, None, :] + S[None, :, 1, None] * X1[:, None, :]).reshape(nb * m, 2 * n)
+            rows = nb * m
+            if self._one_data:
+                data, sq, sv = datas[0], vqv[0], vqv[1]
+                buf = np.empty(rows * 2 * nn)
+                mb = memoryview(buf)
+                o = 0
+                for r0 in range(0, rows, K):
+                    r1 = min(rows, r0 + K)
+                    Xk[:r1 - r0] = states[r0:r1]
+                    for qk, vk in zip(qk_views[:r1 - r0], vk_views):
+                        rnea_d(model, data, qk, vk, zero)
+                        mb[o:o + nn] = sq
+                        o += nn
+                        mb[o:o + nn] = sv
+                        o += nn
+            else:
+                parts = []
+                for r0 in range(0, rows, K):
+                    r1 = min(rows, r0 + K)
+                    Xk[:r1 - r0] = states[r0:r1]
+                    for data, qk, vk in zip(datas[:r1 - r0], qk_views, vk_views):
+                        rnea_d(model, data, qk, vk, zero)
+                    parts.append(join(vqv if r1 - r0 == K else vqv[:2 * (r1 - r0)]))
+                buf = np.frombuffer(join(parts))
             blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
             if tq:
-                blk[:, 0] = np.swapaxes(blk[:, 0], 1, 2)
-            if tv:
-                blk[:, 1] = np.swapaxes(blk[:, 1], 1, 2)
+                blk = np.swapaxes(blk, 2, 3)
             N[b0:b1] = blk
-            qm = list(Q[b0:b1])
-            o = b0 * nn
-            for r in range(nb):
-                crba(model, data, qm[r])
-                mm[o:o + nn] = sm
-                o += nn
-        M = Mt.reshape(B, n, n)
+            for r0 in range(0, nb, K):
+                r1 = min(nb, r0 + K)
+                Xk[:r1 - r0, :n] = Q[b0 + r0:b0 + r1]
+                for data, qk in zip(datas[:r1 - r0], qk_views):
+                    crba(model, data, qk)
+                Mparts.append(join(vm if r1 - r0 == K else vm[:r1 - r0]))
+        M = np.frombuffer(join(Mparts)).reshape(B, n, n) if B else np.empty((0, n, n))
         if tm:
             M = np.swapaxes(M, 1, 2)
         M = np.triu(M) + np.swapaxes(np.triu(M, 1), 1, 2)  # crba fills the upper triangle
@@ -482,17 +503,36 @@ class _Kernel:
         N2 = N[:, 1] + np.diag(self.damping) if self.damping is not None else N[:, 1]
         return N[:, 0], N2, M
 
-    def _data(self, robot):
-        """One Pinocchio Data per robot object, kept (not pickled) across calls."""
-        cache = self.__dict__.setdefault("_datas", {})
+    def _pool(self, robot):
+        """``_POOL`` Data objects per robot object, kept (not pickled) across calls, with flat
+        memoryviews of their buffers: (datas, [dtau_dq₀, dtau_dv₀, dtau_dq₁, …], [M₀, M₁, …],
+        dtau stored transposed?, M stored transposed?, a (_POOL, 2n) state buffer, views of
+        its q and v halves), or None if not viewable."""
+        cache = self.__dict__.setdefault("_pools", {})
         got = cache.get(id(robot))
         if got is None or got[0] is not robot:
-            got = cache[id(robot)] = (robot, robot.model.createData())
+            datas, vqv, vm, flags = [], [], [], set()
+            for _ in range(_POOL):
+                d = robot.model.createData()
+                srcs = [_flat_view(x) for x in (d.dtau_dq, d.dtau_dv, d.M)]
+                if any(v is None for v, _ in srcs) or srcs[0][1] != srcs[1][1]:  # pragma: no cover
+                    cache[id(robot)] = got = (robot, None)
+                    break
+                datas.append(d)
+                vqv += (srcs[0][0], srcs[1][0])
+                vm.append(srcs[2][0])
+                flags.add((srcs[0][1], srcs[2][1]))
+            else:
+                (tq, tm), = flags
+                n = robot.n
+                Xk = np.empty((_POOL, 2 * n))  # the round's node states, handed to Pinocchio as views
+                got = cache[id(robot)] = (robot, (datas, vqv, vm, tq, tm, Xk, [x[:n] for x in Xk],
+                                                  [x[n:] for x in Xk]))
         return got[1]
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state.pop("_datas", None)
+        state.pop("_pools", None)
         return state
 
     def claimed(self, N1, N2, M) -> np.ndarray:
@@ -559,16 +599,23 @@ class _Kernel:
 
     def worst(self, H, mu, shift):
         """(worst λ_max(H + shift·P), its index, violations) from μ: λ lies in
-        [c·p_min, c·p_max] (c = μ + shift > 0; reversed for c < 0), so λ is computed
-        only where its upper bound reaches the largest lower bound."""
+        [c·p_min, c·p_max] (c = μ + shift > 0; reversed for c < 0), so λ is computed in
+        batches of the largest upper bounds first, until no bound left can beat the best λ."""
         c = mu + shift
         lo = np.where(c > 0, c * self.p_min, c * self.p_max)
         hi = np.where(c > 0, c * self.p_max, c * self.p_min)
-        top = lo.max()
-        cand = np.flatnonzero(hi >= top - 1e-9 * (abs(top) + np.abs(hi).max()))
-        lam = np.linalg.eigvalsh(H[cand] + shift * self.P)[:, -1]
-        i = int(np.argmax(lam))
-        return float(lam[i]), int(cand[i]), int(np.count_nonzero(c > 0))
+        tol = 1e-9 * (abs(lo.max()) + np.abs(hi).max())  # rounding in μ and in the bounds
+        order = np.argsort(-hi, kind="stable")
+        best, at = -math.inf, -1
+        for k in range(0, len(order), _WORST_BATCH):
+            idx = order[k:k + _WORST_BATCH]
+            if hi[idx[0]] <= best + tol:
+                break
+            lam = np.linalg.eigvalsh(H[idx] + shift * self.P)[:, -1]
+            j = int(np.argmax(lam))
+            if lam[j] > best:
+                best, at = float(lam[j]), int(idx[j])
+        return best, at, int(np.count_nonzero(c > 0))
 
 
 def _excess(model, theta: np.ndarray) -> np.ndarray:
@@ -656,25 +703,28 @@ def _chunk_task(task):
     out = []
     for c, count in chunks:
         rng = np.random.default_rng([seed, c])
-        Q, V, Qd, Vd = (np.ascontiguousarray(x) for x in kernel.domain.sample(count, rng))
-        Ht, Hm, theta, inside, mass_inside = kernel.matrices(*kernel.dynamics(robot, Q, V, Qd, Vd))
-        X = np.concatenate([Q, V, Qd, Vd], axis=1)
-        mu_t, mu_m = kernel.rate(Ht), kernel.rate(Hm)
-        part = {}
-        a2 = 2.0 * kernel.alpha
-        for name, H, mu, shift in (("true_decay", Ht, mu_t, a2), ("true_plain", Ht, mu_t, 0.0),
-                                   ("model_decay", Hm, mu_m, a2), ("model_plain", Hm, mu_m, 0.0)):
-            lam, i, viol = kernel.worst(H, mu, shift)
-            part[name] = (lam, X[i], viol)
-        part["rate"] = (float(-0.5 * mu_t.max()), float(-0.5 * mu_m.max()))
-        top = np.argpartition(mu_t, -KEEP)[-KEEP:] if len(mu_t) > KEEP else np.arange(len(mu_t))
-        # (largest μ = smallest certified rate: starts of the adversarial search)
-        part["top"] = (mu_t[top], X[top])
-        part["outside"] = int(np.count_nonzero(~inside))
-        part["mass_outside"] = None if mass_inside is None else int(np.count_nonzero(~mass_inside))
-        part["excess"] = float(_excess(kernel.model, theta).max())
-        out.append(part)
+        out.append(_block_part(kernel, robot, *(np.ascontiguousarray(x) for x in kernel.domain.sample(count, rng))))
     return out
+
+
+def _block_part(kernel, robot, Q, V, Qd, Vd):
+    Ht, Hm, theta, inside, mass_inside = kernel.matrices(*kernel.dynamics(robot, Q, V, Qd, Vd))
+    X = np.concatenate([Q, V, Qd, Vd], axis=1)
+    mu_t, mu_m = kernel.rate(Ht), kernel.rate(Hm)
+    part = {}
+    a2 = 2.0 * kernel.alpha
+    for name, H, mu, shift in (("true_decay", Ht, mu_t, a2), ("true_plain", Ht, mu_t, 0.0),
+                               ("model_decay", Hm, mu_m, a2), ("model_plain", Hm, mu_m, 0.0)):
+        lam, i, viol = kernel.worst(H, mu, shift)
+        part[name] = (lam, X[i], viol)
+    part["rate"] = (float(-0.5 * mu_t.max()), float(-0.5 * mu_m.max()))
+    top = np.argpartition(mu_t, -KEEP)[-KEEP:] if len(mu_t) > KEEP else np.arange(len(mu_t))
+    # (largest μ = smallest certified rate: starts of the adversarial search)
+    part["top"] = (mu_t[top], X[top])
+    part["outside"] = int(np.count_nonzero(~inside))
+    part["mass_outside"] = None if mass_inside is None else int(np.count_nonzero(~mass_inside))
+    part["excess"] = float(_excess(kernel.model, theta).max())
+    return part
 
 
 class _Box:

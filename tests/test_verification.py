@@ -372,3 +372,27 @@ def test_invalid_inputs_raise(rr, panda):
         verify(SimpleNamespace(**{**vars(design), "P": -design.P}), rr, samples=10)
     with pytest.raises(InputError, match="shape"):
         verify(SimpleNamespace(**{**vars(design), "F": design.F[:2]}), rr, samples=10)
+
+
+@pytest.mark.parametrize("cond", [1.0, 30.0])
+def test_worst_search_equals_brute_force(rr, cond):
+    """_Kernel.worst evaluates λ only where the bounds from μ allow a larger one; it must
+    find the brute-force maximum of λ_max(H + shift P) and count μ + shift > 0 exactly,
+    also with ties (P = I gives equal bounds for equal μ)."""
+    from ctpdc.verification import _Kernel
+    k = _Kernel(cancelling_design(rr), rr)
+    rng = np.random.default_rng(cond == 1.0)
+    Qm = np.linalg.qr(rng.standard_normal((4, 4)))[0]
+    k.P = Qm @ np.diag(np.geomspace(1.0, cond, 4)) @ Qm.T
+    k.Linv = np.linalg.inv(np.linalg.cholesky(k.P))
+    k.p_min, k.p_max = 1.0, cond
+    H = rng.standard_normal((300, 4, 4))
+    H = H + np.swapaxes(H, 1, 2)
+    H[100:200] = H[0]  # ties
+    mu = k.rate(H)
+    for shift in (0.0, 1.0, 5.0):
+        lam, i, viol = k.worst(H, mu, shift)
+        brute = np.linalg.eigvalsh(H + shift * k.P)[:, -1]
+        assert lam == pytest.approx(brute.max(), abs=1e-12 * (1 + abs(lam)))
+        assert brute[i] == pytest.approx(lam, abs=1e-12 * (1 + abs(lam)))
+        assert viol == np.count_nonzero(brute > 0)
