@@ -68,8 +68,10 @@ _POOL = 16
 #: From this many joints on, one Data with copies after each call beats the pool (measured:
 #: rr 0.87 vs 0.80 of the bare calls, ur5 0.84 both, panda 0.86 vs 0.83).
 _ONE_DATA_N = 6
-#: States per eigenvalue batch in the search for the worst λ.
+#: States in the first eigenvalue batch of the search for the worst λ (then doubling).
 _WORST_BATCH = 32
+#: p_max/p_min up to which the bounds on λ from μ alone are tight enough to search with.
+_TIGHT_P = 1.5
 
 
 # ---------------------------------------------------------------- results
@@ -371,7 +373,12 @@ class _Kernel:
             raise InputError(f"verify: design.inertia must be 'ignore' or 'descriptor', "
                              f"got {design.inertia!r}")
         self.n, self.p, self.P, self.alpha, self.kind = n, p, P, alpha, kind
-        self.Linv = np.linalg.inv(np.linalg.cholesky(P))
+        self.L = np.linalg.cholesky(P)
+        self.Lt = self.L.T.copy()
+        self.Linv = np.linalg.inv(self.L)
+        E = np.zeros((2 * n, 2 * n))
+        E[:, n:] = self.Lt[:, :n]
+        self.C0 = E @ self.Linv.T
         ev = np.linalg.eigvalsh(P)
         self.p_min, self.p_max = float(ev[0]), float(ev[-1])
         self.F = F.reshape(F.shape[0], n * 2 * n)
@@ -541,28 +548,21 @@ class _Kernel:
         return np.linalg.eigvalsh(Ht + 2.0 * self.alpha * self.P)[:, -1]
 
     # -- numpy part ---------------------------------------------------------
-    def matrices(self, N1, N2, M, model: bool = True):
-        """He(P D (A + B F)) for the true loop and the model (None when ``model`` is
-        False), (B, 2n, 2n) each, and θ, θ inside the box, φ(M) inside the mass box."""
-        n, P = self.n, self.P
-        B = N1.shape[0]
+    def loops(self, N1, N2, M, model: bool = True):
+        """The closed loops d/dt ē = A ē: the true loop's lower block X = M⁻¹(B F − [N1 N2])
+        (B, n, 2n) (its upper block is [0 I]), the model's full matrix (B, 2n, 2n) (None
+        when ``model`` is False), and θ, θ inside the box, φ(M) inside the mass box."""
+        n = self.n
         theta = self.model.parameters(N1, N2)
         inside = self.model.in_domain(theta)
         BF = self.gains(theta)
-        A = np.zeros((B, 2 * n, 2 * n))
-        A[:, :n, n:] = np.eye(n)
-        A[:, n:, :n] = -N1
-        A[:, n:, n:] = -N2
-        A[:, n:, :] += BF
-        A[:, n:, :] = np.linalg.solve(M, A[:, n:, :])
-
-        def he(X):
-            H = P @ X
-            return H + np.swapaxes(H, 1, 2)
-
+        X = BF.copy()
+        X[:, :, :n] -= N1
+        X[:, :, n:] -= N2
+        X = np.linalg.solve(M, X)
         if not model:
-            return he(A), None, theta, inside, None
-        Am = np.array(self.model.A(theta), dtype=float).reshape(B, 2 * n, 2 * n)
+            return X, None, theta, inside, None
+        Am = np.array(self.model.A(theta), dtype=float).reshape(-1, 2 * n, 2 * n)
         Am[:, n:, :] += BF
         mass_inside = None
         if self.inertia == "descriptor":
@@ -576,12 +576,38 @@ class _Kernel:
                 if hasattr(mm, "parameters"):
                     phi = np.asarray(mm.parameters(M), float)
                 else:  # affine form only: φ by least squares on M − M_c = Σ φ_l H_l
-                    phi = (M - self.M_const).reshape(B, -1) @ self.H_pinv
+                    phi = (M - self.M_const).reshape(len(M), -1) @ self.H_pinv
                 lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
                 mass_inside = np.all((phi >= lo) & (phi <= hi), axis=-1)
                 Mm = self.M_const + np.tensordot(phi, self.H, axes=1)
             Am[:, n:, :] = np.linalg.solve(Mm, Am[:, n:, :])
-        return he(A), he(Am), theta, inside, mass_inside
+        return X, Am, theta, inside, mass_inside
+
+    def matrices(self, N1, N2, M, model: bool = True):
+        """He(P D (A + B F)) for the true loop and the model (None when ``model`` is
+        False), (B, 2n, 2n) each, and θ, θ inside the box, φ(M) inside the mass box."""
+        X, Am, theta, inside, mass_inside = self.loops(N1, N2, M, model)
+        n, P = self.n, self.P
+        PA = P[:, n:] @ X  # P [[0, I], [X]] = [0 | P[:, :n]] + P[:, n:] X
+        PA[:, :, n:] += P[:, :n]
+        Ht = PA + np.swapaxes(PA, 1, 2)
+        if Am is None:
+            return Ht, None, theta, inside, None
+        PA = P @ Am
+        return Ht, PA + np.swapaxes(PA, 1, 2), theta, inside, mass_inside
+
+    def normalized(self, N1, N2, M):
+        """Ĥ = L⁻¹ H L⁻ᵀ (P = L Lᵀ) for the true loop and the model, (B, 2n, 2n) each, and θ,
+        θ inside the box, φ(M) inside the mass box. With H = P A + Aᵀ P, Ĥ = Y + Yᵀ for
+        Y = Lᵀ A L⁻ᵀ; λ_max(Ĥ) is μ of :meth:`rate`, and H = L Ĥ Lᵀ."""
+        X, Am, theta, inside, mass_inside = self.loops(N1, N2, M)
+        n, Lt, Lit = self.n, self.Lt, self.Linv.T
+        B = X.shape[0]
+        # Lᵀ [[0, I], [X]] L⁻ᵀ = C0 + Lᵀ[:, n:] (X L⁻ᵀ), C0 = [0 | Lᵀ[:, :n]] L⁻ᵀ
+        Y = Lt[:, n:] @ (X.reshape(B * n, 2 * n) @ Lit).reshape(B, n, 2 * n)
+        Y += self.C0
+        Ym = Lt @ (Am.reshape(B * 2 * n, 2 * n) @ Lit).reshape(B, 2 * n, 2 * n)
+        return Y + np.swapaxes(Y, 1, 2), Ym + np.swapaxes(Ym, 1, 2), theta, inside, mass_inside
 
     def rate(self, H):
         """μ = max over ē of (ēᵀHē)/(ēᵀPē) = λ_max(L⁻¹ H L⁻ᵀ), P = L Lᵀ; (B,). V̇ ≤ μ V at the state,
@@ -597,25 +623,58 @@ class _Kernel:
         return StateValues(lam(Ht, a2), lam(Ht, 0.0), lam(Hm, a2), lam(Hm, 0.0), theta, inside, mass_inside,
                            -0.5 * self.rate(Ht), -0.5 * self.rate(Hm))
 
-    def worst(self, H, mu, shift):
-        """(worst λ_max(H + shift·P), its index, violations) from μ: λ lies in
-        [c·p_min, c·p_max] (c = μ + shift > 0; reversed for c < 0), so λ is computed in
-        batches of the largest upper bounds first, until no bound left can beat the best λ."""
+    def _mu_bracket(self, mu, shift):
+        """Bounds on λ_max(H + shift·P) from μ: c·[p_min, p_max] for c = μ + shift > 0
+        (reversed for c < 0), by Ostrowski's theorem on H + shift·P = L (Ĥ + shift·I) Lᵀ."""
         c = mu + shift
-        lo = np.where(c > 0, c * self.p_min, c * self.p_max)
-        hi = np.where(c > 0, c * self.p_max, c * self.p_min)
-        tol = 1e-9 * (abs(lo.max()) + np.abs(hi).max())  # rounding in μ and in the bounds
-        order = np.argsort(-hi, kind="stable")
-        best, at = -math.inf, -1
-        for k in range(0, len(order), _WORST_BATCH):
-            idx = order[k:k + _WORST_BATCH]
-            if hi[idx[0]] <= best + tol:
-                break
-            lam = np.linalg.eigvalsh(H[idx] + shift * self.P)[:, -1]
-            j = int(np.argmax(lam))
-            if lam[j] > best:
-                best, at = float(lam[j]), int(idx[j])
-        return best, at, int(np.count_nonzero(c > 0))
+        return np.where(c > 0, c * self.p_min, c * self.p_max), np.where(c > 0, c * self.p_max, c * self.p_min)
+
+    def worst(self, Hh, mu, shift):
+        """(worst λ_max(H + shift·P), its index, violations) from Ĥ = L⁻¹ H L⁻ᵀ (B, 2n, 2n) and
+        μ = λ_max(Ĥ), with λ computed (H = L Ĥ Lᵀ) only where the bounds of :meth:`_mu_bracket`
+        allow a new maximum."""
+        lo, hi = self._mu_bracket(mu, shift)
+        lam, at = _search(lo, hi, lambda idx: np.linalg.eigvalsh(self.L @ Hh[idx] @ self.Lt + shift * self.P)[:, -1])
+        return lam, at, int(np.count_nonzero(mu + shift > 0))
+
+    def worst_pair(self, Hh, mu, a2):
+        """:meth:`worst` for the decay (shift a2) and the plain (shift 0) condition. When P is
+        not close to a multiple of I the μ bounds are loose, so λ_decay is computed at every
+        state and λ_plain is bracketed by Weyl's inequalities as well:
+        λ_decay − a2·p_max ≤ λ_plain ≤ λ_decay − a2·p_min."""
+        if a2 == 0.0:
+            w = self.worst(Hh, mu, 0.0)
+            return w, w
+        if self.p_max <= _TIGHT_P * self.p_min:
+            return self.worst(Hh, mu, a2), self.worst(Hh, mu, 0.0)
+        H = self.L @ Hh @ self.Lt
+        lam_d = np.linalg.eigvalsh(H + a2 * self.P)[:, -1]
+        i = int(np.argmax(lam_d))
+        lo, hi = self._mu_bracket(mu, 0.0)
+        lo = np.maximum(lo, lam_d - a2 * self.p_max)
+        hi = np.minimum(hi, lam_d - a2 * self.p_min)
+        lam_p, j = _search(lo, hi, lambda idx: np.linalg.eigvalsh(H[idx])[:, -1])
+        return ((float(lam_d[i]), i, int(np.count_nonzero(mu + a2 > 0))),
+                (lam_p, j, int(np.count_nonzero(mu > 0))))
+
+
+def _search(lo, hi, exact):
+    """(max of exact values, its index) for states with lo ≤ value ≤ hi (B,): values are
+    computed (``exact(indices)``) in growing batches of the largest upper bounds first,
+    until no bound left can beat the best."""
+    tol = 1e-9 * (abs(lo.max()) + np.abs(hi).max())  # rounding in the bounds
+    cand = np.flatnonzero(hi >= lo.max() - tol)  # no other state can hold the maximum
+    order = cand[np.argsort(-hi[cand], kind="stable")]
+    best, at, k, size = -math.inf, -1, 0, _WORST_BATCH
+    while k < len(order) and hi[order[k]] > best + tol:
+        idx = order[k:k + size]
+        lam = exact(idx)
+        j = int(np.argmax(lam))
+        if lam[j] > best:
+            best, at = float(lam[j]), int(idx[j])
+        k += size
+        size *= 2  # loose bounds need many states: few, growing batches
+    return best, at
 
 
 def _excess(model, theta: np.ndarray) -> np.ndarray:
@@ -708,15 +767,14 @@ def _chunk_task(task):
 
 
 def _block_part(kernel, robot, Q, V, Qd, Vd):
-    Ht, Hm, theta, inside, mass_inside = kernel.matrices(*kernel.dynamics(robot, Q, V, Qd, Vd))
+    Ht, Hm, theta, inside, mass_inside = kernel.normalized(*kernel.dynamics(robot, Q, V, Qd, Vd))
     X = np.concatenate([Q, V, Qd, Vd], axis=1)
-    mu_t, mu_m = kernel.rate(Ht), kernel.rate(Hm)
+    mu_t, mu_m = np.linalg.eigvalsh(Ht)[:, -1], np.linalg.eigvalsh(Hm)[:, -1]
     part = {}
     a2 = 2.0 * kernel.alpha
-    for name, H, mu, shift in (("true_decay", Ht, mu_t, a2), ("true_plain", Ht, mu_t, 0.0),
-                               ("model_decay", Hm, mu_m, a2), ("model_plain", Hm, mu_m, 0.0)):
-        lam, i, viol = kernel.worst(H, mu, shift)
-        part[name] = (lam, X[i], viol)
+    for side, H, mu in (("true", Ht, mu_t), ("model", Hm, mu_m)):
+        for cond, (lam, i, viol) in zip(("decay", "plain"), kernel.worst_pair(H, mu, a2)):
+            part[f"{side}_{cond}"] = (lam, X[i], viol)
     part["rate"] = (float(-0.5 * mu_t.max()), float(-0.5 * mu_m.max()))
     top = np.argpartition(mu_t, -KEEP)[-KEEP:] if len(mu_t) > KEEP else np.arange(len(mu_t))
     # (largest μ = smallest certified rate: starts of the adversarial search)

@@ -384,14 +384,16 @@ def test_worst_search_equals_brute_force(rr, cond):
     rng = np.random.default_rng(cond == 1.0)
     Qm = np.linalg.qr(rng.standard_normal((4, 4)))[0]
     k.P = Qm @ np.diag(np.geomspace(1.0, cond, 4)) @ Qm.T
-    k.Linv = np.linalg.inv(np.linalg.cholesky(k.P))
+    k.L = np.linalg.cholesky(k.P)
+    k.Lt, k.Linv = k.L.T, np.linalg.inv(k.L)
     k.p_min, k.p_max = 1.0, cond
     H = rng.standard_normal((300, 4, 4))
     H = H + np.swapaxes(H, 1, 2)
     H[100:200] = H[0]  # ties
     mu = k.rate(H)
+    Hh = k.Linv @ H @ k.Linv.T
     for shift in (0.0, 1.0, 5.0):
-        lam, i, viol = k.worst(H, mu, shift)
+        lam, i, viol = k.worst(Hh, mu, shift)
         brute = np.linalg.eigvalsh(H + shift * k.P)[:, -1]
         assert lam == pytest.approx(brute.max(), abs=1e-12 * (1 + abs(lam)))
         assert brute[i] == pytest.approx(lam, abs=1e-12 * (1 + abs(lam)))
