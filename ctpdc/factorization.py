@@ -17,7 +17,7 @@ is far below the estimate, which is that of the m-node rule.
 from __future__ import annotations
 
 import math
-from operator import sub
+from operator import itemgetter, mul, sub
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -178,6 +178,9 @@ class _Integrator:
         self.Gv = np.lib.stride_tricks.as_strided(
             self.G, shape=(2, n, n), strides=(8 * self.nn * n, 8 * (self.nn + 1), 8 * n))
         self.q, self.v, self.q_d, self.v_d = (self.x[i * n:(i + 1) * n] for i in range(4))
+        # row i of [N1 N2] as entries of a record (vec N1, vec N2), rows first
+        self.rows = [itemgetter(*range(i * n, i * n + n), *range(self.nn + i * n, self.nn + i * n + n))
+                     for i in range(n)]
         self.m_cap = min(MAX_NODES // 2, (2 * MAX_NODES) // 3)
         self.cap = 0
         self.datas: list = []
@@ -283,6 +286,7 @@ class _Integrator:
         if not math.isfinite(sum(xl)):  # inf − inf and nan are caught; an overflow is checked again
             self._name_non_finite()
         n = self.n
+        bl = None  # rule m2's record as a list, when the first pass gives it
         if nodes is not None:
             b = self._run(self._plan((nodes,)))[0]
             m, est, evals = nodes, math.nan, nodes
@@ -304,6 +308,7 @@ class _Integrator:
             if self.nn2 <= 32:  # Python's max beats two numpy reductions on short rows
                 rb, rdiff = R.tolist()
                 est = max(map(abs, rdiff)) / (max(map(abs, rb)) + 1.0)
+                bl = rb
             else:
                 d, a = np.abs(R).max(1).tolist()
                 est = a / (d + 1.0)
@@ -313,7 +318,7 @@ class _Integrator:
                 c = self._run(self._plan((m2,)))[0]
                 evals += m2
                 est = float(np.abs(c - b).max() / (np.abs(c).max() + 1.0))
-                b, m = c, m2
+                b, m, bl = c, m2, None
         ok = nodes is not None or est <= tol
         dq, dv = self.dq, self.dv  # row 0 of the states matmul
         if self.transposed:
@@ -327,12 +332,15 @@ class _Integrator:
         if with_residual:
             model, data, zero, rnea = self.model, self.data, self.zero, pin.rnea
             dN = rnea(model, data, self.q_d, self.v_d, zero) - rnea(model, data, self.q, self.v, zero)
+            # the damping D dv, in both dN and N2 dv, cancels in the residual
             if self.transposed:
-                r = dN - N1 @ dq - (N2 - self.robot._D) @ dv
+                res = math.hypot(*(dN - N1 @ dq - (N2 - self.robot._D) @ dv).tolist())
+            elif bl is not None:  # short rows: N1 e + N2 ė in Python from the record's rows
+                dxl = list(map(sub, xl[2 * n:], xl[:2 * n]))
+                res = math.hypot(*map(sub, dN.tolist(), [sum(map(mul, g(bl), dxl)) for g in self.rows]))
             else:
                 self.Gv[...] = self.dxb
-                r = dN - b @ self.G  # the damping D dv, in both dN and N2 dv, cancels
-            res = math.hypot(*r.tolist())
+                res = math.hypot(*(dN - b @ self.G).tolist())
             if damped:
                 dN += self.robot.damping * dv
         else:
@@ -392,7 +400,8 @@ def factorize(robot, q, v, q_d, v_d, *, tol: float = DEFAULT_TOL, nodes: int | N
     The returned object reports ``nodes``, ``error_estimate`` and the identity
     ``residual``. Not thread safe per robot (one work space per robot object).
     """
-    _check_options(nodes, tol, max_nodes)
+    if nodes is not None or max_nodes != MAX_NODES or not tol > 0:
+        _check_options(nodes, tol, max_nodes)
     return _integrator(robot).factorize(q, v, q_d, v_d, tol, nodes, max_nodes)
 
 
