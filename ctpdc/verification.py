@@ -420,11 +420,13 @@ class _Kernel:
     def dynamics(self, robot, Q, V, Qd, Vd):
         """(N1, N2, M), each (B, n, n), for states (B, n).
 
-        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The calls run
-        over a pool of ``_POOL`` Data objects, one call per Data, and after each round the
-        results are gathered with one ``bytes.join`` of flat memoryviews of Pinocchio's own
-        buffers (no per-call copy from Python); the quadrature sum and the symmetrization
-        of M are batched.
+        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. Rounds of
+        ``_POOL`` node states are copied into a fixed buffer whose row views go to
+        Pinocchio. Below ``_ONE_DATA_N`` joints each call of a round has its own Data and
+        the round's results are gathered with one ``bytes.join`` of flat memoryviews of
+        Pinocchio's own buffers; from ``_ONE_DATA_N`` on (large Data objects) one Data is
+        used for the derivative calls, each result copied out through a memoryview (crba
+        always uses the pool). The quadrature sum and the symmetrization of M are batched.
         """
         m = self.nodes
         B, n = Q.shape
