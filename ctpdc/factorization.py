@@ -52,9 +52,13 @@ def initial_nodes(dq: np.ndarray) -> int:
     about 2 Σ|Δq_j| (inertia terms are quadratic in each joint rotation), so
     the count grows with the segment length. Prismatic joints add little.
     """
-    omega = 2.0 * float(np.abs(dq).sum()) if len(dq) > 8 else 2.0 * sum(map(abs, dq.tolist()))
-    # fitted on rr, ur5, panda, xarm7: m ≈ 0.2–0.3 ω + 5–7 reaches 1e-11
-    return int(min(MAX_NODES // 2, max(4, math.ceil(0.25 * omega + 6))))
+    return _nodes_for(float(np.abs(dq).sum()) if len(dq) > 8 else sum(map(abs, dq.tolist())))
+
+
+def _nodes_for(travel: float) -> int:
+    """:func:`initial_nodes` from the travel Σ|Δq_j| [rad]."""
+    # fitted on rr, ur5, panda, xarm7: m ≈ 0.2–0.3 ω + 5–7 reaches 1e-11, ω = 2 Σ|Δq_j|
+    return int(min(MAX_NODES // 2, max(4, math.ceil(0.5 * travel + 6))))
 
 
 def _next_nodes(m: int) -> int:
@@ -181,7 +185,6 @@ class _Integrator:
         # row i of [N1 N2] as entries of a record (vec N1, vec N2), rows first
         self.rows = [itemgetter(*range(i * n, i * n + n), *range(self.nn + i * n, self.nn + i * n + n))
                      for i in range(n)]
-        self.m_cap = min(MAX_NODES // 2, (2 * MAX_NODES) // 3)
         self.cap = 0
         self.datas: list = []
         self.views: list = []
@@ -207,7 +210,7 @@ class _Integrator:
             self.qs = [self.X[k + 1, :n] for k in range(self.cap)]
             self.vs = [self.X[k + 1, n:] for k in range(self.cap)]
             self._plans.clear()
-            self._pairs = [None] * (self.m_cap + 1)
+            self._pairs = [None] * (MAX_NODES // 2 + 1)  # initial_nodes ≤ MAX_NODES // 2
 
     def _pair(self, m):
         """:meth:`_plan` of the first pair (m, m + max(4, m/2)) under the default
@@ -291,15 +294,11 @@ class _Integrator:
             b = self._run(self._plan((nodes,)))[0]
             m, est, evals = nodes, math.nan, nodes
         else:
-            # initial_nodes(dq) and _next_nodes(m), inlined
-            m = math.ceil(0.5 * sum(map(abs, map(sub, xl[2 * n:3 * n], xl[:n]))) + 6.0)
-            if m < self.m_cap and max_nodes == MAX_NODES:
-                S, W, T, X, datas, qs, vs, views = self._pairs[m] or self._pair(m)
-                m2 = m + (m // 2 if m >= 8 else 4)
-            else:
-                m = min(m, MAX_NODES // 2, max(2, (2 * max_nodes) // 3))
-                m2 = min(m + (m // 2 if m >= 8 else 4), max_nodes)
-                S, W, T, X, datas, qs, vs, views = self._plan((m, m2))
+            m = min(_nodes_for(sum(map(abs, map(sub, xl[2 * n:3 * n], xl[:n])))), max(2, (2 * max_nodes) // 3))
+            m2 = min(_next_nodes(m), max_nodes)
+            # _run(plan), inlined: this loop is the hot path that benchmarks/factorization.py times
+            S, W, T, X, datas, qs, vs, views = (self._pairs[m] or self._pair(m) if max_nodes == MAX_NODES
+                                                else self._plan((m, m2)))
             np.matmul(S, self.x2, out=X)
             model, zero, rnea_d = self.model, self.zero, pin.computeRNEADerivatives
             for data, qk, vk in zip(datas, qs, vs):
@@ -323,7 +322,7 @@ class _Integrator:
         dq, dv = self.dq, self.dv  # row 0 of the states matmul
         if self.transposed:
             N1, N2 = self._split(b)
-        else:
+        else:  # _split, inlined
             NN = b.reshape(2, n, n)
             N1, N2 = NN[0], NN[1]
         damped = self.damped
