@@ -8,6 +8,13 @@ import ctpdc
 from conftest import ALL_ROBOTS
 
 
+def _identity_error(robot, f, q, v, qd, vd):
+    """(‖N(x_d) − N(x) − N1 e − N2 ė‖, ‖N(x_d) − N(x)‖ + 1e-6): the identity recomputed
+    independently from N itself."""
+    dN = robot.nonlinear_effects(qd, vd) - robot.nonlinear_effects(q, v)
+    return np.linalg.norm(dN - f.N1 @ (qd - q) - f.N2 @ (vd - v)), np.linalg.norm(dN) + 1e-6
+
+
 @pytest.mark.parametrize("name", ALL_ROBOTS)
 def test_identity_residual_over_full_limits(robots, name):
     robot = robots[name]
@@ -16,12 +23,10 @@ def test_identity_residual_over_full_limits(robots, name):
     qd, vd = robot.random_states(40, rng)
     for i in range(40):
         f = ctpdc.factorize(robot, q[i], v[i], qd[i], vd[i])
-        # independent recomputation of the identity from N itself
-        dN = robot.nonlinear_effects(qd[i], vd[i]) - robot.nonlinear_effects(q[i], v[i])
-        err = np.linalg.norm(dN - f.N1 @ (qd[i] - q[i]) - f.N2 @ (vd[i] - v[i]))
-        assert err <= 1e-9 * (np.linalg.norm(dN) + 1e-6), (name, i, err, f.nodes)
+        err, scale = _identity_error(robot, f, q[i], v[i], qd[i], vd[i])
+        assert err <= 1e-9 * scale, (name, i, err, f.nodes)
         assert f.converged
-        assert f.residual == pytest.approx(err, abs=1e-9 * (np.linalg.norm(dN) + 1e-6))
+        assert f.residual == pytest.approx(err, abs=1e-9 * scale)
 
 
 def test_ur5_long_segments_need_and_get_more_nodes(robots):
@@ -114,10 +119,9 @@ def test_one_joint_robot_and_other_input_forms(robots):
     qd, vd = one.random_states(20, rng)
     for i in range(20):
         f = ctpdc.factorize(one, q[i], v[i], qd[i], vd[i])
-        dN = one.nonlinear_effects(qd[i], vd[i]) - one.nonlinear_effects(q[i], v[i])
-        err = np.linalg.norm(dN - f.N1 @ (qd[i] - q[i]) - f.N2 @ (vd[i] - v[i]))
+        err, scale = _identity_error(one, f, q[i], v[i], qd[i], vd[i])
         assert f.N1.shape == f.N2.shape == (1, 1)
-        assert err <= 1e-9 * (np.linalg.norm(dN) + 1e-6)
+        assert err <= 1e-9 * scale
     rr = robots["rr"]
     ref = ctpdc.factorize(rr, np.array([0.0, 1.0]), np.array([1.0, 0.0]), np.array([2.0, 0.0]),
                           np.array([0.0, -1.0]))
