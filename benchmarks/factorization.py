@@ -53,28 +53,26 @@ def bench(name, pairs, seed=0, blocks=15):
     datas = _integrator(robot).datas
     inputs = [raw_inputs(robot, fs[i], Q[i], V[i], Qd[i], Vd[i], datas) for i in range(pairs)]
     model, data, zero = robot.model, robot.model.createData(), np.zeros(robot.n)
+    inputs1 = [[(data, a, b) for _, a, b in inp] for inp in inputs]  # the same calls on one Data
     factorize, rnea_d, rnea = ctpdc.factorize, pin.computeRNEADerivatives, pin.rnea
+
+    def replay(calls):
+        t = time.perf_counter()
+        for i in range(pairs):
+            for d, qs, vs in calls[i]:
+                rnea_d(model, d, qs, vs, zero)
+            rnea(model, data, Qd[i], Vd[i], zero)
+            rnea(model, data, Q[i], V[i], zero)
+        return time.perf_counter() - t
+
     ours, raw, raw1 = [], [], []
     for _ in range(blocks):
         t0 = time.perf_counter()
         for i in range(pairs):
             factorize(robot, Q[i], V[i], Qd[i], Vd[i])
-        t1 = time.perf_counter()
-        for i in range(pairs):
-            for d, qs, vs in inputs[i]:
-                rnea_d(model, d, qs, vs, zero)
-            rnea(model, data, Qd[i], Vd[i], zero)
-            rnea(model, data, Q[i], V[i], zero)
-        t2 = time.perf_counter()
-        for i in range(pairs):
-            for _, qs, vs in inputs[i]:
-                rnea_d(model, data, qs, vs, zero)
-            rnea(model, data, Qd[i], Vd[i], zero)
-            rnea(model, data, Q[i], V[i], zero)
-        t3 = time.perf_counter()
-        ours.append(t1 - t0)
-        raw.append(t2 - t1)
-        raw1.append(t3 - t2)
+        ours.append(time.perf_counter() - t0)
+        raw.append(replay(inputs))
+        raw1.append(replay(inputs1))
     ours, raw, raw1 = map(np.array, (ours, raw, raw1))
     nodes = np.array([f.nodes for f in fs])
     evals = np.array([f.evaluations for f in fs])
