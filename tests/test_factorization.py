@@ -153,7 +153,8 @@ def test_results_do_not_share_the_work_space(robots, name):
 
 @pytest.mark.parametrize("name", ["rr", "ur5", "panda"])
 def test_first_pass_uses_the_documented_node_counts(robots, name):
-    """The hot path inlines initial_nodes and the next-rule count; they must agree."""
+    """The hot path takes the first count from the inputs as lists (_nodes_for); it must
+    agree with initial_nodes on the arrays, and the later counts with _next_nodes."""
     from ctpdc.factorization import _next_nodes, initial_nodes
     robot = robots[name]
     rng = np.random.default_rng(5)
