@@ -11,11 +11,13 @@ cores both are wall time through ctpdc.parallel with a warm worker pool. Best of
 
     python benchmarks/verification.py                       # rr, ur5, panda
     python benchmarks/verification.py --robots rr --samples 40000 --design real
+    python benchmarks/verification.py --design real --cache /tmp/ctpdc-designs
     python benchmarks/verification.py --figures             # the paper's example, 100,000 states
 
 ``--design standin`` (default) uses an affine gain over the plain model (the
-numpy work of a ``cube`` design); ``--design real`` uses ``ctpdc.design`` (vertex
-descriptor for n ≤ 2, cube descriptor otherwise). ``--figures`` designs the
+numpy work of a ``cube`` design, with P = I); ``--design real`` uses ``ctpdc.design``
+(vertex descriptor for n ≤ 2, cube descriptor on the sine tubes of ``--figures`` for
+UR5 and Panda; minutes each, so ``--cache DIR`` keeps them). ``--figures`` designs the
 paper's RR example three ways (Theorem 1 ``paper`` and its ``vertex`` form with
 inertia="ignore", and the rigorous ``vertex`` descriptor design) and the cube
 descriptor designs of UR5 and Panda, and verifies each on ``--samples`` states
@@ -65,11 +67,26 @@ def standin_design(robot, alpha=0.5):
                            gain=lambda th: F[0] + np.tensordot(th, F[1:], axes=1))
 
 
-def real_design(robot):
-    if not hasattr(ctpdc, "design"):
-        sys.exit("ctpdc.design is not available yet: use --design standin")
-    form = "vertex" if robot.n <= 2 else "cube"
-    return ctpdc.design(robot, formulation=form, inertia="descriptor")
+def real_design(robot, cache=None):
+    """ctpdc.design's rigorous design: vertex descriptor over the full domain for n ≤ 2, cube
+    descriptor on the sine tube of :data:`TUBES` otherwise (over the full boxes there is none).
+    With ``cache`` (a folder) the design is loaded from / saved to <cache>/<robot>.json."""
+    path = Path(cache) / f"{robot.name}.json" if cache else None
+    if path is not None and path.exists():
+        return ctpdc.load_design(path)
+    if robot.n <= 2:
+        d = ctpdc.design(robot, formulation="vertex", inertia="descriptor")
+    elif robot.name in TUBES:
+        d = ctpdc.design(robot, formulation="cube", inertia="descriptor", alpha=0.5,
+                         domain=sine_tube(robot, *TUBES[robot.name]))
+    else:
+        d = ctpdc.design(robot, formulation="cube", inertia="descriptor")
+    if not np.all(np.isfinite(d.P)):
+        sys.exit(f"{robot.name}: the design has no solution ({d.status}): use --design standin")
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        d.save(path)
+    return d
 
 
 def _node_inputs(task):
@@ -173,7 +190,8 @@ def throughput(args):
           f"{'verify states/s':>16} {'ratio':>6}")
     for name in args.robots:
         robot = ctpdc.load_robot(name)
-        design = standin_design(robot) if args.design == "standin" else real_design(robot)
+        design = standin_design(robot) if args.design == "standin" else real_design(robot, args.cache)
+        print(f"{name}: {args.design} design, {design.inertia}, cond(P) = {np.linalg.cond(design.P):.3g}")
         m, _ = choose_nodes(robot, design.domain)
         for jobs in args.jobs:
             if jobs > 1:  # warm the worker pool
@@ -257,6 +275,7 @@ def main(argv=None):
     ap.add_argument("--samples", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--design", choices=("standin", "real"), default="standin")
+    ap.add_argument("--cache", default=None, help="folder to keep --design real designs in (reused)")
     ap.add_argument("--jobs", nargs="+", type=int, default=[1, 2])
     ap.add_argument("--figures", action="store_true", help="the verification figures of issue 5")
     args = ap.parse_args(argv)

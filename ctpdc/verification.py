@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from ._spectra import largest, positive_definite
 from .errors import InputError
 from .factorization import _flat_view, _integrator, factorize_batch, gauss_legendre
 from .parallel import cpu_count, parallel_map, worker_robot
@@ -68,10 +69,6 @@ _POOL = 16
 #: From this many joints on, one Data with copies after each call beats the pool (measured:
 #: rr 0.87 vs 0.80 of the bare calls, ur5 0.84 both, panda 0.86 vs 0.83).
 _ONE_DATA_N = 6
-#: States in the first eigenvalue batch of the search for the worst λ (then doubling).
-_WORST_BATCH = 32
-#: p_max/p_min up to which the bounds on λ from μ alone are tight enough to search with.
-_TIGHT_P = 1.5
 
 
 # ---------------------------------------------------------------- results
@@ -379,8 +376,6 @@ class _Kernel:
         E = np.zeros((2 * n, 2 * n))
         E[:, n:] = self.Lt[:, :n]
         self.C0 = E @ self.Linv.T
-        ev = np.linalg.eigvalsh(P)
-        self.p_min, self.p_max = float(ev[0]), float(ev[-1])
         self.F = F.reshape(F.shape[0], n * 2 * n)
         self.model, self.domain = model, design.domain
         self.inertia = design.inertia
@@ -625,58 +620,34 @@ class _Kernel:
         return StateValues(lam(Ht, a2), lam(Ht, 0.0), lam(Hm, a2), lam(Hm, 0.0), theta, inside, mass_inside,
                            -0.5 * self.rate(Ht), -0.5 * self.rate(Hm))
 
-    def _mu_bracket(self, mu, shift):
-        """Bounds on λ_max(H + shift·P) from μ: c·[p_min, p_max] for c = μ + shift > 0
-        (reversed for c < 0), by Ostrowski's theorem on H + shift·P = L (Ĥ + shift·I) Lᵀ."""
-        c = mu + shift
-        return np.where(c > 0, c * self.p_min, c * self.p_max), np.where(c > 0, c * self.p_max, c * self.p_min)
+    def extremes(self, Hh, keep: int):
+        """The checks of one loop from its Ĥ = L⁻¹ H L⁻ᵀ (B, 2n, 2n), H = He(P D (A + B F)):
+        ((worst λ_max(H + 2αP), its index, violations), (the same for λ_max(H)),
+        (the ``keep`` largest μ = λ_max(Ĥ), their indices)).
 
-    def worst(self, Hh, mu, shift):
-        """(worst λ_max(H + shift·P), its index, violations) from Ĥ = L⁻¹ H L⁻ᵀ (B, 2n, 2n) and
-        μ = λ_max(Ĥ), with λ computed (H = L Ĥ Lᵀ) only where the bounds of :meth:`_mu_bracket`
-        allow a new maximum."""
-        lo, hi = self._mu_bracket(mu, shift)
-        lam, at = _search(lo, hi, lambda idx: np.linalg.eigvalsh(self.L @ Hh[idx] @ self.Lt + shift * self.P)[:, -1])
-        return lam, at, int(np.count_nonzero(mu + shift > 0))
+        λ_max(H + cP) > 0 exactly when μ > −c (Sylvester's law of inertia), so the
+        violations are counted by Cholesky tests of −cI − Ĥ; the maxima come from
+        :func:`ctpdc._spectra.largest`, which computes eigenvalues only at the states
+        it cannot prove below the best."""
+        a2 = 2.0 * self.alpha
+        mu, top = largest(Hh, keep)
 
-    def worst_pair(self, Hh, mu, a2):
-        """:meth:`worst` for the decay (shift a2) and the plain (shift 0) condition. When P is
-        not close to a multiple of I the μ bounds are loose, so λ_decay is computed at every
-        state and λ_plain is bracketed by Weyl's inequalities as well:
-        λ_decay − a2·p_max ≤ λ_plain ≤ λ_decay − a2·p_min."""
-        if a2 == 0.0:
-            w = self.worst(Hh, mu, 0.0)
-            return w, w
-        if self.p_max <= _TIGHT_P * self.p_min:
-            return self.worst(Hh, mu, a2), self.worst(Hh, mu, 0.0)
-        H = self.L @ Hh @ self.Lt
-        lam_d = np.linalg.eigvalsh(H + a2 * self.P)[:, -1]
-        i = int(np.argmax(lam_d))
-        lo, hi = self._mu_bracket(mu, 0.0)
-        lo = np.maximum(lo, lam_d - a2 * self.p_max)
-        hi = np.minimum(hi, lam_d - a2 * self.p_min)
-        lam_p, j = _search(lo, hi, lambda idx: np.linalg.eigvalsh(H[idx])[:, -1])
-        return ((float(lam_d[i]), i, int(np.count_nonzero(mu + a2 > 0))),
-                (lam_p, j, int(np.count_nonzero(mu > 0))))
+        def worst(shift, among):
+            """largest(…, 1) over the states ``among`` (all when empty), seeded with ``top``."""
+            if len(among) == 0:
+                return largest(Hh, 1, shift, self.L, first=top)
+            v, i = largest(Hh[among], 1, shift, self.L, first=np.flatnonzero(np.isin(among, top)))
+            return v, among[i]
 
-
-def _search(lo, hi, exact):
-    """(max of exact values, its index) for states with lo ≤ value ≤ hi (B,): values are
-    computed (``exact(indices)``) in growing batches of the largest upper bounds first,
-    until no bound left can beat the best."""
-    tol = 1e-9 * (abs(lo.max()) + np.abs(hi).max())  # rounding in the bounds
-    cand = np.flatnonzero(hi >= lo.max() - tol)  # no other state can hold the maximum
-    order = cand[np.argsort(-hi[cand], kind="stable")]
-    best, at, k, size = -math.inf, -1, 0, _WORST_BATCH
-    while k < len(order) and hi[order[k]] > best + tol:
-        idx = order[k:k + size]
-        lam = exact(idx)
-        j = int(np.argmax(lam))
-        if lam[j] > best:
-            best, at = float(lam[j]), int(idx[j])
-        k += size
-        size *= 2  # loose bounds need many states: few, growing batches
-    return best, at
+        if mu[0] < -a2:  # no violation in the chunk
+            bad = bad_p = np.empty(0, int)
+        else:  # λ_max(H + 2αP) > 0 exactly where μ > −2α: its maximum is among those states
+            bad = np.flatnonzero(~positive_definite(-a2 * np.eye(Hh.shape[1]) - Hh))
+            bad_p = bad if a2 == 0.0 else bad[~positive_definite(-Hh[bad])]
+        viol_d, viol_p = len(bad), len(bad_p)
+        lam_d, i_d = worst(a2, bad)
+        lam_p, i_p = (lam_d, i_d) if a2 == 0.0 else worst(0.0, bad_p)
+        return (float(lam_d[0]), int(i_d[0]), viol_d), (float(lam_p[0]), int(i_p[0]), viol_p), (mu, top)
 
 
 def _excess(model, theta: np.ndarray) -> np.ndarray:
@@ -771,16 +742,16 @@ def _chunk_task(task):
 def _block_part(kernel, robot, Q, V, Qd, Vd):
     Ht, Hm, theta, inside, mass_inside = kernel.normalized(*kernel.dynamics(robot, Q, V, Qd, Vd))
     X = np.concatenate([Q, V, Qd, Vd], axis=1)
-    mu_t, mu_m = np.linalg.eigvalsh(Ht)[:, -1], np.linalg.eigvalsh(Hm)[:, -1]
     part = {}
-    a2 = 2.0 * kernel.alpha
-    for side, H, mu in (("true", Ht, mu_t), ("model", Hm, mu_m)):
-        for cond, (lam, i, viol) in zip(("decay", "plain"), kernel.worst_pair(H, mu, a2)):
+    rate = []
+    for side, H, keep in (("true", Ht, KEEP), ("model", Hm, 1)):
+        decay, plain, (mu, top) = kernel.extremes(H, keep)
+        for cond, (lam, i, viol) in (("decay", decay), ("plain", plain)):
             part[f"{side}_{cond}"] = (lam, X[i], viol)
-    part["rate"] = (float(-0.5 * mu_t.max()), float(-0.5 * mu_m.max()))
-    top = np.argpartition(mu_t, -KEEP)[-KEEP:] if len(mu_t) > KEEP else np.arange(len(mu_t))
-    # (largest μ = smallest certified rate: starts of the adversarial search)
-    part["top"] = (mu_t[top], X[top])
+        rate.append(float(-0.5 * mu[0]))
+        if side == "true":  # largest μ = smallest certified rate: starts of the adversarial search
+            part["top"] = (mu, X[top])
+    part["rate"] = tuple(rate)
     part["outside"] = int(np.count_nonzero(~inside))
     part["mass_outside"] = None if mass_inside is None else int(np.count_nonzero(~mass_inside))
     part["excess"] = float(_excess(kernel.model, theta).max())

@@ -375,26 +375,32 @@ def test_invalid_inputs_raise(rr, panda):
 
 
 @pytest.mark.parametrize("cond", [1.0, 30.0])
-def test_worst_search_equals_brute_force(rr, cond):
-    """_Kernel.worst evaluates λ only where the bounds from μ allow a larger one; it must
-    find the brute-force maximum of λ_max(H + shift P) and count μ + shift > 0 exactly,
-    also with ties (P = I gives equal bounds for equal μ)."""
+@pytest.mark.parametrize("offset", [0.0, -20.0])
+def test_extremes_equal_brute_force(rr, cond, offset):
+    """_Kernel.extremes computes eigenvalues only where Cholesky tests cannot prove a state
+    below the best; it must give the brute-force maxima of λ_max(H + 2αP) and λ_max(H) with
+    their states, count μ > −2α and μ > 0 exactly, and return the largest μ, for P near I
+    and ill-conditioned, with ties, with violations (offset 0) and without (offset −20)."""
     from ctpdc.verification import _Kernel
     k = _Kernel(cancelling_design(rr), rr)
-    rng = np.random.default_rng(cond == 1.0)
+    rng = np.random.default_rng([int(cond), int(-offset)])
     Qm = np.linalg.qr(rng.standard_normal((4, 4)))[0]
     k.P = Qm @ np.diag(np.geomspace(1.0, cond, 4)) @ Qm.T
     k.L = np.linalg.cholesky(k.P)
     k.Lt, k.Linv = k.L.T, np.linalg.inv(k.L)
-    k.p_min, k.p_max = 1.0, cond
-    H = rng.standard_normal((300, 4, 4))
-    H = H + np.swapaxes(H, 1, 2)
+    H = rng.standard_normal((3000, 4, 4))
+    H = H + np.swapaxes(H, 1, 2) + offset * k.P
     H[100:200] = H[0]  # ties
-    mu = k.rate(H)
     Hh = k.Linv @ H @ k.Linv.T
-    for shift in (0.0, 1.0, 5.0):
-        lam, i, viol = k.worst(Hh, mu, shift)
-        brute = np.linalg.eigvalsh(H + shift * k.P)[:, -1]
-        assert lam == pytest.approx(brute.max(), abs=1e-12 * (1 + abs(lam)))
-        assert brute[i] == pytest.approx(lam, abs=1e-12 * (1 + abs(lam)))
-        assert viol == np.count_nonzero(brute > 0)
+    mu = np.linalg.eigvalsh(Hh)[:, -1]
+    for alpha in (0.0, 0.5, 2.5):
+        k.alpha = alpha
+        decay, plain, (top, at) = k.extremes(Hh, 8)
+        for (lam, i, viol), shift in ((decay, 2 * alpha), (plain, 0.0)):
+            brute = np.linalg.eigvalsh(H + shift * k.P)[:, -1]
+            assert lam == pytest.approx(brute.max(), abs=1e-12 * (1 + abs(lam)))
+            assert brute[i] == pytest.approx(lam, abs=1e-12 * (1 + abs(lam)))
+            assert viol == np.count_nonzero(mu + shift > 0) == np.count_nonzero(brute > 0)
+        np.testing.assert_allclose(top, np.sort(mu)[::-1][:8], rtol=0, atol=1e-12 * (1 + np.abs(mu).max()))
+        np.testing.assert_allclose(mu[at], top, rtol=0, atol=1e-12 * (1 + np.abs(mu).max()))
+    assert (offset == 0.0) == (np.count_nonzero(mu > 0) > 0)  # both cases are exercised
