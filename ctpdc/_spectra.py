@@ -11,6 +11,8 @@ batched Cholesky, and repeats on the states the proof fails for.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 try:  # the gufunc behind np.linalg.cholesky: returns NaN for a failed matrix instead of raising
@@ -55,17 +57,97 @@ def _eliminate(S: np.ndarray) -> np.ndarray:
     return ok
 
 
-def largest(H: np.ndarray, k: int, shift: float = 0.0, L: np.ndarray | None = None,
+class Dense:
+    """A stack of symmetric matrices H (B, d, d), held as they are."""
+
+    def __init__(self, H: np.ndarray):
+        self.H = H
+        self.d = H.shape[1]
+
+    def __len__(self) -> int:
+        return len(self.H)
+
+    def full(self, idx) -> np.ndarray:
+        """H[idx] (len(idx), d, d)."""
+        return self.H[idx]
+
+    def subset(self, idx) -> "Dense":
+        return Dense(self.H[idx])
+
+    def below(self, C: np.ndarray, idx=None) -> np.ndarray:
+        """(len(idx),) bool: C − H_i ≻ 0 for the matrices ``idx`` (all when None)."""
+        return positive_definite(np.subtract(C, self.H if idx is None else self.H[idx]))
+
+
+class LowRank:
+    """A stack H_i = H0 + U Z_i + Z_iᵀ Uᵀ (B, d, d), H0 (d, d) symmetric and U (d, r) of rank r
+    constant, Z_i (r, d) per matrix, whose Cholesky tests are r×r.
+
+    In the basis Q = [N | U (UᵀU)⁻¹] (Nᵀ U = 0, N orthonormal), QᵀUZ_iQ = [0; Z_i Q], so
+    Qᵀ(C − H_i)Q = E − [[0, V1ᵀ], [V1, V2 + V2ᵀ]] with E = Qᵀ(C − H0)Q and Z_i Q = [V1 | V2].
+    Its leading (d − r) block E11 does not depend on i: C − H_i ≻ 0 ⟺ E11 ≻ 0 and the r×r
+    Schur complement E22 − V2 − V2ᵀ − (E21 − V1) E11⁻¹ (E21 − V1)ᵀ ≻ 0 (Sylvester's law of
+    inertia). Verify's loops have r = d/2; H_i itself is formed only for :meth:`full`.
+    """
+
+    def __init__(self, H0: np.ndarray, U: np.ndarray, Z: np.ndarray):
+        d, r = U.shape
+        self.d, self.r, self.H0, self.U, self.Z = d, r, H0, U, Z
+        N = np.linalg.qr(U, mode="complete")[0][:, r:]
+        self.Q = np.hstack([N, U @ np.linalg.inv(U.T @ U)])
+        self.H0q = self.Q.T @ H0 @ self.Q
+        B = Z.shape[0]
+        V = (Z.reshape(B * r, d) @ self.Q).reshape(B, r, d)
+        self.V1 = np.ascontiguousarray(V[:, :, :d - r])
+        V2 = V[:, :, d - r:]
+        self.V2s = V2 + np.swapaxes(V2, 1, 2)
+
+    def __len__(self) -> int:
+        return len(self.Z)
+
+    def full(self, idx) -> np.ndarray:
+        """H[idx] (len(idx), d, d), formed."""
+        UZ = self.U @ self.Z[idx]
+        return self.H0 + UZ + np.swapaxes(UZ, 1, 2)
+
+    def subset(self, idx) -> "LowRank":
+        """The same structure for the matrices ``idx`` only."""
+        sub = object.__new__(LowRank)
+        sub.__dict__.update(self.__dict__)
+        sub.Z, sub.V1, sub.V2s = self.Z[idx], self.V1[idx], self.V2s[idx]
+        return sub
+
+    def below(self, C: np.ndarray, idx=None) -> np.ndarray:
+        """(len(idx),) bool: C − H_i ≻ 0 for the matrices ``idx`` (all when None)."""
+        d, r = self.d, self.r
+        V1, V2s = (self.V1, self.V2s) if idx is None else (self.V1[idx], self.V2s[idx])
+        E = self.Q.T @ C @ self.Q - self.H0q
+        E = 0.5 * (E + E.T)
+        m = d - r
+        try:
+            J = np.linalg.cholesky(E[:m, :m])
+        except np.linalg.LinAlgError:  # E11 is the same for every i: no C − H_i is definite
+            return np.zeros(len(V1), bool)
+        F = (E[m:, :m] - V1).reshape(-1, m) @ np.linalg.inv(J).T  # (E21 − V1) J⁻ᵀ
+        F = F.reshape(len(V1), r, m)
+        Sc = E[m:, m:] - V2s - F @ np.swapaxes(F, 1, 2)
+        return positive_definite(Sc)
+
+
+def largest(H, k: int, shift: float = 0.0, L: np.ndarray | None = None,
             first=()) -> tuple[np.ndarray, np.ndarray]:
-    """The k largest λ_i = λ_max(L (H_i + shift·I) Lᵀ) over a stack H (B, d, d) of symmetric
-    matrices (L = I when None; L invertible): (values (k,), indices (k,)), largest first.
+    """The k largest λ_i = λ_max(L (H_i + shift·I) Lᵀ) over a stack H of symmetric matrices
+    (an array (B, d, d), :class:`Dense` or :class:`LowRank`; L = I when None, L invertible):
+    (values (k,), indices (k,)), largest first.
 
     λ_i < t ⟺ t·L⁻¹L⁻ᵀ − shift·I − H_i ≻ 0, tested by Cholesky. ``first``: indices to
     evaluate exactly in the first round (likely maxima), with an evenly spaced sample.
     Exact wherever the proofs hold; a state within rounding of the k-th value may be
     taken for it (ties).
     """
-    B, d = H.shape[0], H.shape[1]
+    if isinstance(H, np.ndarray):
+        H = Dense(H)
+    B, d = len(H), H.d
     k = min(int(k), B)
     if k <= 0:
         return np.empty(0), np.empty(0, int)
@@ -79,7 +161,9 @@ def largest(H: np.ndarray, k: int, shift: float = 0.0, L: np.ndarray | None = No
     vals, idx = [], []
 
     def exact(i):
-        S = H[i] + shift * eye if shift else H[i]
+        S = H.full(i)
+        if shift:
+            S = S + shift * eye
         if L is not None:
             S = L @ S @ L.T
         vals.append(np.linalg.eigvalsh(S)[:, -1])
@@ -94,14 +178,16 @@ def largest(H: np.ndarray, k: int, shift: float = 0.0, L: np.ndarray | None = No
     else:
         pick = np.unique(np.concatenate([np.asarray(first, int), np.arange(0, B, B // SAMPLE)]))
         exact(pick)
-        fail = ~positive_definite(np.subtract(kth() * W - shift * eye, H))  # every state at once
+        fail = ~H.below(kth() * W - shift * eye)  # every state at once
         fail[pick] = False
         live = np.flatnonzero(fail)
-        while len(live) > 2 * SAMPLE:
-            pick = live[::len(live) // SAMPLE][:SAMPLE]
+        while len(live) > 2 * k + 2:
+            # about √(live) exact values per round: each leaves about live·k/size states unproved
+            size = min(SAMPLE, max(k + 2, math.isqrt(len(live))))
+            pick = live[::len(live) // size][:size]
             exact(pick)
             rest = np.setdiff1d(live, pick, assume_unique=True)
-            live = rest[~positive_definite(np.subtract(kth() * W - shift * eye, H[rest]))]
+            live = rest[~H.below(kth() * W - shift * eye, rest)]
             if len(live) > len(rest) // 2:  # the proofs do not thin the states out (ties, flat tops)
                 break
     exact(live)

@@ -40,11 +40,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 import pinocchio as pin
 
-from ._spectra import largest, positive_definite
+from ._spectra import Dense, LowRank, largest, positive_definite
 from .errors import InputError
 from .factorization import _flat_view, _integrator, factorize_batch, gauss_legendre
 from .parallel import cpu_count, parallel_map, worker_robot
@@ -64,6 +65,8 @@ NODE_TOL = 1e-10
 NODE_LADDER = (4, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48, 56, 64, 80, 96, 112, 128, 160, 192, 256)
 #: Largest rows (state × node) of derivative buffers held at once.
 _BLOCK_ROWS = 40000
+#: From this many joints on, verify's Cholesky tests use the loops' low-rank structure (n×n).
+_LOWRANK_N = 3
 #: Data objects per robot that verify's loops cycle through (one call per Data per round).
 _POOL = 16
 #: From this many joints on, one Data with copies after each call beats the pool (measured:
@@ -378,6 +381,13 @@ class _Kernel:
         self.C0 = E @ self.Linv.T
         self.F = F.reshape(F.shape[0], n * 2 * n)
         self.model, self.domain = model, design.domain
+        Ac, G = np.asarray(model.A_const, float), np.asarray(model.G, float).reshape(p, 2 * n, 2 * n)
+        top = np.hstack([np.zeros((n, n)), np.eye(n)])
+        if not (np.array_equal(Ac[:n], top) and not np.any(G[:, :n])):
+            raise InputError("verify: the design's model A(θ) must have the upper block [0 I] "
+                             "(shared/DESIGN.md §4); the design file is corrupt")
+        self.A_low, self.G_low = Ac[n:].reshape(-1), G[:, n:].reshape(p, -1)  # A(θ)'s lower block
+        self._sparse_maps(model)
         self.inertia = design.inertia
         self.mass_model = getattr(design, "mass_model", None) if design.inertia == "descriptor" else None
         self.ball = getattr(self.mass_model, "kind", None) == "ball"
@@ -393,6 +403,41 @@ class _Kernel:
         self.nodes = None  # set by verify / evaluate
         self._one_data = robot.n >= _ONE_DATA_N
 
+    def _sparse_maps(self, model):
+        """Gather forms of θ = L z + c (L with one nonzero per row) and of A(θ)'s lower block (each
+        entry moved by one θ_k at most): the usual reduction, each θ_k scaling one raw entry.
+        None where they do not apply.
+        They replace two dense (B × p) products per chunk, the largest part of :meth:`loops`
+        for the cube designs of 6- and 7-joint arms."""
+        n, p = self.n, self.p
+        self._gather = self._scatter = None
+        Lm = np.asarray(model.L, float)
+        if p and np.all(np.count_nonzero(Lm, axis=1) == 1):
+            col = np.argmax(Lm != 0, axis=1)
+            e = np.asarray(model.entries, int)[col]
+            # z = −N{m}[i, j] of entry (m, i, j), read from the rows (vec N1, vec N2)
+            self._gather = (e[:, 0] * n * n + e[:, 1] * n + e[:, 2], -Lm[np.arange(p), col],
+                            np.asarray(model.c, float))
+        nz = np.count_nonzero(self.G_low, axis=0)
+        if p and np.all(nz <= 1):  # each entry of the block moved by one θ_k at most: a gather
+            kj = np.argmax(self.G_low != 0, axis=0)  # (n·2n,), 0 where no θ_k moves the entry
+            self._scatter = (kj, self.G_low[kj, np.arange(len(kj))], self.A_low)
+
+    def parameters(self, N1, N2) -> np.ndarray:
+        """θ (B, p) of the design's model at factorizations N1, N2 (B, n, n)."""
+        if self._gather is None:
+            return self.model.parameters(N1, N2)
+        idx, scale, c = self._gather
+        B, nn = len(N1), self.n * self.n
+        return np.concatenate([N1.reshape(B, nn), N2.reshape(B, nn)], axis=1)[:, idx] * scale + c
+
+    def model_lower(self, theta) -> np.ndarray:
+        """The lower block of the model's A(θ) (B, n·2n), rows first."""
+        if self._scatter is None:
+            return self.A_low + theta @ self.G_low
+        kj, g, a = self._scatter
+        return theta[:, kj] * g + a
+
     # -- gains ----------------------------------------------------------
     def gains(self, theta: np.ndarray) -> np.ndarray:
         """F(θ) for a batch θ (B, p) → (B, n, 2n)."""
@@ -405,9 +450,12 @@ class _Kernel:
             per = max(1, (1 << 22) >> self.p)  # at most ~4M weights held at once
             for b0 in range(0, B, per):
                 m = mu[b0:b0 + per]
-                w = np.ones((len(m), 1))
+                w = np.empty((len(m), 1 << self.p))
+                w[:, 0] = 1.0
                 for k in range(self.p):  # loop over p, never 2^p; bit k ↔ parameter k
-                    w = np.concatenate([w * m[:, k, 0, None], w * m[:, k, 1, None]], axis=1)
+                    h = 1 << k
+                    np.multiply(w[:, :h], m[:, k, 1, None], out=w[:, h:2 * h])
+                    w[:, :h] *= m[:, k, 0, None]
                 G[b0:b0 + per] = w @ self.F
         return G.reshape(B, self.n, 2 * self.n)
 
@@ -415,9 +463,9 @@ class _Kernel:
     def dynamics(self, robot, Q, V, Qd, Vd):
         """(N1, N2, M), each (B, n, n), for states (B, n).
 
-        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. Rounds of
-        ``_POOL`` node states are copied into a fixed buffer whose row views go to
-        Pinocchio. Below ``_ONE_DATA_N`` joints each call of a round has its own Data and
+        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The node states
+        are written into a kept buffer whose row views, built once (:meth:`_rows`), go to
+        Pinocchio in rounds of ``_POOL``. Below ``_ONE_DATA_N`` joints each call of a round has its own Data and
         the round's results are gathered with one ``bytes.join`` of flat memoryviews of
         Pinocchio's own buffers; from ``_ONE_DATA_N`` on (large Data objects) one Data is
         used for the derivative calls, each result copied out through a memoryview (crba
@@ -431,54 +479,60 @@ class _Kernel:
         pool = self._pool(robot)
         if pool is None:  # pragma: no cover - buffers not viewable: plain copies
             return self._dynamics_copy(robot, Q, V, Qd, Vd)
-        datas, vqv, vm, tq, tm, Xk, qk_views, vk_views = pool
+        datas, vqv, vm, tq, tm = pool
         K = len(datas)
         zero = np.zeros(n)
         rnea_d, crba, join = pin.computeRNEADerivatives, pin.crba, b"".join
         N = np.empty((B, 2, n, n))
         Mparts = []
-        per = max(1, _BLOCK_ROWS // m)
-        S = np.stack([1.0 - s, s], axis=1)  # node k of state b: (1 − s_k) x_b + s_k x_d,b
+        per = max(1, min(B, _BLOCK_ROWS // m))
+        SB, rounds = self._rows(robot, per * m, 2 * n)  # node states, handed to Pinocchio as views
+        QB, qrounds = self._rows(robot, per, n)
+        S0, S1 = (1.0 - s)[None, :, None], s[None, :, None]  # node k of state b: (1 − s_k) x_b + s_k x_d,b
         for b0 in range(0, B, per):
             b1 = min(B, b0 + per)
             nb = b1 - b0
-            X0 = np.concatenate([Q[b0:b1], V[b0:b1]], axis=1)
-            X1 = np.concatenate([Qd[b0:b1], Vd[b0:b1]], axis=1)
-            states = (S[None, :, 0, None] * X0[:, None, :] + S[None, :, 1, None] * X1[:, None, :]).reshape(nb * m, 2 * n)
             rows = nb * m
+            states = SB[:rows].reshape(nb, m, 2 * n)
+            np.multiply(S0, np.concatenate([Q[b0:b1], V[b0:b1]], axis=1)[:, None, :], out=states)
+            states += S1 * np.concatenate([Qd[b0:b1], Vd[b0:b1]], axis=1)[:, None, :]
+            full, rest = divmod(rows, K)
             if self._one_data:
                 data, sq, sv = datas[0], vqv[0], vqv[1]
                 buf = np.empty(rows * 2 * nn)
                 mb = memoryview(buf)
                 o = 0
-                for r0 in range(0, rows, K):
-                    r1 = min(rows, r0 + K)
-                    Xk[:r1 - r0] = states[r0:r1]
-                    for qk, vk in zip(qk_views[:r1 - r0], vk_views):
-                        rnea_d(model, data, qk, vk, zero)
-                        mb[o:o + nn] = sq
-                        o += nn
-                        mb[o:o + nn] = sv
-                        o += nn
+                for _, qk, vk in chain(chain.from_iterable(rounds[:full]), rounds[full][:rest] if rest else ()):
+                    rnea_d(model, data, qk, vk, zero)
+                    mb[o:o + nn] = sq
+                    o += nn
+                    mb[o:o + nn] = sv
+                    o += nn
             else:
                 parts = []
-                for r0 in range(0, rows, K):
-                    r1 = min(rows, r0 + K)
-                    Xk[:r1 - r0] = states[r0:r1]
-                    for data, qk, vk in zip(datas[:r1 - r0], qk_views, vk_views):
+                for rnd in rounds[:full]:
+                    for data, qk, vk in rnd:
                         rnea_d(model, data, qk, vk, zero)
-                    parts.append(join(vqv if r1 - r0 == K else vqv[:2 * (r1 - r0)]))
+                    parts.append(join(vqv))
+                if rest:
+                    for data, qk, vk in rounds[full][:rest]:
+                        rnea_d(model, data, qk, vk, zero)
+                    parts.append(join(vqv[:2 * rest]))
                 buf = np.frombuffer(join(parts))
             blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
             if tq:
                 blk = np.swapaxes(blk, 2, 3)
             N[b0:b1] = blk
-            for r0 in range(0, nb, K):
-                r1 = min(nb, r0 + K)
-                Xk[:r1 - r0, :n] = Q[b0 + r0:b0 + r1]
-                for data, qk in zip(datas[:r1 - r0], qk_views):
+            QB[:nb] = Q[b0:b1]
+            full, rest = divmod(nb, K)
+            for rnd in qrounds[:full]:
+                for data, qk, _ in rnd:
                     crba(model, data, qk)
-                Mparts.append(join(vm if r1 - r0 == K else vm[:r1 - r0]))
+                Mparts.append(join(vm))
+            if rest:
+                for data, qk, _ in qrounds[full][:rest]:
+                    crba(model, data, qk)
+                Mparts.append(join(vm[:rest]))
         M = np.frombuffer(join(Mparts)).reshape(B, n, n) if B else np.empty((0, n, n))
         if tm:
             M = np.swapaxes(M, 1, 2)
@@ -510,8 +564,7 @@ class _Kernel:
     def _pool(self, robot):
         """``_POOL`` Data objects per robot object, kept (not pickled) across calls, with flat
         memoryviews of their buffers: (datas, [dtau_dq₀, dtau_dv₀, dtau_dq₁, …], [M₀, M₁, …],
-        dtau stored transposed?, M stored transposed?, a (_POOL, 2n) state buffer, views of
-        its q and v halves), or None if not viewable."""
+        dtau stored transposed?, M stored transposed?), or None if not viewable."""
         cache = self.__dict__.setdefault("_pools", {})
         got = cache.get(id(robot))
         if got is None or got[0] is not robot:
@@ -528,15 +581,31 @@ class _Kernel:
                 flags.add((srcs[0][1], srcs[2][1]))
             else:
                 (tq, tm), = flags
-                n = robot.n
-                Xk = np.empty((_POOL, 2 * n))  # the round's node states, handed to Pinocchio as views
-                got = cache[id(robot)] = (robot, (datas, vqv, vm, tq, tm, Xk, [x[:n] for x in Xk],
-                                                  [x[n:] for x in Xk]))
+                got = cache[id(robot)] = (robot, (datas, vqv, vm, tq, tm))
         return got[1]
+
+    def _rows(self, robot, rows: int, width: int):
+        """A kept (≥ rows, width) buffer and its rows as Pinocchio's arguments, in rounds of
+        the pool's size: rounds[r] = [(Data, row[:n], row[n:]), …] (row[n:] empty for
+        width n), the i-th call of a round on the pool's i-th Data. Building views per call
+        costs more than the calls on small arms, so they are built once."""
+        cache = self.__dict__.setdefault("_row_buffers", {})
+        key = (id(robot), width)
+        got = cache.get(key)
+        if got is None or got[0] is not robot or len(got[1]) < rows:
+            n = robot.n
+            datas = self._pool(robot)[0]
+            K = len(datas)
+            cap = -(-max(rows, 1) // K) * K
+            buf = np.zeros((cap, width))
+            calls = [(datas[i % K], buf[i, :n], buf[i, n:]) for i in range(cap)]
+            got = cache[key] = (robot, buf, [calls[i:i + K] for i in range(0, cap, K)])
+        return got[1], got[2]
 
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_pools", None)
+        state.pop("_row_buffers", None)
         return state
 
     def claimed(self, N1, N2, M) -> np.ndarray:
@@ -546,65 +615,79 @@ class _Kernel:
 
     # -- numpy part ---------------------------------------------------------
     def loops(self, N1, N2, M, model: bool = True):
-        """The closed loops d/dt ē = A ē: the true loop's lower block X = M⁻¹(B F − [N1 N2])
-        (B, n, 2n) (its upper block is [0 I]), the model's full matrix (B, 2n, 2n) (None
-        when ``model`` is False), and θ, θ inside the box, φ(M) inside the mass box."""
-        n = self.n
-        theta = self.model.parameters(N1, N2)
+        """The closed loops d/dt ē = [[0, I], [X]] ē: the lower blocks X (B, n, 2n) of the true
+        loop, X = M⁻¹(B F − [N1 N2]), and of the model (None when ``model`` is False), and θ,
+        θ inside the box, φ(M) inside the mass box (None unless a descriptor design).
+
+        M⁻¹ is computed once per state and multiplied (LU inverse: 1.6x cheaper than a
+        solve with 2n right-hand sides, at n = 6 and 7); it serves the model's loop too
+        where the design's mass model reproduces M(q) (the mass ball, and polytopes whose
+        reconstruction equals M to rounding)."""
+        n, B = self.n, len(M)
+        theta = self.parameters(N1, N2)
         inside = self.model.in_domain(theta)
         BF = self.gains(theta)
-        X = BF.copy()
-        X[:, :, :n] -= N1
-        X[:, :, n:] -= N2
-        X = np.linalg.solve(M, X)
+        K = BF.copy()
+        K[:, :, :n] -= N1
+        K[:, :, n:] -= N2
+        Minv = np.linalg.inv(M)
+        X = Minv @ K
         if not model:
             return X, None, theta, inside, None
-        Am = np.array(self.model.A(theta), dtype=float).reshape(-1, 2 * n, 2 * n)
-        Am[:, n:, :] += BF
+        Km = self.model_lower(theta).reshape(B, n, 2 * n) + BF  # the model's A(θ) + B F
         mass_inside = None
         if self.inertia == "descriptor":
-            Mm = M  # the design's model of M(q): its polytope's reconstruction, when it has one
+            Mm_inv = Minv  # the inverse of the design's model of M(q)
             mm = self.mass_model
             if self.ball:  # the ball contains the real M(q) where mass_inside: the model check uses it
                 D = self.ball_Wi @ (M - self.ball_M0) @ self.ball_Wi
-                ev = np.linalg.eigvalsh(0.5 * (D + np.swapaxes(D, 1, 2)))
-                mass_inside = np.maximum(-ev[:, 0], ev[:, -1]) <= self.ball_delta
+                D = 0.5 * (D + np.swapaxes(D, 1, 2))
+                dI = self.ball_delta * np.eye(n)
+                mass_inside = positive_definite(dI - D) & positive_definite(dI + D)  # ‖D‖₂ < δ
             elif mm is not None:
                 if hasattr(mm, "parameters"):
                     phi = np.asarray(mm.parameters(M), float)
                 else:  # affine form only: φ by least squares on M − M_c = Σ φ_l H_l
-                    phi = (M - self.M_const).reshape(len(M), -1) @ self.H_pinv
+                    phi = (M - self.M_const).reshape(B, -1) @ self.H_pinv
                 lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
                 mass_inside = np.all((phi >= lo) & (phi <= hi), axis=-1)
                 Mm = self.M_const + np.tensordot(phi, self.H, axes=1)
-            Am[:, n:, :] = np.linalg.solve(Mm, Am[:, n:, :])
-        return X, Am, theta, inside, mass_inside
+                if B and np.abs(Mm - M).max() > 1e-13 * np.abs(M).max():  # the reconstruction is not M
+                    Mm_inv = np.linalg.inv(Mm)
+            Km = Mm_inv @ Km
+        return X, Km, theta, inside, mass_inside
 
     def matrices(self, N1, N2, M, model: bool = True):
         """He(P D (A + B F)) for the true loop and the model (None when ``model`` is
         False), (B, 2n, 2n) each, and θ, θ inside the box, φ(M) inside the mass box."""
-        X, Am, theta, inside, mass_inside = self.loops(N1, N2, M, model)
+        X, Xm, theta, inside, mass_inside = self.loops(N1, N2, M, model)
         n, P = self.n, self.P
-        PA = P[:, n:] @ X  # P [[0, I], [X]] = [0 | P[:, :n]] + P[:, n:] X
-        PA[:, :, n:] += P[:, :n]
-        Ht = PA + np.swapaxes(PA, 1, 2)
-        if Am is None:
-            return Ht, None, theta, inside, None
-        PA = P @ Am
-        return Ht, PA + np.swapaxes(PA, 1, 2), theta, inside, mass_inside
+        out = []
+        for Z in (X, Xm) if Xm is not None else (X,):
+            PA = P[:, n:] @ Z  # P [[0, I], [Z]] = [0 | P[:, :n]] + P[:, n:] Z
+            PA[:, :, n:] += P[:, :n]
+            out.append(PA + np.swapaxes(PA, 1, 2))
+        return out[0], out[1] if Xm is not None else None, theta, inside, mass_inside
 
     def normalized(self, N1, N2, M):
-        """Ĥ = L⁻¹ H L⁻ᵀ (P = L Lᵀ) for the true loop and the model, (B, 2n, 2n) each, and θ,
-        θ inside the box, φ(M) inside the mass box. With H = P A + Aᵀ P, Ĥ = Y + Yᵀ for
-        Y = Lᵀ A L⁻ᵀ; λ_max(Ĥ) is μ of :meth:`rate`, and H = L Ĥ Lᵀ."""
-        X, Am, theta, inside, mass_inside = self.loops(N1, N2, M)
-        n, Lt, Lit = self.n, self.Lt, self.Linv.T
+        """Ĥ = L⁻¹ H L⁻ᵀ (P = L Lᵀ) for the true loop and the model as stacks
+        (:class:`ctpdc._spectra.Dense` (B, 2n, 2n), or from :data:`_LOWRANK_N` joints on
+        :class:`ctpdc._spectra.LowRank`), and θ, θ inside the box, φ(M) inside the mass box.
+        With H = P A + Aᵀ P, Ĥ = Y + Yᵀ for Y = Lᵀ A L⁻ᵀ = C0 + U Z, U = Lᵀ[:, n:], Z = X L⁻ᵀ
+        (X the loop's lower block); λ_max(Ĥ) is μ of :meth:`rate`, and H = L Ĥ Lᵀ."""
+        X, Xm, theta, inside, mass_inside = self.loops(N1, N2, M)
+        n, Lit, U = self.n, self.Linv.T, self.Lt[:, self.n:]
         B = X.shape[0]
-        # Lᵀ [[0, I], [X]] L⁻ᵀ = C0 + Lᵀ[:, n:] (X L⁻ᵀ), C0 = [0 | Lᵀ[:, :n]] L⁻ᵀ
-        Y = Lt[:, n:] @ (X.reshape(B * n, 2 * n) @ Lit).reshape(B, n, 2 * n)
-        Y += self.C0
-        Ym = Lt @ (Am.reshape(B * 2 * n, 2 * n) @ Lit).reshape(B, 2 * n, 2 * n)
-        return Y + np.swapaxes(Y, 1, 2), Ym + np.swapaxes(Ym, 1, 2), theta, inside, mass_inside
+        out = []
+        for A in (X, Xm):  # Lᵀ [[0, I], [A]] L⁻ᵀ = C0 + Lᵀ[:, n:] (A L⁻ᵀ), C0 = [0 | Lᵀ[:, :n]] L⁻ᵀ
+            Z = (A.reshape(B * n, 2 * n) @ Lit).reshape(B, n, 2 * n)
+            if n >= _LOWRANK_N:
+                out.append(LowRank(self.C0 + self.C0.T, U, Z))
+            else:
+                Y = U @ Z
+                Y += self.C0
+                out.append(Dense(Y + np.swapaxes(Y, 1, 2)))
+        return out[0], out[1], theta, inside, mass_inside
 
     def rate(self, H):
         """μ = max over ē of (ēᵀHē)/(ēᵀPē) = λ_max(L⁻¹ H L⁻ᵀ), P = L Lᵀ; (B,). V̇ ≤ μ V at the state,
@@ -621,14 +704,16 @@ class _Kernel:
                            -0.5 * self.rate(Ht), -0.5 * self.rate(Hm))
 
     def extremes(self, Hh, keep: int):
-        """The checks of one loop from its Ĥ = L⁻¹ H L⁻ᵀ (B, 2n, 2n), H = He(P D (A + B F)):
-        ((worst λ_max(H + 2αP), its index, violations), (the same for λ_max(H)),
-        (the ``keep`` largest μ = λ_max(Ĥ), their indices)).
+        """The checks of one loop from its Ĥ = L⁻¹ H L⁻ᵀ, H = He(P D (A + B F)) (a stack from
+        :meth:`normalized` or an array (B, 2n, 2n)): ((worst λ_max(H + 2αP), its index,
+        violations), (the same for λ_max(H)), (the ``keep`` largest μ = λ_max(Ĥ), their indices)).
 
         λ_max(H + cP) > 0 exactly when μ > −c (Sylvester's law of inertia), so the
         violations are counted by Cholesky tests of −cI − Ĥ; the maxima come from
         :func:`ctpdc._spectra.largest`, which computes eigenvalues only at the states
         it cannot prove below the best."""
+        if isinstance(Hh, np.ndarray):
+            Hh = Dense(Hh)
         a2 = 2.0 * self.alpha
         mu, top = largest(Hh, keep)
 
@@ -636,14 +721,15 @@ class _Kernel:
             """largest(…, 1) over the states ``among`` (all when empty), seeded with ``top``."""
             if len(among) == 0:
                 return largest(Hh, 1, shift, self.L, first=top)
-            v, i = largest(Hh[among], 1, shift, self.L, first=np.flatnonzero(np.isin(among, top)))
+            v, i = largest(Hh.subset(among), 1, shift, self.L, first=np.flatnonzero(np.isin(among, top)))
             return v, among[i]
 
         if mu[0] < -a2:  # no violation in the chunk
             bad = bad_p = np.empty(0, int)
         else:  # λ_max(H + 2αP) > 0 exactly where μ > −2α: its maximum is among those states
-            bad = np.flatnonzero(~positive_definite(-a2 * np.eye(Hh.shape[1]) - Hh))
-            bad_p = bad if a2 == 0.0 else bad[~positive_definite(-Hh[bad])]
+            eye = np.eye(Hh.d)
+            bad = np.flatnonzero(~Hh.below(-a2 * eye))
+            bad_p = bad if a2 == 0.0 else bad[~Hh.below(0.0 * eye, bad)]
         viol_d, viol_p = len(bad), len(bad_p)
         lam_d, i_d = worst(a2, bad)
         lam_p, i_p = (lam_d, i_d) if a2 == 0.0 else worst(0.0, bad_p)

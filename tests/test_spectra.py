@@ -81,3 +81,37 @@ def test_largest_evaluates_few_states():
     finally:
         np.linalg.eigvalsh = eig
     assert sum(calls) < 300
+
+
+@pytest.mark.parametrize("r", [2, 3, 6, 7])
+def test_low_rank_stack_equals_dense(r):
+    """H_i = H0 + U Z_i + Z_iᵀ Uᵀ held as LowRank: its matrices, its r×r Schur-complement
+    Cholesky tests and the maxima of largest agree with the dense stack (and eigvalsh)."""
+    rng = np.random.default_rng(100 + r)
+    d, B = 2 * r, 2500
+    H0 = rng.standard_normal((d, d))
+    H0 = H0 + H0.T
+    U = np.triu(rng.standard_normal((d, d)) + 3 * np.eye(d))[:, r:]  # like Lᵀ[:, n:]: rank r
+    Z = 0.3 * rng.standard_normal((B, r, d))
+    lr = sp.LowRank(H0, U, Z)
+    UZ = U @ Z
+    H = H0 + UZ + np.swapaxes(UZ, 1, 2)
+    idx = np.arange(0, B, 7)
+    np.testing.assert_allclose(lr.full(idx), H[idx], rtol=0, atol=1e-12 * np.abs(H).max())
+    mu = np.linalg.eigvalsh(H)[:, -1]
+    for t in np.quantile(mu, [0.0, 0.3, 0.7, 1.0]) + [-1.0, 0.0, 0.0, 1e-3]:
+        C = t * np.eye(d)
+        want = mu < t
+        clear = np.abs(mu - t) > 1e-9
+        for got in (lr.below(C), lr.subset(idx).below(C), lr.below(C, idx)):
+            ref, ok = (want, clear) if len(got) == B else (want[idx], clear[idx])
+            assert np.array_equal(got[ok], ref[ok])
+    Qm = np.linalg.qr(rng.standard_normal((d, d)))[0]
+    L = np.linalg.cholesky(Qm @ np.diag(np.geomspace(1.0, 20.0, d)) @ Qm.T)
+    for shift, Lk, k in ((0.0, None, 8), (1.5, L, 1), (0.0, L, 1)):
+        S = H + shift * np.eye(d)
+        brute = np.linalg.eigvalsh(S if Lk is None else Lk @ S @ Lk.T)[:, -1]
+        vals, at = sp.largest(lr, k, shift, Lk)
+        tol = 1e-10 * (1 + np.abs(brute).max())
+        np.testing.assert_allclose(vals, np.sort(brute)[::-1][:k], rtol=0, atol=tol)
+        np.testing.assert_allclose(brute[at], vals, rtol=0, atol=tol)

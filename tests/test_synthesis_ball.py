@@ -222,6 +222,25 @@ def test_finger_edu_ball_design_certified_and_verified(finger):
     assert v.true_rate >= d.alpha
 
 
+def test_ball_membership_in_verify_matches_the_spectral_norm(finger):
+    """verify's mass_inside (two Cholesky tests of δI ∓ D) is ‖M0^{-1/2}(M − M0)M0^{-1/2}‖₂ < δ
+    recomputed with numpy's matrix 2-norm; δ is set to the median norm of the sampled states
+    so that both answers occur."""
+    import dataclasses
+    from ctpdc.verification import evaluate
+    r, dom, b, d = finger
+    q, v, qd, vd = dom.sample(200, np.random.default_rng(12))
+    W = np.asarray(b.inv_sqrt(), float)
+    M0 = np.asarray(b.M0, float).reshape(r.n, r.n)
+    norms = np.array([np.linalg.norm(W @ (r.mass_matrix(x) - M0) @ W, 2) for x in q])
+    delta = float(np.median(norms))
+    small = dataclasses.replace(d, mass_model=dataclasses.replace(b, delta=delta))
+    got = evaluate(small, r, q, v, qd, vd).mass_inside
+    clear = np.abs(norms - delta) > 1e-9
+    assert np.array_equal(got[clear], (norms < delta)[clear])
+    assert 50 < np.count_nonzero(got) < 150
+
+
 # -- (4) the paper's RR settings with the ball forced -----------------------------------------
 def test_rr_ball_forced_feasible_at_paper_settings(rr_ball):
     r = ctpdc.load_robot("rr")

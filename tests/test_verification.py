@@ -181,6 +181,57 @@ def test_real_design_values_match_hand_recomputation(rr, rr_designs):
                 assert vals.model_decay[b] == pytest.approx(ref["true_decay"], abs=1e-8)
 
 
+def test_descriptor_model_check_uses_the_mass_models_reconstruction(rr, rr_designs):
+    """The model loop of a descriptor design is diag(I, M̃⁻¹)(A(θ) + B F) with M̃ = M_c + Σ φ_l H_l
+    the mass model's reconstruction: equal to the true loop when M̃ = M (rr's exact model),
+    and recomputed by hand when the reconstruction is shifted on purpose."""
+    d = rr_designs["descriptor"]
+    mm = d.mass_model
+    shifted = dataclasses.replace(d, mass_model=dataclasses.replace(mm, M_const=mm.M_const + 0.05 * np.eye(2)))
+    rng = np.random.default_rng(23)
+    q, v, qd, vd = d.domain.sample(5, rng)
+    vals = evaluate(shifted, rr, q, v, qd, vd)
+    n = rr.n
+    for b in range(5):
+        f = ctpdc.factorize(rr, q[b], v[b], qd[b], vd[b])
+        theta = d.model.parameters(f.N1, f.N2)
+        Acl = np.block([[np.zeros((n, n)), np.eye(n)], [-f.N1, -f.N2]])
+        Acl[n:] += np.asarray(d.gain(theta))
+        M = rr.mass_matrix(q[b])
+        Mm = shifted.mass_model.M_const + np.tensordot(np.asarray(mm.parameters(M[None]))[0], mm.H, axes=1)
+        assert np.abs(Mm - M).max() > 0.04  # the model is wrong on purpose
+        X = sla.block_diag(np.eye(n), np.linalg.inv(Mm)) @ Acl
+        H = d.P @ X + (d.P @ X).T
+        ref = np.linalg.eigvalsh(H + 2 * d.alpha * d.P).max()
+        assert vals.model_decay[b] == pytest.approx(ref, abs=1e-9 * (1 + abs(ref)))
+        assert vals.model_decay[b] != pytest.approx(vals.true_decay[b], abs=1e-6)
+
+
+@pytest.mark.parametrize("name", ["rr", "panda"])
+def test_kernel_parameter_maps_equal_the_models(name, rr, panda, rr_designs):
+    """The kernel's gather/scatter forms of θ(N1, N2) and of A(θ)'s lower block equal
+    ConvexModel.parameters and ConvexModel.A, and a model whose L mixes entries (no
+    gather form) still goes through ConvexModel.parameters."""
+    from ctpdc.verification import _Kernel
+    robot = {"rr": rr, "panda": panda}[name]
+    designs = [cancelling_design(robot)] + ([rr_designs["descriptor"]] if name == "rr" else [])
+    rng = np.random.default_rng(31)
+    n = robot.n
+    for d in designs:
+        k = _Kernel(d, robot)
+        assert k._gather is not None and k._scatter is not None
+        N1, N2 = rng.standard_normal((2, 50, n, n))
+        theta = k.parameters(N1, N2)
+        np.testing.assert_allclose(theta, d.model.parameters(N1, N2), rtol=1e-13, atol=1e-12)
+        low = k.model_lower(theta).reshape(50, n, 2 * n)
+        np.testing.assert_allclose(low, d.model.A(theta)[:, n:], rtol=1e-13, atol=1e-12)
+        mixed = dataclasses.replace(d.model, L=d.model.L + 0.01 * np.roll(d.model.L, 1, axis=1))
+        km = _Kernel(SimpleNamespace(**{**vars(d), "model": mixed}) if isinstance(d, SimpleNamespace)
+                     else dataclasses.replace(d, model=mixed), robot)
+        assert km._gather is None
+        np.testing.assert_allclose(km.parameters(N1, N2), mixed.parameters(N1, N2), rtol=1e-13, atol=1e-12)
+
+
 # ------------------------------------------------------------------ the check can fail
 def test_wrong_design_reports_violations(rr):
     """Gains scaled down by 100: the nearly open loop cannot decay at α = 0.5."""
@@ -267,16 +318,20 @@ def test_vertex_gains_batched_equal_model_weights(rr):
 
 
 # ------------------------------------------------------------------ counts, seeding, determinism
-def test_theta_outside_count_matches_independent_count(rr):
+@pytest.mark.parametrize("name", ["rr", "panda"])
+def test_theta_outside_count_matches_independent_count(name, rr, panda):
     """A model with bounds shrunk to 60 %: the count of θ outside the box equals a count
-    made from the same per-chunk seeds with ctpdc.factorize."""
+    made from the same per-chunk seeds with ctpdc.factorize, and the violations, worst
+    values and smallest rate equal those of every state evaluated in full (Panda: the
+    tests of verify's low-rank Schur complements)."""
+    rr = {"rr": rr, "panda": panda}[name]
     design = cancelling_design(rr, shrink=0.6)
     samples, seed = CHUNK + 300, 5
     res = verify(design, rr, samples=samples, seed=seed, adversarial=False, n_jobs=1)
     count, viol, worst, rate = 0, 0, {}, np.inf
     for c, size in ((0, CHUNK), (1, 300)):
         q, v, qd, vd = design.domain.sample(size, np.random.default_rng([seed, c]))
-        for b in range(0, size, 7):  # every 7th state recomputed fully: same decisions
+        for b in range(0, size, 7 if name == "rr" else 97):  # recomputed fully: same decisions
             f = ctpdc.factorize(rr, q[b], v[b], qd[b], vd[b])
             th = design.model.parameters(f.N1, f.N2)
             assert bool(design.model.in_domain(th)) == bool(
@@ -291,7 +346,7 @@ def test_theta_outside_count_matches_independent_count(rr):
         rate = min(rate, vals.true_rate.min())
     assert res.theta_outside == count > 0
     assert res.true_decay.violations == viol
-    for key, val in worst.items():  # verify's shortcut (λ bounds from μ) finds the same maxima
+    for key, val in worst.items():  # verify's Cholesky proofs find the same maxima
         assert getattr(res, key).worst == pytest.approx(val, abs=1e-9 * (1 + abs(val))), key
     assert res.true_rate == pytest.approx(rate, abs=1e-9)
     assert res.theta_excess > 0
