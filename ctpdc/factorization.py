@@ -17,7 +17,7 @@ is far below the estimate, which is that of the m-node rule.
 from __future__ import annotations
 
 import math
-from operator import itemgetter, mul, sub
+from operator import sub
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -56,9 +56,9 @@ def initial_nodes(dq: np.ndarray) -> int:
 
 
 def _nodes_for(travel: float) -> int:
-    """:func:`initial_nodes` from the travel Σ|Δq_j| [rad]."""
+    """:func:`initial_nodes` from the travel Σ|Δq_j| ≥ 0 [rad]: between 6 and MAX_NODES // 2."""
     # fitted on rr, ur5, panda, xarm7: m ≈ 0.2–0.3 ω + 5–7 reaches 1e-11, ω = 2 Σ|Δq_j|
-    return int(min(MAX_NODES // 2, max(4, math.ceil(0.5 * travel + 6))))
+    return min(MAX_NODES // 2, 6 + math.ceil(0.5 * travel))
 
 
 def _next_nodes(m: int) -> int:
@@ -182,9 +182,6 @@ class _Integrator:
         self.Gv = np.lib.stride_tricks.as_strided(
             self.G, shape=(2, n, n), strides=(8 * self.nn * n, 8 * (self.nn + 1), 8 * n))
         self.q, self.v, self.q_d, self.v_d = (self.x[i * n:(i + 1) * n] for i in range(4))
-        # row i of [N1 N2] as entries of a record (vec N1, vec N2), rows first
-        self.rows = [itemgetter(*range(i * n, i * n + n), *range(self.nn + i * n, self.nn + i * n + n))
-                     for i in range(n)]
         self.cap = 0
         self.datas: list = []
         self.views: list = []
@@ -289,25 +286,28 @@ class _Integrator:
         if not math.isfinite(sum(xl)):  # inf − inf and nan are caught; an overflow is checked again
             self._name_non_finite()
         n = self.n
-        bl = None  # rule m2's record as a list, when the first pass gives it
         if nodes is not None:
             b = self._run(self._plan((nodes,)))[0]
             m, est, evals = nodes, math.nan, nodes
         else:
-            m = min(_nodes_for(sum(map(abs, map(sub, xl[2 * n:3 * n], xl[:n])))), max(2, (2 * max_nodes) // 3))
-            m2 = min(_next_nodes(m), max_nodes)
+            m = _nodes_for(sum(map(abs, map(sub, xl[2 * n:3 * n], xl[:n]))))
+            if max_nodes == MAX_NODES:
+                plan = self._pairs[m] or self._pair(m)
+                m2 = plan[2] - m
+            else:
+                m = min(m, max(2, (2 * max_nodes) // 3))
+                m2 = min(_next_nodes(m), max_nodes)
+                plan = self._plan((m, m2))
             # _run(plan), inlined: this loop is the hot path that benchmarks/factorization.py times
-            S, W, T, X, datas, qs, vs, views = (self._pairs[m] or self._pair(m) if max_nodes == MAX_NODES
-                                                else self._plan((m, m2)))
+            S, W, T, X, datas, qs, vs, views = plan
             np.matmul(S, self.x2, out=X)
             model, zero, rnea_d = self.model, self.zero, pin.computeRNEADerivatives
             for data, qk, vk in zip(datas, qs, vs):
                 rnea_d(model, data, qk, vk, zero)
-            R = W @ np.ndarray((T, self.nn2), buffer=b"".join(views))  # rows: rule m2, rule m2 − rule m
+            R = W @ np.frombuffer(b"".join(views)).reshape(T, self.nn2)  # rows: rule m2, rule m2 − rule m
             if self.nn2 <= 32:  # Python's max beats two numpy reductions on short rows
                 rb, rdiff = R.tolist()
                 est = max(map(abs, rdiff)) / (max(map(abs, rb)) + 1.0)
-                bl = rb
             else:
                 d, a = np.abs(R).max(1).tolist()
                 est = a / (d + 1.0)
@@ -317,7 +317,7 @@ class _Integrator:
                 c = self._run(self._plan((m2,)))[0]
                 evals += m2
                 est = float(np.abs(c - b).max() / (np.abs(c).max() + 1.0))
-                b, m, bl = c, m2, None
+                b, m = c, m2
         ok = nodes is not None or est <= tol
         dq, dv = self.dq, self.dv  # row 0 of the states matmul
         if self.transposed:
@@ -334,9 +334,6 @@ class _Integrator:
             # the damping D dv, in both dN and N2 dv, cancels in the residual
             if self.transposed:
                 res = math.hypot(*(dN - N1 @ dq - (N2 - self.robot._D) @ dv).tolist())
-            elif bl is not None:  # short rows: N1 e + N2 ė in Python from the record's rows
-                dxl = list(map(sub, xl[2 * n:], xl[:2 * n]))
-                res = math.hypot(*map(sub, dN.tolist(), [sum(map(mul, g(bl), dxl)) for g in self.rows]))
             else:
                 self.Gv[...] = self.dxb
                 res = math.hypot(*(dN - b @ self.G).tolist())
