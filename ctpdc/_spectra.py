@@ -90,15 +90,19 @@ class LowRank:
     inertia). Verify's loops have r = d/2; H_i itself is formed only for :meth:`full`.
     """
 
-    def __init__(self, H0: np.ndarray, U: np.ndarray, Z: np.ndarray):
+    def __init__(self, H0: np.ndarray, U: np.ndarray, Z: np.ndarray, right: np.ndarray | None = None):
+        """Z (B, r, d'), and Z_i = Z_i · right (d', d) when ``right`` is given (one product with
+        right·Q instead of two passes over the stack)."""
         d, r = U.shape
-        self.d, self.r, self.H0, self.U, self.Z = d, r, H0, U, Z
+        self.d, self.r, self.H0, self.U, self.Z, self.right = d, r, H0, U, Z, right
         N = np.linalg.qr(U, mode="complete")[0][:, r:]
-        self.Q = np.hstack([N, U @ np.linalg.inv(U.T @ U)])
-        self.H0q = self.Q.T @ H0 @ self.Q
+        Q = np.hstack([N, U @ np.linalg.inv(U.T @ U)])
+        self.Q = Q
+        self.H0q = Q.T @ H0 @ Q
         B = Z.shape[0]
-        V = (Z.reshape(B * r, d) @ self.Q).reshape(B, r, d)
-        self.V1 = np.ascontiguousarray(V[:, :, :d - r])
+        RQ = Q if right is None else right @ Q
+        V = (Z.reshape(B * r, -1) @ RQ).reshape(B, r, d)
+        self.V1 = V[:, :, :d - r]
         V2 = V[:, :, d - r:]
         self.V2s = V2 + np.swapaxes(V2, 1, 2)
 
@@ -107,7 +111,8 @@ class LowRank:
 
     def full(self, idx) -> np.ndarray:
         """H[idx] (len(idx), d, d), formed."""
-        UZ = self.U @ self.Z[idx]
+        Z = self.Z[idx] if self.right is None else self.Z[idx] @ self.right
+        UZ = self.U @ Z
         return self.H0 + UZ + np.swapaxes(UZ, 1, 2)
 
     def subset(self, idx) -> "LowRank":

@@ -65,6 +65,8 @@ NODE_TOL = 1e-10
 NODE_LADDER = (4, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48, 56, 64, 80, 96, 112, 128, 160, 192, 256)
 #: Largest rows (state × node) of derivative buffers held at once.
 _BLOCK_ROWS = 40000
+#: Relative difference up to which the model's M̃ and constant entries are taken for the true ones.
+_SAME_LOOP = 1e-14
 #: From this many joints on, verify's Cholesky tests use the loops' low-rank structure (n×n).
 _LOWRANK_N = 3
 #: Data objects per robot that verify's loops cycle through (one call per Data per round).
@@ -388,6 +390,7 @@ class _Kernel:
                              "(shared/DESIGN.md §4); the design file is corrupt")
         self.A_low, self.G_low = Ac[n:].reshape(-1), G[:, n:].reshape(p, -1)  # A(θ)'s lower block
         self._sparse_maps(model)
+        self._exact = self._exactness(model)
         self.inertia = design.inertia
         self.mass_model = getattr(design, "mass_model", None) if design.inertia == "descriptor" else None
         self.ball = getattr(self.mass_model, "kind", None) == "ball"
@@ -401,6 +404,8 @@ class _Kernel:
             self.H_pinv = np.linalg.pinv(self.H.reshape(len(self.H), -1))
         self.damping = np.array(robot.damping, float) if np.any(robot.damping != 0) else None
         self.nodes = None  # set by verify / evaluate
+        iu = np.triu_indices(n, 1)
+        self._triangles = (iu[0] * n + iu[1], iu[1] * n + iu[0])  # flat (i, j) above and (j, i) below
         self._one_data = robot.n >= _ONE_DATA_N
 
     def _sparse_maps(self, model):
@@ -422,6 +427,30 @@ class _Kernel:
         if p and np.all(nz <= 1):  # each entry of the block moved by one θ_k at most: a gather
             kj = np.argmax(self.G_low != 0, axis=0)  # (n·2n,), 0 where no θ_k moves the entry
             self._scatter = (kj, self.G_low[kj, np.arange(len(kj))], self.A_low)
+
+    def _exactness(self, model):
+        """(NN columns, values) of the lower block's constant entries if the model's scheduled
+        entries are exactly −N (A_low_j = a_j + Σ_k G_kj (c_k − Σ_e L_ke N_e), composed once);
+        None if some scheduled entry is another function of N (a reduced parametrization)."""
+        n, nn = self.n, self.n * self.n
+        Lm = np.asarray(model.L, float)
+        e = np.asarray(model.entries, int).reshape(-1, 3)
+        coef = np.zeros((n * 2 * n, 2 * nn))  # A_low as a linear map of NN = (vec N1, vec N2) ...
+        if self.p:
+            np.add.at(coef.T, e[:, 0] * nn + e[:, 1] * n + e[:, 2], -(self.G_low.T @ Lm).T)
+            off = self.A_low + self.G_low.T @ np.asarray(model.c, float)  # ... plus an offset
+        else:
+            off = self.A_low.copy()
+        j = np.arange(n * 2 * n)
+        i, c = j // (2 * n), j % (2 * n)
+        f = (c >= n) * nn + i * n + c % n  # the true entry −NN[:, f_j] of column j
+        want = np.zeros_like(coef)
+        want[j, f] = -1.0
+        sched = np.any(coef != 0, axis=1)
+        tol = 1e-12 * (1.0 + np.abs(off).max())
+        if np.abs(coef[sched] - want[sched]).max(initial=0.0) > 1e-12 or np.abs(off[sched]).max(initial=0.0) > tol:
+            return None
+        return f[~sched], off[~sched]
 
     def parameters(self, N1, N2) -> np.ndarray:
         """θ (B, p) of the design's model at factorizations N1, N2 (B, n, n)."""
@@ -533,10 +562,14 @@ class _Kernel:
                 for data, qk, _ in qrounds[full][:rest]:
                     crba(model, data, qk)
                 Mparts.append(join(vm[:rest]))
-        M = np.frombuffer(join(Mparts)).reshape(B, n, n) if B else np.empty((0, n, n))
+        M = np.frombuffer(join(Mparts)).reshape(B, nn) if B else np.empty((0, nn))
+        M = M.copy()  # crba fills the upper triangle (the lower one, read column-major): mirror it
+        up, lo = self._triangles
         if tm:
-            M = np.swapaxes(M, 1, 2)
-        M = np.triu(M) + np.swapaxes(np.triu(M, 1), 1, 2)  # crba fills the upper triangle
+            M[:, up] = M[:, lo]
+        else:
+            M[:, lo] = M[:, up]
+        M = M.reshape(B, n, n)
         N1, N2 = N[:, 0], N[:, 1]
         if self.damping is not None:
             N2 = N2 + np.diag(self.damping)
@@ -634,10 +667,9 @@ class _Kernel:
         X = Minv @ K
         if not model:
             return X, None, theta, inside, None
-        Km = self.model_lower(theta).reshape(B, n, 2 * n) + BF  # the model's A(θ) + B F
         mass_inside = None
+        Mm_inv = Minv  # the inverse of the design's model of M(q)
         if self.inertia == "descriptor":
-            Mm_inv = Minv  # the inverse of the design's model of M(q)
             mm = self.mass_model
             if self.ball:  # the ball contains the real M(q) where mass_inside: the model check uses it
                 D = self.ball_Wi @ (M - self.ball_M0) @ self.ball_Wi
@@ -652,10 +684,26 @@ class _Kernel:
                 lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
                 mass_inside = np.all((phi >= lo) & (phi <= hi), axis=-1)
                 Mm = self.M_const + np.tensordot(phi, self.H, axes=1)
-                if B and np.abs(Mm - M).max() > 1e-13 * np.abs(M).max():  # the reconstruction is not M
+                if B and np.abs(Mm - M).max() > _SAME_LOOP * np.abs(M).max():  # the reconstruction is not M
                     Mm_inv = np.linalg.inv(Mm)
+            if Mm_inv is Minv and self._exact_A(N1, N2):
+                return X, X, theta, inside, mass_inside  # the model's loop is the true loop
+        Km = self.model_lower(theta).reshape(B, n, 2 * n) + BF  # the model's A(θ) + B F
+        if self.inertia == "descriptor":
             Km = Mm_inv @ Km
         return X, Km, theta, inside, mass_inside
+
+    def _exact_A(self, N1, N2) -> bool:
+        """The model's A(θ(N1, N2)) equals [[0, I], [−N1, −N2]] at every state given (to
+        :data:`_SAME_LOOP`): its scheduled entries reproduce −N exactly (checked once, on the
+        composition of θ(·) and A(·)) and its constant entries equal the states' ones."""
+        if self._exact is None:
+            return False
+        cols, vals = self._exact
+        B, nn = len(N1), self.n * self.n
+        NN = np.concatenate([N1.reshape(B, nn), N2.reshape(B, nn)], axis=1)
+        return not len(cols) or bool(np.abs(NN[:, cols] + vals).max()
+                                     <= _SAME_LOOP * (np.abs(NN).max() + 1.0))
 
     def matrices(self, N1, N2, M, model: bool = True):
         """He(P D (A + B F)) for the true loop and the model (None when ``model`` is
@@ -674,20 +722,23 @@ class _Kernel:
         (:class:`ctpdc._spectra.Dense` (B, 2n, 2n), or from :data:`_LOWRANK_N` joints on
         :class:`ctpdc._spectra.LowRank`), and θ, θ inside the box, φ(M) inside the mass box.
         With H = P A + Aᵀ P, Ĥ = Y + Yᵀ for Y = Lᵀ A L⁻ᵀ = C0 + U Z, U = Lᵀ[:, n:], Z = X L⁻ᵀ
-        (X the loop's lower block); λ_max(Ĥ) is μ of :meth:`rate`, and H = L Ĥ Lᵀ."""
+        (X the loop's lower block); λ_max(Ĥ) is μ of :meth:`rate`, and H = L Ĥ Lᵀ. Where
+        :meth:`loops` finds the model's loop equal to the true one (descriptor designs whose
+        A(θ) and M̃ are exact), both stacks are the same object."""
         X, Xm, theta, inside, mass_inside = self.loops(N1, N2, M)
         n, Lit, U = self.n, self.Linv.T, self.Lt[:, self.n:]
         B = X.shape[0]
         out = []
-        for A in (X, Xm):  # Lᵀ [[0, I], [A]] L⁻ᵀ = C0 + Lᵀ[:, n:] (A L⁻ᵀ), C0 = [0 | Lᵀ[:, :n]] L⁻ᵀ
-            Z = (A.reshape(B * n, 2 * n) @ Lit).reshape(B, n, 2 * n)
+        for A in (X, Xm) if Xm is not X else (X,):  # Xm is X: the model reproduces the true loop
+            # Lᵀ [[0, I], [A]] L⁻ᵀ = C0 + Lᵀ[:, n:] (A L⁻ᵀ), C0 = [0 | Lᵀ[:, :n]] L⁻ᵀ
             if n >= _LOWRANK_N:
-                out.append(LowRank(self.C0 + self.C0.T, U, Z))
+                out.append(LowRank(self.C0 + self.C0.T, U, A, right=Lit))
             else:
+                Z = (A.reshape(B * n, 2 * n) @ Lit).reshape(B, n, 2 * n)
                 Y = U @ Z
                 Y += self.C0
                 out.append(Dense(Y + np.swapaxes(Y, 1, 2)))
-        return out[0], out[1], theta, inside, mass_inside
+        return out[0], out[-1], theta, inside, mass_inside
 
     def rate(self, H):
         """μ = max over ē of (ēᵀHē)/(ēᵀPē) = λ_max(L⁻¹ H L⁻ᵀ), P = L Lᵀ; (B,). V̇ ≤ μ V at the state,
@@ -830,8 +881,9 @@ def _block_part(kernel, robot, Q, V, Qd, Vd):
     X = np.concatenate([Q, V, Qd, Vd], axis=1)
     part = {}
     rate = []
-    for side, H, keep in (("true", Ht, KEEP), ("model", Hm, 1)):
-        decay, plain, (mu, top) = kernel.extremes(H, keep)
+    checks = {"true": kernel.extremes(Ht, KEEP)}
+    checks["model"] = checks["true"] if Hm is Ht else kernel.extremes(Hm, 1)  # Hm is Ht: the same loop
+    for side, (decay, plain, (mu, top)) in checks.items():
         for cond, (lam, i, viol) in (("decay", decay), ("plain", plain)):
             part[f"{side}_{cond}"] = (lam, X[i], viol)
         rate.append(float(-0.5 * mu[0]))

@@ -232,6 +232,43 @@ def test_kernel_parameter_maps_equal_the_models(name, rr, panda, rr_designs):
         np.testing.assert_allclose(km.parameters(N1, N2), mixed.parameters(N1, N2), rtol=1e-13, atol=1e-12)
 
 
+def test_model_loop_is_the_true_loop_only_where_the_model_is_exact(rr, rr_designs):
+    """rr's descriptor model reproduces A(q̄) and M(q) exactly, so verify takes its loop for
+    the true one; with a constant entry of A(θ) moved, or a scheduled coefficient scaled,
+    the model's loop is computed and equals the hand recomputation from ConvexModel.A."""
+    from ctpdc.verification import _Kernel
+    d = rr_designs["descriptor"]
+    q, v, qd, vd = d.domain.sample(6, np.random.default_rng(41))
+    k = _Kernel(d, rr)
+    k.nodes = choose_nodes(rr, d.domain)[0]
+    X, Xm = k.loops(*k.dynamics(rr, q, v, qd, vd))[:2]
+    assert Xm is X
+    n = rr.n
+    const = k._exact[0][0]  # a constant entry of A's lower block, as a flat (vec N1, vec N2) index
+    row, col = (const % (n * n)) // n, n * (const // (n * n)) + const % n
+    Ac = d.model.A_const.copy()
+    Ac[n + row, col] += 0.5
+    G = d.model.G.copy()
+    G[0] *= 1.01
+    for model in (dataclasses.replace(d.model, A_const=Ac), dataclasses.replace(d.model, G=G)):
+        dd = dataclasses.replace(d, model=model)
+        kk = _Kernel(dd, rr)
+        kk.nodes = k.nodes
+        X2, Xm2 = kk.loops(*kk.dynamics(rr, q, v, qd, vd))[:2]
+        assert Xm2 is not X2 and np.abs(Xm2 - X2).max() > 1e-3
+        vals = evaluate(dd, rr, q, v, qd, vd)
+        for b in range(6):
+            f = ctpdc.factorize(rr, q[b], v[b], qd[b], vd[b])
+            theta = model.parameters(f.N1, f.N2)
+            Am = np.array(model.A(theta), float)
+            Am[n:] += np.asarray(dd.gain(theta))
+            Xh = sla.block_diag(np.eye(n), np.linalg.inv(rr.mass_matrix(q[b]))) @ Am
+            H = dd.P @ Xh + (dd.P @ Xh).T
+            ref = np.linalg.eigvalsh(H + 2 * dd.alpha * dd.P).max()
+            assert vals.model_decay[b] == pytest.approx(ref, abs=1e-9 * (1 + abs(ref)))
+    assert _Kernel(dataclasses.replace(d, model=dataclasses.replace(d.model, G=G)), rr)._exact is None
+
+
 # ------------------------------------------------------------------ the check can fail
 def test_wrong_design_reports_violations(rr):
     """Gains scaled down by 100: the nearly open loop cannot decay at α = 0.5."""
