@@ -33,6 +33,10 @@ chosen once per run on pilot states (random and extreme segments of Ω) by
 comparing m and 2m nodes; the adversarial worst state is re-evaluated with
 the adaptive :func:`ctpdc.factorize`. Per state the work is m calls of
 Pinocchio's RNEA derivatives and one crba; everything else is batched numpy.
+The worst values, violation counts and smallest rates of a chunk come from
+batched Cholesky tests (λ_max(S) < t exactly when t·I − S factorizes;
+:mod:`ctpdc._spectra`), with eigenvalues computed only at the states those
+tests cannot place below the running maximum; they are exact to rounding.
 """
 
 from __future__ import annotations
@@ -452,13 +456,17 @@ class _Kernel:
             return None
         return f[~sched], off[~sched]
 
-    def parameters(self, N1, N2) -> np.ndarray:
-        """θ (B, p) of the design's model at factorizations N1, N2 (B, n, n)."""
+    def parameters(self, N1, N2, NN=None) -> np.ndarray:
+        """θ (B, p) of the design's model at factorizations N1, N2 (B, n, n); NN: their rows
+        (vec N1, vec N2) (B, 2n²), when already formed."""
         if self._gather is None:
             return self.model.parameters(N1, N2)
         idx, scale, c = self._gather
+        return (self._rows_of(N1, N2) if NN is None else NN)[:, idx] * scale + c
+
+    def _rows_of(self, N1, N2) -> np.ndarray:
         B, nn = len(N1), self.n * self.n
-        return np.concatenate([N1.reshape(B, nn), N2.reshape(B, nn)], axis=1)[:, idx] * scale + c
+        return np.concatenate([N1.reshape(B, nn), N2.reshape(B, nn)], axis=1)
 
     def model_lower(self, theta) -> np.ndarray:
         """The lower block of the model's A(θ) (B, n·2n), rows first."""
@@ -657,7 +665,8 @@ class _Kernel:
         where the design's mass model reproduces M(q) (the mass ball, and polytopes whose
         reconstruction equals M to rounding)."""
         n, B = self.n, len(M)
-        theta = self.parameters(N1, N2)
+        NN = self._rows_of(N1, N2)
+        theta = self.parameters(N1, N2, NN)
         inside = self.model.in_domain(theta)
         BF = self.gains(theta)
         K = BF.copy()
@@ -686,22 +695,21 @@ class _Kernel:
                 Mm = self.M_const + np.tensordot(phi, self.H, axes=1)
                 if B and np.abs(Mm - M).max() > _SAME_LOOP * np.abs(M).max():  # the reconstruction is not M
                     Mm_inv = np.linalg.inv(Mm)
-            if Mm_inv is Minv and self._exact_A(N1, N2):
+            if Mm_inv is Minv and self._exact_A(NN):
                 return X, X, theta, inside, mass_inside  # the model's loop is the true loop
         Km = self.model_lower(theta).reshape(B, n, 2 * n) + BF  # the model's A(θ) + B F
         if self.inertia == "descriptor":
             Km = Mm_inv @ Km
         return X, Km, theta, inside, mass_inside
 
-    def _exact_A(self, N1, N2) -> bool:
-        """The model's A(θ(N1, N2)) equals [[0, I], [−N1, −N2]] at every state given (to
-        :data:`_SAME_LOOP`): its scheduled entries reproduce −N exactly (checked once, on the
-        composition of θ(·) and A(·)) and its constant entries equal the states' ones."""
+    def _exact_A(self, NN) -> bool:
+        """The model's A(θ) equals [[0, I], [−N1, −N2]] at every state given by its rows NN =
+        (vec N1, vec N2) (B, 2n²) (to :data:`_SAME_LOOP`): its scheduled entries reproduce −N
+        exactly (checked once, on the composition of θ(·) and A(·)) and its constant entries
+        equal the states' ones."""
         if self._exact is None:
             return False
         cols, vals = self._exact
-        B, nn = len(N1), self.n * self.n
-        NN = np.concatenate([N1.reshape(B, nn), N2.reshape(B, nn)], axis=1)
         return not len(cols) or bool(np.abs(NN[:, cols] + vals).max()
                                      <= _SAME_LOOP * (np.abs(NN).max() + 1.0))
 
