@@ -26,6 +26,11 @@ import pinocchio as pin
 
 from .errors import InputError
 
+try:  # the hot path's sums, estimate and residual in C (built by pip install when a compiler is there)
+    from . import _kernels
+except ImportError:  # pragma: no cover - built without a C compiler: the numpy path
+    _kernels = None
+
 __all__ = ["Factorization", "FactorizationBatch", "factorize", "factorize_batch", "gauss_legendre",
            "initial_nodes"]
 
@@ -161,7 +166,9 @@ class _Integrator:
     but Pinocchio calls; the derivative matrices of all nodes are then gathered
     in one ``bytes.join`` of flat memoryviews of Pinocchio's own buffers (they do
     not move between calls). Measured on rr this beats copying out of one Data
-    after each call (benchmarks/factorization.py).
+    after each call (benchmarks/factorization.py). With :mod:`ctpdc._kernels` (C,
+    built at install) the gather, both quadrature sums, the error estimate and the
+    residual are two calls on those views; without it, numpy does them.
     """
 
     def __init__(self, robot):
@@ -239,6 +246,10 @@ class _Integrator:
         rnea_d = pin.computeRNEADerivatives
         for data, qk, vk in zip(datas, qs, vs):
             rnea_d(model, data, qk, vk, zero)
+        if _kernels is not None and not self.transposed:
+            R = np.empty((len(W), self.nn2))
+            _kernels.rule_sums(views, W, R, self.nn)
+            return R
         return W @ np.ndarray((T, self.nn2), buffer=b"".join(views))
 
     def _split(self, b):
@@ -282,6 +293,7 @@ class _Integrator:
         """One straight-line pass in the common case (the first pair of rules meets
         ``tol``): this is the hot path."""
         self.load(q, v, q_d, v_d)
+        kernels = _kernels if not self.transposed else None
         xl = self.x.tolist()
         if not math.isfinite(sum(xl)):  # inf − inf and nan are caught; an overflow is checked again
             self._name_non_finite()
@@ -304,13 +316,19 @@ class _Integrator:
             model, zero, rnea_d = self.model, self.zero, pin.computeRNEADerivatives
             for data, qk, vk in zip(datas, qs, vs):
                 rnea_d(model, data, qk, vk, zero)
-            R = W @ np.frombuffer(b"".join(views)).reshape(T, self.nn2)  # rows: rule m2, rule m2 − rule m
-            if self.nn2 <= 32:  # Python's max beats two numpy reductions on short rows
-                rb, rdiff = R.tolist()
-                est = max(map(abs, rdiff)) / (max(map(abs, rb)) + 1.0)
-            else:
-                d, a = np.abs(R).max(1).tolist()
+            # rows of R: rule m2, rule m2 − rule m
+            if kernels is not None:
+                R = np.empty((2, self.nn2))
+                d, a = kernels.rule_sums(views, W, R, self.nn)  # max |row|
                 est = a / (d + 1.0)
+            else:
+                R = W @ np.frombuffer(b"".join(views)).reshape(T, self.nn2)
+                if self.nn2 <= 32:  # Python's max beats two numpy reductions on short rows
+                    rb, rdiff = R.tolist()
+                    est = max(map(abs, rdiff)) / (max(map(abs, rb)) + 1.0)
+                else:
+                    d, a = np.abs(R).max(1).tolist()
+                    est = a / (d + 1.0)
             b, m, evals = R[0], m2, m + m2
             while est > tol and m < max_nodes:
                 m2 = min(_next_nodes(m), max_nodes)
@@ -330,13 +348,18 @@ class _Integrator:
             N2 = N2 + self.robot._D
         if with_residual:
             model, data, zero, rnea = self.model, self.data, self.zero, pin.rnea
-            dN = rnea(model, data, self.q_d, self.v_d, zero) - rnea(model, data, self.q, self.v, zero)
+            tau_d, tau = rnea(model, data, self.q_d, self.v_d, zero), rnea(model, data, self.q, self.v, zero)
             # the damping D dv, in both dN and N2 dv, cancels in the residual
-            if self.transposed:
-                res = math.hypot(*(dN - N1 @ dq - (N2 - self.robot._D) @ dv).tolist())
+            if kernels is not None:
+                dN = np.empty(n)
+                res = kernels.residual(b, self.dx, tau_d, tau, dN)
             else:
-                self.Gv[...] = self.dxb
-                res = math.hypot(*(dN - b @ self.G).tolist())
+                dN = tau_d - tau
+                if self.transposed:
+                    res = math.hypot(*(dN - N1 @ dq - (N2 - self.robot._D) @ dv).tolist())
+                else:
+                    self.Gv[...] = self.dxb
+                    res = math.hypot(*(dN - b @ self.G).tolist())
             if damped:
                 dN += self.robot.damping * dv
         else:

@@ -24,3 +24,18 @@ def test_builtin_files_exist():
     for name, entry in ctpdc.builtin_robots().items():
         assert entry.path.is_file(), (name, entry.path)
     assert (example_robot_data_dir() / "ur_description").is_dir()
+
+
+def test_c_kernels_are_built_where_a_compiler_is():
+    """pip install builds ctpdc._kernels (optional in pyproject.toml); with a C compiler on the
+    machine a missing module means the build failed silently and factorize fell back to numpy."""
+    import shutil
+    import sysconfig
+
+    import pytest
+
+    import ctpdc.factorization as fz
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip(f"no C compiler ({cc}) on this machine")
+    assert fz._kernels is not None, "ctpdc._kernels is missing: reinstall with pip install -e '.[test]'"

@@ -1,0 +1,175 @@
+/* ctpdc._kernels: the post-processing of factorize's hot path in one call each.
+ *
+ * On a 2-joint arm one factorize call makes about 22 Pinocchio calls of 1.3 us;
+ * gathering their results, the two quadrature sums, the error estimate and the
+ * identity residual took about 20 numpy/Python operations of 0.3-1 us. These two
+ * functions do that arithmetic in C on the buffers Python already holds (buffer
+ * protocol only, no numpy C API). ctpdc.factorization falls back to numpy when
+ * this module is not built; tests compare both paths.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+/* A C-contiguous buffer of doubles of n items, or NULL with an exception. */
+static const double *doubles(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, const char *what) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0)
+        return NULL;
+    if (view->itemsize != (Py_ssize_t)sizeof(double) || view->format == NULL || strcmp(view->format, "d") != 0 ||
+        (n >= 0 && view->len != n * (Py_ssize_t)sizeof(double))) {
+        PyErr_Format(PyExc_ValueError, "_kernels: %s must hold %zd float64 values", what, n);
+        PyBuffer_Release(view);
+        return NULL;
+    }
+    return (const double *)view->buf;
+}
+
+/* rule_sums(views, W, out, L) -> tuple of max |out[i, :]|
+ *
+ * views: list of 2T memoryviews of L doubles, node k's records a_k = views[2k], b_k = views[2k + 1]
+ * W: (r, T) float64, C order; out: writable (r, 2L) float64, C order:
+ * out[i, :L] = sum_k W[i, k] a_k, out[i, L:] = sum_k W[i, k] b_k. NaN propagates to the maxima. */
+static PyObject *rule_sums(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4 || !PyList_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "rule_sums(views: list, W, out, L: int)");
+        return NULL;
+    }
+    Py_ssize_t L = PyLong_AsSsize_t(args[3]);
+    if (L == -1 && PyErr_Occurred())
+        return NULL;
+    Py_ssize_t nv = PyList_GET_SIZE(args[0]);
+    if (L <= 0 || nv <= 0 || nv % 2) {
+        PyErr_SetString(PyExc_ValueError, "rule_sums: L must be positive and views hold pairs");
+        return NULL;
+    }
+    Py_ssize_t T = nv / 2;
+    Py_buffer wb, ob;
+    const double *W = doubles(args[1], &wb, -1, 0, "W");
+    if (W == NULL)
+        return NULL;
+    Py_ssize_t r = wb.len / (Py_ssize_t)sizeof(double) / T;
+    if (r <= 0 || r * T * (Py_ssize_t)sizeof(double) != wb.len) {
+        PyErr_SetString(PyExc_ValueError, "rule_sums: W must have shape (r, T) for T = len(views) / 2");
+        PyBuffer_Release(&wb);
+        return NULL;
+    }
+    double *out = (double *)doubles(args[2], &ob, r * 2 * L, 1, "out");
+    if (out == NULL) {
+        PyBuffer_Release(&wb);
+        return NULL;
+    }
+    PyObject *res = NULL;
+    for (Py_ssize_t j = 0; j < r * 2 * L; j++)
+        out[j] = 0.0;
+    for (Py_ssize_t k = 0; k < nv; k++) {
+        PyObject *mv = PyList_GET_ITEM(args[0], k);
+        if (!PyMemoryView_Check(mv)) {
+            PyErr_SetString(PyExc_TypeError, "rule_sums: views must be memoryviews");
+            goto done;
+        }
+        Py_buffer *v = PyMemoryView_GET_BUFFER(mv);
+        if (v->len != L * (Py_ssize_t)sizeof(double) || !PyBuffer_IsContiguous(v, 'C')) {
+            PyErr_SetString(PyExc_ValueError, "rule_sums: every view must be L contiguous float64 values");
+            goto done;
+        }
+        const double *a = (const double *)v->buf;
+        Py_ssize_t off = (k % 2) * L, node = k / 2;
+        for (Py_ssize_t i = 0; i < r; i++) {
+            double w = W[i * T + node], *o = out + i * 2 * L + off;
+            for (Py_ssize_t j = 0; j < L; j++)
+                o[j] += w * a[j];
+        }
+    }
+    res = PyTuple_New(r);
+    if (res == NULL)
+        goto done;
+    for (Py_ssize_t i = 0; i < r; i++) {
+        double m = 0.0;
+        const double *o = out + i * 2 * L;
+        for (Py_ssize_t j = 0; j < 2 * L; j++) {
+            double x = fabs(o[j]);
+            if (x > m || x != x)
+                m = x;
+            if (m != m)
+                break;
+        }
+        PyObject *f = PyFloat_FromDouble(m);
+        if (f == NULL) {
+            Py_CLEAR(res);
+            goto done;
+        }
+        PyTuple_SET_ITEM(res, i, f);
+    }
+done:
+    PyBuffer_Release(&wb);
+    PyBuffer_Release(&ob);
+    return res;
+}
+
+/* residual(b, dx, tau_d, tau, dN) -> ||dN - N1 dq - N2 dv||_2, with dN = tau_d - tau written
+ *
+ * b: (2 n^2,) = (vec N1, vec N2), rows first; dx: (2n,) = (dq, dv); tau_d, tau: (n,); dN: writable (n,). */
+static PyObject *residual(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "residual(b, dx, tau_d, tau, dN)");
+        return NULL;
+    }
+    Py_buffer bb, xb, tdb, tb, db;
+    const double *td = doubles(args[2], &tdb, -1, 0, "tau_d");
+    if (td == NULL)
+        return NULL;
+    Py_ssize_t n = tdb.len / (Py_ssize_t)sizeof(double);
+    const double *b = NULL, *dx = NULL, *t = NULL;
+    double *dN = NULL;
+    PyObject *res = NULL;
+    if ((b = doubles(args[0], &bb, 2 * n * n, 0, "b")) == NULL)
+        goto fail_b;
+    if ((dx = doubles(args[1], &xb, 2 * n, 0, "dx")) == NULL)
+        goto fail_x;
+    if ((t = doubles(args[3], &tb, n, 0, "tau")) == NULL)
+        goto fail_t;
+    if ((dN = (double *)doubles(args[4], &db, n, 1, "dN")) == NULL)
+        goto fail_d;
+    double scale = 0.0, sum = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double d = td[i] - t[i], s = d;
+        dN[i] = d;
+        const double *r1 = b + i * n, *r2 = b + n * n + i * n;
+        for (Py_ssize_t j = 0; j < n; j++)
+            s -= r1[j] * dx[j] + r2[j] * dx[n + j];
+        /* scaled sum of squares, as hypot: no overflow */
+        double a = fabs(s);
+        if (a > scale) {
+            sum = 1.0 + sum * (scale / a) * (scale / a);
+            scale = a;
+        } else if (a > 0.0 || a != a) {
+            sum += (a / scale) * (a / scale);
+        }
+    }
+    res = PyFloat_FromDouble(scale * sqrt(sum));
+    PyBuffer_Release(&db);
+fail_d:
+    PyBuffer_Release(&tb);
+fail_t:
+    PyBuffer_Release(&xb);
+fail_x:
+    PyBuffer_Release(&bb);
+fail_b:
+    PyBuffer_Release(&tdb);
+    return res;
+}
+
+static PyMethodDef methods[] = {
+    {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
+     "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
+    {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,
+     "residual(b, dx, tau_d, tau, dN): ||dN - N1 dq - N2 dv||, dN = tau_d - tau written"},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kernels",
+                                    "C kernels of ctpdc.factorization's hot path (optional).", -1, methods,
+                                    NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&module); }

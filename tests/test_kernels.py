@@ -1,0 +1,104 @@
+"""ctpdc._kernels (factorize's hot path in C) against the numpy path it replaces."""
+
+import math
+
+import numpy as np
+import pytest
+
+import ctpdc
+import ctpdc.factorization as fz
+
+kern = pytest.importorskip("ctpdc._kernels", reason="ctpdc was built without a C compiler")
+
+
+def _both(robot, pairs, **kw):
+    """factorize with the C kernels, then with the numpy path, on the same pairs."""
+    c = [ctpdc.factorize(robot, *p, **kw) for p in pairs]
+    saved = fz._kernels
+    try:
+        fz._kernels = None
+        n = [ctpdc.factorize(robot, *p, **kw) for p in pairs]
+    finally:
+        fz._kernels = saved
+    return c, n
+
+
+@pytest.mark.parametrize("name", ["rr", "double_pendulum", "finger_edu", "ur5", "panda"])
+@pytest.mark.parametrize("kw", [{}, {"tol": 1e-14}, {"nodes": 7}])
+def test_kernels_equal_the_numpy_path(robots, name, kw):
+    """Same N1, N2, dN, node counts and evaluations; estimate and residual to rounding (the
+    sums run in another order). tol=1e-14 forces the refinement passes, nodes=7 the fixed
+    rule; double_pendulum and panda have joint damping."""
+    robot = robots[name]
+    rng = np.random.default_rng([len(name), len(kw)])
+    Q, V = robot.random_states(12, rng)
+    Qd, Vd = robot.random_states(12, rng)
+    c, n = _both(robot, list(zip(Q, V, Qd, Vd)), **kw)
+    for a, b in zip(c, n):
+        scale = 1.0 + max(np.abs(b.N1).max(), np.abs(b.N2).max())
+        np.testing.assert_allclose(a.N1, b.N1, rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(a.N2, b.N2, rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(a.dN, b.dN, rtol=0, atol=1e-13 * (1 + np.abs(b.dN).max()))
+        assert (a.nodes, a.evaluations, a.converged) == (b.nodes, b.evaluations, b.converged)
+        assert a.residual == pytest.approx(b.residual, abs=1e-12 * scale)
+        if "nodes" in kw:  # a fixed 7-node rule: the residual is what it is, the same on both paths
+            assert math.isnan(a.error_estimate) and math.isnan(b.error_estimate)
+        else:
+            assert a.error_estimate == pytest.approx(b.error_estimate, abs=1e-13)
+            assert a.relative_residual <= 1e-9
+
+
+def test_rule_sums_is_the_weighted_sum_and_its_row_maxima():
+    rng = np.random.default_rng(3)
+    T, L, r = 9, 8, 2
+    recs = rng.standard_normal((T, 2, L))
+    views = [memoryview(np.ascontiguousarray(recs[k, h])) for k in range(T) for h in range(2)]
+    W = rng.standard_normal((r, T))
+    out = np.empty((r, 2 * L))
+    got = kern.rule_sums(views, W, out, L)
+    want = W @ recs.reshape(T, 2 * L)
+    np.testing.assert_allclose(out, want, rtol=1e-14, atol=1e-14)
+    assert got == pytest.approx(tuple(np.abs(want).max(1)), rel=1e-14)
+    recs[4, 1, 3] = np.nan
+    views[9] = memoryview(np.ascontiguousarray(recs[4, 1]))
+    assert all(math.isnan(x) for x in kern.rule_sums(views, W, out, L))
+
+
+def test_residual_matches_numpy_without_overflow():
+    rng = np.random.default_rng(5)
+    n = 3
+    for mag in (1.0, 1e-200, 1e200):
+        b = rng.standard_normal(2 * n * n)
+        dx = rng.standard_normal(2 * n)
+        td, t = mag * rng.standard_normal(n), mag * rng.standard_normal(n)
+        dN = np.empty(n)
+        got = kern.residual(b, dx, td, t, dN)
+        np.testing.assert_array_equal(dN, td - t)
+        NN = b.reshape(2, n, n)
+        want = (td - t) - NN[0] @ dx[:n] - NN[1] @ dx[n:]
+        assert got == pytest.approx(math.hypot(*want), rel=1e-13)
+    assert kern.residual(b, dx, np.full(n, np.nan), t, dN) != kern.residual(b, dx, np.full(n, np.nan), t, dN)
+
+
+def test_kernel_arguments_are_checked():
+    L = 4
+    views = [memoryview(np.zeros(L)) for _ in range(4)]
+    W, out = np.zeros((2, 2)), np.zeros((2, 2 * L))
+    with pytest.raises(TypeError):
+        kern.rule_sums(tuple(views), W, out, L)
+    with pytest.raises(TypeError):
+        kern.rule_sums([np.zeros(L)] * 4, W, out, L)
+    with pytest.raises(ValueError):
+        kern.rule_sums(views, W, np.zeros((2, L)), L)  # out too small
+    with pytest.raises(ValueError):
+        kern.rule_sums(views, np.zeros((2, 3)), out, L)  # W not (r, T)
+    with pytest.raises(ValueError):
+        kern.rule_sums([memoryview(np.zeros(L + 1))] * 4, W, out, L)
+    with pytest.raises(ValueError):
+        kern.rule_sums(views, W, out.astype(np.float32), L)
+    with pytest.raises((BufferError, ValueError)):  # not C-contiguous
+        kern.rule_sums(views, W, np.zeros((2, 4 * L))[:, ::2], L)
+    with pytest.raises(ValueError):
+        kern.residual(np.zeros(5), np.zeros(4), np.zeros(2), np.zeros(2), np.zeros(2))
+    with pytest.raises((TypeError, BufferError)):  # dN not writable
+        kern.residual(np.zeros(8), np.zeros(4), np.zeros(2), np.zeros(2), np.zeros(2).tobytes())
