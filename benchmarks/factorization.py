@@ -11,7 +11,10 @@ ratio is printed too. Ratios are medians over interleaved blocks (ours, then
 raw, on the same pairs), so that machine noise hits both sides alike. Prints
 time per call, both ratios, node counts and the worst relative identity residual.
 
-    python benchmarks/factorization.py [--pairs 200] [--robots rr ur5 ...]
+    python benchmarks/factorization.py [--pairs 200] [--robots rr ur5 ...] [--numpy]
+
+With ctpdc._kernels built (pip install with a C compiler) the hot path's sums,
+estimate and residual run in C; ``--numpy`` times the numpy fallback instead.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 import ctpdc
+import ctpdc.factorization as fz
 from ctpdc.factorization import _integrator, _next_nodes, gauss_legendre, initial_nodes
 
 
@@ -88,7 +92,11 @@ def main():
     ap.add_argument("--pairs", type=int, default=200)
     ap.add_argument("--blocks", type=int, default=15, help="interleaved timing blocks per robot")
     ap.add_argument("--robots", nargs="*", default=list(ctpdc.builtin_robots()))
+    ap.add_argument("--numpy", action="store_true", help="time the numpy path (without ctpdc._kernels)")
     args = ap.parse_args()
+    if args.numpy:
+        fz._kernels = None
+    print(f"hot path: {'C kernels (ctpdc._kernels)' if fz._kernels is not None else 'numpy'}")
     print(f"{'robot':16s} {'n':>2s} {'factorize us':>13s} {'raw pin us':>11s} {'ratio':>6s} {'1-Data':>6s} "
           f"{'nodes med/max':>14s} {'calls med':>9s} {'max rel resid':>13s}")
     for name in args.robots:
