@@ -5,7 +5,8 @@
  * identity residual took about 20 numpy/Python operations of 0.3-1 us. These two
  * functions do that arithmetic in C on the buffers Python already holds (buffer
  * protocol only, no numpy C API). ctpdc.factorization falls back to numpy when
- * this module is not built; tests compare both paths.
+ * this module is not built; tests compare both paths. verify's one-Data loop
+ * (6 joints and more) uses accumulate the same way.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -161,9 +162,60 @@ fail_b:
     return res;
 }
 
+/* accumulate(a, b, w, out, i): the record of node k = i % m of state s = i / m (m = len(w))
+ * added to that state's sums: out[s, :L] += w[k] a, out[s, L:] += w[k] b.
+ *
+ * a, b: memoryviews of L float64 (a Data's dtau_dq, dtau_dv); w: (m,) float64;
+ * out: writable (S, 2L) float64, C order. For verify's one-Data loop: called after
+ * each Pinocchio call instead of copying its results out. */
+static PyObject *accumulate(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5 || !PyMemoryView_Check(args[0]) || !PyMemoryView_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "accumulate(a: memoryview, b: memoryview, w, out, i: int)");
+        return NULL;
+    }
+    Py_buffer *av = PyMemoryView_GET_BUFFER(args[0]), *bv = PyMemoryView_GET_BUFFER(args[1]);
+    Py_ssize_t L = av->len / (Py_ssize_t)sizeof(double);
+    if (L <= 0 || av->len != bv->len || av->len != L * (Py_ssize_t)sizeof(double) ||
+        !PyBuffer_IsContiguous(av, 'C') || !PyBuffer_IsContiguous(bv, 'C')) {
+        PyErr_SetString(PyExc_ValueError, "accumulate: a and b must be L contiguous float64 values each");
+        return NULL;
+    }
+    Py_ssize_t i = PyLong_AsSsize_t(args[4]);
+    if (i == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer wb, ob;
+    const double *w = doubles(args[2], &wb, -1, 0, "w");
+    if (w == NULL)
+        return NULL;
+    Py_ssize_t m = wb.len / (Py_ssize_t)sizeof(double);
+    double *out = (double *)doubles(args[3], &ob, -1, 1, "out");
+    if (out == NULL) {
+        PyBuffer_Release(&wb);
+        return NULL;
+    }
+    Py_ssize_t S = ob.len / (Py_ssize_t)sizeof(double) / (2 * L);
+    if (m <= 0 || i < 0 || i / m >= S || ob.len != S * 2 * L * (Py_ssize_t)sizeof(double)) {
+        PyErr_SetString(PyExc_ValueError, "accumulate: out must be (S, 2L) and 0 <= i < S * len(w)");
+        PyBuffer_Release(&wb);
+        PyBuffer_Release(&ob);
+        return NULL;
+    }
+    double wk = w[i % m], *o = out + (i / m) * 2 * L;
+    const double *a = (const double *)av->buf, *b = (const double *)bv->buf;
+    for (Py_ssize_t j = 0; j < L; j++) {
+        o[j] += wk * a[j];
+        o[L + j] += wk * b[j];
+    }
+    PyBuffer_Release(&wb);
+    PyBuffer_Release(&ob);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
+    {"accumulate", (PyCFunction)(void (*)(void))accumulate, METH_FASTCALL,
+     "accumulate(a, b, w, out, i): out[i // m] += w[i % m] (a, b), m = len(w)"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,
      "residual(b, dx, tau_d, tau, dN): ||dN - N1 dq - N2 dv||, dN = tau_d - tau written"},
     {NULL, NULL, 0, NULL}};

@@ -51,7 +51,7 @@ import pinocchio as pin
 
 from ._spectra import Dense, LowRank, largest, positive_definite
 from .errors import InputError
-from .factorization import _flat_view, _integrator, factorize_batch, gauss_legendre
+from .factorization import _flat_view, _integrator, _kernels, factorize_batch, gauss_legendre
 from .parallel import cpu_count, parallel_map, worker_robot
 
 __all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "StateValues", "verify", "evaluate",
@@ -534,12 +534,22 @@ class _Kernel:
             np.multiply(S0, np.concatenate([Q[b0:b1], V[b0:b1]], axis=1)[:, None, :], out=states)
             states += S1 * np.concatenate([Qd[b0:b1], Vd[b0:b1]], axis=1)[:, None, :]
             full, rest = divmod(rows, K)
-            if self._one_data:
+            calls = chain(chain.from_iterable(rounds[:full]), rounds[full][:rest] if rest else ())
+            if self._one_data and _kernels is not None and not tq:  # sums accumulated after each call
+                data, sq, sv = datas[0], vqv[0], vqv[1]
+                blk = N[b0:b1]
+                blk[...] = 0.0
+                acc = _kernels.accumulate
+                for i, (_, qk, vk) in enumerate(calls):
+                    rnea_d(model, data, qk, vk, zero)
+                    acc(sq, sv, w, blk, i)
+                buf = None
+            elif self._one_data:
                 data, sq, sv = datas[0], vqv[0], vqv[1]
                 buf = np.empty(rows * 2 * nn)
                 mb = memoryview(buf)
                 o = 0
-                for _, qk, vk in chain(chain.from_iterable(rounds[:full]), rounds[full][:rest] if rest else ()):
+                for _, qk, vk in calls:
                     rnea_d(model, data, qk, vk, zero)
                     mb[o:o + nn] = sq
                     o += nn
@@ -556,10 +566,11 @@ class _Kernel:
                         rnea_d(model, data, qk, vk, zero)
                     parts.append(join(vqv[:2 * rest]))
                 buf = np.frombuffer(join(parts))
-            blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
-            if tq:
-                blk = np.swapaxes(blk, 2, 3)
-            N[b0:b1] = blk
+            if buf is not None:
+                blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
+                if tq:
+                    blk = np.swapaxes(blk, 2, 3)
+                N[b0:b1] = blk
             QB[:nb] = Q[b0:b1]
             full, rest = divmod(nb, K)
             for rnd in qrounds[:full]:

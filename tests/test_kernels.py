@@ -102,3 +102,55 @@ def test_kernel_arguments_are_checked():
         kern.residual(np.zeros(5), np.zeros(4), np.zeros(2), np.zeros(2), np.zeros(2))
     with pytest.raises((TypeError, BufferError)):  # dN not writable
         kern.residual(np.zeros(8), np.zeros(4), np.zeros(2), np.zeros(2), np.zeros(2).tobytes())
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_verify_one_data_loop_with_accumulate_equals_copies(robots, name):
+    """verify's one-Data loop (6 joints and more) sums with accumulate after each Pinocchio
+    call; the copy-then-matmul path gives the same N1, N2 and M (damped Panda included)."""
+    import ctpdc.verification as ver
+    from ctpdc.embedding import Domain
+    robot = robots[name]
+    dom = Domain.from_robot(robot)
+    k = ver._Kernel(SimpleDesign(robot, dom), robot)
+    k.nodes = 8
+    q, v, qd, vd = dom.sample(37, np.random.default_rng(9))
+    assert k._one_data
+    a = k.dynamics(robot, q, v, qd, vd)
+    saved = ver._kernels
+    try:
+        ver._kernels = None
+        b = k.dynamics(robot, q, v, qd, vd)
+    finally:
+        ver._kernels = saved
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12 * (1 + np.abs(y).max()))
+
+
+def SimpleDesign(robot, dom):
+    """The least a _Kernel needs: P = I, a zero affine gain over a one-entry model."""
+    from types import SimpleNamespace
+
+    from ctpdc.embedding import ConvexModel
+    n = robot.n
+    model = ConvexModel.from_entries(n, np.array([[0, 0, 0]]), np.array([-1.0]), np.array([1.0]),
+                                     constants=np.zeros((2, n, n)))
+    return SimpleNamespace(P=np.eye(2 * n), alpha=0.5, gain_kind="affine", F=np.zeros((2, n, 2 * n)),
+                           model=model, domain=dom, inertia="ignore")
+
+
+def test_accumulate_adds_the_weighted_record_to_its_state():
+    L, m, S = 4, 3, 5
+    rng = np.random.default_rng(2)
+    a, b, w = rng.standard_normal(L), rng.standard_normal(L), rng.standard_normal(m)
+    out = np.zeros((S, 2 * L))
+    kern.accumulate(memoryview(a), memoryview(b), w, out, 7)  # state 2, node 1
+    want = np.zeros((S, 2 * L))
+    want[2] = w[1] * np.concatenate([a, b])
+    np.testing.assert_allclose(out, want, rtol=1e-15)
+    with pytest.raises(ValueError):
+        kern.accumulate(memoryview(a), memoryview(b), w, out, S * m)  # past the last state
+    with pytest.raises(ValueError):
+        kern.accumulate(memoryview(a), memoryview(b[:2].copy()), w, out, 0)
+    with pytest.raises(TypeError):
+        kern.accumulate(a, memoryview(b), w, out, 0)
