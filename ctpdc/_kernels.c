@@ -211,11 +211,235 @@ static PyObject *accumulate(PyObject *Py_UNUSED(self), PyObject *const *args, Py
     Py_RETURN_NONE;
 }
 
+/* A C-contiguous float64 stack (B, d, d), or NULL with an exception. */
+static const double *square_stack(PyObject *obj, Py_buffer *view, Py_ssize_t *B, Py_ssize_t *d, const char *what) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return NULL;
+    if (view->ndim != 3 || view->shape[1] != view->shape[2] || view->itemsize != (Py_ssize_t)sizeof(double) ||
+        view->format == NULL || strcmp(view->format, "d") != 0) {
+        PyErr_Format(PyExc_ValueError, "_kernels: %s must be a (B, d, d) float64 array", what);
+        PyBuffer_Release(view);
+        return NULL;
+    }
+    *B = view->shape[0];
+    *d = view->shape[1];
+    return (const double *)view->buf;
+}
+
+/* A writable C-contiguous bool array of n items, or NULL with an exception. */
+static unsigned char *bools(PyObject *obj, Py_buffer *view, Py_ssize_t n) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0)
+        return NULL;
+    if (view->itemsize != 1 || view->format == NULL || strcmp(view->format, "?") != 0 || view->len != n) {
+        PyErr_Format(PyExc_ValueError, "_kernels: ok must be a writable bool array of %zd items", n);
+        PyBuffer_Release(view);
+        return NULL;
+    }
+    return (unsigned char *)view->buf;
+}
+
+/* Cholesky of the symmetric d x d matrix A (lower triangle read) into L (d x d, lower):
+ * 1 if every pivot is > 0 (A positive definite), else 0. NaN fails. */
+static int cholesky(const double *A, double *L, Py_ssize_t d) {
+    for (Py_ssize_t j = 0; j < d; j++) {
+        double s = A[j * d + j];
+        for (Py_ssize_t k = 0; k < j; k++)
+            s -= L[j * d + k] * L[j * d + k];
+        if (!(s > 0.0))
+            return 0;
+        double ljj = sqrt(s);
+        L[j * d + j] = ljj;
+        for (Py_ssize_t i = j + 1; i < d; i++) {
+            double t = A[i * d + j];
+            for (Py_ssize_t k = 0; k < j; k++)
+                t -= L[i * d + k] * L[j * d + k];
+            L[i * d + j] = t / ljj;
+        }
+    }
+    return 1;
+}
+
+/* positive_definite(S, ok): ok[i] = the symmetric S_i has a Cholesky factorization.
+ * S: (B, d, d) float64, C order (lower triangles read); ok: writable (B,) bool. */
+static PyObject *positive_definite(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "positive_definite(S, ok)");
+        return NULL;
+    }
+    Py_buffer sb, ob;
+    Py_ssize_t B, d;
+    const double *S = square_stack(args[0], &sb, &B, &d, "S");
+    if (S == NULL)
+        return NULL;
+    unsigned char *ok = bools(args[1], &ob, B);
+    if (ok == NULL) {
+        PyBuffer_Release(&sb);
+        return NULL;
+    }
+    double *L = PyMem_Malloc((size_t)(d * d > 0 ? d * d : 1) * sizeof(double));
+    if (L == NULL) {
+        PyBuffer_Release(&sb);
+        PyBuffer_Release(&ob);
+        return PyErr_NoMemory();
+    }
+    for (Py_ssize_t i = 0; i < B; i++)
+        ok[i] = (unsigned char)cholesky(S + i * d * d, L, d);
+    PyMem_Free(L);
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&ob);
+    Py_RETURN_NONE;
+}
+
+/* spd_solve(M, K, out) -> bool: out_i = M_i^-1 K_i for symmetric positive definite M_i, by
+ * Cholesky and two triangular solves per column; False where some M_i is not definite (out is
+ * then incomplete: use a general solver). M: (B, n, n); K, out: (B, n, c); float64, C order. */
+static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "spd_solve(M, K, out)");
+        return NULL;
+    }
+    Py_buffer mb, kb, ob;
+    Py_ssize_t B, n;
+    const double *M = square_stack(args[0], &mb, &B, &n, "M");
+    if (M == NULL)
+        return NULL;
+    if (PyObject_GetBuffer(args[1], &kb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyBuffer_Release(&mb);
+        return NULL;
+    }
+    if (PyObject_GetBuffer(args[2], &ob, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&mb);
+        PyBuffer_Release(&kb);
+        return NULL;
+    }
+    PyObject *res = NULL;
+    Py_ssize_t c = kb.ndim == 3 ? kb.shape[2] : -1;
+    if (kb.ndim != 3 || ob.ndim != 3 || kb.shape[0] != B || kb.shape[1] != n || ob.shape[0] != B ||
+        ob.shape[1] != n || ob.shape[2] != c || strcmp(kb.format, "d") != 0 || strcmp(ob.format, "d") != 0) {
+        PyErr_SetString(PyExc_ValueError, "spd_solve: K and out must be float64 (B, n, c) for M (B, n, n)");
+        goto done;
+    }
+    double *L = PyMem_Malloc((size_t)(n * n > 0 ? n * n : 1) * sizeof(double));
+    if (L == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const double *K = kb.buf;
+    double *out = ob.buf;
+    int all = 1;
+    for (Py_ssize_t b = 0; b < B; b++) {
+        if (!cholesky(M + b * n * n, L, n)) {
+            all = 0;
+            break;
+        }
+        const double *k = K + b * n * c;
+        double *x = out + b * n * c;
+        for (Py_ssize_t j = 0; j < c; j++) {
+            for (Py_ssize_t i = 0; i < n; i++) { /* L y = k */
+                double t = k[i * c + j];
+                for (Py_ssize_t q = 0; q < i; q++)
+                    t -= L[i * n + q] * x[q * c + j];
+                x[i * c + j] = t / L[i * n + i];
+            }
+            for (Py_ssize_t i = n - 1; i >= 0; i--) { /* L^T x = y */
+                double t = x[i * c + j];
+                for (Py_ssize_t q = i + 1; q < n; q++)
+                    t -= L[q * n + i] * x[q * c + j];
+                x[i * c + j] = t / L[i * n + i];
+            }
+        }
+    }
+    PyMem_Free(L);
+    res = PyBool_FromLong(all);
+done:
+    PyBuffer_Release(&mb);
+    PyBuffer_Release(&kb);
+    PyBuffer_Release(&ob);
+    return res;
+}
+
+/* schur_definite(Jit, E21, E22, V1, V2s, ok): ok[i] = the r x r matrix
+ * E22 - V2s_i - F_i F_i^T, F_i = (E21 - V1_i) Jit, has a Cholesky factorization.
+ * Jit: (m, m) (J^-T for E11 = J J^T); E21: (r, m); E22: (r, r); V1: (B, r, m); V2s: (B, r, r);
+ * all float64, C order; ok: writable (B,) bool. The Schur-complement tests of
+ * ctpdc._spectra.LowRank, fused per matrix. */
+static PyObject *schur_definite(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "schur_definite(Jit, E21, E22, V1, V2s, ok)");
+        return NULL;
+    }
+    Py_buffer jb, e1b, e2b, v1b, v2b, ob;
+    PyObject *res = NULL;
+    int held = 0;
+    Py_buffer *bufs[6] = {&jb, &e1b, &e2b, &v1b, &v2b, &ob};
+    for (int k = 0; k < 5; k++) {
+        if (PyObject_GetBuffer(args[k], bufs[k], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+            goto done;
+        held++;
+        if (bufs[k]->itemsize != (Py_ssize_t)sizeof(double) || strcmp(bufs[k]->format, "d") != 0) {
+            PyErr_SetString(PyExc_ValueError, "schur_definite: float64 arrays expected");
+            goto done;
+        }
+    }
+    if (jb.ndim != 2 || e1b.ndim != 2 || e2b.ndim != 2 || v1b.ndim != 3 || v2b.ndim != 3) {
+        PyErr_SetString(PyExc_ValueError, "schur_definite: Jit, E21, E22 are 2-D, V1, V2s 3-D");
+        goto done;
+    }
+    Py_ssize_t m = jb.shape[0], r = e1b.shape[0], B = v1b.shape[0];
+    if (jb.shape[1] != m || e1b.shape[1] != m || e2b.shape[0] != r || e2b.shape[1] != r || v1b.shape[1] != r ||
+        v1b.shape[2] != m || v2b.shape[0] != B || v2b.shape[1] != r || v2b.shape[2] != r) {
+        PyErr_SetString(PyExc_ValueError, "schur_definite: inconsistent shapes");
+        goto done;
+    }
+    unsigned char *ok = bools(args[5], &ob, B);
+    if (ok == NULL)
+        goto done;
+    held++;
+    double *work = PyMem_Malloc((size_t)(r * m + 2 * r * r + 1) * sizeof(double));
+    if (work == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    const double *Jit = jb.buf, *E21 = e1b.buf, *E22 = e2b.buf, *V1 = v1b.buf, *V2s = v2b.buf;
+    double *F = work, *Sc = work + r * m, *L = Sc + r * r;
+    for (Py_ssize_t b = 0; b < B; b++) {
+        const double *v1 = V1 + b * r * m, *v2 = V2s + b * r * r;
+        for (Py_ssize_t i = 0; i < r; i++)
+            for (Py_ssize_t j = 0; j < m; j++) {
+                double t = 0.0;
+                for (Py_ssize_t k = 0; k < m; k++)
+                    t += (E21[i * m + k] - v1[i * m + k]) * Jit[k * m + j];
+                F[i * m + j] = t;
+            }
+        for (Py_ssize_t i = 0; i < r; i++)
+            for (Py_ssize_t j = 0; j <= i; j++) {
+                double t = E22[i * r + j] - v2[i * r + j];
+                for (Py_ssize_t k = 0; k < m; k++)
+                    t -= F[i * m + k] * F[j * m + k];
+                Sc[i * r + j] = t;
+            }
+        ok[b] = (unsigned char)cholesky(Sc, L, r);
+    }
+    PyMem_Free(work);
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int k = 0; k < held; k++)
+        PyBuffer_Release(bufs[k]);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
     {"accumulate", (PyCFunction)(void (*)(void))accumulate, METH_FASTCALL,
      "accumulate(a, b, w, out, i): out[i // m] += w[i % m] (a, b), m = len(w)"},
+    {"positive_definite", (PyCFunction)(void (*)(void))positive_definite, METH_FASTCALL,
+     "positive_definite(S, ok): ok[i] = S_i has a Cholesky factorization"},
+    {"spd_solve", (PyCFunction)(void (*)(void))spd_solve, METH_FASTCALL,
+     "spd_solve(M, K, out) -> bool: out = M^-1 K by Cholesky; False if some M_i is not definite"},
+    {"schur_definite", (PyCFunction)(void (*)(void))schur_definite, METH_FASTCALL,
+     "schur_definite(Jit, E21, E22, V1, V2s, ok): ok[i] = E22 - V2s_i - F F^T > 0, F = (E21 - V1_i) Jit"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,
      "residual(b, dx, tau_d, tau, dN): ||dN - N1 dq - N2 dv||, dN = tau_d - tau written"},
     {NULL, NULL, 0, NULL}};

@@ -17,8 +17,12 @@ import numpy as np
 
 try:  # the gufunc behind np.linalg.cholesky: returns NaN for a failed matrix instead of raising
     from numpy.linalg._umath_linalg import cholesky_lo as _cholesky_lo
-except (ImportError, AttributeError):  # pragma: no cover - other numpy builds: the eigvalsh path
+except (ImportError, AttributeError):  # pragma: no cover - other numpy builds: the elimination path
     _cholesky_lo = None
+try:  # per-matrix Cholesky in C, without LAPACK's per-call overhead (ctpdc/_kernels.c)
+    from . import _kernels
+except ImportError:  # pragma: no cover - built without a C compiler: numpy
+    _kernels = None
 
 __all__ = ["positive_definite", "largest"]
 
@@ -35,6 +39,10 @@ def positive_definite(S: np.ndarray) -> np.ndarray:
     B, d = S.shape[0], S.shape[-1]
     if B == 0:
         return np.zeros(0, bool)
+    if _kernels is not None:
+        ok = np.empty(B, bool)
+        _kernels.positive_definite(np.ascontiguousarray(S, dtype=float), ok)
+        return ok
     if d > _ACROSS and _cholesky_lo is not None:
         with np.errstate(invalid="ignore"):  # a failed factorization comes back as NaN
             L = _cholesky_lo(S, signature="d->d")
@@ -102,7 +110,7 @@ class LowRank:
         B = Z.shape[0]
         RQ = Q if right is None else right @ Q
         V = (Z.reshape(B * r, -1) @ RQ).reshape(B, r, d)
-        self.V1 = V[:, :, :d - r]
+        self.V1 = np.ascontiguousarray(V[:, :, :d - r])
         V2 = V[:, :, d - r:]
         self.V2s = V2 + np.swapaxes(V2, 1, 2)
 
@@ -133,7 +141,13 @@ class LowRank:
             J = np.linalg.cholesky(E[:m, :m])
         except np.linalg.LinAlgError:  # E11 is the same for every i: no C − H_i is definite
             return np.zeros(len(V1), bool)
-        F = (E[m:, :m] - V1).reshape(-1, m) @ np.linalg.inv(J).T  # (E21 − V1) J⁻ᵀ
+        Jit = np.linalg.inv(J).T
+        if _kernels is not None:  # the same arithmetic per matrix in C
+            ok = np.empty(len(V1), bool)
+            _kernels.schur_definite(np.ascontiguousarray(Jit), np.ascontiguousarray(E[m:, :m]),
+                                    np.ascontiguousarray(E[m:, m:]), V1, V2s, ok)
+            return ok
+        F = (E[m:, :m] - V1).reshape(-1, m) @ Jit  # (E21 − V1) J⁻ᵀ
         F = F.reshape(len(V1), r, m)
         Sc = E[m:, m:] - V2s - F @ np.swapaxes(F, 1, 2)
         return positive_definite(Sc)

@@ -671,10 +671,9 @@ class _Kernel:
         loop, X = M⁻¹(B F − [N1 N2]), and of the model (None when ``model`` is False), and θ,
         θ inside the box, φ(M) inside the mass box (None unless a descriptor design).
 
-        M⁻¹ is computed once per state and multiplied (LU inverse: 1.6x cheaper than a
-        solve with 2n right-hand sides, at n = 6 and 7); it serves the model's loop too
-        where the design's mass model reproduces M(q) (the mass ball, and polytopes whose
-        reconstruction equals M to rounding)."""
+        Where the model's loop is the true one (the design's A(θ) is exact, :meth:`_exact_A`,
+        and its M̃ is M(q): the mass ball, or a polytope whose reconstruction equals M to
+        rounding at every state), the true block is returned for both."""
         n, B = self.n, len(M)
         NN = self._rows_of(N1, N2)
         theta = self.parameters(N1, N2, NN)
@@ -683,12 +682,11 @@ class _Kernel:
         K = BF.copy()
         K[:, :, :n] -= N1
         K[:, :, n:] -= N2
-        Minv = np.linalg.inv(M)
-        X = Minv @ K
+        X = _solve(M, K)
         if not model:
             return X, None, theta, inside, None
         mass_inside = None
-        Mm_inv = Minv  # the inverse of the design's model of M(q)
+        Mm = M  # the design's model of M(q)
         if self.inertia == "descriptor":
             mm = self.mass_model
             if self.ball:  # the ball contains the real M(q) where mass_inside: the model check uses it
@@ -704,13 +702,13 @@ class _Kernel:
                 lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
                 mass_inside = np.all((phi >= lo) & (phi <= hi), axis=-1)
                 Mm = self.M_const + np.tensordot(phi, self.H, axes=1)
-                if B and np.abs(Mm - M).max() > _SAME_LOOP * np.abs(M).max():  # the reconstruction is not M
-                    Mm_inv = np.linalg.inv(Mm)
-            if Mm_inv is Minv and self._exact_A(NN):
+                if B and np.abs(Mm - M).max() <= _SAME_LOOP * np.abs(M).max():
+                    Mm = M  # the reconstruction is M to rounding
+            if Mm is M and self._exact_A(NN):
                 return X, X, theta, inside, mass_inside  # the model's loop is the true loop
         Km = self.model_lower(theta).reshape(B, n, 2 * n) + BF  # the model's A(θ) + B F
         if self.inertia == "descriptor":
-            Km = Mm_inv @ Km
+            Km = _solve(Mm, Km)
         return X, Km, theta, inside, mass_inside
 
     def _exact_A(self, NN) -> bool:
@@ -804,6 +802,17 @@ class _Kernel:
         lam_d, i_d = worst(a2, bad)
         lam_p, i_p = (lam_d, i_d) if a2 == 0.0 else worst(0.0, bad_p)
         return (float(lam_d[0]), int(i_d[0]), viol_d), (float(lam_p[0]), int(i_p[0]), viol_p), (mu, top)
+
+
+def _solve(M: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """M⁻¹ K (B, n, c) for mass matrices M (B, n, n): by Cholesky in C (ctpdc._kernels), else
+    (module missing, or some M not definite) numpy's LU inverse times K (1.6x less than
+    np.linalg.solve with 2n right-hand sides at n = 6-7)."""
+    if _kernels is not None and len(M):
+        out = np.empty(K.shape)
+        if _kernels.spd_solve(np.ascontiguousarray(M), np.ascontiguousarray(K), out):
+            return out
+    return np.linalg.inv(M) @ K
 
 
 def _excess(model, theta: np.ndarray) -> np.ndarray:

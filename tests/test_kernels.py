@@ -154,3 +154,52 @@ def test_accumulate_adds_the_weighted_record_to_its_state():
         kern.accumulate(memoryview(a), memoryview(b[:2].copy()), w, out, 0)
     with pytest.raises(TypeError):
         kern.accumulate(a, memoryview(b), w, out, 0)
+
+
+def test_spd_solve_and_positive_definite_match_numpy():
+    rng = np.random.default_rng(8)
+    for n in (1, 2, 6, 7):
+        A = rng.standard_normal((50, n, n))
+        M = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(n)
+        K = rng.standard_normal((50, n, 2 * n))
+        out = np.empty_like(K)
+        assert kern.spd_solve(M, K, out) is True
+        np.testing.assert_allclose(out, np.linalg.solve(M, K), rtol=1e-9, atol=1e-9)
+        S = M - np.median(np.linalg.eigvalsh(M)[:, 0]) * np.eye(n)
+        ok = np.empty(50, bool)
+        kern.positive_definite(S, ok)
+        lmin = np.linalg.eigvalsh(S)[:, 0]
+        clear = np.abs(lmin) > 1e-9
+        assert np.array_equal(ok[clear], (lmin > 0)[clear])
+        M[7] = -M[7]
+        assert kern.spd_solve(M, K, out) is False  # a general solver must take over
+    with pytest.raises(ValueError):
+        kern.spd_solve(M, K[:, :-1], out)
+    with pytest.raises(ValueError):
+        kern.positive_definite(np.zeros((3, 2, 3)), np.empty(3, bool))
+    with pytest.raises(ValueError):
+        kern.positive_definite(np.zeros((3, 2, 2)), np.empty(3))  # ok must be bool
+    with pytest.raises(ValueError):
+        kern.schur_definite(np.eye(2), np.zeros((3, 2)), np.eye(3), np.zeros((4, 3, 3)), np.zeros((4, 3, 3)),
+                            np.empty(4, bool))
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_verify_loops_with_c_solves_equal_numpy(robots, name):
+    """_Kernel.loops solves M X = K by Cholesky in C; numpy's path gives the same blocks."""
+    import ctpdc.verification as ver
+    from ctpdc.embedding import Domain
+    robot = robots[name]
+    dom = Domain.from_robot(robot)
+    k = ver._Kernel(SimpleDesign(robot, dom), robot)
+    k.nodes = 6
+    dyn = k.dynamics(robot, *dom.sample(40, np.random.default_rng(3)))
+    a = k.loops(*dyn)
+    saved = ver._kernels
+    try:
+        ver._kernels = None
+        b = k.loops(*dyn)
+    finally:
+        ver._kernels = saved
+    for x, y in zip(a[:2], b[:2]):
+        np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * (1 + np.abs(y).max()))

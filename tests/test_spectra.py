@@ -23,7 +23,11 @@ def test_positive_definite_matches_eigenvalues(d):
     clear = np.abs(lmin) > 1e-9  # the sign is decided beyond rounding
     want = lmin > 0
     assert 0.1 < want.mean() < 0.9
-    for got in (sp.positive_definite(S), sp._eliminate(S)):
+    paths = [sp.positive_definite(S), sp._eliminate(S)]
+    if sp._cholesky_lo is not None:  # LAPACK through numpy's gufunc (the path above 6 without C)
+        with np.errstate(invalid="ignore"):
+            paths.append(np.isfinite(sp._cholesky_lo(S, signature="d->d")[:, -1, -1]))
+    for got in paths:
         assert got.shape == (3000,) and got.dtype == bool
         assert np.array_equal(got[clear], want[clear])
 
@@ -36,7 +40,10 @@ def test_positive_definite_edge_cases(monkeypatch):
     big = np.stack([np.eye(9), -np.eye(9), np.full((9, 9), np.inf)])
     assert sp.positive_definite(big).tolist() == [True, False, False]
     assert sp.positive_definite(np.empty((0, 4, 4))).shape == (0,)
-    monkeypatch.setattr(sp, "_cholesky_lo", None)  # a numpy without the gufunc: elimination only
+    monkeypatch.setattr(sp, "_kernels", None)  # without ctpdc._kernels: numpy's gufunc above 6
+    assert sp.positive_definite(big).tolist() == [True, False, False]
+    assert sp.positive_definite(S).tolist() == [True, False, False, False]
+    monkeypatch.setattr(sp, "_cholesky_lo", None)  # and a numpy without the gufunc: elimination only
     assert sp.positive_definite(big).tolist() == [True, False, False]
 
 
@@ -103,9 +110,15 @@ def test_low_rank_stack_equals_dense(r):
         C = t * np.eye(d)
         want = mu < t
         clear = np.abs(mu - t) > 1e-9
-        for got in (lr.below(C), lr.subset(idx).below(C), lr.below(C, idx)):
-            ref, ok = (want, clear) if len(got) == B else (want[idx], clear[idx])
-            assert np.array_equal(got[ok], ref[ok])
+        got = [lr.below(C), lr.subset(idx).below(C), lr.below(C, idx)]
+        saved, sp._kernels = sp._kernels, None  # the numpy path of the same tests
+        try:
+            got += [lr.below(C), lr.below(C, idx)]
+        finally:
+            sp._kernels = saved
+        for g in got:
+            ref, ok = (want, clear) if len(g) == B else (want[idx], clear[idx])
+            assert np.array_equal(g[ok], ref[ok])
     Qm = np.linalg.qr(rng.standard_normal((d, d)))[0]
     L = np.linalg.cholesky(Qm @ np.diag(np.geomspace(1.0, 20.0, d)) @ Qm.T)
     for shift, Lk, k in ((0.0, None, 8), (1.5, L, 1), (0.0, L, 1)):
