@@ -63,7 +63,11 @@ def initial_nodes(dq: np.ndarray) -> int:
 def _nodes_for(travel: float) -> int:
     """:func:`initial_nodes` from the travel Σ|Δq_j| ≥ 0 [rad]: between 6 and MAX_NODES // 2."""
     # fitted on rr, ur5, panda, xarm7: m ≈ 0.2–0.3 ω + 5–7 reaches 1e-11, ω = 2 Σ|Δq_j|
-    return min(MAX_NODES // 2, 6 + math.ceil(0.5 * travel))
+    try:
+        return min(MAX_NODES // 2, 6 + math.ceil(0.5 * travel))
+    except (OverflowError, ValueError):  # finite inputs whose travel overflows (|q| near 1e308)
+        raise InputError(f"factorize: the travel Σ|q_d − q| = {travel} overflows; pass positions of "
+                         "physical size (rad, m)") from None
 
 
 def _next_nodes(m: int) -> int:

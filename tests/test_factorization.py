@@ -5,6 +5,7 @@ import pytest
 from scipy.integrate import quad_vec
 
 import ctpdc
+from ctpdc.errors import InputError
 from conftest import ALL_ROBOTS
 
 
@@ -170,3 +171,14 @@ def test_first_pass_uses_the_documented_node_counts(robots, name):
         assert counts[-1] == f.nodes and f.evaluations == sum(counts), (i, counts, f.nodes, f.evaluations)
         first_pass += len(counts) == 2
     assert first_pass >= 15  # the common case is the one-pass path
+
+
+def test_inputs_whose_travel_overflows_get_a_clear_error(robots):
+    """Finite positions near 1e308 make Σ|q_d − q| overflow: an InputError naming it, not an
+    OverflowError from the node count."""
+    rr = robots["rr"]
+    big = np.array([1e308, -1e308])
+    with pytest.raises(InputError, match="overflows"):
+        ctpdc.factorize(rr, big, np.zeros(2), -big, np.zeros(2))
+    with pytest.raises(InputError, match="overflows"):
+        ctpdc.factorization.initial_nodes(np.array([1e308, 1e308]))
