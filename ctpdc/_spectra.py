@@ -35,7 +35,8 @@ _ACROSS = 6
 
 def positive_definite(S: np.ndarray) -> np.ndarray:
     """(B,) bool: S_i (B, d, d) symmetric is numerically positive definite: its Cholesky
-    factorization (all pivots > 0) succeeds. Non-finite entries give False."""
+    factorization (all pivots > 0) succeeds; a NaN pivot fails. Per matrix in C
+    (ctpdc._kernels), else across the stack in numpy up to d = 6 and LAPACK above."""
     B, d = S.shape[0], S.shape[-1]
     if B == 0:
         return np.zeros(0, bool)
@@ -99,8 +100,8 @@ class LowRank:
     """
 
     def __init__(self, H0: np.ndarray, U: np.ndarray, Z: np.ndarray, right: np.ndarray | None = None):
-        """Z (B, r, d'), and Z_i = Z_i · right (d', d) when ``right`` is given (one product with
-        right·Q instead of two passes over the stack)."""
+        """Z: the Z_i (B, r, d); or, with ``right`` (d', d) given, factors X_i (B, r, d') of
+        Z_i = X_i · right (one product with right·Q instead of forming every Z_i)."""
         d, r = U.shape
         self.d, self.r, self.H0, self.U, self.Z, self.right = d, r, H0, U, Z, right
         N = np.linalg.qr(U, mode="complete")[0][:, r:]
