@@ -5,8 +5,10 @@
  * identity residual took about 20 numpy/Python operations of 0.3-1 us. These two
  * functions do that arithmetic in C on the buffers Python already holds (buffer
  * protocol only, no numpy C API). ctpdc.factorization falls back to numpy when
- * this module is not built; tests compare both paths. verify's one-Data loop
- * (6 joints and more) uses accumulate the same way.
+ * this module is not built; tests compare both paths. verify uses the same module:
+ * accumulate in its one-Data loop (6 joints and more), positive_definite,
+ * schur_definite and spd_solve for its small-matrix tests and solves, where numpy's
+ * per-matrix LAPACK calls cost more in overhead than in arithmetic.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
