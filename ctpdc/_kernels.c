@@ -360,21 +360,22 @@ done:
     return res;
 }
 
-/* schur_definite(Jit, E21, E22, V1, V2s, ok): ok[i] = the r x r matrix
- * E22 - V2s_i - F_i F_i^T, F_i = (E21 - V1_i) Jit, has a Cholesky factorization.
- * Jit: (m, m) (J^-T for E11 = J J^T); E21: (r, m); E22: (r, r); V1: (B, r, m); V2s: (B, r, r);
+/* schur_definite(Jit, E21, E22, V, ok): ok[i] = the r x r matrix
+ * E22 - V2_i - V2_i^T - F_i F_i^T, F_i = (E21 - V1_i) Jit, has a Cholesky factorization,
+ * with V_i = [V1_i | V2_i] (r x m and r x r).
+ * Jit: (m, m) (J^-T for E11 = J J^T); E21: (r, m); E22: (r, r); V: (B, r, m + r);
  * all float64, C order; ok: writable (B,) bool. The Schur-complement tests of
  * ctpdc._spectra.LowRank, fused per matrix. */
 static PyObject *schur_definite(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "schur_definite(Jit, E21, E22, V1, V2s, ok)");
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "schur_definite(Jit, E21, E22, V, ok)");
         return NULL;
     }
-    Py_buffer jb, e1b, e2b, v1b, v2b, ob;
+    Py_buffer jb, e1b, e2b, vb, ob;
     PyObject *res = NULL;
     int held = 0;
-    Py_buffer *bufs[6] = {&jb, &e1b, &e2b, &v1b, &v2b, &ob};
-    for (int k = 0; k < 5; k++) {
+    Py_buffer *bufs[5] = {&jb, &e1b, &e2b, &vb, &ob};
+    for (int k = 0; k < 4; k++) {
         if (PyObject_GetBuffer(args[k], bufs[k], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
             goto done;
         held++;
@@ -383,17 +384,17 @@ static PyObject *schur_definite(PyObject *Py_UNUSED(self), PyObject *const *args
             goto done;
         }
     }
-    if (jb.ndim != 2 || e1b.ndim != 2 || e2b.ndim != 2 || v1b.ndim != 3 || v2b.ndim != 3) {
-        PyErr_SetString(PyExc_ValueError, "schur_definite: Jit, E21, E22 are 2-D, V1, V2s 3-D");
+    if (jb.ndim != 2 || e1b.ndim != 2 || e2b.ndim != 2 || vb.ndim != 3) {
+        PyErr_SetString(PyExc_ValueError, "schur_definite: Jit, E21, E22 are 2-D, V 3-D");
         goto done;
     }
-    Py_ssize_t m = jb.shape[0], r = e1b.shape[0], B = v1b.shape[0];
-    if (jb.shape[1] != m || e1b.shape[1] != m || e2b.shape[0] != r || e2b.shape[1] != r || v1b.shape[1] != r ||
-        v1b.shape[2] != m || v2b.shape[0] != B || v2b.shape[1] != r || v2b.shape[2] != r) {
+    Py_ssize_t m = jb.shape[0], r = e1b.shape[0], B = vb.shape[0], d = m + r;
+    if (jb.shape[1] != m || e1b.shape[1] != m || e2b.shape[0] != r || e2b.shape[1] != r || vb.shape[1] != r ||
+        vb.shape[2] != d) {
         PyErr_SetString(PyExc_ValueError, "schur_definite: inconsistent shapes");
         goto done;
     }
-    unsigned char *ok = bools(args[5], &ob, B);
+    unsigned char *ok = bools(args[4], &ob, B);
     if (ok == NULL)
         goto done;
     held++;
@@ -402,20 +403,20 @@ static PyObject *schur_definite(PyObject *Py_UNUSED(self), PyObject *const *args
         PyErr_NoMemory();
         goto done;
     }
-    const double *Jit = jb.buf, *E21 = e1b.buf, *E22 = e2b.buf, *V1 = v1b.buf, *V2s = v2b.buf;
+    const double *Jit = jb.buf, *E21 = e1b.buf, *E22 = e2b.buf, *V = vb.buf;
     double *F = work, *Sc = work + r * m, *L = Sc + r * r;
     for (Py_ssize_t b = 0; b < B; b++) {
-        const double *v1 = V1 + b * r * m, *v2 = V2s + b * r * r;
+        const double *v = V + b * r * d; /* row i: V1_i = v[i*d .. i*d + m), V2_i = v[i*d + m ..) */
         for (Py_ssize_t i = 0; i < r; i++)
             for (Py_ssize_t j = 0; j < m; j++) {
                 double t = 0.0;
                 for (Py_ssize_t k = 0; k < m; k++)
-                    t += (E21[i * m + k] - v1[i * m + k]) * Jit[k * m + j];
+                    t += (E21[i * m + k] - v[i * d + k]) * Jit[k * m + j];
                 F[i * m + j] = t;
             }
         for (Py_ssize_t i = 0; i < r; i++)
             for (Py_ssize_t j = 0; j <= i; j++) {
-                double t = E22[i * r + j] - v2[i * r + j];
+                double t = E22[i * r + j] - v[i * d + m + j] - v[j * d + m + i];
                 for (Py_ssize_t k = 0; k < m; k++)
                     t -= F[i * m + k] * F[j * m + k];
                 Sc[i * r + j] = t;
@@ -441,7 +442,7 @@ static PyMethodDef methods[] = {
     {"spd_solve", (PyCFunction)(void (*)(void))spd_solve, METH_FASTCALL,
      "spd_solve(M, K, out) -> bool: out = M^-1 K by Cholesky; False if some M_i is not definite"},
     {"schur_definite", (PyCFunction)(void (*)(void))schur_definite, METH_FASTCALL,
-     "schur_definite(Jit, E21, E22, V1, V2s, ok): ok[i] = E22 - V2s_i - F F^T > 0, F = (E21 - V1_i) Jit"},
+     "schur_definite(Jit, E21, E22, V, ok): ok[i] = E22 - V2_i - V2_i^T - F F^T > 0, F = (E21 - V1_i) Jit"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,
      "residual(b, dx, tau_d, tau, dN): ||dN - N1 dq - N2 dv||, dN = tau_d - tau written"},
     {NULL, NULL, 0, NULL}};

@@ -110,10 +110,7 @@ class LowRank:
         self.H0q = Q.T @ H0 @ Q
         B = Z.shape[0]
         RQ = Q if right is None else right @ Q
-        V = (Z.reshape(B * r, -1) @ RQ).reshape(B, r, d)
-        self.V1 = np.ascontiguousarray(V[:, :, :d - r])
-        V2 = V[:, :, d - r:]
-        self.V2s = V2 + np.swapaxes(V2, 1, 2)
+        self.V = (Z.reshape(B * r, -1) @ RQ).reshape(B, r, d)  # Z_i Q = [V1 | V2]
 
     def __len__(self) -> int:
         return len(self.Z)
@@ -128,29 +125,30 @@ class LowRank:
         """The same structure for the matrices ``idx`` only."""
         sub = object.__new__(LowRank)
         sub.__dict__.update(self.__dict__)
-        sub.Z, sub.V1, sub.V2s = self.Z[idx], self.V1[idx], self.V2s[idx]
+        sub.Z, sub.V = self.Z[idx], self.V[idx]
         return sub
 
     def below(self, C: np.ndarray, idx=None) -> np.ndarray:
         """(len(idx),) bool: C − H_i ≻ 0 for the matrices ``idx`` (all when None)."""
         d, r = self.d, self.r
-        V1, V2s = (self.V1, self.V2s) if idx is None else (self.V1[idx], self.V2s[idx])
+        V = self.V if idx is None else self.V[idx]
         E = self.Q.T @ C @ self.Q - self.H0q
         E = 0.5 * (E + E.T)
         m = d - r
         try:
             J = np.linalg.cholesky(E[:m, :m])
         except np.linalg.LinAlgError:  # E11 is the same for every i: no C − H_i is definite
-            return np.zeros(len(V1), bool)
+            return np.zeros(len(V), bool)
         Jit = np.linalg.inv(J).T
         if _kernels is not None:  # the same arithmetic per matrix in C
-            ok = np.empty(len(V1), bool)
+            ok = np.empty(len(V), bool)
             _kernels.schur_definite(np.ascontiguousarray(Jit), np.ascontiguousarray(E[m:, :m]),
-                                    np.ascontiguousarray(E[m:, m:]), V1, V2s, ok)
+                                    np.ascontiguousarray(E[m:, m:]), V, ok)
             return ok
-        F = (E[m:, :m] - V1).reshape(-1, m) @ Jit  # (E21 − V1) J⁻ᵀ
-        F = F.reshape(len(V1), r, m)
-        Sc = E[m:, m:] - V2s - F @ np.swapaxes(F, 1, 2)
+        V2 = V[:, :, m:]
+        F = (E[m:, :m] - V[:, :, :m]).reshape(-1, m) @ Jit  # (E21 − V1) J⁻ᵀ
+        F = F.reshape(len(V), r, m)
+        Sc = E[m:, m:] - V2 - np.swapaxes(V2, 1, 2) - F @ np.swapaxes(F, 1, 2)
         return positive_definite(Sc)
 
 

@@ -180,8 +180,7 @@ def test_spd_solve_and_positive_definite_match_numpy():
     with pytest.raises(ValueError):
         kern.positive_definite(np.zeros((3, 2, 2)), np.empty(3))  # ok must be bool
     with pytest.raises(ValueError):
-        kern.schur_definite(np.eye(2), np.zeros((3, 2)), np.eye(3), np.zeros((4, 3, 3)), np.zeros((4, 3, 3)),
-                            np.empty(4, bool))
+        kern.schur_definite(np.eye(2), np.zeros((3, 2)), np.eye(3), np.zeros((4, 3, 4)), np.empty(4, bool))
 
 
 @pytest.mark.parametrize("name", ["ur5", "panda"])
