@@ -418,19 +418,25 @@ class _Kernel:
         None where they do not apply.
         They replace two dense (B × p) products per chunk, the largest part of :meth:`loops`
         for the cube designs of 6- and 7-joint arms."""
-        n, p = self.n, self.p
-        self._gather = self._scatter = None
+        p = self.p
+        self._theta_map = self._lower_map = None
         Lm = np.asarray(model.L, float)
         if p and np.all(np.count_nonzero(Lm, axis=1) == 1):
             col = np.argmax(Lm != 0, axis=1)
-            e = np.asarray(model.entries, int)[col]
             # z = −N{m}[i, j] of entry (m, i, j), read from the rows (vec N1, vec N2)
-            self._gather = (e[:, 0] * n * n + e[:, 1] * n + e[:, 2], -Lm[np.arange(p), col],
-                            np.asarray(model.c, float))
+            self._theta_map = (self._entry_columns(model)[col], -Lm[np.arange(p), col],
+                               np.asarray(model.c, float))
         nz = np.count_nonzero(self.G_low, axis=0)
-        if p and np.all(nz <= 1):  # each entry of the block moved by one θ_k at most: a gather
+        if p and np.all(nz <= 1):  # each entry of the block moved by one θ_k at most
             kj = np.argmax(self.G_low != 0, axis=0)  # (n·2n,), 0 where no θ_k moves the entry
-            self._scatter = (kj, self.G_low[kj, np.arange(len(kj))], self.A_low)
+            self._lower_map = (kj, self.G_low[kj, np.arange(len(kj))], self.A_low)
+
+    def _entry_columns(self, model) -> np.ndarray:
+        """Column of each scheduled raw entry (m, i, j) of the model in the rows
+        NN = (vec N1, vec N2) (B, 2n²) of :meth:`_rows_of`."""
+        n = self.n
+        e = np.asarray(model.entries, int).reshape(-1, 3)
+        return e[:, 0] * n * n + e[:, 1] * n + e[:, 2]
 
     def _exactness(self, model):
         """(NN columns, values) of the lower block's constant entries if the model's scheduled
@@ -438,10 +444,9 @@ class _Kernel:
         None if some scheduled entry is another function of N (a reduced parametrization)."""
         n, nn = self.n, self.n * self.n
         Lm = np.asarray(model.L, float)
-        e = np.asarray(model.entries, int).reshape(-1, 3)
         coef = np.zeros((n * 2 * n, 2 * nn))  # A_low as a linear map of NN = (vec N1, vec N2) ...
         if self.p:
-            np.add.at(coef.T, e[:, 0] * nn + e[:, 1] * n + e[:, 2], -(self.G_low.T @ Lm).T)
+            np.add.at(coef.T, self._entry_columns(model), -(self.G_low.T @ Lm).T)
             off = self.A_low + self.G_low.T @ np.asarray(model.c, float)  # ... plus an offset
         else:
             off = self.A_low.copy()
@@ -459,9 +464,9 @@ class _Kernel:
     def parameters(self, N1, N2, NN=None) -> np.ndarray:
         """θ (B, p) of the design's model at factorizations N1, N2 (B, n, n); NN: their rows
         (vec N1, vec N2) (B, 2n²), when already formed."""
-        if self._gather is None:
+        if self._theta_map is None:
             return self.model.parameters(N1, N2)
-        idx, scale, c = self._gather
+        idx, scale, c = self._theta_map
         return (self._rows_of(N1, N2) if NN is None else NN)[:, idx] * scale + c
 
     def _rows_of(self, N1, N2) -> np.ndarray:
@@ -470,9 +475,9 @@ class _Kernel:
 
     def model_lower(self, theta) -> np.ndarray:
         """The lower block of the model's A(θ) (B, n·2n), rows first."""
-        if self._scatter is None:
+        if self._lower_map is None:
             return self.A_low + theta @ self.G_low
-        kj, g, a = self._scatter
+        kj, g, a = self._lower_map
         return theta[:, kj] * g + a
 
     # -- gains ----------------------------------------------------------
@@ -502,11 +507,13 @@ class _Kernel:
 
         Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The node states
         are written into a kept buffer whose row views, built once (:meth:`_rows`), go to
-        Pinocchio in rounds of ``_POOL``. Below ``_ONE_DATA_N`` joints each call of a round has its own Data and
-        the round's results are gathered with one ``bytes.join`` of flat memoryviews of
-        Pinocchio's own buffers; from ``_ONE_DATA_N`` on (large Data objects) one Data is
-        used for the derivative calls, each result copied out through a memoryview (crba
-        always uses the pool). The quadrature sum and the symmetrization of M are batched.
+        Pinocchio in rounds of ``_POOL``. Below ``_ONE_DATA_N`` joints each call of a round
+        has its own Data and the round's results are gathered with one ``bytes.join`` of flat
+        memoryviews of Pinocchio's own buffers; from ``_ONE_DATA_N`` on (large Data objects) one Data is
+        used for the derivative calls, each result added to its state's sums by
+        ``ctpdc._kernels.accumulate`` (or, without the module, copied out through a
+        memoryview and summed later); crba always uses the pool. The symmetrization of M is
+        batched.
         """
         m = self.nodes
         B, n = Q.shape
@@ -728,11 +735,11 @@ class _Kernel:
         X, Xm, theta, inside, mass_inside = self.loops(N1, N2, M, model)
         n, P = self.n, self.P
         out = []
-        for Z in (X, Xm) if Xm is not None else (X,):
+        for Z in (X,) if Xm is None or Xm is X else (X, Xm):  # Xm is X: the model is the true loop
             PA = P[:, n:] @ Z  # P [[0, I], [Z]] = [0 | P[:, :n]] + P[:, n:] Z
             PA[:, :, n:] += P[:, :n]
             out.append(PA + np.swapaxes(PA, 1, 2))
-        return out[0], out[1] if Xm is not None else None, theta, inside, mass_inside
+        return out[0], None if Xm is None else out[-1], theta, inside, mass_inside
 
     def normalized(self, N1, N2, M):
         """Ĥ = L⁻¹ H L⁻ᵀ (P = L Lᵀ) for the true loop and the model as stacks

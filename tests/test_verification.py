@@ -219,7 +219,7 @@ def test_kernel_parameter_maps_equal_the_models(name, rr, panda, rr_designs):
     n = robot.n
     for d in designs:
         k = _Kernel(d, robot)
-        assert k._gather is not None and k._scatter is not None
+        assert k._theta_map is not None and k._lower_map is not None
         N1, N2 = rng.standard_normal((2, 50, n, n))
         theta = k.parameters(N1, N2)
         np.testing.assert_allclose(theta, d.model.parameters(N1, N2), rtol=1e-13, atol=1e-12)
@@ -228,7 +228,7 @@ def test_kernel_parameter_maps_equal_the_models(name, rr, panda, rr_designs):
         mixed = dataclasses.replace(d.model, L=d.model.L + 0.01 * np.roll(d.model.L, 1, axis=1))
         km = _Kernel(SimpleNamespace(**{**vars(d), "model": mixed}) if isinstance(d, SimpleNamespace)
                      else dataclasses.replace(d, model=mixed), robot)
-        assert km._gather is None
+        assert km._theta_map is None
         np.testing.assert_allclose(km.parameters(N1, N2), mixed.parameters(N1, N2), rtol=1e-13, atol=1e-12)
 
 
