@@ -6,9 +6,11 @@
  * functions do that arithmetic in C on the buffers Python already holds (buffer
  * protocol only, no numpy C API). ctpdc.factorization falls back to numpy when
  * this module is not built; tests compare both paths. verify uses the same module:
- * accumulate in its one-Data loop (6 joints and more), positive_definite,
- * schur_definite and spd_solve for its small-matrix tests and solves, where numpy's
- * per-matrix LAPACK calls cost more in overhead than in arithmetic.
+ * drive_sums and drive_rows run its loops of Pinocchio calls (the Python callables,
+ * called from C on prebuilt argument tuples) and sum or copy each result as it comes,
+ * so the loop costs the calls and nothing per iteration of the interpreter;
+ * positive_definite, schur_definite and spd_solve do its small-matrix tests and solves,
+ * where numpy's per-matrix LAPACK calls cost more in overhead than in arithmetic.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -164,53 +166,156 @@ fail_b:
     return res;
 }
 
-/* accumulate(a, b, w, out, i): the record of node k = i % m of state s = i / m (m = len(w))
- * added to that state's sums: out[s, :L] += w[k] a, out[s, L:] += w[k] b.
+/* A flat C-contiguous float64 memoryview's data and length, or NULL with an exception. */
+static const double *record(PyObject *obj, Py_ssize_t *L, const char *what) {
+    if (!PyMemoryView_Check(obj)) {
+        PyErr_Format(PyExc_TypeError, "_kernels: %s must be a memoryview", what);
+        return NULL;
+    }
+    Py_buffer *v = PyMemoryView_GET_BUFFER(obj);
+    *L = v->len / (Py_ssize_t)sizeof(double);
+    if (*L <= 0 || v->len != *L * (Py_ssize_t)sizeof(double) || v->format == NULL || strcmp(v->format, "d") != 0 ||
+        !PyBuffer_IsContiguous(v, 'C')) {
+        PyErr_Format(PyExc_ValueError, "_kernels: %s must view contiguous float64 values", what);
+        return NULL;
+    }
+    return (const double *)v->buf;
+}
+
+/* The call list and the range [start, stop) of drive_sums / drive_rows, checked. */
+static int call_range(PyObject *calls, PyObject *start_obj, PyObject *stop_obj, Py_ssize_t *start,
+                      Py_ssize_t *stop) {
+    if (!PyList_Check(calls)) {
+        PyErr_SetString(PyExc_TypeError, "_kernels: calls must be a list of argument tuples");
+        return -1;
+    }
+    *start = PyLong_AsSsize_t(start_obj);
+    if (*start == -1 && PyErr_Occurred())
+        return -1;
+    *stop = PyLong_AsSsize_t(stop_obj);
+    if (*stop == -1 && PyErr_Occurred())
+        return -1;
+    if (*start < 0 || *stop < *start || *stop > PyList_GET_SIZE(calls)) {
+        PyErr_SetString(PyExc_ValueError, "_kernels: need 0 <= start <= stop <= len(calls)");
+        return -1;
+    }
+    return 0;
+}
+
+/* f(*calls[i]), its result dropped: 0, or -1 with an exception (f's own, or the list changed). */
+static int call_at(PyObject *f, PyObject *calls, Py_ssize_t i) {
+    if (i >= PyList_GET_SIZE(calls)) {
+        PyErr_SetString(PyExc_RuntimeError, "_kernels: the call list changed during the loop");
+        return -1;
+    }
+    PyObject *t = PyList_GET_ITEM(calls, i);
+    if (!PyTuple_Check(t)) {
+        PyErr_SetString(PyExc_TypeError, "_kernels: calls must be a list of argument tuples");
+        return -1;
+    }
+    Py_INCREF(t);
+    PyObject *r = PyObject_Call(f, t, NULL);
+    Py_DECREF(t);
+    if (r == NULL)
+        return -1;
+    Py_DECREF(r);
+    return 0;
+}
+
+/* drive_sums(f, calls, start, stop, a, b, w, out): for i in range(start, stop), call
+ * f(*calls[i]) and add its record to its state's sums, as accumulate does with
+ * i - start: out[s, :L] += w[k] a, out[s, L:] += w[k] b, s = (i - start) / m, k = (i - start) % m.
  *
- * a, b: memoryviews of L float64 (a Data's dtau_dq, dtau_dv); w: (m,) float64;
- * out: writable (S, 2L) float64, C order. For verify's one-Data loop: called after
- * each Pinocchio call instead of copying its results out. */
-static PyObject *accumulate(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 5 || !PyMemoryView_Check(args[0]) || !PyMemoryView_Check(args[1])) {
-        PyErr_SetString(PyExc_TypeError, "accumulate(a: memoryview, b: memoryview, w, out, i: int)");
+ * f: any callable (verify passes pinocchio.computeRNEADerivatives; its result is dropped);
+ * calls: list of argument tuples; a, b: memoryviews of L float64 that each call rewrites (a
+ * Data's dtau_dq, dtau_dv); w: (m,) float64; out: writable (S, 2L) float64, C order,
+ * S * m >= stop - start. The loop of Python calls without the interpreter's own per-iteration
+ * work; an exception raised by f stops it and propagates. */
+static PyObject *drive_sums(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8 || !PyCallable_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "drive_sums(f, calls, start, stop, a, b, w, out)");
         return NULL;
     }
-    Py_buffer *av = PyMemoryView_GET_BUFFER(args[0]), *bv = PyMemoryView_GET_BUFFER(args[1]);
-    Py_ssize_t L = av->len / (Py_ssize_t)sizeof(double);
-    if (L <= 0 || av->len != bv->len || av->len != L * (Py_ssize_t)sizeof(double) ||
-        !PyBuffer_IsContiguous(av, 'C') || !PyBuffer_IsContiguous(bv, 'C')) {
-        PyErr_SetString(PyExc_ValueError, "accumulate: a and b must be L contiguous float64 values each");
+    Py_ssize_t start, stop, L, Lb;
+    if (call_range(args[1], args[2], args[3], &start, &stop) < 0)
+        return NULL;
+    const double *a = record(args[4], &L, "a"), *b = a == NULL ? NULL : record(args[5], &Lb, "b");
+    if (b == NULL)
+        return NULL;
+    if (Lb != L) {
+        PyErr_SetString(PyExc_ValueError, "drive_sums: a and b must have the same length");
         return NULL;
     }
-    Py_ssize_t i = PyLong_AsSsize_t(args[4]);
-    if (i == -1 && PyErr_Occurred())
-        return NULL;
     Py_buffer wb, ob;
-    const double *w = doubles(args[2], &wb, -1, 0, "w");
+    const double *w = doubles(args[6], &wb, -1, 0, "w");
     if (w == NULL)
         return NULL;
     Py_ssize_t m = wb.len / (Py_ssize_t)sizeof(double);
-    double *out = (double *)doubles(args[3], &ob, -1, 1, "out");
+    double *out = (double *)doubles(args[7], &ob, -1, 1, "out");
     if (out == NULL) {
         PyBuffer_Release(&wb);
         return NULL;
     }
+    PyObject *res = NULL;
     Py_ssize_t S = ob.len / (Py_ssize_t)sizeof(double) / (2 * L);
-    if (m <= 0 || i < 0 || i / m >= S || ob.len != S * 2 * L * (Py_ssize_t)sizeof(double)) {
-        PyErr_SetString(PyExc_ValueError, "accumulate: out must be (S, 2L) and 0 <= i < S * len(w)");
-        PyBuffer_Release(&wb);
-        PyBuffer_Release(&ob);
-        return NULL;
+    if (m <= 0 || ob.len != S * 2 * L * (Py_ssize_t)sizeof(double) || (stop - start) > S * m) {
+        PyErr_SetString(PyExc_ValueError, "drive_sums: out must be (S, 2L) with S * len(w) >= stop - start");
+        goto done;
     }
-    double wk = w[i % m], *o = out + (i / m) * 2 * L;
-    const double *a = (const double *)av->buf, *b = (const double *)bv->buf;
-    for (Py_ssize_t j = 0; j < L; j++) {
-        o[j] += wk * a[j];
-        o[L + j] += wk * b[j];
+    PyObject *f = args[0], *calls = args[1];
+    for (Py_ssize_t i = start; i < stop; i++) {
+        if (call_at(f, calls, i) < 0)
+            goto done;
+        Py_ssize_t j = i - start;
+        double wk = w[j % m], *o = out + (j / m) * 2 * L;
+        for (Py_ssize_t t = 0; t < L; t++) {
+            o[t] += wk * a[t];
+            o[L + t] += wk * b[t];
+        }
     }
+    res = Py_None;
+    Py_INCREF(res);
+done:
     PyBuffer_Release(&wb);
     PyBuffer_Release(&ob);
-    Py_RETURN_NONE;
+    return res;
+}
+
+/* drive_rows(f, calls, start, stop, src, out): for i in range(start, stop), call f(*calls[i])
+ * and copy the L float64 of the memoryview src (which the call rewrites, e.g. a Data's M) to
+ * row i - start of out: writable (S, L) float64, C order, S >= stop - start. */
+static PyObject *drive_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6 || !PyCallable_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "drive_rows(f, calls, start, stop, src, out)");
+        return NULL;
+    }
+    Py_ssize_t start, stop, L;
+    if (call_range(args[1], args[2], args[3], &start, &stop) < 0)
+        return NULL;
+    const double *src = record(args[4], &L, "src");
+    if (src == NULL)
+        return NULL;
+    Py_buffer ob;
+    double *out = (double *)doubles(args[5], &ob, -1, 1, "out");
+    if (out == NULL)
+        return NULL;
+    PyObject *res = NULL;
+    Py_ssize_t S = ob.len / (Py_ssize_t)sizeof(double) / L;
+    if (ob.len != S * L * (Py_ssize_t)sizeof(double) || (stop - start) > S) {
+        PyErr_SetString(PyExc_ValueError, "drive_rows: out must be (S, L) with S >= stop - start");
+        goto done;
+    }
+    PyObject *f = args[0], *calls = args[1];
+    for (Py_ssize_t i = start; i < stop; i++) {
+        if (call_at(f, calls, i) < 0)
+            goto done;
+        memcpy(out + (i - start) * L, src, (size_t)L * sizeof(double));
+    }
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    PyBuffer_Release(&ob);
+    return res;
 }
 
 /* A C-contiguous float64 stack (B, d, d), or NULL with an exception. */
@@ -435,8 +540,10 @@ done:
 static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
-    {"accumulate", (PyCFunction)(void (*)(void))accumulate, METH_FASTCALL,
-     "accumulate(a, b, w, out, i): out[i // m] += w[i % m] (a, b), m = len(w)"},
+    {"drive_sums", (PyCFunction)(void (*)(void))drive_sums, METH_FASTCALL,
+     "drive_sums(f, calls, start, stop, a, b, w, out): f(*calls[i]) for i in [start, stop), each record accumulated"},
+    {"drive_rows", (PyCFunction)(void (*)(void))drive_rows, METH_FASTCALL,
+     "drive_rows(f, calls, start, stop, src, out): f(*calls[i]) for i in [start, stop), src copied to out[i - start]"},
     {"positive_definite", (PyCFunction)(void (*)(void))positive_definite, METH_FASTCALL,
      "positive_definite(S, ok): ok[i] = S_i has a Cholesky factorization"},
     {"spd_solve", (PyCFunction)(void (*)(void))spd_solve, METH_FASTCALL,

@@ -75,8 +75,8 @@ _SAME_LOOP = 1e-14
 _LOWRANK_N = 3
 #: Data objects per robot that verify's loops cycle through (one call per Data per round).
 _POOL = 16
-#: From this many joints on, one Data with copies after each call beats the pool (measured:
-#: rr 0.87 vs 0.80 of the bare calls, ur5 0.84 both, panda 0.86 vs 0.83).
+#: Without ctpdc._kernels: from this many joints on, one Data with copies after each call beats
+#: the pool (measured: rr 0.87 vs 0.80 of the bare calls, ur5 0.84 both, panda 0.86 vs 0.83).
 _ONE_DATA_N = 6
 
 
@@ -506,33 +506,35 @@ class _Kernel:
         """(N1, N2, M), each (B, n, n), for states (B, n).
 
         Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The node states
-        are written into a kept buffer whose row views, built once (:meth:`_rows`), go to
-        Pinocchio in rounds of ``_POOL``. Below ``_ONE_DATA_N`` joints each call of a round
-        has its own Data and the round's results are gathered with one ``bytes.join`` of flat
-        memoryviews of Pinocchio's own buffers; from ``_ONE_DATA_N`` on (large Data objects) one Data is
-        used for the derivative calls, each result added to its state's sums by
-        ``ctpdc._kernels.accumulate`` (or, without the module, copied out through a
-        memoryview and summed later); crba always uses the pool. The symmetrization of M is
-        batched.
+        are written into a kept buffer whose row views, built once (:meth:`_calls`,
+        :meth:`_rows`), go to Pinocchio. With :mod:`ctpdc._kernels` the calls are driven from
+        C on one Data (``drive_sums`` adds each derivative record to its state's sums,
+        ``drive_rows`` copies each M out), so the loop costs the calls and nothing per
+        iteration of Python. Without the module, below ``_ONE_DATA_N`` joints each call of a
+        round has its own Data and the round's results are gathered with one ``bytes.join``
+        of flat memoryviews of Pinocchio's own buffers; from ``_ONE_DATA_N`` on one Data is
+        used for the derivative calls, each result copied out through a memoryview. The
+        symmetrization of M is batched.
         """
         m = self.nodes
         B, n = Q.shape
         nn = n * n
         s, w = gauss_legendre(m)
-        model = robot.model
         pool = self._pool(robot)
         if pool is None:  # pragma: no cover - buffers not viewable: plain copies
             return self._dynamics_copy(robot, Q, V, Qd, Vd)
         datas, vqv, vm, tq, tm = pool
-        K = len(datas)
-        zero = np.zeros(n)
-        rnea_d, crba, join = pin.computeRNEADerivatives, pin.crba, b"".join
         N = np.empty((B, 2, n, n))
-        Mparts = []
+        M = np.empty((B, nn))
         per = max(1, min(B, _BLOCK_ROWS // m))
-        SB, rounds = self._rows(robot, per * m, 2 * n)  # node states, handed to Pinocchio as views
-        QB, qrounds = self._rows(robot, per, n)
         S0, S1 = (1.0 - s)[None, :, None], s[None, :, None]  # node k of state b: (1 − s_k) x_b + s_k x_d,b
+        if _kernels is not None:
+            SB, calls = self._calls(robot, per * m, 2 * n)
+            QB, qcalls = self._calls(robot, per, n)
+            rnea_d, crba = pin.computeRNEADerivatives, pin.crba
+        else:
+            SB, rounds = self._rows(robot, per * m, 2 * n)
+            QB, qrounds = self._rows(robot, per, n)
         for b0 in range(0, B, per):
             b1 = min(B, b0 + per)
             nb = b1 - b0
@@ -540,57 +542,17 @@ class _Kernel:
             states = SB[:rows].reshape(nb, m, 2 * n)
             np.multiply(S0, np.concatenate([Q[b0:b1], V[b0:b1]], axis=1)[:, None, :], out=states)
             states += S1 * np.concatenate([Qd[b0:b1], Vd[b0:b1]], axis=1)[:, None, :]
-            full, rest = divmod(rows, K)
-            calls = chain(chain.from_iterable(rounds[:full]), rounds[full][:rest] if rest else ())
-            if self._one_data and _kernels is not None and not tq:  # sums accumulated after each call
-                data, sq, sv = datas[0], vqv[0], vqv[1]
+            QB[:nb] = Q[b0:b1]
+            if _kernels is not None:
                 blk = N[b0:b1]
                 blk[...] = 0.0
-                acc = _kernels.accumulate
-                for i, (_, qk, vk) in enumerate(calls):
-                    rnea_d(model, data, qk, vk, zero)
-                    acc(sq, sv, w, blk, i)
-                buf = None
-            elif self._one_data:
-                data, sq, sv = datas[0], vqv[0], vqv[1]
-                buf = np.empty(rows * 2 * nn)
-                mb = memoryview(buf)
-                o = 0
-                for _, qk, vk in calls:
-                    rnea_d(model, data, qk, vk, zero)
-                    mb[o:o + nn] = sq
-                    o += nn
-                    mb[o:o + nn] = sv
-                    o += nn
-            else:
-                parts = []
-                for rnd in rounds[:full]:
-                    for data, qk, vk in rnd:
-                        rnea_d(model, data, qk, vk, zero)
-                    parts.append(join(vqv))
-                if rest:
-                    for data, qk, vk in rounds[full][:rest]:
-                        rnea_d(model, data, qk, vk, zero)
-                    parts.append(join(vqv[:2 * rest]))
-                buf = np.frombuffer(join(parts))
-            if buf is not None:
-                blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
+                _kernels.drive_sums(rnea_d, calls, 0, rows, vqv[0], vqv[1], w, blk.reshape(nb, 2 * nn))
                 if tq:
-                    blk = np.swapaxes(blk, 2, 3)
-                N[b0:b1] = blk
-            QB[:nb] = Q[b0:b1]
-            full, rest = divmod(nb, K)
-            for rnd in qrounds[:full]:
-                for data, qk, _ in rnd:
-                    crba(model, data, qk)
-                Mparts.append(join(vm))
-            if rest:
-                for data, qk, _ in qrounds[full][:rest]:
-                    crba(model, data, qk)
-                Mparts.append(join(vm[:rest]))
-        M = np.frombuffer(join(Mparts)).reshape(B, nn) if B else np.empty((0, nn))
-        M = M.copy()  # crba fills the upper triangle (the lower one, read column-major): mirror it
-        up, lo = self._triangles
+                    blk[...] = np.swapaxes(blk, 2, 3).copy()
+                _kernels.drive_rows(crba, qcalls, 0, nb, vm[0], M[b0:b1])
+            else:
+                N[b0:b1], M[b0:b1] = self._loop_python(robot, pool, states, w, rounds, qrounds, nb)
+        up, lo = self._triangles  # crba fills the upper triangle (the lower one, read column-major): mirror it
         if tm:
             M[:, up] = M[:, lo]
         else:
@@ -600,6 +562,51 @@ class _Kernel:
         if self.damping is not None:
             N2 = N2 + np.diag(self.damping)
         return N1, N2, M
+
+    def _loop_python(self, robot, pool, states, w, rounds, qrounds, nb):
+        """One block of :meth:`dynamics` without ctpdc._kernels: (N (nb, 2, n, n), M (nb, n²))."""
+        datas, vqv, vm, tq, _ = pool
+        n, m = robot.n, len(w)
+        nn, rows, K = n * n, nb * m, len(datas)
+        model, zero = robot.model, np.zeros(n)
+        rnea_d, crba, join = pin.computeRNEADerivatives, pin.crba, b"".join
+        full, rest = divmod(rows, K)
+        if self._one_data:
+            data, sq, sv = datas[0], vqv[0], vqv[1]
+            buf = np.empty(rows * 2 * nn)
+            mb = memoryview(buf)
+            o = 0
+            for _, qk, vk in chain(chain.from_iterable(rounds[:full]), rounds[full][:rest] if rest else ()):
+                rnea_d(model, data, qk, vk, zero)
+                mb[o:o + nn] = sq
+                o += nn
+                mb[o:o + nn] = sv
+                o += nn
+        else:
+            parts = []
+            for rnd in rounds[:full]:
+                for data, qk, vk in rnd:
+                    rnea_d(model, data, qk, vk, zero)
+                parts.append(join(vqv))
+            if rest:
+                for data, qk, vk in rounds[full][:rest]:
+                    rnea_d(model, data, qk, vk, zero)
+                parts.append(join(vqv[:2 * rest]))
+            buf = np.frombuffer(join(parts))
+        blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
+        if tq:
+            blk = np.swapaxes(blk, 2, 3)
+        Mparts = []
+        full, rest = divmod(nb, K)
+        for rnd in qrounds[:full]:
+            for data, qk, _ in rnd:
+                crba(model, data, qk)
+            Mparts.append(join(vm))
+        if rest:
+            for data, qk, _ in qrounds[full][:rest]:
+                crba(model, data, qk)
+            Mparts.append(join(vm[:rest]))
+        return blk, np.frombuffer(join(Mparts)).reshape(nb, nn)
 
     def _dynamics_copy(self, robot, Q, V, Qd, Vd):  # pragma: no cover - fallback
         m = self.nodes
@@ -661,10 +668,29 @@ class _Kernel:
             got = cache[key] = (robot, buf, [calls[i:i + K] for i in range(0, cap, K)])
         return got[1], got[2]
 
+    def _calls(self, robot, rows: int, width: int):
+        """A kept (≥ rows, width) buffer and, per row, the argument tuple of its Pinocchio call on
+        the pool's first Data: (model, Data, row[:n], row[n:], 0) for width 2n (the derivatives),
+        (model, Data, row) for width n (crba); built once, for ``ctpdc._kernels``' drivers."""
+        cache = self.__dict__.setdefault("_call_lists", {})
+        key = (id(robot), width)
+        got = cache.get(key)
+        if got is None or got[0] is not robot or len(got[1]) < rows:
+            n, model, data = robot.n, robot.model, self._pool(robot)[0][0]
+            buf = np.zeros((max(rows, 1), width))
+            zero = np.zeros(n)
+            if width == n:
+                calls = [(model, data, buf[i]) for i in range(len(buf))]
+            else:
+                calls = [(model, data, buf[i, :n], buf[i, n:], zero) for i in range(len(buf))]
+            got = cache[key] = (robot, buf, calls)
+        return got[1], got[2]
+
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_pools", None)
         state.pop("_row_buffers", None)
+        state.pop("_call_lists", None)
         return state
 
     def claimed(self, N1, N2, M) -> np.ndarray:

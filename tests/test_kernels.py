@@ -104,10 +104,11 @@ def test_kernel_arguments_are_checked():
         kern.residual(np.zeros(8), np.zeros(4), np.zeros(2), np.zeros(2), np.zeros(2).tobytes())
 
 
-@pytest.mark.parametrize("name", ["ur5", "panda"])
-def test_verify_one_data_loop_with_accumulate_equals_copies(robots, name):
-    """verify's one-Data loop (6 joints and more) sums with accumulate after each Pinocchio
-    call; the copy-then-matmul path gives the same N1, N2 and M (damped Panda included)."""
+@pytest.mark.parametrize("name", ["rr", "finger_edu", "ur5", "panda"])
+def test_verify_driven_loop_equals_the_python_loops(robots, name):
+    """verify drives its Pinocchio calls from C (drive_sums, drive_rows) on one Data; the
+    Python loops used without the module (a pool of Datas below 6 joints, one Data with
+    copies from 6 on) give the same N1, N2 and M (damped Panda included), on 2 blocks."""
     import ctpdc.verification as ver
     from ctpdc.embedding import Domain
     robot = robots[name]
@@ -115,16 +116,19 @@ def test_verify_one_data_loop_with_accumulate_equals_copies(robots, name):
     k = ver._Kernel(SimpleDesign(robot, dom), robot)
     k.nodes = 8
     q, v, qd, vd = dom.sample(37, np.random.default_rng(9))
-    assert k._one_data
-    a = k.dynamics(robot, q, v, qd, vd)
-    saved = ver._kernels
+    saved_rows, saved = ver._BLOCK_ROWS, ver._kernels
     try:
+        ver._BLOCK_ROWS = 8 * 20  # blocks of 20 states: the second one is partial
+        a = k.dynamics(robot, q, v, qd, vd)
         ver._kernels = None
         b = k.dynamics(robot, q, v, qd, vd)
     finally:
-        ver._kernels = saved
+        ver._BLOCK_ROWS, ver._kernels = saved_rows, saved
+    assert k._one_data == (robot.n >= 6)
     for x, y in zip(a, b):
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-12 * (1 + np.abs(y).max()))
+    M = np.stack([robot.mass_matrix(x) for x in q])
+    np.testing.assert_allclose(a[2], M, rtol=0, atol=1e-12 * np.abs(M).max())
 
 
 def SimpleDesign(robot, dom):
@@ -139,21 +143,53 @@ def SimpleDesign(robot, dom):
                            model=model, domain=dom, inertia="ignore")
 
 
-def test_accumulate_adds_the_weighted_record_to_its_state():
-    L, m, S = 4, 3, 5
+def test_drivers_call_each_tuple_and_sum_or_copy_its_record():
+    """drive_sums / drive_rows call f(*calls[i]) for i in [start, stop) in order; after each
+    call the record f wrote is added with its node's weight to its state's row, or copied."""
+    L, m = 4, 3
     rng = np.random.default_rng(2)
-    a, b, w = rng.standard_normal(L), rng.standard_normal(L), rng.standard_normal(m)
-    out = np.zeros((S, 2 * L))
-    kern.accumulate(memoryview(a), memoryview(b), w, out, 7)  # state 2, node 1
-    want = np.zeros((S, 2 * L))
-    want[2] = w[1] * np.concatenate([a, b])
-    np.testing.assert_allclose(out, want, rtol=1e-15)
+    a, b, w = np.zeros(L), np.zeros(L), rng.standard_normal(m)
+    recs = rng.standard_normal((11, 2, L))
+    seen = []
+
+    def f(i, tag=None):
+        seen.append(i)
+        a[:], b[:] = recs[i]
+        return (a, b)
+
+    calls = [(i,) for i in range(len(recs))]
+    out = np.zeros((3, 2 * L))
+    kern.drive_sums(f, calls, 2, 10, memoryview(a), memoryview(b), w, out)  # 8 records: states 0, 1, 2
+    assert seen == list(range(2, 10))
+    want = np.zeros((3, 2 * L))
+    for j, i in enumerate(range(2, 10)):
+        want[j // m] += w[j % m] * recs[i].reshape(-1)
+    np.testing.assert_allclose(out, want, rtol=1e-15, atol=1e-15)
+    rows = np.zeros((4, L))
+    seen.clear()
+    kern.drive_rows(f, calls, 7, 11, memoryview(a), rows)
+    assert seen == [7, 8, 9, 10]
+    np.testing.assert_array_equal(rows, recs[7:11, 0])
+
+    def boom(i):
+        if i == 3:
+            raise RuntimeError("from the callable")
+    with pytest.raises(RuntimeError, match="from the callable"):
+        kern.drive_rows(boom, calls, 0, 4, memoryview(a), rows)
     with pytest.raises(ValueError):
-        kern.accumulate(memoryview(a), memoryview(b), w, out, S * m)  # past the last state
+        kern.drive_sums(f, calls, 0, 10, memoryview(a), memoryview(b), w, out)  # 10 records > 3 states
     with pytest.raises(ValueError):
-        kern.accumulate(memoryview(a), memoryview(b[:2].copy()), w, out, 0)
+        kern.drive_sums(f, calls, 0, 3, memoryview(a), memoryview(b[:2].copy()), w, out)
+    with pytest.raises(ValueError):
+        kern.drive_rows(f, calls, 5, 12, memoryview(a), np.zeros((9, L)))  # stop past the list
     with pytest.raises(TypeError):
-        kern.accumulate(a, memoryview(b), w, out, 0)
+        kern.drive_rows(f, tuple(calls), 0, 1, memoryview(a), rows)
+    with pytest.raises(TypeError):
+        kern.drive_rows(f, [[0]], 0, 1, memoryview(a), rows)  # not a tuple
+    with pytest.raises(TypeError):
+        kern.drive_rows(f, calls, 0, 1, a, rows)  # src must be a memoryview
+    with pytest.raises(TypeError):
+        kern.drive_rows(None, calls, 0, 1, memoryview(a), rows)
 
 
 def test_spd_solve_and_positive_definite_match_numpy():
