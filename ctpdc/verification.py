@@ -393,15 +393,15 @@ class _Kernel:
             raise InputError("verify: the design's model A(θ) must have the upper block [0 I] "
                              "(shared/DESIGN.md §4); the design file is corrupt")
         self.A_low, self.G_low = Ac[n:].reshape(-1), G[:, n:].reshape(p, -1)  # A(θ)'s lower block
+        self._inv_span = 1.0 / (np.asarray(model.upper, float) - np.asarray(model.lower, float))
         self._sparse_maps(model)
         self._exact = self._exactness(model)
         self.inertia = design.inertia
         self.mass_model = getattr(design, "mass_model", None) if design.inertia == "descriptor" else None
         self.ball = getattr(self.mass_model, "kind", None) == "ball"
         if self.ball:  # ‖M0^{-1/2} (M − M0) M0^{-1/2}‖ ≤ δ
-            self.ball_M0 = np.asarray(self.mass_model.M0, float).reshape(n, n)
-            self.ball_Wi = np.asarray(self.mass_model.inv_sqrt(), float)
-            self.ball_delta = float(self.mass_model.delta)
+            M0, delta = np.asarray(self.mass_model.M0, float).reshape(n, n), float(self.mass_model.delta)
+            self.ball_hi, self.ball_lo = (1.0 + delta) * M0, (1.0 - delta) * M0
         elif self.mass_model is not None:
             self.M_const = np.asarray(self.mass_model.M_const, float).reshape(n, n)
             self.H = np.asarray(self.mass_model.H, float).reshape(-1, n, n)
@@ -472,6 +472,18 @@ class _Kernel:
     def _rows_of(self, N1, N2) -> np.ndarray:
         B, nn = len(N1), self.n * self.n
         return np.concatenate([N1.reshape(B, nn), N2.reshape(B, nn)], axis=1)
+
+    def excursion(self, theta) -> np.ndarray:
+        """Per state, θ's largest excursion beyond the model's box in units of the span, (B,):
+        max_k max(θ_k − upper_k, lower_k − θ_k) / span_k, ≤ 0 exactly when θ lies in the box
+        (lower ≤ θ ≤ upper, as ``model.in_domain``), −inf when p = 0, NaN for a NaN θ."""
+        if not self.p:
+            return np.full(len(theta), -np.inf)
+        lo, hi = self.model.lower, self.model.upper
+        e = np.subtract(theta, hi)
+        np.maximum(e, np.subtract(lo, theta), out=e)
+        e *= self._inv_span
+        return e.max(axis=1)
 
     def model_lower(self, theta) -> np.ndarray:
         """The lower block of the model's A(θ) (B, n·2n), rows first."""
@@ -702,7 +714,8 @@ class _Kernel:
     def loops(self, N1, N2, M, model: bool = True):
         """The closed loops d/dt ē = [[0, I], [X]] ē: the lower blocks X (B, n, 2n) of the true
         loop, X = M⁻¹(B F − [N1 N2]), and of the model (None when ``model`` is False), and θ,
-        θ inside the box, φ(M) inside the mass box (None unless a descriptor design).
+        θ's excursion beyond the box (:meth:`excursion`, ≤ 0 exactly when θ is inside), φ(M)
+        inside the mass box (None unless a descriptor design).
 
         Where the model's loop is the true one (the design's A(θ) is exact, :meth:`_exact_A`,
         and its M̃ is M(q): the mass ball, or a polytope whose reconstruction equals M to
@@ -710,23 +723,23 @@ class _Kernel:
         n, B = self.n, len(M)
         NN = self._rows_of(N1, N2)
         theta = self.parameters(N1, N2, NN)
-        inside = self.model.in_domain(theta)
+        excess = self.excursion(theta)
         BF = self.gains(theta)
         K = BF.copy()
         K[:, :, :n] -= N1
         K[:, :, n:] -= N2
         X = _solve(M, K)
         if not model:
-            return X, None, theta, inside, None
+            return X, None, theta, excess, None
         mass_inside = None
         Mm = M  # the design's model of M(q)
         if self.inertia == "descriptor":
             mm = self.mass_model
             if self.ball:  # the ball contains the real M(q) where mass_inside: the model check uses it
-                D = self.ball_Wi @ (M - self.ball_M0) @ self.ball_Wi
-                D = 0.5 * (D + np.swapaxes(D, 1, 2))
-                dI = self.ball_delta * np.eye(n)
-                mass_inside = positive_definite(dI - D) & positive_definite(dI + D)  # ‖D‖₂ < δ
+                # ‖D‖₂ < δ for D = M0^{-1/2}(M − M0)M0^{-1/2} ⟺ (1 + δ)M0 − M ≻ 0 and M − (1 − δ)M0 ≻ 0
+                # (congruence by M0^{1/2}, Sylvester's law of inertia)
+                mass_inside = positive_definite(self.ball_hi - M)
+                mass_inside &= positive_definite(M - self.ball_lo)
             elif mm is not None:
                 if hasattr(mm, "parameters"):
                     phi = np.asarray(mm.parameters(M), float)
@@ -738,11 +751,11 @@ class _Kernel:
                 if B and np.abs(Mm - M).max() <= _SAME_LOOP * np.abs(M).max():
                     Mm = M  # the reconstruction is M to rounding
             if Mm is M and self._exact_A(NN):
-                return X, X, theta, inside, mass_inside  # the model's loop is the true loop
+                return X, X, theta, excess, mass_inside  # the model's loop is the true loop
         Km = self.model_lower(theta).reshape(B, n, 2 * n) + BF  # the model's A(θ) + B F
         if self.inertia == "descriptor":
             Km = _solve(Mm, Km)
-        return X, Km, theta, inside, mass_inside
+        return X, Km, theta, excess, mass_inside
 
     def _exact_A(self, NN) -> bool:
         """The model's A(θ) equals [[0, I], [−N1, −N2]] at every state given by its rows NN =
@@ -758,14 +771,14 @@ class _Kernel:
     def matrices(self, N1, N2, M, model: bool = True):
         """He(P D (A + B F)) for the true loop and the model (None when ``model`` is
         False), (B, 2n, 2n) each, and θ, θ inside the box, φ(M) inside the mass box."""
-        X, Xm, theta, inside, mass_inside = self.loops(N1, N2, M, model)
+        X, Xm, theta, excess, mass_inside = self.loops(N1, N2, M, model)
         n, P = self.n, self.P
         out = []
         for Z in (X,) if Xm is None or Xm is X else (X, Xm):  # Xm is X: the model is the true loop
             PA = P[:, n:] @ Z  # P [[0, I], [Z]] = [0 | P[:, :n]] + P[:, n:] Z
             PA[:, :, n:] += P[:, :n]
             out.append(PA + np.swapaxes(PA, 1, 2))
-        return out[0], None if Xm is None else out[-1], theta, inside, mass_inside
+        return out[0], None if Xm is None else out[-1], theta, excess, mass_inside
 
     def normalized(self, N1, N2, M):
         """Ĥ = L⁻¹ H L⁻ᵀ (P = L Lᵀ) for the true loop and the model as stacks
@@ -775,7 +788,7 @@ class _Kernel:
         (X the loop's lower block); λ_max(Ĥ) is μ of :meth:`rate`, and H = L Ĥ Lᵀ. Where
         :meth:`loops` finds the model's loop equal to the true one (descriptor designs whose
         A(θ) and M̃ are exact), both stacks are the same object."""
-        X, Xm, theta, inside, mass_inside = self.loops(N1, N2, M)
+        X, Xm, theta, excess, mass_inside = self.loops(N1, N2, M)
         n, Lit, U = self.n, self.Linv.T, self.Lt[:, self.n:]
         B = X.shape[0]
         out = []
@@ -788,7 +801,7 @@ class _Kernel:
                 Y = U @ Z
                 Y += self.C0
                 out.append(Dense(Y + np.swapaxes(Y, 1, 2)))
-        return out[0], out[-1], theta, inside, mass_inside
+        return out[0], out[-1], theta, excess, mass_inside
 
     def rate(self, H):
         """μ = max over ē of (ēᵀHē)/(ēᵀPē) = λ_max(L⁻¹ H L⁻ᵀ), P = L Lᵀ; (B,). V̇ ≤ μ V at the state,
@@ -798,10 +811,10 @@ class _Kernel:
 
     def values(self, N1, N2, M) -> StateValues:
         """Every λ at every state (full eigenvalue computations)."""
-        Ht, Hm, theta, inside, mass_inside = self.matrices(N1, N2, M)
+        Ht, Hm, theta, excess, mass_inside = self.matrices(N1, N2, M)
         P, a2 = self.P, 2.0 * self.alpha
         lam = lambda H, c: np.linalg.eigvalsh(H + c * P)[:, -1]  # noqa: E731
-        return StateValues(lam(Ht, a2), lam(Ht, 0.0), lam(Hm, a2), lam(Hm, 0.0), theta, inside, mass_inside,
+        return StateValues(lam(Ht, a2), lam(Ht, 0.0), lam(Hm, a2), lam(Hm, 0.0), theta, excess <= 0.0, mass_inside,
                            -0.5 * self.rate(Ht), -0.5 * self.rate(Hm))
 
     def extremes(self, Hh, keep: int):
@@ -846,13 +859,6 @@ def _solve(M: np.ndarray, K: np.ndarray) -> np.ndarray:
         if _kernels.spd_solve(np.ascontiguousarray(M), np.ascontiguousarray(K), out):
             return out
     return np.linalg.inv(M) @ K
-
-
-def _excess(model, theta: np.ndarray) -> np.ndarray:
-    """Per state, the largest excursion of θ beyond the box in units of the span (0 inside)."""
-    span = model.upper - model.lower
-    e = np.maximum(theta - model.upper, model.lower - theta) / span
-    return np.maximum(e.max(axis=-1), 0.0) if theta.shape[-1] else np.zeros(theta.shape[:-1])
 
 
 # ---------------------------------------------------------------- node count
@@ -938,7 +944,7 @@ def _chunk_task(task):
 
 
 def _block_part(kernel, robot, Q, V, Qd, Vd):
-    Ht, Hm, theta, inside, mass_inside = kernel.normalized(*kernel.dynamics(robot, Q, V, Qd, Vd))
+    Ht, Hm, theta, excess, mass_inside = kernel.normalized(*kernel.dynamics(robot, Q, V, Qd, Vd))
     X = np.concatenate([Q, V, Qd, Vd], axis=1)
     part = {}
     rate = []
@@ -951,9 +957,9 @@ def _block_part(kernel, robot, Q, V, Qd, Vd):
         if side == "true":  # largest μ = smallest certified rate: starts of the adversarial search
             part["top"] = (mu, X[top])
     part["rate"] = tuple(rate)
-    part["outside"] = int(np.count_nonzero(~inside))
+    part["outside"] = int(np.count_nonzero(~(excess <= 0.0)))
     part["mass_outside"] = None if mass_inside is None else int(np.count_nonzero(~mass_inside))
-    part["excess"] = float(_excess(kernel.model, theta).max())
+    part["excess"] = float(np.maximum(excess.max(initial=-np.inf), 0.0))
     return part
 
 

@@ -223,9 +223,9 @@ def test_finger_edu_ball_design_certified_and_verified(finger):
 
 
 def test_ball_membership_in_verify_matches_the_spectral_norm(finger):
-    """verify's mass_inside (two Cholesky tests of δI ∓ D) is ‖M0^{-1/2}(M − M0)M0^{-1/2}‖₂ < δ
-    recomputed with numpy's matrix 2-norm; δ is set to the median norm of the sampled states
-    so that both answers occur."""
+    """verify's mass_inside (Cholesky tests of (1 + δ)M0 − M and M − (1 − δ)M0) is
+    ‖M0^{-1/2}(M − M0)M0^{-1/2}‖₂ < δ recomputed with numpy's matrix 2-norm; δ is set to the
+    median norm of the sampled states so that both answers occur."""
     import dataclasses
     from ctpdc.verification import evaluate
     r, dom, b, d = finger
