@@ -345,8 +345,9 @@ static unsigned char *bools(PyObject *obj, Py_buffer *view, Py_ssize_t n) {
     return (unsigned char *)view->buf;
 }
 
-/* Cholesky of the symmetric d x d matrix A (lower triangle read) into L (d x d, lower):
- * 1 if every pivot is > 0 (A positive definite), else 0. NaN fails. */
+/* Cholesky A = L L^T of the symmetric d x d matrix A (lower triangle read) into L (d x d,
+ * lower), with 1 / l_jj stored on the diagonal (the elimination never reads it back; the
+ * solves multiply by it): 1 if every pivot is > 0 (A positive definite), else 0. NaN fails. */
 static int cholesky(const double *A, double *L, Py_ssize_t d) {
     for (Py_ssize_t j = 0; j < d; j++) {
         double s = A[j * d + j];
@@ -354,13 +355,13 @@ static int cholesky(const double *A, double *L, Py_ssize_t d) {
             s -= L[j * d + k] * L[j * d + k];
         if (!(s > 0.0))
             return 0;
-        double ljj = sqrt(s);
-        L[j * d + j] = ljj;
+        double r = 1.0 / sqrt(s);
+        L[j * d + j] = r;
         for (Py_ssize_t i = j + 1; i < d; i++) {
             double t = A[i * d + j];
             for (Py_ssize_t k = 0; k < j; k++)
                 t -= L[i * d + k] * L[j * d + k];
-            L[i * d + j] = t / ljj;
+            L[i * d + j] = t * r;
         }
     }
     return 1;
@@ -397,36 +398,62 @@ static PyObject *positive_definite(PyObject *Py_UNUSED(self), PyObject *const *a
     Py_RETURN_NONE;
 }
 
-/* spd_solve(M, K, out) -> bool: out_i = M_i^-1 K_i for symmetric positive definite M_i, by
- * Cholesky and two triangular solves per column; False where some M_i is not definite (out is
- * then incomplete: use a general solver). M: (B, n, n); K, out: (B, n, c); float64, C order. */
+/* A float64 (B, n, n) buffer with any strides (a view such as N[:, 0]), or -1 with an exception. */
+static int strided_square(PyObject *obj, Py_buffer *view, Py_ssize_t B, Py_ssize_t n, const char *what) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0)
+        return -1;
+    if (view->ndim != 3 || view->shape[0] != B || view->shape[1] != n || view->shape[2] != n ||
+        view->format == NULL || strcmp(view->format, "d") != 0) {
+        PyErr_Format(PyExc_ValueError, "spd_solve: %s must be float64 (B, n, n) like M", what);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* spd_solve(M, K, out[, N1, N2]) -> bool: out_i = M_i^-1 K_i for symmetric positive definite
+ * M_i, or with N1, N2 given out_i = M_i^-1 (K_i - [N1_i N2_i]) (verify's loop blocks
+ * M^-1 (B F - [N1 N2])), by Cholesky and row-wise substitutions; False where some M_i is not
+ * definite (out is then incomplete: use a general solver). M: (B, n, n); K, out: (B, n, c),
+ * c = 2n with N1, N2; float64, C order; N1, N2: float64 (B, n, n), any strides. */
 static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 3) {
-        PyErr_SetString(PyExc_TypeError, "spd_solve(M, K, out)");
+    if (nargs != 3 && nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "spd_solve(M, K, out[, N1, N2])");
         return NULL;
     }
-    Py_buffer mb, kb, ob;
+    Py_buffer mb, kb, ob, n1b, n2b;
+    int held = 0;
     Py_ssize_t B, n;
     const double *M = square_stack(args[0], &mb, &B, &n, "M");
     if (M == NULL)
         return NULL;
-    if (PyObject_GetBuffer(args[1], &kb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-        PyBuffer_Release(&mb);
-        return NULL;
-    }
-    if (PyObject_GetBuffer(args[2], &ob, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
-        PyBuffer_Release(&mb);
-        PyBuffer_Release(&kb);
-        return NULL;
-    }
     PyObject *res = NULL;
+    double *L = NULL;
+    if (PyObject_GetBuffer(args[1], &kb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        goto done;
+    held = 1;
+    if (PyObject_GetBuffer(args[2], &ob, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0)
+        goto done;
+    held = 2;
     Py_ssize_t c = kb.ndim == 3 ? kb.shape[2] : -1;
     if (kb.ndim != 3 || ob.ndim != 3 || kb.shape[0] != B || kb.shape[1] != n || ob.shape[0] != B ||
         ob.shape[1] != n || ob.shape[2] != c || strcmp(kb.format, "d") != 0 || strcmp(ob.format, "d") != 0) {
         PyErr_SetString(PyExc_ValueError, "spd_solve: K and out must be float64 (B, n, c) for M (B, n, n)");
         goto done;
     }
-    double *L = PyMem_Malloc((size_t)(n * n > 0 ? n * n : 1) * sizeof(double));
+    if (nargs == 5) {
+        if (strided_square(args[3], &n1b, B, n, "N1") < 0)
+            goto done;
+        held = 3;
+        if (strided_square(args[4], &n2b, B, n, "N2") < 0)
+            goto done;
+        held = 4;
+        if (c != 2 * n) {
+            PyErr_SetString(PyExc_ValueError, "spd_solve: K must be (B, n, 2n) with N1, N2");
+            goto done;
+        }
+    }
+    L = PyMem_Malloc((size_t)(n * n > 0 ? n * n : 1) * sizeof(double));
     if (L == NULL) {
         PyErr_NoMemory();
         goto done;
@@ -441,27 +468,47 @@ static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
         }
         const double *k = K + b * n * c;
         double *x = out + b * n * c;
-        for (Py_ssize_t j = 0; j < c; j++) {
-            for (Py_ssize_t i = 0; i < n; i++) { /* L y = k */
-                double t = k[i * c + j];
-                for (Py_ssize_t q = 0; q < i; q++)
-                    t -= L[i * n + q] * x[q * c + j];
-                x[i * c + j] = t / L[i * n + i];
+        for (Py_ssize_t i = 0; i < n; i++) { /* L y = k, row by row */
+            double *xi = x + i * c;
+            const double *ki = k + i * c;
+            if (held == 4) {
+                const char *r1 = (const char *)n1b.buf + b * n1b.strides[0] + i * n1b.strides[1];
+                const char *r2 = (const char *)n2b.buf + b * n2b.strides[0] + i * n2b.strides[1];
+                for (Py_ssize_t j = 0; j < n; j++) {
+                    xi[j] = ki[j] - *(const double *)(r1 + j * n1b.strides[2]);
+                    xi[n + j] = ki[n + j] - *(const double *)(r2 + j * n2b.strides[2]);
+                }
+            } else {
+                memcpy(xi, ki, (size_t)c * sizeof(double));
             }
-            for (Py_ssize_t i = n - 1; i >= 0; i--) { /* L^T x = y */
-                double t = x[i * c + j];
-                for (Py_ssize_t q = i + 1; q < n; q++)
-                    t -= L[q * n + i] * x[q * c + j];
-                x[i * c + j] = t / L[i * n + i];
+            for (Py_ssize_t q = 0; q < i; q++) {
+                const double l = L[i * n + q], *xq = x + q * c;
+                for (Py_ssize_t j = 0; j < c; j++)
+                    xi[j] -= l * xq[j];
             }
+            const double r = L[i * n + i];
+            for (Py_ssize_t j = 0; j < c; j++)
+                xi[j] *= r;
+        }
+        for (Py_ssize_t i = n - 1; i >= 0; i--) { /* L^T x = y */
+            double *xi = x + i * c;
+            for (Py_ssize_t q = i + 1; q < n; q++) {
+                const double l = L[q * n + i], *xq = x + q * c;
+                for (Py_ssize_t j = 0; j < c; j++)
+                    xi[j] -= l * xq[j];
+            }
+            const double r = L[i * n + i];
+            for (Py_ssize_t j = 0; j < c; j++)
+                xi[j] *= r;
         }
     }
-    PyMem_Free(L);
     res = PyBool_FromLong(all);
 done:
+    PyMem_Free(L);
+    Py_buffer *bufs[4] = {&kb, &ob, &n1b, &n2b};
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(bufs[h]);
     PyBuffer_Release(&mb);
-    PyBuffer_Release(&kb);
-    PyBuffer_Release(&ob);
     return res;
 }
 
@@ -547,7 +594,7 @@ static PyMethodDef methods[] = {
     {"positive_definite", (PyCFunction)(void (*)(void))positive_definite, METH_FASTCALL,
      "positive_definite(S, ok): ok[i] = S_i has a Cholesky factorization"},
     {"spd_solve", (PyCFunction)(void (*)(void))spd_solve, METH_FASTCALL,
-     "spd_solve(M, K, out) -> bool: out = M^-1 K by Cholesky; False if some M_i is not definite"},
+     "spd_solve(M, K, out[, N1, N2]) -> bool: out = M^-1 K (or M^-1 (K - [N1 N2])) by Cholesky; False if some M_i is not definite"},
     {"schur_definite", (PyCFunction)(void (*)(void))schur_definite, METH_FASTCALL,
      "schur_definite(Jit, E21, E22, V, ok): ok[i] = E22 - V2_i - V2_i^T - F F^T > 0, F = (E21 - V1_i) Jit"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,

@@ -725,10 +725,7 @@ class _Kernel:
         theta = self.parameters(N1, N2, NN)
         excess = self.excursion(theta)
         BF = self.gains(theta)
-        K = BF.copy()
-        K[:, :, :n] -= N1
-        K[:, :, n:] -= N2
-        X = _solve(M, K)
+        X = _solve(M, BF, N1, N2)
         if not model:
             return X, None, theta, excess, None
         mass_inside = None
@@ -850,14 +847,21 @@ class _Kernel:
         return (float(lam_d[0]), int(i_d[0]), viol_d), (float(lam_p[0]), int(i_p[0]), viol_p), (mu, top)
 
 
-def _solve(M: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """M⁻¹ K (B, n, c) for mass matrices M (B, n, n): by Cholesky in C (ctpdc._kernels), else
+def _solve(M: np.ndarray, K: np.ndarray, N1=None, N2=None) -> np.ndarray:
+    """M⁻¹ K (B, n, c) for mass matrices M (B, n, n), or with N1, N2 (B, n, n) given
+    M⁻¹(K − [N1 N2]) (c = 2n): by Cholesky in C (ctpdc._kernels, the subtraction fused), else
     (module missing, or some M not definite) numpy's LU inverse times K (1.6x less than
     np.linalg.solve with 2n right-hand sides at n = 6-7)."""
     if _kernels is not None and len(M):
         out = np.empty(K.shape)
-        if _kernels.spd_solve(np.ascontiguousarray(M), np.ascontiguousarray(K), out):
+        args = () if N1 is None else (N1, N2)
+        if _kernels.spd_solve(np.ascontiguousarray(M), np.ascontiguousarray(K), out, *args):
             return out
+    if N1 is not None:
+        n = N1.shape[-1]
+        K = K.copy()
+        K[:, :, :n] -= N1
+        K[:, :, n:] -= N2
     return np.linalg.inv(M) @ K
 
 

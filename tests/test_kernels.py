@@ -201,6 +201,10 @@ def test_spd_solve_and_positive_definite_match_numpy():
         out = np.empty_like(K)
         assert kern.spd_solve(M, K, out) is True
         np.testing.assert_allclose(out, np.linalg.solve(M, K), rtol=1e-9, atol=1e-9)
+        N = rng.standard_normal((50, 2, n, n))  # strided views, as verify passes them
+        assert kern.spd_solve(M, K, out, N[:, 0], N[:, 1]) is True
+        want = np.linalg.solve(M, K - np.concatenate([N[:, 0], N[:, 1]], axis=2))
+        np.testing.assert_allclose(out, want, rtol=1e-9, atol=1e-9)
         S = M - np.median(np.linalg.eigvalsh(M)[:, 0]) * np.eye(n)
         ok = np.empty(50, bool)
         kern.positive_definite(S, ok)
@@ -211,6 +215,12 @@ def test_spd_solve_and_positive_definite_match_numpy():
         assert kern.spd_solve(M, K, out) is False  # a general solver must take over
     with pytest.raises(ValueError):
         kern.spd_solve(M, K[:, :-1], out)
+    with pytest.raises(ValueError):
+        kern.spd_solve(M, K, out, N[:, 0], N[:, 1, :, :-1])  # N2 not (B, n, n)
+    with pytest.raises(ValueError):
+        kern.spd_solve(M, K[:, :, :-1].copy(), out[:, :, :-1].copy(), N[:, 0], N[:, 1])  # c != 2n
+    with pytest.raises(TypeError):
+        kern.spd_solve(M, K, out, N[:, 0])
     with pytest.raises(ValueError):
         kern.positive_definite(np.zeros((3, 2, 3)), np.empty(3, bool))
     with pytest.raises(ValueError):
