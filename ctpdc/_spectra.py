@@ -99,9 +99,11 @@ class LowRank:
     inertia). Verify's loops have r = d/2; H_i itself is formed only for :meth:`full`.
     """
 
-    def __init__(self, H0: np.ndarray, U: np.ndarray, Z: np.ndarray, right: np.ndarray | None = None):
+    def __init__(self, H0: np.ndarray, U: np.ndarray, Z: np.ndarray, right: np.ndarray | None = None,
+                 out: np.ndarray | None = None):
         """Z: the Z_i (B, r, d); or, with ``right`` (d', d) given, factors X_i (B, r, d') of
-        Z_i = X_i · right (one product with right·Q instead of forming every Z_i)."""
+        Z_i = X_i · right (one product with right·Q instead of forming every Z_i). ``out``: a
+        (B·r·d,) float64 buffer to hold the V_i (see the class docstring)."""
         d, r = U.shape
         self.d, self.r, self.H0, self.U, self.Z, self.right = d, r, H0, U, Z, right
         N = np.linalg.qr(U, mode="complete")[0][:, r:]
@@ -110,7 +112,8 @@ class LowRank:
         self.H0q = Q.T @ H0 @ Q
         B = Z.shape[0]
         RQ = Q if right is None else right @ Q
-        self.V = (Z.reshape(B * r, -1) @ RQ).reshape(B, r, d)  # Z_i Q = [V1 | V2]
+        V = None if out is None else out[:B * r * d].reshape(B * r, d)
+        self.V = np.matmul(Z.reshape(B * r, -1), RQ, out=V).reshape(B, r, d)  # Z_i Q = [V1 | V2]
 
     def __len__(self) -> int:
         return len(self.Z)

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import chain
 
@@ -467,11 +468,45 @@ class _Kernel:
         if self._theta_map is None:
             return self.model.parameters(N1, N2)
         idx, scale, c = self._theta_map
-        return (self._rows_of(N1, N2) if NN is None else NN)[:, idx] * scale + c
+        NN = self._rows_of(N1, N2) if NN is None else NN
+        theta = self._empty("theta", (len(NN), len(idx)))
+        np.take(NN, idx, axis=1, out=theta, mode="clip")  # valid indices; "raise" would buffer
+        theta *= scale
+        theta += c
+        return theta
 
     def _rows_of(self, N1, N2) -> np.ndarray:
         B, nn = len(N1), self.n * self.n
-        return np.concatenate([N1.reshape(B, nn), N2.reshape(B, nn)], axis=1)
+        NN = self._empty("NN", (B, 2 * nn))
+        NN[:, :nn] = N1.reshape(B, nn)
+        NN[:, nn:] = N2.reshape(B, nn)
+        return NN
+
+    # -- work arrays ------------------------------------------------------
+    @contextmanager
+    def reusing(self):
+        """Within the block, the large work arrays of :meth:`dynamics` and :meth:`loops` are
+        buffers kept across calls (each overwritten by the next call), not fresh allocations:
+        fresh ones of a few MB per chunk are returned to the OS and fault their pages back in
+        (about 1.3 page faults per state on Panda, 10 % of its throughput). Used by verify's
+        chunks, whose results are reduced to numbers inside the block."""
+        self._work = self.__dict__.setdefault("_work_arrays", {})
+        try:
+            yield
+        finally:
+            self._work = None
+
+    def _empty(self, name: str, shape) -> np.ndarray:
+        """np.empty(shape), or within :meth:`reusing` the kept buffer ``name``; each name is
+        used for one array at a time."""
+        work = self.__dict__.get("_work")
+        if work is None:
+            return np.empty(shape)
+        size = math.prod(shape)
+        buf = work.get(name)
+        if buf is None or buf.size < size:
+            buf = work[name] = np.empty(size)
+        return buf[:size].reshape(shape)
 
     def excursion(self, theta) -> np.ndarray:
         """Per state, θ's largest excursion beyond the model's box in units of the span, (B,):
@@ -480,8 +515,8 @@ class _Kernel:
         if not self.p:
             return np.full(len(theta), -np.inf)
         lo, hi = self.model.lower, self.model.upper
-        e = np.subtract(theta, hi)
-        np.maximum(e, np.subtract(lo, theta), out=e)
+        e = np.subtract(theta, hi, out=self._empty("exc_hi", theta.shape))
+        np.maximum(e, np.subtract(lo, theta, out=self._empty("exc_lo", theta.shape)), out=e)
         e *= self._inv_span
         return e.max(axis=1)
 
@@ -497,7 +532,8 @@ class _Kernel:
         """F(θ) for a batch θ (B, p) → (B, n, 2n)."""
         B = theta.shape[0]
         if self.kind == "affine":
-            G = self.F[0] + theta @ self.F[1:]
+            G = np.matmul(theta, self.F[1:], out=self._empty("BF", (B, self.F.shape[1])))
+            G += self.F[0]
         else:
             mu = self.model.memberships(theta)  # (B, p, 2), clipped
             G = np.empty((B, self.F.shape[1]))
@@ -514,8 +550,9 @@ class _Kernel:
         return G.reshape(B, self.n, 2 * self.n)
 
     # -- Pinocchio part: N1, N2 by fixed-node Gauss–Legendre, and M ------
-    def dynamics(self, robot, Q, V, Qd, Vd):
-        """(N1, N2, M), each (B, n, n), for states (B, n).
+    def dynamics(self, robot, Q, V, Qd, Vd, stacked: bool = False):
+        """(N1, N2, M), each (B, n, n), for states (B, n); with ``stacked``, (N, M): N (B, 2, n, n)
+        holding N1 = N[:, 0] and N2 = N[:, 1] (damping included).
 
         Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The node states
         are written into a kept buffer whose row views, built once (:meth:`_calls`,
@@ -536,8 +573,8 @@ class _Kernel:
         if pool is None:  # pragma: no cover - buffers not viewable: plain copies
             return self._dynamics_copy(robot, Q, V, Qd, Vd)
         datas, vqv, vm, tq, tm = pool
-        N = np.empty((B, 2, n, n))
-        M = np.empty((B, nn))
+        N = self._empty("N", (B, 2, n, n))
+        M = self._empty("M", (B, nn))
         per = max(1, min(B, _BLOCK_ROWS // m))
         S0, S1 = (1.0 - s)[None, :, None], s[None, :, None]  # node k of state b: (1 − s_k) x_b + s_k x_d,b
         if _kernels is not None:
@@ -552,8 +589,11 @@ class _Kernel:
             nb = b1 - b0
             rows = nb * m
             states = SB[:rows].reshape(nb, m, 2 * n)
-            np.multiply(S0, np.concatenate([Q[b0:b1], V[b0:b1]], axis=1)[:, None, :], out=states)
-            states += S1 * np.concatenate([Qd[b0:b1], Vd[b0:b1]], axis=1)[:, None, :]
+            x = self._empty("x", (nb, 2 * n))
+            x[:, :n], x[:, n:] = Q[b0:b1], V[b0:b1]
+            np.multiply(S0, x[:, None, :], out=states)
+            x[:, :n], x[:, n:] = Qd[b0:b1], Vd[b0:b1]
+            states += np.multiply(S1, x[:, None, :], out=self._empty("nodes", states.shape))
             QB[:nb] = Q[b0:b1]
             if _kernels is not None:
                 blk = N[b0:b1]
@@ -570,10 +610,9 @@ class _Kernel:
         else:
             M[:, lo] = M[:, up]
         M = M.reshape(B, n, n)
-        N1, N2 = N[:, 0], N[:, 1]
-        if self.damping is not None:
-            N2 = N2 + np.diag(self.damping)
-        return N1, N2, M
+        if self.damping is not None:  # on N2's diagonal
+            N.reshape(B, 2 * nn)[:, nn::n + 1] += self.damping
+        return (N, M) if stacked else (N[:, 0], N[:, 1], M)
 
     def _loop_python(self, robot, pool, states, w, rounds, qrounds, nb):
         """One block of :meth:`dynamics` without ctpdc._kernels: (N (nb, 2, n, n), M (nb, n²))."""
@@ -703,6 +742,8 @@ class _Kernel:
         state.pop("_pools", None)
         state.pop("_row_buffers", None)
         state.pop("_call_lists", None)
+        state.pop("_work_arrays", None)
+        state.pop("_work", None)
         return state
 
     def claimed(self, N1, N2, M) -> np.ndarray:
@@ -711,7 +752,7 @@ class _Kernel:
         return np.linalg.eigvalsh(Ht + 2.0 * self.alpha * self.P)[:, -1]
 
     # -- numpy part ---------------------------------------------------------
-    def loops(self, N1, N2, M, model: bool = True):
+    def loops(self, N1, N2, M, model: bool = True, NN=None):
         """The closed loops d/dt ē = [[0, I], [X]] ē: the lower blocks X (B, n, 2n) of the true
         loop, X = M⁻¹(B F − [N1 N2]), and of the model (None when ``model`` is False), and θ,
         θ's excursion beyond the box (:meth:`excursion`, ≤ 0 exactly when θ is inside), φ(M)
@@ -719,13 +760,14 @@ class _Kernel:
 
         Where the model's loop is the true one (the design's A(θ) is exact, :meth:`_exact_A`,
         and its M̃ is M(q): the mass ball, or a polytope whose reconstruction equals M to
-        rounding at every state), the true block is returned for both."""
+        rounding at every state), the true block is returned for both. NN: the rows
+        (vec N1, vec N2) (B, 2n²), when the caller holds them (:meth:`dynamics` ``stacked``)."""
         n, B = self.n, len(M)
-        NN = self._rows_of(N1, N2)
+        NN = self._rows_of(N1, N2) if NN is None else NN
         theta = self.parameters(N1, N2, NN)
         excess = self.excursion(theta)
         BF = self.gains(theta)
-        X = _solve(M, BF, N1, N2)
+        X = _solve(M, BF, N1, N2, out=self._empty("X", BF.shape))
         if not model:
             return X, None, theta, excess, None
         mass_inside = None
@@ -735,8 +777,9 @@ class _Kernel:
             if self.ball:  # the ball contains the real M(q) where mass_inside: the model check uses it
                 # ‖D‖₂ < δ for D = M0^{-1/2}(M − M0)M0^{-1/2} ⟺ (1 + δ)M0 − M ≻ 0 and M − (1 − δ)M0 ≻ 0
                 # (congruence by M0^{1/2}, Sylvester's law of inertia)
-                mass_inside = positive_definite(self.ball_hi - M)
-                mass_inside &= positive_definite(M - self.ball_lo)
+                D = np.subtract(self.ball_hi, M, out=self._empty("ball", M.shape))
+                mass_inside = positive_definite(D)
+                mass_inside &= positive_definite(np.subtract(M, self.ball_lo, out=D))
             elif mm is not None:
                 if hasattr(mm, "parameters"):
                     phi = np.asarray(mm.parameters(M), float)
@@ -744,8 +787,10 @@ class _Kernel:
                     phi = (M - self.M_const).reshape(B, -1) @ self.H_pinv
                 lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
                 mass_inside = np.all((phi >= lo) & (phi <= hi), axis=-1)
-                Mm = self.M_const + np.tensordot(phi, self.H, axes=1)
-                if B and np.abs(Mm - M).max() <= _SAME_LOOP * np.abs(M).max():
+                Mm = np.matmul(phi, self.H.reshape(len(self.H), -1), out=self._empty("Mm", (B, n * n)))
+                Mm = Mm.reshape(B, n, n)
+                Mm += self.M_const
+                if B and _max_abs(np.subtract(Mm, M, out=self._empty("Mm_gap", M.shape))) <= _SAME_LOOP * _max_abs(M):
                     Mm = M  # the reconstruction is M to rounding
             if Mm is M and self._exact_A(NN):
                 return X, X, theta, excess, mass_inside  # the model's loop is the true loop
@@ -762,8 +807,11 @@ class _Kernel:
         if self._exact is None:
             return False
         cols, vals = self._exact
-        return not len(cols) or bool(np.abs(NN[:, cols] + vals).max()
-                                     <= _SAME_LOOP * (np.abs(NN).max() + 1.0))
+        if not len(cols):
+            return True
+        G = np.take(NN, cols, axis=1, out=self._empty("const_entries", (len(NN), len(cols))), mode="clip")
+        G += vals
+        return bool(_max_abs(G) <= _SAME_LOOP * (_max_abs(NN) + 1.0))
 
     def matrices(self, N1, N2, M, model: bool = True):
         """He(P D (A + B F)) for the true loop and the model (None when ``model`` is
@@ -777,7 +825,7 @@ class _Kernel:
             out.append(PA + np.swapaxes(PA, 1, 2))
         return out[0], None if Xm is None else out[-1], theta, excess, mass_inside
 
-    def normalized(self, N1, N2, M):
+    def normalized(self, N1, N2, M, NN=None):
         """Ĥ = L⁻¹ H L⁻ᵀ (P = L Lᵀ) for the true loop and the model as stacks
         (:class:`ctpdc._spectra.Dense` (B, 2n, 2n), or from :data:`_LOWRANK_N` joints on
         :class:`ctpdc._spectra.LowRank`), and θ, θ inside the box, φ(M) inside the mass box.
@@ -785,14 +833,15 @@ class _Kernel:
         (X the loop's lower block); λ_max(Ĥ) is μ of :meth:`rate`, and H = L Ĥ Lᵀ. Where
         :meth:`loops` finds the model's loop equal to the true one (descriptor designs whose
         A(θ) and M̃ are exact), both stacks are the same object."""
-        X, Xm, theta, excess, mass_inside = self.loops(N1, N2, M)
+        X, Xm, theta, excess, mass_inside = self.loops(N1, N2, M, NN=NN)
         n, Lit, U = self.n, self.Linv.T, self.Lt[:, self.n:]
         B = X.shape[0]
         out = []
         for A in (X, Xm) if Xm is not X else (X,):  # Xm is X: the model reproduces the true loop
             # Lᵀ [[0, I], [A]] L⁻ᵀ = C0 + Lᵀ[:, n:] (A L⁻ᵀ), C0 = [0 | Lᵀ[:, :n]] L⁻ᵀ
             if n >= _LOWRANK_N:
-                out.append(LowRank(self.C0 + self.C0.T, U, A, right=Lit))
+                V = self._empty(f"V{len(out)}", (A.size,))  # (B, n, 2n) · (2n, 2n)
+                out.append(LowRank(self.C0 + self.C0.T, U, A, right=Lit, out=V))
             else:
                 Z = (A.reshape(B * n, 2 * n) @ Lit).reshape(B, n, 2 * n)
                 Y = U @ Z
@@ -847,13 +896,18 @@ class _Kernel:
         return (float(lam_d[0]), int(i_d[0]), viol_d), (float(lam_p[0]), int(i_p[0]), viol_p), (mu, top)
 
 
-def _solve(M: np.ndarray, K: np.ndarray, N1=None, N2=None) -> np.ndarray:
+def _max_abs(a: np.ndarray) -> float:
+    """max |a| without an |a| temporary (NaN propagates)."""
+    return float(max(a.max(), -a.min()))
+
+
+def _solve(M: np.ndarray, K: np.ndarray, N1=None, N2=None, out=None) -> np.ndarray:
     """M⁻¹ K (B, n, c) for mass matrices M (B, n, n), or with N1, N2 (B, n, n) given
     M⁻¹(K − [N1 N2]) (c = 2n): by Cholesky in C (ctpdc._kernels, the subtraction fused), else
     (module missing, or some M not definite) numpy's LU inverse times K (1.6x less than
-    np.linalg.solve with 2n right-hand sides at n = 6-7)."""
+    np.linalg.solve with 2n right-hand sides at n = 6-7). ``out``: where to write it (C path)."""
     if _kernels is not None and len(M):
-        out = np.empty(K.shape)
+        out = np.empty(K.shape) if out is None else out
         args = () if N1 is None else (N1, N2)
         if _kernels.spd_solve(np.ascontiguousarray(M), np.ascontiguousarray(K), out, *args):
             return out
@@ -948,7 +1002,13 @@ def _chunk_task(task):
 
 
 def _block_part(kernel, robot, Q, V, Qd, Vd):
-    Ht, Hm, theta, excess, mass_inside = kernel.normalized(*kernel.dynamics(robot, Q, V, Qd, Vd))
+    with kernel.reusing():
+        return _block_values(kernel, robot, Q, V, Qd, Vd)
+
+
+def _block_values(kernel, robot, Q, V, Qd, Vd):
+    N, M = kernel.dynamics(robot, Q, V, Qd, Vd, stacked=True)
+    Ht, Hm, theta, excess, mass_inside = kernel.normalized(N[:, 0], N[:, 1], M, NN=N.reshape(len(N), -1))
     X = np.concatenate([Q, V, Qd, Vd], axis=1)
     part = {}
     rate = []

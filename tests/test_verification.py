@@ -496,3 +496,43 @@ def test_extremes_equal_brute_force(rr, cond, offset):
         np.testing.assert_allclose(top, np.sort(mu)[::-1][:8], rtol=0, atol=1e-12 * (1 + np.abs(mu).max()))
         np.testing.assert_allclose(mu[at], top, rtol=0, atol=1e-12 * (1 + np.abs(mu).max()))
     assert (offset == 0.0) == (np.count_nonzero(mu > 0) > 0)  # both cases are exercised
+
+
+@pytest.mark.parametrize("name", ["rr", "panda"])
+def test_chunks_on_kept_work_arrays_equal_fresh_ones(name, rr, panda, rr_designs):
+    """verify's chunks write their large intermediates into buffers kept across chunks
+    (_Kernel.reusing); two chunks in a row on one kernel give what fresh arrays give, so
+    nothing of one chunk leaks into the next, and the second chunk reallocates nothing.
+    rr: the real descriptor design (mass polytope); Panda: damped, the low-rank path."""
+    from ctpdc.verification import _block_part, _block_values, _Kernel
+    robot = {"rr": rr, "panda": panda}[name]
+    design = rr_designs["descriptor"] if name == "rr" else cancelling_design(panda)
+    nodes, _ = choose_nodes(robot, design.domain)
+    states = [design.domain.sample(300, np.random.default_rng([5, c])) for c in range(2)]
+    kept = _Kernel(design, robot)
+    kept.nodes = nodes
+    got = [_block_part(kept, robot, *map(np.ascontiguousarray, s)) for s in states[:1]]
+    ids = {k: id(v) for k, v in kept._work_arrays.items()}
+    got.append(_block_part(kept, robot, *map(np.ascontiguousarray, states[1])))
+    assert ids and {k: id(v) for k, v in kept._work_arrays.items()} == ids
+    assert kept.__dict__.get("_work") is None  # only within the block
+    for s, part in zip(states, got):
+        fresh = _Kernel(design, robot)
+        fresh.nodes = nodes
+        want = _block_values(fresh, robot, *map(np.ascontiguousarray, s))
+        assert "_work_arrays" not in fresh.__dict__
+        assert part.keys() == want.keys()
+        for key in want:
+            _same(part[key], want[key])
+
+
+def _same(a, b):
+    """a equals b to rounding: numbers, arrays, None, or tuples of them."""
+    if isinstance(b, tuple):
+        assert isinstance(a, tuple) and len(a) == len(b)
+        for x, y in zip(a, b):
+            _same(x, y)
+    elif b is None:
+        assert a is None
+    else:
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-12)
