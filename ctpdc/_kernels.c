@@ -17,6 +17,12 @@
 #include <math.h>
 #include <string.h>
 
+#if defined(__GNUC__) || defined(__clang__)
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE static inline
+#endif
+
 /* A C-contiguous buffer of doubles of n items, or NULL with an exception. */
 static const double *doubles(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, const char *what) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
@@ -512,12 +518,86 @@ done:
     return res;
 }
 
+/* Matrices per block of schur_stack: its arithmetic runs across them, element by element, as
+ * loops of LANES independent operations that the compiler turns into vector instructions
+ * (a 7 x 7 test alone is chains of dependent multiply-adds and divisions). */
+#define LANES 8
+
+/* ok[b] for B matrices of schur_definite, LANES at a time; work: (2 r m + r r) LANES doubles.
+ * Per block: G = E21 - V1 and Sc = E22 - V2 - V2^T (lower) read in, F = G Jit (Jit upper
+ * triangular: F[i, j] = sum over k <= j), Sc -= F F^T, then symmetric elimination without
+ * pivoting: ok where every pivot is > 0 (NaN fails). A lane that fails goes on computing
+ * garbage that no other lane reads; the lanes past B of the last block hold zeros. */
+ALWAYS_INLINE void schur_stack(const double *Jit, const double *E21, const double *E22, const double *V,
+                               unsigned char *ok, Py_ssize_t B, Py_ssize_t m, Py_ssize_t r, double *work) {
+    const Py_ssize_t d = m + r;
+    double(*restrict G)[LANES] = (double(*)[LANES])work;
+    double(*restrict F)[LANES] = (double(*)[LANES])work + r * m;
+    double(*restrict Sc)[LANES] = (double(*)[LANES])work + 2 * r * m;
+    for (Py_ssize_t b0 = 0; b0 < B; b0 += LANES) {
+        const Py_ssize_t nb = B - b0 < LANES ? B - b0 : LANES;
+        for (Py_ssize_t s = 0; s < LANES; s++) {
+            const double *v = V + (b0 + (s < nb ? s : 0)) * r * d; /* rows: V1_i = v[i*d ..), V2_i = v[i*d + m ..) */
+            const double z = s < nb ? 1.0 : 0.0;
+            for (Py_ssize_t i = 0; i < r; i++) {
+                for (Py_ssize_t k = 0; k < m; k++)
+                    G[i * m + k][s] = z * (E21[i * m + k] - v[i * d + k]);
+                for (Py_ssize_t j = 0; j <= i; j++)
+                    Sc[i * r + j][s] = E22[i * r + j] - z * (v[i * d + m + j] + v[j * d + m + i]);
+            }
+        }
+        for (Py_ssize_t i = 0; i < r; i++)
+            for (Py_ssize_t j = 0; j < m; j++) {
+                double acc[LANES] = {0.0};
+                for (Py_ssize_t k = 0; k <= j; k++) {
+                    const double jk = Jit[k * m + j];
+                    for (Py_ssize_t s = 0; s < LANES; s++)
+                        acc[s] += G[i * m + k][s] * jk;
+                }
+                for (Py_ssize_t s = 0; s < LANES; s++)
+                    F[i * m + j][s] = acc[s];
+            }
+        for (Py_ssize_t i = 0; i < r; i++)
+            for (Py_ssize_t j = 0; j <= i; j++) {
+                double acc[LANES];
+                for (Py_ssize_t s = 0; s < LANES; s++)
+                    acc[s] = Sc[i * r + j][s];
+                for (Py_ssize_t k = 0; k < m; k++)
+                    for (Py_ssize_t s = 0; s < LANES; s++)
+                        acc[s] -= F[i * m + k][s] * F[j * m + k][s];
+                for (Py_ssize_t s = 0; s < LANES; s++)
+                    Sc[i * r + j][s] = acc[s];
+            }
+        int good[LANES];
+        for (Py_ssize_t s = 0; s < LANES; s++)
+            good[s] = 1;
+        for (Py_ssize_t j = 0; j < r; j++) {
+            double inv[LANES];
+            for (Py_ssize_t s = 0; s < LANES; s++) {
+                const double piv = Sc[j * r + j][s];
+                good[s] &= piv > 0.0;
+                inv[s] = 1.0 / piv;
+            }
+            for (Py_ssize_t i = j + 1; i < r; i++) {
+                double f[LANES];
+                for (Py_ssize_t s = 0; s < LANES; s++)
+                    f[s] = Sc[i * r + j][s] * inv[s];
+                for (Py_ssize_t k = j + 1; k <= i; k++)
+                    for (Py_ssize_t s = 0; s < LANES; s++)
+                        Sc[i * r + k][s] -= f[s] * Sc[k * r + j][s];
+            }
+        }
+        for (Py_ssize_t s = 0; s < nb; s++)
+            ok[b0 + s] = (unsigned char)good[s];
+    }
+}
+
 /* schur_definite(Jit, E21, E22, V, ok): ok[i] = the r x r matrix
  * E22 - V2_i - V2_i^T - F_i F_i^T, F_i = (E21 - V1_i) Jit, has a Cholesky factorization,
  * with V_i = [V1_i | V2_i] (r x m and r x r).
- * Jit: (m, m) (J^-T for E11 = J J^T); E21: (r, m); E22: (r, r); V: (B, r, m + r);
- * all float64, C order; ok: writable (B,) bool. The Schur-complement tests of
- * ctpdc._spectra.LowRank, fused per matrix. */
+ * Jit: (m, m) upper triangular (J^-T for E11 = J J^T); E21: (r, m); E22: (r, r);
+ * V: (B, r, m + r); all float64, C order; ok: writable (B,) bool. The Schur-complement
+ * tests of ctpdc._spectra.LowRank, fused per matrix and run LANES matrices at a time. */
 static PyObject *schur_definite(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 5) {
         PyErr_SetString(PyExc_TypeError, "schur_definite(Jit, E21, E22, V, ok)");
@@ -550,31 +630,25 @@ static PyObject *schur_definite(PyObject *Py_UNUSED(self), PyObject *const *args
     if (ok == NULL)
         goto done;
     held++;
-    double *work = PyMem_Malloc((size_t)(r * m + 2 * r * r + 1) * sizeof(double));
+    const double *Jit = jb.buf, *E21 = e1b.buf, *E22 = e2b.buf, *V = vb.buf;
+    for (Py_ssize_t i = 1; i < m; i++)
+        for (Py_ssize_t j = 0; j < i; j++)
+            if (Jit[i * m + j] != 0.0) {
+                PyErr_SetString(PyExc_ValueError, "schur_definite: Jit must be upper triangular");
+                goto done;
+            }
+    double *work = PyMem_Malloc((size_t)(2 * r * m + r * r + 1) * LANES * sizeof(double));
     if (work == NULL) {
         PyErr_NoMemory();
         goto done;
     }
-    const double *Jit = jb.buf, *E21 = e1b.buf, *E22 = e2b.buf, *V = vb.buf;
-    double *F = work, *Sc = work + r * m, *L = Sc + r * r;
-    for (Py_ssize_t b = 0; b < B; b++) {
-        const double *v = V + b * r * d; /* row i: V1_i = v[i*d .. i*d + m), V2_i = v[i*d + m ..) */
-        for (Py_ssize_t i = 0; i < r; i++)
-            for (Py_ssize_t j = 0; j < m; j++) {
-                double t = 0.0;
-                for (Py_ssize_t k = 0; k < m; k++)
-                    t += (E21[i * m + k] - v[i * d + k]) * Jit[k * m + j];
-                F[i * m + j] = t;
-            }
-        for (Py_ssize_t i = 0; i < r; i++)
-            for (Py_ssize_t j = 0; j <= i; j++) {
-                double t = E22[i * r + j] - v[i * d + m + j] - v[j * d + m + i];
-                for (Py_ssize_t k = 0; k < m; k++)
-                    t -= F[i * m + k] * F[j * m + k];
-                Sc[i * r + j] = t;
-            }
-        ok[b] = (unsigned char)cholesky(Sc, L, r);
-    }
+    /* verify's sizes as constants, so that the compiler unrolls the small loops */
+    if (m == 6 && r == 6)
+        schur_stack(Jit, E21, E22, V, ok, B, 6, 6, work);
+    else if (m == 7 && r == 7)
+        schur_stack(Jit, E21, E22, V, ok, B, 7, 7, work);
+    else
+        schur_stack(Jit, E21, E22, V, ok, B, m, r, work);
     PyMem_Free(work);
     res = Py_None;
     Py_INCREF(res);

@@ -248,3 +248,32 @@ def test_verify_loops_with_c_solves_equal_numpy(robots, name):
         ver._kernels = saved
     for x, y in zip(a[:2], b[:2]):
         np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * (1 + np.abs(y).max()))
+
+
+def test_schur_definite_lanes_are_independent():
+    """schur_definite runs 8 matrices at a time: a NaN or indefinite matrix fails alone, its
+    block neighbours keep their answers (checked against numpy's eigenvalues of the dense
+    matrices); Jit must be upper triangular."""
+    from scipy.linalg import solve_triangular
+    rng = np.random.default_rng(21)
+    for r in (3, 7):
+        m, B = r, 21  # 2 full blocks and a tail of 5
+        d = m + r
+        E = rng.standard_normal((d, d))
+        E = E @ E.T + d * np.eye(d)
+        V = 0.4 * rng.standard_normal((B, r, d))
+        V[3] += 0.5 * np.abs(E).max() * np.eye(r, d, m)  # V2 + V2ᵀ large: indefinite
+        V[17, 1, 0] = np.nan
+        Jit = solve_triangular(np.linalg.cholesky(E[:m, :m]), np.eye(m), lower=True).T
+        ok = np.empty(B, bool)
+        kern.schur_definite(Jit, E[m:, :m].copy(), E[m:, m:].copy(), V, ok)
+        S = E - np.concatenate([np.concatenate([np.zeros((B, m, m)), np.swapaxes(V[:, :, :m], 1, 2)], 2),
+                                np.concatenate([V[:, :, :m], V[:, :, m:] + np.swapaxes(V[:, :, m:], 1, 2)], 2)], 1)
+        good = np.isfinite(S).all(axis=(1, 2))
+        lmin = np.full(B, np.nan)
+        lmin[good] = np.linalg.eigvalsh(S[good])[:, 0]
+        assert not ok[17] and not ok[3]
+        assert np.array_equal(ok[good], lmin[good] > 0) and np.count_nonzero(ok) >= B - 4
+        Jit[1, 0] = 1e-300
+        with pytest.raises(ValueError, match="upper triangular"):
+            kern.schur_definite(Jit, E[m:, :m].copy(), E[m:, m:].copy(), V, ok)
