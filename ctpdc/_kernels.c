@@ -324,6 +324,76 @@ done:
     return res;
 }
 
+/* theta_box(NN, idx, scale, c, lo, hi, inv_span, theta, excess): the scheduled parameters
+ * theta[b, k] = NN[b, idx[k]] * scale[k] + c[k] and, per state, their largest excursion beyond
+ * the box, excess[b] = max over k of max(theta - hi, lo - theta)[k] * inv_span[k] (<= 0 exactly
+ * inside; NaN if some theta is NaN), in one pass: numpy's gather and five array operations.
+ * NN: (B, W) float64; idx: (p,) int64, 0 <= idx < W; scale, c, lo, hi, inv_span: (p,) float64;
+ * theta: writable (B, p) float64; excess: writable (B,) float64; C order. p >= 1. */
+static PyObject *theta_box(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "theta_box(NN, idx, scale, c, lo, hi, inv_span, theta, excess)");
+        return NULL;
+    }
+    Py_buffer bufs[9];
+    int held = 0;
+    PyObject *res = NULL;
+    for (; held < 9; held++) {
+        int w = held >= 7;
+        if (PyObject_GetBuffer(args[held], &bufs[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                                           (w ? PyBUF_WRITABLE : 0)) < 0)
+            goto done;
+        const char *f = bufs[held].format;
+        int ok = bufs[held].itemsize == 8 &&
+                 (held == 1 ? f != NULL && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0)
+                            : f != NULL && strcmp(f, "d") == 0);
+        if (!ok) {
+            PyErr_SetString(PyExc_ValueError, "theta_box: float64 arrays (idx: int64) expected");
+            held++;
+            goto done;
+        }
+    }
+    Py_ssize_t p = bufs[1].len / 8, B = bufs[8].len / 8;
+    Py_ssize_t W = (B > 0 && p > 0) ? bufs[0].len / 8 / B : 0;
+    int shapes = p > 0 && B > 0 && W > 0 && bufs[0].len == B * W * 8 && bufs[7].len == B * p * 8;
+    for (int k = 2; k < 7; k++)
+        shapes = shapes && bufs[k].len == p * 8;
+    if (!shapes) {
+        PyErr_SetString(PyExc_ValueError, "theta_box: NN (B, W), idx and the bounds (p,), theta (B, p), excess (B,)");
+        goto done;
+    }
+    const long long *idx = bufs[1].buf;
+    for (Py_ssize_t k = 0; k < p; k++)
+        if (idx[k] < 0 || idx[k] >= W) {
+            PyErr_SetString(PyExc_ValueError, "theta_box: idx out of range");
+            goto done;
+        }
+    const double *NN = bufs[0].buf, *scale = bufs[2].buf, *c = bufs[3].buf, *lo = bufs[4].buf,
+                 *hi = bufs[5].buf, *inv = bufs[6].buf;
+    double *theta = bufs[7].buf, *excess = bufs[8].buf;
+    for (Py_ssize_t b = 0; b < B; b++) {
+        const double *row = NN + b * W;
+        double *t = theta + b * p;
+        double worst = -INFINITY;
+        int nan = 0;
+        for (Py_ssize_t k = 0; k < p; k++) {
+            const double x = row[idx[k]] * scale[k] + c[k];
+            t[k] = x;
+            const double up = x - hi[k], down = lo[k] - x;
+            const double e = (up > down ? up : down) * inv[k];
+            nan |= x != x;
+            worst = e > worst ? e : worst;
+        }
+        excess[b] = nan ? NAN : worst;
+    }
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int k = 0; k < held; k++)
+        PyBuffer_Release(&bufs[k]);
+    return res;
+}
+
 /* A C-contiguous float64 stack (B, d, d), or NULL with an exception. */
 static const double *square_stack(PyObject *obj, Py_buffer *view, Py_ssize_t *B, Py_ssize_t *d, const char *what) {
     if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
@@ -665,6 +735,8 @@ static PyMethodDef methods[] = {
      "drive_sums(f, calls, start, stop, a, b, w, out): f(*calls[i]) for i in [start, stop), each record accumulated"},
     {"drive_rows", (PyCFunction)(void (*)(void))drive_rows, METH_FASTCALL,
      "drive_rows(f, calls, start, stop, src, out): f(*calls[i]) for i in [start, stop), src copied to out[i - start]"},
+    {"theta_box", (PyCFunction)(void (*)(void))theta_box, METH_FASTCALL,
+     "theta_box(NN, idx, scale, c, lo, hi, inv_span, theta, excess): theta = NN[:, idx] * scale + c and its box excursion"},
     {"positive_definite", (PyCFunction)(void (*)(void))positive_definite, METH_FASTCALL,
      "positive_definite(S, ok): ok[i] = S_i has a Cholesky factorization"},
     {"spd_solve", (PyCFunction)(void (*)(void))spd_solve, METH_FASTCALL,

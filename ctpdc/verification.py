@@ -394,7 +394,9 @@ class _Kernel:
             raise InputError("verify: the design's model A(θ) must have the upper block [0 I] "
                              "(shared/DESIGN.md §4); the design file is corrupt")
         self.A_low, self.G_low = Ac[n:].reshape(-1), G[:, n:].reshape(p, -1)  # A(θ)'s lower block
-        self._inv_span = 1.0 / (np.asarray(model.upper, float) - np.asarray(model.lower, float))
+        lo, hi = np.ascontiguousarray(model.lower, float), np.ascontiguousarray(model.upper, float)
+        self._inv_span = 1.0 / (hi - lo)
+        self._box = (lo, hi, self._inv_span)
         self._sparse_maps(model)
         self._exact = self._exactness(model)
         self.inertia = design.inertia
@@ -425,8 +427,8 @@ class _Kernel:
         if p and np.all(np.count_nonzero(Lm, axis=1) == 1):
             col = np.argmax(Lm != 0, axis=1)
             # z = −N{m}[i, j] of entry (m, i, j), read from the rows (vec N1, vec N2)
-            self._theta_map = (self._entry_columns(model)[col], -Lm[np.arange(p), col],
-                               np.asarray(model.c, float))
+            self._theta_map = (self._entry_columns(model)[col].astype(np.int64), -Lm[np.arange(p), col],
+                               np.ascontiguousarray(model.c, float))
         nz = np.count_nonzero(self.G_low, axis=0)
         if p and np.all(nz <= 1):  # each entry of the block moved by one θ_k at most
             kj = np.argmax(self.G_low != 0, axis=0)  # (n·2n,), 0 where no θ_k moves the entry
@@ -474,6 +476,19 @@ class _Kernel:
         theta *= scale
         theta += c
         return theta
+
+    def _scheduled(self, N1, N2, NN):
+        """(θ, :meth:`excursion` of θ) from the rows NN: in one pass in C (ctpdc._kernels) where
+        θ is a gather of NN, else :meth:`parameters` and :meth:`excursion`."""
+        if _kernels is None or self._theta_map is None or not self.p:
+            theta = self.parameters(N1, N2, NN)
+            return theta, self.excursion(theta)
+        idx, scale, c = self._theta_map
+        B = len(NN)
+        theta, excess = self._empty("theta", (B, self.p)), self._empty("excess", (B,))
+        if B:
+            _kernels.theta_box(np.ascontiguousarray(NN), idx, scale, c, *self._box, theta, excess)
+        return theta, excess
 
     def _rows_of(self, N1, N2) -> np.ndarray:
         B, nn = len(N1), self.n * self.n
@@ -764,8 +779,7 @@ class _Kernel:
         (vec N1, vec N2) (B, 2n²), when the caller holds them (:meth:`dynamics` ``stacked``)."""
         n, B = self.n, len(M)
         NN = self._rows_of(N1, N2) if NN is None else NN
-        theta = self.parameters(N1, N2, NN)
-        excess = self.excursion(theta)
+        theta, excess = self._scheduled(N1, N2, NN)
         BF = self.gains(theta)
         X = _solve(M, BF, N1, N2, out=self._empty("X", BF.shape))
         if not model:

@@ -246,8 +246,56 @@ def test_verify_loops_with_c_solves_equal_numpy(robots, name):
         b = k.loops(*dyn)
     finally:
         ver._kernels = saved
-    for x, y in zip(a[:2], b[:2]):
+    for x, y in zip(a[:4], b[:4]):  # X, Xm, θ, θ's excursion
         np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * (1 + np.abs(y).max()))
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda"])
+def test_theta_box_equals_the_gather_and_the_box_arithmetic(robots, name):
+    """theta_box forms θ = NN[:, idx]·scale + c and each state's largest excursion beyond the
+    box in one pass: the same numbers as numpy's gather and max(θ − hi, lo − θ)/span, for a
+    model over every entry whose box is the sampled range but for one entry cut to its middle
+    half (states inside and outside), with a NaN state; the argument checks."""
+    import ctpdc.verification as ver
+    from types import SimpleNamespace
+
+    from ctpdc.embedding import ConvexModel, Domain
+    robot = robots[name]
+    n = robot.n
+    dom = Domain.from_robot(robot)
+    k0 = ver._Kernel(SimpleDesign(robot, dom), robot)
+    k0.nodes = 6
+    N1, N2, M = k0.dynamics(robot, *dom.sample(64, np.random.default_rng(4)))
+    Z = -np.stack([N1, N2], axis=1)
+    ent = np.array([(m, i, j) for m in range(2) for i in range(n) for j in range(n)])
+    lo, hi = Z.min(axis=0)[tuple(ent.T)], Z.max(axis=0)[tuple(ent.T)]
+    j = np.argmax(hi - lo)  # one entry's box cut to the middle half of its range
+    lo[j], hi[j] = np.quantile(Z[(slice(None), *ent[j])], [0.25, 0.75])
+    model = ConvexModel.from_entries(n, ent, lo - 1e-9, hi + 1e-9, constants=np.zeros((2, n, n)))
+    design = SimpleNamespace(P=np.eye(2 * n), alpha=0.5, gain_kind="affine", F=np.zeros((model.p + 1, n, 2 * n)),
+                             model=model, domain=dom, inertia="ignore")
+    k = ver._Kernel(design, robot)
+    NN = k._rows_of(N1, N2).copy()
+    NN[5, 3] = np.nan
+    theta, excess = k._scheduled(N1, N2, NN)
+    idx, scale, c = k._theta_map
+    want = NN[:, idx] * scale + c
+    np.testing.assert_array_equal(theta, want)
+    ok = np.arange(len(NN)) != 5  # the model's own map (a matrix product: NaN fills the row)
+    np.testing.assert_allclose(theta[ok], model.parameters(N1, N2)[ok], rtol=1e-14, atol=1e-14)
+    span = model.upper - model.lower
+    ref = (np.maximum(want - model.upper, model.lower - want) / span).max(axis=1)
+    np.testing.assert_allclose(excess, ref, rtol=1e-15, atol=0)
+    assert np.isnan(excess[5]) and np.count_nonzero(np.isnan(excess)) == 1
+    inside = model.in_domain(want)
+    assert np.array_equal(excess <= 0, inside) and np.count_nonzero(inside) > 16 and np.count_nonzero(~inside) > 16
+    th, ex = np.empty_like(theta), np.empty(len(NN))
+    with pytest.raises(ValueError, match="out of range"):
+        kern.theta_box(NN, idx + NN.shape[1], scale, c, *k._box, th, ex)
+    with pytest.raises(ValueError):
+        kern.theta_box(NN, idx.astype(np.float64), scale, c, *k._box, th, ex)
+    with pytest.raises(ValueError):
+        kern.theta_box(NN, idx, scale, c, *k._box, th[:-1], ex)
 
 
 def test_schur_definite_lanes_are_independent():
