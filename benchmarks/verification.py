@@ -116,6 +116,21 @@ def _bare_task(task):
     return time.process_time() - c, time.perf_counter() - t
 
 
+def _driven_task(task):
+    """The same calls driven from C by ctpdc._kernels.drive_rows (as verify drives them), with
+    nothing else: no Python loop, no results read (one double copied per call). CPU seconds."""
+    from ctpdc import _kernels
+    robot, count, qs, vs, ql, data, zero = _node_inputs(task)
+    model = robot.model
+    calls = [(model, data, q, v, zero) for q, v in zip(qs, vs)]
+    qcalls = [(model, data, q) for q in ql]
+    one, out = memoryview(np.zeros(1)), np.zeros((len(calls), 1))
+    c = time.process_time()
+    _kernels.drive_rows(pin.computeRNEADerivatives, calls, 0, len(calls), one, out)
+    _kernels.drive_rows(pin.crba, qcalls, 0, len(qcalls), one, out)
+    return time.process_time() - c
+
+
 def _read_task(task):
     """The same calls, each followed by copying its results out (what any use of them needs)."""
     robot, count, qs, vs, ql, data, zero = _node_inputs(task)
@@ -162,17 +177,27 @@ def verify_rate(design, robot, m, samples, n_jobs):
     return res.throughput, res.throughput
 
 
-def interleaved_ratio(design, robot, m, samples, repeat):
+def _has_kernels():
+    try:
+        from ctpdc import _kernels  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def interleaved_ratio(design, robot, m, samples, repeat, bare=None):
     """1 core: for each chunk, the bare calls then verify's chunk task on the same
     seeded states, CPU time each; returns (median of the per-chunk rate ratios,
     bare states/s, verify states/s) over ``repeat`` passes. Interleaving chunk by
-    chunk lets machine noise hit both sides alike."""
+    chunk lets machine noise hit both sides alike. ``bare``: another baseline task
+    (returning CPU seconds), e.g. :func:`_driven_task`."""
     kernel = _Kernel(design, robot)
     kernel.nodes = m
     ratios, tb, tv = [], 0.0, 0.0
     for _ in range(repeat):
         for c, k in _chunks(samples):
-            b = _bare_task((robot.options, design.domain, m, c, k))[0]
+            t = (robot.options, design.domain, m, c, k)
+            b = _bare_task(t)[0] if bare is None else bare(t)
             t = time.process_time()
             _chunk_task((kernel, robot.options, 0, [(c, k)]))
             v = time.process_time() - t
@@ -213,6 +238,10 @@ def throughput(args):
                 read = max(args.samples / sum(_read_task(t) for t in tasks) for _ in range(args.repeat))
                 print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {read:>14,.0f} {'':>16} "
                       f"{ver[0] / read:>6.2f}   (baseline: the calls + copying their results out)")
+                if _has_kernels():
+                    med, b, v = interleaved_ratio(design, robot, m, args.samples, args.repeat, bare=_driven_task)
+                    print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {b:>14,.0f} {v:>16,.0f} {med:>6.2f}   "
+                          "(median over chunks, interleaved; baseline: the calls driven from C, nothing else)")
             sys.stdout.flush()
 
 

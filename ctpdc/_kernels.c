@@ -443,7 +443,57 @@ static int cholesky(const double *A, double *L, Py_ssize_t d) {
     return 1;
 }
 
-/* positive_definite(S, ok): ok[i] = the symmetric S_i has a Cholesky factorization.
+/* Matrices per block of the definiteness tests: their arithmetic runs across LANES matrices,
+ * element by element, as loops of independent operations that the compiler turns into
+ * vector instructions (a 7 x 7 test alone is chains of dependent multiply-adds and divisions). */
+#define LANES 8
+
+/* Symmetric elimination without pivoting of LANES d x d matrices at once, A[i * d + j][s] the
+ * lower triangle of matrix s (overwritten): good[s] = every pivot of matrix s is > 0 (it is
+ * positive definite; the pivots are Cholesky's squared). NaN fails. A lane that fails goes on
+ * computing garbage that no other lane reads. */
+ALWAYS_INLINE void eliminate_lanes(double (*restrict A)[LANES], Py_ssize_t d, int good[LANES]) {
+    for (Py_ssize_t s = 0; s < LANES; s++)
+        good[s] = 1;
+    for (Py_ssize_t j = 0; j < d; j++) {
+        double inv[LANES];
+        for (Py_ssize_t s = 0; s < LANES; s++) {
+            const double piv = A[j * d + j][s];
+            good[s] &= piv > 0.0;
+            inv[s] = 1.0 / piv;
+        }
+        for (Py_ssize_t i = j + 1; i < d; i++) {
+            double f[LANES];
+            for (Py_ssize_t s = 0; s < LANES; s++)
+                f[s] = A[i * d + j][s] * inv[s];
+            for (Py_ssize_t k = j + 1; k <= i; k++)
+                for (Py_ssize_t s = 0; s < LANES; s++)
+                    A[i * d + k][s] -= f[s] * A[k * d + j][s];
+        }
+    }
+}
+
+/* ok[b] for B symmetric d x d matrices S (lower triangles read), LANES at a time; work: d d
+ * LANES doubles. The lanes past B of the last block hold the identity. */
+ALWAYS_INLINE void definite_stack(const double *S, unsigned char *ok, Py_ssize_t B, Py_ssize_t d, double *work) {
+    double(*restrict A)[LANES] = (double(*)[LANES])work;
+    for (Py_ssize_t b0 = 0; b0 < B; b0 += LANES) {
+        const Py_ssize_t nb = B - b0 < LANES ? B - b0 : LANES;
+        for (Py_ssize_t s = 0; s < LANES; s++) {
+            const double *m = S + (b0 + (s < nb ? s : 0)) * d * d;
+            for (Py_ssize_t i = 0; i < d; i++)
+                for (Py_ssize_t j = 0; j <= i; j++)
+                    A[i * d + j][s] = s < nb ? m[i * d + j] : (double)(i == j);
+        }
+        int good[LANES];
+        eliminate_lanes(A, d, good);
+        for (Py_ssize_t s = 0; s < nb; s++)
+            ok[b0 + s] = (unsigned char)good[s];
+    }
+}
+
+/* positive_definite(S, ok): ok[i] = the symmetric S_i has a Cholesky factorization (every
+ * pivot of the elimination > 0), LANES matrices at a time.
  * S: (B, d, d) float64, C order (lower triangles read); ok: writable (B,) bool. */
 static PyObject *positive_definite(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 2) {
@@ -460,15 +510,22 @@ static PyObject *positive_definite(PyObject *Py_UNUSED(self), PyObject *const *a
         PyBuffer_Release(&sb);
         return NULL;
     }
-    double *L = PyMem_Malloc((size_t)(d * d > 0 ? d * d : 1) * sizeof(double));
-    if (L == NULL) {
+    double *work = PyMem_Malloc((size_t)(d * d > 0 ? d * d : 1) * LANES * sizeof(double));
+    if (work == NULL) {
         PyBuffer_Release(&sb);
         PyBuffer_Release(&ob);
         return PyErr_NoMemory();
     }
-    for (Py_ssize_t i = 0; i < B; i++)
-        ok[i] = (unsigned char)cholesky(S + i * d * d, L, d);
-    PyMem_Free(L);
+    /* verify's sizes as constants, so that the compiler unrolls the small loops */
+    if (d == 4)
+        definite_stack(S, ok, B, 4, work);
+    else if (d == 6)
+        definite_stack(S, ok, B, 6, work);
+    else if (d == 7)
+        definite_stack(S, ok, B, 7, work);
+    else
+        definite_stack(S, ok, B, d, work);
+    PyMem_Free(work);
     PyBuffer_Release(&sb);
     PyBuffer_Release(&ob);
     Py_RETURN_NONE;
@@ -588,16 +645,10 @@ done:
     return res;
 }
 
-/* Matrices per block of schur_stack: its arithmetic runs across them, element by element, as
- * loops of LANES independent operations that the compiler turns into vector instructions
- * (a 7 x 7 test alone is chains of dependent multiply-adds and divisions). */
-#define LANES 8
-
 /* ok[b] for B matrices of schur_definite, LANES at a time; work: (2 r m + r r) LANES doubles.
  * Per block: G = E21 - V1 and Sc = E22 - V2 - V2^T (lower) read in, F = G Jit (Jit upper
- * triangular: F[i, j] = sum over k <= j), Sc -= F F^T, then symmetric elimination without
- * pivoting: ok where every pivot is > 0 (NaN fails). A lane that fails goes on computing
- * garbage that no other lane reads; the lanes past B of the last block hold zeros. */
+ * triangular: F[i, j] = sum over k <= j), Sc -= F F^T, then eliminate_lanes. The lanes past
+ * B of the last block hold zeros. */
 ALWAYS_INLINE void schur_stack(const double *Jit, const double *E21, const double *E22, const double *V,
                                unsigned char *ok, Py_ssize_t B, Py_ssize_t m, Py_ssize_t r, double *work) {
     const Py_ssize_t d = m + r;
@@ -639,24 +690,7 @@ ALWAYS_INLINE void schur_stack(const double *Jit, const double *E21, const doubl
                     Sc[i * r + j][s] = acc[s];
             }
         int good[LANES];
-        for (Py_ssize_t s = 0; s < LANES; s++)
-            good[s] = 1;
-        for (Py_ssize_t j = 0; j < r; j++) {
-            double inv[LANES];
-            for (Py_ssize_t s = 0; s < LANES; s++) {
-                const double piv = Sc[j * r + j][s];
-                good[s] &= piv > 0.0;
-                inv[s] = 1.0 / piv;
-            }
-            for (Py_ssize_t i = j + 1; i < r; i++) {
-                double f[LANES];
-                for (Py_ssize_t s = 0; s < LANES; s++)
-                    f[s] = Sc[i * r + j][s] * inv[s];
-                for (Py_ssize_t k = j + 1; k <= i; k++)
-                    for (Py_ssize_t s = 0; s < LANES; s++)
-                        Sc[i * r + k][s] -= f[s] * Sc[k * r + j][s];
-            }
-        }
+        eliminate_lanes(Sc, r, good);
         for (Py_ssize_t s = 0; s < nb; s++)
             ok[b0 + s] = (unsigned char)good[s];
     }

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 try:  # the gufunc behind np.linalg.cholesky: returns NaN for a failed matrix instead of raising
     from numpy.linalg._umath_linalg import cholesky_lo as _cholesky_lo
@@ -143,7 +142,7 @@ class LowRank:
             J = np.linalg.cholesky(E[:m, :m])
         except np.linalg.LinAlgError:  # E11 is the same for every i: no C − H_i is definite
             return np.zeros(len(V), bool)
-        Jit = solve_triangular(J, np.eye(m), lower=True).T  # J⁻ᵀ, upper triangular (exact zeros)
+        Jit = np.triu(np.linalg.inv(J).T)  # J⁻ᵀ: upper triangular (its rounding below set to 0)
         if _kernels is not None:  # the same arithmetic per matrix in C
             ok = np.empty(len(V), bool)
             _kernels.schur_definite(np.ascontiguousarray(Jit), np.ascontiguousarray(E[m:, :m]),

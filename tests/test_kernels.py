@@ -211,6 +211,11 @@ def test_spd_solve_and_positive_definite_match_numpy():
         lmin = np.linalg.eigvalsh(S)[:, 0]
         clear = np.abs(lmin) > 1e-9
         assert np.array_equal(ok[clear], (lmin > 0)[clear])
+        bad = int(np.argmax(lmin))
+        S[bad, -1, -1] = np.nan  # fails alone in its block of 8
+        kern.positive_definite(S, ok)
+        clear[bad] = False
+        assert not ok[bad] and np.array_equal(ok[clear], (lmin > 0)[clear])
         M[7] = -M[7]
         assert kern.spd_solve(M, K, out) is False  # a general solver must take over
     with pytest.raises(ValueError):
