@@ -228,18 +228,21 @@ static int call_at(PyObject *f, PyObject *calls, Py_ssize_t i) {
     return 0;
 }
 
-/* drive_sums(f, calls, start, stop, a, b, w, out): for i in range(start, stop), call
- * f(*calls[i]) and add its record to its state's sums, as accumulate does with
- * i - start: out[s, :L] += w[k] a, out[s, L:] += w[k] b, s = (i - start) / m, k = (i - start) % m.
+/* drive_sums(f, calls, start, stop, a, b, w, out[, rows, x, s]): for i in range(start, stop),
+ * call f(*calls[i]) and add its record to its state's sums: with j = i - start,
+ * out[q, :L] += w[k] a, out[q, L:] += w[k] b for state q = j / m and node k = j % m.
  *
  * f: any callable (verify passes pinocchio.computeRNEADerivatives; its result is dropped);
  * calls: list of argument tuples; a, b: memoryviews of L float64 that each call rewrites (a
  * Data's dtau_dq, dtau_dv); w: (m,) float64; out: writable (S, 2L) float64, C order,
- * S * m >= stop - start. The loop of Python calls without the interpreter's own per-iteration
- * work; an exception raised by f stops it and propagates. */
+ * S * m >= stop - start. With rows, x, s: before each call, node k of state q is written
+ * into row i of rows, rows[i] = (1 - s[k]) x[q, :c] + s[k] x[q, c:] (rows: writable (R, c)
+ * float64, R >= stop, the rows that calls[i] views; x: (S, 2c); s: (m,)), so the node states
+ * are formed next to their call. The loop of Python calls without the interpreter's own
+ * per-iteration work; an exception raised by f stops it and propagates. */
 static PyObject *drive_sums(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 8 || !PyCallable_Check(args[0])) {
-        PyErr_SetString(PyExc_TypeError, "drive_sums(f, calls, start, stop, a, b, w, out)");
+    if ((nargs != 8 && nargs != 11) || !PyCallable_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "drive_sums(f, calls, start, stop, a, b, w, out[, rows, x, s])");
         return NULL;
     }
     Py_ssize_t start, stop, L, Lb;
@@ -263,13 +266,44 @@ static PyObject *drive_sums(PyObject *Py_UNUSED(self), PyObject *const *args, Py
         return NULL;
     }
     PyObject *res = NULL;
-    Py_ssize_t S = ob.len / (Py_ssize_t)sizeof(double) / (2 * L);
+    Py_buffer rb, xb, sb;
+    int nodes = 0; /* node buffers held */
+    Py_ssize_t S = ob.len / (Py_ssize_t)sizeof(double) / (2 * L), c = 0;
     if (m <= 0 || ob.len != S * 2 * L * (Py_ssize_t)sizeof(double) || (stop - start) > S * m) {
         PyErr_SetString(PyExc_ValueError, "drive_sums: out must be (S, 2L) with S * len(w) >= stop - start");
         goto done;
     }
+    double *rows = NULL;
+    const double *x = NULL, *sk = NULL;
+    if (nargs == 11) {
+        rows = (double *)doubles(args[8], &rb, -1, 1, "rows");
+        if (rows == NULL)
+            goto done;
+        nodes = 1;
+        x = doubles(args[9], &xb, -1, 0, "x");
+        if (x == NULL)
+            goto done;
+        nodes = 2;
+        sk = doubles(args[10], &sb, m, 0, "s (len(w) values)");
+        if (sk == NULL)
+            goto done;
+        nodes = 3;
+        Py_ssize_t xn = xb.len / (Py_ssize_t)sizeof(double);
+        c = (S > 0 && xn % (2 * S) == 0) ? xn / (2 * S) : 0;
+        if (c <= 0 || rb.ndim != 2 || rb.shape[1] != c || rb.shape[0] < stop) {
+            PyErr_SetString(PyExc_ValueError, "drive_sums: rows must be (R, c) with R >= stop, x (S, 2c)");
+            goto done;
+        }
+    }
     PyObject *f = args[0], *calls = args[1];
     for (Py_ssize_t i = start; i < stop; i++) {
+        if (rows != NULL) {
+            const Py_ssize_t q = (i - start) / m, k = (i - start) % m;
+            const double s1 = sk[k], s0 = 1.0 - s1, *x0 = x + q * 2 * c, *x1 = x0 + c;
+            double *row = rows + i * c;
+            for (Py_ssize_t t = 0; t < c; t++)
+                row[t] = s0 * x0[t] + s1 * x1[t];
+        }
         if (call_at(f, calls, i) < 0)
             goto done;
         Py_ssize_t j = i - start;
@@ -282,6 +316,12 @@ static PyObject *drive_sums(PyObject *Py_UNUSED(self), PyObject *const *args, Py
     res = Py_None;
     Py_INCREF(res);
 done:
+    if (nodes > 2)
+        PyBuffer_Release(&sb);
+    if (nodes > 1)
+        PyBuffer_Release(&xb);
+    if (nodes > 0)
+        PyBuffer_Release(&rb);
     PyBuffer_Release(&wb);
     PyBuffer_Release(&ob);
     return res;
@@ -766,7 +806,7 @@ static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
     {"drive_sums", (PyCFunction)(void (*)(void))drive_sums, METH_FASTCALL,
-     "drive_sums(f, calls, start, stop, a, b, w, out): f(*calls[i]) for i in [start, stop), each record accumulated"},
+     "drive_sums(f, calls, start, stop, a, b, w, out[, rows, x, s]): f(*calls[i]) for i in [start, stop), each record accumulated"},
     {"drive_rows", (PyCFunction)(void (*)(void))drive_rows, METH_FASTCALL,
      "drive_rows(f, calls, start, stop, src, out): f(*calls[i]) for i in [start, stop), src copied to out[i - start]"},
     {"theta_box", (PyCFunction)(void (*)(void))theta_box, METH_FASTCALL,

@@ -28,6 +28,10 @@ __all__ = ["positive_definite", "largest"]
 
 #: States evaluated exactly per round of :func:`largest`.
 SAMPLE = 32
+#: States evaluated exactly before the first proof over the whole stack, for k = 1 and k > 1
+#: (measured on the UR5 and Panda tube designs: 152–175 exact values per chunk of 2,000
+#: instead of 212–231 with 32 for both, the same results).
+FIRST_SAMPLE = (12, 24)
 #: Up to this size d the elimination runs across the stack in numpy (measured 3x faster than
 #: LAPACK's per-matrix Cholesky at d = 4, 1.3x at d = 6, slower from d = 8 on).
 _ACROSS = 6
@@ -197,7 +201,8 @@ def largest(H, k: int, shift: float = 0.0, L: np.ndarray | None = None,
     if B <= 2 * SAMPLE or k > SAMPLE:
         live = np.arange(B)
     else:
-        pick = np.unique(np.concatenate([np.asarray(first, int), np.arange(0, B, B // SAMPLE)]))
+        s0 = FIRST_SAMPLE[0] if k == 1 else FIRST_SAMPLE[1]
+        pick = np.unique(np.concatenate([np.asarray(first, int), np.arange(0, B, B // s0)]))
         exact(pick)
         fail = ~H.below(kth() * W - shift * eye)  # every state at once
         fail[pick] = False
@@ -205,9 +210,10 @@ def largest(H, k: int, shift: float = 0.0, L: np.ndarray | None = None,
         while len(live) > 2 * k + 2:
             # about √(live) exact values per round: each leaves about live·k/size states unproved
             size = min(SAMPLE, max(k + 2, math.isqrt(len(live))))
-            pick = live[::len(live) // size][:size]
+            keep = np.ones(len(live), bool)
+            keep[::len(live) // size][:size] = False
+            pick, rest = live[~keep], live[keep]
             exact(pick)
-            rest = np.setdiff1d(live, pick, assume_unique=True)
             live = rest[~H.below(kth() * W - shift * eye, rest)]
             if len(live) > len(rest) // 2:  # the proofs do not thin the states out (ties, flat tops)
                 break

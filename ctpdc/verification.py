@@ -603,21 +603,23 @@ class _Kernel:
             b1 = min(B, b0 + per)
             nb = b1 - b0
             rows = nb * m
-            states = SB[:rows].reshape(nb, m, 2 * n)
-            x = self._empty("x", (nb, 2 * n))
-            x[:, :n], x[:, n:] = Q[b0:b1], V[b0:b1]
-            np.multiply(S0, x[:, None, :], out=states)
-            x[:, :n], x[:, n:] = Qd[b0:b1], Vd[b0:b1]
-            states += np.multiply(S1, x[:, None, :], out=self._empty("nodes", states.shape))
             QB[:nb] = Q[b0:b1]
-            if _kernels is not None:
+            if _kernels is not None:  # the node states are formed by drive_sums, next to their calls
+                x = self._empty("x", (nb, 4 * n))
+                x[:, :n], x[:, n:2 * n], x[:, 2 * n:3 * n], x[:, 3 * n:] = Q[b0:b1], V[b0:b1], Qd[b0:b1], Vd[b0:b1]
                 blk = N[b0:b1]
                 blk[...] = 0.0
-                _kernels.drive_sums(rnea_d, calls, 0, rows, vqv[0], vqv[1], w, blk.reshape(nb, 2 * nn))
+                _kernels.drive_sums(rnea_d, calls, 0, rows, vqv[0], vqv[1], w, blk.reshape(nb, 2 * nn), SB, x, s)
                 if tq:
                     blk[...] = np.swapaxes(blk, 2, 3).copy()
                 _kernels.drive_rows(crba, qcalls, 0, nb, vm[0], M[b0:b1])
             else:
+                states = SB[:rows].reshape(nb, m, 2 * n)
+                x = self._empty("x", (nb, 2 * n))
+                x[:, :n], x[:, n:] = Q[b0:b1], V[b0:b1]
+                np.multiply(S0, x[:, None, :], out=states)
+                x[:, :n], x[:, n:] = Qd[b0:b1], Vd[b0:b1]
+                states += np.multiply(S1, x[:, None, :], out=self._empty("nodes", states.shape))
                 N[b0:b1], M[b0:b1] = self._loop_python(robot, pool, states, w, rounds, qrounds, nb)
         up, lo = self._triangles  # crba fills the upper triangle (the lower one, read column-major): mirror it
         if tm:

@@ -165,6 +165,31 @@ def test_drivers_call_each_tuple_and_sum_or_copy_its_record():
     for j, i in enumerate(range(2, 10)):
         want[j // m] += w[j % m] * recs[i].reshape(-1)
     np.testing.assert_allclose(out, want, rtol=1e-15, atol=1e-15)
+    # with rows, x, s: node k of state q is written into rows[i] just before call i
+    c, S = 3, 3
+    nodes = np.full((12, c), np.nan)
+    x = rng.standard_normal((S, 2 * c))
+    s = rng.uniform(0, 1, m)
+    got_rows = {}
+
+    def g(i):
+        got_rows[i] = nodes[i].copy()
+        a[:], b[:] = recs[i]
+
+    out2 = np.zeros((S, 2 * L))
+    kern.drive_sums(g, calls, 1, 10, memoryview(a), memoryview(b), w, out2, nodes, x, s)
+    assert sorted(got_rows) == list(range(1, 10))
+    for i, row in got_rows.items():
+        q, k = divmod(i - 1, m)
+        np.testing.assert_array_equal(row, (1.0 - s[k]) * x[q, :c] + s[k] * x[q, c:])
+    want2 = np.zeros((S, 2 * L))
+    for j, i in enumerate(range(1, 10)):
+        want2[j // m] += w[j % m] * recs[i].reshape(-1)
+    np.testing.assert_allclose(out2, want2, rtol=1e-15, atol=1e-15)
+    with pytest.raises(ValueError):
+        kern.drive_sums(g, calls, 1, 10, memoryview(a), memoryview(b), w, out2, nodes[:9], x, s)  # rows < stop
+    with pytest.raises(ValueError):
+        kern.drive_sums(g, calls, 1, 10, memoryview(a), memoryview(b), w, out2, nodes, x, s[:2])
     rows = np.zeros((4, L))
     seen.clear()
     kern.drive_rows(f, calls, 7, 11, memoryview(a), rows)
