@@ -42,7 +42,9 @@ tests cannot place below the running maximum; they are exact to rounding.
 from __future__ import annotations
 
 import math
+import threading
 import time
+import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import chain
@@ -411,6 +413,7 @@ class _Kernel:
             self.H_pinv = np.linalg.pinv(self.H.reshape(len(self.H), -1))
         self.damping = np.array(robot.damping, float) if np.any(robot.damping != 0) else None
         self.nodes = None  # set by verify / evaluate
+        self._token = uuid.uuid4().hex  # the same in every pickled copy (see _resident)
         iu = np.triu_indices(n, 1)
         self._triangles = (iu[0] * n + iu[1], iu[1] * n + iu[0])  # flat (i, j) above and (j, i) below
         self._one_data = robot.n >= _ONE_DATA_N
@@ -763,6 +766,10 @@ class _Kernel:
         state.pop("_work", None)
         return state
 
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._copy = True  # came through pickling: a worker's copy (see _resident)
+
     def claimed(self, N1, N2, M) -> np.ndarray:
         """λ_max(He(P D (A + B F)) + 2αP) on the true loop only, (B,)."""
         Ht = self.matrices(N1, N2, M, model=False)[0]
@@ -1006,9 +1013,29 @@ def evaluate(design, robot, q, v, q_d, v_d, *, nodes: int | None = None) -> Stat
     return k.values(N1, N2, M)
 
 
+#: Per thread of a worker: the kernel copy whose Pinocchio Data, call lists and work arrays are warm.
+_RESIDENT = threading.local()
+
+
+def _resident(kernel: _Kernel) -> _Kernel:
+    """In a worker, the first copy of this kernel that reached the thread: every task
+    arrives with its own unpickled copy, whose caches (:meth:`_Kernel._pool`, :meth:`_Kernel._calls`,
+    the work arrays of :meth:`_Kernel.reusing`) would be built again, about 10 ms per task on
+    rr. One kernel is kept per thread, until another one arrives. Inline (not pickled) kernels
+    are used as they are, so nothing outlives verify in the caller's process."""
+    if not kernel.__dict__.get("_copy"):
+        return kernel
+    held = getattr(_RESIDENT, "kernel", None)
+    if held is not None and held._token == kernel._token and held.nodes == kernel.nodes:
+        return held
+    _RESIDENT.kernel = kernel
+    return kernel
+
+
 def _chunk_task(task):
     """Sample and check the chunks ``task[3]``; returns per-chunk partial statistics."""
     kernel, robot_ref, seed, chunks = task
+    kernel = _resident(kernel)
     robot = worker_robot(robot_ref)
     out = []
     for c, count in chunks:

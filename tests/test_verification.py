@@ -521,14 +521,16 @@ def test_chunks_on_kept_work_arrays_equal_fresh_ones(name, rr, panda, rr_designs
         fresh.nodes = nodes
         want = _block_values(fresh, robot, *map(np.ascontiguousarray, s))
         assert "_work_arrays" not in fresh.__dict__
-        assert part.keys() == want.keys()
-        for key in want:
-            _same(part[key], want[key])
+        _same(part, want)
 
 
 def _same(a, b):
-    """a equals b to rounding: numbers, arrays, None, or tuples of them."""
-    if isinstance(b, tuple):
+    """a equals b to rounding: numbers, arrays, None, or tuples and dicts of them."""
+    if isinstance(b, dict):
+        assert isinstance(a, dict) and a.keys() == b.keys()
+        for key in b:
+            _same(a[key], b[key])
+    elif isinstance(b, tuple):
         assert isinstance(a, tuple) and len(a) == len(b)
         for x, y in zip(a, b):
             _same(x, y)
@@ -536,3 +538,26 @@ def _same(a, b):
         assert a is None
     else:
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-12)
+
+
+def test_workers_keep_one_warm_copy_of_the_kernel(rr):
+    """Each task of verify brings its own pickled copy of the kernel; a worker thread keeps
+    the first copy (its Pinocchio Data, call lists and work arrays) and uses it for the later
+    tasks of the same run, and drops it when another kernel arrives; an inline kernel is never
+    held, so nothing of a run outlives it in the caller's process."""
+    import pickle
+
+    import ctpdc.verification as ver
+    design = cancelling_design(rr)
+    k = ver._Kernel(design, rr)
+    k.nodes = 6
+    assert ver._resident(k) is k and getattr(ver._RESIDENT, "kernel", None) is not k
+    first, second = pickle.loads(pickle.dumps(k)), pickle.loads(pickle.dumps(k))
+    assert ver._resident(first) is first and ver._resident(second) is first
+    other = pickle.loads(pickle.dumps(ver._Kernel(design, rr)))
+    other.nodes = 6
+    assert ver._resident(other) is other and ver._resident(second) is second
+    q, v, qd, vd = design.domain.sample(50, np.random.default_rng(2))
+    for copy in (first, second):  # the warm copy gives what a cold one gives
+        part = ver._block_part(copy, rr, q, v, qd, vd)
+        _same(part, ver._block_part(k, rr, q, v, qd, vd))
