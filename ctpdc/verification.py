@@ -32,8 +32,10 @@ from ``numpy.random.default_rng([seed, c])``, so results do not depend on
 chosen once per run on pilot states (random and extreme segments of Ω) by
 comparing m and 2m nodes; the adversarial worst state is re-evaluated with
 the adaptive :func:`ctpdc.factorize`. Per state the work is m calls of
-Pinocchio's RNEA derivatives and one crba; everything else is batched numpy.
-The worst values, violation counts and smallest rates of a chunk come from
+Pinocchio's RNEA derivatives and one crba, driven from C (:mod:`ctpdc._kernels`)
+on one Data; everything else is batched over the chunk (numpy, BLAS, and C kernels
+for θ, the solves M X = K and the definiteness tests), in work arrays kept across
+chunks. The worst values, violation counts and smallest rates of a chunk come from
 batched Cholesky tests (λ_max(S) < t exactly when t·I − S factorizes;
 :mod:`ctpdc._spectra`), with eigenvalues computed only at the states those
 tests cannot place below the running maximum; they are exact to rounding.
