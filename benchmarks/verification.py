@@ -44,7 +44,7 @@ import ctpdc
 from ctpdc.embedding import ConvexModel, Domain
 from ctpdc.factorization import gauss_legendre
 from ctpdc.parallel import parallel_map, worker_robot
-from ctpdc.verification import CHUNK, _chunk_task, _Kernel, choose_nodes, verify
+from ctpdc.verification import BATCH, CHUNK, _chunk_task, _Kernel, choose_nodes, verify
 
 
 def standin_design(robot, alpha=0.5):
@@ -186,20 +186,24 @@ def _has_kernels():
 
 
 def interleaved_ratio(design, robot, m, samples, repeat, bare=None):
-    """1 core: for each chunk, the bare calls then verify's chunk task on the same
-    seeded states, CPU time each; returns (median of the per-chunk rate ratios,
-    bare states/s, verify states/s) over ``repeat`` passes. Interleaving chunk by
-    chunk lets machine noise hit both sides alike. ``bare``: another baseline task
+    """1 core: for each batch of chunks (as verify groups them, :data:`BATCH` states), the
+    bare calls then verify's chunk task on the same seeded states, CPU time each; returns
+    (median of the per-batch rate ratios,
+    bare states/s, verify states/s) over ``repeat`` passes. Interleaving batch by
+    batch lets machine noise hit both sides alike. ``bare``: another baseline task
     (returning CPU seconds), e.g. :func:`_driven_task`."""
     kernel = _Kernel(design, robot)
     kernel.nodes = m
     ratios, tb, tv = [], 0.0, 0.0
+    chunks = _chunks(samples)
+    per = max(1, BATCH // CHUNK)  # verify checks up to BATCH states at once
     for _ in range(repeat):
-        for c, k in _chunks(samples):
-            t = (robot.options, design.domain, m, c, k)
-            b = _bare_task(t)[0] if bare is None else bare(t)
+        for i in range(0, len(chunks), per):
+            group = chunks[i:i + per]
+            tasks = [(robot.options, design.domain, m, c, k) for c, k in group]
+            b = sum(_bare_task(t)[0] if bare is None else bare(t) for t in tasks)
             t = time.process_time()
-            _chunk_task((kernel, robot.options, 0, [(c, k)]))
+            _chunk_task((kernel, robot.options, 0, group))
             v = time.process_time() - t
             ratios.append(b / v)
             tb, tv = tb + b, tv + v
@@ -233,7 +237,7 @@ def throughput(args):
             if jobs == 1:
                 med, b, v = interleaved_ratio(design, robot, m, args.samples, args.repeat)
                 print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {b:>14,.0f} {v:>16,.0f} {med:>6.2f}   "
-                      "(median over chunks, bare and verify interleaved)")
+                      "(median over batches, bare and verify interleaved)")
                 tasks = [(robot.options, design.domain, m, c, k) for c, k in _chunks(args.samples)]
                 read = max(args.samples / sum(_read_task(t) for t in tasks) for _ in range(args.repeat))
                 print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {read:>14,.0f} {'':>16} "
@@ -241,7 +245,7 @@ def throughput(args):
                 if _has_kernels():
                     med, b, v = interleaved_ratio(design, robot, m, args.samples, args.repeat, bare=_driven_task)
                     print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {b:>14,.0f} {v:>16,.0f} {med:>6.2f}   "
-                          "(median over chunks, interleaved; baseline: the calls driven from C, nothing else)")
+                          "(median over batches, interleaved; baseline: the calls driven from C, nothing else)")
             sys.stdout.flush()
 
 

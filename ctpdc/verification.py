@@ -64,7 +64,13 @@ __all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "StateValues",
 
 #: States per chunk: the unit of work and of seeding (never depends on n_jobs).
 CHUNK = 2000
-#: Worst states kept per chunk (starts for the adversarial search come from these).
+#: Largest batch of states checked together: a task's consecutive chunks are evaluated as one
+#: batch, so the per-batch work of the proofs and of the numpy calls is shared (UR5 and Panda
+#: tube designs: 0.75 of the bare calls at 2,000 states, 0.82 at 8,000). The results do not
+#: depend on it: counts add, maxima and minima combine, and a batch's KEEP largest μ hold every
+#: state of it that can be among the ADVERSARIAL_STARTS − 1 largest overall.
+BATCH = 8000
+#: Worst states kept per batch (starts for the adversarial search come from these).
 KEEP = 8
 #: Starts of the adversarial search.
 ADVERSARIAL_STARTS = 8
@@ -1035,14 +1041,17 @@ def _resident(kernel: _Kernel) -> _Kernel:
 
 
 def _chunk_task(task):
-    """Sample and check the chunks ``task[3]``; returns per-chunk partial statistics."""
+    """Sample the chunks ``task[3]`` (chunk c from ``default_rng([seed, c])``) and check them in
+    batches of up to :data:`BATCH` states; returns per-batch partial statistics."""
     kernel, robot_ref, seed, chunks = task
     kernel = _resident(kernel)
     robot = worker_robot(robot_ref)
-    out = []
-    for c, count in chunks:
-        rng = np.random.default_rng([seed, c])
-        out.append(_block_part(kernel, robot, *(np.ascontiguousarray(x) for x in kernel.domain.sample(count, rng))))
+    out, batch = [], []
+    for j, (c, count) in enumerate(chunks):
+        batch.append(kernel.domain.sample(count, np.random.default_rng([seed, c])))
+        if j + 1 == len(chunks) or sum(len(b[0]) for b in batch) + chunks[j + 1][1] > BATCH:
+            out.append(_block_part(kernel, robot, *(np.ascontiguousarray(np.concatenate(x)) for x in zip(*batch))))
+            batch = []
     return out
 
 

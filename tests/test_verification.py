@@ -561,3 +561,22 @@ def test_workers_keep_one_warm_copy_of_the_kernel(rr):
     for copy in (first, second):  # the warm copy gives what a cold one gives
         part = ver._block_part(copy, rr, q, v, qd, vd)
         _same(part, ver._block_part(k, rr, q, v, qd, vd))
+
+
+def test_results_do_not_depend_on_the_batch_size(rr, rr_designs, monkeypatch):
+    """Consecutive chunks are checked in batches of up to BATCH states; counts, maxima, the
+    certified rate and the adversarial search's starts (hence its result) are the same for
+    batches of one chunk and of several, on the real designs (Theorem 1's violates at many
+    states, so every state counts; a partial last chunk)."""
+    import ctpdc.verification as ver
+    for design in (rr_designs["descriptor"], rr_designs["ignore"]):
+        runs = []
+        for batch in (ver.CHUNK, 3 * ver.CHUNK, ver.BATCH):
+            monkeypatch.setattr(ver, "BATCH", batch)
+            d = verify(design, rr, samples=5 * CHUNK + 300, seed=4, n_jobs=1).to_dict()
+            for k in ("time", "sampling_time", "throughput"):
+                d.pop(k)
+            runs.append(d)
+        assert runs[0] == runs[1] == runs[2]
+        assert runs[0]["adversarial"]["evaluations"] > 0
+    assert runs[0]["true_decay"]["violations"] > 1000  # the Theorem-1 design
