@@ -1187,8 +1187,12 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
 
     chunks = [(c, min(CHUNK, samples - c * CHUNK)) for c in range(-(-samples // CHUNK))]
     workers = cpu_count() if n_jobs in (None, -1) else int(n_jobs) if isinstance(n_jobs, int) else 1
-    per = max(1, math.ceil(len(chunks) / max(1, 4 * workers)))
-    tasks = [(kernel, ref, seed, chunks[i:i + per]) for i in range(0, len(chunks), per)]
+    # 4 tasks per worker, sizes differing by one chunk at most, the larger ones first: the
+    # workers finish together
+    count = min(len(chunks), 4 * max(1, workers))
+    edges = [len(chunks) * i // count for i in range(count + 1)]
+    groups = sorted((chunks[a:b] for a, b in zip(edges, edges[1:])), key=len, reverse=True)
+    tasks = [(kernel, ref, seed, g) for g in groups]
     t1 = time.perf_counter()
     parts = [p for r in parallel_map(_chunk_task, tasks, n_jobs=n_jobs, backend=backend, progress=progress,
                                                description="verify: sampling") for p in r]
