@@ -583,9 +583,9 @@ class _Kernel:
         Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The node states
         are written into a kept buffer whose row views, built once (:meth:`_calls`,
         :meth:`_rows`), go to Pinocchio. With :mod:`ctpdc._kernels` the calls are driven from
-        C on one Data (``drive_sums`` adds each derivative record to its state's sums,
-        ``drive_rows`` copies each M out), so the loop costs the calls and nothing per
-        iteration of Python. Without the module, below ``_ONE_DATA_N`` joints each call of a
+        C on one Data (``drive_sums`` writes each node state into its row just before the call
+        and adds the derivative record to its state's sums, ``drive_rows`` copies each M out),
+        so the loop costs the calls and nothing per iteration of Python. Without the module, below ``_ONE_DATA_N`` joints each call of a
         round has its own Data and the round's results are gathered with one ``bytes.join``
         of flat memoryviews of Pinocchio's own buffers; from ``_ONE_DATA_N`` on one Data is
         used for the derivative calls, each result copied out through a memoryview. The
@@ -631,7 +631,7 @@ class _Kernel:
                 np.multiply(S0, x[:, None, :], out=states)
                 x[:, :n], x[:, n:] = Qd[b0:b1], Vd[b0:b1]
                 states += np.multiply(S1, x[:, None, :], out=self._empty("nodes", states.shape))
-                N[b0:b1], M[b0:b1] = self._loop_python(robot, pool, states, w, rounds, qrounds, nb)
+                N[b0:b1], M[b0:b1] = self._loop_python(robot, pool, w, rounds, qrounds, nb)
         up, lo = self._triangles  # crba fills the upper triangle (the lower one, read column-major): mirror it
         if tm:
             M[:, up] = M[:, lo]
@@ -642,8 +642,9 @@ class _Kernel:
             N.reshape(B, 2 * nn)[:, nn::n + 1] += self.damping
         return (N, M) if stacked else (N[:, 0], N[:, 1], M)
 
-    def _loop_python(self, robot, pool, states, w, rounds, qrounds, nb):
-        """One block of :meth:`dynamics` without ctpdc._kernels: (N (nb, 2, n, n), M (nb, n²))."""
+    def _loop_python(self, robot, pool, w, rounds, qrounds, nb):
+        """One block of :meth:`dynamics` without ctpdc._kernels, its node states already in the
+        rows that ``rounds`` views: (N (nb, 2, n, n), M (nb, n²))."""
         datas, vqv, vm, tq, _ = pool
         n, m = robot.n, len(w)
         nn, rows, K = n * n, nb * m, len(datas)
