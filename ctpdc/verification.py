@@ -405,8 +405,7 @@ class _Kernel:
                              "(shared/DESIGN.md §4); the design file is corrupt")
         self.A_low, self.G_low = Ac[n:].reshape(-1), G[:, n:].reshape(p, -1)  # A(θ)'s lower block
         lo, hi = np.ascontiguousarray(model.lower, float), np.ascontiguousarray(model.upper, float)
-        self._inv_span = 1.0 / (hi - lo)
-        self._box = (lo, hi, self._inv_span)
+        self._box = (lo, hi, 1.0 / (hi - lo))  # θ's box and 1 / its span
         self._sparse_maps(model)
         self._exact = self._exactness(model)
         self.inertia = design.inertia
@@ -540,10 +539,10 @@ class _Kernel:
         (lower ≤ θ ≤ upper, as ``model.in_domain``), −inf when p = 0, NaN for a NaN θ."""
         if not self.p:
             return np.full(len(theta), -np.inf)
-        lo, hi = self.model.lower, self.model.upper
+        lo, hi, inv_span = self._box
         e = np.subtract(theta, hi, out=self._empty("exc_hi", theta.shape))
         np.maximum(e, np.subtract(lo, theta, out=self._empty("exc_lo", theta.shape)), out=e)
-        e *= self._inv_span
+        e *= inv_span
         return e.max(axis=1)
 
     def model_lower(self, theta) -> np.ndarray:
@@ -602,7 +601,6 @@ class _Kernel:
         N = self._empty("N", (B, 2, n, n))
         M = self._empty("M", (B, nn))
         per = max(1, min(B, _BLOCK_ROWS // m))
-        S0, S1 = (1.0 - s)[None, :, None], s[None, :, None]  # node k of state b: (1 − s_k) x_b + s_k x_d,b
         if _kernels is not None:
             SB, calls = self._calls(robot, per * m, 2 * n)
             QB, qcalls = self._calls(robot, per, n)
@@ -624,13 +622,13 @@ class _Kernel:
                 if tq:
                     blk[...] = np.swapaxes(blk, 2, 3).copy()
                 _kernels.drive_rows(crba, qcalls, 0, nb, vm[0], M[b0:b1])
-            else:
+            else:  # node k of state b: (1 − s_k) x_b + s_k x_d,b
                 states = SB[:rows].reshape(nb, m, 2 * n)
                 x = self._empty("x", (nb, 2 * n))
                 x[:, :n], x[:, n:] = Q[b0:b1], V[b0:b1]
-                np.multiply(S0, x[:, None, :], out=states)
+                np.multiply((1.0 - s)[None, :, None], x[:, None, :], out=states)
                 x[:, :n], x[:, n:] = Qd[b0:b1], Vd[b0:b1]
-                states += np.multiply(S1, x[:, None, :], out=self._empty("nodes", states.shape))
+                states += np.multiply(s[None, :, None], x[:, None, :], out=self._empty("nodes", states.shape))
                 N[b0:b1], M[b0:b1] = self._loop_python(robot, pool, w, rounds, qrounds, nb)
         up, lo = self._triangles  # crba fills the upper triangle (the lower one, read column-major): mirror it
         if tm:
@@ -708,14 +706,15 @@ class _Kernel:
         return N[:, 0], N2, M
 
     def _pool(self, robot):
-        """``_POOL`` Data objects per robot object, kept (not pickled) across calls, with flat
-        memoryviews of their buffers: (datas, [dtau_dq₀, dtau_dv₀, dtau_dq₁, …], [M₀, M₁, …],
-        dtau stored transposed?, M stored transposed?), or None if not viewable."""
+        """``_POOL`` Data objects per robot object (one with ctpdc._kernels, whose drivers use
+        one), kept (not pickled) across calls, with flat memoryviews of their buffers: (datas,
+        [dtau_dq₀, dtau_dv₀, dtau_dq₁, …], [M₀, M₁, …], dtau stored transposed?, M stored
+        transposed?), or None if not viewable."""
         cache = self.__dict__.setdefault("_pools", {})
         got = cache.get(id(robot))
         if got is None or got[0] is not robot:
             datas, vqv, vm, flags = [], [], [], set()
-            for _ in range(_POOL):
+            for _ in range(1 if _kernels is not None else _POOL):
                 d = robot.model.createData()
                 srcs = [_flat_view(x) for x in (d.dtau_dq, d.dtau_dv, d.M)]
                 if any(v is None for v, _ in srcs) or srcs[0][1] != srcs[1][1]:  # pragma: no cover
@@ -1047,12 +1046,13 @@ def _chunk_task(task):
     kernel, robot_ref, seed, chunks = task
     kernel = _resident(kernel)
     robot = worker_robot(robot_ref)
-    out, batch = [], []
+    out, batch, held = [], [], 0
     for j, (c, count) in enumerate(chunks):
         batch.append(kernel.domain.sample(count, np.random.default_rng([seed, c])))
-        if j + 1 == len(chunks) or sum(len(b[0]) for b in batch) + chunks[j + 1][1] > BATCH:
+        held += count
+        if j + 1 == len(chunks) or held + chunks[j + 1][1] > BATCH:
             out.append(_block_part(kernel, robot, *(np.ascontiguousarray(np.concatenate(x)) for x in zip(*batch))))
-            batch = []
+            batch, held = [], 0
     return out
 
 

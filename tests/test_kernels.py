@@ -121,7 +121,10 @@ def test_verify_driven_loop_equals_the_python_loops(robots, name):
         ver._BLOCK_ROWS = 8 * 20  # blocks of 20 states: the second one is partial
         a = k.dynamics(robot, q, v, qd, vd)
         ver._kernels = None
+        k = ver._Kernel(SimpleDesign(robot, dom), robot)  # a fresh one builds the full Data pool
+        k.nodes = 8
         b = k.dynamics(robot, q, v, qd, vd)
+        assert len(k._pool(robot)[0]) == ver._POOL
     finally:
         ver._BLOCK_ROWS, ver._kernels = saved_rows, saved
     assert k._one_data == (robot.n >= 6)
