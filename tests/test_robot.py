@@ -61,14 +61,18 @@ def test_derivatives_match_finite_differences(robots, name):
 
 
 def test_forward_dynamics_inverts_the_model(robots):
-    for name in ["rr", "panda", "xarm7"]:  # xarm7 has viscous damping
+    """The plant: M q̈ + N + f_c ⊙ sign(v) = τ (xarm7's file has viscous damping and Coulomb friction 1 N m)."""
+    for name in ["rr", "panda", "xarm7"]:
         robot = robots[name]
         rng = np.random.default_rng(3)
         q, v = robot.random_states(5, rng)
         for qi, vi in zip(q, v):
             tau = rng.normal(size=robot.n)
             a = robot.forward_dynamics(qi, vi, tau)
-            np.testing.assert_allclose(robot.mass_matrix(qi) @ a + robot.nonlinear_effects(qi, vi), tau, atol=1e-9)
+            coulomb = robot.coulomb_friction * np.sign(vi)
+            np.testing.assert_allclose(robot.mass_matrix(qi) @ a + robot.nonlinear_effects(qi, vi) + coulomb,
+                                       tau, atol=1e-9)
+    np.testing.assert_array_equal(robots["xarm7"].coulomb_friction, np.ones(7))  # the file's <dynamics friction="1">
 
 
 def test_damping_is_part_of_N(robots):

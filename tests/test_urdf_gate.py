@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 import ctpdc
 from ctpdc.errors import URDFError
 from ctpdc.robot import urdf as gate
+from ctpdc.robot.drives import FileDrive
 from ctpdc.robot.registry import builtin_robots, example_robot_data_dir, get_entry
 
 # -- audit: every file Python opens while a load runs ------------------------
@@ -176,8 +177,24 @@ def latin1(tmp_path):
     return base(tmp_path).replace('<robot name="arm">', '<robot name="bras">\n<!-- d\u00e9j\u00e0 -->').encode("latin-1")
 
 
-def mimic(tmp_path):
-    return base(tmp_path).replace(J2_LIMIT, J2_LIMIT + '<mimic joint="j1" multiplier="2" offset="0"/>')
+def mimic(tmp_path, leader="j1"):
+    return base(tmp_path).replace(J2_LIMIT, J2_LIMIT + f'<mimic joint="{leader}" multiplier="2" offset="0"/>')
+
+
+def mimic_cycle(tmp_path):
+    return mimic(tmp_path).replace('<dynamics damping="0.1" friction="0"/>',
+                                   '<dynamics damping="0.1" friction="0"/><mimic joint="j2"/>')
+
+
+def drive(actuator, joint="j1", extra=""):
+    """BASE with a transmission giving Drake's drive extensions (check 7)."""
+    block = (f'<transmission name="t"><joint name="{joint}"/><actuator name="m">{actuator}</actuator>{extra}'
+             '</transmission>\n</robot>')
+    return lambda tmp_path: base(tmp_path).replace('<robot name="arm">', '<robot name="arm" '
+                                                   'xmlns:drake="http://drake.mit.edu">').replace("</robot>", block)
+
+
+ROTOR = '<drake:rotor_inertia value="1e-4"/>'
 
 
 # (id, builder, element, field, phrase, load options)
@@ -270,7 +287,26 @@ CASES = [
      "joint 'j2'", "@type", "'planar'", {}),
     ("unknown_joint_type", edit('<joint name="j2" type="revolute">', '<joint name="j2" type="ball">'),
      "joint 'j2'", "@type", "unknown joint type 'ball'", {}),
-    ("mimic_joint", mimic, "joint 'j2'", "mimic", "mimic joints are not supported", {}),
+    ("mimic_unknown_leader", lambda t: mimic(t, "nope"), "joint 'j2'", "mimic/@joint",
+     "mimics joint 'nope', which does not exist", {}),
+    ("mimic_cycle", mimic_cycle, "joint 'j1'", "mimic/@joint", "mimic joints form a cycle", {}),
+    ("mimic_locked_outside_limits", mimic, "joint 'j2'", "mimic", "2.8 is outside its limits",
+     {"lock_joints": {"j1": 1.4}}),
+    ("drive_outside_actuator", drive("", extra=ROTOR), "transmission 't'", "actuator", "inside the transmission's",
+     {}),
+    ("drive_unknown_joint", drive(ROTOR, joint="j9"), "transmission 't'", "joint/@name", "'j9' does not exist", {}),
+    ("drive_negative_rotor", drive('<drake:rotor_inertia value="-1"/>'), "transmission 't'",
+     "actuator/drake:rotor_inertia/@value", "negative rotor inertia", {}),
+    ("drive_nan_gear", drive('<drake:gear_ratio value="nan"/>'), "transmission 't'",
+     "actuator/drake:gear_ratio/@value", "not a finite", {}),
+    ("drive_two_rotor_values", drive(ROTOR * 2), "transmission 't'", "actuator/drake:rotor_inertia",
+     "2 <drake:rotor_inertia> elements", {}),
+    ("drive_twice_for_a_joint", lambda t: drive(ROTOR)(t).replace("</robot>", '<transmission name="u"><joint '
+     f'name="j1"/><actuator name="m2">{ROTOR}</actuator></transmission></robot>'), "transmission 'u'",
+     "joint/@name", "has a drive in another transmission too", {}),
+    ("drive_of_a_fixed_joint", lambda t: drive(ROTOR, joint="j3")(t).replace("</robot>", STRAY_JOINT.format(
+     p="link2", c="tip").replace("</robot>", '<link name="tip"/></robot>')), "transmission 't'", "joint/@name",
+     "'j3' is not a moving joint", {}),
     ("all_fixed", edit('type="revolute"', 'type="fixed"', 2), "robot", "joint", "no moving joint", {}),
     ("lock_outside_limits", lambda t: base(t), "joint 'j2'", "lock_joints", "outside the limits",
      {"lock_joints": {"j2": 3.0}}),
@@ -411,6 +447,21 @@ def test_locked_mimic_joint_loads_and_matches_the_full_model(tmp_path):
     for q1 in (-1.0, 0.2, 1.3):
         np.testing.assert_allclose(locked.mass_matrix([q1])[0, 0], full.mass_matrix([q1, 0.7])[0, 0], rtol=1e-12)
         np.testing.assert_allclose(locked.gravity_torque([q1])[0], full.gravity_torque([q1, 0.7])[0], atol=1e-12)
+
+
+def test_drake_transmissions_give_the_armature_and_ros_ones_are_not_read(tmp_path):
+    gear = ROTOR + '<drake:gear_ratio value="50"/>'
+    checked = gate.read_urdf(_write(tmp_path, drive(gear)(tmp_path)))
+    assert checked.drives["j1"].armature == pytest.approx(1e-4 * 50 ** 2, rel=1e-15)
+    assert checked.drives["j1"].damping == 0.1 and checked.drives["j1"].friction == 0.0
+    assert checked.drives["j2"] == FileDrive()  # nothing in the file: no value, not a zero
+    robot = ctpdc.load_robot(_write(tmp_path, drive(gear)(tmp_path)))
+    np.testing.assert_allclose(robot.armature, [0.25, 0.0], rtol=1e-15)
+    ros = ('<transmission name="r"><type>transmission_interface/SimpleTransmission</type><joint name="other">'
+           '<hardwareInterface>EffortJointInterface</hardwareInterface></joint><actuator name="a">'
+           '<mechanicalReduction>50</mechanicalReduction></actuator></transmission>\n</robot>')
+    robot = ctpdc.load_robot(_write(tmp_path, base(tmp_path).replace("</robot>", ros)))
+    np.testing.assert_array_equal(robot.armature, [0.0, 0.0])
 
 
 def _write_named(tmp_path, name, text):

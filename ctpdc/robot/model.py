@@ -1,11 +1,19 @@
 """The rigid-body model of a fully actuated manipulator (pipeline stage 1).
 
-    M(q) q̈ + N(q, v) = τ,   N(q, v) = C(q, v) v + g(q) + D v
+    M(q) q̈ + N(q, v) + f_c ⊙ sign(v) = τ,   N(q, v) = C(q, v) v + g(q) + D v
 
-with D the URDF's viscous damping (``<dynamics damping=...>``). Coulomb
-friction (``friction=...``) is discontinuous in v, so it is not part of N; it
-is reported in :attr:`Robot.coulomb_friction` and the notes.
-Units: rad or m for q, rad/s or m/s for v, N·m or N for τ.
+M includes the drives' armature (reflected rotor inertia, Pinocchio's
+``model.armature``); D = diag(damping) is viscous friction (the URDF's
+``<dynamics damping=...>`` or the ``damping`` option). Coulomb friction f_c
+(``<dynamics friction=...>`` or the ``coulomb_friction`` option) is not
+differentiable at v = 0, so it is not part of N nor of the exact
+factorization: it acts in the plant (:meth:`Robot.forward_dynamics`, the
+simulator) and a design's certificate does not cover it (see
+:mod:`ctpdc.robot.drives`). Units: rad or m for q, rad/s or m/s for v, N·m
+or N for τ.
+
+This module owns :class:`Robot`, :class:`LoadOptions` (everything needed to
+rebuild a robot: a design file stores them) and the loaders.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import InputError, ModelError, URDFError
+from .drives import DRIVE_OPTIONS, Drives, coulomb_torque, drive_option, resolve_drives
 from .registry import builtin_robots, get_entry
 from .urdf import check_built_model, read_urdf
 
@@ -35,7 +44,12 @@ def _vec(x, n, what):
 
 @dataclass(frozen=True)
 class LoadOptions:
-    """How a robot was loaded, so it can be rebuilt (pickling, parallel workers)."""
+    """How a robot was loaded, so it can be rebuilt (pickling, parallel workers, design files).
+
+    ``armature``, ``damping``, ``coulomb_friction``: None (the file's values,
+    else 0), one number for every joint, or a tuple of one per joint; units in
+    :data:`ctpdc.robot.drives.DRIVE_OPTIONS`. They override the file's values.
+    """
 
     source: str
     lock_joints: tuple = ()
@@ -45,6 +59,9 @@ class LoadOptions:
     continuous_range: tuple = (-math.pi, math.pi)
     allow: tuple = ()
     inertia_scale: float = 1.0
+    armature: float | tuple | None = None
+    damping: float | tuple | None = None
+    coulomb_friction: float | tuple | None = None
 
 
 class Robot:
@@ -58,15 +75,17 @@ class Robot:
     q_lower, q_upper : (n,)      position limits [rad or m]
     v_limit : (n,)               velocity limits, |v| <= v_limit [rad/s or m/s]
     effort_limit : (n,)          [N·m or N]
-    damping : (n,)               viscous damping in N [N·m·s/rad]
-    coulomb_friction : (n,)      not modelled in N (see module docstring)
+    armature : (n,)              reflected rotor inertia, in M(q) [kg·m² or kg]
+    damping : (n,)               viscous friction, in N [N·m·s/rad or N·s/m]
+    coulomb_friction : (n,)      [N·m or N], in the plant but not in N (see module docstring)
+    drives : Drives              the three above per joint, with where each came from
     gravity : (3,)               [m/s²], in the URDF's world frame
     model, data                  the Pinocchio objects (data is not thread safe)
 
     Instances are picklable: a worker rebuilds the model from the same source.
     """
 
-    def __init__(self, model: pin.Model, *, name: str, options: LoadOptions, xml: str,
+    def __init__(self, model: pin.Model, *, name: str, options: LoadOptions, xml: str, drives: Drives,
                  notes: tuple = (), link_masses: dict | None = None):
         self.model = model
         self.data = model.createData()
@@ -81,8 +100,11 @@ class Robot:
         self.q_upper = np.array(model.upperPositionLimit, dtype=float)
         self.v_limit = np.array(model.velocityLimit, dtype=float)
         self.effort_limit = np.array(model.effortLimit, dtype=float)
+        self.drives = drives
+        self.armature = np.array(model.armature, dtype=float)
         self.damping = np.array(model.damping, dtype=float)
         self.coulomb_friction = np.array(model.friction, dtype=float)
+        self._has_coulomb = bool(np.any(self.coulomb_friction != 0.0))
         self.gravity = np.array(model.gravity.linear, dtype=float)
         self._zero = np.zeros(self.n)
         self._has_damping = bool(np.any(self.damping != 0.0))
@@ -97,7 +119,7 @@ class Robot:
 
     # -- dynamics ------------------------------------------------------------
     def mass_matrix(self, q) -> np.ndarray:
-        """M(q), symmetric positive definite (n, n) [kg·m² or kg]."""
+        """M(q) (armature on the diagonal included), symmetric positive definite (n, n) [kg·m² or kg]."""
         M = pin.crba(self.model, self.data, np.asarray(q, dtype=float))
         M = np.triu(M) + np.triu(M, 1).T
         return M
@@ -126,13 +148,27 @@ class Robot:
             dv += self._D
         return dq, dv
 
+    def coulomb_torque(self, v) -> np.ndarray:
+        """f_c ⊙ sign(v), shape (n,) [N·m or N]: what Coulomb friction takes from τ (0 at v = 0).
+
+        Not part of N or of the factorization, so not covered by a design's certificate.
+        """
+        return coulomb_torque(self.coulomb_friction, v)
+
+    def friction_torque(self, v) -> np.ndarray:
+        """All joint friction D v + f_c ⊙ sign(v), shape (n,) [N·m or N] (viscous part also in N)."""
+        return self.damping * np.asarray(v, dtype=float) + self.coulomb_torque(v)
+
     def forward_dynamics(self, q, v, tau) -> np.ndarray:
-        """q̈ = M(q)⁻¹ (τ − N(q, v)) by Pinocchio's ABA, shape (n,)."""
+        """q̈ = M(q)⁻¹ (τ − N(q, v) − f_c ⊙ sign(v)) by Pinocchio's ABA, shape (n,) (the plant:
+        armature, viscous and Coulomb friction included)."""
         q = np.asarray(q, dtype=float)
         v = np.asarray(v, dtype=float)
         tau = np.asarray(tau, dtype=float)
         if self._has_damping:
             tau = tau - self.damping * v
+        if self._has_coulomb:
+            tau = tau - self.coulomb_torque(v)
         return pin.aba(self.model, self.data, q, v, tau).copy()
 
     # -- checks and helpers --------------------------------------------------
@@ -163,7 +199,8 @@ class Robot:
         return worst
 
     def with_inertia_scale(self, factor: float) -> "Robot":
-        """A copy whose link masses and inertias are scaled by ``factor`` (model mismatch)."""
+        """A copy whose link masses and inertias are scaled by ``factor`` (model mismatch; the
+        drives' armature and friction are not scaled)."""
         if not (factor > 0 and math.isfinite(factor)):
             raise InputError(f"inertia scale must be a positive finite number, got {factor}")
         return _rebuild(_replace(self.options, inertia_scale=self.options.inertia_scale * factor))
@@ -177,8 +214,13 @@ class Robot:
                          f"damping {self.damping[i]:.3g}")
         mass = sum(float(self.model.inertias[i].mass) for i in range(1, self.model.njoints))
         lines.append(f"  moving mass {mass:.4f} kg")
+        lines.append("  " + self.drives_summary().replace("\n", "\n  "))
         lines.extend(f"  note: {n}" for n in self.notes)
         return "\n".join(lines)
+
+    def drives_summary(self) -> str:
+        """Per joint: armature, damping, Coulomb friction and where each came from (urdf, option, none)."""
+        return self.drives.summary()
 
 
 def _replace(opts: LoadOptions, **kw) -> LoadOptions:
@@ -191,7 +233,8 @@ def _rebuild(options: LoadOptions) -> Robot:
 
 
 def load_robot(name_or_urdf, *, lock_joints=None, position_limits=None, velocity_limits=None,
-               gravity=None, continuous_range=(-math.pi, math.pi), allow=()) -> Robot:
+               gravity=None, continuous_range=(-math.pi, math.pi), allow=(), armature=None,
+               damping=None, coulomb_friction=None) -> Robot:
     """Load a built-in robot by name or a URDF file by path.
 
     Parameters
@@ -206,6 +249,13 @@ def load_robot(name_or_urdf, *, lock_joints=None, position_limits=None, velocity
     continuous_range : (lower, upper) [rad] given to continuous joints, which
         become revolute angle coordinates so that e = q_d − q is a plain difference
     allow : URDF-gate overrides (see :data:`ctpdc.robot.urdf.ALLOW`)
+    armature : number or (n,) [kg·m² revolute, kg prismatic]; overrides the file's
+        drake:rotor_inertia · drake:gear_ratio²
+    damping : number or (n,) viscous friction [N·m·s/rad or N·s/m]; overrides
+        ``<dynamics damping>``
+    coulomb_friction : number or (n,) [N·m or N]; overrides ``<dynamics friction>``
+        (not covered by a design's certificate: see :mod:`ctpdc.robot.drives`)
+    For a built-in robot, the registry's values are used where these are None.
 
     Raises :class:`~ctpdc.errors.UnknownRobotError` (lists valid names) for an
     unknown name, :class:`~ctpdc.errors.URDFError` for a refused file.
@@ -225,6 +275,9 @@ def load_robot(name_or_urdf, *, lock_joints=None, position_limits=None, velocity
         if velocity_limits is None and entry.velocity is not None:
             velocity_limits = entry.velocity
         allow = tuple(sorted(set(allow) | set(entry.allow)))
+        armature = entry.armature if armature is None else armature
+        damping = entry.damping if damping is None else damping
+        coulomb_friction = entry.coulomb_friction if coulomb_friction is None else coulomb_friction
     if isinstance(lock_joints, dict):
         lock = tuple(sorted((str(k), float(v)) for k, v in lock_joints.items()))
     else:
@@ -237,6 +290,9 @@ def load_robot(name_or_urdf, *, lock_joints=None, position_limits=None, velocity
         gravity=None if gravity is None else tuple(np.asarray(gravity, float).ravel().tolist()),
         continuous_range=tuple(float(x) for x in continuous_range),
         allow=tuple(allow),
+        armature=drive_option(armature, "armature"),
+        damping=drive_option(damping, "damping"),
+        coulomb_friction=drive_option(coulomb_friction, "coulomb_friction"),
     )
     return _load(opts)
 
@@ -254,7 +310,7 @@ def _load(opts: LoadOptions) -> Robot:
         raise URDFError(path, "robot", "", f"Pinocchio cannot build the model ({exc})",
                         "check joint types and link names") from None
     check_built_model(checked, full)  # masses, inertias, limits as in the file: nothing dropped
-    notes = []
+    notes = list(checked.notes)
     if checked.continuous_joints:
         lo, hi = opts.continuous_range
         notes.append(f"continuous joints {', '.join(checked.continuous_joints)} are angles in [{lo:.4g}, {hi:.4g}] rad")
@@ -298,9 +354,17 @@ def _load(opts: LoadOptions) -> Robot:
             raise URDFError(path, f"joint {names[i]!r}", "limit/@velocity",
                             f"no usable velocity limit ({vmax[i]})",
                             "give a positive velocity limit in the file or velocity_limits=[...]")
-    if np.any(model.friction != 0):
-        notes.append("Coulomb friction in the file is not modelled in N (discontinuous in v)")
-    return Robot(model, name=name, options=opts, xml=checked.xml, notes=tuple(notes),
+    drives = resolve_drives(names, checked.drives, **{k: getattr(opts, k) for k in DRIVE_OPTIONS})
+    idx = [model.idx_vs[i] for i in range(1, model.njoints)]
+    for attr, values in (("armature", drives.armature), ("damping", drives.damping),
+                         ("friction", drives.coulomb_friction)):
+        arr = np.zeros(n)
+        arr[idx] = values
+        setattr(model, attr, arr)
+    if np.any(drives.coulomb_friction != 0):
+        notes.append("Coulomb friction acts in the plant but is not part of N (not differentiable at v = 0): "
+                     "a design's certificate does not cover it")
+    return Robot(model, name=name, options=opts, xml=checked.xml, drives=drives, notes=tuple(notes),
                  link_masses=checked.link_masses)
 
 

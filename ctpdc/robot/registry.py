@@ -23,7 +23,9 @@ from ..errors import InputError, UnknownRobotError
 
 __all__ = ["RobotEntry", "builtin_robots", "left_out", "get_entry", "example_robot_data_dir"]
 
-_ENTRY_KEYS = {"source", "urdf", "description", "lock", "velocity", "position", "allow", "notes"}
+_ENTRY_KEYS = {"source", "urdf", "description", "lock", "velocity", "position", "allow", "notes",
+               "armature", "damping", "coulomb_friction"}
+_DRIVE_KEYS = ("armature", "damping", "coulomb_friction")
 
 
 def data_dir(package: str, folder: str) -> Path:
@@ -52,6 +54,9 @@ class RobotEntry:
     position: tuple | None = None
     allow: tuple = ()
     notes: str = ""
+    armature: float | tuple | None = None          # [kg·m² or kg], see ctpdc.robot.drives
+    damping: float | tuple | None = None           # [N·m·s/rad or N·s/m]
+    coulomb_friction: float | tuple | None = None  # [N·m or N]
 
     @property
     def path(self) -> Path:
@@ -101,6 +106,7 @@ def builtin_robots() -> dict[str, RobotEntry]:
             position=tuple(tuple(p) for p in raw["position"]) if "position" in raw else None,
             allow=tuple(raw.get("allow", ())),
             notes=raw.get("notes", ""),
+            **{k: tuple(raw[k]) if isinstance(raw[k], list) else raw[k] for k in _DRIVE_KEYS if k in raw},
         )
     return out
 

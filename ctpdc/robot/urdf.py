@@ -10,28 +10,42 @@ naming the file, the element and the field, and saying what would fix it:
    at most :data:`MAX_BYTES`, opened without blocking and read once;
 2. the XML: strict UTF-8, no DOCTYPE and no entity (so no billion laughs and
    no external entity), no recovery mode, no network, a ``<robot name=...>``
-   root;
+   root (an undeclared ``drake:`` prefix, which Drake accepts, is declared as
+   Drake's namespace :data:`DRAKE_NS` before parsing);
 3. the tree: unique link and joint names, every referenced link present, one
    parent per link, one root, no cycle, at most :data:`MAX_LINKS` links,
    depth at most :data:`MAX_DEPTH`, at most :data:`MAX_DOF` moving joints
    (Pinocchio's data grows like nv³: measured 20 MB at nv = 64, 1.1 GB at 256);
-4. the numbers: every origin, axis, mass, inertia, limit, dynamics and
-   mimic value a finite decimal number of magnitude at most :data:`MAX_ABS`;
+4. the numbers: every origin, axis, mass, inertia, limit, dynamics, mimic
+   and drive value a finite decimal number of magnitude at most :data:`MAX_ABS`;
 5. the joints: type revolute, continuous, prismatic or fixed (floating and
    planar are refused), a non-zero axis, lower < upper, positive velocity and
-   effort limits, mimic joints only when locked;
+   effort limits, damping and friction >= 0; a ``<mimic>`` joint (ctpdc's
+   coordinates are independent, and Pinocchio's ABA refuses mimic joints) is
+   locked: at multiplier · x + offset when its leader is locked at x (inside
+   its own limits), at its default (0 clipped into its limits) with a note
+   when the leader moves; it must name an existing moving joint, no cycle;
 6. the bodies: each moving body (the child link of a moving joint with every
    link rigidly fixed to it, lumped as Pinocchio does) has a positive mass
    and a positive definite rotational inertia, and each of its links has a
    physically valid inertia (positive semidefinite, triangle inequality on
-   the principal moments).
+   the principal moments);
+7. the drives: a ``<transmission>`` that gives Drake's ``drake:rotor_inertia``
+   or ``drake:gear_ratio`` has them inside its one ``<actuator>``, at most one
+   of each, each with a finite ``value`` (rotor inertia >= 0), and names one
+   moving joint of the file, which no other such transmission names; the
+   joint's armature is rotor_inertia · gear_ratio² (Drake's reflected
+   inertia; defaults 0 and 1). Other transmissions (ROS control) are not
+   read. A drive of a locked joint has no effect and is dropped.
 
 Overrides are explicit (``allow=``, see :data:`ALLOW`). No file name inside
 the URDF is ever resolved or opened (meshes are not even read): Pinocchio is
 given a canonical XML string that ctpdc writes from the checked values (links
 with their inertials, joints), and :func:`check_built_model` then compares
 the masses, centres of mass, inertias and limits Pinocchio built with the
-file's, so that nothing is dropped or misread silently.
+file's, so that nothing is dropped or misread silently. The drive values
+(check 7 and ``<dynamics>``) are returned in :attr:`CheckedURDF.drives`; the
+robot model applies them (Pinocchio's URDF parser reads no transmission).
 """
 
 from __future__ import annotations
@@ -47,9 +61,10 @@ import numpy as np
 from lxml import etree
 
 from ..errors import URDFError
+from .drives import FileDrive
 
 __all__ = [
-    "CheckedURDF", "BodyInertia", "read_urdf", "check_built_model", "make_parser",
+    "CheckedURDF", "BodyInertia", "read_urdf", "DRAKE_NS", "check_built_model", "make_parser",
     "ALLOW", "MAX_BYTES", "MAX_TAGS", "MAX_LINKS", "MAX_DEPTH", "MAX_DOF", "MAX_ABS",
 ]
 
@@ -67,6 +82,8 @@ MAX_DOF = 64
 INERTIA_RTOL = 1e-6
 #: Largest magnitude of any number read (finite but absurd values would overflow the dynamics).
 MAX_ABS = 1e9
+#: Drake's XML namespace (``drake:rotor_inertia``, ``drake:gear_ratio``).
+DRAKE_NS = "http://drake.mit.edu"
 
 #: Gate overrides a caller may opt into (``allow=`` of :func:`read_urdf`).
 ALLOW = {
@@ -116,7 +133,10 @@ class CheckedURDF:
     ``joints`` the moving joints' names; ``joint_values`` maps each to
     (lower, upper, effort, velocity, damping, friction) as Pinocchio must
     hold them; ``fixed_joints`` lists (fixed joint, its child link);
-    ``allow`` the overrides used.
+    ``allow`` the overrides used; ``drives`` maps each moving joint to its
+    :class:`~ctpdc.robot.drives.FileDrive` (what the file gives, check 7 and
+    ``<dynamics>``); ``notes`` are one-line remarks for the user (mimic joints
+    locked at their default).
     """
 
     path: Path
@@ -132,6 +152,8 @@ class CheckedURDF:
     joint_values: dict = field(default_factory=dict)
     fixed_joints: tuple = ()
     allow: tuple = ()
+    drives: dict = field(default_factory=dict)
+    notes: tuple = ()
 
 
 # --------------------------------------------------------------------------
@@ -188,6 +210,19 @@ def _read_bytes(path: Path) -> bytes:
     return b"".join(chunks)
 
 
+_ROBOT_OPEN = re.compile(rb"<robot(?=[\s>/])")
+
+
+def _declare_drake(data: bytes) -> bytes:
+    """Declare Drake's namespace on ``<robot>`` when the file uses ``drake:`` without it (Drake accepts that)."""
+    if b"drake:" not in data or b"xmlns:drake" in data:
+        return data
+    m = _ROBOT_OPEN.search(data)
+    if m is None:
+        return data
+    return data[:m.end()] + b' xmlns:drake="' + DRAKE_NS.encode("ascii") + b'"' + data[m.end():]
+
+
 def _strict_parse(path: Path, data: bytes):
     if b"<!DOCTYPE" in data or b"<!ENTITY" in data or b"<!doctype" in data.lower():
         raise URDFError(path, "document", "DOCTYPE", "DOCTYPE or entity declarations are not allowed",
@@ -205,6 +240,7 @@ def _strict_parse(path: Path, data: bytes):
     if m and m.group(1).decode("ascii", "replace").lower().replace("_", "-") not in ("utf-8", "utf8"):
         raise URDFError(path, "document", "encoding", f"declares encoding {m.group(1).decode('ascii', 'replace')!r}",
                         "save the file as UTF-8 and declare encoding=\"UTF-8\" (or nothing)")
+    data = _declare_drake(data)
     try:
         root = etree.fromstring(data, parser=make_parser())
     except etree.XMLSyntaxError as exc:
@@ -256,9 +292,11 @@ class _Joint:
     upper: float | None = None
     effort: float | None = None
     velocity: float | None = None
-    damping: float = 0.0
-    friction: float = 0.0
-    mimic: str | None = None
+    damping: float | None = None    # None: absent from the file
+    friction: float | None = None
+    mimic: str | None = None        # the leader's name
+    mimic_multiplier: float = 1.0
+    mimic_offset: float = 0.0
 
 
 class _Ctx:
@@ -432,9 +470,11 @@ def _parse_joint(ctx, el, links, allow) -> _Joint:
                 setattr(j, attr, x)
     mim = _one(ctx, el, "mimic", element)
     if mim is not None and jtype != "fixed":  # a fixed joint mimics nothing
-        j.mimic = mim.get("joint") or "?"
-        _number(ctx, mim, "multiplier", element, "mimic/@multiplier", 1.0)
-        _number(ctx, mim, "offset", element, "mimic/@offset", 0.0)
+        j.mimic = mim.get("joint") or ""
+        if not j.mimic:
+            ctx.fail(element, "mimic/@joint", "a <mimic> without joint=\"...\"", "name the leader joint")
+        j.mimic_multiplier = _number(ctx, mim, "multiplier", element, "mimic/@multiplier", 1.0)
+        j.mimic_offset = _number(ctx, mim, "offset", element, "mimic/@offset", 0.0)
     return j
 
 
@@ -549,7 +589,7 @@ def _canonical_xml(robot_name, links, joints) -> str:
             etree.SubElement(je, "limit", lower=_fmt(j.lower or 0.0), upper=_fmt(j.upper or 0.0),
                              effort=_fmt(j.effort or 0.0), velocity=_fmt(j.velocity or 0.0))
             if j.damping or j.friction:
-                etree.SubElement(je, "dynamics", damping=_fmt(j.damping), friction=_fmt(j.friction))
+                etree.SubElement(je, "dynamics", damping=_fmt(j.damping or 0.0), friction=_fmt(j.friction or 0.0))
     return etree.tostring(root, pretty_print=True, xml_declaration=True, encoding="utf-8").decode("utf-8")
 
 
@@ -649,7 +689,8 @@ def read_urdf(path, *, allow=(), continuous_range=(-math.pi, math.pi), lock=()) 
         if j.type == "continuous":
             continuous.append(j.name)
             j.type, j.lower, j.upper = "revolute", lo_c, hi_c
-    locked = []
+    moving = {j.name for j in joints if j.type in _MOVING}  # before locking (check 7 needs them)
+    locked, notes = [], []
     for item in lock:
         try:
             jname, value = item
@@ -657,26 +698,17 @@ def read_urdf(path, *, allow=(), continuous_range=(-math.pi, math.pi), lock=()) 
             ctx.fail("", "lock_joints", f"expected (joint name, value or None), got {item!r}", "")
         j = by_name.get(jname)
         if j is None or j.type not in _MOVING:
-            movable = [k.name for k in joints if k.type in _MOVING]
             ctx.fail(f"joint {jname!r}", "lock_joints", "no such revolute, continuous or prismatic joint to lock",
-                     f"movable joints: {', '.join(movable) or 'none'}")
-        has_range = j.lower is not None and j.upper is not None and j.lower < j.upper
-        if value is None:
-            x = min(max(0.0, j.lower), j.upper) if has_range else 0.0
-        else:
+                     f"movable joints: {', '.join(sorted(moving)) or 'none'}")
+        if value is not None:
             x = float(value)
             if not math.isfinite(x):
                 ctx.fail(f"joint {jname!r}", "lock_joints", f"lock value {value!r} is not finite", "give a number")
-            if has_range and not (j.lower <= x <= j.upper):
+            if _has_range(j) and not (j.lower <= x <= j.upper):
                 ctx.fail(f"joint {jname!r}", "lock_joints", f"lock value {x:g} is outside the limits "
                          f"[{j.lower:g}, {j.upper:g}]", "lock it at a value within its limits")
-        j.T = j.T @ _axis_transform(j.type, j.axis, x)
-        j.type, j.mimic = "fixed", None
-        locked.append((jname, x))
-    for j in joints:
-        if j.mimic is not None:
-            ctx.fail(f"joint {j.name!r}", "mimic", f"mimics joint {j.mimic!r}: mimic joints are not supported",
-                     f"lock it (lock_joints=[{j.name!r}]) or remove the <mimic>")
+        locked.append((jname, _lock(j, value)))
+    _lock_mimic_joints(ctx, joints, by_name, moving, locked, notes)
     dof = sum(j.type in _MOVING for j in joints)
     if dof == 0:
         ctx.fail("robot", "joint", "no moving joint (revolute, continuous or prismatic)",
@@ -686,6 +718,7 @@ def read_urdf(path, *, allow=(), continuous_range=(-math.pi, math.pi), lock=()) 
                  "(Pinocchio's data grows like n^3)", "lock the joints you do not control")
 
     bodies = _bodies(ctx, links, joints, children, allow)
+    drives = _drives(ctx, root, joints, moving)
     xml = _canonical_xml(robot_name, links, joints)
     masses = {ln: float(l.mass) for ln, l in links.items() if l.mass is not None}
     model = _yourdfpy_model(ctx, xml)
@@ -694,9 +727,100 @@ def read_urdf(path, *, allow=(), continuous_range=(-math.pi, math.pi), lock=()) 
                        total_mass=float(sum(masses.values())), root_link=roots[0],
                        joints=tuple(j.name for j in joints if j.type in _MOVING),
                        joint_values={j.name: (j.lower or 0.0, j.upper or 0.0, j.effort or 0.0, j.velocity or 0.0,
-                                              j.damping, j.friction) for j in joints if j.type in _MOVING},
+                                              j.damping or 0.0, j.friction or 0.0) for j in joints if j.type in _MOVING},
                        fixed_joints=tuple((j.name, j.child) for j in joints if j.type == "fixed"),
-                       allow=allow)
+                       allow=allow, drives=drives, notes=tuple(notes))
+
+
+def _has_range(j: _Joint) -> bool:
+    return j.lower is not None and j.upper is not None and j.lower < j.upper
+
+
+def _lock(j: _Joint, value) -> float:
+    """Make ``j`` a fixed joint at ``value`` [rad or m] (None: 0 clipped into its limits); return the value."""
+    x = (min(max(0.0, j.lower), j.upper) if _has_range(j) else 0.0) if value is None else float(value)
+    j.T = j.T @ _axis_transform(j.type, j.axis, x)
+    j.type, j.mimic = "fixed", None
+    return x
+
+
+def _lock_mimic_joints(ctx, joints, by_name, moving, locked, notes):
+    """Check 5 for ``<mimic>``: lock each follower with its leader (or at its default when the leader moves)."""
+    pending = [j for j in joints if j.mimic is not None]
+    for j in pending:
+        if j.mimic not in moving:
+            what = "does not exist" if j.mimic not in by_name else "is not a revolute, continuous or prismatic joint"
+            ctx.fail(f"joint {j.name!r}", "mimic/@joint", f"mimics joint {j.mimic!r}, which {what}",
+                     "fix the leader's name or remove the <mimic>")
+    values = dict(locked)
+    while pending:
+        j = next((k for k in pending if k.mimic in values), None)
+        if j is not None:  # the leader is locked at x: the follower is at multiplier x + offset
+            x = j.mimic_multiplier * values[j.mimic] + j.mimic_offset
+            if _has_range(j) and not (j.lower - 1e-12 <= x <= j.upper + 1e-12):
+                ctx.fail(f"joint {j.name!r}", "mimic", f"follows {j.mimic!r} locked at {values[j.mimic]:g}: "
+                         f"{x:g} is outside its limits [{j.lower:g}, {j.upper:g}]",
+                         f"lock {j.mimic!r} at another value, or lock {j.name!r} itself at a value within its limits")
+            x = min(max(x, j.lower), j.upper) if _has_range(j) else x
+        else:
+            pend = {k.name for k in pending}
+            j = next((k for k in pending if k.mimic not in pend), None)
+            if j is None:
+                ctx.fail(f"joint {pending[0].name!r}", "mimic/@joint", "mimic joints form a cycle ("
+                         + ", ".join(f"{k.name!r} mimics {k.mimic!r}" for k in pending) + ")",
+                         "remove one <mimic> of the cycle")
+            x = None
+        pending.remove(j)
+        leader = j.mimic
+        values[j.name] = _lock(j, x)
+        locked.append((j.name, values[j.name]))
+        if x is None:
+            notes.append(f"joint {j.name!r} mimics {leader!r}, which moves: locked at {values[j.name]:.4g} "
+                         f"(ctpdc's joints are independent); lock {leader!r} too to hold both")
+        else:
+            notes.append(f"joint {j.name!r} mimics {leader!r}: locked with it at {values[j.name]:.4g}")
+
+
+_DRAKE_ROTOR, _DRAKE_GEAR = f"{{{DRAKE_NS}}}rotor_inertia", f"{{{DRAKE_NS}}}gear_ratio"
+
+
+def _drives(ctx, root, joints, moving) -> dict:
+    """Check 7: Drake's drive extensions in ``<transmission>``, and ``<dynamics>``, per moving joint."""
+    found = {}
+    for t in root.findall("transmission"):
+        tags = list(t.iter(_DRAKE_ROTOR, _DRAKE_GEAR))
+        if not tags:
+            continue  # a ROS control transmission: nothing for the dynamics
+        element = f"transmission {t.get('name')!r}" if t.get("name") else f"transmission at line {t.sourceline}"
+        acts = t.findall("actuator")
+        if len(acts) != 1 or any(el.getparent() is not acts[0] for el in tags):
+            ctx.fail(element, "actuator", f"drake:rotor_inertia / drake:gear_ratio must be inside the transmission's "
+                     f"one <actuator> (it has {len(acts)})", "put them in a single <actuator> element, as Drake reads them")
+        tjoints = t.findall("joint")
+        jname = tjoints[0].get("name") if len(tjoints) == 1 else None
+        if not jname:
+            ctx.fail(element, "joint/@name", f"names {len(tjoints)} <joint> elements; a drive has exactly one",
+                     "give one <joint name=\"...\"/>")
+        if jname not in moving:
+            what = "does not exist" if all(j.name != jname for j in joints) else "is not a moving joint"
+            ctx.fail(element, "joint/@name", f"joint {jname!r} {what}", "fix the joint name or remove the transmission")
+        if jname in found:
+            ctx.fail(element, "joint/@name", f"joint {jname!r} has a drive in another transmission too",
+                     "keep one transmission with drake:rotor_inertia per joint")
+        vals = {}
+        for tag, key in ((_DRAKE_ROTOR, "rotor_inertia"), (_DRAKE_GEAR, "gear_ratio")):
+            els = acts[0].findall(tag)
+            if len(els) > 1:
+                ctx.fail(element, f"actuator/drake:{key}", f"{len(els)} <drake:{key}> elements, at most one allowed",
+                         f"keep a single <drake:{key}>")
+            if els:
+                vals[key] = _number(ctx, els[0], "value", element, f"actuator/drake:{key}/@value")
+        if vals.get("rotor_inertia", 0.0) < 0:
+            ctx.fail(element, "actuator/drake:rotor_inertia/@value", f"negative rotor inertia {vals['rotor_inertia']:g}",
+                     "a rotor inertia is >= 0 (kg m^2)")
+        found[jname] = vals
+    return {j.name: FileDrive(damping=j.damping, friction=j.friction, **found.get(j.name, {}))
+            for j in joints if j.type in _MOVING}
 
 
 def _yourdfpy_model(ctx, xml: str):

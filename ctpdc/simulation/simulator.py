@@ -1,7 +1,8 @@
 """Closed-loop simulation: a plant on Pinocchio's ABA, a controller at its own rate (ZOH).
 
-The plant M(q) q̈ + N(q, v) = τ (``robot_plant.forward_dynamics``, viscous damping
-included) is integrated with fixed-step RK4 of step ``dt``; the controller runs every
+The plant M(q) q̈ + N(q, v) + f_c ⊙ sign(v) = τ (``robot_plant.forward_dynamics``:
+armature, viscous damping and Coulomb friction included) is integrated with
+fixed-step RK4 of step ``dt``; the controller runs every
 1/``control_rate`` s on the (optionally noisy) measured [q; v] and its torque is held
 constant in between (zero-order hold). 1/control_rate must be a whole multiple of dt.
 Model mismatch: pass a plant that differs from the controller's robot, e.g.
@@ -175,7 +176,9 @@ def simulate(robot_plant, controller, trajectory, *, t_final: float, dt: float =
     # RK4 work space: stages K4 (4, 2n) of ẋ = [v; q̈], stage states Y (2n)
     pmodel, pdata = robot_plant.model, robot_plant.model.createData()
     damping = np.array(robot_plant.damping, dtype=float)
-    has_damping = bool(np.any(damping != 0))
+    coulomb = np.array(robot_plant.coulomb_friction, dtype=float)  # f_c ⊙ sign(v), not in N
+    has_coulomb = bool(np.any(coulomb != 0))
+    has_damping = bool(np.any(damping != 0)) or has_coulomb
     aba = pin.aba
     K4 = np.zeros((4, 2 * n))
     x = np.concatenate([q, v])
@@ -224,9 +227,11 @@ def simulate(robot_plant, controller, trajectory, *, t_final: float, dt: float =
             OOD[k] = controller.out_of_domain
             if k == K - 1:
                 break
-            if has_damping:        # ABA on τ − D v (viscous damping)
+            if has_damping:        # ABA on τ − D v − f_c ⊙ sign(v) (viscous and Coulomb friction)
                 def acc(sq, sv, out):
                     np.multiply(damping, sv, out=teff)
+                    if has_coulomb:
+                        np.add(teff, coulomb * np.sign(sv), out=teff)
                     np.subtract(tau, teff, out=teff)
                     out[:] = aba(pmodel, pdata, sq, sv, teff)
             for _ in range(sub):   # RK4 with τ held
