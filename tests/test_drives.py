@@ -209,6 +209,8 @@ def test_options_round_trip_through_a_design_file_and_workers(arm):
         np.testing.assert_array_equal(again.mass_matrix(q), robot.mass_matrix(q))
     old = {k: v for k, v in stored.items() if k not in ("armature", "damping", "coulomb_friction")}
     np.testing.assert_array_equal(robot_from_options(old).armature, arm.armature)  # designs before the options
+    with pytest.raises(InputError, match="armature: expected a number >= 0"):
+        robot_from_options({**stored, "armature": "heavy"})
     heavy = robot.with_inertia_scale(2.0)  # scales the links, not the drives
     np.testing.assert_array_equal(heavy.armature, robot.armature)
 

@@ -387,4 +387,5 @@ def robot_from_options(options: dict) -> Robot:
 
     kw = {k: tup(v) for k, v in options.items()}
     kw["source"] = str(options["source"])
+    kw.update({k: drive_option(kw.get(k), k) for k in DRIVE_OPTIONS})
     return _load(LoadOptions(**kw))
