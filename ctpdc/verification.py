@@ -55,6 +55,7 @@ import numpy as np
 import pinocchio as pin
 
 from ._spectra import Dense, LowRank, largest, positive_definite
+from .embedding.mass import MassBall
 from .errors import InputError
 from .factorization import _flat_view, _integrator, _kernels, factorize_batch, gauss_legendre
 from .parallel import cpu_count, parallel_map, worker_robot
@@ -410,14 +411,13 @@ class _Kernel:
         self._exact = self._exactness(model)
         self.inertia = design.inertia
         self.mass_model = getattr(design, "mass_model", None) if design.inertia == "descriptor" else None
-        self.ball = getattr(self.mass_model, "kind", None) == "ball"
+        self.ball = isinstance(self.mass_model, MassBall)
         if self.ball:  # ‖M0^{-1/2} (M − M0) M0^{-1/2}‖ ≤ δ
             M0, delta = np.asarray(self.mass_model.M0, float).reshape(n, n), float(self.mass_model.delta)
             self.ball_hi, self.ball_lo = (1.0 + delta) * M0, (1.0 - delta) * M0
         elif self.mass_model is not None:
             self.M_const = np.asarray(self.mass_model.M_const, float).reshape(n, n)
             self.H = np.asarray(self.mass_model.H, float).reshape(-1, n, n)
-            self.H_pinv = np.linalg.pinv(self.H.reshape(len(self.H), -1))
         self.damping = np.array(robot.damping, float) if np.any(robot.damping != 0) else None
         self.nodes = None  # set by verify / evaluate
         self._token = uuid.uuid4().hex  # the same in every pickled copy (see _resident)
@@ -812,10 +812,7 @@ class _Kernel:
                 mass_inside = positive_definite(D)
                 mass_inside &= positive_definite(np.subtract(M, self.ball_lo, out=D))
             elif mm is not None:
-                if hasattr(mm, "parameters"):
-                    phi = np.asarray(mm.parameters(M), float)
-                else:  # affine form only: φ by least squares on M − M_c = Σ φ_l H_l
-                    phi = (M - self.M_const).reshape(B, -1) @ self.H_pinv
+                phi = np.asarray(mm.parameters(M), float)  # affine form only: by least squares
                 lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
                 mass_inside = np.all((phi >= lo) & (phi <= hi), axis=-1)
                 Mm = np.matmul(phi, self.H.reshape(len(self.H), -1), out=self._empty("Mm", (B, n * n)))

@@ -9,6 +9,11 @@ affine function z = z0 + T θ of fewer parameters. Either way θ is computed
 from a factorization by the linear map θ = L z + c, with z the scheduled
 entries (``entries``) read from (N1, N2).
 
+This module owns the model: :class:`ConvexModel` = the affine family A(θ) over the box
+(:class:`~ctpdc.embedding.family.AffineFamily`, which owns vertices, memberships and
+weights) + its θ-map (:class:`ThetaMap`, the one computation of θ from (N1, N2)). F(θ)
+of a design is in :mod:`ctpdc.scheduling`.
+
 Vertices: i ∈ {0, 1}^p, A_i = A(θ^i) with θ^i_k = lower_k if i_k = 0 else
 upper_k; vertex index j = Σ_k i_k 2^k (bit k ↔ parameter k). Membership
 w₀ᵏ = (upper_k − θ_k)/(upper_k − lower_k), w₁ᵏ = 1 − w₀ᵏ; w_i = Π_k wᵏ_{i_k}.
@@ -21,17 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
+from .family import MAX_VERTEX_PARAMETERS, AffineFamily, vertex_bits
 
-__all__ = ["ConvexModel", "unit_basis", "vertex_bits"]
-
-#: Largest p for which :meth:`ConvexModel.vertices` / :meth:`weights` materialize 2^p items.
-MAX_VERTEX_PARAMETERS = 20
-
-
-def vertex_bits(p: int) -> np.ndarray:
-    """(2^p, p) array of 0/1: row j holds the bits of vertex j (bit k = (j >> k) & 1)."""
-    j = np.arange(2 ** p)[:, None]
-    return ((j >> np.arange(p)[None, :]) & 1).astype(np.int8)
+__all__ = ["ConvexModel", "ThetaMap", "unit_basis", "vertex_bits", "MAX_VERTEX_PARAMETERS"]
 
 
 def unit_basis(n: int, entries: np.ndarray) -> np.ndarray:
@@ -45,8 +42,92 @@ def unit_basis(n: int, entries: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
+class ThetaMap:
+    """θ = L z + c with z_e = −N{m}[i, j] for each scheduled entry e = (m, i, j) of (N1, N2).
+
+    The rows of a factorization are NN = (vec N1, vec N2) (B, 2n²), row-major; entry
+    (m, i, j) is column ``columns[e]`` = m n² + i n + j. When every row of L has one
+    nonzero (the usual case, each θ_k scaling one raw entry), θ is a gather:
+    θ_k = NN[:, idx_k] · scale_k + c_k (``gather`` = (idx, scale), else None).
+
+    Attributes: n (joints), entries (q, 3) int, L (p, q), c (p,), columns (q,) int64,
+    gather (idx (p,) int64, scale (p,)) or None.
+    """
+
+    n: int
+    entries: np.ndarray
+    L: np.ndarray
+    c: np.ndarray
+
+    def __post_init__(self):
+        n = self.n
+        e = np.asarray(self.entries, int).reshape(-1, 3)
+        cols = (e[:, 0] * n * n + e[:, 1] * n + e[:, 2]).astype(np.int64)
+        Lm = np.asarray(self.L, float)
+        gather = None
+        if Lm.shape[0] and np.all(np.count_nonzero(Lm, axis=1) == 1):
+            col = np.argmax(Lm != 0, axis=1)
+            gather = (cols[col], -Lm[np.arange(Lm.shape[0]), col])  # z = −NN: the sign goes to scale
+        object.__setattr__(self, "columns", cols)
+        object.__setattr__(self, "gather", gather)
+
+    @property
+    def p(self) -> int:
+        """Number of parameters θ."""
+        return self.L.shape[0]
+
+    def values(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
+        """z = the scheduled raw entries −N{m}[i, j]; N1, N2 (..., n, n) → (..., q)."""
+        e = np.asarray(self.entries, int).reshape(-1, 3)
+        stack = np.stack([N1, N2], axis=-3)  # (..., 2, n, n)
+        return -stack[..., e[:, 0], e[:, 1], e[:, 2]]
+
+    def of(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
+        """θ from a factorization; N1, N2 (..., n, n) → (..., p)."""
+        N1, N2 = np.asarray(N1, float), np.asarray(N2, float)
+        if self.gather is None:
+            return self.values(N1, N2) @ self.L.T + self.c
+        lead, nn = N1.shape[:-2], self.n * self.n
+        NN = np.concatenate([N1.reshape(-1, nn), N2.reshape(-1, nn)], axis=1)
+        return self.of_rows(NN).reshape(lead + (self.p,))
+
+    def of_rows(self, NN: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """θ (B, p) from the rows NN = (vec N1, vec N2) (B, 2n²); ``out``: a (B, p) buffer."""
+        if self.gather is None:
+            z = np.negative(NN[:, self.columns])
+            return np.add(np.matmul(z, self.L.T), self.c, out=out)
+        idx, scale = self.gather
+        theta = np.empty((len(NN), len(idx))) if out is None else out
+        np.take(NN, idx, axis=1, out=theta, mode="clip")  # valid indices; "raise" would buffer
+        theta *= scale
+        theta += self.c
+        return theta
+
+    def dense(self, damping=None) -> tuple[np.ndarray, np.ndarray]:
+        """(T (p, 2n²), c') with θ = T · NN + c' on the rows NN = (vec N1, vec N2) (2n²,).
+        ``damping`` (n,): the joint damping D of rows whose N2 excludes it (N2 + diag D is the
+        factorization's): folded into c' = c + T vec(0, diag D)."""
+        n, nn = self.n, self.n * self.n
+        T = np.zeros((self.p, 2 * nn))
+        for col, k in enumerate(self.columns):
+            T[:, k] -= self.L[:, col]  # z = −N{m}[i, j]
+        c = np.array(self.c, dtype=float)
+        if damping is not None and np.any(np.asarray(damping) != 0):
+            vecD = np.zeros(2 * nn)
+            vecD[nn:] = np.diag(np.asarray(damping, float)).ravel()
+            c = c + T @ vecD
+        return T, c
+
+
+@dataclass(frozen=True, eq=False)
 class ConvexModel:
-    """A(θ) = A_c + Σ θ_k G_k over the box lower ≤ θ ≤ upper.
+    """A(θ) = A_c + Σ θ_k G_k over the box lower ≤ θ ≤ upper, and θ's map from (N1, N2).
+
+    By composition: ``family`` is the :class:`~ctpdc.embedding.family.AffineFamily`
+    (A_const, G, lower, upper, names), which answers every question about the box and
+    its vertices; ``theta_map`` is the :class:`ThetaMap` (entries, L, c). The methods
+    below delegate to them (composition, not subclassing, keeps the field names and the
+    constructor every stage uses).
 
     Attributes
     ----------
@@ -82,6 +163,8 @@ class ConvexModel:
             raise InputError("ConvexModel: every parameter needs lower < upper")
         for a in (self.A_const, self.G, self.lower, self.upper, self.L, self.c):
             a.setflags(write=False)
+        object.__setattr__(self, "family", AffineFamily(self.A_const, self.G, self.lower, self.upper, self.names))
+        object.__setattr__(self, "theta_map", ThetaMap(self.n, self.entries, self.L, self.c))
 
     @property
     def p(self) -> int:
@@ -95,58 +178,42 @@ class ConvexModel:
 
     def scheduled_values(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
         """z = the scheduled raw entries −N{m}[i, j]; N1, N2 (..., n, n) → (..., q)."""
-        e = self.entries
-        stack = np.stack([N1, N2], axis=-3)  # (..., 2, n, n)
-        return -stack[..., e[:, 0], e[:, 1], e[:, 2]]
+        return self.theta_map.values(N1, N2)
 
     def parameters(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
         """θ = L z + c from a factorization; (..., n, n) → (..., p)."""
-        return self.scheduled_values(N1, N2) @ self.L.T + self.c
+        return self.theta_map.of(N1, N2)
 
     def A(self, theta: np.ndarray) -> np.ndarray:
         """A(θ) = A_c + Σ θ_k G_k; θ (..., p) → (..., 2n, 2n)."""
-        return self.A_const + np.tensordot(np.asarray(theta, float), self.G, axes=1)
+        return self.family.at(theta)
 
     def in_domain(self, theta: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """True where every θ_k lies in [lower_k − tol·span, upper_k + tol·span]; (..., p) → (...)."""
-        span = self.upper - self.lower
-        th = np.asarray(theta, float)
-        return np.all((th >= self.lower - tol * span) & (th <= self.upper + tol * span), axis=-1)
+        return self.family.contains(theta, tol)
 
     def memberships(self, theta: np.ndarray) -> np.ndarray:
         """(w₀ᵏ, w₁ᵏ) per parameter, clipped to [0, 1]; θ (..., p) → (..., p, 2)."""
-        th = np.asarray(theta, float)
-        w1 = np.clip((th - self.lower) / (self.upper - self.lower), 0.0, 1.0)
-        return np.stack([1.0 - w1, w1], axis=-1)
+        return self.family.memberships(theta)
 
     def weights(self, theta: np.ndarray) -> np.ndarray:
-        """Vertex weights w_j = Π_k wᵏ_{bit k of j} as a tensor product; θ (p,) → (2^p,).
+        """Vertex weights w_j = Π_k wᵏ_{bit k of j} as a tensor product; θ (..., p) → (..., 2^p).
 
         Non-negative and summing to 1 (up to round-off); index order as :func:`vertex_bits`.
         """
-        if self.p > MAX_VERTEX_PARAMETERS:
-            raise InputError(f"weights: p = {self.p} parameters means 2^{self.p} vertices; "
-                             "use an affine (cube) design for this many")
-        mu = self.memberships(theta)
-        w = np.ones(1)
-        for k in range(self.p):  # loop over p (not 2^p): w grows to 2^(k+1)
-            w = np.concatenate([w * mu[k, 0], w * mu[k, 1]])
-        return w
+        return self.family.weights(theta)
 
     def vertex_parameters(self) -> np.ndarray:
         """θ at every vertex, (2^p, p)."""
-        bits = vertex_bits(self.p)
-        return np.where(bits == 1, self.upper, self.lower)
+        return self.family.vertex_parameters()
 
     def vertices(self) -> np.ndarray:
         """A_i at every vertex, (2^p, 2n, 2n)."""
-        if self.p > MAX_VERTEX_PARAMETERS:
-            raise InputError(f"vertices: 2^{self.p} vertices is too many; use an affine (cube) design")
-        return self.A(self.vertex_parameters())
+        return self.family.vertices()
 
     def center_radius(self) -> tuple[np.ndarray, np.ndarray]:
         """θ = center + radius ⊙ δ with δ ∈ [−1, 1]^p: (center, radius), each (p,)."""
-        return 0.5 * (self.upper + self.lower), 0.5 * (self.upper - self.lower)
+        return self.family.center_radius()
 
     def to_dict(self) -> dict:
         """JSON-ready dict (lists of floats)."""

@@ -9,8 +9,13 @@ as in :mod:`.reduction` (φ are independent entries of M themselves, e.g. for
 the RR arm M depends on cos q2 only: one parameter, φ = M[0,0]). Bounds of φ
 come from the same sample + refine + margin + validate search as the sector
 bounds. The descriptor LMI needs every vertex M(φ^i) ≻ 0:
-:attr:`MassModel.min_vertex_eigenvalue` and :attr:`MassModel.positive_definite`
+:attr:`MassPolytope.min_vertex_eigenvalue` and :attr:`MassPolytope.positive_definite`
 say whether they are. Units: kg·m² (revolute), kg (prismatic).
+
+This module owns the two models of M(q): :class:`MassPolytope` (an affine family over a
+box, :mod:`.family`, with the search record of :func:`mass_model`) and :class:`MassBall`
+(the norm-bounded model of :func:`mass_ball`, its own type). Tell them apart with
+``isinstance``.
 """
 
 from __future__ import annotations
@@ -24,24 +29,40 @@ import pinocchio as pin
 from ..errors import InputError
 from .bounds import (DEFAULT_CONST_TOL, DEFAULT_MARGIN, _features, _one_blas_thread, _search, _seed_stream,
                      _validate, check_search_options, refine_extremes, sobol_points)
-from .convex import MAX_VERTEX_PARAMETERS, vertex_bits
+from .family import MAX_VERTEX_PARAMETERS, AffineFamily
 from .domain import Domain
 from .reduction import find_reduction
 
-__all__ = ["MassModel", "mass_model", "MassBall", "mass_ball", "is_ball"]
+__all__ = ["MassPolytope", "MassModel", "mass_model", "MassBall", "mass_ball", "is_ball"]
+
+
+#: The search record of :func:`mass_model` a :class:`MassPolytope` may carry (all or none).
+SEARCH_FIELDS = ("entries", "L", "c", "sampled_lower", "sampled_upper", "refined_lower", "refined_upper",
+                 "margin", "validation_outside", "validate", "reduction_residual")
+#: Largest r for which an unknown min_vertex_eigenvalue is computed from the 2^r vertices.
+PD_CHECK_PARAMETERS = 16
 
 
 @dataclass(frozen=True, eq=False)
-class MassModel:
-    """M(φ) = M_c + Σ_l φ_l H_l over lower ≤ φ ≤ upper.
+class MassPolytope:
+    """M(φ) = M_c + Σ_l φ_l H_l over lower ≤ φ ≤ upper: the polytopic model of M(q).
+
+    An affine matrix family over a box (``family``, an
+    :class:`~ctpdc.embedding.family.AffineFamily`, by composition: it owns the vertices,
+    memberships and weights), plus the optional record of the search that built it
+    (:func:`mass_model`). Without the record (e.g. a design file's affine form) φ(M) is the
+    least-squares solution of M − M_c = Σ φ_l H_l.
 
     Attributes
     ----------
-    n : int
     M_const : (n, n)            M_c (symmetric)
     H : (r, n, n)               symmetric basis matrices
     lower, upper : (r,)         parameter bounds (margin included)
-    names : tuple[str]          e.g. "M[0,0]"
+    names : tuple[str]          e.g. "M[0,0]" (default "phi0", "phi1", ...)
+    n : int                     joints (from M_const when not given)
+    min_vertex_eigenvalue : float | None   smallest eigenvalue of M over all vertices
+    positive_definite : bool | None        every vertex M(φ^i) ≻ 0 (needed by the descriptor LMI)
+    the search record (all given or none, :data:`SEARCH_FIELDS`):
     entries : (t, 2) int        (row, col), row ≤ col: the non-constant upper-triangle entries m
     L : (r, t), c : (r,)        φ = L m + c
     sampled_lower, sampled_upper, refined_lower, refined_upper : (r,)
@@ -49,100 +70,149 @@ class MassModel:
     validation_outside : int    held-out q samples with some φ outside [lower, upper]
     validate : int
     reduction_residual : float  largest held-out |m − reconstruction| / span
-    min_vertex_eigenvalue : float   smallest eigenvalue of M over all vertices
-    positive_definite : bool    every vertex M(φ^i) ≻ 0 (needed by the descriptor LMI)
     """
 
-    n: int
     M_const: np.ndarray
     H: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
-    names: tuple
-    entries: np.ndarray
-    L: np.ndarray
-    c: np.ndarray
-    sampled_lower: np.ndarray
-    sampled_upper: np.ndarray
-    refined_lower: np.ndarray
-    refined_upper: np.ndarray
-    margin: float
-    validation_outside: int
-    validate: int
-    reduction_residual: float
-    min_vertex_eigenvalue: float
-    positive_definite: bool
+    names: tuple = ()
+    n: int | None = None
+    entries: np.ndarray | None = None
+    L: np.ndarray | None = None
+    c: np.ndarray | None = None
+    sampled_lower: np.ndarray | None = None
+    sampled_upper: np.ndarray | None = None
+    refined_lower: np.ndarray | None = None
+    refined_upper: np.ndarray | None = None
+    margin: float | None = None
+    validation_outside: int | None = None
+    validate: int | None = None
+    reduction_residual: float | None = None
+    min_vertex_eigenvalue: float | None = None
+    positive_definite: bool | None = None
 
     def __post_init__(self):
-        r, n, t = len(self.names), self.n, len(self.entries)
-        shapes = {"M_const": (self.M_const.shape, (n, n)), "H": (self.H.shape, (r, n, n)),
-                  "lower": (self.lower.shape, (r,)), "upper": (self.upper.shape, (r,)),
-                  "L": (self.L.shape, (r, t)), "c": (self.c.shape, (r,))}
-        for what, (got, want) in shapes.items():
-            if tuple(got) != want:
-                raise InputError(f"MassModel: {what} has shape {tuple(got)}, expected {want}")
-        if np.any(~(self.lower < self.upper)):
-            raise InputError("MassModel: every parameter needs lower < upper")
+        M = np.asarray(self.M_const, float)
+        if M.ndim != 2 or M.shape[0] != M.shape[1]:
+            raise InputError(f"MassPolytope: M_const must be square, got shape {M.shape}")
+        n = M.shape[0]
+        if self.n is not None and int(self.n) != n:
+            raise InputError(f"MassPolytope: M_const has shape {M.shape}, expected ({self.n}, {self.n})")
+        lower = np.asarray(self.lower, float).reshape(-1)
+        r = lower.shape[0]
+        H = np.asarray(self.H, float)
+        if H.size != r * n * n:
+            raise InputError(f"MassPolytope: H has shape {H.shape}, expected ({r}, {n}, {n})")
+        names = tuple(str(x) for x in self.names) if self.names else tuple(f"phi{l}" for l in range(r))
+        try:
+            family = AffineFamily(M, H.reshape(r, n, n), lower, self.upper, names)
+        except InputError as exc:
+            raise InputError(f"MassPolytope: {str(exc).split(': ', 1)[-1]}") from None
+        given = [k for k in SEARCH_FIELDS if getattr(self, k) is not None]
+        if given and len(given) != len(SEARCH_FIELDS):
+            missing = sorted(set(SEARCH_FIELDS) - set(given))
+            raise InputError(f"MassPolytope: the search record needs all of its fields; missing {', '.join(missing)}")
+        for k, v in (("n", n), ("M_const", M), ("H", family.basis), ("lower", family.lower),
+                     ("upper", family.upper), ("names", names), ("family", family)):
+            object.__setattr__(self, k, v)
+        if given:
+            ent = np.asarray(self.entries, int).reshape(-1, 2)
+            shapes = {"L": (np.shape(self.L), (r, len(ent))), "c": (np.shape(self.c), (r,))}
+            for what, (got, want) in shapes.items():
+                if tuple(got) != want:
+                    raise InputError(f"MassPolytope: {what} has shape {tuple(got)}, expected {want}")
+            object.__setattr__(self, "entries", ent)
 
     @property
     def r(self) -> int:
         """Number of parameters φ."""
-        return len(self.names)
+        return self.family.p
+
+    @property
+    def searched(self) -> bool:
+        """Whether the polytope carries the search record of :func:`mass_model`."""
+        return self.entries is not None
 
     def M(self, phi) -> np.ndarray:
         """M(φ) = M_c + Σ φ_l H_l; φ (..., r) → (..., n, n)."""
-        return self.M_const + np.tensordot(np.asarray(phi, float), self.H, axes=1)
+        return self.family.at(phi)
+
+    def center_matrix(self) -> np.ndarray:
+        """M at the centre of the φ box, (n, n) (as :meth:`MassBall.center_matrix`)."""
+        return self.family.center()
 
     def parameters(self, M) -> np.ndarray:
-        """φ = L m + c from mass matrices M (..., n, n) (upper triangle read) → (..., r)."""
+        """φ from mass matrices M (..., n, n) → (..., r): φ = L m + c with the upper-triangle
+        entries m (search record), else by least squares on M − M_c = Σ φ_l H_l."""
         M = np.asarray(M, float)
-        m = M[..., self.entries[:, 0], self.entries[:, 1]]
-        return m @ self.L.T + self.c
+        if self.entries is not None:
+            m = M[..., self.entries[:, 0], self.entries[:, 1]]
+            return m @ np.asarray(self.L, float).T + np.asarray(self.c, float)
+        pinv = self.__dict__.get("_H_pinv")
+        if pinv is None:
+            pinv = np.linalg.pinv(self.H.reshape(self.r, -1))
+            object.__setattr__(self, "_H_pinv", pinv)
+        return (M - self.M_const).reshape(M.shape[:-2] + (-1,)) @ pinv
 
     def memberships(self, phi) -> np.ndarray:
         """(w₀ˡ, w₁ˡ) per parameter, clipped to [0, 1]; φ (..., r) → (..., r, 2)."""
-        w1 = np.clip((np.asarray(phi, float) - self.lower) / (self.upper - self.lower), 0.0, 1.0)
-        return np.stack([1.0 - w1, w1], axis=-1)
+        return self.family.memberships(phi)
 
     def weights(self, phi) -> np.ndarray:
-        """Vertex weights (tensor product, order of :func:`vertex_bits`); φ (r,) → (2^r,)."""
-        self._check_vertex_count()
-        mu = self.memberships(phi)
-        w = np.ones(1)
-        for k in range(self.r):
-            w = np.concatenate([w * mu[k, 0], w * mu[k, 1]])
-        return w
+        """Vertex weights (tensor product, order of :func:`vertex_bits`); φ (..., r) → (..., 2^r)."""
+        return self.family.weights(phi)
 
     def vertex_parameters(self) -> np.ndarray:
         """φ at every vertex, (2^r, r)."""
-        self._check_vertex_count()
-        return np.where(vertex_bits(self.r) == 1, self.upper, self.lower)
+        return self.family.vertex_parameters()
 
     def vertices(self) -> np.ndarray:
         """M at every vertex, (2^r, n, n)."""
-        return self.M(self.vertex_parameters())
+        return self.family.vertices()
 
-    def _check_vertex_count(self):
-        if self.r > MAX_VERTEX_PARAMETERS:
-            raise InputError(f"MassModel: r = {self.r} parameters means 2^{self.r} vertices; too many")
+    def vertex_definiteness(self) -> tuple[bool | None, float | None]:
+        """(positive definite?, smallest vertex eigenvalue): the stored values, else computed from
+        the vertices when r ≤ :data:`PD_CHECK_PARAMETERS`, else (None, None) (unknown)."""
+        pd, lam = self.positive_definite, self.min_vertex_eigenvalue
+        if pd is None and self.r <= PD_CHECK_PARAMETERS:
+            Mv = self.vertices()
+            lam = float(np.linalg.eigvalsh(0.5 * (Mv + np.swapaxes(Mv, 1, 2)))[:, 0].min())
+            pd = lam > 0
+        return pd, lam
 
     def summary(self) -> str:
-        pd = "all vertices positive definite" if self.positive_definite else \
-            "NOT all vertices positive definite: the descriptor design needs PD vertices (shrink the margin/domain)"
+        pd, lam = self.positive_definite, self.min_vertex_eigenvalue
+        what = ("all vertices positive definite" if pd else "NOT all vertices positive definite: the descriptor "
+                "design needs PD vertices (shrink the margin/domain)" if pd is not None else "vertices not checked")
+        lam = "n/a" if lam is None else f"{lam:.6g}"
         return (f"mass model: {self.r} parameter(s) {', '.join(self.names)}, 2^{self.r} vertices, "
-                f"min vertex eigenvalue {self.min_vertex_eigenvalue:.6g} ({pd})")
+                f"min vertex eigenvalue {lam} ({what})")
+
+    def affine_dict(self) -> dict:
+        """The affine description (M_const, H, lower, upper, names) as lists: enough to rebuild
+        every use a design makes of the polytope."""
+        return {"M_const": self.M_const.tolist(), "H": self.H.tolist(), "lower": self.lower.tolist(),
+                "upper": self.upper.tolist(), "names": list(self.names)}
 
     def to_dict(self) -> dict:
+        """The full record of a searched polytope (the 'native' form of a design file);
+        the affine form (:meth:`affine_dict`) without the search record."""
+        if not self.searched:
+            return self.affine_dict()
         d = {k: getattr(self, k) for k in ("n", "margin", "validation_outside", "validate",
                                              "reduction_residual", "min_vertex_eigenvalue", "positive_definite")}
         for k in ("M_const", "H", "lower", "upper", "entries", "L", "c", "sampled_lower", "sampled_upper",
                   "refined_lower", "refined_upper"):
-            d[k] = getattr(self, k).tolist()
+            d[k] = np.asarray(getattr(self, k)).tolist()
         d["names"] = list(self.names)
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "MassModel":
+    def from_dict(cls, d: dict) -> "MassPolytope":
+        """Inverse of :meth:`to_dict` (either form)."""
+        if "entries" not in d:
+            return cls(**{k: d[k] for k in ("M_const", "H", "lower", "upper")}, names=tuple(d.get("names", ())))
         n, r = int(d["n"]), len(d["names"])
         ent = np.asarray(d["entries"], int).reshape(-1, 2)
         arr = lambda k: np.asarray(d[k], float)  # noqa: E731
@@ -157,10 +227,14 @@ class MassModel:
                    positive_definite=bool(d["positive_definite"]))
 
 
+#: The name :func:`mass_model`'s result had before the polytope types were merged.
+MassModel = MassPolytope
+
+
 def mass_model(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, margin: float = DEFAULT_MARGIN,
                refine: bool = True, validate: int = 20_000, n_jobs: int | None = None,
                backend: str | None = None, progress: bool = False, const_tol: float = DEFAULT_CONST_TOL,
-               reduce_samples: int = 512, reduce_tol: float = 1e-9, refine_starts: int = 2) -> MassModel:
+               reduce_samples: int = 512, reduce_tol: float = 1e-9, refine_starts: int = 2) -> MassPolytope:
     """The convex model of M(q) over the q box of ``domain`` (see the module docstring).
 
     Parameters as :func:`ctpdc.sector_bounds`; ``samples``/``validate`` count q samples.
@@ -178,7 +252,7 @@ def mass_model(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, m
 
 
 def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, backend, progress,
-                const_tol, reduce_samples, reduce_tol, refine_starts) -> MassModel:
+                const_tol, reduce_samples, reduce_tol, refine_starts) -> MassPolytope:
     n = robot.n
     ql, qh, _, _ = domain.state_box()
     iu, ju = np.triu_indices(n)
@@ -241,16 +315,15 @@ def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, 
     L[np.arange(r), sel] = 1.0
     names = tuple(f"M[{entries[k, 0]},{entries[k, 1]}]" for k in sel)
     if r <= MAX_VERTEX_PARAMETERS:
-        Vp = np.where(vertex_bits(r) == 1, upper, lower)
-        lam = float(np.min(np.linalg.eigvalsh(M_c + np.tensordot(Vp, H, axes=1))))
+        lam = float(np.min(np.linalg.eigvalsh(AffineFamily(M_c, H, lower, upper, names).vertices())))
     else:  # too many vertices to list: the box's worst case by interval bound (a lower bound)
         lam = float(np.linalg.eigvalsh(M_c + np.tensordot(0.5 * (lower + upper), H, axes=1))[0]
                     - np.sum(0.5 * span * (1 + 2 * margin) * np.abs(np.linalg.eigvalsh(H)).max(-1)))
-    return MassModel(n=n, M_const=M_c, H=H, lower=lower, upper=upper, names=names, entries=entries, L=L,
-                     c=np.zeros(r), sampled_lower=s_lo, sampled_upper=s_hi, refined_lower=r_lo,
-                     refined_upper=r_hi, margin=float(margin), validation_outside=outside,
-                     validate=int(validate), reduction_residual=float(resid), min_vertex_eigenvalue=lam,
-                     positive_definite=bool(lam > 0))
+    return MassPolytope(n=n, M_const=M_c, H=H, lower=lower, upper=upper, names=names, entries=entries, L=L,
+                        c=np.zeros(r), sampled_lower=s_lo, sampled_upper=s_hi, refined_lower=r_lo,
+                        refined_upper=r_hi, margin=float(margin), validation_outside=outside,
+                        validate=int(validate), reduction_residual=float(resid), min_vertex_eigenvalue=lam,
+                        positive_definite=bool(lam > 0))
 
 
 # =============================================================================================
@@ -309,8 +382,6 @@ class MassBall:
     validation_outside: int
     validation_max: float
 
-    kind = "ball"
-
     def __post_init__(self):
         M0 = np.asarray(self.M0, float)
         if M0.shape != (self.n, self.n) or not np.all(np.isfinite(M0)):
@@ -327,6 +398,10 @@ class MassBall:
     def positive_definite(self) -> bool:
         """Every matrix of the ball is positive definite (δ < 1): always True."""
         return True
+
+    def center_matrix(self) -> np.ndarray:
+        """The ball's centre M0, (n, n) (as :meth:`MassPolytope.center_matrix`)."""
+        return self.M0
 
     @property
     def kappa(self) -> float:
@@ -381,8 +456,8 @@ class MassBall:
 
 
 def is_ball(mm) -> bool:
-    """Whether a mass model is the norm-bounded ball (:class:`MassBall`)."""
-    return getattr(mm, "kind", None) == "ball"
+    """Whether a mass model is the norm-bounded ball: ``isinstance(mm, MassBall)``."""
+    return isinstance(mm, MassBall)
 
 
 def _mass_batch(robot, Q) -> np.ndarray:

@@ -23,8 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..embedding.convex import vertex_bits
-from ..embedding.mass import is_ball
+from ..embedding.mass import MassBall
 
 __all__ = ["check_certificate", "check_design", "petersen_matrix"]
 
@@ -47,17 +46,6 @@ def _lmax(L):
 
 def _lmin(L):
     return np.linalg.eigvalsh(0.5 * (L + np.swapaxes(L, -1, -2)))[..., 0]
-
-
-def _mass_vertices(mm, vertices=True):
-    lo = np.asarray(mm.lower, float).reshape(-1)
-    hi = np.asarray(mm.upper, float).reshape(-1)
-    M0 = np.asarray(mm.M_const, float)
-    H = np.asarray(mm.H, float).reshape(len(lo), *M0.shape)
-    if not vertices:
-        return None, M0, H, lo, hi
-    phi = np.where(vertex_bits(len(lo)) == 1, hi, lo)
-    return M0 + np.tensordot(phi, H, axes=1), M0, H, lo, hi
 
 
 def _desc(AXBK, E, X1, X3, X4, alpha):
@@ -132,15 +120,12 @@ def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipli
     if desc:
         X3 = np.asarray(multipliers["Y3" if reduced else "X3"], float)
         X4 = np.asarray(multipliers["Y4" if reduced else "X4"], float)
-        if is_ball(mass_model):
-            Mv = None
-        else:
-            Mv, M0, H, lo, hi = _mass_vertices(mass_model, formulation != "cube")
+        Mv = None if isinstance(mass_model, MassBall) or formulation == "cube" else mass_model.vertices()
         Ev = (Mv if reduced else _blk(Mv)) if Mv is not None else None
 
     def dlmi(AXBK, E):
         return _desc_reduced(AXBK, E, X, X3, X4, alpha) if reduced else _desc(AXBK, E, X, X3, X4, alpha)
-    ball = desc and is_ball(mass_model)
+    ball = desc and isinstance(mass_model, MassBall)
     if ball:
         eps = np.asarray(multipliers["eps"], float).reshape(-1)
         Y = np.concatenate([X3, X4], axis=1) if reduced else np.concatenate([X3[n:], X4[n:]], axis=1)
@@ -175,7 +160,7 @@ def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipli
         Ac = model.A(center)
         Gk = radius[:, None, None] * model.G
         if desc:
-            Mc = mass_model.M0 if ball else M0 + np.tensordot(0.5 * (lo + hi), H, axes=1)
+            Mc = mass_model.center_matrix()  # M0 of the ball, M at the centre of the polytope's box
             Lc = dlmi(Ac @ X + B @ Kh0, Mc if reduced else _blk(Mc))
             n2 = 2 * n
             na = n if reduced else n2
@@ -184,14 +169,14 @@ def check_certificate(*, formulation, inertia, model, mass_model, X, F, multipli
                 Z = np.zeros((p, n2 + na, n2 + na))
                 Z[:, n2:, :n2] = (Gk @ X + B @ Khk)[:, n:, :] if reduced else Gk @ X + B @ Khk
                 Lk.append(_he(Z))
-            if not ball and len(lo):
-                rH = 0.5 * (hi - lo)[:, None, None] * H
+            if not ball and mass_model.r:
+                rH = 0.5 * (mass_model.upper - mass_model.lower)[:, None, None] * mass_model.H
                 if reduced:
                     Hs = rH
                 else:
-                    Hs = np.zeros((len(lo), n2, n2))
+                    Hs = np.zeros((mass_model.r, n2, n2))
                     Hs[:, n:, n:] = rH  # diag(0, ρ_l H_l)
-                Z = np.zeros((len(lo), n2 + na, n2 + na))
+                Z = np.zeros((mass_model.r, n2 + na, n2 + na))
                 Z[:, n2:, :n2] = -Hs @ X3
                 Z[:, n2:, n2:] = -Hs @ X4
                 Lk.append(_he(Z))

@@ -19,7 +19,9 @@ import numpy as np
 from .._io import atomic_write_text
 from ..embedding.convex import ConvexModel
 from ..embedding.domain import Domain
+from ..embedding.mass import MassBall, MassPolytope
 from ..errors import DesignFileError, InputError
+from ..scheduling import GainSchedule
 
 __all__ = ["Design", "load_design", "StoredMassModel", "SCHEMA_VERSION"]
 
@@ -28,50 +30,8 @@ FORMAT = "ctpdc-design"
 STATUSES = ("optimal", "optimal_inaccurate", "infeasible", "unknown")
 
 
-@dataclass(frozen=True, eq=False)
-class StoredMassModel:
-    """M(q) = M_const + Σ_l φ_l H_l with φ in the box [lower, upper] (r parameters).
-
-    The minimal form a design needs of :class:`ctpdc.embedding.mass.MassModel`; used
-    to rebuild a design's mass model when that class cannot read the stored data.
-    """
-
-    M_const: np.ndarray  # (n, n)
-    H: np.ndarray        # (r, n, n)
-    lower: np.ndarray    # (r,)
-    upper: np.ndarray    # (r,)
-    names: tuple = ()
-
-    def __post_init__(self):
-        M = np.asarray(self.M_const, float)
-        r = np.asarray(self.lower, float).reshape(-1).shape[0]
-        object.__setattr__(self, "M_const", M)
-        object.__setattr__(self, "H", np.asarray(self.H, float).reshape(r, *M.shape))
-        object.__setattr__(self, "lower", np.asarray(self.lower, float).reshape(-1))
-        object.__setattr__(self, "upper", np.asarray(self.upper, float).reshape(-1))
-        if not self.names:
-            object.__setattr__(self, "names", tuple(f"phi{l}" for l in range(r)))
-        if np.any(~(self.lower < self.upper)):
-            raise InputError("mass model: every parameter needs lower < upper")
-
-    def vertices(self) -> np.ndarray:
-        """M at the 2^r vertices of the φ box, (2^r, n, n); bit l of the index ↔ parameter l."""
-        r = len(self.lower)
-        bits = ((np.arange(2 ** r)[:, None] >> np.arange(r)[None, :]) & 1)
-        phi = np.where(bits == 1, self.upper, self.lower)
-        return self.M_const + np.tensordot(phi, self.H, axes=1)
-
-    def to_dict(self) -> dict:
-        return affine_mass_dict(self)
-
-
-def affine_mass_dict(mm) -> dict:
-    """The affine description of any mass model (M_const, H, lower, upper, names) as lists."""
-    lower = np.asarray(mm.lower, float).reshape(-1)
-    M = np.asarray(mm.M_const, float)
-    return {"M_const": M.tolist(), "H": np.asarray(mm.H, float).reshape(len(lower), *M.shape).tolist(),
-            "lower": lower.tolist(), "upper": np.asarray(mm.upper, float).reshape(-1).tolist(),
-            "names": [str(x) for x in getattr(mm, "names", ())]}
+#: The name this module gave a polytope read from a design file; one type now (:class:`MassPolytope`).
+StoredMassModel = MassPolytope
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,7 +69,7 @@ class Design:
     gain_kind: str
     F: np.ndarray
     model: ConvexModel
-    mass_model: object | None
+    mass_model: MassPolytope | MassBall | None
     domain: Domain
     robot: dict
     bounds_info: dict
@@ -133,17 +93,12 @@ class Design:
         return self.F @ self.X
 
     def gain(self, theta) -> np.ndarray:
-        """F(θ), θ (p,) or (..., p) → (n, 2n) or (..., n, 2n); u = F(θ) ē."""
-        th = np.asarray(theta, float)
-        if th.shape[-1:] != (self.model.p,):
-            raise InputError(f"gain: theta must have {self.model.p} values in its last axis, got shape {th.shape}")
-        if self.gain_kind == "affine":
-            return self.F[0] + np.tensordot(th, self.F[1:], axes=1)
-        mu = self.model.memberships(th)  # (..., p, 2)
-        w = np.ones(th.shape[:-1] + (1,))
-        for k in range(self.model.p):  # bit k ↔ 2^k, as ConvexModel.weights
-            w = np.concatenate([w * mu[..., k, 0:1], w * mu[..., k, 1:2]], axis=-1)
-        return np.tensordot(w, self.F, axes=1)
+        """F(θ), θ (p,) or (..., p) → (n, 2n) or (..., n, 2n); u = F(θ) ē (:mod:`ctpdc.scheduling`)."""
+        law = self.__dict__.get("_law")
+        if law is None:
+            law = GainSchedule(self.gain_kind, self.F, self.model.family)
+            object.__setattr__(self, "_law", law)
+        return law.gains(theta)
 
     def with_verification(self, verification: dict) -> "Design":
         """A copy with ``verification`` filled (by :func:`ctpdc.verify`)."""
@@ -153,16 +108,14 @@ class Design:
     def to_dict(self) -> dict:
         ok = np.all(np.isfinite(self.X))
         mm = None
-        if getattr(self.mass_model, "kind", None) == "ball":
+        if isinstance(self.mass_model, MassBall):
             mm = {"kind": "ball", "ball": _jsonable(self.mass_model.to_dict())}
+        elif isinstance(self.mass_model, MassPolytope):
+            native = _jsonable(self.mass_model.to_dict()) if self.mass_model.searched else None
+            mm = {"kind": "polytope", "affine": self.mass_model.affine_dict(), "native": native}
         elif self.mass_model is not None:
-            native = None
-            if hasattr(self.mass_model, "to_dict") and not isinstance(self.mass_model, StoredMassModel):
-                try:
-                    native = _jsonable(self.mass_model.to_dict())
-                except Exception:  # noqa: BLE001 - the affine form below is enough to rebuild
-                    native = None
-            mm = {"kind": "polytope", "affine": affine_mass_dict(self.mass_model), "native": native}
+            raise InputError(f"Design.mass_model must be a MassPolytope or a MassBall, "
+                             f"got {type(self.mass_model).__name__}")
         return {
             "format": FORMAT, "schema_version": SCHEMA_VERSION,
             "formulation": self.formulation, "inertia": self.inertia, "status": self.status,
@@ -194,11 +147,11 @@ class Design:
                  f"  {self.message}"]
         if self.inertia == "descriptor":
             info = (self.options or {}).get("mass_model") or {}
-            if getattr(self.mass_model, "kind", None) == "ball":
+            if isinstance(self.mass_model, MassBall):
                 mline = (f"  M(q) model: norm-bounded ball, ‖M0^-½ (M − M0) M0^-½‖ ≤ δ = {self.mass_model.delta:.4g}"
                          f" (κ = {self.mass_model.kappa:.4g})")
             elif self.mass_model is not None:
-                mline = f"  M(q) model: polytope, {len(np.asarray(self.mass_model.lower).reshape(-1))} parameter(s)"
+                mline = f"  M(q) model: polytope, {self.mass_model.r} parameter(s)"
             else:
                 mline = "  M(q) model: none"
             if info.get("reason"):
@@ -269,23 +222,20 @@ def _load_mass(path, d):
     if not isinstance(d, dict):
         _fail(path, "field 'mass_model' must be an object")
     if d.get("kind") == "ball":
-        from ..embedding.mass import MassBall
         try:
             return MassBall.from_dict(d.get("ball") or {})
         except (InputError, TypeError, ValueError) as exc:
             _fail(path, f"field 'mass_model' (ball) is invalid ({exc})")
     try:
-        aff = StoredMassModel(**{k: d["affine"][k] for k in ("M_const", "H", "lower", "upper")},
-                              names=tuple(d["affine"].get("names", ())))
-    except (KeyError, TypeError, ValueError) as exc:
+        aff = MassPolytope(**{k: d["affine"][k] for k in ("M_const", "H", "lower", "upper")},
+                           names=tuple(d["affine"].get("names", ())))
+    except (KeyError, TypeError, ValueError, InputError) as exc:
         _fail(path, f"field 'mass_model' is invalid ({exc})")
     native = d.get("native")
     if native is not None:
         try:
-            from ..embedding.mass import MassModel  # lazy: written by another stage
-            if hasattr(MassModel, "from_dict"):
-                return MassModel.from_dict(native)
-        except Exception:  # noqa: BLE001 - fall back to the affine form, which is all a design uses
+            return MassPolytope.from_dict(native)
+        except (KeyError, TypeError, ValueError, InputError):  # the affine form is all a design uses
             pass
     return aff
 
@@ -365,7 +315,7 @@ def load_design(path) -> Design:
     if has and d["inertia"] == "descriptor" and not ({"X3", "X4"} <= set(mult) or {"Y3", "Y4"} <= set(mult)):
         _fail(path, "field 'multipliers' needs X3 and X4 (or Y3 and Y4) for an inertia='descriptor' design")
     mass = _load_mass(path, d.get("mass_model"))
-    if has and getattr(mass, "kind", None) == "ball" and "eps" not in mult:
+    if has and isinstance(mass, MassBall) and "eps" not in mult:
         _fail(path, "field 'multipliers' needs eps for a design with the mass ball")
     if has and d["inertia"] == "descriptor" and mass is None:
         _fail(path, "field 'mass_model' is missing for an inertia='descriptor' design")

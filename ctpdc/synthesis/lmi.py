@@ -325,28 +325,11 @@ class Scaling:
         if mass_model is None:
             row = np.ones(n)
         else:
-            Mc = _mass_center(mass_model)
+            Mc = mass_model.center_matrix()
             row = np.clip(np.diag(Mc), 1e-12, None)
         a1 = np.max(reach[n:, :n] / row[:, None]) if n else 1.0
         omega = float(math.sqrt(min(max(a1, 1.0), 1e8)))
         return cls(omega, row, row * omega ** 2)
-
-
-def _mass_center(mass_model) -> np.ndarray:
-    if is_ball(mass_model):
-        return np.asarray(mass_model.M0, float)
-    lo = np.asarray(mass_model.lower, float)
-    hi = np.asarray(mass_model.upper, float)
-    H = np.asarray(mass_model.H, float).reshape(len(lo), *np.shape(mass_model.M_const))
-    return np.asarray(mass_model.M_const, float) + np.tensordot(0.5 * (lo + hi), H, axes=1)
-
-
-def _mass_vertices(mass_model) -> np.ndarray:
-    lo = np.asarray(mass_model.lower, float)
-    hi = np.asarray(mass_model.upper, float)
-    H = np.asarray(mass_model.H, float).reshape(len(lo), *np.shape(mass_model.M_const))
-    phi = np.where(vertex_bits(len(lo)) == 1, hi, lo)
-    return np.asarray(mass_model.M_const, float) + np.tensordot(phi, H, axes=1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -533,7 +516,7 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
     ball = desc and is_ball(mass_model)
     na = n if reduced else n2  # size of the extra (derivative) block of the descriptor LMI
     if desc:
-        Ev = _mass_vertices(mass_model) if formulation != "cube" and not ball else None
+        Ev = mass_model.vertices() if formulation != "cube" and not ball else None
         X1i = V.add("X1", (n2, n2), symmetric=True)
         X3i = V.add("X3", (na, n2))
         X4i = V.add("X4", (na, na))
@@ -611,7 +594,7 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
         if formulation == "vertex":
             if ball:
                 X3, X4 = _Aff.var(X3i), _Aff.var(X4i)
-                L = desc_lmi(X1.lmul(Av) + K.lmul(Bs), emat(_mass_center(mass_model)), X3, X4)
+                L = desc_lmi(X1.lmul(Av) + K.lmul(Bs), emat(mass_model.center_matrix()), X3, X4)
                 ei = V.add("eps", (Nv,))
                 Aug = petersen(L, vball(X3, X4), ei)
                 add("decay (vertex, mass ball: Petersen)", -Aug - _Aff.constant(margin * np.eye(dtot + n)))
@@ -649,7 +632,7 @@ def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu:
                 hi = np.asarray(mass_model.upper, float)
                 r = len(lo)
                 Hm = np.asarray(mass_model.H, float).reshape(r, n, n)
-            Ec = emat(_mass_center(mass_model))
+            Ec = emat(mass_model.center_matrix())
             Lc = desc_lmi(X1.lmul(Ac) + K0.lmul(Bs), Ec, X3, X4)
             parts = []
             if p:

@@ -36,7 +36,7 @@ import time
 import numpy as np
 
 from ..embedding.domain import Domain
-from ..embedding.mass import is_ball
+from ..embedding.mass import MassBall, MassPolytope
 from ..errors import InputError, ModelError
 from .check import check_certificate
 from .design import Design
@@ -232,7 +232,7 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
                 raise
             return _no_mass_design(robot, model, domain, formulation, alpha, mu, e0, bounds_info, objective,
                                    f"no convex model of M(q) could be built ({exc})", t_start)
-    r = len(np.asarray(mm.lower).reshape(-1)) if mm is not None and not is_ball(mm) else 0
+    r = mm.r if isinstance(mm, MassPolytope) else 0
     rule = None
     if formulation == "auto":
         formulation = "vertex" if 2 ** (model.p + r) <= AUTO_VERTEX_LIMIT else "cube"
@@ -389,14 +389,7 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max) -> str:
 
 def _mass_pd(mm):
     """(positive definite?, smallest vertex eigenvalue) of a polytopic mass model."""
-    pd = getattr(mm, "positive_definite", None)
-    lam = getattr(mm, "min_vertex_eigenvalue", None)
-    if pd is None and len(np.asarray(mm.lower).reshape(-1)) <= 16:
-        from .check import _mass_vertices
-        Mv = _mass_vertices(mm)[0]
-        lam = float(np.linalg.eigvalsh(0.5 * (Mv + np.swapaxes(Mv, 1, 2)))[:, 0].min())
-        pd = lam > 0
-    return pd, lam
+    return mm.vertex_definiteness()
 
 
 def _choose_mass(robot, domain, given, mass, seed):
@@ -404,7 +397,10 @@ def _choose_mass(robot, domain, given, mass, seed):
     positive definite, else the norm-bounded ball (module docstring)."""
     from ..embedding.mass import mass_ball, mass_model as _mass_model  # lazy: another stage
     if given is not None:
-        if is_ball(given):
+        if not isinstance(given, (MassBall, MassPolytope)):
+            raise InputError(f"design: mass_model must be a MassPolytope or a MassBall, got {type(given).__name__}; "
+                             "build a polytope with ctpdc.embedding.MassPolytope(M_const, H, lower, upper)")
+        if isinstance(given, MassBall):
             return given, {"kind": "ball", "reason": "given", "delta": float(given.delta)}
         pd, lam = _mass_pd(given)
         if pd is not False or mass == "polytope":

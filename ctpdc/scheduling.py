@@ -1,0 +1,395 @@
+"""The scheduling core shared by synthesis, verification and the controller: θ, the box, F(θ).
+
+For a design with convex model A(θ) (:class:`~ctpdc.embedding.ConvexModel`) and gains F,
+
+    θ = L z + c,   z = the scheduled entries −N{m}[i, j] of a factorization (N1, N2),
+    u = F(θ) ē,    ē = [q_d − q; v_d − v]  (sign convention e = q_d − q),
+
+with the gain laws (``gain_kind``)
+
+- ``"vertex"``: F (2^p, n, 2n), F(θ) = Σ_j w_j(θ) F_j, w_j = Π_k wᵏ_{bit k of j} the
+  tensor-product weights of the clipped memberships (:mod:`ctpdc.embedding.family`);
+- ``"affine"``: F (p+1, n, 2n), F(θ) = F[0] + Σ_k θ_k F[k+1].
+
+This module owns:
+
+- :func:`controller_spec` → :class:`ControllerSpec`: the one validation of what a
+  controller or a verifier needs from a design (typed, frozen);
+- :class:`GainSchedule`: F(θ), batched (..., p) → (..., n, 2n) with optional work buffers;
+  **a new control law's gain parametrization is a new ``gain_kind`` here** (and its
+  shape in :func:`gain_count`);
+- :class:`Scheduler`: θ from (N1, N2) (the model's :class:`~ctpdc.embedding.ThetaMap`),
+  θ's excursion beyond the box, memberships, weights and F(θ), for batches of states;
+- :class:`StepSchedule`: the same for one state at a time in precomputed linear form
+  (normalized parameters r = (θ − lower)/span by one matrix product; vertex weights as
+  exp(B_log · log[r; 1 − r])), cheap enough for a 1 kHz controller step.
+
+The box arithmetic (memberships, weights, vertices) is :class:`~ctpdc.embedding.family.AffineFamily`'s;
+the θ-map is the model's. A new uncertainty model changes those, not this module.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .embedding.convex import ConvexModel, ThetaMap
+from .embedding.domain import Domain
+from .embedding.family import AffineFamily, check_vertex_count, product_weights, vertex_bits
+from .embedding.mass import MassBall, MassPolytope
+from .errors import InputError
+
+try:  # θ and its excursion in one pass in C (arithmetic only)
+    from . import _kernels
+except ImportError:  # pragma: no cover - built without a C compiler: numpy
+    _kernels = None
+
+__all__ = ["GAIN_KINDS", "gain_count", "GainSchedule", "Scheduler", "StepSchedule", "ControllerSpec",
+           "controller_spec"]
+
+#: The gain laws F(θ) a design may carry.
+GAIN_KINDS = ("vertex", "affine")
+#: Vertex weights held at once by :meth:`GainSchedule.gains` (memory bound, ~32 MB).
+_WEIGHTS_AT_ONCE = 1 << 22
+
+
+def gain_count(kind: str, p: int) -> int:
+    """Number of gain matrices F has for ``kind`` over p parameters: 2^p (vertex) or p + 1 (affine)."""
+    if kind == "vertex":
+        return 2 ** p
+    if kind == "affine":
+        return p + 1
+    raise InputError(f"gain_kind must be one of {', '.join(map(repr, GAIN_KINDS))}, got {kind!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class GainSchedule:
+    """F(θ) of a design: ``kind`` ('vertex' | 'affine'), ``F`` (2^p | p+1, n, 2n) and the
+    parameter box ``box`` (the model's :class:`~ctpdc.embedding.family.AffineFamily`)."""
+
+    kind: str
+    F: np.ndarray
+    box: AffineFamily
+
+    def __post_init__(self):
+        F = np.asarray(self.F, float)
+        p = self.box.p
+        count = gain_count(self.kind, p)
+        if F.ndim != 3 or F.shape[0] != count or F.shape[2] != 2 * F.shape[1]:
+            raise InputError(f"GainSchedule: {self.kind} gains over p = {p} parameters need F of shape "
+                             f"({count}, n, 2n), got {F.shape}")
+        if self.kind == "vertex":
+            check_vertex_count(p, "GainSchedule")
+        flat = F.reshape(count, -1).view()
+        flat.setflags(write=False)
+        object.__setattr__(self, "F", F)
+        object.__setattr__(self, "flat", flat)
+
+    @property
+    def n(self) -> int:
+        return self.F.shape[1]
+
+    @property
+    def p(self) -> int:
+        return self.box.p
+
+    def gains(self, theta, out: np.ndarray | None = None) -> np.ndarray:
+        """F(θ) for θ (..., p) → (..., n, 2n); ``out``: a buffer of B·n·2n floats (B states)
+        written and returned (reshaped). Vertex weights: a loop over p, never 2^p, at most
+        ~4M weights at once; memberships clipped (outside the box F stays in the hull of F_j)."""
+        th = np.asarray(theta, float)
+        p, n = self.p, self.n
+        if th.shape[-1:] != (p,):
+            raise InputError(f"gain: theta must have {p} values in its last axis, got shape {th.shape}")
+        lead = th.shape[:-1]
+        T = th.reshape(-1, p)
+        B = T.shape[0]
+        G = np.empty((B, self.flat.shape[1])) if out is None else out.reshape(B, self.flat.shape[1])
+        if self.kind == "affine":
+            np.matmul(T, self.flat[1:], out=G)
+            G += self.flat[0]
+        else:
+            mu = self.box.memberships(T)  # (B, p, 2)
+            per = max(1, _WEIGHTS_AT_ONCE >> p)
+            for b0 in range(0, B, per):
+                w = product_weights(mu[b0:b0 + per])
+                np.matmul(w, self.flat, out=G[b0:b0 + per])
+        return G.reshape(lead + (n, 2 * n))
+
+    def gain(self, theta) -> np.ndarray:
+        """F(θ) at one θ (p,) → (n, 2n)."""
+        return self.gains(np.asarray(theta, float).reshape(1, -1))[0]
+
+
+@dataclass(frozen=True, eq=False)
+class Scheduler:
+    """θ, the box and F(θ) of one design, for batches of states.
+
+    ``model`` the design's :class:`~ctpdc.embedding.ConvexModel`, ``law`` its
+    :class:`GainSchedule`. Arrays are (B, ...) batches; ``out=`` arguments take buffers a
+    caller reuses across batches (verification's work arrays).
+    """
+
+    model: ConvexModel
+    law: GainSchedule
+
+    def __post_init__(self):
+        if self.law.box is not self.model.family:
+            raise InputError("Scheduler: the gain schedule must be over the model's own box")
+        lo, hi = np.ascontiguousarray(self.model.lower, float), np.ascontiguousarray(self.model.upper, float)
+        object.__setattr__(self, "box_arrays", (lo, hi, 1.0 / (hi - lo)))  # lower, upper, 1 / span
+
+    @classmethod
+    def of(cls, model: ConvexModel, gain_kind: str, F) -> "Scheduler":
+        """The scheduler of gains ``F`` of kind ``gain_kind`` over ``model``."""
+        return cls(model, GainSchedule(gain_kind, F, model.family))
+
+    @property
+    def p(self) -> int:
+        return self.model.p
+
+    @property
+    def theta_map(self) -> ThetaMap:
+        return self.model.theta_map
+
+    # -- θ ---------------------------------------------------------------------------------
+    def theta(self, N1, N2) -> np.ndarray:
+        """θ (..., p) from a factorization N1, N2 (..., n, n) (damping included in N2)."""
+        return self.model.theta_map.of(N1, N2)
+
+    def theta_rows(self, NN, out: np.ndarray | None = None) -> np.ndarray:
+        """θ (B, p) from the rows NN = (vec N1, vec N2) (B, 2n²) (damping included in N2)."""
+        return self.model.theta_map.of_rows(NN, out=out)
+
+    def scheduled(self, NN, theta: np.ndarray | None = None, excess: np.ndarray | None = None):
+        """(θ (B, p), :meth:`excursion` (B,)) from the rows NN (B, 2n²); in one pass in C
+        (:mod:`ctpdc._kernels`) where θ is a gather of NN. ``theta``, ``excess``: buffers."""
+        gather = self.model.theta_map.gather
+        B = len(NN)
+        if _kernels is None or gather is None or not self.p:
+            theta = self.theta_rows(NN, out=theta)
+            return theta, self.excursion(theta, out=excess)
+        theta = np.empty((B, self.p)) if theta is None else theta
+        excess = np.empty(B) if excess is None else excess
+        if B:
+            idx, scale = gather
+            _kernels.theta_box(np.ascontiguousarray(NN), idx, scale, np.ascontiguousarray(self.model.c, float),
+                               *self.box_arrays, theta, excess)
+        return theta, excess
+
+    # -- the box ---------------------------------------------------------------------------
+    def excursion(self, theta, out: np.ndarray | None = None, work: np.ndarray | None = None) -> np.ndarray:
+        """θ's largest excursion beyond the box in units of the span, θ (B, p) → (B,):
+        max_k max(θ_k − upper_k, lower_k − θ_k) / span_k, ≤ 0 exactly inside the box (as
+        ``model.in_domain``), −inf when p = 0, NaN for a NaN θ. ``work``: a (2, B, p) buffer."""
+        theta = np.asarray(theta, float)
+        if not self.p:
+            out = np.empty(len(theta)) if out is None else out
+            out.fill(-np.inf)
+            return out
+        lo, hi, inv_span = self.box_arrays
+        e_hi, e_lo = (np.empty((2,) + theta.shape) if work is None else work.reshape((2,) + theta.shape))
+        np.subtract(theta, hi, out=e_hi)
+        np.maximum(e_hi, np.subtract(lo, theta, out=e_lo), out=e_hi)
+        e_hi *= inv_span
+        return np.max(e_hi, axis=1, out=out)
+
+    def memberships(self, theta) -> np.ndarray:
+        """Clipped (w₀ᵏ, w₁ᵏ); θ (..., p) → (..., p, 2)."""
+        return self.model.family.memberships(theta)
+
+    def weights(self, theta) -> np.ndarray:
+        """Tensor-product vertex weights; θ (..., p) → (..., 2^p)."""
+        return self.model.family.weights(theta)
+
+    # -- gains -----------------------------------------------------------------------------
+    def gains(self, theta, out: np.ndarray | None = None) -> np.ndarray:
+        """F(θ) for θ (..., p) → (..., n, 2n) (:meth:`GainSchedule.gains`)."""
+        return self.law.gains(theta, out=out)
+
+    def gain(self, theta) -> np.ndarray:
+        """F(θ) at one θ (p,) → (n, 2n)."""
+        return self.law.gain(theta)
+
+    def step(self, damping=None) -> "StepSchedule":
+        """The single-state form (:class:`StepSchedule`); ``damping`` (n,): the joint damping
+        of rows whose N2 excludes it (folded into the map, as the controller's rows do)."""
+        return StepSchedule(self, damping)
+
+
+class StepSchedule:
+    """One state at a time, in precomputed linear form (no allocation per call):
+
+    - normalized parameters and their complements, [r; 1 − r] = R · NN + r0 (2p,), with
+      r = (θ − lower)/span and NN = (vec N1, vec N2) (2n²,) — damping folded in when the
+      rows exclude it (:meth:`Scheduler.step`);
+    - F(θ) from the clipped memberships m = [r; 1 − r] (each in [0, 1]):
+      vertex: w = exp(B_log · log m) (2^p,), B_log = [bits, 1 − bits], F = w · F_flat;
+      affine: F = [1, r] · F_r with F_r = [F0 + Σ lower_k F_k; span_k F_k].
+
+    Attributes: R (2p, 2n²), r0 (2p,), kind, B_log (2^p, 2p) or None, coefficients
+    (2^p | p+1, n·2n), lower, span (p,), last_weights (2^p,) (vertex) or None.
+    """
+
+    def __init__(self, scheduler: Scheduler, damping=None):
+        model, law = scheduler.model, scheduler.law
+        p, n = model.p, law.n
+        T, c = model.theta_map.dense(damping)
+        lo = np.array(model.lower, dtype=float)
+        span = np.array(model.upper, dtype=float) - lo
+        Tr = np.concatenate([T, (c - lo)[:, None]], axis=1) / span[:, None]   # r = Tr · [NN; 1]
+        self.R = np.concatenate([Tr[:, :-1], -Tr[:, :-1]], axis=0)
+        self.r0 = np.concatenate([Tr[:, -1], 1.0 - Tr[:, -1]])
+        self.kind, self.p, self.n = law.kind, p, n
+        self.lower, self.span = lo, span
+        if law.kind == "vertex":
+            bits = vertex_bits(p).astype(float)
+            self.B_log = np.concatenate([bits, 1.0 - bits], axis=1)
+            self.coefficients = law.flat.copy()
+            self._logm = np.zeros(2 * p)
+            self.last_weights = np.zeros(2 ** p)
+            self._coef = None
+        else:
+            G = law.flat
+            Fr = np.empty_like(G)
+            Fr[0] = G[0] + lo @ G[1:]
+            Fr[1:] = span[:, None] * G[1:]
+            self.B_log, self.coefficients, self.last_weights = None, Fr, None
+            self._coef = np.ones(p + 1)
+
+    def memberships(self, NN, out: np.ndarray | None = None) -> np.ndarray:
+        """[r; 1 − r] (2p,) at the rows NN (2n²,), unclipped (R · NN + r0)."""
+        m = np.dot(self.R, NN, out=out)
+        m += self.r0
+        return m
+
+    def clip(self, m: np.ndarray) -> np.ndarray:
+        """Clip [r; 1 − r] in place to memberships in [0, 1] (r clipped, 1 − r recomputed);
+        vertex: floored at 1e-300 (the log of a zero membership). Returns m."""
+        p = self.p
+        np.clip(m[:p], 0.0, 1.0, out=m[:p])
+        np.subtract(1.0, m[:p], out=m[p:])
+        if self.kind == "vertex":
+            np.maximum(m, 1e-300, out=m)
+        return m
+
+    def gain(self, m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """F(θ) (n, 2n) from memberships m = [r; 1 − r] (2p,) in (0, 1] (:meth:`clip`);
+        ``out``: an (n, 2n) buffer."""
+        out = np.empty((self.n, 2 * self.n)) if out is None else out
+        if self.kind == "vertex":
+            w = np.dot(self.B_log, np.log(m[:2 * self.p], out=self._logm), out=self.last_weights)
+            np.exp(w, out=w)
+            np.dot(w, self.coefficients, out=out.reshape(-1))
+        else:
+            self._coef[1:] = m[:self.p]
+            np.dot(self._coef, self.coefficients, out=out.reshape(-1))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ControllerSpec:
+    """What a controller or a verifier needs from a design, validated once (:func:`controller_spec`).
+
+    n : int                          joints
+    p : int                          scheduling parameters
+    P : (2n, 2n)                     the Lyapunov matrix, symmetric positive definite (V = ēᵀ P ē)
+    alpha : float | None             the certified decay rate [1/s] (None: the design has none)
+    gain_kind : 'vertex' | 'affine'
+    F : (2^p | p+1, n, 2n)           finite gains
+    model : ConvexModel
+    mass_model : MassPolytope | MassBall | None   (descriptor designs only)
+    domain : Domain
+    inertia : 'ignore' | 'descriptor'
+    scheduler : Scheduler            θ, box and F(θ) of the design
+    """
+
+    n: int
+    p: int
+    P: np.ndarray
+    alpha: float | None
+    gain_kind: str
+    F: np.ndarray
+    model: ConvexModel
+    mass_model: MassPolytope | MassBall | None
+    domain: Domain
+    inertia: str
+    scheduler: Scheduler
+
+
+#: What every design must have, and what a certificate adds (verify).
+_REQUIRED = ("gain_kind", "F", "model", "P", "domain")
+_CERTIFICATE = ("alpha", "inertia")
+
+
+def controller_spec(design, robot=None, *, caller: str = "verify", certificate: bool = True) -> ControllerSpec:
+    """The validated :class:`ControllerSpec` of ``design`` (a :class:`~ctpdc.synthesis.Design`
+    or any object with its attributes), for ``robot`` (checked for the joint count) if given.
+
+    ``caller`` prefixes the messages ("verify", "PDCComputedTorque"); ``certificate``
+    (verify) also requires ``alpha`` and ``inertia`` (else alpha is None, inertia 'ignore').
+    Raises :class:`~ctpdc.errors.InputError` naming what is wrong and how to fix it.
+    """
+    want = _REQUIRED + (_CERTIFICATE if certificate else ())
+    missing = [f for f in want if not hasattr(design, f)]
+    if missing:
+        raise InputError(f"{caller}: design lacks {', '.join(missing)}; pass a ctpdc Design "
+                         f"(with {', '.join(want)})")
+    model = design.model
+    if not isinstance(model, ConvexModel):
+        raise InputError(f"{caller}: design.model must be a ctpdc ConvexModel, got {type(model).__name__}")
+    n, p = int(model.n), model.p
+    if robot is not None and robot.n != n:
+        raise InputError(f"{caller}: the design is for n = {n} joints, the robot {robot.name!r} has "
+                         f"{robot.n}; load the robot the design was made for")
+    top = np.hstack([np.zeros((n, n)), np.eye(n)])
+    if not (np.array_equal(model.A_const[:n], top) and not np.any(model.G[:, :n])):
+        raise InputError(f"{caller}: the design's model A(θ) must have the upper block [0 I] "
+                         "(shared/DESIGN.md §4); the design file is corrupt")
+    P = np.array(design.P, dtype=float)
+    if P.shape != (2 * n, 2 * n):
+        raise InputError(f"{caller}: design.P must have shape ({2 * n}, {2 * n}), got {P.shape}")
+    if not np.all(np.isfinite(P)):
+        status = getattr(design, "status", None)
+        raise InputError(f"{caller}: design.P has non-finite entries: the design has no solution"
+                         + (f" (status {status!r})" if status else "") + "; fix the synthesis first")
+    if np.max(np.abs(P - P.T)) > 1e-9 * max(1.0, np.max(np.abs(P))):
+        raise InputError(f"{caller}: design.P is not symmetric; the design file is corrupt")
+    P = 0.5 * (P + P.T)
+    if np.linalg.eigvalsh(P)[0] <= 0:
+        raise InputError(f"{caller}: design.P is not positive definite, so V = ēᵀPē is no Lyapunov "
+                         "candidate; re-run the synthesis")
+    alpha = None
+    if hasattr(design, "alpha"):
+        alpha = float(design.alpha)
+        if not (math.isfinite(alpha) and alpha >= 0):
+            raise InputError(f"{caller}: design.alpha must be finite and >= 0, got {design.alpha}")
+    kind = design.gain_kind
+    if kind not in GAIN_KINDS:
+        raise InputError(f"{caller}: design.gain_kind must be 'vertex' or 'affine', got {kind!r}")
+    F = np.array(design.F, dtype=float)
+    shape = (gain_count(kind, p), n, 2 * n)
+    if F.shape != shape:
+        raise InputError(f"{caller}: {kind} design needs F of shape {shape}, got {F.shape} "
+                         f"({kind} gains over p = {p} parameters)")
+    if not np.all(np.isfinite(F)):
+        raise InputError(f"{caller}: design.F has non-finite values")
+    inertia = getattr(design, "inertia", "ignore")
+    if inertia not in ("ignore", "descriptor"):
+        raise InputError(f"{caller}: design.inertia must be 'ignore' or 'descriptor', got {inertia!r}")
+    domain = design.domain
+    if not isinstance(domain, Domain) or domain.n != n:
+        raise InputError(f"{caller}: design.domain must be a ctpdc Domain over n = {n} joints")
+    mass = getattr(design, "mass_model", None) if inertia == "descriptor" else None
+    if mass is not None and not isinstance(mass, (MassPolytope, MassBall)):
+        raise InputError(f"{caller}: design.mass_model must be a MassPolytope or a MassBall, "
+                         f"got {type(mass).__name__}")
+    if mass is not None and mass.n != n:
+        raise InputError(f"{caller}: design.mass_model is over n = {mass.n} joints, the design over {n}")
+    F.setflags(write=False)
+    P.setflags(write=False)
+    return ControllerSpec(n=n, p=p, P=P, alpha=alpha, gain_kind=kind, F=F, model=model, mass_model=mass,
+                          domain=domain, inertia=inertia, scheduler=Scheduler.of(model, kind, F))
