@@ -345,10 +345,6 @@ def controller_spec(design, robot=None, *, caller: str = "verify", certificate: 
     if robot is not None and robot.n != n:
         raise InputError(f"{caller}: the design is for n = {n} joints, the robot {robot.name!r} has "
                          f"{robot.n}; load the robot the design was made for")
-    top = np.hstack([np.zeros((n, n)), np.eye(n)])
-    if not (np.array_equal(model.A_const[:n], top) and not np.any(model.G[:, :n])):
-        raise InputError(f"{caller}: the design's model A(θ) must have the upper block [0 I] "
-                         "(shared/DESIGN.md §4); the design file is corrupt")
     P = np.array(design.P, dtype=float)
     if P.shape != (2 * n, 2 * n):
         raise InputError(f"{caller}: design.P must have shape ({2 * n}, {2 * n}), got {P.shape}")
@@ -380,6 +376,10 @@ def controller_spec(design, robot=None, *, caller: str = "verify", certificate: 
     inertia = getattr(design, "inertia", "ignore")
     if inertia not in ("ignore", "descriptor"):
         raise InputError(f"{caller}: design.inertia must be 'ignore' or 'descriptor', got {inertia!r}")
+    top = np.hstack([np.zeros((n, n)), np.eye(n)])
+    if not (np.array_equal(model.A_const[:n], top) and not np.any(model.G[:, :n])):
+        raise InputError(f"{caller}: the design's model A(θ) must have the upper block [0 I] "
+                         "(shared/DESIGN.md §4); the design file is corrupt")
     domain = design.domain
     if not isinstance(domain, Domain) or domain.n != n:
         raise InputError(f"{caller}: design.domain must be a ctpdc Domain over n = {n} joints")

@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg as sl
 
 import ctpdc
-from ctpdc.embedding.mass import MassBall, is_ball, mass_ball
+from ctpdc.embedding.mass import MassBall, MassPolytope, mass_ball
 from ctpdc.synthesis import check_design, design, load_design
 
 from test_synthesis import rr_domain, rr_e0, rr_mass, rr_model
@@ -63,7 +63,7 @@ def test_ball_every_member_positive_definite_and_roundtrip(rr_ball):
         D *= b.delta / np.abs(np.linalg.eigvalsh(D)).max()
         assert np.linalg.eigvalsh(b.M0 + W @ D @ W)[0] > 0
     b2 = MassBall.from_dict(b.to_dict())
-    assert np.array_equal(b2.M0, b.M0) and b2.delta == b.delta and is_ball(b2)
+    assert np.array_equal(b2.M0, b.M0) and b2.delta == b.delta and isinstance(b2, MassBall)
 
 
 def test_ball_rejects_bad_options():
@@ -115,7 +115,7 @@ def _random_deltas(rng, n, delta, count):
 
 def _assert_implies(d, rng, count=40):
     b = d.mass_model
-    assert is_ball(b)
+    assert isinstance(b, MassBall)
     W = sl.sqrtm(b.M0).real
     model = d.model
     if d.gain_kind == "vertex":
@@ -172,7 +172,7 @@ def test_ball_design_file_roundtrip(rr_ball, tmp_path):
                alpha=0.5, mu=200.0, e0=rr_e0())
     path = d.save(tmp_path / "ball.json")
     d2 = load_design(path)
-    assert is_ball(d2.mass_model) and d2.mass_model.delta == rr_ball.delta
+    assert isinstance(d2.mass_model, MassBall) and d2.mass_model.delta == rr_ball.delta
     assert np.array_equal(d2.multipliers["eps"], d.multipliers["eps"])
     ch = check_design(d2)
     assert ch["passed"] and ch["worst"] == pytest.approx(d.check["worst"], rel=1e-9)
@@ -184,7 +184,7 @@ def test_auto_mass_choice_keeps_pd_polytope_and_replaces_indefinite_one():
     # a PD polytope is used as given
     d = design(None, domain=rr_domain(), model=rr_model(), mass_model=rr_mass(), formulation="vertex",
                alpha=0.5, mu=200.0, e0=rr_e0())
-    assert d.options["mass_model"]["kind"] == "polytope" and not is_ball(d.mass_model)
+    assert d.options["mass_model"]["kind"] == "polytope" and isinstance(d.mass_model, MassPolytope)
     # finger_edu's polytope over its limits has an indefinite vertex: 'auto' replaces it by the ball
     r = ctpdc.load_robot("finger_edu")
     dom = ctpdc.Domain.from_robot(r)
@@ -247,7 +247,7 @@ def test_rr_ball_forced_feasible_at_paper_settings(rr_ball):
     d = design(r, domain=rr_domain(), model=rr_model(), mass="ball", alpha=0.5, mu=200.0, e0=rr_e0(),
                formulation="vertex")
     assert d.certified, d.message
-    assert is_ball(d.mass_model)
+    assert isinstance(d.mass_model, MassBall)
     v = ctpdc.verify(d, r, samples=2000, seed=5, n_jobs=1, adversarial=False)
     assert v.true_decay.violations == 0, v.summary()
 

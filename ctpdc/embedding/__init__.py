@@ -1,4 +1,8 @@
-"""Pipeline stage 3: the convex embedding (domains, sector bounds, polytopic model)."""
+"""Pipeline stage 3: the convex embedding (domains, sector bounds, polytopic model).
+
+Affine matrix families over a box (:mod:`.family`) are the common type of the model of A(θ)
+(:mod:`.convex`) and of the mass polytope (:mod:`.mass`, which also holds the mass ball).
+"""
 
 from .bounds import SectorBounds, convex_model, sector_bounds
 from .convex import ConvexModel, ThetaMap
@@ -8,5 +12,6 @@ from .mass import MassBall, MassModel, MassPolytope, mass_ball, mass_model
 from .reduction import Reduction, find_reduction, reduced_model
 from .report import TableOne, table_one
 
-__all__ = ["ConvexModel", "ThetaMap", "AffineFamily", "Domain", "vertex_bits", "SectorBounds", "sector_bounds", "convex_model",
-           "MassPolytope", "MassModel", "mass_model", "MassBall", "mass_ball", "Reduction", "find_reduction", "reduced_model", "TableOne", "table_one"]
+__all__ = ["ConvexModel", "ThetaMap", "AffineFamily", "Domain", "vertex_bits", "SectorBounds", "sector_bounds",
+           "convex_model", "MassPolytope", "MassModel", "mass_model", "MassBall", "mass_ball", "Reduction",
+           "find_reduction", "reduced_model", "TableOne", "table_one"]
