@@ -268,6 +268,8 @@ class StepSchedule:
     def clip(self, m: np.ndarray) -> np.ndarray:
         """Clip [r; 1 − r] in place to memberships in [0, 1] (r clipped, 1 − r recomputed);
         vertex: floored at 1e-300 (the log of a zero membership). Returns m."""
+        if min(m.tolist()) > 0.0:  # strictly inside the box: nothing to clip (the usual case)
+            return m
         p = self.p
         np.clip(m[:p], 0.0, 1.0, out=m[:p])
         np.subtract(1.0, m[:p], out=m[p:])
