@@ -18,10 +18,13 @@ Sections (all optional except [robot]; units: rad or m, rad/s or m/s, s, Hz):
 - [domain]: ``kind`` ("box" | "tube"), ``q_lower``, ``q_upper``, ``v_lower``,
   ``v_upper`` (overrides of the robot's limits), ``e_max``, ``edot_max`` (tube)
 - [bounds]: ``samples``, ``seed``, ``margin``, ``validate``
-- [design]: ``formulation`` ("auto" | "paper" | "vertex" | "cube"),
-  ``inertia`` ("descriptor" | "ignore"), ``alpha`` [1/s], ``mu``, ``e0``
-  ([e; ė], 2n values) or ``q0`` and ``v0`` (initial state), ``objective``
-  ("feasibility" | "min_mu" | "max_alpha"), ``solver`` ("CLARABEL" | "SCS")
+- [design]: the fields of :class:`~ctpdc.synthesis.DesignOptions` (their meaning, default,
+  unit and check are written there once): ``formulation`` ("auto" | "paper" | "vertex" |
+  "cube"), ``inertia`` ("descriptor" | "ignore"; a config with "paper" states "ignore"),
+  ``mass``, ``alpha`` [1/s], ``mu`` [N·m], ``e0`` ([e; ė], 2n values) or ``q0`` and ``v0``
+  (initial state), ``objective`` ("feasibility" | "min_mu" | "max_alpha"), ``solver``
+  ("CLARABEL" | "SCS"), ``descriptor_form``, ``margin``, ``scaling``, ``alpha_tol``,
+  ``alpha_max``, ``diagnose``
 - [verify]: ``samples``, ``seed``, ``adversarial``
 - [simulate]: ``t_final``, ``dt``, ``control_rate`` [Hz], ``q0``, ``v0``,
   ``mismatch`` (plant mass and inertia scale), ``saturation`` (false, true =
@@ -40,7 +43,6 @@ trajectory inside the robot's limits when the config gives none.
 
 from __future__ import annotations
 
-import difflib
 import importlib.resources
 import math
 import os
@@ -57,6 +59,8 @@ else:  # pragma: no cover
 import numpy as np
 
 from .errors import ConfigError
+from .synthesis.options import (BadValue, Choice, DesignOptions, Flag, Integer, OptionError, Real, Vector,
+                                fmt_value, option_specs, suggest)
 
 __all__ = [
     "Config", "RobotConfig", "DomainConfig", "BoundsConfig", "DesignConfig", "VerifyConfig",
@@ -132,21 +136,22 @@ class BoundsConfig:
 
 
 @dataclass(frozen=True)
-class DesignConfig:
-    """LMI design options. ``e0`` = [q_d(0) − q(0); v_d(0) − v(0)] or the state ``q0``, ``v0``.
-    ``mass``: the descriptor form's model of M(q): "polytope" (boxed entries; needs PD
-    vertices), "ball" (congruence-scaled norm ball, any arm) or "auto" (polytope when PD)."""
+class DesignConfig(DesignOptions):
+    """The [design] table: the :class:`~ctpdc.synthesis.DesignOptions` with ``config=True``
+    (their defaults, units and checks are there), plus the initial state ``q0``, ``v0`` [rad or
+    m, rad/s or m/s] that gives e0 with the desired trajectory at t = 0 (see
+    :func:`ctpdc.scenario.load_scenario`). :meth:`options` is what :func:`ctpdc.design` takes."""
 
-    formulation: str = "auto"
-    inertia: str = "descriptor"
-    mass: str = "auto"
-    alpha: float = 0.5
-    mu: float | None = None
-    e0: Vec | None = None
     q0: Vec | None = None
     v0: Vec | None = None
-    objective: str = "feasibility"
-    solver: str = "CLARABEL"
+
+    def _initial_error_given(self) -> bool:
+        # e0 may come from q0, v0 here or in [simulate]: Config checks the input-bound rule with both
+        return True
+
+    def options(self, e0=None) -> DesignOptions:
+        """These options with the initial error ``e0`` ((2n,) or None), validated as the API's."""
+        return DesignOptions.build(self, {"e0": e0})
 
 
 @dataclass(frozen=True)
@@ -412,49 +417,30 @@ class _Where:
         self.fail(self.section, self.key, problem, hint)
 
 
-def _suggest(word, valid) -> str:
-    close = difflib.get_close_matches(str(word), list(valid), n=1, cutoff=0.5)
-    lst = ", ".join(sorted(valid))
-    return f"did you mean {close[0]!r}? valid: {lst}" if close else f"valid: {lst}"
+_suggest = suggest
+_fmt = fmt_value
 
 
-def _fmt(v) -> str:
-    return repr(v) if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else str(v)
+def _adapt(check):
+    """A value check of :mod:`ctpdc.synthesis.options` as a config validator (v, where) -> value:
+    its failure names the file, section and key, the example written as ``key = value``."""
+    def validate(v, w):
+        try:
+            return check(v)
+        except BadValue as exc:
+            w.bad(exc.problem, exc.hint or (f"e.g. {w.key} = {exc.example}" if exc.example is not None else ""))
+    return validate
 
 
-def _num(v, w, what, example):
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
-    x = float(v)
-    if not math.isfinite(x):
-        w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
-    return x
-
-
-def _real(lo=None, hi=None, strict_lo=False, unit="", example="1.0", optional=False):
-    what = "a finite number" + (f" > {lo:g}" if strict_lo and lo is not None else f" >= {lo:g}" if lo is not None else "") \
-        + (f" <= {hi:g}" if hi is not None else "") + (f" [{unit}]" if unit else "")
-
-    def check(v, w):
-        x = _num(v, w, what, example)
-        if lo is not None and (x < lo or (strict_lo and x == lo)) or hi is not None and x > hi:
-            w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
-        return x
-    return check
+def _real(lo=None, hi=None, strict_lo=False, unit="", example="1.0"):
+    return _adapt(Real(lo, hi, strict_lo=strict_lo, unit=unit, example=example))
 
 
 def _int(lo=0, example="1"):
-    def check(v, w):
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            w.bad(f"must be an integer >= {lo}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
-        return int(v)
-    return check
+    return _adapt(Integer(lo, example))
 
 
-def _bool(v, w):
-    if not isinstance(v, bool):
-        w.bad(f"must be true or false, got {_fmt(v)}")
-    return v
+_bool = _adapt(Flag())
 
 
 def _text(v, w):
@@ -464,35 +450,11 @@ def _text(v, w):
 
 
 def _choice(*options, upper=False):
-    def check(v, w):
-        if isinstance(v, str) and (v.upper() if upper else v) in options:
-            return v.upper() if upper else v
-        w.bad(f"must be one of {', '.join(repr(o) for o in options)}, got {_fmt(v)}",
-              _suggest(v, options) if isinstance(v, str) else "")
-    return check
+    return _adapt(Choice(options, upper=upper))
 
 
 def _vector(length=None, positive=False, nonneg=False, scalar_ok=False, unit="", example="[0.0, 0.0]"):
-    what = ("a positive number or " if positive and scalar_ok else "a number or " if scalar_ok else "") + \
-        "a list of " + (f"{length} " if length else "") + ("positive " if positive else "non-negative " if nonneg else "") \
-        + "finite numbers" + (f" [{unit}]" if unit else "")
-
-    def check(v, w):
-        if scalar_ok and not isinstance(v, (list, tuple)):
-            x = _num(v, w, what, example)
-            if (positive and x <= 0) or (nonneg and x < 0):
-                w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
-            return x
-        if not isinstance(v, (list, tuple)) or not v or (length is not None and len(v) != length):
-            w.bad(f"must be {what}, got {_fmt(v)}", f"e.g. {w.key} = {example}")
-        out = []
-        for i, x in enumerate(v):
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)) \
-                    or (positive and x <= 0) or (nonneg and x < 0):
-                w.bad(f"must be {what}; entry {i + 1} is {_fmt(x)}", f"e.g. {w.key} = {example}")
-            out.append(float(x))
-        return tuple(out)
-    return check
+    return _adapt(Vector(length, positive=positive, nonneg=nonneg, scalar_ok=scalar_ok, unit=unit, example=example))
 
 
 def _pairs(v, w):
@@ -622,16 +584,9 @@ _SCHEMA = {
         "validate": _int(0, "100000"),
     },
     "design": {
-        "formulation": _choice("auto", "paper", "vertex", "cube"),
-        "inertia": _choice("descriptor", "ignore"),
-        "mass": _choice("auto", "polytope", "ball"),
-        "alpha": _real(0, unit="1/s", example="0.5"),
-        "mu": _real(0, strict_lo=True, unit="N·m", example="200.0"),
-        "e0": _vector(example="[-1.0, -1.2121, -2.7268, -2.2272]"),
+        **{o.name: _adapt(o.check) for o in option_specs() if o.config},
         "q0": _vector(unit="rad or m", example="[1.0, 1.0]"),
         "v0": _vector(unit="rad/s or m/s", example="[4.0, 4.0]"),
-        "objective": _choice("feasibility", "min_mu", "max_alpha"),
-        "solver": _choice("CLARABEL", "SCS", upper=True),
     },
     "verify": {
         "samples": _int(1, "100000"),
@@ -730,7 +685,10 @@ def _build(raw: dict, source: str) -> Config:
                      f"need {lo_k} < {hi_k}")
     bounds = BoundsConfig(**raw.get("bounds", {}))
     de = raw.get("design", {})
-    design = DesignConfig(**de)
+    try:
+        design = DesignConfig(**de)
+    except OptionError as exc:
+        fail("design", exc.option, exc.problem, exc.fix("toml"))
     sim_raw = dict(raw.get("simulate", {}))
     traj = TrajectoryConfig(**sim_raw.pop("trajectory", {}))
     noise = NoiseConfig(**sim_raw.pop("noise", {}))
@@ -746,7 +704,7 @@ def _build(raw: dict, source: str) -> Config:
         fail("design", "mu" if design.mu is not None else "objective",
              "an input bound needs the initial error: give e0, or q0 and v0 (in [design] or [simulate])",
              "the bound holds on the ellipsoid through e0 (paper eq. 17)")
-    if design.formulation == "paper" and design.inertia == "descriptor":
+    if design.formulation == "paper" and design.inertia is None:  # a config states the inertia for 'paper'
         fail("design", "formulation", "'paper' is Theorem 1 as printed, which ignores M(q)",
              "set inertia = \"ignore\", or formulation = \"vertex\" for the descriptor design")
     if simulate.dt >= simulate.t_final:

@@ -148,13 +148,12 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
     bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
                            margin=c.bounds.margin, validate=c.bounds.validate, n_jobs=n_jobs,
                            backend=backend, progress=progress)
+    options = c.design.options(e0=sc.e0)
     mm = None
-    if c.design.inertia == "descriptor" and c.design.mass != "ball":  # here: n_jobs/backend reach it
+    if options.effective_inertia == "descriptor" and options.mass != "ball":  # here: n_jobs/backend reach it
         from .embedding import mass_model
         mm = mass_model(sc.robot, sc.domain, n_jobs=n_jobs, backend=backend, progress=progress)
-    d = design(sc.robot, domain=sc.domain, formulation=c.design.formulation, inertia=c.design.inertia,
-               alpha=c.design.alpha, mu=c.design.mu, e0=sc.e0, mass_model=mm,
-               objective=c.design.objective, solver=c.design.solver, bounds=bounds, mass=c.design.mass,
+    d = design(sc.robot, options=options, domain=sc.domain, bounds=bounds, mass_model=mm,
                desired_range=_desired_range(sc), quiet=not progress)
     return bounds, d
 

@@ -10,8 +10,9 @@ from .check import check_certificate, check_design
 from .design import Design, StoredMassModel, load_design
 from .lmi import LMIProblem, Scaling, SolveResult, build_problem, paper_classes, solve_problem
 from .roa import error_box, region_of_attraction
+from .options import DesignOptions, OptionError
 from .synthesize import AUTO_VERTEX_LIMIT, design
 
-__all__ = ["design", "Design", "load_design", "StoredMassModel", "build_problem", "solve_problem",
+__all__ = ["design", "DesignOptions", "OptionError", "Design", "load_design", "StoredMassModel", "build_problem", "solve_problem",
            "LMIProblem", "Scaling", "SolveResult", "paper_classes", "check_certificate", "check_design",
            "region_of_attraction", "error_box", "AUTO_VERTEX_LIMIT"]

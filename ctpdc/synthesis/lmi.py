@@ -65,6 +65,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -72,6 +73,7 @@ import scipy.sparse as sp
 from ..errors import InputError
 from ..embedding.convex import vertex_bits
 from ..embedding.mass import is_ball
+from .options import DesignOptions, OptionError, with_option_keywords
 
 __all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem",
            "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
@@ -444,300 +446,374 @@ class SolveResult:
     solver: str
 
 
-def _check_inputs(model, formulation, inertia, mass_model, alpha, mu, e0, objective):
-    if formulation not in FORMULATIONS:
-        raise InputError(f"formulation must be one of {', '.join(FORMULATIONS)} (or 'auto'), got {formulation!r}")
-    if inertia not in ("ignore", "descriptor"):
-        raise InputError(f"inertia must be 'ignore' or 'descriptor', got {inertia!r}")
-    if inertia == "descriptor" and mass_model is None:
-        raise InputError("inertia='descriptor' needs a mass model (mass_model=...)")
-    if inertia == "descriptor" and formulation == "paper":
-        raise InputError("formulation 'paper' is Theorem 1 as printed, which ignores M(q): use inertia='ignore', "
-                         "or formulation='vertex' for the descriptor design")
-    if not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha >= 0):
-        raise InputError(f"alpha must be a finite number >= 0 [1/s], got {alpha!r}")
-    if objective not in OBJECTIVES:
-        raise InputError(f"objective must be one of {', '.join(OBJECTIVES)} here, got {objective!r}")
-    if mu is not None and not (math.isfinite(mu) and mu > 0):
-        raise InputError(f"mu must be a positive finite input bound, got {mu!r}")
-    if objective == "min_mu" and e0 is None:
-        raise InputError("objective 'min_mu' needs the initial error e0 "
-                         "(the input bound holds on the ellipsoid through e0)")
-    if mu is not None and e0 is None:
-        raise InputError("an input bound mu needs the initial error e0 (paper eq. 17); give e0=...")
-    if e0 is not None:
-        e0 = np.asarray(e0, float)
-        if e0.shape != (2 * model.n,) or not np.all(np.isfinite(e0)):
-            raise InputError(f"e0 must be a finite vector of {2 * model.n} values [e; ė], got shape {e0.shape}")
-    if formulation in ("paper", "vertex") and model.p > 16:
-        raise InputError(f"formulation {formulation!r} with p = {model.p} parameters means 2^{model.p} "
-                         "vertices; use formulation='cube'")
+#: The builder's own defaults (Theorem 1's setting); :func:`~ctpdc.design` resolves 'auto' and the inertia.
+BUILD_DEFAULTS = DesignOptions(formulation="vertex", inertia="ignore")
+#: Strictness margin of the input-bound LMIs and their cube multipliers (scaled units).
+BOUND_MARGIN = 1e-6
+#: Descriptor only: entry bound on the multipliers X3, X4 (scaled units).
+AUX_BOUND = 1e3
 
 
-def build_problem(model, *, formulation: str = "vertex", alpha: float = 0.5, mu: float | None = None,
-                  e0=None, inertia: str = "ignore", mass_model=None, objective: str = "feasibility",
-                  margin: float = 1e-5, bound_margin: float = 1e-6, scaling: bool | Scaling = True,
-                  aux_bound: float | None = 1e3, descriptor_form: str = "reduced") -> LMIProblem:
+@with_option_keywords(BUILD_DEFAULTS)
+def build_problem(model, options: DesignOptions | None = None, *, mass_model=None, scale: Scaling | None = None,
+                  bound_margin: float = BOUND_MARGIN, aux_bound: float | None = AUX_BOUND,
+                  **changes) -> LMIProblem:
     """Build the LMI problem for a :class:`~ctpdc.embedding.ConvexModel`.
 
     Parameters
     ----------
     model : ConvexModel          A(θ) over the parameter box (p parameters)
-    formulation : 'paper' | 'vertex' | 'cube'
-    alpha : decay rate α ≥ 0 [1/s] (V̇ ≤ −2αV)
-    mu : input bound ‖u‖ ≤ μ [N·m] (with ``e0``), or None (no bound; X normalized, see COND_LIMIT)
-    e0 : (2n,) initial error ē(0) = [q_d − q; v_d − v]
-    inertia : 'ignore' (the paper) | 'descriptor' (needs ``mass_model``: a polytope M(q) = M_c + Σ φ_l H_l,
-        or a :class:`~ctpdc.embedding.MassBall`, handled by Petersen's lemma)
-    objective : 'feasibility' | 'min_mu' (then μ is a variable; ``mu`` is ignored)
-    margin, bound_margin : strictness margins in scaled units (decay LMIs and their cube
-        multipliers; input-bound LMIs and theirs), so that solver round-off cannot flip the numpy check
-    scaling : True (choose), False (identity) or a :class:`Scaling`
-    descriptor_form : 'full' (DESIGN.md §7: augmented state [ē; ė̄], LMIs of size 4n) or 'reduced'
-        (augmented state [ē; ë], size 3n: the identity rows of E are eliminated); both certify
-        V̇ ≤ −2αV for E(q) ė̄ = (A + BF) ē with V = ēᵀ X1⁻¹ ē
+    options : :class:`~ctpdc.synthesis.DesignOptions` (default :data:`BUILD_DEFAULTS`: vertex, ignore);
+        the builder reads formulation ('paper' | 'vertex' | 'cube'), inertia, alpha [1/s], mu [N·m]
+        (None: no bound; X normalized, see COND_LIMIT), e0 (2n,), objective ('feasibility' |
+        'min_mu': μ is a variable and ``mu`` is ignored), margin, scaling, descriptor_form
+        ('reduced': augmented state [ē; ë], LMIs of size 3n; 'full': [ē; ė̄], size 4n; both certify
+        V̇ ≤ −2αV for E(q) ė̄ = (A + BF) ē with V = ēᵀ X1⁻¹ ē)
+    **changes : fields of DesignOptions overriding ``options`` (``scaling`` may also be a :class:`Scaling`)
+    mass_model : inertia 'descriptor' only: a polytope M(q) = M_c + Σ φ_l H_l, or a
+        :class:`~ctpdc.embedding.MassBall` (handled by Petersen's lemma)
+    scale : the scaled coordinates to use (default: chosen, or the identity when ``scaling`` is false)
+    bound_margin : strictness margin of the input-bound LMIs and their multipliers (scaled units);
+        with ``margin`` it keeps solver round-off from flipping the numpy check
     aux_bound : descriptor only: entry bound on the multipliers X3, X4 in scaled units
         (None: unbounded); makes infeasibility detectable, restricts the search negligibly
+
+    One short function per formulation (:func:`_paper`, :func:`_vertex`, :func:`_cube`) poses
+    the decay LMIs; the input bound (:func:`_input_bound`) and the normalization are shared.
     """
     t0 = time.perf_counter()
-    _check_inputs(model, formulation, inertia, mass_model, alpha, mu, e0, objective)
-    if descriptor_form not in ("full", "reduced"):
-        raise InputError(f"descriptor_form must be 'full' or 'reduced', got {descriptor_form!r}")
-    n, p = model.n, model.p
-    n2 = 2 * n
-    desc = inertia == "descriptor"
-    if isinstance(scaling, Scaling):
-        sc = scaling
-    elif scaling:
-        sc = Scaling.choose(model, mass_model if desc else None)
-    else:
-        sc = Scaling.identity(n)
-    if not desc and not np.allclose(sc.row, 1.0):
-        raise InputError("scaling: the row scaling must be 1 for inertia='ignore'")
-    Tv, Rv = sc.T, sc.R
-    # scaled data: Ã = R T⁻¹ A T, B̃ = R T⁻¹ B S_u, Ẽ = R E (E block-diagonal commutes with T)
-    def sA(A):
-        return (Rv / Tv)[:, None] * A * Tv[None, :]
-    Bs = (Rv / Tv)[:, None] * model.B * sc.input[None, :]
-    Shat = sc.input / sc.sigma
+    if isinstance(changes.get("scaling"), Scaling):
+        scale = changes.pop("scaling")
+    opts = DesignOptions.build(options if options is not None else BUILD_DEFAULTS, changes)
+    _check_context(model, opts, mass_model)
+    b = _Builder(model, opts, mass_model, scale, bound_margin)
+    if b.desc and aux_bound:
+        _multiplier_bound(b, aux_bound)
+    gains = {"paper": _paper, "vertex": _vertex, "cube": _cube}[opts.formulation](b)
+    _input_bound(b, gains)
+    _normalization(b)
+    return b.problem(t0)
 
-    V = _Vars()
-    lmis, cones = [], []
 
-    def add(name, expr):
-        lmis.append(expr)
-        cones.append((name, expr.N, expr.d1))
+def _check_context(model, opts: DesignOptions, mass_model):
+    """What the options cannot check alone: the builder's formulations and objectives, the mass
+    model, e0's length, the vertex count."""
+    if opts.formulation not in FORMULATIONS:
+        raise OptionError("formulation", f"the LMI builder takes {', '.join(map(repr, FORMULATIONS))}, got "
+                          f"{opts.formulation!r}", hint="'auto' is resolved by ctpdc.design")
+    if opts.objective not in OBJECTIVES:
+        raise OptionError("objective", f"the LMI builder takes {', '.join(map(repr, OBJECTIVES))}, got "
+                          f"{opts.objective!r}", hint="'max_alpha' is a bisection of ctpdc.design")
+    if opts.effective_inertia == "descriptor" and mass_model is None:
+        raise InputError("inertia='descriptor' needs a mass model (mass_model=...)")
+    if opts.e0 is not None and len(opts.e0) != 2 * model.n:
+        raise OptionError("e0", f"needs {2 * model.n} values [e; ė] for n = {model.n}, got {len(opts.e0)}")
+    if opts.formulation in ("paper", "vertex") and model.p > 16:
+        raise OptionError("formulation", f"{opts.formulation!r} with p = {model.p} parameters means 2^{model.p} "
+                          "vertices", hint="use {0}", settings=(("formulation", "cube"),))
 
-    I2 = np.eye(n2)
-    reduced = desc and descriptor_form == "reduced"
-    ball = desc and is_ball(mass_model)
-    na = n if reduced else n2  # size of the extra (derivative) block of the descriptor LMI
-    if desc:
-        Ev = _mass_vertices(mass_model) if formulation != "cube" and not ball else None
-        X1i = V.add("X1", (n2, n2), symmetric=True)
-        X3i = V.add("X3", (na, n2))
-        X4i = V.add("X4", (na, na))
-    else:
-        X1i = V.add("X1", (n2, n2), symmetric=True)
-    X1 = _Aff.var(X1i)
-    Sb = np.eye(n2)[n:]                      # bottom-row selector (n, 2n)
-    Jb = np.eye(n2)[:, n:]                   # (2n, n)
-    A0s = sA(np.block([[np.zeros((n, n)), np.eye(n)], [np.zeros((n, n2))]]))  # T⁻¹ A0 T
 
-    def emat(M):
+class _Gains(NamedTuple):
+    """The gain variables a formulation posed: 2^p vertex gains K_i, or the affine K̂0, K̂_k."""
+
+    vertex: _Aff | None = None
+    center: _Aff | None = None
+    deltas: _Aff | None = None
+
+
+class _Ball(NamedTuple):
+    """Petersen data of the mass ball (module docstring): W = M0^½, δ, the balance g, Ũ Ũᵀ."""
+
+    W: np.ndarray
+    delta: float
+    g: float
+    UUt: np.ndarray
+
+
+class _Builder:
+    """One build's shared state: the scaled data, the decision variables X1 (and the descriptor
+    multipliers X3, X4), the LMIs posed so far; small helpers for the descriptor block."""
+
+    def __init__(self, model, opts: DesignOptions, mass_model, scale: Scaling | None, bound_margin: float):
+        self.model, self.opts, self.mass_model = model, opts, mass_model
+        n = self.n = model.n
+        self.p = model.p
+        n2 = self.n2 = 2 * n
+        self.alpha, self.margin, self.bound_margin = opts.alpha, opts.margin, bound_margin
+        self.desc = opts.effective_inertia == "descriptor"
+        self.reduced = self.desc and opts.descriptor_form == "reduced"
+        self.ball = self.desc and is_ball(mass_model)
+        self.na = n if self.reduced else n2  # size of the extra (derivative) block of the descriptor LMI
+        if scale is not None:
+            sc = scale
+        elif opts.scaling:
+            sc = Scaling.choose(model, mass_model if self.desc else None)
+        else:
+            sc = Scaling.identity(n)
+        if not self.desc and not np.allclose(sc.row, 1.0):
+            raise InputError("scaling: the row scaling must be 1 for inertia='ignore'")
+        self.sc = sc
+        self.Tv, self.Rv = sc.T, sc.R
+        # scaled data: Ã = R T⁻¹ A T, B̃ = R T⁻¹ B S_u, Ẽ = R E (E block-diagonal commutes with T)
+        self.Bs = (self.Rv / self.Tv)[:, None] * model.B * sc.input[None, :]
+        self.Shat = sc.input / sc.sigma
+        self.e0s = None if opts.e0 is None else opts.e0_array / self.Tv
+        self.V = _Vars()
+        self.lmis, self.cones = [], []
+        self.X1 = _Aff.var(self.V.add("X1", (n2, n2), symmetric=True))
+        self.X3 = self.X4 = None
+        if self.desc:
+            self.X3 = _Aff.var(self.V.add("X3", (self.na, n2)))
+            self.X4 = _Aff.var(self.V.add("X4", (self.na, self.na)))
+        self.Sb = np.eye(n2)[n:]                      # bottom-row selector (n, 2n)
+        self.Jb = np.eye(n2)[:, n:]                   # (2n, n)
+        self.A0s = self.sA(np.block([[np.zeros((n, n)), np.eye(n)], [np.zeros((n, n2))]]))  # T⁻¹ A0 T
+        self.ball_data = _ball_data(self) if self.ball else None
+
+    def sA(self, A):
+        """Scaled state matrices R T⁻¹ A T (one (2n, 2n) or a batch)."""
+        return (self.Rv / self.Tv)[:, None] * A * self.Tv[None, :]
+
+    def add(self, name: str, expr: _Aff):
+        """Impose expr ⪰ 0 (a batch of expr.N LMIs of size expr.d1)."""
+        self.lmis.append(expr)
+        self.cones.append((name, expr.N, expr.d1))
+
+    def emat(self, M):
         """The scaled E for a mass matrix M: R diag(I, M) (full) or R_v⁻¹ M (reduced)."""
-        return (Rv[n:, None] * M) if reduced else np.diag(Rv) @ _blkdiag_I(M)
+        n = self.n
+        return (self.Rv[n:, None] * M) if self.reduced else np.diag(self.Rv) @ _blkdiag_I(M)
 
-    def ebasis(H):
+    def ebasis(self, H):
         """The scaled direction of E for a mass direction H: R diag(0, H) or R_v⁻¹ H."""
-        return (Rv[n:, None] * H) if reduced else np.diag(Rv) @ _blkdiag_0(H)
+        n = self.n
+        return (self.Rv[n:, None] * H) if self.reduced else np.diag(self.Rv) @ _blkdiag_0(H)
 
-    def desc_lmi(AXBK, Emats, X3, X4):
-        """Full: He([[X3, X4], [AXBK − E X3, −E X4]]) + 2α diag(X1, 0);
-        reduced: He([[A0 X1 + J X3, J X4], [S_b AXBK − M X3, −M X4]]) + 2α diag(X1, 0); batched."""
-        EX3, EX4 = X3.lmul(Emats), X4.lmul(Emats)
-        N = max(AXBK.N, EX3.N)
-        if reduced:
-            top = [(X1.lmul(A0s) + X3.lmul(Jb)).broadcast(N), X4.lmul(Jb).broadcast(N)]
-            bot = AXBK.lmul(Sb)
-        else:
-            top = [X3.broadcast(N), X4.broadcast(N)]
-            bot = AXBK
-        full = _Aff.block([top, [bot.broadcast(N) - EX3.broadcast(N), (-EX4).broadcast(N)]])
-        dX = _Aff.block([[X1, None], [None, _Aff.zeros(1, na, na)]])
-        return full.he() + dX.scale(2 * alpha).broadcast(N)
+    def problem(self, t0: float) -> LMIProblem:
+        opts, V = self.opts, self.V
+        c = np.zeros(V.nx)
+        if opts.objective == "min_mu":
+            c[V.blocks["gamma"].ravel()] = 1.0
+        bd = self.ball_data
+        info = {"descriptor_form": opts.descriptor_form if self.desc else None, "p": self.p, "n": self.n,
+                "r": len(np.asarray(self.mass_model.lower).reshape(-1)) if self.desc and not self.ball else 0,
+                "mass": None if not self.desc else ("ball" if self.ball else "polytope"),
+                "ball": {"g": bd.g, "delta": bd.delta} if self.ball else None,
+                "lmis": [{"name": nm, "count": int(N), "size": int(d)} for nm, N, d in self.cones],
+                "variables": int(V.nx), "scaling": self.sc.to_dict()}
+        prob = LMIProblem(formulation=opts.formulation, inertia=opts.effective_inertia, alpha=float(opts.alpha),
+                          mu=opts.mu, objective=opts.objective, nx=V.nx, c=c, cones=self.cones, blocks=V.blocks,
+                          scaling=self.sc, info=info, _lmis=self.lmis)
+        prob.build_time = time.perf_counter() - t0
+        return prob
 
-    if ball:
-        # M = M0 + W Δ W (W = M0^½, ‖Δ‖ ≤ δ): the scaled LMI is L̃(M0) + He(Ũ Δ Ṽ) with
-        # Ũ = −g J R_v⁻¹ W (J: the last n rows) and Ṽ = W Y / g, Y the rows of the multipliers that
-        # M multiplies; g balances ‖Ũ‖ = 1 (the Petersen condition does not depend on it)
-        W = mass_model.sqrt()
-        dball = float(mass_model.delta)
-        RW = Rv[n:, None] * W
-        g = 1.0 / float(np.linalg.norm(RW, 2))
-        dtot = n2 + na
-        Ut = np.zeros((dtot, n))
-        Ut[dtot - n:] = -g * RW
-        UUt = Ut @ Ut.T
 
-        def vball(X3, X4):
-            """Ṽ = W Y / g (n, n2 + na), batch 1."""
-            Y = _Aff.block([[X3, X4]]) if reduced else _Aff.block([[X3.lmul(Sb), X4.lmul(Sb)]])
-            return Y.lmul(W / g)
+# -- shared pieces ----------------------------------------------------------------------------
+def _descriptor_lmi(b: _Builder, AXBK: _Aff, Emats) -> _Aff:
+    """Full: He([[X3, X4], [AXBK − E X3, −E X4]]) + 2α diag(X1, 0);
+    reduced: He([[A0 X1 + J X3, J X4], [S_b AXBK − M X3, −M X4]]) + 2α diag(X1, 0); batched."""
+    X1, X3, X4 = b.X1, b.X3, b.X4
+    EX3, EX4 = X3.lmul(Emats), X4.lmul(Emats)
+    N = max(AXBK.N, EX3.N)
+    if b.reduced:
+        top = [(X1.lmul(b.A0s) + X3.lmul(b.Jb)).broadcast(N), X4.lmul(b.Jb).broadcast(N)]
+        bot = AXBK.lmul(b.Sb)
+    else:
+        top = [X3.broadcast(N), X4.broadcast(N)]
+        bot = AXBK
+    full = _Aff.block([top, [bot.broadcast(N) - EX3.broadcast(N), (-EX4).broadcast(N)]])
+    dX = _Aff.block([[X1, None], [None, _Aff.zeros(1, b.na, b.na)]])
+    return full.he() + dX.scale(2 * b.alpha).broadcast(N)
 
-        def petersen(L, Vt, epsi):
-            """[[L + ε Ũ Ũᵀ, δ Ṽᵀ], [δ Ṽ, −ε I]] for a batch L (N, d, d), ε = x[epsi] (N,)."""
-            N = L.N
-            top = L + _scalar_mat(epsi, UUt)
-            return _Aff.block([[top, Vt.T.scale(dball).broadcast(N)],
-                               [Vt.scale(dball).broadcast(N), -_scalar_mat(epsi, np.eye(n))]])
 
-    if desc and aux_bound:
-        # |X3_ij|, |X4_ij| ≤ aux_bound (scaled units): keeps the feasible set bounded, so that the
-        # interior-point solver can certify infeasibility (without it Clarabel stalls numerically)
-        idx = np.concatenate([X3i.ravel(), X4i.ravel()])
-        m_ = idx.size
-        one = _Aff(m_, 1, 1, np.arange(m_), np.zeros(m_, dtype=np.int64), np.zeros(m_, dtype=np.int64),
-                   idx.astype(np.int64), np.ones(m_), np.zeros((m_, 1, 1)))
-        beta = _Aff.constant(np.full((m_, 1, 1), float(aux_bound)))
-        add("descriptor multiplier bound β − x", beta - one)
-        add("descriptor multiplier bound β + x", beta + one)
+def _ball_data(b: _Builder) -> _Ball:
+    """M = M0 + W Δ W (W = M0^½, ‖Δ‖ ≤ δ): the scaled LMI is L̃(M0) + He(Ũ Δ Ṽ) with
+    Ũ = −g J R_v⁻¹ W (J: the last n rows) and Ṽ = W Y / g, Y the rows of the multipliers that
+    M multiplies; g balances ‖Ũ‖ = 1 (the Petersen condition does not depend on it)."""
+    n = b.n
+    W = b.mass_model.sqrt()
+    RW = b.Rv[n:, None] * W
+    g = 1.0 / float(np.linalg.norm(RW, 2))
+    dtot = b.n2 + b.na
+    Ut = np.zeros((dtot, n))
+    Ut[dtot - n:] = -g * RW
+    return _Ball(W, float(b.mass_model.delta), g, Ut @ Ut.T)
 
-    if formulation in ("vertex", "paper"):
-        Nv = 2 ** p
-        Ki = V.add("K", (Nv, n, n2))
-        K = _Aff.var(Ki)
-        Av = sA(model.vertices())
-        if formulation == "vertex":
-            if ball:
-                X3, X4 = _Aff.var(X3i), _Aff.var(X4i)
-                L = desc_lmi(X1.lmul(Av) + K.lmul(Bs), emat(_mass_center(mass_model)), X3, X4)
-                ei = V.add("eps", (Nv,))
-                Aug = petersen(L, vball(X3, X4), ei)
-                add("decay (vertex, mass ball: Petersen)", -Aug - _Aff.constant(margin * np.eye(dtot + n)))
-            elif desc:
-                Nk = Ev.shape[0]
-                Es = np.stack([emat(Mk) for Mk in Ev])
-                X3, X4 = _Aff.var(X3i), _Aff.var(X4i)
-                ii = np.repeat(np.arange(Nv), Nk)
-                kk = np.tile(np.arange(Nk), Nv)
-                AXBK = X1.lmul(Av[ii]) + K.take(ii).lmul(Bs)
-                L = desc_lmi(AXBK, Es[kk], X3, X4)
-                add("decay (vertex × mass vertex)", -L - _Aff.constant(margin * np.eye(n2 + na)))
-            else:
-                L = (X1.lmul(Av) + K.lmul(Bs)).he() + X1.scale(2 * alpha).broadcast(Nv)
-                add("decay (vertex)", -L - _Aff.constant(margin * I2))
-        else:
-            W, Ac = _paper_classes(model)
-            Kbar = K.combine(W)
-            L = (X1.lmul(sA(Ac)) + Kbar.lmul(Bs)).he() + X1.scale(2 * alpha).broadcast(W.shape[0])
-            add("decay (paper class)", -L - _Aff.constant(margin * I2))
-        gain_blocks = K
-    else:  # cube
-        center, radius = model.center_radius()
-        K0i = V.add("K0", (n, n2))
-        Kki = V.add("Kd", (p, n, n2))
-        K0, Kd = _Aff.var(K0i), _Aff.var(Kki)
-        Ac = sA(model.A(center))
-        Gs = np.stack([sA(radius[k] * model.G[k]) for k in range(p)]) if p else np.zeros((0, n2, n2))
-        if desc:
-            X3, X4 = _Aff.var(X3i), _Aff.var(X4i)
-            if ball:
-                r = 0
-            else:
-                lo = np.asarray(mass_model.lower, float)
-                hi = np.asarray(mass_model.upper, float)
-                r = len(lo)
-                Hm = np.asarray(mass_model.H, float).reshape(r, n, n)
-            Ec = emat(_mass_center(mass_model))
-            Lc = desc_lmi(X1.lmul(Ac) + K0.lmul(Bs), Ec, X3, X4)
-            parts = []
-            if p:
-                AXBKk = X1.lmul(Gs) + Kd.lmul(Bs)  # (p, 2n, 2n)
-                if reduced:
-                    AXBKk = AXBKk.lmul(Sb)
-                Zk = _Aff.block([[_Aff.zeros(p, n2, n2), _Aff.zeros(p, n2, na)],
-                                 [AXBKk, _Aff.zeros(p, na, na)]])
-                parts.append(Zk.he())
-            if r:
-                Hs = np.stack([ebasis(0.5 * (hi[l] - lo[l]) * Hm[l]) for l in range(r)])
-                Zl = _Aff.block([[_Aff.zeros(r, n2, n2), _Aff.zeros(r, n2, na)],
-                                 [-X3.lmul(Hs), -X4.lmul(Hs)]])
-                parts.append(Zl.he())
-            d = n2 + na
-        else:
-            Lc = (X1.lmul(Ac) + K0.lmul(Bs)).he() + X1.scale(2 * alpha)
-            parts = [(X1.lmul(Gs) + Kd.lmul(Bs)).he()] if p else []
-            d = n2
-        m = sum(x.N for x in parts)
-        if m:
-            Lk = parts[0] if len(parts) == 1 else _concat_batch(parts)
-            Ti = V.add("T", (m, d, d), symmetric=True)
-            Tk = _Aff.var(Ti)
-            mI = _Aff.constant(margin * np.eye(d))
-            add("cube multiplier T_k - L_k", Tk - Lk - mI)
-            add("cube multiplier T_k + L_k", Tk + Lk - mI)
-            Lc = Lc + Tk.sum_batch()
-        if ball:
-            ei = V.add("eps", (1,))
-            Aug = petersen(Lc, vball(X3, X4), ei)
-            add("decay (cube center, mass ball: Petersen)", -Aug - _Aff.constant(margin * np.eye(d + n)))
-        else:
-            add("decay (cube center)", -Lc - _Aff.constant(margin * np.eye(d)))
-        gain_blocks = None
 
-    # input bound (paper eq. 17), in scaled units: ẽ0 = T⁻¹ e0, γ = (μ/σ)²
-    gamma = None
-    if e0 is not None:
-        e0s = np.asarray(e0, float) / Tv
-        E0 = _Aff.block([[_Aff.constant(np.ones((1, 1))), _Aff.constant(e0s[None, :])],
-                         [_Aff.constant(e0s[:, None]), X1]])
-        add("initial error in ellipsoid", E0 - _Aff.constant(bound_margin * np.eye(n2 + 1)))
-        if objective == "min_mu":
-            gi = V.add("gamma", (1, 1))
-            gamma = _gamma_diag(gi[0, 0], n)
-        elif mu is not None:
-            gamma = _Aff.constant((mu / sc.sigma) ** 2 * np.eye(n))
-    if gamma is not None:
-        if formulation in ("vertex", "paper"):
-            SK = gain_blocks.lmul(np.diag(Shat))
-            Nv = SK.N
-            Mb = _Aff.block([[X1.broadcast(Nv), SK.T], [SK, gamma.broadcast(Nv)]])
-            add("input bound (vertex gain)", Mb - _Aff.constant(bound_margin * np.eye(n2 + n)))
-        else:
-            SK0 = K0.lmul(np.diag(Shat))
-            Nc = _Aff.block([[X1, SK0.T], [SK0, gamma]])
-            if p:
-                SKd = Kd.lmul(np.diag(Shat))
-                Nk = _Aff.block([[_Aff.zeros(p, n2, n2), SKd.T], [SKd, _Aff.zeros(p, n, n)]])
-                Si = V.add("S", (p, n2 + n, n2 + n), symmetric=True)
-                Sk = _Aff.var(Si)
-                bI = _Aff.constant(bound_margin * np.eye(n2 + n))
-                add("cube bound multiplier S_k - N_k", Sk - Nk - bI)
-                add("cube bound multiplier S_k + N_k", Sk + Nk - bI)
-                Nc = Nc - Sk.sum_batch()
-            add("input bound (cube center)", Nc - _Aff.constant(bound_margin * np.eye(n2 + n)))
-    if mu is None and objective != "min_mu":
-        # homogeneous problem: fix the scale of X (and bound its condition number)
-        if e0 is None:
-            add("normalization X ⪰ I", X1 - _Aff.constant(np.eye(n2)))
-            add("normalization X ⪯ κI", _Aff.constant(COND_LIMIT * np.eye(n2)) - X1)
-        else:
-            scale = COND_LIMIT * max(1.0, float(np.dot(e0s, e0s)))
-            add("normalization X ⪯ κI", _Aff.constant(scale * np.eye(n2)) - X1)
-    c = np.zeros(V.nx)
-    if objective == "min_mu":
-        c[V.blocks["gamma"].ravel()] = 1.0
-    info = {"descriptor_form": descriptor_form if desc else None, "p": p, "n": n,
-            "r": len(np.asarray(mass_model.lower).reshape(-1)) if desc and not ball else 0,
-            "mass": None if not desc else ("ball" if ball else "polytope"),
-            "ball": {"g": g, "delta": dball} if ball else None,
-            "lmis": [{"name": nm, "count": int(N), "size": int(d)} for nm, N, d in cones],
-            "variables": int(V.nx), "scaling": sc.to_dict()}
-    prob = LMIProblem(formulation=formulation, inertia=inertia, alpha=float(alpha), mu=mu, objective=objective,
-                      nx=V.nx, c=c, cones=cones, blocks=V.blocks, scaling=sc, info=info, _lmis=lmis)
-    prob.build_time = time.perf_counter() - t0
-    return prob
+def _petersen(b: _Builder, L: _Aff, epsi) -> _Aff:
+    """[[L + ε Ũ Ũᵀ, δ Ṽᵀ], [δ Ṽ, −ε I]] for a batch L (N, d, d), ε = x[epsi] (N,), Ṽ = W Y / g."""
+    bd = b.ball_data
+    Y = _Aff.block([[b.X3, b.X4]]) if b.reduced else _Aff.block([[b.X3.lmul(b.Sb), b.X4.lmul(b.Sb)]])
+    Vt = Y.lmul(bd.W / bd.g)
+    N = L.N
+    top = L + _scalar_mat(epsi, bd.UUt)
+    return _Aff.block([[top, Vt.T.scale(bd.delta).broadcast(N)],
+                       [Vt.scale(bd.delta).broadcast(N), -_scalar_mat(epsi, np.eye(b.n))]])
+
+
+def _multiplier_bound(b: _Builder, aux_bound: float):
+    """|X3_ij|, |X4_ij| ≤ aux_bound (scaled units): keeps the feasible set bounded, so that the
+    interior-point solver can certify infeasibility (without it Clarabel stalls numerically)."""
+    idx = np.concatenate([b.V.blocks["X3"].ravel(), b.V.blocks["X4"].ravel()])
+    m_ = idx.size
+    one = _Aff(m_, 1, 1, np.arange(m_), np.zeros(m_, dtype=np.int64), np.zeros(m_, dtype=np.int64),
+               idx.astype(np.int64), np.ones(m_), np.zeros((m_, 1, 1)))
+    beta = _Aff.constant(np.full((m_, 1, 1), float(aux_bound)))
+    b.add("descriptor multiplier bound β − x", beta - one)
+    b.add("descriptor multiplier bound β + x", beta + one)
+
+
+def _strict(b: _Builder, name: str, L: _Aff, d: int):
+    """Impose L ≺ 0 as −L − margin·I ⪰ 0 (L of size d)."""
+    b.add(name, -L - _Aff.constant(b.margin * np.eye(d)))
+
+
+# -- the formulations -------------------------------------------------------------------------
+def _vertex_gains(b: _Builder) -> _Aff:
+    return _Aff.var(b.V.add("K", (2 ** b.p, b.n, b.n2)))
+
+
+def _paper(b: _Builder) -> _Gains:
+    """Theorem 1: one LMI per product class c, with A(θ^c) and the class mean K̄_c of the vertex gains."""
+    K = _vertex_gains(b)
+    W, Ac = _paper_classes(b.model)
+    Kbar = K.combine(W)
+    L = (b.X1.lmul(b.sA(Ac)) + Kbar.lmul(b.Bs)).he() + b.X1.scale(2 * b.alpha).broadcast(W.shape[0])
+    _strict(b, "decay (paper class)", L, b.n2)
+    return _Gains(vertex=K)
+
+
+def _vertex(b: _Builder) -> _Gains:
+    """He(A_i X + B K_i) + 2αX ≺ 0 at the 2^p vertices; descriptor: at every (A vertex, mass
+    vertex) pair, or with the mass ball one Petersen LMI per A vertex (its own ε_i)."""
+    X1, Nv = b.X1, 2 ** b.p
+    K = _vertex_gains(b)
+    Av = b.sA(b.model.vertices())
+    if b.ball:
+        L = _descriptor_lmi(b, X1.lmul(Av) + K.lmul(b.Bs), b.emat(_mass_center(b.mass_model)))
+        ei = b.V.add("eps", (Nv,))
+        _strict(b, "decay (vertex, mass ball: Petersen)", _petersen(b, L, ei), b.n2 + b.na + b.n)
+    elif b.desc:
+        Es = np.stack([b.emat(Mk) for Mk in _mass_vertices(b.mass_model)])
+        Nk = Es.shape[0]
+        ii = np.repeat(np.arange(Nv), Nk)
+        kk = np.tile(np.arange(Nk), Nv)
+        L = _descriptor_lmi(b, X1.lmul(Av[ii]) + K.take(ii).lmul(b.Bs), Es[kk])
+        _strict(b, "decay (vertex × mass vertex)", L, b.n2 + b.na)
+    else:
+        L = (X1.lmul(Av) + K.lmul(b.Bs)).he() + X1.scale(2 * b.alpha).broadcast(Nv)
+        _strict(b, "decay (vertex)", L, b.n2)
+    return _Gains(vertex=K)
+
+
+def _cube(b: _Builder) -> _Gains:
+    """Affine gain K̂0 + Σ δ_k K̂_k over δ ∈ [−1, 1]^p: the matrix cube T_k ⪰ ±L_k, L_c + Σ T_k ≺ 0
+    (descriptor: the mass directions join the L_k, or the mass ball's Petersen LMI at the centre)."""
+    model, p, n2, X1 = b.model, b.p, b.n2, b.X1
+    center, radius = model.center_radius()
+    K0 = _Aff.var(b.V.add("K0", (b.n, n2)))
+    Kd = _Aff.var(b.V.add("Kd", (p, b.n, n2)))
+    Ac = b.sA(model.A(center))
+    Gs = np.stack([b.sA(radius[k] * model.G[k]) for k in range(p)]) if p else np.zeros((0, n2, n2))
+    if b.desc:
+        Lc = _descriptor_lmi(b, X1.lmul(Ac) + K0.lmul(b.Bs), b.emat(_mass_center(b.mass_model)))
+        parts = _cube_descriptor_directions(b, Gs, Kd)
+        d = n2 + b.na
+    else:
+        Lc = (X1.lmul(Ac) + K0.lmul(b.Bs)).he() + X1.scale(2 * b.alpha)
+        parts = [(X1.lmul(Gs) + Kd.lmul(b.Bs)).he()] if p else []
+        d = n2
+    if sum(x.N for x in parts):
+        Lk = parts[0] if len(parts) == 1 else _concat_batch(parts)
+        Tk = _Aff.var(b.V.add("T", (Lk.N, d, d), symmetric=True))
+        mI = _Aff.constant(b.margin * np.eye(d))
+        b.add("cube multiplier T_k - L_k", Tk - Lk - mI)
+        b.add("cube multiplier T_k + L_k", Tk + Lk - mI)
+        Lc = Lc + Tk.sum_batch()
+    if b.ball:
+        ei = b.V.add("eps", (1,))
+        _strict(b, "decay (cube center, mass ball: Petersen)", _petersen(b, Lc, ei), d + b.n)
+    else:
+        _strict(b, "decay (cube center)", Lc, d)
+    return _Gains(center=K0, deltas=Kd)
+
+
+def _cube_descriptor_directions(b: _Builder, Gs, Kd) -> list:
+    """The descriptor LMI's directions L_k: one per θ_k (through A and K̂_k) and, for a mass
+    polytope, one per φ_l (through E, with half-width (upper − lower)/2)."""
+    p, n, n2, na = b.p, b.n, b.n2, b.na
+    parts = []
+    if p:
+        AXBKk = b.X1.lmul(Gs) + Kd.lmul(b.Bs)  # (p, 2n, 2n)
+        if b.reduced:
+            AXBKk = AXBKk.lmul(b.Sb)
+        Zk = _Aff.block([[_Aff.zeros(p, n2, n2), _Aff.zeros(p, n2, na)],
+                         [AXBKk, _Aff.zeros(p, na, na)]])
+        parts.append(Zk.he())
+    if not b.ball:
+        lo = np.asarray(b.mass_model.lower, float)
+        hi = np.asarray(b.mass_model.upper, float)
+        r = len(lo)
+        Hm = np.asarray(b.mass_model.H, float).reshape(r, n, n)
+        if r:
+            Hs = np.stack([b.ebasis(0.5 * (hi[l] - lo[l]) * Hm[l]) for l in range(r)])
+            Zl = _Aff.block([[_Aff.zeros(r, n2, n2), _Aff.zeros(r, n2, na)],
+                             [-b.X3.lmul(Hs), -b.X4.lmul(Hs)]])
+            parts.append(Zl.he())
+    return parts
+
+
+# -- input bound and normalization (every formulation) ----------------------------------------
+def _input_bound(b: _Builder, gains: _Gains):
+    """Paper eq. 17 in scaled units (ẽ0 = T⁻¹ e0, γ = (μ/σ)²): [[1, ẽ0ᵀ], [ẽ0, X]] ⪰ 0 and
+    [[X, (Ŝ K_j)ᵀ], [Ŝ K_j, γ I]] ⪰ 0 for each vertex gain, or by the matrix cube (S_k ⪰ ±N_k,
+    N_c − Σ S_k ⪰ 0) for the affine gain; γ is a variable for objective 'min_mu'."""
+    opts, n, n2, X1 = b.opts, b.n, b.n2, b.X1
+    if b.e0s is None:
+        return
+    e0s = b.e0s
+    E0 = _Aff.block([[_Aff.constant(np.ones((1, 1))), _Aff.constant(e0s[None, :])],
+                     [_Aff.constant(e0s[:, None]), X1]])
+    bI = _Aff.constant(b.bound_margin * np.eye(n2 + n))
+    b.add("initial error in ellipsoid", E0 - _Aff.constant(b.bound_margin * np.eye(n2 + 1)))
+    if opts.objective == "min_mu":
+        gamma = _gamma_diag(b.V.add("gamma", (1, 1))[0, 0], n)
+    elif opts.mu is not None:
+        gamma = _Aff.constant((opts.mu / b.sc.sigma) ** 2 * np.eye(n))
+    else:
+        return
+    Sh = np.diag(b.Shat)
+    if gains.vertex is not None:
+        SK = gains.vertex.lmul(Sh)
+        Nv = SK.N
+        Mb = _Aff.block([[X1.broadcast(Nv), SK.T], [SK, gamma.broadcast(Nv)]])
+        b.add("input bound (vertex gain)", Mb - bI)
+        return
+    SK0 = gains.center.lmul(Sh)
+    Nc = _Aff.block([[X1, SK0.T], [SK0, gamma]])
+    if b.p:
+        p = b.p
+        SKd = gains.deltas.lmul(Sh)
+        Nk = _Aff.block([[_Aff.zeros(p, n2, n2), SKd.T], [SKd, _Aff.zeros(p, n, n)]])
+        Sk = _Aff.var(b.V.add("S", (p, n2 + n, n2 + n), symmetric=True))
+        b.add("cube bound multiplier S_k - N_k", Sk - Nk - bI)
+        b.add("cube bound multiplier S_k + N_k", Sk + Nk - bI)
+        Nc = Nc - Sk.sum_batch()
+    b.add("input bound (cube center)", Nc - bI)
+
+
+def _normalization(b: _Builder):
+    """Without an input bound the LMIs are homogeneous in the variables: fix the scale of X
+    (I ⪯ X̃ ⪯ κI, or X̃ ⪯ κ max(1, |ẽ0|²) I with e0) and so bound its condition number."""
+    opts, n2, X1 = b.opts, b.n2, b.X1
+    if opts.mu is not None or opts.objective == "min_mu":
+        return
+    if b.e0s is None:
+        b.add("normalization X ⪰ I", X1 - _Aff.constant(np.eye(n2)))
+        b.add("normalization X ⪯ κI", _Aff.constant(COND_LIMIT * np.eye(n2)) - X1)
+    else:
+        scale = COND_LIMIT * max(1.0, float(np.dot(b.e0s, b.e0s)))
+        b.add("normalization X ⪯ κI", _Aff.constant(scale * np.eye(n2)) - X1)
 
 
 def _gamma_diag(gidx: int, n: int) -> _Aff:

@@ -41,13 +41,13 @@ from ..errors import InputError, ModelError
 from .check import check_certificate
 from .design import Design
 from .lmi import LMIProblem, build_problem, solve_problem
+from .options import DesignOptions, with_option_keywords
 from .roa import region_of_attraction
 
 __all__ = ["design", "AUTO_VERTEX_LIMIT"]
 
 #: ``auto`` picks ``vertex`` while 2^(p + r) ≤ this, else ``cube``.
 AUTO_VERTEX_LIMIT = 1024
-OBJECTIVES = ("feasibility", "min_mu", "max_alpha")
 #: relative increase of μ when the min-μ optimum is only reached at reduced accuracy
 MIN_MU_RELAX = 1e-3
 
@@ -108,26 +108,23 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
 
 
 class _Attempt:
-    """One build + solve + unscale + check at a given (α, μ, objective)."""
+    """One build + solve + unscale + check with ``options`` (formulation and inertia resolved)."""
 
-    def __init__(self, model, mm, formulation, inertia, alpha, mu, e0, objective, solver, margin, scaling,
-                 descriptor_form):
-        self.alpha, self.objective = alpha, objective
-        self.problem = build_problem(model, formulation=formulation, alpha=alpha, mu=mu, e0=e0, inertia=inertia,
-                                     mass_model=mm, objective=objective, margin=margin, scaling=scaling,
-                                     descriptor_form=descriptor_form)
-        self.result = solve_problem(self.problem, solver)
-        self.mu = mu
+    def __init__(self, model, mm, options: DesignOptions):
+        self.alpha, self.objective = options.alpha, options.objective
+        self.problem = build_problem(model, options, mass_model=mm)
+        self.result = solve_problem(self.problem, options.solver)
+        self.mu = options.mu
         self.values = None
         self.check = {}
         if self.result.x is not None:
             self.values = _unscale(self.problem, self.result.x, model)
-            self.mu = self.values.get("mu", mu)
+            self.mu = self.values.get("mu", options.mu)
             try:
-                self.check = check_certificate(formulation=formulation, inertia=inertia, model=model,
-                                               mass_model=mm, X=self.values["X"], F=self.values["F"],
-                                               multipliers=self.values["multipliers"], alpha=alpha,
-                                               mu=self.mu, e0=e0)
+                self.check = check_certificate(formulation=options.formulation, inertia=options.inertia,
+                                               model=model, mass_model=mm, X=self.values["X"], F=self.values["F"],
+                                               multipliers=self.values["multipliers"], alpha=options.alpha,
+                                               mu=self.mu, e0=options.e0_array)
             except np.linalg.LinAlgError as exc:
                 self.check = {"passed": False, "worst": float("nan"), "lmis": [], "error": str(exc)}
 
@@ -146,63 +143,33 @@ def _say(quiet, msg):
         Console(stderr=True).print(msg)
 
 
-def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto", inertia: str | None = None,
-           alpha: float = 0.5, mu: float | None = None, e0=None, objective: str = "feasibility",
-           solver: str = "CLARABEL", bounds=None, model=None, mass_model=None, desired_range=None,
-           margin: float = 1e-5, scaling: bool = True, samples: int | None = None, seed: int = 0,
-           alpha_tol: float = 1e-2, alpha_max: float = 100.0, diagnose: bool = True,
-           descriptor_form: str = "reduced", mass: str = "auto", quiet: bool = True) -> Design:
+@with_option_keywords(DesignOptions())
+def design(robot=None, *, options: DesignOptions | None = None, domain: Domain | None = None, bounds=None,
+           model=None, mass_model=None, desired_range=None, quiet: bool = True, **changes) -> Design:
     """Design a PDC outer loop u = F(θ) ē and certify it.
 
     Parameters
     ----------
     robot : Robot, or None when ``model`` (and for the descriptor form ``mass_model``) is given
+    options : :class:`DesignOptions` (default: its defaults)
+    **changes : any field of :class:`DesignOptions` (formulation, inertia, mass, alpha [1/s], mu [N·m],
+        e0 (2n,), objective, solver, descriptor_form, margin, scaling, alpha_tol, alpha_max, diagnose,
+        samples, seed), overriding ``options``; an unknown name is an :class:`OptionError`
     domain : Domain (default: the robot's joint × velocity limits)
-    formulation : 'auto' | 'paper' | 'vertex' | 'cube' (see module docstring for 'auto')
-    inertia : 'descriptor' | 'ignore' | None (descriptor, or ignore for 'paper')
-    alpha : decay rate α [1/s]; for objective 'max_alpha' the starting guess
-    mu : input bound ‖u‖ ≤ μ [N·m] on the ellipsoid through ``e0`` (paper eq. 17), or None
-    e0 : (2n,) initial error ē(0) = [q_d(0) − q(0); v_d(0) − v(0)]
-    objective : 'feasibility' (the paper) | 'min_mu' (given α) | 'max_alpha' (given μ; bisection)
-    solver : 'CLARABEL' | 'SCS'
     bounds : precomputed sector bounds (an object with ``.convex_model()``)
     model : precomputed ConvexModel (takes precedence over ``bounds``)
     mass_model : precomputed mass model for inertia='descriptor': a polytope
         (:class:`~ctpdc.embedding.MassModel`, M_const, H, lower, upper) or a norm-bounded ball
-        (:class:`~ctpdc.embedding.MassBall`)
-    mass : 'auto' (the polytope when all its vertices are positive definite, else the ball) |
-        'polytope' | 'ball': which convex model of M(q) the descriptor design uses when
-        ``mass_model`` is not given (a given model is used as it is; a given polytope that is
-        not positive definite is replaced by the ball under 'auto')
+        (:class:`~ctpdc.embedding.MassBall`); used as it is, except that a polytope that is not
+        positive definite is replaced by the ball under mass='auto'
     desired_range : (qd_lower, qd_upper, vd_lower, vd_upper) for the region of attraction
-    margin : strictness margin of the decay LMIs and their cube multipliers (scaled units)
-    scaling : scale states/inputs for the solver (results are in robot units either way)
-    samples, seed : passed to ``ctpdc.sector_bounds`` when the bounds are computed here
-    alpha_tol, alpha_max : relative tolerance and cap of the α bisections
-    diagnose : on infeasibility, also compute the smallest feasible μ (at α) and the largest α (at μ)
-    descriptor_form : 'reduced' (LMIs of size 3n, the default) | 'full' (size 4n, DESIGN.md §7); see
-        :func:`~ctpdc.synthesis.lmi.build_problem`. Both certify the same condition; on the RR
-        example they give the same smallest μ and largest α, the reduced one 2-4× faster
+    quiet : no progress lines on stderr
 
     Returns a :class:`Design`; ``certified`` only when the solver says optimal and the
     numpy re-check of every LMI passes. Solver failures give status 'unknown'.
     """
-    if objective not in OBJECTIVES:
-        raise InputError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
-    if formulation not in ("auto", "paper", "vertex", "cube"):
-        raise InputError(f"formulation must be auto, paper, vertex or cube, got {formulation!r}")
-    if inertia is None:
-        inertia = "ignore" if formulation == "paper" else "descriptor"
-    if inertia not in ("ignore", "descriptor"):
-        raise InputError(f"inertia must be 'ignore' or 'descriptor', got {inertia!r}")
-    if not (isinstance(alpha, (int, float)) and math.isfinite(alpha) and alpha >= 0):
-        raise InputError(f"alpha must be a finite number >= 0 [1/s], got {alpha!r}")
-    if descriptor_form not in ("full", "reduced"):
-        raise InputError(f"descriptor_form must be 'full' or 'reduced', got {descriptor_form!r}")
-    if mass not in ("auto", "polytope", "ball"):
-        raise InputError(f"mass must be 'auto', 'polytope' or 'ball', got {mass!r}")
-    if not (0 < alpha_tol < 1):
-        raise InputError(f"alpha_tol must be in (0, 1), got {alpha_tol!r}")
+    opts = DesignOptions.build(options, changes)
+    inertia = opts.effective_inertia
     t_start = time.perf_counter()
     if domain is None:
         if robot is None:
@@ -213,7 +180,7 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
         if bounds is None:
             if robot is None:
                 raise InputError("design: give a robot, bounds= or model=")
-            bounds = _sector_bounds(robot, domain, samples, seed)
+            bounds = _sector_bounds(robot, domain, opts.samples, opts.seed)
             bounds_info["source"] = "ctpdc.sector_bounds"
         else:
             bounds_info["source"] = "bounds given"
@@ -226,33 +193,29 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
     mm, mass_info = None, None
     if inertia == "descriptor":
         try:
-            mm, mass_info = _choose_mass(robot, domain, mass_model, mass, seed)
+            mm, mass_info = _choose_mass(robot, domain, mass_model, opts.mass, opts.seed)
         except (InputError, ModelError) as exc:
-            if mass_model is not None or robot is None or mass != "auto":
+            if mass_model is not None or robot is None or opts.mass != "auto":
                 raise
-            return _no_mass_design(robot, model, domain, formulation, alpha, mu, e0, bounds_info, objective,
+            return _no_mass_design(robot, model, domain, opts, bounds_info,
                                    f"no convex model of M(q) could be built ({exc})", t_start)
     r = len(np.asarray(mm.lower).reshape(-1)) if mm is not None and not is_ball(mm) else 0
-    rule = None
-    if formulation == "auto":
-        formulation = "vertex" if 2 ** (model.p + r) <= AUTO_VERTEX_LIMIT else "cube"
-        rule = f"auto: 2^(p + r) = 2^{model.p + r} {'<=' if formulation == 'vertex' else '>'} {AUTO_VERTEX_LIMIT}"
-    if e0 is not None:
-        e0 = np.asarray(e0, float)
-    if objective == "max_alpha" and mu is not None and e0 is None:
-        raise InputError("objective 'max_alpha' with mu needs e0")
+    formulation, rule = _formulation(opts.formulation, model.p + r)
+    e0 = opts.e0_array
+    base = dataclasses.replace(opts, formulation=formulation, inertia=inertia)
     t_prep = time.perf_counter() - t_start
     attempts = []
 
     def attempt(a, m, obj):
         _say(quiet, f"[synthesis] {formulation}/{inertia}: alpha = {a:.4g}, mu = {m}, objective {obj}")
-        at = _Attempt(model, mm, formulation, inertia, a, m, e0, obj, solver, margin, scaling, descriptor_form)
+        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj))
         attempts.append(at)
         return at
 
+    alpha, mu, objective = opts.alpha, opts.mu, opts.objective
     bisection = []
     if objective == "max_alpha":
-        best, last = _max_alpha(attempt, alpha, mu, alpha_tol, alpha_max, bisection, steps=60)
+        best, last = _max_alpha(attempt, alpha, mu, opts.alpha_tol, opts.alpha_max, bisection, steps=60)
         final = best if best is not None else last
     else:
         final = attempt(alpha, mu, objective)
@@ -264,9 +227,9 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
                 final = retry
                 bisection.append({"min_mu_inaccurate": attempts[-2].mu, "certified_at_mu": retry.mu})
     diagnosis = None
-    if not final.ok and diagnose and final.status == "infeasible":
-        diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, alpha_tol)
-    message = _message(final, mu, e0, diagnosis, objective, alpha_max)
+    if not final.ok and opts.diagnose and final.status == "infeasible":
+        diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
+    message = _message(final, mu, e0, diagnosis, objective, opts.alpha_max)
     build_time = sum(a.problem.build_time for a in attempts)
     solve_time = sum(a.result.solve_time for a in attempts)
     n2 = 2 * model.n
@@ -276,30 +239,47 @@ def design(robot=None, *, domain: Domain | None = None, formulation: str = "auto
         P = 0.5 * (P + P.T)
         mult = final.values["multipliers"]
     else:
-        X = P = np.full((n2, n2), np.nan)
         kind = "affine" if formulation == "cube" else "vertex"
-        F = np.full(((model.p + 1) if kind == "affine" else 2 ** model.p, model.n, n2), np.nan)
+        X, P, F = _nan_certificate(model, kind)
         mult = {}
-    roa = region_of_attraction(P, domain, desired_range, e0) if final.values is not None else \
-        {"level": None, "e0_inside": None, "e0_level": None, "source": "no certificate"}
+    roa = region_of_attraction(P, domain, desired_range, e0) if final.values is not None else _NO_ROA
     info = final.problem.info
-    options = {"objective": objective, "descriptor_form": descriptor_form if inertia == "descriptor" else None,
-               "requested_alpha": float(alpha),
-               "requested_mu": None if mu is None else float(mu), "margin": margin, "scaling": info["scaling"],
-               "lmis": info["lmis"], "lmi_count": int(sum(g["count"] for g in info["lmis"])),
-               "variables": info["variables"], "p": model.p, "r": r, "auto_rule": rule,
-               "diagnosis": diagnosis, "bisection": bisection, "solves": len(attempts),
-               "solver_message": final.result.message, "iterations": final.result.iterations,
-               "prepare_time": t_prep, "mass_model": mass_info, "desired_range": None if desired_range is None else
-               [np.asarray(x, float).tolist() for x in desired_range],
-               "total_time": time.perf_counter() - t_start}
-    robot_info = _robot_dict(robot)
+    record = {"objective": objective, "descriptor_form": opts.descriptor_form if inertia == "descriptor" else None,
+              "requested_alpha": float(alpha),
+              "requested_mu": None if mu is None else float(mu), "margin": opts.margin, "scaling": info["scaling"],
+              "lmis": info["lmis"], "lmi_count": int(sum(g["count"] for g in info["lmis"])),
+              "variables": info["variables"], "p": model.p, "r": r, "auto_rule": rule,
+              "diagnosis": diagnosis, "bisection": bisection, "solves": len(attempts),
+              "solver_message": final.result.message, "iterations": final.result.iterations,
+              "prepare_time": t_prep, "mass_model": mass_info, "desired_range": None if desired_range is None else
+              [np.asarray(x, float).tolist() for x in desired_range],
+              "requested": opts.to_dict(), "total_time": time.perf_counter() - t_start}
     return Design(formulation=formulation, inertia=inertia, status=final.status, certified=final.ok,
                   message=message, alpha=float(final.alpha), mu=None if final.mu is None else float(final.mu),
                   e0=e0, X=X, P=P, gain_kind=kind, F=F, model=model, mass_model=mm, domain=domain,
-                  robot=robot_info, bounds_info=bounds_info, check=final.check, roa=roa, verification=None,
-                  solver=final.result.solver, build_time=build_time, solve_time=solve_time, options=options,
+                  robot=_robot_dict(robot), bounds_info=bounds_info, check=final.check, roa=roa, verification=None,
+                  solver=final.result.solver, build_time=build_time, solve_time=solve_time, options=record,
                   multipliers=mult)
+
+
+#: The region of attraction of a design without a certificate.
+_NO_ROA = {"level": None, "e0_inside": None, "e0_level": None, "source": "no certificate"}
+
+
+def _formulation(requested: str, q: int):
+    """(formulation, rule): 'auto' resolved by the number q = p + r of scheduled parameters."""
+    if requested != "auto":
+        return requested, None
+    formulation = "vertex" if 2 ** q <= AUTO_VERTEX_LIMIT else "cube"
+    return formulation, f"auto: 2^(p + r) = 2^{q} {'<=' if formulation == 'vertex' else '>'} {AUTO_VERTEX_LIMIT}"
+
+
+def _nan_certificate(model, kind):
+    """(X, P, F) of NaNs in the shapes of a design with gain ``kind``."""
+    n2 = 2 * model.n
+    X = np.full((n2, n2), np.nan)
+    F = np.full(((model.p + 1) if kind == "affine" else 2 ** model.p, model.n, n2), np.nan)
+    return X, X.copy(), F
 
 
 def _max_alpha(attempt, alpha0, mu, tol, alpha_max, log, steps):
@@ -440,24 +420,19 @@ def _choose_mass(robot, domain, given, mass, seed):
     return ball, {"kind": "ball", "reason": why, "delta": float(ball.delta)}
 
 
-def _no_mass_design(robot, model, domain, formulation, alpha, mu, e0, bounds_info, objective, reason, t_start):
+def _no_mass_design(robot, model, domain, opts: DesignOptions, bounds_info, reason, t_start):
     """An uncertified design (status 'unknown') when no mass model exists for the descriptor form."""
-    n2 = 2 * model.n
-    if formulation == "auto":
-        formulation = "vertex" if 2 ** model.p <= AUTO_VERTEX_LIMIT else "cube"
+    formulation = _formulation(opts.formulation, model.p)[0]
     kind = "affine" if formulation == "cube" else "vertex"
-    F = np.full(((model.p + 1) if kind == "affine" else 2 ** model.p, model.n, n2), np.nan)
-    X = np.full((n2, n2), np.nan)
+    X, P, F = _nan_certificate(model, kind)
     msg = (f"no verdict: {reason}; use inertia='ignore' (no M(q) in the certificate) "
            "or tighten the domain")
     return Design(formulation=formulation, inertia="descriptor", status="unknown", certified=False, message=msg,
-                  alpha=float(alpha), mu=None if mu is None else float(mu), e0=e0, X=X, P=X.copy(),
+                  alpha=float(opts.alpha), mu=opts.mu, e0=opts.e0_array, X=X, P=P,
                   gain_kind=kind, F=F, model=model, mass_model=None, domain=domain, robot=_robot_dict(robot),
-                  bounds_info=bounds_info, check={}, roa={"level": None, "e0_inside": None, "e0_level": None,
-                                                         "source": "no certificate"},
-                  verification=None, options={"objective": objective, "mass_model": {"kind": None,
-                                                                                      "reason": reason},
-                                              "total_time": time.perf_counter() - t_start})
+                  bounds_info=bounds_info, check={}, roa=dict(_NO_ROA), verification=None,
+                  options={"objective": opts.objective, "mass_model": {"kind": None, "reason": reason},
+                           "requested": opts.to_dict(), "total_time": time.perf_counter() - t_start})
 
 
 def _require_pd(mm):
