@@ -81,11 +81,31 @@ def _cmd_info(args) -> int:
 
 # -- design / verify --------------------------------------------------------------
 
-_DESIGN_FLAGS = {"formulation": "design.formulation", "inertia": "design.inertia", "mass": "design.mass",
-                 "alpha": "design.alpha",
-                 "mu": "design.mu", "objective": "design.objective", "solver": "design.solver",
-                 "samples": "bounds.samples", "seed": "bounds.seed", "margin": "bounds.margin",
-                 "verify_samples": "verify.samples"}
+def _option_flags() -> list:
+    """The design options with a command-line flag (``flag=True`` in :class:`~ctpdc.synthesis.DesignOptions`)."""
+    from .synthesis.options import option_specs
+
+    return [o for o in option_specs() if o.flag]
+
+
+def _add_option_flags(parser) -> None:
+    """``--<option>`` for each flagged design option: its choices or type, its meaning and unit."""
+    from .synthesis.options import Choice, Integer, Maybe, Real
+
+    for o in _option_flags():
+        check = o.check.check if isinstance(o.check, Maybe) else o.check
+        kw = {"choices": list(check.options)} if isinstance(check, Choice) else \
+            {"type": float} if isinstance(check, Real) else {"type": int} if isinstance(check, Integer) else {}
+        doc = o.doc + (f" [{o.unit}]" if o.unit else "")
+        parser.add_argument("--" + o.name.replace("_", "-"), dest=o.name, help=doc.replace("%", "%%"), **kw)
+
+
+def _design_flags() -> dict:
+    """Flag (argparse dest) → config key of ``ctpdc design``."""
+    flags = {o.name: f"design.{o.name}" for o in _option_flags()}
+    flags.update({"samples": "bounds.samples", "seed": "bounds.seed", "margin": "bounds.margin",
+                  "verify_samples": "verify.samples"})
+    return flags
 
 
 def _verification_ok(design) -> bool:
@@ -100,7 +120,7 @@ def _cmd_design(args) -> int:
     if Path(args.out).is_dir():  # before the work, not after it
         raise InputError(f"--out {args.out}: is a folder; give the design file's path, "
                          f"e.g. {Path(args.out) / 'design.json'}")
-    sc = load_scenario(args.robot, config=args.config, overrides=_overrides(args, _DESIGN_FLAGS))
+    sc = load_scenario(args.robot, config=args.config, overrides=_overrides(args, _design_flags()))
     console.print(f"[bold]ctpdc design[/bold] {sc.robot.name} (n = {sc.robot.n}) from {sc.config.source}")
     bounds, design = run_design(sc, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args))
     console.print(f"sector bounds: {len(bounds.names)} scheduled entries, margin {bounds.margin:g}, "
@@ -280,14 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("robot", nargs="?", default=None, help="built-in name or URDF path (or give --config)")
     d.add_argument("--config", help="TOML scenario file or built-in config name")
     d.add_argument("--out", default="design.json", help="design file to write (default design.json)")
-    d.add_argument("--formulation", choices=["auto", "paper", "vertex", "cube"])
-    d.add_argument("--inertia", choices=["descriptor", "ignore"], help="descriptor: certificate includes M(q)")
-    d.add_argument("--mass", choices=["auto", "polytope", "ball"],
-                   help="descriptor model of M(q): boxed entries (needs PD vertices), norm ball (any arm), auto")
-    d.add_argument("--alpha", type=float, help="decay rate [1/s]")
-    d.add_argument("--mu", type=float, help="input bound |u| <= mu on the ellipsoid through e0")
-    d.add_argument("--objective", choices=["feasibility", "min_mu", "max_alpha"])
-    d.add_argument("--solver", choices=["CLARABEL", "SCS"])
+    _add_option_flags(d)
     d.add_argument("--samples", type=int, help="bounds samples")
     d.add_argument("--seed", type=int, help="bounds seed")
     d.add_argument("--margin", type=float, help="bounds safety margin (fraction of span)")

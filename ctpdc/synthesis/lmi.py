@@ -1,11 +1,24 @@
 """LMI builders of the synthesis stage (shared/DESIGN.md §6, §7).
 
-The LMIs are assembled directly in the conic standard form shared by Clarabel
-and SCS (A x + s = b, s in a product of PSD cones) with sparse numpy
-arithmetic, without a modelling layer: a batch of N same-shaped LMIs (the 2^p
-vertices, the 3^p classes) is one vectorized expression, and no Python loop
-runs over vertices or vertex pairs. :meth:`LMIProblem.to_cvxpy` gives the same
-problem as a cvxpy problem, to inspect it or to try another solver.
+:func:`build_problem` reads the :class:`~ctpdc.synthesis.DesignOptions` it needs and
+dispatches to one short function per formulation (:func:`_paper`, :func:`_vertex`,
+:func:`_cube`) that poses the decay LMIs; the pieces they share are small functions of
+the build state :class:`_Builder`: the descriptor block (:func:`_descriptor_lmi`), the
+mass ball's Petersen LMI (:func:`_petersen`), the multiplier bound, the input bound
+(:func:`_input_bound`) and the normalization.
+
+Why the hand-written affine algebra :class:`_Aff` and not cvxpy expressions: the LMIs
+are assembled directly in the conic standard form shared by Clarabel and SCS
+(A x + s = b, s in a product of PSD cones) with sparse numpy arithmetic, and a batch of
+N same-shaped LMIs (the 2^p vertices, the 3^p classes, the vertex × mass-vertex pairs)
+is one vectorized expression: no Python loop runs over vertices or vertex pairs. cvxpy
+has no batched PSD constraint, so the same problem is one Python-level constraint per
+LMI and cvxpy's canonicalization then walks each of them. Measured by
+``python benchmarks/synthesis.py --rr-only`` on the RR vertex problem (257 LMIs): this
+builder 2-6 ms, the same problem through cvxpy (:meth:`LMIProblem.to_cvxpy`) 1.5-1.8 s
+of compilation, against a 0.1-0.2 s solve; the gap grows with 2^p.
+:meth:`LMIProblem.to_cvxpy` still gives the problem as a cvxpy problem, to inspect it
+or to try another solver.
 
 Every problem is posed in scaled coordinates (see :class:`Scaling`):
 ē = T ẽ, u = S_u ũ, the second block row of the (descriptor) error equation

@@ -88,9 +88,13 @@ class Real:
 
     @property
     def what(self) -> str:
+        unit = f" [{self.unit}]" if self.unit else ""
+        if self.lo is not None and self.hi is not None:
+            return (f"a finite number in {'(' if self.strict_lo else '['}{self.lo:g}, {self.hi:g}"
+                    f"{')' if self.strict_hi else ']'}{unit}")
         lo = "" if self.lo is None else f" > {self.lo:g}" if self.strict_lo else f" >= {self.lo:g}"
         hi = "" if self.hi is None else f" < {self.hi:g}" if self.strict_hi else f" <= {self.hi:g}"
-        return "a finite number" + lo + hi + (f" [{self.unit}]" if self.unit else "")
+        return "a finite number" + lo + hi + unit
 
     def __call__(self, v) -> float:
         x = _number(v, self.what, self.example)
@@ -274,7 +278,7 @@ class DesignOptions:
         "descriptor model of M(q): 'polytope' (boxed entries; needs PD vertices), 'ball' (norm ball, any arm), "
         "'auto' (the polytope when its vertices are PD)"))
     alpha: float = option(0.5, Real(0, unit="1/s", example="0.5"), unit="1/s", flag=True, doc=(
-        "decay rate: V̇ <= -2 alpha V; for objective 'max_alpha' the starting guess"))
+        "decay rate: dV/dt <= -2 alpha V; for objective 'max_alpha' the starting guess"))
     mu: float | None = option(None, Maybe(Real(0, strict_lo=True, unit="N·m", example="200.0")), unit="N·m",
                               flag=True, doc="input bound |u| <= mu on the ellipsoid through e0; None: no bound")
     e0: tuple | None = option(None, Maybe(Vector(example="[-1.0, -1.2121, -2.7268, -2.2272]")),
@@ -314,11 +318,11 @@ class DesignOptions:
         if self._initial_error_given():
             return
         if self.mu is not None:
-            raise OptionError("mu", "an input bound needs the initial error e0 (the bound holds on the "
-                              "ellipsoid through e0, paper eq. 17)", hint="give e0, or remove mu")
+            raise OptionError("mu", "an input bound needs the initial error e0: the bound holds on the "
+                              "ellipsoid through e0 (paper eq. 17)", hint="give e0, or remove mu")
         if self.objective == "min_mu":
-            raise OptionError("objective", "'min_mu' needs the initial error e0 (the input bound holds on "
-                              "the ellipsoid through e0)", hint="give e0")
+            raise OptionError("objective", "'min_mu' needs the initial error e0: the input bound holds on "
+                              "the ellipsoid through e0", hint="give e0")
 
     def _initial_error_given(self) -> bool:
         """Whether the rules needing e0 are met (a config may give the initial state instead)."""

@@ -1,5 +1,16 @@
 """``ctpdc.design``: convex model → LMIs → solve → unscale → numpy check → region of attraction.
 
+Options: ``design(robot, *, options=None, domain, bounds, model, mass_model, desired_range,
+quiet, **changes)``. The options of a design are one :class:`~ctpdc.synthesis.DesignOptions`
+(every field's meaning, default, unit and check written once there); ``changes`` are any of
+its fields as keywords, overriding ``options`` (``design(robot, alpha=0.8, mu=200.0, e0=e0)``
+keeps working). They are not a pass-through: :meth:`DesignOptions.build` turns them into the
+options object at once and an unknown name is an :class:`~ctpdc.synthesis.OptionError`
+listing the valid ones; ``inspect.signature(design)`` lists every option with its default.
+Listing the fields again as explicit keywords here would describe each option twice, and a
+new option would have to be added to this signature too. The other parameters are the
+design's data (robot, domain, precomputed bounds and models), not options.
+
 Automatic formulation (``formulation="auto"``): ``vertex`` when the number of
 vertex LMIs 2^(p + r) is at most 1024 (p scheduled parameters of A, r of M(q)
 for the descriptor form; r = 0 otherwise), else ``cube``. ``paper`` is never
