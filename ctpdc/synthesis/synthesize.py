@@ -186,19 +186,7 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
         if robot is None:
             raise InputError("design: give a robot or a domain")
         domain = Domain.from_robot(robot)
-    bounds_info = {}
-    if model is None:
-        if bounds is None:
-            if robot is None:
-                raise InputError("design: give a robot, bounds= or model=")
-            bounds = _sector_bounds(robot, domain, opts.samples, opts.seed)
-            bounds_info["source"] = "ctpdc.sector_bounds"
-        else:
-            bounds_info["source"] = "bounds given"
-        model = bounds.convex_model()
-        bounds_info.update(_small_dict(bounds))
-    else:
-        bounds_info["source"] = "model given"
+    model, bounds_info = _convex_model(robot, domain, bounds, model, opts)
     if model.n != domain.n:
         raise InputError(f"design: the model has n = {model.n} joints but the domain {domain.n}")
     mm, mass_info = None, None
@@ -275,6 +263,22 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
 
 #: The region of attraction of a design without a certificate.
 _NO_ROA = {"level": None, "e0_inside": None, "e0_level": None, "source": "no certificate"}
+
+
+def _convex_model(robot, domain, bounds, model, opts: DesignOptions):
+    """(ConvexModel, bounds_info): the given model, or the given bounds' model, or sector bounds computed here."""
+    if model is not None:
+        return model, {"source": "model given"}
+    info = {}
+    if bounds is None:
+        if robot is None:
+            raise InputError("design: give a robot, bounds= or model=")
+        bounds = _sector_bounds(robot, domain, opts.samples, opts.seed)
+        info["source"] = "ctpdc.sector_bounds"
+    else:
+        info["source"] = "bounds given"
+    info.update(_small_dict(bounds))
+    return bounds.convex_model(), info
 
 
 def _formulation(requested: str, q: int):
