@@ -1,6 +1,8 @@
 """Pipeline stage 4: LMI synthesis of the PDC outer loop (shared/DESIGN.md §6, §7).
 
 - :func:`design` runs bounds → convex model → LMIs → solve → numpy check → region of attraction;
+- :class:`DesignOptions` holds every option of a design (meaning, default, unit, check: once),
+  shared by :func:`design`, :func:`build_problem`, :mod:`ctpdc.config` and the CLI;
 - :func:`build_problem` / :func:`solve_problem` expose the LMI problem itself
   (:meth:`LMIProblem.to_cvxpy` for another solver);
 - :class:`Design` is the frozen result, saved with :meth:`Design.save` and read by :func:`load_design`.
