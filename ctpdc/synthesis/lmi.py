@@ -15,8 +15,9 @@ is one vectorized expression: no Python loop runs over vertices or vertex pairs.
 has no batched PSD constraint, so the same problem is one Python-level constraint per
 LMI and cvxpy's canonicalization then walks each of them. Measured by
 ``python benchmarks/synthesis.py --rr-only`` on the RR vertex problem (257 LMIs): this
-builder 2-6 ms, the same problem through cvxpy (:meth:`LMIProblem.to_cvxpy`) 1.5-1.8 s
-of compilation, against a 0.1-0.2 s solve; the gap grows with 2^p.
+builder 2 ms, the same problem through cvxpy (:meth:`LMIProblem.to_cvxpy`) 0.6-0.7 s of
+compilation, against a 0.07 s solve (a busy machine: 2-6 ms, 1.5-1.8 s); the gap grows
+with 2^p.
 :meth:`LMIProblem.to_cvxpy` still gives the problem as a cvxpy problem, to inspect it
 or to try another solver.
 
