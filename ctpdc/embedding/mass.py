@@ -33,7 +33,7 @@ from .family import MAX_VERTEX_PARAMETERS, AffineFamily
 from .domain import Domain
 from .reduction import find_reduction
 
-__all__ = ["MassPolytope", "MassModel", "mass_model", "MassBall", "mass_ball", "is_ball"]
+__all__ = ["MassPolytope", "MassModel", "mass_model", "MassBall", "mass_ball"]
 
 
 #: The search record of :func:`mass_model` a :class:`MassPolytope` may carry (all or none).
@@ -453,11 +453,6 @@ class MassBall:
                        validation_outside=int(d["validation_outside"]), **f)
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"MassBall: malformed record ({exc})") from None
-
-
-def is_ball(mm) -> bool:
-    """Whether a mass model is the norm-bounded ball: ``isinstance(mm, MassBall)``."""
-    return isinstance(mm, MassBall)
 
 
 def _mass_batch(robot, Q) -> np.ndarray:
