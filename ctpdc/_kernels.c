@@ -4,13 +4,12 @@
  * gathering their results, the two quadrature sums, the error estimate and the
  * identity residual took about 20 numpy/Python operations of 0.3-1 us. These two
  * functions do that arithmetic in C on the buffers Python already holds (buffer
- * protocol only, no numpy C API). ctpdc.factorization falls back to numpy when
+ * protocol only, no numpy C API). ctpdc.dynamics falls back to numpy when
  * this module is not built; tests compare both paths. verify uses the same module:
- * drive_sums and drive_rows run its loops of Pinocchio calls (the Python callables,
- * called from C on prebuilt argument tuples) and sum or copy each result as it comes,
- * so the loop costs the calls and nothing per iteration of the interpreter;
- * positive_definite, schur_definite and spd_solve do its small-matrix tests and solves,
- * where numpy's per-matrix LAPACK calls cost more in overhead than in arithmetic.
+ * theta_box gathers θ and its excursion beyond the box, and positive_definite,
+ * schur_definite and spd_solve do its small-matrix tests and solves, where numpy's
+ * per-matrix LAPACK calls cost more in overhead than in arithmetic. Arithmetic only:
+ * nothing here calls Python (the loops of Pinocchio calls are ctpdc.dynamics').
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -169,198 +168,6 @@ fail_x:
     PyBuffer_Release(&bb);
 fail_b:
     PyBuffer_Release(&tdb);
-    return res;
-}
-
-/* A flat C-contiguous float64 memoryview's data and length, or NULL with an exception. */
-static const double *record(PyObject *obj, Py_ssize_t *L, const char *what) {
-    if (!PyMemoryView_Check(obj)) {
-        PyErr_Format(PyExc_TypeError, "_kernels: %s must be a memoryview", what);
-        return NULL;
-    }
-    Py_buffer *v = PyMemoryView_GET_BUFFER(obj);
-    *L = v->len / (Py_ssize_t)sizeof(double);
-    if (*L <= 0 || v->len != *L * (Py_ssize_t)sizeof(double) || v->format == NULL || strcmp(v->format, "d") != 0 ||
-        !PyBuffer_IsContiguous(v, 'C')) {
-        PyErr_Format(PyExc_ValueError, "_kernels: %s must view contiguous float64 values", what);
-        return NULL;
-    }
-    return (const double *)v->buf;
-}
-
-/* The call list and the range [start, stop) of drive_sums / drive_rows, checked. */
-static int call_range(PyObject *calls, PyObject *start_obj, PyObject *stop_obj, Py_ssize_t *start,
-                      Py_ssize_t *stop) {
-    if (!PyList_Check(calls)) {
-        PyErr_SetString(PyExc_TypeError, "_kernels: calls must be a list of argument tuples");
-        return -1;
-    }
-    *start = PyLong_AsSsize_t(start_obj);
-    if (*start == -1 && PyErr_Occurred())
-        return -1;
-    *stop = PyLong_AsSsize_t(stop_obj);
-    if (*stop == -1 && PyErr_Occurred())
-        return -1;
-    if (*start < 0 || *stop < *start || *stop > PyList_GET_SIZE(calls)) {
-        PyErr_SetString(PyExc_ValueError, "_kernels: need 0 <= start <= stop <= len(calls)");
-        return -1;
-    }
-    return 0;
-}
-
-/* f(*calls[i]), its result dropped: 0, or -1 with an exception (f's own, or the list changed). */
-static int call_at(PyObject *f, PyObject *calls, Py_ssize_t i) {
-    if (i >= PyList_GET_SIZE(calls)) {
-        PyErr_SetString(PyExc_RuntimeError, "_kernels: the call list changed during the loop");
-        return -1;
-    }
-    PyObject *t = PyList_GET_ITEM(calls, i);
-    if (!PyTuple_Check(t)) {
-        PyErr_SetString(PyExc_TypeError, "_kernels: calls must be a list of argument tuples");
-        return -1;
-    }
-    Py_INCREF(t);
-    PyObject *r = PyObject_Call(f, t, NULL);
-    Py_DECREF(t);
-    if (r == NULL)
-        return -1;
-    Py_DECREF(r);
-    return 0;
-}
-
-/* drive_sums(f, calls, start, stop, a, b, w, out[, rows, x, s]): for i in range(start, stop),
- * call f(*calls[i]) and add its record to its state's sums: with j = i - start,
- * out[q, :L] += w[k] a, out[q, L:] += w[k] b for state q = j / m and node k = j % m.
- *
- * f: any callable (verify passes pinocchio.computeRNEADerivatives; its result is dropped);
- * calls: list of argument tuples; a, b: memoryviews of L float64 that each call rewrites (a
- * Data's dtau_dq, dtau_dv); w: (m,) float64; out: writable (S, 2L) float64, C order,
- * S * m >= stop - start. With rows, x, s: before each call, node k of state q is written
- * into row i of rows, rows[i] = (1 - s[k]) x[q, :c] + s[k] x[q, c:] (rows: writable (R, c)
- * float64, R >= stop, the rows that calls[i] views; x: (S, 2c); s: (m,)), so the node states
- * are formed next to their call. The loop of Python calls without the interpreter's own
- * per-iteration work; an exception raised by f stops it and propagates. */
-static PyObject *drive_sums(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if ((nargs != 8 && nargs != 11) || !PyCallable_Check(args[0])) {
-        PyErr_SetString(PyExc_TypeError, "drive_sums(f, calls, start, stop, a, b, w, out[, rows, x, s])");
-        return NULL;
-    }
-    Py_ssize_t start, stop, L, Lb;
-    if (call_range(args[1], args[2], args[3], &start, &stop) < 0)
-        return NULL;
-    const double *a = record(args[4], &L, "a"), *b = a == NULL ? NULL : record(args[5], &Lb, "b");
-    if (b == NULL)
-        return NULL;
-    if (Lb != L) {
-        PyErr_SetString(PyExc_ValueError, "drive_sums: a and b must have the same length");
-        return NULL;
-    }
-    Py_buffer wb, ob;
-    const double *w = doubles(args[6], &wb, -1, 0, "w");
-    if (w == NULL)
-        return NULL;
-    Py_ssize_t m = wb.len / (Py_ssize_t)sizeof(double);
-    double *out = (double *)doubles(args[7], &ob, -1, 1, "out");
-    if (out == NULL) {
-        PyBuffer_Release(&wb);
-        return NULL;
-    }
-    PyObject *res = NULL;
-    Py_buffer rb, xb, sb;
-    int nodes = 0; /* node buffers held */
-    Py_ssize_t S = ob.len / (Py_ssize_t)sizeof(double) / (2 * L), c = 0;
-    if (m <= 0 || ob.len != S * 2 * L * (Py_ssize_t)sizeof(double) || (stop - start) > S * m) {
-        PyErr_SetString(PyExc_ValueError, "drive_sums: out must be (S, 2L) with S * len(w) >= stop - start");
-        goto done;
-    }
-    double *rows = NULL;
-    const double *x = NULL, *sk = NULL;
-    if (nargs == 11) {
-        rows = (double *)doubles(args[8], &rb, -1, 1, "rows");
-        if (rows == NULL)
-            goto done;
-        nodes = 1;
-        x = doubles(args[9], &xb, -1, 0, "x");
-        if (x == NULL)
-            goto done;
-        nodes = 2;
-        sk = doubles(args[10], &sb, m, 0, "s (len(w) values)");
-        if (sk == NULL)
-            goto done;
-        nodes = 3;
-        Py_ssize_t xn = xb.len / (Py_ssize_t)sizeof(double);
-        c = (S > 0 && xn % (2 * S) == 0) ? xn / (2 * S) : 0;
-        if (c <= 0 || rb.ndim != 2 || rb.shape[1] != c || rb.shape[0] < stop) {
-            PyErr_SetString(PyExc_ValueError, "drive_sums: rows must be (R, c) with R >= stop, x (S, 2c)");
-            goto done;
-        }
-    }
-    PyObject *f = args[0], *calls = args[1];
-    for (Py_ssize_t i = start; i < stop; i++) {
-        if (rows != NULL) {
-            const Py_ssize_t q = (i - start) / m, k = (i - start) % m;
-            const double s1 = sk[k], s0 = 1.0 - s1, *x0 = x + q * 2 * c, *x1 = x0 + c;
-            double *row = rows + i * c;
-            for (Py_ssize_t t = 0; t < c; t++)
-                row[t] = s0 * x0[t] + s1 * x1[t];
-        }
-        if (call_at(f, calls, i) < 0)
-            goto done;
-        Py_ssize_t j = i - start;
-        double wk = w[j % m], *o = out + (j / m) * 2 * L;
-        for (Py_ssize_t t = 0; t < L; t++) {
-            o[t] += wk * a[t];
-            o[L + t] += wk * b[t];
-        }
-    }
-    res = Py_None;
-    Py_INCREF(res);
-done:
-    if (nodes > 2)
-        PyBuffer_Release(&sb);
-    if (nodes > 1)
-        PyBuffer_Release(&xb);
-    if (nodes > 0)
-        PyBuffer_Release(&rb);
-    PyBuffer_Release(&wb);
-    PyBuffer_Release(&ob);
-    return res;
-}
-
-/* drive_rows(f, calls, start, stop, src, out): for i in range(start, stop), call f(*calls[i])
- * and copy the L float64 of the memoryview src (which the call rewrites, e.g. a Data's M) to
- * row i - start of out: writable (S, L) float64, C order, S >= stop - start. */
-static PyObject *drive_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 6 || !PyCallable_Check(args[0])) {
-        PyErr_SetString(PyExc_TypeError, "drive_rows(f, calls, start, stop, src, out)");
-        return NULL;
-    }
-    Py_ssize_t start, stop, L;
-    if (call_range(args[1], args[2], args[3], &start, &stop) < 0)
-        return NULL;
-    const double *src = record(args[4], &L, "src");
-    if (src == NULL)
-        return NULL;
-    Py_buffer ob;
-    double *out = (double *)doubles(args[5], &ob, -1, 1, "out");
-    if (out == NULL)
-        return NULL;
-    PyObject *res = NULL;
-    Py_ssize_t S = ob.len / (Py_ssize_t)sizeof(double) / L;
-    if (ob.len != S * L * (Py_ssize_t)sizeof(double) || (stop - start) > S) {
-        PyErr_SetString(PyExc_ValueError, "drive_rows: out must be (S, L) with S >= stop - start");
-        goto done;
-    }
-    PyObject *f = args[0], *calls = args[1];
-    for (Py_ssize_t i = start; i < stop; i++) {
-        if (call_at(f, calls, i) < 0)
-            goto done;
-        memcpy(out + (i - start) * L, src, (size_t)L * sizeof(double));
-    }
-    res = Py_None;
-    Py_INCREF(res);
-done:
-    PyBuffer_Release(&ob);
     return res;
 }
 
@@ -805,10 +612,6 @@ done:
 static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
-    {"drive_sums", (PyCFunction)(void (*)(void))drive_sums, METH_FASTCALL,
-     "drive_sums(f, calls, start, stop, a, b, w, out[, rows, x, s]): f(*calls[i]) for i in [start, stop), each record accumulated"},
-    {"drive_rows", (PyCFunction)(void (*)(void))drive_rows, METH_FASTCALL,
-     "drive_rows(f, calls, start, stop, src, out): f(*calls[i]) for i in [start, stop), src copied to out[i - start]"},
     {"theta_box", (PyCFunction)(void (*)(void))theta_box, METH_FASTCALL,
      "theta_box(NN, idx, scale, c, lo, hi, inv_span, theta, excess): theta = NN[:, idx] * scale + c and its box excursion"},
     {"positive_definite", (PyCFunction)(void (*)(void))positive_definite, METH_FASTCALL,

@@ -32,10 +32,10 @@ from ``numpy.random.default_rng([seed, c])``, so results do not depend on
 chosen once per run on pilot states (random and extreme segments of Ω) by
 comparing m and 2m nodes; the adversarial worst state is re-evaluated with
 the adaptive :func:`ctpdc.factorize`. Per state the work is m calls of
-Pinocchio's RNEA derivatives and one crba, driven from C (:mod:`ctpdc._kernels`)
-on one Data; everything else is batched over the chunk (numpy, BLAS, and C kernels
-for θ, the solves M X = K and the definiteness tests), in work arrays kept across
-chunks. The worst values, violation counts and smallest rates of a chunk come from
+Pinocchio's RNEA derivatives and one crba, made by the dynamics core
+(:meth:`ctpdc.dynamics.Dynamics.factors`, which also chooses m: :func:`choose_nodes`);
+everything else is batched over the chunk (numpy, BLAS, and C kernels for θ, the
+solves M X = K and the definiteness tests), in work arrays kept across chunks. The worst values, violation counts and smallest rates of a chunk come from
 batched Cholesky tests (λ_max(S) < t exactly when t·I − S factorizes;
 :mod:`ctpdc._spectra`), with eigenvalues computed only at the states those
 tests cannot place below the running maximum; they are exact to rounding.
@@ -49,15 +49,19 @@ import time
 import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass
-from itertools import chain
 
 import numpy as np
-import pinocchio as pin
 
 from ._spectra import Dense, LowRank, largest, positive_definite
+from .dynamics import Factors, choose_nodes, dynamics_of
 from .errors import InputError
-from .factorization import _flat_view, _integrator, _kernels, factorize_batch, gauss_legendre
+from .factorization import factorize_batch
 from .parallel import cpu_count, parallel_map, worker_robot
+
+try:  # θ's gather, the solves M X = K (arithmetic on numpy buffers, ctpdc/_kernels.c)
+    from . import _kernels
+except ImportError:  # pragma: no cover - built without a C compiler: numpy
+    _kernels = None
 
 __all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "StateValues", "verify", "evaluate",
            "choose_nodes"]
@@ -74,21 +78,10 @@ BATCH = 8000
 KEEP = 8
 #: Starts of the adversarial search.
 ADVERSARIAL_STARTS = 8
-#: Relative tolerance of the pilot comparison of m and 2m Gauss–Legendre nodes.
-NODE_TOL = 1e-10
-#: Node counts tried by :func:`choose_nodes`, in order.
-NODE_LADDER = (4, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48, 56, 64, 80, 96, 112, 128, 160, 192, 256)
-#: Largest rows (state × node) of derivative buffers held at once.
-_BLOCK_ROWS = 40000
 #: Relative difference up to which the model's M̃ and constant entries are taken for the true ones.
 _SAME_LOOP = 1e-14
 #: From this many joints on, verify's Cholesky tests use the loops' low-rank structure (n×n).
 _LOWRANK_N = 3
-#: Data objects per robot that verify's loops cycle through (one call per Data per round).
-_POOL = 16
-#: Without ctpdc._kernels: from this many joints on, one Data with copies after each call beats
-#: the pool (measured: rr 0.87 vs 0.80 of the bare calls, ur5 0.84 both, panda 0.86 vs 0.83).
-_ONE_DATA_N = 6
 
 
 # ---------------------------------------------------------------- results
@@ -418,12 +411,8 @@ class _Kernel:
             self.M_const = np.asarray(self.mass_model.M_const, float).reshape(n, n)
             self.H = np.asarray(self.mass_model.H, float).reshape(-1, n, n)
             self.H_pinv = np.linalg.pinv(self.H.reshape(len(self.H), -1))
-        self.damping = np.array(robot.damping, float) if np.any(robot.damping != 0) else None
         self.nodes = None  # set by verify / evaluate
         self._token = uuid.uuid4().hex  # the same in every pickled copy (see _resident)
-        iu = np.triu_indices(n, 1)
-        self._triangles = (iu[0] * n + iu[1], iu[1] * n + iu[0])  # flat (i, j) above and (j, i) below
-        self._one_data = robot.n >= _ONE_DATA_N
 
     def _sparse_maps(self, model):
         """Gather forms of θ = L z + c (L with one nonzero per row) and of A(θ)'s lower block (each
@@ -577,199 +566,16 @@ class _Kernel:
     # -- Pinocchio part: N1, N2 by fixed-node Gauss–Legendre, and M ------
     def dynamics(self, robot, Q, V, Qd, Vd, stacked: bool = False):
         """(N1, N2, M), each (B, n, n), for states (B, n); with ``stacked``, (N, M): N (B, 2, n, n)
-        holding N1 = N[:, 0] and N2 = N[:, 1] (damping included).
-
-        Per state: ``nodes`` calls of computeRNEADerivatives and one crba. The node states
-        are written into a kept buffer whose row views, built once (:meth:`_calls`,
-        :meth:`_rows`), go to Pinocchio. With :mod:`ctpdc._kernels` the calls are driven from
-        C on one Data (``drive_sums`` writes each node state into its row just before the call
-        and adds the derivative record to its state's sums, ``drive_rows`` copies each M out),
-        so the loop costs the calls and nothing per iteration of Python. Without the module, below ``_ONE_DATA_N`` joints each call of a
-        round has its own Data and the round's results are gathered with one ``bytes.join``
-        of flat memoryviews of Pinocchio's own buffers; from ``_ONE_DATA_N`` on one Data is
-        used for the derivative calls, each result copied out through a memoryview. The
-        symmetrization of M is batched.
-        """
-        m = self.nodes
+        holding N1 = N[:, 0] and N2 = N[:, 1] (damping included). The dynamics core's fixed
+        ``nodes``-point rule (:meth:`ctpdc.dynamics.Dynamics.factors`), written into this
+        kernel's work arrays (:meth:`reusing`)."""
         B, n = Q.shape
-        nn = n * n
-        s, w = gauss_legendre(m)
-        pool = self._pool(robot)
-        if pool is None:  # pragma: no cover - buffers not viewable: plain copies
-            return self._dynamics_copy(robot, Q, V, Qd, Vd)
-        datas, vqv, vm, tq, tm = pool
-        N = self._empty("N", (B, 2, n, n))
-        M = self._empty("M", (B, nn))
-        per = max(1, min(B, _BLOCK_ROWS // m))
-        if _kernels is not None:
-            SB, calls = self._calls(robot, per * m, 2 * n)
-            QB, qcalls = self._calls(robot, per, n)
-            rnea_d, crba = pin.computeRNEADerivatives, pin.crba
-        else:
-            SB, rounds = self._rows(robot, per * m, 2 * n)
-            QB, qrounds = self._rows(robot, per, n)
-        for b0 in range(0, B, per):
-            b1 = min(B, b0 + per)
-            nb = b1 - b0
-            rows = nb * m
-            QB[:nb] = Q[b0:b1]
-            if _kernels is not None:  # the node states are formed by drive_sums, next to their calls
-                x = self._empty("x", (nb, 4 * n))
-                x[:, :n], x[:, n:2 * n], x[:, 2 * n:3 * n], x[:, 3 * n:] = Q[b0:b1], V[b0:b1], Qd[b0:b1], Vd[b0:b1]
-                blk = N[b0:b1]
-                blk[...] = 0.0
-                _kernels.drive_sums(rnea_d, calls, 0, rows, vqv[0], vqv[1], w, blk.reshape(nb, 2 * nn), SB, x, s)
-                if tq:
-                    blk[...] = np.swapaxes(blk, 2, 3).copy()
-                _kernels.drive_rows(crba, qcalls, 0, nb, vm[0], M[b0:b1])
-            else:  # node k of state b: (1 − s_k) x_b + s_k x_d,b
-                states = SB[:rows].reshape(nb, m, 2 * n)
-                x = self._empty("x", (nb, 2 * n))
-                x[:, :n], x[:, n:] = Q[b0:b1], V[b0:b1]
-                np.multiply((1.0 - s)[None, :, None], x[:, None, :], out=states)
-                x[:, :n], x[:, n:] = Qd[b0:b1], Vd[b0:b1]
-                states += np.multiply(s[None, :, None], x[:, None, :], out=self._empty("nodes", states.shape))
-                N[b0:b1], M[b0:b1] = self._loop_python(robot, pool, w, rounds, qrounds, nb)
-        up, lo = self._triangles  # crba fills the upper triangle (the lower one, read column-major): mirror it
-        if tm:
-            M[:, up] = M[:, lo]
-        else:
-            M[:, lo] = M[:, up]
-        M = M.reshape(B, n, n)
-        if self.damping is not None:  # on N2's diagonal
-            N.reshape(B, 2 * nn)[:, nn::n + 1] += self.damping
-        return (N, M) if stacked else (N[:, 0], N[:, 1], M)
-
-    def _loop_python(self, robot, pool, w, rounds, qrounds, nb):
-        """One block of :meth:`dynamics` without ctpdc._kernels, its node states already in the
-        rows that ``rounds`` views: (N (nb, 2, n, n), M (nb, n²))."""
-        datas, vqv, vm, tq, _ = pool
-        n, m = robot.n, len(w)
-        nn, rows, K = n * n, nb * m, len(datas)
-        model, zero = robot.model, np.zeros(n)
-        rnea_d, crba, join = pin.computeRNEADerivatives, pin.crba, b"".join
-        full, rest = divmod(rows, K)
-        if self._one_data:
-            data, sq, sv = datas[0], vqv[0], vqv[1]
-            buf = np.empty(rows * 2 * nn)
-            mb = memoryview(buf)
-            o = 0
-            for _, qk, vk in chain(chain.from_iterable(rounds[:full]), rounds[full][:rest] if rest else ()):
-                rnea_d(model, data, qk, vk, zero)
-                mb[o:o + nn] = sq
-                o += nn
-                mb[o:o + nn] = sv
-                o += nn
-        else:
-            parts = []
-            for rnd in rounds[:full]:
-                for data, qk, vk in rnd:
-                    rnea_d(model, data, qk, vk, zero)
-                parts.append(join(vqv))
-            if rest:
-                for data, qk, vk in rounds[full][:rest]:
-                    rnea_d(model, data, qk, vk, zero)
-                parts.append(join(vqv[:2 * rest]))
-            buf = np.frombuffer(join(parts))
-        blk = np.matmul(w, buf.reshape(nb, m, 2 * nn)).reshape(nb, 2, n, n)
-        if tq:
-            blk = np.swapaxes(blk, 2, 3)
-        Mparts = []
-        full, rest = divmod(nb, K)
-        for rnd in qrounds[:full]:
-            for data, qk, _ in rnd:
-                crba(model, data, qk)
-            Mparts.append(join(vm))
-        if rest:
-            for data, qk, _ in qrounds[full][:rest]:
-                crba(model, data, qk)
-            Mparts.append(join(vm[:rest]))
-        return blk, np.frombuffer(join(Mparts)).reshape(nb, nn)
-
-    def _dynamics_copy(self, robot, Q, V, Qd, Vd):  # pragma: no cover - fallback
-        m = self.nodes
-        B, n = Q.shape
-        s, w = gauss_legendre(m)
-        data = robot.model.createData()
-        zero = np.zeros(n)
-        N = np.zeros((B, 2, n, n))
-        M = np.empty((B, n, n))
-        for b in range(B):
-            for k in range(m):
-                pin.computeRNEADerivatives(robot.model, data, Q[b] + s[k] * (Qd[b] - Q[b]),
-                                           V[b] + s[k] * (Vd[b] - V[b]), zero)
-                N[b, 0] += w[k] * data.dtau_dq
-                N[b, 1] += w[k] * data.dtau_dv
-            M[b] = pin.crba(robot.model, data, Q[b])
-        M = np.triu(M) + np.swapaxes(np.triu(M, 1), 1, 2)
-        N2 = N[:, 1] + np.diag(self.damping) if self.damping is not None else N[:, 1]
-        return N[:, 0], N2, M
-
-    def _pool(self, robot):
-        """``_POOL`` Data objects per robot object (one with ctpdc._kernels, whose drivers use
-        one), kept (not pickled) across calls, with flat memoryviews of their buffers: (datas,
-        [dtau_dq₀, dtau_dv₀, dtau_dq₁, …], [M₀, M₁, …], dtau stored transposed?, M stored
-        transposed?), or None if not viewable."""
-        cache = self.__dict__.setdefault("_pools", {})
-        got = cache.get(id(robot))
-        if got is None or got[0] is not robot:
-            datas, vqv, vm, flags = [], [], [], set()
-            for _ in range(1 if _kernels is not None else _POOL):
-                d = robot.model.createData()
-                srcs = [_flat_view(x) for x in (d.dtau_dq, d.dtau_dv, d.M)]
-                if any(v is None for v, _ in srcs) or srcs[0][1] != srcs[1][1]:  # pragma: no cover
-                    cache[id(robot)] = got = (robot, None)
-                    break
-                datas.append(d)
-                vqv += (srcs[0][0], srcs[1][0])
-                vm.append(srcs[2][0])
-                flags.add((srcs[0][1], srcs[2][1]))
-            else:
-                (tq, tm), = flags
-                got = cache[id(robot)] = (robot, (datas, vqv, vm, tq, tm))
-        return got[1]
-
-    def _rows(self, robot, rows: int, width: int):
-        """A kept (≥ rows, width) buffer and its rows as Pinocchio's arguments, in rounds of
-        the pool's size: rounds[r] = [(Data, row[:n], row[n:]), …] (row[n:] empty for
-        width n), the i-th call of a round on the pool's i-th Data. Building views per call
-        costs more than the calls on small arms, so they are built once."""
-        cache = self.__dict__.setdefault("_row_buffers", {})
-        key = (id(robot), width)
-        got = cache.get(key)
-        if got is None or got[0] is not robot or len(got[1]) < rows:
-            n = robot.n
-            datas = self._pool(robot)[0]
-            K = len(datas)
-            cap = -(-max(rows, 1) // K) * K
-            buf = np.zeros((cap, width))
-            calls = [(datas[i % K], buf[i, :n], buf[i, n:]) for i in range(cap)]
-            got = cache[key] = (robot, buf, [calls[i:i + K] for i in range(0, cap, K)])
-        return got[1], got[2]
-
-    def _calls(self, robot, rows: int, width: int):
-        """A kept (≥ rows, width) buffer and, per row, the argument tuple of its Pinocchio call on
-        the pool's first Data: (model, Data, row[:n], row[n:], 0) for width 2n (the derivatives),
-        (model, Data, row) for width n (crba); built once, for ``ctpdc._kernels``' drivers."""
-        cache = self.__dict__.setdefault("_call_lists", {})
-        key = (id(robot), width)
-        got = cache.get(key)
-        if got is None or got[0] is not robot or len(got[1]) < rows:
-            n, model, data = robot.n, robot.model, self._pool(robot)[0][0]
-            buf = np.zeros((max(rows, 1), width))
-            zero = np.zeros(n)
-            if width == n:
-                calls = [(model, data, buf[i]) for i in range(len(buf))]
-            else:
-                calls = [(model, data, buf[i, :n], buf[i, n:], zero) for i in range(len(buf))]
-            got = cache[key] = (robot, buf, calls)
-        return got[1], got[2]
+        out = Factors(self._empty("N", (B, 2, n, n)), self._empty("M", (B, n, n)))
+        f = dynamics_of(robot).factors(Q, V, Qd, Vd, self.nodes, mass=True, out=out)
+        return (f.N, f.M) if stacked else (f.N1, f.N2, f.M)
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state.pop("_pools", None)
-        state.pop("_row_buffers", None)
-        state.pop("_call_lists", None)
         state.pop("_work_arrays", None)
         state.pop("_work", None)
         return state
@@ -950,54 +756,6 @@ def _solve(M: np.ndarray, K: np.ndarray, N1=None, N2=None, out=None) -> np.ndarr
     return np.linalg.inv(M) @ K
 
 
-# ---------------------------------------------------------------- node count
-def _pilot_states(domain, count: int, rng: np.random.Generator):
-    """Random states of Ω plus extreme segments (long |q_d − q|), all inside Ω."""
-    q, v, qd, vd = domain.sample(count, rng)
-    n = domain.n
-    k = max(8, count // 4)
-    signs = rng.integers(0, 2, (k, n)).astype(bool)
-    if domain.is_tube:
-        qd2 = rng.uniform(domain.qd_lower, domain.qd_upper, (k, n))
-        vd2 = rng.uniform(domain.vd_lower, domain.vd_upper, (k, n))
-        ql, qh, vl, vh = domain.state_box()
-        q2 = np.clip(np.where(signs, qd2 - domain.e_max, qd2 + domain.e_max), ql, qh)
-        v2 = np.clip(np.where(signs, vd2 - domain.edot_max, vd2 + domain.edot_max), vl, vh)
-    else:
-        lo, hi = domain.q_lower, domain.q_upper
-        q2, qd2 = np.where(signs, lo, hi), np.where(signs, hi, lo)
-        vs = rng.integers(0, 2, (k, n)).astype(bool)
-        v2 = np.where(vs, domain.v_lower, domain.v_upper)
-        vd2 = np.where(vs, domain.v_upper, domain.v_lower)
-    return (np.vstack([q, q2]), np.vstack([v, v2]), np.vstack([qd, qd2]), np.vstack([vd, vd2]))
-
-
-def _rule(robot, Q, V, Qd, Vd, m):
-    """(B, 2, n, n) Gauss–Legendre m-node N1, N2 (without damping) for states (B, n)."""
-    it = _integrator(robot)
-    return np.stack([it.rule(Q[b], V[b], Qd[b] - Q[b], Vd[b] - V[b], m) for b in range(Q.shape[0])])
-
-
-def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96,
-                 seed: int = 0) -> tuple[int, float]:
-    """The smallest node count m of :data:`NODE_LADDER` whose rule agrees with the 2m-node
-    rule to ``tol`` (relative to max |entry| + 1) on pilot states of Ω, including its
-    longest segments. Returns (m, estimate)."""
-    rng = np.random.default_rng([int(seed), 7919])
-    Q, V, Qd, Vd = _pilot_states(domain, pilot, rng)
-    prev_m, prev = None, None
-    for m in NODE_LADDER:
-        a = prev if prev_m == m else _rule(robot, Q, V, Qd, Vd, m)
-        b = _rule(robot, Q, V, Qd, Vd, 2 * m)
-        scale = np.abs(b).reshape(len(Q), -1).max(axis=1) + 1.0
-        est = float((np.abs(a - b).reshape(len(Q), -1).max(axis=1) / scale).max())
-        if est <= tol:
-            return m, est
-        prev_m, prev = 2 * m, b
-    raise InputError(f"verify: no Gauss–Legendre rule up to {2 * NODE_LADDER[-1]} nodes reaches {tol:g} "
-                     "over the domain; shrink the domain (its segments are too long)")
-
-
 # ---------------------------------------------------------------- public API
 def evaluate(design, robot, q, v, q_d, v_d, *, nodes: int | None = None) -> StateValues:
     """λ_max of the four checks at given states (B, n) (or one state (n,)).
@@ -1021,15 +779,14 @@ def evaluate(design, robot, q, v, q_d, v_d, *, nodes: int | None = None) -> Stat
     return k.values(N1, N2, M)
 
 
-#: Per thread of a worker: the kernel copy whose Pinocchio Data, call lists and work arrays are warm.
+#: Per thread of a worker: the kernel copy whose work arrays are warm.
 _RESIDENT = threading.local()
 
 
 def _resident(kernel: _Kernel) -> _Kernel:
     """In a worker, the first copy of this kernel that reached the thread: every task
-    arrives with its own unpickled copy, whose caches (:meth:`_Kernel._pool`, :meth:`_Kernel._calls`,
-    the work arrays of :meth:`_Kernel.reusing`) would be built again, about 10 ms per task on
-    rr. One kernel is kept per thread, until another one arrives. Inline (not pickled) kernels
+    arrives with its own unpickled copy, whose work arrays (:meth:`_Kernel.reusing`) would be
+    allocated again (the Pinocchio work space is the robot's, :func:`ctpdc.dynamics.dynamics_of`). One kernel is kept per thread, until another one arrives. Inline (not pickled) kernels
     are used as they are, so nothing outlives verify in the caller's process."""
     if not kernel.__dict__.get("_copy"):
         return kernel

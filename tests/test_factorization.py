@@ -155,8 +155,8 @@ def test_results_do_not_share_the_work_space(robots, name):
 @pytest.mark.parametrize("name", ["rr", "ur5", "panda"])
 def test_first_pass_uses_the_documented_node_counts(robots, name):
     """The hot path takes the first count from the inputs as lists (_nodes_for); it must
-    agree with initial_nodes on the arrays, and the later counts with _next_nodes."""
-    from ctpdc.factorization import _next_nodes, initial_nodes
+    agree with initial_nodes on the arrays, and the later counts with next_nodes."""
+    from ctpdc.dynamics import initial_nodes, next_nodes
     robot = robots[name]
     rng = np.random.default_rng(5)
     q, v = robot.random_states(30, rng)
@@ -165,9 +165,9 @@ def test_first_pass_uses_the_documented_node_counts(robots, name):
     for i in range(30):
         f = ctpdc.factorize(robot, q[i], v[i], qd[i], vd[i])
         m = initial_nodes(qd[i] - q[i])
-        counts = [m, _next_nodes(m)]
+        counts = [m, next_nodes(m)]
         while counts[-1] < f.nodes:
-            counts.append(_next_nodes(counts[-1]))
+            counts.append(next_nodes(counts[-1]))
         assert counts[-1] == f.nodes and f.evaluations == sum(counts), (i, counts, f.nodes, f.evaluations)
         first_pass += len(counts) == 2
     assert first_pass >= 15  # the common case is the one-pass path

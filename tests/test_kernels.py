@@ -1,4 +1,4 @@
-"""ctpdc._kernels (factorize's hot path in C) against the numpy path it replaces."""
+"""ctpdc._kernels (arithmetic only: factorize's sums, verify's θ gather, solves and tests) against numpy."""
 
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import ctpdc
-import ctpdc.factorization as fz
+import ctpdc.dynamics as fz
 
 kern = pytest.importorskip("ctpdc._kernels", reason="ctpdc was built without a C compiler")
 
@@ -104,36 +104,6 @@ def test_kernel_arguments_are_checked():
         kern.residual(np.zeros(8), np.zeros(4), np.zeros(2), np.zeros(2), np.zeros(2).tobytes())
 
 
-@pytest.mark.parametrize("name", ["rr", "finger_edu", "ur5", "panda"])
-def test_verify_driven_loop_equals_the_python_loops(robots, name):
-    """verify drives its Pinocchio calls from C (drive_sums, drive_rows) on one Data; the
-    Python loops used without the module (a pool of Datas below 6 joints, one Data with
-    copies from 6 on) give the same N1, N2 and M (damped Panda included), on 2 blocks."""
-    import ctpdc.verification as ver
-    from ctpdc.embedding import Domain
-    robot = robots[name]
-    dom = Domain.from_robot(robot)
-    k = ver._Kernel(SimpleDesign(robot, dom), robot)
-    k.nodes = 8
-    q, v, qd, vd = dom.sample(37, np.random.default_rng(9))
-    saved_rows, saved = ver._BLOCK_ROWS, ver._kernels
-    try:
-        ver._BLOCK_ROWS = 8 * 20  # blocks of 20 states: the second one is partial
-        a = k.dynamics(robot, q, v, qd, vd)
-        ver._kernels = None
-        k = ver._Kernel(SimpleDesign(robot, dom), robot)  # a fresh one builds the full Data pool
-        k.nodes = 8
-        b = k.dynamics(robot, q, v, qd, vd)
-        assert len(k._pool(robot)[0]) == ver._POOL
-    finally:
-        ver._BLOCK_ROWS, ver._kernels = saved_rows, saved
-    assert k._one_data == (robot.n >= 6)
-    for x, y in zip(a, b):
-        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12 * (1 + np.abs(y).max()))
-    M = np.stack([robot.mass_matrix(x) for x in q])
-    np.testing.assert_allclose(a[2], M, rtol=0, atol=1e-12 * np.abs(M).max())
-
-
 def SimpleDesign(robot, dom):
     """The least a _Kernel needs: P = I, a zero affine gain over a one-entry model."""
     from types import SimpleNamespace
@@ -144,80 +114,6 @@ def SimpleDesign(robot, dom):
                                      constants=np.zeros((2, n, n)))
     return SimpleNamespace(P=np.eye(2 * n), alpha=0.5, gain_kind="affine", F=np.zeros((2, n, 2 * n)),
                            model=model, domain=dom, inertia="ignore")
-
-
-def test_drivers_call_each_tuple_and_sum_or_copy_its_record():
-    """drive_sums / drive_rows call f(*calls[i]) for i in [start, stop) in order; after each
-    call the record f wrote is added with its node's weight to its state's row, or copied."""
-    L, m = 4, 3
-    rng = np.random.default_rng(2)
-    a, b, w = np.zeros(L), np.zeros(L), rng.standard_normal(m)
-    recs = rng.standard_normal((11, 2, L))
-    seen = []
-
-    def f(i, tag=None):
-        seen.append(i)
-        a[:], b[:] = recs[i]
-        return (a, b)
-
-    calls = [(i,) for i in range(len(recs))]
-    out = np.zeros((3, 2 * L))
-    kern.drive_sums(f, calls, 2, 10, memoryview(a), memoryview(b), w, out)  # 8 records: states 0, 1, 2
-    assert seen == list(range(2, 10))
-    want = np.zeros((3, 2 * L))
-    for j, i in enumerate(range(2, 10)):
-        want[j // m] += w[j % m] * recs[i].reshape(-1)
-    np.testing.assert_allclose(out, want, rtol=1e-15, atol=1e-15)
-    # with rows, x, s: node k of state q is written into rows[i] just before call i
-    c, S = 3, 3
-    nodes = np.full((12, c), np.nan)
-    x = rng.standard_normal((S, 2 * c))
-    s = rng.uniform(0, 1, m)
-    got_rows = {}
-
-    def g(i):
-        got_rows[i] = nodes[i].copy()
-        a[:], b[:] = recs[i]
-
-    out2 = np.zeros((S, 2 * L))
-    kern.drive_sums(g, calls, 1, 10, memoryview(a), memoryview(b), w, out2, nodes, x, s)
-    assert sorted(got_rows) == list(range(1, 10))
-    for i, row in got_rows.items():
-        q, k = divmod(i - 1, m)
-        np.testing.assert_array_equal(row, (1.0 - s[k]) * x[q, :c] + s[k] * x[q, c:])
-    want2 = np.zeros((S, 2 * L))
-    for j, i in enumerate(range(1, 10)):
-        want2[j // m] += w[j % m] * recs[i].reshape(-1)
-    np.testing.assert_allclose(out2, want2, rtol=1e-15, atol=1e-15)
-    with pytest.raises(ValueError):
-        kern.drive_sums(g, calls, 1, 10, memoryview(a), memoryview(b), w, out2, nodes[:9], x, s)  # rows < stop
-    with pytest.raises(ValueError):
-        kern.drive_sums(g, calls, 1, 10, memoryview(a), memoryview(b), w, out2, nodes, x, s[:2])
-    rows = np.zeros((4, L))
-    seen.clear()
-    kern.drive_rows(f, calls, 7, 11, memoryview(a), rows)
-    assert seen == [7, 8, 9, 10]
-    np.testing.assert_array_equal(rows, recs[7:11, 0])
-
-    def boom(i):
-        if i == 3:
-            raise RuntimeError("from the callable")
-    with pytest.raises(RuntimeError, match="from the callable"):
-        kern.drive_rows(boom, calls, 0, 4, memoryview(a), rows)
-    with pytest.raises(ValueError):
-        kern.drive_sums(f, calls, 0, 10, memoryview(a), memoryview(b), w, out)  # 10 records > 3 states
-    with pytest.raises(ValueError):
-        kern.drive_sums(f, calls, 0, 3, memoryview(a), memoryview(b[:2].copy()), w, out)
-    with pytest.raises(ValueError):
-        kern.drive_rows(f, calls, 5, 12, memoryview(a), np.zeros((9, L)))  # stop past the list
-    with pytest.raises(TypeError):
-        kern.drive_rows(f, tuple(calls), 0, 1, memoryview(a), rows)
-    with pytest.raises(TypeError):
-        kern.drive_rows(f, [[0]], 0, 1, memoryview(a), rows)  # not a tuple
-    with pytest.raises(TypeError):
-        kern.drive_rows(f, calls, 0, 1, a, rows)  # src must be a memoryview
-    with pytest.raises(TypeError):
-        kern.drive_rows(None, calls, 0, 1, memoryview(a), rows)
 
 
 def test_spd_solve_and_positive_definite_match_numpy():

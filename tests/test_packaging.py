@@ -34,7 +34,7 @@ def test_c_kernels_are_built_where_a_compiler_is():
 
     import pytest
 
-    import ctpdc.factorization as fz
+    import ctpdc.dynamics as fz
     cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if shutil.which(cc) is None:
         pytest.skip(f"no C compiler ({cc}) on this machine")

@@ -13,8 +13,11 @@ Gains (``design.gain_kind``):
 - ``"affine"``: F (p+1, n, 2n), F(θ) = F[0] + Σ_k θ_k F[k+1].
 
 The factorization in the loop uses a fixed Gauss–Legendre node count chosen once at
-construction (:func:`choose_nodes`) so that θ is accurate to ``node_tol`` (relative to
-each parameter's span) over samples of the design's domain. Outside the domain the
+construction by the dynamics core's rule (:func:`ctpdc.dynamics.choose_nodes`, m against
+2m nodes on pilot states of the design's domain) so that θ is accurate to ``node_tol``
+(relative to each parameter's span); its Pinocchio calls are the core's
+:class:`~ctpdc.dynamics.FixedRule`. This module owns the law, the θ map, the memberships
+and the gain arithmetic of a step. Outside the domain the
 memberships are clipped to [0, 1] (the gain stays in the convex hull of the vertex gains)
 and ``out_of_domain`` is set.
 """
@@ -26,14 +29,14 @@ import math
 import numpy as np
 import pinocchio as pin
 
+from .. import dynamics
 from ..errors import InputError
-from ..factorization import _flat_view, factorize_batch, gauss_legendre
 from .computed_torque import Controller
 
 __all__ = ["PDCComputedTorque", "choose_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
 
-#: Node counts tried by :func:`choose_nodes`, in order.
-NODE_CANDIDATES = (4, 6, 8, 10, 12, 14, 16, 20, 24, 28, 32, 40, 48, 64, 80, 96, 128)
+#: Node counts tried by :func:`choose_nodes`, in order (the core's ladder).
+NODE_CANDIDATES = dynamics.NODE_LADDER
 
 
 def _theta_map(model, n, damping):
@@ -52,28 +55,17 @@ def _theta_map(model, n, damping):
     return Lfull, c
 
 
-def choose_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200, seed: int = 0):
-    """Smallest node count in :data:`NODE_CANDIDATES` whose fixed rule gives θ within ``tol``.
-
-    The error is max_k |θ_m − θ_ref|_k / (upper_k − lower_k) over ``samples`` seeded pairs
-    drawn from ``domain`` (``domain.sample``), θ_ref from the adaptive (converged)
-    factorization. Returns ``(nodes, worst_error)``; raises InputError if even the
-    largest candidate misses ``tol``.
+def choose_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
+                 seed: int = 0) -> dynamics.NodeChoice:
+    """The dynamics core's node count (:func:`ctpdc.dynamics.choose_nodes`) for θ accuracy: the
+    smallest m of :data:`NODE_CANDIDATES` with max_k |θ_m − θ_2m|_k / (upper_k − lower_k) ≤ ``tol``
+    over ``samples`` pilot states of ``domain`` and its longest segments (seeded by ``seed``).
+    Returns ``(nodes, worst_error)``; raises InputError if even the largest candidate misses ``tol``.
     """
-    rng = np.random.default_rng(seed)
-    q, v, qd, vd = domain.sample(samples, rng)
-    ref = factorize_batch(robot, q, v, qd, vd)
-    span = np.asarray(model.upper) - np.asarray(model.lower)
-    th_ref = model.parameters(ref.N1, ref.N2)
-    worst = math.inf
-    for m in NODE_CANDIDATES:
-        fb = factorize_batch(robot, q, v, qd, vd, nodes=m)
-        worst = float(np.max(np.abs(model.parameters(fb.N1, fb.N2) - th_ref) / span)) if model.p else 0.0
-        if worst <= tol:
-            return m, worst
-    raise InputError(f"PDCComputedTorque: even {NODE_CANDIDATES[-1]} quadrature nodes leave a relative "
-                     f"parameter error {worst:.2e} > node_tol = {tol:.1e} over the domain; use a smaller "
-                     "domain (e.g. a tube) or a larger node_tol")
+    Lfull, _ = _theta_map(model, robot.n, np.zeros(robot.n))
+    span = np.asarray(model.upper, float) - np.asarray(model.lower, float)
+    return dynamics.choose_nodes(robot, domain, tol=tol, pilot=samples, seed=seed,
+                                 measure=Lfull / span[:, None], what="PDCComputedTorque")
 
 
 class PDCComputedTorque(Controller):
@@ -144,7 +136,8 @@ class PDCComputedTorque(Controller):
         # flat = [vec NN (2n²) | X (5n: q, v, q_d, v_d, a_d) | 1]; one product R = T · flat gives
         # r = (θ − lower)/span (p), 1 − r (p) and the state's normalized box (and tube)
         # coordinates: all in [0, 1] inside the domain.
-        s, w = gauss_legendre(m)
+        rule = self._rule = dynamics.dynamics_of(robot).fixed_rule(m)
+        w = rule.w
         n2 = n * n
         ns = 2 * n2
         nst = 2 * m * n2
@@ -161,26 +154,12 @@ class PDCComputedTorque(Controller):
         self._X = self._flat[ns:ns + 5 * n].reshape(5, n)
         self._Xflat = self._X.reshape(-1)
         self._rows = tuple(self._X[i] for i in range(5))
-        # rows k < m: x(s_k) = (1 − s_k) x + s_k x_d; last row: x_d − x = ē
-        self._S2 = np.concatenate([np.stack([1.0 - s, s], axis=1), [[-1.0, 1.0]]], axis=0)
-        self._QV = np.zeros((m + 1, 2, n))
-        self._QVflat = self._QV.reshape(m + 1, 2 * n)
-        self._X4 = self._X[:4].reshape(2, 2 * n)
-        self._ebar = self._QVflat[m]                 # [q_d − q; v_d − v] (2n,)
-        # node k runs in its own Data (no copy inside the loop); then one bytes.join of flat
-        # memoryviews of their dtau_dq (blocks k) and dtau_dv (blocks m + k), in Pinocchio's
-        # storage order, is copied into the stack
-        self._datas = [robot.model.createData() for _ in range(m)]
-        vq, vv = [], []
-        for d in self._datas:
-            (sq, tq), (sv, tv) = _flat_view(d.dtau_dq), _flat_view(d.dtau_dv)
-            if sq is None or sv is None or tq != tv:  # pragma: no cover - layout not viewable
-                raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
-            vq.append(sq)
-            vv.append(sv)
-        self._views = vq + vv
+        self._X4 = self._X[:4].reshape(2, 2 * n)   # the segment [[q, v], [q_d, v_d]] the rule reads
+        self._ebar = rule.delta                      # [q_d − q; v_d − v] (2n,), after each run
+        # the rule writes the 2m node records (dtau_dq blocks k, dtau_dv blocks m + k), in
+        # Pinocchio's storage order, straight into the stack
         self._bstack = memoryview(self._buf).cast("B")[:8 * nst]
-        self._jobs = [(self._datas[k], self._QV[k, 0], self._QV[k, 1]) for k in range(m)]
+        tq = rule.transposed
         Lfull, c = _theta_map(model, n, self._damping)
         lo = np.array(model.lower, dtype=float)
         span = np.array(model.upper, dtype=float) - lo
@@ -257,11 +236,7 @@ class PDCComputedTorque(Controller):
     # -- scheduling ---------------------------------------------------------
     def _schedule(self):
         """r = (θ − lower)/span at the buffered state; returns True if outside the domain."""
-        np.dot(self._S2, self._X4, out=self._QVflat)
-        model, drnea, zero = self.model, pin.computeRNEADerivatives, self._zero
-        for data, qk, vk in self._jobs:
-            drnea(model, data, qk, vk, zero)
-        self._bstack[:] = b"".join(self._views)
+        self._rule.run(self._X4, self._bstack)
         if self._fused:
             R = np.dot(self._T, self._buf, out=self._R)
         else:

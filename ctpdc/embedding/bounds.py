@@ -41,10 +41,10 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
 from scipy.optimize import minimize
 from scipy.stats import qmc
 
+from ..dynamics import dynamics_of
 from ..errors import InputError
 from ..parallel import parallel_map, worker_robot
 from .convex import ConvexModel
@@ -100,29 +100,17 @@ def _sample_chunk(task: _Chunk):
     states (S, F, d), outside counts (k,) or None) for its S segments.
     """
     robot = worker_robot(task.robot)
-    model, data, n = robot.model, robot.data, robot.n
+    dyn, n = dynamics_of(robot), robot.n
     X = sobol_points(task.lo, task.hi, task.seed, task.offset, task.count)
     nn = n * n
     F = 2 * nn if task.quantity == "rnea" else nn
     B = min(BLOCK, task.count)
-    buf = np.empty((B, F))
     ar = np.arange(F)
     checks = task.check_lo is not None
     outside = np.zeros(len(task.check_lo), dtype=np.int64) if checks else None
-    zero = np.zeros(n)
     Q = np.ascontiguousarray(X[:, :n])
-    if task.quantity == "rnea":
-        V = np.ascontiguousarray(X[:, n:])
-        call = pin.computeRNEADerivatives
-        call(model, data, Q[0], V[0], zero)
-        vq, vv = data.dtau_dq, data.dtau_dv        # views into data, updated in place by every call
-        rq = [buf[j, :nn].reshape(n, n) for j in range(B)]
-        rv = [buf[j, nn:].reshape(n, n) for j in range(B)]
-    else:
-        crba = pin.crba
-        crba(model, data, Q[0])
-        vm = data.M
-        rm = [buf[j].reshape(n, n) for j in range(B)]
+    V = np.ascontiguousarray(X[:, n:])
+    feats = np.empty((min(SEGMENT, task.count), F))  # one segment's features, from the dynamics core
     seg_mn, seg_mx, seg_xmn, seg_xmx = [], [], [], []
     for g0 in range(0, task.count, SEGMENT):
         g1 = min(g0 + SEGMENT, task.count)
@@ -130,18 +118,14 @@ def _sample_chunk(task: _Chunk):
         mx = np.full(F, -np.inf)
         imn = np.zeros(F, dtype=np.int64)
         imx = np.zeros(F, dtype=np.int64)
+        seg = feats[:g1 - g0]
+        if task.quantity == "rnea":
+            dyn.derivatives(Q[g0:g1], V[g0:g1], out=seg)
+        else:
+            dyn.mass(Q[g0:g1], out=seg.reshape(-1, n, n))
         for s in range(g0, g1, B):
             e = min(B, g1 - s)
-            if task.quantity == "rnea":
-                for q, v, a, b in zip(Q[s:s + e], V[s:s + e], rq, rv):
-                    call(model, data, q, v, zero)
-                    a[...] = vq
-                    b[...] = vv
-            else:
-                for q, a in zip(Q[s:s + e], rm):
-                    crba(model, data, q)
-                    a[...] = vm
-            blk = buf[:e]
+            blk = seg[s - g0:s - g0 + e]
             i0 = blk.argmin(0)
             i1 = blk.argmax(0)
             lo_b = blk[i0, ar]
@@ -164,13 +148,11 @@ def _sample_chunk(task: _Chunk):
 
 
 def _features(robot, quantity: str, x: np.ndarray) -> np.ndarray:
-    """The raw features at one state x (d,): flat [∂N/∂q, ∂N/∂v] (no damping) or flat M (upper part valid)."""
-    n = robot.n
+    """The raw features at one state x (d,): flat [∂N/∂q, ∂N/∂v] (no damping) or flat M(q) (symmetric)."""
+    dyn = dynamics_of(robot)
     if quantity == "rnea":
-        pin.computeRNEADerivatives(robot.model, robot.data, x[:n], x[n:], np.zeros(n))
-        return np.concatenate([robot.data.dtau_dq.ravel(), robot.data.dtau_dv.ravel()])
-    pin.crba(robot.model, robot.data, x[:n])
-    return robot.data.M.ravel().copy()
+        return dyn.derivatives_at(x[:robot.n], x[robot.n:])
+    return dyn.mass_at(x[:robot.n]).reshape(-1)
 
 
 @dataclass(frozen=True)
@@ -594,10 +576,9 @@ def refine_extremes(robot, quantity, lo, hi, pre: _Search, features, n_jobs, bac
 def scheduled_jacobian_samples(robot, lo, hi, features, offset, count: int, seed: int) -> np.ndarray:
     """Raw features f (with the damping offset) at ``count`` Sobol states, columns ``features``; (count, q)."""
     X = sobol_points(lo, hi, seed, 0, count)
-    out = np.empty((count, len(features)))
-    for i, x in enumerate(X):
-        out[i] = (_features(robot, "rnea", x) + offset)[features]
-    return out
+    n = robot.n
+    raw = dynamics_of(robot).derivatives(np.ascontiguousarray(X[:, :n]), np.ascontiguousarray(X[:, n:]))
+    return (raw + offset)[:, features]
 
 
 def convex_model(bounds: SectorBounds, reduce: bool = False) -> ConvexModel:

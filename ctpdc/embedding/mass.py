@@ -19,10 +19,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 
+from ..dynamics import dynamics_of
 from ..errors import InputError
-from .bounds import (DEFAULT_CONST_TOL, DEFAULT_MARGIN, _features, _one_blas_thread, _search, _seed_stream,
+from .bounds import (DEFAULT_CONST_TOL, DEFAULT_MARGIN, _one_blas_thread, _search, _seed_stream,
                      _validate, check_search_options, refine_extremes, sobol_points)
 from .convex import MAX_VERTEX_PARAMETERS, vertex_bits
 from .domain import Domain
@@ -201,7 +201,7 @@ def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, 
     # reduction: φ = independent entries among the scheduled ones
     def msamples(s):
         X = sobol_points(ql, qh, s, 0, reduce_samples)
-        return np.array([_features(robot, "mass", x)[tri[sched]] for x in X])
+        return dynamics_of(robot).mass(X).reshape(len(X), -1)[:, tri[sched]]
     span0 = fmax[sched] - fmin[sched]
     if t > 1:
         red = find_reduction(msamples(_seed_stream(seed, 2)), msamples(_seed_stream(seed, 3)), span0,
@@ -386,12 +386,8 @@ def is_ball(mm) -> bool:
 
 
 def _mass_batch(robot, Q) -> np.ndarray:
-    """M(q) (symmetrized) at the rows of Q (B, n) → (B, n, n)."""
-    model, data = robot.model, robot.model.createData()
-    out = np.empty((len(Q), robot.n, robot.n))
-    for b, q in enumerate(Q):
-        out[b] = pin.crba(model, data, q)
-    return np.triu(out) + np.swapaxes(np.triu(out, 1), 1, 2)
+    """M(q) (symmetrized) at the rows of Q (B, n) → (B, n, n), from the dynamics core."""
+    return dynamics_of(robot).mass(np.ascontiguousarray(Q, dtype=float))
 
 
 def _gen_eigs(M, Wi) -> np.ndarray:
@@ -496,13 +492,11 @@ def _refine_gen(robot, ql, qh, Wi, starts, sign, maxiter=60):
     M0^{−1/2} M(q) M0^{−1/2} from the given q starts; returns the best value found."""
     from scipy.optimize import minimize
 
-    data = robot.model.createData()
+    dyn = dynamics_of(robot)
     fixed = ql == qh
 
     def f(q):
-        q = np.clip(q, ql, qh)
-        M = pin.crba(robot.model, data, q)
-        M = np.triu(M) + np.triu(M, 1).T
+        M = dyn.mass_at(np.clip(q, ql, qh))
         ev = np.linalg.eigvalsh(Wi @ M @ Wi)
         return float(ev[0]) if sign > 0 else float(-ev[-1])
 
