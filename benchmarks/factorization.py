@@ -2,12 +2,12 @@
 
 For each built-in robot, seeded random pairs (x, x_d) over the full joint and
 velocity limits. "raw" replays exactly the Pinocchio calls factorize made for
-each pair (computeRNEADerivatives at the same nodes on the same pin.Data
-objects, rnea at both ends) in a bare loop over precomputed inputs, in the same
-run. factorize evaluates node k of a pass in its own Data (so it never copies a
-derivative matrix inside the loop); "1-Data" replays the same calls on a single
-Data, which is cheaper by the cache misses of touching T Data objects, and its
-ratio is printed too. Ratios are medians over interleaved blocks (ours, then
+each pair (computeRNEADerivatives at the same nodes, node k on the k-th of as many
+pin.Data objects as factorize holds, rnea at both ends) in a bare loop over
+precomputed inputs, in the same run. factorize (ctpdc.dynamics) evaluates node k of
+a pass in its own Data (so it never copies a derivative matrix inside the loop);
+"1-Data" replays the same calls on a single Data, which is cheaper by the cache
+misses of touching T Data objects, and its ratio is printed too. Ratios are medians over interleaved blocks (ours, then
 raw, on the same pairs), so that machine noise hits both sides alike. Prints
 time per call, both ratios, node counts and the worst relative identity residual.
 
@@ -26,8 +26,8 @@ import numpy as np
 import pinocchio as pin
 
 import ctpdc
-import ctpdc.factorization as fz
-from ctpdc.factorization import _integrator, _next_nodes, gauss_legendre, initial_nodes
+import ctpdc.dynamics as fz
+from ctpdc.dynamics import gauss_legendre, initial_nodes, next_nodes
 
 
 def raw_inputs(robot, f, q, v, qd, vd, datas):
@@ -38,7 +38,7 @@ def raw_inputs(robot, f, q, v, qd, vd, datas):
     pts = []
     counts = [m]
     while counts[-1] != f.nodes:
-        counts.append(_next_nodes(counts[-1]))
+        counts.append(next_nodes(counts[-1]))
         if counts[-1] > f.nodes:
             raise RuntimeError("node sequence mismatch")
     passes = [counts[:2]] + [[c] for c in counts[2:]]
@@ -54,7 +54,7 @@ def bench(name, pairs, seed=0, blocks=15):
     Q, V = robot.random_states(pairs, rng)
     Qd, Vd = robot.random_states(pairs, rng)
     fs = [ctpdc.factorize(robot, Q[i], V[i], Qd[i], Vd[i]) for i in range(pairs)]
-    datas = _integrator(robot).datas
+    datas = [robot.model.createData() for _ in range(max(f.evaluations for f in fs))]  # ≥ any pass
     inputs = [raw_inputs(robot, fs[i], Q[i], V[i], Qd[i], Vd[i], datas) for i in range(pairs)]
     model, data, zero = robot.model, robot.model.createData(), np.zeros(robot.n)
     inputs1 = [[(data, a, b) for _, a, b in inp] for inp in inputs]  # the same calls on one Data

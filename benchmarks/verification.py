@@ -1,7 +1,8 @@
 """Verification throughput against the raw rate of the Pinocchio calls it needs.
 
 Per sampled state, verify makes m calls of computeRNEADerivatives (the fixed-node
-factorization, m chosen by ``choose_nodes`` over the domain) and one crba. The
+factorization of the dynamics core, ctpdc.dynamics, m chosen by ``choose_nodes`` over
+the domain) and one crba. The
 bare loop below makes exactly those calls on the same kind of states and does
 nothing else; verify's sampling throughput (states/s, adversarial search off) is
 compared with it in the same run. On 1 core both are timed as CPU time of this
@@ -42,7 +43,7 @@ import pinocchio as pin
 
 import ctpdc
 from ctpdc.embedding import ConvexModel, Domain
-from ctpdc.factorization import gauss_legendre
+from ctpdc.dynamics import gauss_legendre
 from ctpdc.parallel import parallel_map, worker_robot
 from ctpdc.verification import BATCH, CHUNK, _chunk_task, _Kernel, choose_nodes, verify
 
@@ -116,21 +117,6 @@ def _bare_task(task):
     return time.process_time() - c, time.perf_counter() - t
 
 
-def _driven_task(task):
-    """The same calls driven from C by ctpdc._kernels.drive_rows (as verify drives them), with
-    nothing else: no Python loop, no results read (one double copied per call). CPU seconds."""
-    from ctpdc import _kernels
-    robot, count, qs, vs, ql, data, zero = _node_inputs(task)
-    model = robot.model
-    calls = [(model, data, q, v, zero) for q, v in zip(qs, vs)]
-    qcalls = [(model, data, q) for q in ql]
-    one, out = memoryview(np.zeros(1)), np.zeros((len(calls), 1))
-    c = time.process_time()
-    _kernels.drive_rows(pin.computeRNEADerivatives, calls, 0, len(calls), one, out)
-    _kernels.drive_rows(pin.crba, qcalls, 0, len(qcalls), one, out)
-    return time.process_time() - c
-
-
 def _read_task(task):
     """The same calls, each followed by copying its results out (what any use of them needs)."""
     robot, count, qs, vs, ql, data, zero = _node_inputs(task)
@@ -177,21 +163,13 @@ def verify_rate(design, robot, m, samples, n_jobs):
     return res.throughput, res.throughput
 
 
-def _has_kernels():
-    try:
-        from ctpdc import _kernels  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def interleaved_ratio(design, robot, m, samples, repeat, bare=None):
     """1 core: for each batch of chunks (as verify groups them, :data:`BATCH` states), the
     bare calls then verify's chunk task on the same seeded states, CPU time each; returns
     (median of the per-batch rate ratios,
     bare states/s, verify states/s) over ``repeat`` passes. Interleaving batch by
     batch lets machine noise hit both sides alike. ``bare``: another baseline task
-    (returning CPU seconds), e.g. :func:`_driven_task`."""
+    (returning CPU seconds), e.g. :func:`_read_task`."""
     kernel = _Kernel(design, robot)
     kernel.nodes = m
     ratios, tb, tv = [], 0.0, 0.0
@@ -242,10 +220,6 @@ def throughput(args):
                 read = max(args.samples / sum(_read_task(t) for t in tasks) for _ in range(args.repeat))
                 print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {read:>14,.0f} {'':>16} "
                       f"{ver[0] / read:>6.2f}   (baseline: the calls + copying their results out)")
-                if _has_kernels():
-                    med, b, v = interleaved_ratio(design, robot, m, args.samples, args.repeat, bare=_driven_task)
-                    print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {b:>14,.0f} {v:>16,.0f} {med:>6.2f}   "
-                          "(median over batches, interleaved; baseline: the calls driven from C, nothing else)")
             sys.stdout.flush()
 
 

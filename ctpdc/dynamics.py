@@ -51,7 +51,7 @@ try:  # the adaptive rule's sums, estimate and residual in C (built by pip insta
 except ImportError:  # pragma: no cover - built without a C compiler: the numpy path
     _kernels = None
 
-__all__ = ["Dynamics", "Factorization", "Factors", "FixedRule", "NodeChoice", "choose_nodes", "dynamics_of",
+__all__ = ["Dynamics", "Factorization", "Factors", "FixedRule", "NodeChoice", "choose_nodes", "dynamics_of", "pilot_states",
            "gauss_legendre", "initial_nodes", "next_nodes", "DEFAULT_TOL", "MAX_NODES", "NODE_TOL",
            "NODE_LADDER"]
 
@@ -374,8 +374,8 @@ class Dynamics:
         rows first) and, with ``M`` (B, n²), crba at Q (Pinocchio's storage, upper part valid).
 
         Node k of state b is (1 − s_k) x_b + s_k x_d,b, and the sums accumulate
-        w_0 r_0 + w_1 r_1 + … in node order (the same arithmetic as the C drivers of
-        ctpdc ≤ 0.x gave, so verify's figures did not move)."""
+        w_0 r_0 + w_1 r_1 + … in node order, elementwise: the arithmetic verify's C loop
+        did before this core, so verify's figures are the same to the last bit."""
         B, n = Q.shape
         s, w = gauss_legendre(m)
         s0 = 1.0 - s
