@@ -741,10 +741,12 @@ def _states(n, q, v, q_d, v_d):
 
 
 # ---------------------------------------------------------------- the fixed node count
-def pilot_states(domain, count: int, rng: np.random.Generator):
-    """``count`` random states of Ω plus max(8, count // 4) extreme segments (longest
-    |q_d − q|, |v_d − v|), all inside Ω: (Q, V, Qd, Vd), each (count + extremes, n)."""
+def pilot_states(domain, count: int, rng: np.random.Generator, extremes: bool = True):
+    """``count`` random states of Ω plus (with ``extremes``) max(8, count // 4) extreme segments
+    (longest |q_d − q|, |v_d − v|), all inside Ω: (Q, V, Qd, Vd), each (count [+ extremes], n)."""
     q, v, qd, vd = domain.sample(count, rng)
+    if not extremes:
+        return tuple(np.ascontiguousarray(p) for p in (q, v, qd, vd))
     n = domain.n
     k = max(8, count // 4)
     signs = rng.integers(0, 2, (k, n)).astype(bool)
@@ -764,10 +766,10 @@ def pilot_states(domain, count: int, rng: np.random.Generator):
 
 
 def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed: int = 0,
-                 measure: np.ndarray | None = None, what: str = "verify") -> NodeChoice:
+                 measure: np.ndarray | None = None, extremes: bool = True, what: str = "verify") -> NodeChoice:
     """The smallest node count m of :data:`NODE_LADDER` whose rule agrees with the 2m-node rule
-    to ``tol`` on :func:`pilot_states` (``pilot`` random states of ``domain`` and its longest
-    segments, from ``default_rng([seed, 7919])``).
+    to ``tol`` on :func:`pilot_states` (``pilot`` random states of ``domain`` and, with
+    ``extremes``, its longest segments, from ``default_rng([seed, 7919])``).
 
     The error of a pilot state is max |rule(m) − rule(2m)| over the entries of N1, N2 relative
     to (max |entry of rule(2m)| + 1) (``measure`` None), or, for a controller that needs
@@ -776,7 +778,7 @@ def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed:
     by each parameter's span). Returns a :class:`NodeChoice` (m, largest error over the
     pilot states); raises InputError naming ``what`` if no rule of the ladder reaches ``tol``."""
     rng = np.random.default_rng([int(seed), 7919])
-    Q, V, Qd, Vd = pilot_states(domain, pilot, rng)
+    Q, V, Qd, Vd = pilot_states(domain, pilot, rng, extremes)
     dyn = dynamics_of(robot)
     B = len(Q)
     T = None if measure is None else np.asarray(measure, float).reshape(-1, dyn.nn2)

@@ -175,14 +175,13 @@ def test_choose_nodes_meets_its_tolerance_on_fresh_states(robots, standins):
     span = d.model.upper - d.model.lower
     e = np.abs(d.model.parameters(fix.N1, fix.N2) - d.model.parameters(ref.N1, ref.N2)) / span
     assert e.max() < 1e-5          # held-out states: within a small factor of the tolerance
-    if m > 4:                      # and the next smaller candidate misses it on the rule's pilot states
+    if m > 4:                      # and the next smaller candidate would not have met it
         from ctpdc.control.pdc import NODE_CANDIDATES
-        from ctpdc.dynamics import pilot_states
         smaller = NODE_CANDIDATES[NODE_CANDIDATES.index(m) - 1]
-        q, v, qd, vd = pilot_states(d.domain, 60, np.random.default_rng([3, 7919]))
+        q, v, qd, vd = d.domain.sample(60, np.random.default_rng(3))
+        ref = ctpdc.factorize_batch(robot, q, v, qd, vd)
         fs = ctpdc.factorize_batch(robot, q, v, qd, vd, nodes=smaller)
-        f2 = ctpdc.factorize_batch(robot, q, v, qd, vd, nodes=2 * smaller)
-        es = np.abs(d.model.parameters(fs.N1, fs.N2) - d.model.parameters(f2.N1, f2.N2)) / span
+        es = np.abs(d.model.parameters(fs.N1, fs.N2) - d.model.parameters(ref.N1, ref.N2)) / span
         assert es.max() > 1e-7
 
 

@@ -166,3 +166,22 @@ def test_chooser_on_a_tube_and_with_a_measure(robots):
     assert err == pytest.approx(want, rel=1e-6, abs=1e-15) and err <= 1e-9
     with pytest.raises(InputError, match="mine: no Gauss–Legendre rule"):
         choose_nodes(rr, box, tol=1e-300, what="mine")
+
+
+@pytest.mark.parametrize("name, want", [("rr", 10), ("ur5", 28)])
+def test_controller_chooser_keeps_the_counts_it_had(robots, name, want):
+    """The PDC controller's θ-accuracy choice is the one rule with a measure and without the
+    extreme segments: the counts it chose before the core (rr's paper box with the paper's
+    vertex stand-in, UR5's full box with an affine stand-in)."""
+    from ctpdc.control import cancelling_design, choose_nodes as pdc_choose, paper_classical_gain
+    robot = robots[name]
+    if name == "rr":
+        dom = Domain(-np.pi * np.ones(2), np.pi * np.ones(2), -5 * np.ones(2), 5 * np.ones(2))
+        d = cancelling_design(robot, dom, paper_classical_gain(), kind="vertex")
+    else:
+        dom = Domain.from_robot(robot)
+        M0 = robot.mass_matrix(0.5 * (robot.q_lower + robot.q_upper))
+        d = cancelling_design(robot, dom, M0 @ np.hstack([-64 * np.eye(robot.n), -16 * np.eye(robot.n)]),
+                              kind="affine", samples=2000)
+    m, err = pdc_choose(robot, d.model, d.domain)
+    assert m == want and err <= 1e-9

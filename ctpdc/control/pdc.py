@@ -14,7 +14,7 @@ Gains (``design.gain_kind``):
 
 The factorization in the loop uses a fixed Gauss–Legendre node count chosen once at
 construction by the dynamics core's rule (:func:`ctpdc.dynamics.choose_nodes`, m against
-2m nodes on pilot states of the design's domain) so that θ is accurate to ``node_tol``
+2m nodes on random states of the design's domain) so that θ is accurate to ``node_tol``
 (relative to each parameter's span); its Pinocchio calls are the core's
 :class:`~ctpdc.dynamics.FixedRule`. This module owns the law, the θ map, the memberships
 and the gain arithmetic of a step. Outside the domain the
@@ -59,13 +59,14 @@ def choose_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
                  seed: int = 0) -> dynamics.NodeChoice:
     """The dynamics core's node count (:func:`ctpdc.dynamics.choose_nodes`) for θ accuracy: the
     smallest m of :data:`NODE_CANDIDATES` with max_k |θ_m − θ_2m|_k / (upper_k − lower_k) ≤ ``tol``
-    over ``samples`` pilot states of ``domain`` and its longest segments (seeded by ``seed``).
+    over ``samples`` random states of ``domain`` (seeded by ``seed``; without the extreme
+    segments verify adds for its certificate, so a controller keeps the count it had).
     Returns ``(nodes, worst_error)``; raises InputError if even the largest candidate misses ``tol``.
     """
     Lfull, _ = _theta_map(model, robot.n, np.zeros(robot.n))
     span = np.asarray(model.upper, float) - np.asarray(model.lower, float)
     return dynamics.choose_nodes(robot, domain, tol=tol, pilot=samples, seed=seed,
-                                 measure=Lfull / span[:, None], what="PDCComputedTorque")
+                                 measure=Lfull / span[:, None], extremes=False, what="PDCComputedTorque")
 
 
 class PDCComputedTorque(Controller):
