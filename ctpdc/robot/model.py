@@ -28,7 +28,7 @@ import pinocchio as pin
 from ..errors import InputError, ModelError, URDFError
 from .drives import DRIVE_OPTIONS, Drives, coulomb_torque, drive_option, resolve_drives
 from .registry import builtin_robots, get_entry
-from .urdf import check_built_model, read_urdf
+from .urdf import check_built_model, limits_setting, read_urdf
 
 __all__ = ["Robot", "load_robot", "LoadOptions", "robot_from_options"]
 
@@ -349,11 +349,11 @@ def _load(opts: LoadOptions) -> Robot:
         if not (np.isfinite(lo[i]) and np.isfinite(hi[i]) and lo[i] < hi[i]):
             raise URDFError(path, f"joint {names[i]!r}", "limit/@lower, limit/@upper",
                             f"no usable position limits ({lo[i]}, {hi[i]})",
-                            "give limits in the file or position_limits=[[lower, upper], ...]")
+                            "give limits in the file or {0}", (limits_setting("position_limits"),))
         if not (np.isfinite(vmax[i]) and vmax[i] > 0):
             raise URDFError(path, f"joint {names[i]!r}", "limit/@velocity",
                             f"no usable velocity limit ({vmax[i]})",
-                            "give a positive velocity limit in the file or velocity_limits=[...]")
+                            "give a positive velocity limit in the file or {0}", (limits_setting("velocity_limits"),))
     drives = resolve_drives(names, checked.drives, **{k: getattr(opts, k) for k in DRIVE_OPTIONS})
     idx = [model.idx_vs[i] for i in range(1, model.njoints)]
     for attr, values in (("armature", drives.armature), ("damping", drives.damping),

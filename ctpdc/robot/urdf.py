@@ -60,7 +60,7 @@ from pathlib import Path
 import numpy as np
 from lxml import etree
 
-from ..errors import URDFError
+from ..errors import Literal, Setting, URDFError
 from .drives import FileDrive
 
 __all__ = [
@@ -305,8 +305,19 @@ class _Ctx:
     def __init__(self, path):
         self.path = path
 
-    def fail(self, element, fld, problem, hint=""):
-        raise URDFError(self.path, element, fld, problem, hint)
+    def fail(self, element, fld, problem, hint="", settings=()):
+        raise URDFError(self.path, element, fld, problem, hint, settings)
+
+
+def allow_setting(*overrides) -> Setting:
+    """The load option ``allow`` (gate overrides, :data:`ALLOW`) as an error's suggested setting."""
+    return Setting("allow", list(overrides), "robot")
+
+
+def limits_setting(which: str) -> Setting:
+    """The load option ``position_limits`` or ``velocity_limits`` (config keys, no flag) as a setting."""
+    return Setting(which, Literal("[[lower, upper], ...]" if which == "position_limits" else "[...]"), "robot",
+                   flag=False)
 
 
 def _one(ctx, el, tag, element, prefix=""):
@@ -444,12 +455,14 @@ def _parse_joint(ctx, el, links, allow) -> _Joint:
     if jtype in _MOVING:
         if lim is None and not missing_ok:
             ctx.fail(element, "limit", f"a {jtype} joint without <limit>",
-                     "add <limit lower upper effort velocity/>, or load with allow=['missing_limits'] "
-                     "and position_limits/velocity_limits")
+                     "add <limit lower upper effort velocity/>, or load with {0} and {1}, {2}",
+                     (allow_setting("missing_limits"), limits_setting("position_limits"),
+                      limits_setting("velocity_limits")))
         lo, hi = j.lower or 0.0, j.upper or 0.0
         if lo > hi or (lo == hi and not missing_ok):
             ctx.fail(element, "limit/@lower, limit/@upper", f"lower {lo:g} >= upper {hi:g}",
-                     "give lower < upper, or load with allow=['missing_limits'] and position_limits")
+                     "give lower < upper, or load with {0} and {1}",
+                     (allow_setting("missing_limits"), limits_setting("position_limits")))
     if jtype != "fixed":
         for attr in ("velocity", "effort"):
             x = getattr(j, attr)
@@ -457,8 +470,8 @@ def _parse_joint(ctx, el, links, allow) -> _Joint:
                 ctx.fail(element, f"limit/@{attr}", f"negative {attr} limit {x:g}", f"give a positive {attr} limit")
             if (lim is not None or jtype in _MOVING) and not (x is not None and x > 0) and not missing_ok:
                 ctx.fail(element, f"limit/@{attr}", f"{attr} limit is {'missing' if x is None else f'{x:g}'}",
-                         f"give a positive {attr} limit, or load with allow=['missing_limits']"
-                         + (" and velocity_limits" if attr == "velocity" else ""))
+                         f"give a positive {attr} limit, or load with {{0}}" + (" and {1}" if attr == "velocity" else ""),
+                         (allow_setting("missing_limits"), limits_setting("velocity_limits")))
     dyn = _one(ctx, el, "dynamics", element)
     if dyn is not None:
         for attr in ("damping", "friction"):
@@ -542,8 +555,8 @@ def _bodies(ctx, links, joints, children, allow):
                 out.append(BodyInertia(j.name, tuple(members), 0.0, np.zeros(3), np.zeros((3, 3))))
                 continue
             ctx.fail(element, "inertial/mass", f"moves with joint {j.name!r} but has no mass{lumped}",
-                     "give it an <inertial> with a positive mass, lock the joint, or load with "
-                     "allow=['massless_links']")
+                     "give it an <inertial> with a positive mass, lock the joint ({0}), or load with {1}",
+                     (Setting("lock_joints", [j.name], "robot", key="lock"), allow_setting("massless_links")))
         com = sum(m * c for m, c, _ in parts) / mass
         Ic = np.zeros((3, 3))
         for m, c, Ii in parts:
@@ -555,7 +568,8 @@ def _bodies(ctx, links, joints, children, allow):
             if "point_masses" not in allow:
                 ctx.fail(element, "inertial/inertia", f"moves with joint {j.name!r} but its rotational inertia "
                          f"is not positive definite (principal moments {', '.join(f'{x:.4g}' for x in lam)}){lumped}",
-                         "give it a physical <inertia>, or load with allow=['point_masses'] if it is a point mass")
+                         "give it a physical <inertia>, or load with {0} if it is a point mass",
+                         (allow_setting("point_masses"),))
         out.append(BodyInertia(j.name, tuple(members), float(mass), com, Ic))
     return tuple(out)
 

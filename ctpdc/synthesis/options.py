@@ -39,7 +39,7 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, Setting, spell
 
 __all__ = ["DesignOptions", "OptionError", "OptionSpec", "option_specs", "with_option_keywords",
            "BadValue", "Real", "Integer", "Flag", "Choice", "Vector", "Maybe", "fmt_value", "suggest"]
@@ -192,14 +192,6 @@ class Maybe:
 # --------------------------------------------------------------------------------------------
 # errors naming the option
 # --------------------------------------------------------------------------------------------
-def _literal(value, style: str) -> str:
-    if style == "toml":
-        return f'"{value}"' if isinstance(value, str) else fmt_value(value)
-    if style == "cli":
-        return str(value)
-    return repr(value)
-
-
 class OptionError(InputError):
     """A bad design option or combination of options.
 
@@ -219,14 +211,10 @@ class OptionError(InputError):
         return "--" + self.option.replace("_", "-") if style == "cli" else self.option
 
     def fix(self, style: str = "api") -> str:
-        """The hint in ``style`` ('api', 'toml' or 'cli'), '' if none."""
-        def setting(name, value):
-            if style == "cli":
-                return f"--{name.replace('_', '-')} {_literal(value, style)}"
-            return f"{name} = {_literal(value, style)}" if style == "toml" else f"{name}={_literal(value, style)}"
-
+        """The hint in ``style`` ('api', 'toml' or 'cli'), '' if none; the settings written by
+        :func:`ctpdc.errors.spell` (TOML without the section: the caller names [design])."""
         if self.hint:
-            return self.hint.format(*(setting(k, v) for k, v in self.settings))
+            return self.hint.format(*(spell(Setting(k, v), style) for k, v in self.settings))
         if self.example is not None:
             sep = " " if style == "cli" else " = " if style == "toml" else "="
             return f"e.g. {self.name(style)}{sep}{self.example}"
