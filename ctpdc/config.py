@@ -14,7 +14,9 @@ Sections (all optional except [robot]; units: rad or m, rad/s or m/s, s, Hz):
 - [robot]: ``name`` (built-in) or ``urdf`` (path, relative to the config's
   folder), ``lock`` (list of joints, or a table joint = value), ``position_limits``
   ([[lower, upper], ...]), ``velocity_limits``, ``gravity`` (3 values),
-  ``allow`` (URDF-gate overrides), ``continuous_range`` ([lower, upper])
+  ``allow`` (URDF-gate overrides), ``continuous_range`` ([lower, upper]),
+  ``armature``, ``damping``, ``coulomb_friction`` (drive dynamics: one number or
+  one per joint; :class:`ctpdc.robot.LoadOptions`)
 - [domain]: ``kind`` ("box" | "tube"), ``q_lower``, ``q_upper``, ``v_lower``,
   ``v_upper`` (overrides of the robot's limits), ``e_max``, ``edot_max`` (tube)
 - [bounds]: ``samples``, ``seed``, ``margin``, ``validate``
@@ -27,14 +29,19 @@ Sections (all optional except [robot]; units: rad or m, rad/s or m/s, s, Hz):
   ``alpha_max``, ``diagnose``
 - [verify]: ``samples``, ``seed``, ``adversarial``
 - [simulate]: ``t_final``, ``dt``, ``control_rate`` [Hz], ``q0``, ``v0``,
-  ``mismatch`` (plant mass and inertia scale), ``saturation`` (false, true =
-  the URDF's effort limits, or a bound per joint); [simulate.trajectory]
+  ``initial_error`` (e(0) = q_d(0) − q(0) per joint when q0 is not given, default
+  0.05 rad or m), ``mismatch`` (plant mass and inertia scale), ``saturation`` (true =
+  the URDF's effort limits, the default; false; or a bound per joint); [simulate.trajectory]
   ``kind`` = "paper" | "sines" (``center``, ``amplitude``, ``omega`` [rad/s],
   ``phase``: q_d = center + amplitude sin(omega t + phase)) | "quintic"
   (``q_start``, ``q_end``, ``duration``, ``back_and_forth``); [simulate.noise]
   ``kind`` = "none" | "paper" | "gaussian", ``level``, ``seed``, ``start`` [s]
 - [bench]: ``alpha``, ``mu`` (the benchmark's per-robot choice), ``timeout`` [s]
 - [run]: ``out``, ``quiet``, ``n_jobs``, ``scheduler`` (Dask address)
+
+Every key's meaning, type, default and unit is written once, in the schema
+(:class:`Key`; the [design] keys take theirs from :class:`~ctpdc.synthesis.DesignOptions`);
+:func:`config_keys` lists them (``ctpdc config`` prints them, ``--example`` as a TOML file).
 
 Vectors whose length is the robot's n are checked by :meth:`Config.check_robot`
 once the robot is known; :meth:`Config.for_robot` also fills in a default
@@ -44,12 +51,14 @@ trajectory inside the robot's limits when the config gives none.
 from __future__ import annotations
 
 import importlib.resources
+import dataclasses
 import math
 import os
 import stat
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Callable, NamedTuple
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -59,20 +68,23 @@ else:  # pragma: no cover
 import numpy as np
 
 from .errors import ConfigError
-from .synthesis.options import (BadValue, Choice, DesignOptions, Flag, Integer, OptionError, Real, Vector,
+from .synthesis.options import (BadValue, Choice, DesignOptions, Flag, Integer, Maybe, OptionError, Real, Vector,
                                 fmt_value, option_specs, suggest)
 
 __all__ = [
     "Config", "RobotConfig", "DomainConfig", "BoundsConfig", "DesignConfig", "VerifyConfig",
     "TrajectoryConfig", "NoiseConfig", "SimulateConfig", "BenchConfig", "RunConfig",
     "load_config", "parse_config", "builtin_configs", "default_trajectory", "trajectory_range",
-    "SCHEMA", "MAX_CONFIG_BYTES",
+    "Key", "ConfigKey", "config_keys", "example_config", "SCHEMA", "MAX_CONFIG_BYTES",
+    "DEFAULT_INITIAL_ERROR",
 ]
 
 #: The config schema version this ctpdc reads.
 SCHEMA = 1
 #: Largest config file accepted [bytes].
 MAX_CONFIG_BYTES = 1024 * 1024
+#: e(0) = q_d(0) − q(0) of a simulation per joint when no initial state is given [rad or m].
+DEFAULT_INITIAL_ERROR = 0.05
 
 Vec = tuple  # tuple of floats
 
@@ -96,6 +108,9 @@ class RobotConfig:
     gravity: Vec | None = None
     allow: tuple = ()
     continuous_range: Vec = (-math.pi, math.pi)
+    armature: float | Vec | None = None
+    damping: float | Vec | None = None
+    coulomb_friction: float | Vec | None = None
 
     @property
     def source(self) -> str:
@@ -109,7 +124,8 @@ class RobotConfig:
             lock = dict(self.lock) if self.lock and isinstance(self.lock[0], tuple) else list(self.lock)
         return {"lock_joints": lock, "position_limits": self.position_limits,
                 "velocity_limits": self.velocity_limits, "gravity": self.gravity,
-                "continuous_range": self.continuous_range, "allow": self.allow}
+                "continuous_range": self.continuous_range, "allow": self.allow, "armature": self.armature,
+                "damping": self.damping, "coulomb_friction": self.coulomb_friction}
 
 
 @dataclass(frozen=True)
@@ -193,7 +209,9 @@ class NoiseConfig:
 
 @dataclass(frozen=True)
 class SimulateConfig:
-    """Closed-loop simulation. ``saturation``: None (off), "effort_limits", or a bound per joint."""
+    """Closed-loop simulation. ``saturation``: "effort_limits" (default: the URDF's), None (off),
+    or a bound per joint. Without ``q0``/``v0`` the run starts at q(0) = q_d(0) − initial_error,
+    v(0) = v_d(0) (clipped into the limits)."""
 
     t_final: float = 10.0
     dt: float = 1e-4
@@ -201,9 +219,10 @@ class SimulateConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     q0: Vec | None = None
     v0: Vec | None = None
+    initial_error: float | Vec = DEFAULT_INITIAL_ERROR
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     mismatch: float = 1.0
-    saturation: str | float | Vec | None = None
+    saturation: str | float | Vec | None = "effort_limits"
 
 
 @dataclass(frozen=True)
@@ -325,6 +344,7 @@ class Config:
         vec("simulate", "q0", s.q0, n)
         vec("simulate", "v0", s.v0, n)
         vec("simulate", "saturation", s.saturation, n)
+        vec("simulate", "initial_error", s.initial_error, n)
         vec("simulate.noise", "level", s.noise.level, 2 * n)
         for k in ("center", "amplitude", "omega", "phase", "q_start", "q_end"):
             vec("simulate.trajectory", k, getattr(t, k), n)
@@ -429,7 +449,22 @@ def _adapt(check):
             return check(v)
         except BadValue as exc:
             w.bad(exc.problem, exc.hint or (f"e.g. {w.key} = {exc.example}" if exc.example is not None else ""))
+    validate.what, validate.unit = _describe(check)
     return validate
+
+
+def _describe(check) -> tuple:
+    """(type, unit) of a value check of :mod:`ctpdc.synthesis.options`, for :func:`config_keys`."""
+    inner = check.check if isinstance(check, Maybe) else check
+    unit = getattr(inner, "unit", "")
+    if isinstance(inner, Choice):
+        return "one of " + ", ".join(repr(o) for o in inner.options), unit
+    if isinstance(inner, Integer):
+        return f"an integer >= {inner.lo}", unit
+    if isinstance(inner, Flag):
+        return "true or false", unit
+    what = getattr(inner, "what", "value")
+    return (what.replace(f" [{unit}]", "") if unit else what), unit
 
 
 def _real(lo=None, hi=None, strict_lo=False, unit="", example="1.0"):
@@ -535,87 +570,218 @@ def _noise_shorthand(v, w):
     return _choice("none", "paper", "gaussian")(v, w)
 
 
+class Key(NamedTuple):
+    """One key of the schema: its value check ``check(value, where) -> value``, its meaning,
+    and what the value is (``type``) and its ``unit`` (both default to the check's own)."""
+
+    check: Callable
+    doc: str
+    type: str = ""
+    unit: str = ""
+
+    def __call__(self, v, w):
+        return self.check(v, w)
+
+    @property
+    def what(self) -> str:
+        """The value's type, e.g. 'a finite number >= 0' (without the unit)."""
+        return self.type or getattr(self.check, "what", "") or "value"
+
+    @property
+    def units(self) -> str:
+        return self.unit or getattr(self.check, "unit", "")
+
+
+_K = Key
+_VEC_Q = dict(unit="rad or m")
+_VEC_V = dict(unit="rad/s or m/s")
+
 _TRAJECTORY = {
-    "kind": _choice("paper", "sines", "quintic"),
-    "center": _vector(scalar_ok=True, unit="rad or m", example="[0.0, 0.5]"),
-    "amplitude": _vector(scalar_ok=True, nonneg=True, unit="rad or m", example="[0.5, 0.3]"),
-    "omega": _vector(scalar_ok=True, nonneg=True, unit="rad/s", example="[1.0, 1.5]"),
-    "phase": _vector(scalar_ok=True, unit="rad", example="[0.0, 1.57]"),
-    "q_start": _vector(unit="rad or m", example="[0.0, 0.0]"),
-    "q_end": _vector(unit="rad or m", example="[0.5, -0.5]"),
-    "duration": _real(0, strict_lo=True, unit="s", example="4.0"),
-    "back_and_forth": _bool,
+    "kind": _K(_choice("paper", "sines", "quintic"), "desired trajectory: 'paper' (DESIGN.md §8, n = 2), "
+               "'sines' (center + amplitude sin(omega t + phase)), 'quintic' (rest to rest q_start -> q_end)"),
+    "center": _K(_vector(scalar_ok=True, example="[0.0, 0.5]", **_VEC_Q), "sines: center per joint"),
+    "amplitude": _K(_vector(scalar_ok=True, nonneg=True, example="[0.5, 0.3]", **_VEC_Q), "sines: amplitude per joint"),
+    "omega": _K(_vector(scalar_ok=True, nonneg=True, unit="rad/s", example="[1.0, 1.5]"),
+                "sines: angular frequency per joint"),
+    "phase": _K(_vector(scalar_ok=True, unit="rad", example="[0.0, 1.57]"), "sines: phase per joint"),
+    "q_start": _K(_vector(example="[0.0, 0.0]", **_VEC_Q), "quintic: start position"),
+    "q_end": _K(_vector(example="[0.5, -0.5]", **_VEC_Q), "quintic: end position"),
+    "duration": _K(_real(0, strict_lo=True, unit="s", example="4.0"), "quintic: time from q_start to q_end"),
+    "back_and_forth": _K(_bool, "quintic: return to q_start after reaching q_end"),
 }
 
 _NOISE = {
-    "kind": _choice("none", "paper", "gaussian"),
-    "level": _vector(scalar_ok=True, nonneg=True, example="0.01"),
-    "seed": _int(0, "0"),
-    "start": _real(0, unit="s", example="4.0"),
+    "kind": _K(_choice("none", "paper", "gaussian"), "measurement noise on [q; v]: 'none', 'paper' (eq. 18), "
+               "'gaussian' (standard deviation level)"),
+    "level": _K(_vector(scalar_ok=True, nonneg=True, example="0.01"), "gaussian: standard deviation, "
+                "one number or 2n values ([q; v])", unit="rad or m, rad/s or m/s"),
+    "seed": _K(_int(0, "0"), "seed of the noise"),
+    "start": _K(_real(0, unit="s", example="4.0"), "time the noise starts"),
 }
 
+_DRIVE_UNITS = {"armature": "kg·m² or kg", "damping": "N·m·s/rad or N·s/m", "coulomb_friction": "N·m or N"}
+_DRIVE_DOCS = {"armature": "reflected rotor inertia added to M(q)'s diagonal (overrides drake:rotor_inertia "
+               "x drake:gear_ratio²)",
+               "damping": "viscous joint friction, part of N (overrides <dynamics damping>)",
+               "coulomb_friction": "Coulomb joint friction, in the plant only: the certificate does not cover it "
+               "(overrides <dynamics friction>)"}
+
 _SCHEMA = {
-    "schema": _int(1, "1"),
-    "name": _text,
-    "description": _text,
+    "schema": _K(_int(1, "1"), "config schema version this file is written for"),
+    "name": _K(_text, "the scenario's name", "text"),
+    "description": _K(_text, "one line about the scenario", "text"),
     "robot": {
-        "name": _opt_text,
-        "urdf": _path,
-        "lock": _lock,
-        "position_limits": _pairs,
-        "velocity_limits": _vector(positive=True, unit="rad/s or m/s", example="[2.0, 2.0]"),
-        "gravity": _vector(3, unit="m/s^2", example="[0.0, 0.0, -9.81]"),
-        "allow": _allow,
-        "continuous_range": _range,
+        "name": _K(_opt_text, "built-in robot (see ctpdc robots); give name or urdf", "text"),
+        "urdf": _K(_path, "URDF file, relative to the config's folder; give name or urdf", "path"),
+        "lock": _K(_lock, "joints held fixed: a list of names (at 0 clipped into the limits), or a table "
+                   "name = value", "list of names, or table name = value", "rad or m"),
+        "position_limits": _K(_pairs, "position limits overriding the file's, one pair per joint",
+                              "list of [lower, upper] pairs", "rad or m"),
+        "velocity_limits": _K(_vector(positive=True, example="[2.0, 2.0]", **_VEC_V),
+                              "|v| limits overriding the file's, one per joint"),
+        "gravity": _K(_vector(3, unit="m/s^2", example="[0.0, 0.0, -9.81]"), "gravity vector in the world frame"),
+        "allow": _K(_allow, "URDF-gate overrides (ctpdc.robot.urdf.ALLOW), e.g. missing_limits, massless_links, "
+                    "point_masses", "list of names"),
+        "continuous_range": _K(_range, "range given to continuous joints", "[lower, upper]", "rad"),
+        **{k: _K(_vector(scalar_ok=True, nonneg=True, unit=_DRIVE_UNITS[k], example="0.1"), _DRIVE_DOCS[k])
+           for k in ("armature", "damping", "coulomb_friction")},
     },
     "domain": {
-        "kind": _choice("box", "tube"),
-        "q_lower": _vector(unit="rad or m", example="[-3.14, -3.14]"),
-        "q_upper": _vector(unit="rad or m", example="[3.14, 3.14]"),
-        "v_lower": _vector(unit="rad/s or m/s", example="[-5.0, -5.0]"),
-        "v_upper": _vector(unit="rad/s or m/s", example="[5.0, 5.0]"),
-        "e_max": _vector(positive=True, scalar_ok=True, unit="rad or m", example="0.5"),
-        "edot_max": _vector(positive=True, scalar_ok=True, unit="rad/s or m/s", example="2.0"),
+        "kind": _K(_choice("box", "tube"), "domain Ω: 'box' (the limits, with the overrides below) or 'tube' "
+                   "(|e| <= e_max, |ė| <= edot_max around the trajectory)"),
+        "q_lower": _K(_vector(example="[-3.14, -3.14]", **_VEC_Q), "lower position bound of the box per joint"),
+        "q_upper": _K(_vector(example="[3.14, 3.14]", **_VEC_Q), "upper position bound of the box per joint"),
+        "v_lower": _K(_vector(example="[-5.0, -5.0]", **_VEC_V), "lower velocity bound of the box per joint"),
+        "v_upper": _K(_vector(example="[5.0, 5.0]", **_VEC_V), "upper velocity bound of the box per joint"),
+        "e_max": _K(_vector(positive=True, scalar_ok=True, example="0.5", **_VEC_Q), "tube: largest |e| per joint"),
+        "edot_max": _K(_vector(positive=True, scalar_ok=True, example="2.0", **_VEC_V),
+                       "tube: largest |ė| per joint"),
     },
     "bounds": {
-        "samples": _int(1, "100000"),
-        "seed": _int(0, "0"),
-        "margin": _real(0, unit="fraction of each span", example="0.05"),
-        "validate": _int(0, "100000"),
+        "samples": _K(_int(1, "100000"), "random states of the sector-bound search"),
+        "seed": _K(_int(0, "0"), "seed of the sector-bound search"),
+        "margin": _K(_real(0, unit="fraction of each span", example="0.05"), "safety margin added to each bound"),
+        "validate": _K(_int(0, "100000"), "held-out states that check the bounds"),
     },
     "design": {
-        **{o.name: _adapt(o.check) for o in option_specs() if o.config},
-        "q0": _vector(unit="rad or m", example="[1.0, 1.0]"),
-        "v0": _vector(unit="rad/s or m/s", example="[4.0, 4.0]"),
+        **{o.name: _K(_adapt(o.check), o.doc, unit=o.unit) for o in option_specs() if o.config},
+        "q0": _K(_vector(example="[1.0, 1.0]", **_VEC_Q), "initial position giving e0 with q_d(0) "
+                 "(instead of e0; with v0)"),
+        "v0": _K(_vector(example="[4.0, 4.0]", **_VEC_V), "initial velocity giving e0 with v_d(0) (with q0)"),
     },
     "verify": {
-        "samples": _int(1, "100000"),
-        "seed": _int(0, "1"),
-        "adversarial": _bool,
+        "samples": _K(_int(1, "100000"), "random states of the verification on the true closed loop"),
+        "seed": _K(_int(0, "1"), "seed of the verification"),
+        "adversarial": _K(_bool, "also search for the worst state from the worst samples"),
     },
     "simulate": {
-        "t_final": _real(0, strict_lo=True, unit="s", example="10.0"),
-        "dt": _real(0, strict_lo=True, unit="s", example="0.0001"),
-        "control_rate": _real(0, strict_lo=True, unit="Hz", example="1000.0"),
-        "q0": _vector(unit="rad or m", example="[1.0, 1.0]"),
-        "v0": _vector(unit="rad/s or m/s", example="[4.0, 4.0]"),
-        "mismatch": _real(0, strict_lo=True, unit="scale of the plant's masses and inertias", example="1.2"),
-        "saturation": _saturation,
+        "t_final": _K(_real(0, strict_lo=True, unit="s", example="10.0"), "simulated time"),
+        "dt": _K(_real(0, strict_lo=True, unit="s", example="0.0001"), "plant RK4 step"),
+        "control_rate": _K(_real(0, strict_lo=True, unit="Hz", example="1000.0"),
+                           "controller rate (torque held between updates); 1/control_rate a multiple of dt"),
+        "q0": _K(_vector(example="[1.0, 1.0]", **_VEC_Q), "initial position (with v0)"),
+        "v0": _K(_vector(example="[4.0, 4.0]", **_VEC_V), "initial velocity (with q0)"),
+        "initial_error": _K(_vector(scalar_ok=True, example="0.05", **_VEC_Q),
+                            "without q0, v0: start at q(0) = q_d(0) - initial_error, v(0) = v_d(0)"),
+        "mismatch": _K(_real(0, strict_lo=True, unit="", example="1.2"),
+                       "scale of the plant's masses and inertias (1 = the controller's model)", unit="1"),
+        "saturation": _K(_saturation, "torque limits: true (the URDF's effort limits), false, or one bound per "
+                         "joint", "true, false, or a list of positive numbers", "N·m or N"),
         "trajectory": _TRAJECTORY,
         "noise": _NOISE,
     },
     "bench": {
-        "alpha": _real(0, unit="1/s", example="0.5"),
-        "mu": _real(0, strict_lo=True, unit="N·m", example="200.0"),
-        "timeout": _real(0, strict_lo=True, unit="s", example="600.0"),
+        "alpha": _K(_real(0, unit="1/s", example="0.5"), "the benchmark's alpha for this robot (None: [design])"),
+        "mu": _K(_real(0, strict_lo=True, unit="N·m", example="200.0"), "the benchmark's mu (None: [design])"),
+        "timeout": _K(_real(0, strict_lo=True, unit="s", example="600.0"), "time allowed per robot"),
     },
     "run": {
-        "out": _path,
-        "quiet": _bool,
-        "n_jobs": _int(1, "2"),
-        "scheduler": _opt_text,
+        "out": _K(_path, "output path", "path"),
+        "quiet": _K(_bool, "no progress output"),
+        "n_jobs": _K(_int(1, "2"), "parallel workers (default: all cores)"),
+        "scheduler": _K(_opt_text, "Dask scheduler address, e.g. tcp://host:8786", "text"),
     },
 }
+
+
+class ConfigKey(NamedTuple):
+    """One config key as :func:`config_keys` lists it: section ('' top level, 'simulate.noise', ...),
+    key, what the value is, its default (None: not set), unit and meaning."""
+
+    section: str
+    key: str
+    type: str
+    default: object
+    unit: str
+    doc: str
+
+
+def _defaults() -> dict:
+    """{section: {key: default}} from the dataclasses (the one place the defaults are written)."""
+    def of(cls):
+        out = {}
+        for f in fields(cls):
+            if f.default is not dataclasses.MISSING:
+                out[f.name] = f.default
+        return out
+
+    simulate = of(SimulateConfig)
+    simulate["saturation"] = simulate["saturation"] == "effort_limits"  # as a file writes it: true
+    return {"": {"schema": SCHEMA, "name": "", "description": ""}, "robot": of(RobotConfig),
+            "domain": of(DomainConfig), "bounds": of(BoundsConfig), "design": of(DesignConfig),
+            "verify": of(VerifyConfig), "simulate": simulate, "simulate.trajectory": of(TrajectoryConfig),
+            "simulate.noise": of(NoiseConfig), "bench": of(BenchConfig), "run": of(RunConfig)}
+
+
+def config_keys() -> list:
+    """Every key of the config schema, in the schema's order, as :class:`ConfigKey`."""
+    defaults = _defaults()
+    out = []
+
+    def walk(schema, section):
+        subs = []
+        for key, k in schema.items():
+            if isinstance(k, dict):
+                subs.append((k, f"{section}.{key}" if section else key))
+                continue
+            out.append(ConfigKey(section, key, k.what, defaults.get(section, {}).get(key), k.units, k.doc))
+        for sub, name in subs:
+            walk(sub, name)
+
+    walk(_SCHEMA, "")
+    return out
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v) if isinstance(v, float) else str(v)
+
+
+def example_config() -> str:
+    """A TOML file listing every key, commented out at its default, with its meaning, type and unit.
+
+    Keys without a default (None) are shown as ``# key =`` with their type; the file parses as
+    it is (every key commented) and each line can be uncommented and edited.
+    """
+    lines = [f"# ctpdc scenario config (schema {SCHEMA}): every key, at its default. Uncomment to change;",
+             "# command-line flags override the file. Units: rad or m, rad/s or m/s, s, Hz, N·m or N.",
+             "# [robot] needs name (a built-in robot) or urdf (a file). Each key: its meaning; type [unit];",
+             "# then the key at its default ('...': no default, not set)."]
+    section = ""
+    for k in config_keys():
+        if k.section != section:
+            section = k.section
+            lines += ["", f"[{section}]"]
+        unit = f" [{k.unit}]" if k.unit else ""
+        lines.append(f"# {k.doc}; {k.type}{unit}")
+        value = "..." if k.default is None else _toml_value(k.default)
+        lines.append(f"schema = {SCHEMA}" if k.key == "schema" and not k.section else f"# {k.key} = {value}")
+    return "\n".join(lines) + "\n"
 
 
 def _leaf_keys(schema) -> list:
