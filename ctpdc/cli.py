@@ -2,8 +2,19 @@
 
 Exit codes: 0 success, 1 infeasible design or failed certificate, 2 bad input
 (unknown robot, bad config field, missing file). User errors print one line,
-never a traceback. Progress bars go to stderr, only on a terminal and without
-``--quiet``.
+never a traceback, with their hints written as command-line flags
+(:meth:`ctpdc.errors.CtpdcError.render`). Progress goes to stderr unless
+``--quiet``: bars and a status line on a terminal, one line per stage with its
+elapsed time (and the solver's iterations every few seconds) otherwise
+(:class:`ctpdc.parallel.ProgressLog`).
+
+Robot options are one set (:class:`ctpdc.robot.LoadOptions`): ``--allow``,
+``--lock``, ``--armature``, ``--damping``, ``--coulomb-friction`` and the
+config's [robot] keys, on ``info``, ``design``, ``verify`` and ``simulate``.
+Flags override the config. A design file stores the options its robot was
+loaded with; ``verify`` and ``simulate`` rebuild that robot from them, and
+flags or [robot] keys of a given ``--config`` change the plant only (see
+:func:`ctpdc.scenario.load_design_scenario`).
 """
 
 from __future__ import annotations
@@ -24,10 +35,17 @@ def _progress(args) -> bool:
     return not args.quiet and sys.stderr.isatty()
 
 
+def _log(args):
+    from .parallel import ProgressLog
+
+    return ProgressLog.for_cli(args.quiet)
+
+
 def _console():
     from rich.console import Console
 
-    return Console(highlight=False, soft_wrap=True)
+    # no markup: brackets in units ("[rad]") and messages ("‖[q; v]‖") are text
+    return Console(highlight=False, soft_wrap=True, markup=False)
 
 
 def _backend(args):
@@ -36,6 +54,86 @@ def _backend(args):
 
 def _overrides(args, mapping: dict) -> dict:
     return {key: getattr(args, attr) for attr, key in mapping.items() if getattr(args, attr, None) is not None}
+
+
+#: Flags whose name is not --<dest>.
+_FLAG_OF_DEST = {"saturation": "--no-torque-limits", "adversarial": "--no-adversarial"}
+
+
+def _flags(*mappings) -> dict:
+    """Config key → the flag that sets it, for error messages (:meth:`ctpdc.config.Config.merged`)."""
+    return {key: _FLAG_OF_DEST.get(dest, "--" + dest.replace("_", "-")) for m in mappings for dest, key in m.items()}
+
+
+# -- robot options ------------------------------------------------------------------
+
+def _names(text: str) -> list:
+    """'a,b' → ['a', 'b'] (argparse type of --allow)."""
+    out = [x.strip() for x in text.split(",") if x.strip()]
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of names, got {text!r}")
+    return out
+
+
+def _lock_list(text: str):
+    """'j1,j2' → ['j1', 'j2']; 'j1=0.1,j2=0' → {'j1': 0.1, 'j2': 0.0} (argparse type of --lock)."""
+    items = _names(text)
+    if not any("=" in x for x in items):
+        return items
+    out = {}
+    for x in items:
+        name, sep, value = x.partition("=")
+        try:
+            out[name.strip()] = float(value) if sep else 0.0
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{x!r}: expected joint=value [rad or m]") from None
+    return out
+
+
+def _numbers(text: str):
+    """'0.1' → 0.1 (every joint); '0.1,0.2' → [0.1, 0.2] (one per joint)."""
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or a comma-separated list of numbers, "
+                                         f"got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected a number or a comma-separated list of numbers, got {text!r}")
+    return values[0] if len(values) == 1 and "," not in text else values
+
+
+#: Robot flag (argparse dest) → config key; the meaning and units are the [robot] keys'.
+_ROBOT_FLAGS = {"allow": "robot.allow", "lock": "robot.lock", "armature": "robot.armature",
+                "damping": "robot.damping", "coulomb_friction": "robot.coulomb_friction"}
+
+
+def _add_robot_flags(parser, *, config: bool = True) -> None:
+    """--config, --allow, --lock and the drive options: the [robot] keys as flags."""
+    from .config import config_keys
+
+    keys = {k.key: k for k in config_keys() if k.section == "robot"}
+    if config:
+        parser.add_argument("--config", help="TOML scenario file or built-in config name "
+                            "(every key: ctpdc config --example)")
+    g = parser.add_argument_group("robot options (override the config's [robot] keys)")
+    g.add_argument("--allow", type=_names, metavar="NAMES", help="URDF-gate overrides, comma-separated: "
+                   + ", ".join(sorted(_allow_names())))
+    g.add_argument("--lock", type=_lock_list, metavar="JOINTS",
+                   help="joints held fixed, comma-separated (name or name=value [rad or m])")
+    for dest in ("armature", "damping", "coulomb_friction"):
+        k = keys[dest]
+        g.add_argument("--" + dest.replace("_", "-"), dest=dest, type=_numbers, metavar="X[,X...]",
+                       help=f"{k.doc}: one number, or one per joint [{k.unit}]".replace("%", "%%"))
+
+
+def _allow_names():
+    from .robot.urdf import ALLOW
+
+    return ALLOW
+
+
+def _robot_overrides(args) -> dict:
+    return _overrides(args, _ROBOT_FLAGS)
 
 
 # -- robots / info --------------------------------------------------------------
@@ -60,9 +158,10 @@ def _cmd_robots(args) -> int:
 
 def _cmd_info(args) -> int:
     from .factorization import factorize
-    from .robot import load_robot
+    from .scenario import robot_of_config, scenario_config
 
-    robot = load_robot(args.robot)
+    robot = robot_of_config(scenario_config(args.robot, config=args.config, overrides=_robot_overrides(args),
+                                            flags=_flags(_ROBOT_FLAGS)))
     print(robot.summary())
     lam = robot.check_mass_matrix(samples=args.samples, seed=args.seed)
     print(f"M(q) positive definite at {args.samples} random states (smallest eigenvalue {lam:.4g})")
@@ -120,13 +219,17 @@ def _cmd_design(args) -> int:
     if Path(args.out).is_dir():  # before the work, not after it
         raise InputError(f"--out {args.out}: is a folder; give the design file's path, "
                          f"e.g. {Path(args.out) / 'design.json'}")
-    sc = load_scenario(args.robot, config=args.config, overrides=_overrides(args, _design_flags()))
-    console.print(f"[bold]ctpdc design[/bold] {sc.robot.name} (n = {sc.robot.n}) from {sc.config.source}")
-    bounds, design = run_design(sc, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args))
-    console.print(f"sector bounds: {len(bounds.names)} scheduled entries, margin {bounds.margin:g}, "
-                  f"{bounds.validation_outside} of {bounds.validate} held-out samples outside")
+    log = _log(args)
+    sc = load_scenario(args.robot, config=args.config,
+                       overrides={**_overrides(args, _design_flags()), **_robot_overrides(args)},
+                       flags=_flags(_design_flags(), _ROBOT_FLAGS))
+    console.print(f"ctpdc design {sc.robot.name} (n = {sc.robot.n}) from {sc.config.source}")
+    bounds, design = run_design(sc, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=log)
+    console.print(f"sector bounds: p = {len(bounds.names)} scheduled parameters (the entries of N1, N2 that vary "
+                  f"over the domain), margin {bounds.margin:g}, {bounds.validation_outside} of {bounds.validate} "
+                  f"held-out samples outside")
     if design.certified and not args.no_verify:
-        v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args))
+        v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=log)
         design = design.with_verification(v.to_dict())
     out = Path(args.out)
     good = design.certified and _verification_ok(design)
@@ -137,7 +240,7 @@ def _cmd_design(args) -> int:
     console.print(design.summary())
     if design.verification is not None:
         console.print(_verification_line(design.verification))
-    console.print(f"design written to {out}")
+    console.print(f"design written to {out} (with the robot's load options: verify and simulate reload them)")
     return 0 if good else 1
 
 
@@ -160,27 +263,35 @@ def _verification_line(v: dict) -> str:
             f"holds: {v.get('holds')}")
 
 
-def _robot_of(design):
-    from .robot import load_robot, robot_from_options
+_VERIFY_FLAGS = {"samples": "verify.samples", "seed": "verify.seed", "adversarial": "verify.adversarial"}
 
-    opts = (design.robot or {}).get("load_options")
-    if opts:
-        return robot_from_options(opts)
-    name = (design.robot or {}).get("name")
-    if not name:
-        raise InputError("the design file does not say which robot it is for (field robot.name)")
-    return load_robot(name)
+
+def _plant_note(sc) -> str | None:
+    """What differs between the plant and the design's robot, or None."""
+    if sc.plant is None:
+        return None
+    a, b = sc.robot.options, sc.plant.options
+    diff = [f"{f}: {getattr(b, f)!r} (design: {getattr(a, f)!r})" for f in
+            ("allow", "position_limits", "velocity_limits", "gravity", "armature", "damping", "coulomb_friction")
+            if getattr(a, f) != getattr(b, f)]
+    return "plant differs from the design's robot (the controller keeps the design's model): " + \
+        ("; ".join(diff) or "same options")
 
 
 def _cmd_verify(args) -> int:
+    from .scenario import load_design_scenario, run_verify
     from .synthesis import load_design
-    from .verification import verify
 
     console = _console()
     design = load_design(args.design)
-    robot = _robot_of(design)
-    v = verify(design, robot, samples=args.samples, seed=args.seed, adversarial=not args.no_adversarial,
-               n_jobs=args.jobs, backend=_backend(args), progress=_progress(args))
+    args.adversarial = False if args.no_adversarial else None
+    sc = load_design_scenario(design, config=args.config,
+                              overrides={**_overrides(args, _VERIFY_FLAGS), **_robot_overrides(args)},
+                              flags=_flags(_VERIFY_FLAGS, _ROBOT_FLAGS))
+    note = _plant_note(sc)
+    if note:
+        console.print(note)
+    v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=_log(args))
     console.print(v.summary())
     if not args.no_save:
         design.with_verification(v.to_dict()).save(args.design)
@@ -191,43 +302,94 @@ def _cmd_verify(args) -> int:
 # -- simulate / demo / bench ------------------------------------------------------
 
 _SIM_FLAGS = {"t_final": "simulate.t_final", "control_rate": "simulate.control_rate", "dt": "simulate.dt",
-              "mismatch": "simulate.mismatch", "noise": "simulate.noise"}
+              "mismatch": "simulate.mismatch", "noise": "simulate.noise", "initial_error": "simulate.initial_error",
+              "saturation": "simulate.saturation"}
+
+_NOISE_WORDS = {"none": "no measurement noise", "paper": "the paper's measurement noise (eq. 18)",
+                "gaussian": "Gaussian measurement noise"}
+
+
+def _noise_words(sc) -> str:
+    nz = sc.config.simulate.noise
+    words = _NOISE_WORDS[nz.kind]
+    return words if nz.kind == "none" else f"{words} from {nz.start:g} s"
+
+
+def _torque_limits_words(sc) -> str:
+    sat = sc.config.simulate.saturation
+    if sat is None:
+        return "torque limits: off (--no-torque-limits or [simulate] saturation = false)"
+    if sat == "effort_limits":
+        lim = ", ".join(f"{x:.4g}" for x in sc.true_robot.effort_limit)
+        return f"torque limits: the URDF's effort limits [{lim}] N·m or N (off: --no-torque-limits)"
+    return f"torque limits: [simulate] saturation = {sat} N·m or N"
+
+
+def _roa_words(sc, design) -> str:
+    """The certified level set and where the simulation's ē0 is in it, in words."""
+    level = (design.roa or {}).get("level")
+    if level is None or not np.all(np.isfinite(design.P)):
+        return "region of attraction: none (the design has no certificate)"
+    qd0, vd0, _ = sc.trajectory.evaluate(0.0)
+    e0 = np.concatenate([qd0 - sc.q0, vd0 - sc.v0])
+    v0 = float(e0 @ design.P @ e0)
+    where = "inside" if v0 <= level else "outside"
+    return (f"region of attraction: the certified level set V(ē) = ēᵀ P ē <= c = {level:.4g}; the simulation's "
+            f"initial error ē0 = [q_d(0) - q(0); v_d(0) - v(0)] has V(ē0) = {v0:.4g}: e0 {where} the certified "
+            f"level set" + ("" if where == "inside" else " (convergence from there is not certified)"))
 
 
 def _cmd_simulate(args) -> int:
     from rich.table import Table
 
-    from .scenario import load_scenario, run_comparison, run_design
+    from .scenario import load_design_scenario, load_scenario, run_comparison, run_design
     from .simulation.plots import plot_errors, plot_torques, plot_tracking
     from .synthesis import load_design
 
     console = _console()
     target = args.target
-    design = None
+    args.saturation = False if args.no_torque_limits else None
+    overrides = {**_overrides(args, _SIM_FLAGS), **_robot_overrides(args)}
+    flags = _flags(_SIM_FLAGS, _ROBOT_FLAGS)
     if target.endswith(".json"):  # a design file (load_design reports a missing or bad one)
         design = load_design(target)
-        info = design.robot or {}
-        robot_name = (info.get("load_options") or {}).get("source") or info.get("name")  # a URDF path or a name
-        sc = load_scenario(robot_name, config=args.config, overrides=_overrides(args, _SIM_FLAGS))
-        sc = dataclasses.replace(sc, robot=_robot_of(design))
+        sc = load_design_scenario(design, config=args.config, overrides=overrides, flags=flags)
     else:
-        sc = load_scenario(target, config=args.config, overrides=_overrides(args, _SIM_FLAGS))
-        _, design = run_design(sc, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args))
+        sc = load_scenario(target, config=args.config, overrides=overrides, flags=flags)
+        _, design = run_design(sc, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args),
+                               log=_log(args))
         if not design.certified:
             console.print(design.summary())
             console.print("no certified design to simulate: relax the design options (see above)")
             return 1
+    s = sc.config.simulate
+    console.print(f"ctpdc simulate {sc.robot.name} (n = {sc.robot.n}) from {sc.config.source}: {s.t_final:g} s, "
+                  f"control rate {s.control_rate:g} Hz ([simulate] control_rate, --control-rate), plant step "
+                  f"dt = {s.dt:g} s, {_noise_words(sc)}, plant masses x{s.mismatch:g}")
+    console.print(f"initial state: {sc.initial_state}")
+    console.print(_torque_limits_words(sc))
+    note = _plant_note(sc)
+    if note:
+        console.print(note)
+    console.print(_roa_words(sc, design))
     cmp = run_comparison(sc, design, progress=_progress(args))
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     noise_start = getattr(sc.noise, "start", None)
+    what = f"{sc.robot.name}, {_noise_words(sc)}"
     if cmp.logs:
-        plot_tracking(cmp.logs, out / "positions.png", kind="position", noise_start=noise_start)
-        plot_tracking(cmp.logs, out / "velocities.png", kind="velocity", noise_start=noise_start)
-        plot_torques(cmp.logs, out / "torques.png", noise_start=noise_start)
-        plot_errors(cmp.logs, out / "errors.png", noise_start=noise_start)
-    table = Table(title=f"{sc.robot.name}: classical CT vs proposed PDC ({cmp.noise} noise, mass x{cmp.mismatch:g})")
-    for col in ("controller", "RMS |e| [rad]", "RMS |e| after 5 s", "int |tau|^2 dt", "peak |tau|", "settling [s]"):
+        plot_tracking(cmp.logs, out / "positions.png", kind="position", noise_start=noise_start,
+                      title=f"joint positions vs reference: {what}")
+        plot_tracking(cmp.logs, out / "velocities.png", kind="velocity", noise_start=noise_start,
+                      title=f"joint velocities vs reference: {what}")
+        plot_torques(cmp.logs, out / "torques.png", noise_start=noise_start, title=f"applied torques: {what}")
+        plot_errors(cmp.logs, out / "errors.png", noise_start=noise_start,
+                    title=f"tracking error and V(ē): {what}")
+    table = Table(title=f"{sc.robot.name}: classical CT vs proposed PDC ({_noise_words(sc)}, "
+                        f"plant masses x{cmp.mismatch:g}, {cmp.control_rate:g} Hz)")
+    tail = min(5.0, 0.5 * cmp.t_final)
+    for col in ("controller", "RMS ‖e‖ [rad or m]", f"RMS ‖e‖ after {tail:g} s [rad or m]",
+                "∫‖τ‖² dt [N²·m²·s]", "peak |τ| [N·m or N]", "settling time to max |e_i| <= 0.001 [s]"):
         table.add_column(col)
     for name, m in cmp.metrics.items():
         table.add_row(name, f"{m.rms_error:.4g}", f"{m.rms_error_tail:.3g}", f"{m.torque_energy:.4g}",
@@ -237,6 +399,25 @@ def _cmd_simulate(args) -> int:
         console.print(f"{name}: stopped: {err}")
     console.print(f"plots in {out}/")
     return 0 if not cmp.errors else 1
+
+
+def _cmd_config(args) -> int:
+    from .config import config_keys, example_config
+
+    if args.example:
+        print(example_config(), end="")
+        return 0
+    print("config keys (section, key: type [unit], default: meaning); flags override the file; "
+          "a TOML template: ctpdc config --example")
+    section = None
+    for k in config_keys():
+        if k.section != section:
+            section = k.section
+            print(f"[{section}]" if section else "top level")
+        unit = f" [{k.unit}]" if k.unit else ""
+        default = "not set" if k.default is None else repr(k.default)
+        print(f"  {k.key}: {k.type}{unit}, default {default}: {k.doc}")
+    return 0
 
 
 def _cmd_demo(args) -> int:
@@ -291,6 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("robot", help="built-in name or URDF path")
     i.add_argument("--samples", type=int, default=200, help="random states checked (default 200)")
     i.add_argument("--seed", type=int, default=0)
+    _add_robot_flags(i)
     i.set_defaults(func=_cmd_info)
 
     d = sub.add_parser("design", parents=[common], help="bounds, LMI design and verification; writes a design file",
@@ -298,7 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "and verification on the true closed loop. Options override the config "
                        "(default config: the robot's built-in one in configs/, if any).")
     d.add_argument("robot", nargs="?", default=None, help="built-in name or URDF path (or give --config)")
-    d.add_argument("--config", help="TOML scenario file or built-in config name")
+    _add_robot_flags(d)
     d.add_argument("--out", default="design.json", help="design file to write (default design.json)")
     _add_option_flags(d)
     d.add_argument("--samples", type=int, help="bounds samples")
@@ -312,24 +494,36 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Sample the domain, compute lambda_max(He(P D (A + B F)) + 2 alpha P) with the "
                        "real M(q) and factorization, search adversarially, store the result in the file.")
     v.add_argument("design", help="design file (JSON)")
-    v.add_argument("--samples", type=int, default=100_000)
-    v.add_argument("--seed", type=int, default=1)
-    v.add_argument("--no-adversarial", action="store_true")
+    v.add_argument("--samples", type=int, help="random states (default: [verify] samples, 100000)")
+    v.add_argument("--seed", type=int, help="seed (default: [verify] seed, 1)")
+    v.add_argument("--no-adversarial", action="store_true", help="skip the adversarial search")
     v.add_argument("--no-save", action="store_true", help="do not store the result in the design file")
+    _add_robot_flags(v)
     v.set_defaults(func=_cmd_verify)
 
     s = sub.add_parser("simulate", parents=[common], help="closed loop: classical CT vs the PDC law, with plots",
                        description="Simulate a design file (or design first for a robot name) against classical "
                        "computed torque; writes PNG plots and prints metrics.")
     s.add_argument("target", help="design file (.json) or robot name / URDF")
-    s.add_argument("--config", help="TOML scenario file or built-in config name")
     s.add_argument("--out-dir", default="out/simulate")
-    s.add_argument("--t-final", type=float, dest="t_final")
-    s.add_argument("--control-rate", type=float, dest="control_rate", help="[Hz]")
+    s.add_argument("--t-final", type=float, dest="t_final", help="simulated time [s] (default 10)")
+    s.add_argument("--control-rate", type=float, dest="control_rate",
+                   help="controller rate [Hz] (default: [simulate] control_rate, 1000)")
     s.add_argument("--dt", type=float, help="plant RK4 step [s]")
     s.add_argument("--noise", choices=["none", "paper", "gaussian"])
     s.add_argument("--mismatch", type=float, help="plant mass/inertia scale (1 = exact model)")
+    s.add_argument("--initial-error", type=_numbers, dest="initial_error", metavar="E[,E...]",
+                   help="e(0) = q_d(0) - q(0) per joint when the config gives no q0 [rad or m] (default 0.05)")
+    s.add_argument("--no-torque-limits", action="store_true", dest="no_torque_limits",
+                   help="no torque saturation (default: the URDF's effort limits)")
+    _add_robot_flags(s)
     s.set_defaults(func=_cmd_simulate)
+
+    c = sub.add_parser("config", parents=[common], help="every config key: meaning, type, default, unit",
+                       description="List every key of a scenario config (TOML) with its meaning, type, default "
+                       "and unit; --example prints them as a commented TOML file to start from.")
+    c.add_argument("--example", action="store_true", help="print a TOML file with every key at its default")
+    c.set_defaults(func=_cmd_config)
 
     m = sub.add_parser("demo", parents=[common], help="the paper's RR example end to end, with a report",
                        description="Model, bounds (beside the paper's Table I), designs, verification, simulations "
@@ -358,7 +552,7 @@ def main(argv=None) -> int:
     try:
         return int(args.func(args) or 0)
     except CtpdcError as exc:
-        print(f"ctpdc: error: {exc}", file=sys.stderr)
+        print(f"ctpdc: error: {exc.render('cli')}", file=sys.stderr)
         return exc.exit_code
     except FileNotFoundError as exc:
         print(f"ctpdc: error: {exc.filename or exc}: no such file (check the path)", file=sys.stderr)

@@ -262,8 +262,11 @@ class Config:
     source: str = ""
     raw: dict = field(default_factory=dict, repr=False, compare=False)
 
-    def merged(self, overrides: dict) -> "Config":
+    def merged(self, overrides: dict, flags: dict | None = None) -> "Config":
         """A copy with ``overrides`` applied (command-line flags win over the file).
+
+        ``flags`` maps "section.key" to the command-line flag that set it (e.g. "--lock"):
+        an error about that value names the flag and writes its example as a flag value.
 
         ``overrides`` maps "section.key" (or "section.sub.key", e.g.
         "simulate.trajectory.kind") to a value, or nests dicts the same way;
@@ -278,7 +281,7 @@ class Config:
             if value is None:
                 continue
             parts = dotted.split(".")
-            where = _Where("command line", base)
+            where = _Where("command line", base, flag=(flags or {}).get(dotted))
             section_schema = _SCHEMA
             target = raw
             for depth, part in enumerate(parts[:-1]):
@@ -423,14 +426,22 @@ def trajectory_range(t: TrajectoryConfig, n: int):
 class _Where:
     """Names the file, section and key of a value in error messages."""
 
-    def __init__(self, source: str, base: Path, section: str = "", key: str = ""):
-        self.source, self.base, self.section, self.key = source, base, section, key
+    def __init__(self, source: str, base: Path, section: str = "", key: str = "", flag: str | None = None):
+        self.source, self.base, self.section, self.key, self.flag = source, base, section, key, flag
 
     def at(self, section, key):
-        return _Where(self.source, self.base, section, key)
+        return _Where(self.source, self.base, section, key, self.flag)
+
+    def example(self, literal: str) -> str:
+        """'e.g. key = literal' (a file), or 'e.g. --flag value' for a value set by a flag."""
+        if self.flag:
+            return f"e.g. {self.flag} {literal.strip('[]').replace(', ', ',').replace(chr(34), '')}"
+        return f"e.g. {self.key} = {literal}"
 
     def fail(self, section, key, problem, hint=""):
         where = f"[{section}] {key}" if section else key
+        if self.flag and key == self.key:
+            where = f"{self.flag} ([{section}] {key})"
         raise ConfigError(f"{self.source}: {where}: {problem}" + (f" ({hint})" if hint else ""))
 
     def bad(self, problem, hint=""):
@@ -448,7 +459,7 @@ def _adapt(check):
         try:
             return check(v)
         except BadValue as exc:
-            w.bad(exc.problem, exc.hint or (f"e.g. {w.key} = {exc.example}" if exc.example is not None else ""))
+            w.bad(exc.problem, exc.hint or (w.example(exc.example) if exc.example is not None else ""))
     validate.what, validate.unit = _describe(check)
     return validate
 

@@ -16,18 +16,35 @@ into tasks whose content (e.g. a seed and an offset into a quasi-random
 sequence) is fixed before dispatch, and combine results in task order.
 ``fn`` and the tasks must be picklable (module-level functions; robots are
 picklable, rebuilt from their source in a worker: see :func:`worker_robot`).
+
+Progress (this module owns it): ``parallel_map(progress=True)`` draws a rich bar on a
+terminal. :class:`ProgressLog` reports the stages of a run (``with log.stage("bounds")``)
+for a log file as well: off a terminal, one line per stage with the run's elapsed time
+(``[  12.3 s] bounds: 7 entries ...``), and while a stage runs a line at least every
+:data:`HEARTBEAT` seconds; the LMI solver's iterations (Clarabel's per-iteration callback,
+:func:`solver_callback`) are those lines during a solve. On a terminal a stage shows a
+status line with its elapsed time (and the solver's iteration) beside the bars.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import threading
+import time
 from typing import Callable, Sequence
 
 from .errors import InputError
 
-__all__ = ["parallel_map", "cpu_count", "worker_robot"]
+__all__ = ["parallel_map", "cpu_count", "worker_robot", "ProgressLog", "current_log", "solver_callback",
+           "HEARTBEAT", "LONG_STAGE"]
+
+#: Longest silence of a stage off a terminal [s] (env CTPDC_PROGRESS_INTERVAL overrides).
+HEARTBEAT = 10.0
+#: A stage running longer than this says so once [s].
+LONG_STAGE = 60.0
+_ACTIVE = threading.local()  # the ProgressLog of this thread's run, for the solver's callback
 
 #: Seconds to wait for a dask scheduler before giving up.
 DASK_CONNECT_TIMEOUT = 10.0
@@ -162,3 +179,131 @@ def _collect(gen, bar) -> list:
             bar.advance(0)
     return out
 
+
+
+# -- stage progress ------------------------------------------------------------------
+
+class ProgressLog:
+    """The stages of a run, shown as lines a log file keeps or as a status line on a terminal.
+
+    ``mode``: "lines" (one line per stage and a heartbeat, for a log), "terminal" (a rich
+    status line with the elapsed time), or "off". ``stream``: where lines go (default stderr).
+    Use :meth:`stage` around each stage and :meth:`done` for its result line; the active log
+    is :func:`current_log` (for the solver's callback). Lines start with the run's elapsed
+    time: ``[  12.3 s] bounds: 7 entries``.
+    """
+
+    def __init__(self, mode: str = "lines", *, stream=None, interval: float | None = None):
+        if mode not in ("lines", "terminal", "off"):
+            raise InputError(f"ProgressLog: mode must be 'lines', 'terminal' or 'off', got {mode!r}")
+        self.mode = mode
+        self.stream = stream
+        env = os.environ.get("CTPDC_PROGRESS_INTERVAL")
+        self.interval = float(interval if interval is not None else env if env else HEARTBEAT)
+        self.t0 = time.perf_counter()
+        self._stage = None
+        self._stage_t0 = 0.0
+        self._last = 0.0
+        self._status = None
+        self._detail = ""
+        self._lock = threading.Lock()
+
+    @classmethod
+    def for_cli(cls, quiet: bool) -> "ProgressLog":
+        """'off' when quiet, 'terminal' when stderr is a terminal, else 'lines'."""
+        return cls("off" if quiet else "terminal" if sys.stderr.isatty() else "lines")
+
+    def elapsed(self) -> float:
+        """Seconds since the log started."""
+        return time.perf_counter() - self.t0
+
+    def line(self, text: str) -> None:
+        """One line ``[elapsed s] text`` (lines mode; printed above the status line on a terminal)."""
+        with self._lock:
+            self._last = time.perf_counter()
+            if self.mode == "lines":
+                print(f"[{self.elapsed():6.1f} s] {text}", file=self.stream or sys.stderr, flush=True)
+            elif self.mode == "terminal" and self._status is not None:
+                self._status.console.print(f"[{self.elapsed():6.1f} s] {text}", markup=False, highlight=False)
+
+    def done(self, text: str) -> None:
+        """The result line of the current stage: ``<stage>: text (took x s)``."""
+        took = time.perf_counter() - self._stage_t0
+        self.line(f"{self._stage or 'done'}: {text} ({took:.1f} s)")
+
+    def progress(self, detail: str) -> None:
+        """Progress inside the stage (e.g. a solver iteration): a line at most every ``interval``
+        seconds off a terminal, the status line's text on one."""
+        self._detail = detail
+        if self.mode == "lines" and time.perf_counter() - self._last >= self.interval:
+            self.line(f"{self._stage}: {detail}")
+        elif self.mode == "terminal":
+            self._refresh()
+
+    def _refresh(self):
+        if self._status is not None:
+            took = time.perf_counter() - self._stage_t0
+            self._status.update(f"{self._stage}: {took:.0f} s" + (f", {self._detail}" if self._detail else ""))
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        """Run a stage: a heartbeat thread keeps the log alive (a line at least every
+        ``interval`` s, and once "running long" after :data:`LONG_STAGE` s)."""
+        if self.mode == "off":
+            yield self
+            return
+        prev, self._stage, self._stage_t0, self._detail = self._stage, name, time.perf_counter(), ""
+        self._last = time.perf_counter()
+        stop = threading.Event()
+        if self.mode == "terminal":
+            from rich.console import Console
+            self._status = Console(stderr=True).status(f"{name} ...")
+            self._status.start()
+        thread = threading.Thread(target=self._heartbeat, args=(name, stop), daemon=True)
+        thread.start()
+        _ACTIVE.log = self
+        try:
+            yield self
+        finally:
+            stop.set()
+            thread.join()
+            _ACTIVE.log = None
+            if self._status is not None:
+                self._status.stop()
+                self._status = None
+            self._stage = prev
+
+    def _heartbeat(self, name, stop):
+        said_long = False
+        while not stop.wait(min(1.0, self.interval)):
+            took = time.perf_counter() - self._stage_t0
+            if self.mode == "terminal":
+                self._refresh()
+                continue
+            if not said_long and took >= LONG_STAGE:
+                said_long = True
+                self.line(f"{name}: running long ({took:.0f} s so far); it goes on (Ctrl-C stops it, "
+                          "files already written stay intact)")
+            elif time.perf_counter() - self._last >= self.interval:
+                self.line(f"{name}: {took:.0f} s elapsed, still running" +
+                          (f" (last: {self._detail})" if self._detail else ""))
+
+
+def current_log() -> ProgressLog | None:
+    """The :class:`ProgressLog` whose stage runs in this thread, or None."""
+    log = getattr(_ACTIVE, "log", None)
+    return log if log is not None and log.mode != "off" else None
+
+
+def solver_callback(solver: str):
+    """A per-iteration callback for the LMI solver reporting to :func:`current_log` (None when
+    no log is active). Clarabel calls it with its DefaultInfo; it returns False (never stops)."""
+    log = current_log()
+    if log is None:
+        return None
+
+    def callback(info) -> bool:
+        log.progress(f"{solver} iteration {info.iterations}, primal cost {info.cost_primal:.4g}, "
+                     f"gap {info.gap_rel:.2e}, primal residual {info.res_primal:.2e}")
+        return False
+    return callback

@@ -8,6 +8,7 @@ PDC law.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -19,14 +20,18 @@ import numpy as np
 from .config import Config, builtin_configs, load_config, parse_config
 from .errors import ConfigError, InputError
 
-__all__ = ["Scenario", "load_scenario", "default_config_name", "Comparison", "classical_controller",
-           "run_design", "run_verify", "run_comparison"]
+__all__ = ["Scenario", "load_scenario", "load_design_scenario", "scenario_config", "robot_of_config",
+           "default_config_name", "Comparison", "classical_controller", "run_design", "run_verify",
+           "run_comparison"]
 
 
 @dataclass(frozen=True, eq=False)
 class Scenario:
-    """A config with the objects it describes: robot (Robot), domain (Domain),
-    trajectory (Trajectory), noise (Noise or None) and e0 ((2n,) initial error or None)."""
+    """A config with the objects it describes: robot (Robot: the controller's model), domain
+    (Domain), trajectory (Trajectory), noise (Noise or None), e0 ((2n,) initial error of the
+    design's input bound, or None), q0, v0 ((n,) initial state of a simulation) and
+    ``initial_state`` (where q0, v0 came from, in words). ``plant``: the simulated and verified
+    robot when its load options differ from the controller's model (None: the same robot)."""
 
     config: Config
     robot: object
@@ -36,6 +41,13 @@ class Scenario:
     e0: np.ndarray | None
     q0: np.ndarray | None
     v0: np.ndarray | None
+    initial_state: str = ""
+    plant: object = None
+
+    @property
+    def true_robot(self):
+        """The robot simulated and verified: ``plant``, or ``robot`` when they are the same."""
+        return self.robot if self.plant is None else self.plant
 
 
 def default_config_name(robot_name: str) -> str | None:
@@ -47,16 +59,29 @@ def default_config_name(robot_name: str) -> str | None:
     return None
 
 
-def load_scenario(target: str | None = None, *, config: str | None = None, overrides: dict | None = None) -> Scenario:
+def load_scenario(target: str | None = None, *, config: str | None = None, overrides: dict | None = None,
+                  flags: dict | None = None) -> Scenario:
     """Build a :class:`Scenario`.
 
     ``target``: a built-in robot name or a URDF path (wins over the config's robot);
     ``config``: a TOML path or a built-in config name (default: the target's built-in
-    config if it has one); ``overrides``: {"section.key": value} from the command line.
+    config if it has one); ``overrides``: {"section.key": value} from the command line
+    ("robot.lock", "robot.allow", "robot.armature", ... change how the robot loads); ``flags``:
+    {"section.key": "--flag"}, so that an error names the flag (:meth:`Config.merged`).
     """
+    return _materialize(scenario_config(target, config=config, overrides=overrides, flags=flags))
+
+
+def _config_file(config: str) -> Config:
+    builtin = builtin_configs()
+    return load_config(builtin[config] if config in builtin and not Path(config).exists() else config)
+
+
+def scenario_config(target: str | None = None, *, config: str | None = None, overrides: dict | None = None,
+                    flags: dict | None = None) -> Config:
+    """The validated :class:`Config` of :func:`load_scenario` (same arguments), before the robot is loaded."""
     if config is not None:
-        builtin = builtin_configs()
-        cfg = load_config(builtin[config] if config in builtin and not Path(config).exists() else config)
+        cfg = _config_file(config)
     elif target is not None and default_config_name(str(target)) is not None:
         cfg = load_config(builtin_configs()[default_config_name(str(target))])
     elif target is not None:
@@ -70,16 +95,72 @@ def load_scenario(target: str | None = None, *, config: str | None = None, overr
     if target is not None and config is not None:
         is_path = str(target).endswith(".urdf") or Path(str(target)).exists()
         ov["robot.urdf" if is_path else "robot.name"] = str(Path(target).resolve()) if is_path else str(target)
-    if ov:
-        cfg = cfg.merged(ov)
-    return _materialize(cfg)
+    return cfg.merged(ov, flags) if ov else cfg
 
 
-def _materialize(cfg: Config) -> Scenario:
-    from .embedding import Domain
+def robot_of_config(cfg: Config):
+    """The robot of ``cfg``'s [robot] section (:func:`ctpdc.load_robot` with its load options)."""
     from .robot import load_robot
 
-    robot = load_robot(cfg.robot.source, **cfg.robot.load_kwargs())
+    return load_robot(cfg.robot.source, **cfg.robot.load_kwargs())
+
+
+#: [robot] keys and the :class:`~ctpdc.robot.LoadOptions` field each one sets.
+_LOAD_FIELDS = {"lock": "lock_joints", "position_limits": "position_limits", "velocity_limits": "velocity_limits",
+                "gravity": "gravity", "allow": "allow", "continuous_range": "continuous_range",
+                "armature": "armature", "damping": "damping", "coulomb_friction": "coulomb_friction"}
+
+
+def load_design_scenario(design, *, config: str | None = None, overrides: dict | None = None,
+                         flags: dict | None = None) -> Scenario:
+    """The scenario of a design file, for ``verify`` and ``simulate``.
+
+    The robot is rebuilt from the load options stored in the design (allow, locks, limits,
+    drives): that is the controller's model, whatever the config says. The rest (trajectory,
+    initial state, simulation settings) comes from ``config`` (default: the robot's built-in
+    config, if any) and ``overrides``. [robot] keys given explicitly, in ``config`` (other than
+    name and urdf) or as "robot.*" overrides, change the *plant* (``Scenario.plant``): the
+    simulated and verified robot, e.g. other drives; ``allow`` adds to the stored overrides.
+    The plant must have the design's joints (a different lock is refused).
+    """
+    from .robot import robot_from_options
+
+    info = design.robot or {}
+    stored = dict(info.get("load_options") or {})
+    if not stored:
+        if not info.get("name"):
+            raise InputError("the design file does not say which robot it is for (field robot.name)")
+        stored = {"source": info["name"]}
+    source = str(stored["source"])
+    ov = dict(overrides or {})
+    given = {k.split(".", 1)[1] for k, v in ov.items() if k.startswith("robot.") and v is not None}
+    if config is not None:
+        given |= set(_config_file(config).raw.get("robot", {})) - {"name", "urdf"}
+    cfg = scenario_config(source, config=config, overrides=ov, flags=flags)
+    model = robot_from_options(stored)
+    changes = {}
+    for key in sorted(given):
+        value = getattr(cfg.robot, key)
+        if key == "lock":
+            value = tuple((k, x) for k, x in value) if value and isinstance(value[0], tuple) else \
+                tuple((k, None) for k in value or ())
+        elif key == "allow":
+            value = tuple(sorted(set(stored.get("allow") or ()) | set(value)))
+        changes[_LOAD_FIELDS[key]] = value
+    plant = None
+    if changes:
+        plant = robot_from_options({**stored, **changes})
+        if plant.joint_names != model.joint_names:
+            raise InputError(f"the robot options give joints {', '.join(plant.joint_names)}; the design is for "
+                             f"{', '.join(model.joint_names)} (lock the joints the design locked)")
+    sc = _materialize(cfg, robot=model)
+    return dataclasses.replace(sc, plant=plant)
+
+
+def _materialize(cfg: Config, robot=None) -> Scenario:
+    from .embedding import Domain
+
+    robot = robot_of_config(cfg) if robot is None else robot
     cfg = cfg.for_robot(robot)
     n = robot.n
     trajectory = _trajectory(cfg, robot)
@@ -100,8 +181,21 @@ def _materialize(cfg: Config) -> Scenario:
         e0 = None
     sq0 = _vec(cfg.simulate.q0, n)
     sv0 = _vec(cfg.simulate.v0, n)
-    return Scenario(cfg, robot, box, trajectory, _noise(cfg, n), e0,
-                    sq0 if sq0 is not None else q0, sv0 if sv0 is not None else v0)
+    if sq0 is not None:
+        start = "q(0), v(0) from [simulate] q0, v0"
+    elif q0 is not None:
+        sq0, sv0, start = q0, v0, "q(0), v(0) from [design] q0, v0"
+    else:  # a stated default: off the trajectory, so that the run shows the controller at work
+        err = _vec(cfg.simulate.initial_error, n)
+        qd0, vd0, _ = trajectory.evaluate(0.0)
+        sq0, sv0 = np.clip(qd0 - err, robot.q_lower, robot.q_upper), np.asarray(vd0, float).copy()
+        start = (f"q(0) = q_d(0) - e(0) with e(0) = {_fmt_vec(cfg.simulate.initial_error)} rad or m per joint "
+                 f"([simulate] initial_error), v(0) = v_d(0)")
+    return Scenario(cfg, robot, box, trajectory, _noise(cfg, n), e0, sq0, sv0, start)
+
+
+def _fmt_vec(x) -> str:
+    return f"{x:g}" if isinstance(x, (int, float)) else "[" + ", ".join(f"{v:g}" for v in x) + "]"
 
 
 def _vec(x, n):
@@ -139,22 +233,36 @@ def _noise(cfg: Config, n: int):
 
 # -- stages -------------------------------------------------------------------
 
-def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=None):
-    """Sector bounds and the LMI design of a scenario: (bounds, design)."""
+def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=None, log=None):
+    """Sector bounds and the LMI design of a scenario: (bounds, design).
+
+    ``log``: a :class:`~ctpdc.parallel.ProgressLog` that reports each stage (bounds, mass
+    model, solve) with its elapsed time, and the solver's iterations.
+    """
     from .embedding import sector_bounds
+    from .parallel import ProgressLog
     from .synthesis import design
 
+    log = log or ProgressLog("off")
     c = sc.config
-    bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
-                           margin=c.bounds.margin, validate=c.bounds.validate, n_jobs=n_jobs,
-                           backend=backend, progress=progress)
+    with log.stage("bounds"):
+        bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
+                               margin=c.bounds.margin, validate=c.bounds.validate, n_jobs=n_jobs,
+                               backend=backend, progress=progress)
+        log.done(f"{len(bounds.names)} scheduled entries of N1, N2 (p, the scheduled parameters), "
+                 f"{c.bounds.samples} samples, {bounds.validation_outside} of {bounds.validate} held-out outside")
     options = c.design.options(e0=sc.e0)
     mm = None
     if options.effective_inertia == "descriptor" and options.mass != "ball":  # here: n_jobs/backend reach it
         from .embedding import mass_model
-        mm = mass_model(sc.robot, sc.domain, n_jobs=n_jobs, backend=backend, progress=progress)
-    d = design(sc.robot, options=options, domain=sc.domain, bounds=bounds, mass_model=mm,
-               desired_range=_desired_range(sc), quiet=not progress)
+        with log.stage("mass model"):
+            mm = mass_model(sc.robot, sc.domain, n_jobs=n_jobs, backend=backend, progress=progress)
+            log.done(f"polytope of M(q), {mm.r} parameter(s)")
+    with log.stage(f"solve ({options.solver})"):
+        d = design(sc.robot, options=options, domain=sc.domain, bounds=bounds, mass_model=mm,
+                   desired_range=_desired_range(sc), quiet=not progress)
+        log.done(f"{d.formulation}/{d.inertia}: status {d.status}, certified {d.certified}, "
+                 f"{(d.options or {}).get('solves', 1)} solve(s), {(d.options or {}).get('iterations')} iterations")
     return bounds, d
 
 
@@ -164,13 +272,21 @@ def _desired_range(sc: Scenario):
     return qd.min(0), qd.max(0), vd.min(0), vd.max(0)
 
 
-def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, backend=None, samples=None):
-    """Verify ``design`` on the scenario's robot; returns the Verification."""
+def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, backend=None, samples=None,
+               log=None):
+    """Verify ``design`` on the scenario's true robot (:attr:`Scenario.true_robot`); returns the
+    Verification. ``log``: a :class:`~ctpdc.parallel.ProgressLog` for the stage line."""
+    from .parallel import ProgressLog
     from .verification import verify
 
+    log = log or ProgressLog("off")
     c = sc.config.verify
-    return verify(design, sc.robot, samples=int(samples or c.samples), seed=c.seed, adversarial=c.adversarial,
-                  n_jobs=n_jobs, backend=backend, progress=progress)
+    n = int(samples or c.samples)
+    with log.stage("verify"):
+        v = verify(design, sc.true_robot, samples=n, seed=c.seed, adversarial=c.adversarial,
+                   n_jobs=n_jobs, backend=backend, progress=progress)
+        log.done(f"{n} states{' + adversarial search' if c.adversarial else ''}: holds {v.holds}")
+    return v
 
 
 def classical_controller(robot):
@@ -255,7 +371,7 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
     s = sc.config.simulate
     mismatch = s.mismatch if mismatch is None else mismatch
     noise = sc.noise if noise is None else (None if noise is False else noise)
-    plant = sc.robot if mismatch == 1.0 else sc.robot.with_inertia_scale(mismatch)
+    plant = sc.true_robot if mismatch == 1.0 else sc.true_robot.with_inertia_scale(mismatch)
     ctrls = {"classical": classical_controller(sc.robot), "proposed": PDCComputedTorque(sc.robot, design)}
     logs, metrics, errors = {}, {}, {}
     t0 = time.perf_counter()

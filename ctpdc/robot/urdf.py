@@ -712,8 +712,9 @@ def read_urdf(path, *, allow=(), continuous_range=(-math.pi, math.pi), lock=()) 
             ctx.fail("", "lock_joints", f"expected (joint name, value or None), got {item!r}", "")
         j = by_name.get(jname)
         if j is None or j.type not in _MOVING:
-            ctx.fail(f"joint {jname!r}", "lock_joints", "no such revolute, continuous or prismatic joint to lock",
-                     f"movable joints: {', '.join(sorted(moving)) or 'none'}")
+            ctx.fail(f"joint {jname!r}", "", "no such revolute, continuous or prismatic joint to lock",
+                     f"movable joints: {', '.join(sorted(moving)) or 'none'}" + (", e.g. {0}" if moving else ""),
+                     (Setting("lock_joints", [sorted(moving)[0]] if moving else [], "robot", key="lock"),))
         if value is not None:
             x = float(value)
             if not math.isfinite(x):

@@ -86,6 +86,7 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..embedding.mass import MassBall
+from ..parallel import solver_callback
 from .options import DesignOptions, OptionError, with_option_keywords
 
 __all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem",
@@ -904,7 +905,11 @@ def _solve_clarabel(problem, A, b, sizes, max_iter, time_limit, t0):
         s.time_limit = float(time_limit)
     P = sp.csc_matrix((problem.nx, problem.nx))
     cones = [clarabel.PSDTriangleConeT(d) for d in sizes]
-    sol = clarabel.DefaultSolver(P, problem.c, A, b, cones, s).solve()
+    solver = clarabel.DefaultSolver(P, problem.c, A, b, cones, s)
+    progress = solver_callback("Clarabel")  # a run's progress log, if one is active
+    if progress is not None:
+        solver.set_termination_callback(progress)
+    sol = solver.solve()
     st = str(sol.status).split(".")[-1]
     dt = time.perf_counter() - t0
     # AlmostPrimalInfeasible is Clarabel's infeasibility verdict at its reduced tolerances: a verdict,
