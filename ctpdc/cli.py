@@ -318,7 +318,7 @@ def _noise_words(sc) -> str:
 def _torque_limits_words(sc) -> str:
     sat = sc.config.simulate.saturation
     if sat is None:
-        return "torque limits: off (--no-torque-limits or [simulate] saturation = false)"
+        return "torque limits: off (no saturation)"
     if sat == "effort_limits":
         lim = ", ".join(f"{x:.4g}" for x in sc.true_robot.effort_limit)
         return f"torque limits: the URDF's effort limits [{lim}] N·m or N (off: --no-torque-limits)"
@@ -389,11 +389,12 @@ def _cmd_simulate(args) -> int:
                         f"plant masses x{cmp.mismatch:g}, {cmp.control_rate:g} Hz)")
     tail = min(5.0, 0.5 * cmp.t_final)
     for col in ("controller", "RMS ‖e‖ [rad or m]", f"RMS ‖e‖ after {tail:g} s [rad or m]",
-                "∫‖τ‖² dt [N²·m²·s]", "peak |τ| [N·m or N]", "settling time to max |e_i| <= 0.001 [s]"):
+                "∫‖τ‖² dt [N²·m²·s]", "peak |τ| [N·m or N]", "settling [s] (max |e_i| <= 1e-3)"):
         table.add_column(col)
     for name, m in cmp.metrics.items():
+        settled = "not settled" if not np.isfinite(m.settling_time) else f"{m.settling_time:.3g}"
         table.add_row(name, f"{m.rms_error:.4g}", f"{m.rms_error_tail:.3g}", f"{m.torque_energy:.4g}",
-                      f"{max(m.peak_torque):.4g}", f"{m.settling_time:.3g}")
+                      f"{max(m.peak_torque):.4g}", settled)
     console.print(table)
     for name, err in cmp.errors.items():
         console.print(f"{name}: stopped: {err}")

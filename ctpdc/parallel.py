@@ -232,10 +232,10 @@ class ProgressLog:
         self.line(f"{self._stage or 'done'}: {text} ({took:.1f} s)")
 
     def progress(self, detail: str) -> None:
-        """Progress inside the stage (e.g. a solver iteration): a line at most every ``interval``
-        seconds off a terminal, the status line's text on one."""
-        self._detail = detail
-        if self.mode == "lines" and time.perf_counter() - self._last >= self.interval:
+        """Progress inside the stage (e.g. a solver iteration): off a terminal a line for the first
+        report of the stage and then at most every ``interval`` seconds; on one, the status line."""
+        first, self._detail = not self._detail, detail
+        if self.mode == "lines" and (first or time.perf_counter() - self._last >= self.interval):
             self.line(f"{self._stage}: {detail}")
         elif self.mode == "terminal":
             self._refresh()
@@ -285,7 +285,7 @@ class ProgressLog:
                 self.line(f"{name}: running long ({took:.0f} s so far); it goes on (Ctrl-C stops it, "
                           "files already written stay intact)")
             elif time.perf_counter() - self._last >= self.interval:
-                self.line(f"{name}: {took:.0f} s elapsed, still running" +
+                self.line(f"{name}: {took:.1f} s elapsed, still running" +
                           (f" (last: {self._detail})" if self._detail else ""))
 
 

@@ -249,7 +249,7 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
         bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
                                margin=c.bounds.margin, validate=c.bounds.validate, n_jobs=n_jobs,
                                backend=backend, progress=progress)
-        log.done(f"{len(bounds.names)} scheduled entries of N1, N2 (p, the scheduled parameters), "
+        log.done(f"p = {len(bounds.names)} scheduled parameters (entries of N1, N2 that vary over the domain), "
                  f"{c.bounds.samples} samples, {bounds.validation_outside} of {bounds.validate} held-out outside")
     options = c.design.options(e0=sc.e0)
     mm = None

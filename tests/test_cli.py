@@ -474,3 +474,213 @@ def test_subprocess_help(tmp_path):
     p = _cli(["verify", "--help"], tmp_path)
     assert p.returncode == 0 and p.stderr == ""
     assert "--samples" in p.stdout
+
+
+# -- one set of robot options, hints in the user's syntax, third-party features (issue #17) -----
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+def test_robot_flags_on_every_command_that_loads_a_robot(capsys):
+    for command in ("info", "design", "verify", "simulate"):
+        rc, out, _ = run(capsys, [command, "--help"])
+        assert rc == 0
+        for flag in ("--config", "--allow", "--lock", "--armature", "--damping", "--coulomb-friction"):
+            assert flag in out, (command, flag)
+
+
+def test_refused_files_say_the_defect_in_one_line_with_flag_hints(capsys):
+    """The two refused third-party cases (xArm6's inertia, Puma 560's missing inertials), as fixtures."""
+    rc, _, err = run(capsys, ["info", FIXTURES / "triangle_arm.urdf"])
+    assert_user_error(rc, err, "triangle inequality", "link 'l2'")
+    rc, _, err = run(capsys, ["design", FIXTURES / "no_inertial_arm.urdf", *FAST])
+    line = assert_user_error(rc, err, "no <inertial>", "link 'l1'")
+    assert "--allow massless_links" in line and "--lock j1" in line  # the command line's syntax
+    assert "allow=[" not in line and "lock_joints" not in line
+
+
+def test_robot_error_hints_per_front_end():
+    with pytest.raises(ctpdc.errors.URDFError) as info:
+        ctpdc.load_robot(FIXTURES / "no_inertial_arm.urdf")
+    exc = info.value
+    assert "allow=['massless_links']" in str(exc) and "lock_joints=['j1']" in str(exc)  # the API's
+    toml = exc.render("toml")
+    assert '[robot] allow = ["massless_links"]' in toml and '[robot] lock = ["j1"]' in toml
+    assert "--allow massless_links" in exc.render("cli")
+
+
+def test_bad_robot_flag_names_the_flag(capsys):
+    rc, _, err = run(capsys, ["info", "rr", "--allow", "massles_links"])
+    assert_user_error(rc, err, "--allow", "did you mean 'massless_links'")
+    rc, _, err = run(capsys, ["info", "rr", "--lock", "nosuchjoint"])
+    assert_user_error(rc, err, "nosuchjoint", "--lock q1")
+
+
+def test_gripper_with_mimic_joint_needs_only_a_flag(capsys):
+    rc, out, err = run(capsys, ["info", FIXTURES / "gripper_arm.urdf", "--samples", "5"])
+    assert rc == 0, err
+    assert "n = 3 joints" in out and "mimics 'finger_joint1'" in out
+    rc, out, err = run(capsys, ["info", FIXTURES / "gripper_arm.urdf", "--lock", "finger_joint1", "--samples", "5"])
+    assert rc == 0, err
+    assert "n = 2 joints" in out and "locked: finger_joint1 = 0, finger_joint2 = 0" in out
+
+
+def test_drive_flags_reach_the_model(capsys):
+    rc, out, err = run(capsys, ["info", FIXTURES / "drive_arm.urdf", "--samples", "5"])
+    assert rc == 0, err
+    assert "urdf drake:rotor_inertia" in out
+    rc, out, err = run(capsys, ["info", FIXTURES / "drive_arm.urdf", "--armature", "0.5,0.25,0.01",
+                                "--damping", "1", "--coulomb-friction", "0.1,0.2,0.3", "--samples", "5"])
+    assert rc == 0, err
+    assert "armature 0.25 (option)" in out and "damping 1 (option)" in out and "Coulomb 0.3 (option)" in out
+
+
+@pytest.fixture(scope="module")
+def gripper_design(tmp_path_factory):
+    """`ctpdc design gripper_arm.urdf --lock finger_joint1` (flags only): (path, rc, stdout, stderr)."""
+    path = tmp_path_factory.mktemp("gripper") / "g.json"
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(["design", str(FIXTURES / "gripper_arm.urdf"), "--lock", "finger_joint1", "--armature", "0.01",
+                   "--verify-samples", "500", "--out", str(path), *FAST])
+    return path, rc, out.getvalue(), err.getvalue()
+
+
+def test_design_file_keeps_the_robot_options(gripper_design):
+    path, rc, out, err = gripper_design
+    assert rc in (0, 1), out + err
+    opts = ctpdc.load_design(path).robot["load_options"]
+    assert ["finger_joint1", None] in opts["lock_joints"] and opts["armature"] == 0.01
+
+
+def test_verify_and_simulate_reload_the_stored_options(gripper_design, capsys, tmp_path):
+    """verify and simulate on a design whose robot needs a lock: no flag, no config (exited 2 before)."""
+    src, rc0, out0, err0 = gripper_design
+    if not ctpdc.load_design(src).certified:
+        pytest.skip("the design is not certified: " + out0)
+    path = tmp_path / "g.json"
+    shutil.copy(src, path)
+    rc, out, err = run(capsys, ["verify", path, "--samples", "300", "--no-adversarial", "--jobs", "1", "--quiet"])
+    assert rc in (0, 1) and "Traceback" not in err, out + err
+    assert "on the true closed loop" in out
+    rc, out, err = run(capsys, ["simulate", path, "--out-dir", tmp_path / "sim", *SIM_FAST])
+    assert rc == 0, out + err
+    assert "plant differs" not in out
+    # a flag changes the plant, not the controller's model
+    rc, out, err = run(capsys, ["simulate", path, "--out-dir", tmp_path / "sim2", "--damping", "0.2", *SIM_FAST])
+    assert rc == 0, out + err
+    assert "plant differs from the design's robot" in out and "damping: 0.2" in out
+    # a lock that changes the joints is refused, naming both
+    rc, _, err = run(capsys, ["simulate", path, "--out-dir", tmp_path / "sim3", "--lock", "j2,finger_joint1",
+                              *SIM_FAST])
+    assert_user_error(rc, err, "the design is for j1, j2")
+
+
+def test_simulate_states_its_settings(arm3_design, capsys, tmp_path):
+    """Rate, initial state (the stated default), torque limits (on), the level set in words, units."""
+    path = arm3_design[0]
+    if not ctpdc.load_design(path).certified:
+        pytest.skip("the design is not certified")
+    rc, out, err = run(capsys, ["simulate", path, "--out-dir", tmp_path / "sim", *SIM_FAST])
+    assert rc == 0, out + err
+    assert "control rate 1000 Hz" in out
+    assert "q(0) = q_d(0) - e(0) with e(0) = 0.05 rad or m per joint ([simulate] initial_error)" in out
+    assert "torque limits: the URDF's effort limits [50, 50, 50] N·m or N" in out
+    m = re.search(r"level set V\(ē\) = ēᵀ P ē <= c = ([0-9.e+-]+);.* V\(ē0\) = ([0-9.e+-]+): e0 (inside|outside)", out)
+    assert m, out
+    assert (float(m.group(2)) <= float(m.group(1))) == (m.group(3) == "inside")
+    for unit in ("[rad or m]", "[N·m or N]", "[s]"):
+        assert unit in out
+    assert "‖‖" not in out and "Noise noise" not in out
+    rc, out, err = run(capsys, ["simulate", path, "--out-dir", tmp_path / "sim2", "--no-torque-limits",
+                                "--initial-error", "0.1", *SIM_FAST])
+    assert rc == 0, out + err
+    assert "torque limits: off" in out and "e(0) = 0.1 rad" in out
+
+
+# -- config keys -------------------------------------------------------------------------------
+
+def test_config_lists_every_key_with_type_default_unit(capsys):
+    from ctpdc.config import config_keys
+
+    rc, out, _ = run(capsys, ["config"])
+    assert rc == 0
+    for k in config_keys():
+        assert f"  {k.key}: {k.type}" in out, k
+    assert "alpha: a finite number >= 0 [1/s], default 0.5: decay rate" in out
+    assert "armature: a number or a list of non-negative finite numbers [kg·m² or kg]" in out
+
+
+def test_config_example_is_a_valid_config_at_the_defaults(capsys):
+    """Each key of `ctpdc config --example`, uncommented on its own, parses to the dataclass default."""
+    from ctpdc.config import config_keys, parse_config
+
+    rc, text, _ = run(capsys, ["config", "--example"])
+    assert rc == 0
+    base = text.replace("\n[robot]\n", '\n[robot]\nname = "rr"\n', 1)
+    parse_config(base)
+    checked = 0
+    for k in config_keys():
+        line = f"# {k.key} = "
+        if k.default is None or not k.section or (k.section == "simulate.trajectory" and k.key != "kind"):
+            continue  # a trajectory's parameters belong to its kind (checked in test_config.py)
+        lines = base.split("\n")
+        start = lines.index(f"[{k.section}]")
+        i = next(j for j in range(start, len(lines)) if lines[j].startswith(line))
+        lines[i] = lines[i][2:]
+        cfg = parse_config("\n".join(lines))
+        obj = cfg
+        for part in k.section.split("."):
+            obj = getattr(obj, part)
+        expected = "effort_limits" if k.key == "saturation" else k.default
+        assert getattr(obj, k.key) == expected, k
+        checked += 1
+    assert checked >= 30
+
+
+# -- progress a log can show -------------------------------------------------------------------
+
+def test_progress_off_a_terminal_shows_each_stage_and_the_solver(tmp_path):
+    """`ctpdc design` with stderr to a file: one line per stage with the elapsed time, a solver
+    iteration line, and heartbeats (interval shortened by CTPDC_PROGRESS_INTERVAL)."""
+    log = tmp_path / "log.txt"
+    env = dict(os.environ, MPLBACKEND="Agg", CTPDC_PROGRESS_INTERVAL="0.2")
+    with open(log, "w") as f:
+        p = subprocess.run([sys.executable, "-m", "ctpdc", "design", "rr", "--samples", "4096",
+                            "--verify-samples", "500", "--jobs", "1", "--out", str(tmp_path / "d.json")],
+                           cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=f, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + log.read_text()
+    text = log.read_text()
+    stamp = r"^\[\s*\d+\.\d s\] "
+    for stage in ("bounds: p = 7 scheduled parameters", "mass model: ", r"solve \(CLARABEL\): vertex/descriptor",
+                  "verify: 500 states"):
+        assert re.search(stamp + stage, text, re.M), (stage, text)
+    assert re.search(stamp + r"solve \(CLARABEL\): Clarabel iteration \d+, primal cost", text, re.M), text
+    assert "Traceback" not in text
+
+
+def test_progress_log_heartbeat_and_terminal_mode():
+    import time
+
+    from ctpdc.parallel import ProgressLog, current_log
+
+    buf = io.StringIO()
+    log = ProgressLog("lines", stream=buf, interval=0.05)
+    with log.stage("work"):
+        assert current_log() is log
+        time.sleep(0.3)
+        log.done("finished")
+    assert current_log() is None
+    lines = buf.getvalue().splitlines()
+    assert any("work: " in ln and "still running" in ln for ln in lines), lines
+    assert re.match(r"^\[\s*\d+\.\d s\] work: finished \(0\.\d s\)$", lines[-1]), lines
+    term = ProgressLog("terminal", interval=0.05)
+    with term.stage("work"):
+        term.progress("iteration 3")
+        time.sleep(0.1)
+        term.done("ok")
+    quiet = io.StringIO()
+    off = ProgressLog("off", stream=quiet)
+    with off.stage("work"):
+        off.done("ok")
+    assert quiet.getvalue() == ""

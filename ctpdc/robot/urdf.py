@@ -554,7 +554,8 @@ def _bodies(ctx, links, joints, children, allow):
             if "massless_links" in allow:
                 out.append(BodyInertia(j.name, tuple(members), 0.0, np.zeros(3), np.zeros((3, 3))))
                 continue
-            ctx.fail(element, "inertial/mass", f"moves with joint {j.name!r} but has no mass{lumped}",
+            none = "" if parts else " (no <inertial>)"
+            ctx.fail(element, "inertial/mass", f"moves with joint {j.name!r} but has no mass{none}{lumped}",
                      "give it an <inertial> with a positive mass, lock the joint ({0}), or load with {1}",
                      (Setting("lock_joints", [j.name], "robot", key="lock"), allow_setting("massless_links")))
         com = sum(m * c for m, c, _ in parts) / mass
