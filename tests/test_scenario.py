@@ -47,3 +47,46 @@ def test_failed_design_never_replaces_a_certified_one(tmp_path, capsys):
     failed = ctpdc.load_design(tmp_path / "d.failed.json")
     assert not failed.certified and failed.status == "infeasible"
     assert "holds a certified design" in capsys.readouterr().out
+
+
+FIXTURES = __import__("pathlib").Path(__file__).parent / "fixtures"
+
+
+def test_default_initial_state_is_off_the_trajectory():
+    """No q0, v0 anywhere: q(0) = q_d(0) − 0.05 per joint (clipped into the limits), v(0) = v_d(0);
+    torque limits are the URDF's effort limits."""
+    sc = load_scenario(str(FIXTURES / "drive_arm.urdf"))
+    qd0, vd0, _ = sc.trajectory.evaluate(0.0)
+    expected = np.clip(qd0 - 0.05, sc.robot.q_lower, sc.robot.q_upper)
+    np.testing.assert_allclose(sc.q0, expected, atol=0)
+    np.testing.assert_allclose(sc.v0, vd0, atol=0)
+    assert "initial_error" in sc.initial_state
+    assert sc.config.simulate.saturation == "effort_limits"
+    sc2 = load_scenario(str(FIXTURES / "drive_arm.urdf"), overrides={"simulate.initial_error": [0.1, 0.0, 0.01]})
+    np.testing.assert_allclose(sc2.q0, np.clip(qd0 - [0.1, 0.0, 0.01], sc.robot.q_lower, sc.robot.q_upper))
+
+
+def test_robot_keys_reach_the_loaded_robot():
+    sc = load_scenario(str(FIXTURES / "drive_arm.urdf"),
+                       overrides={"robot.armature": [0.5, 0.25, 0.01], "robot.coulomb_friction": 0.0})
+    np.testing.assert_array_equal(sc.robot.armature, [0.5, 0.25, 0.01])
+    np.testing.assert_array_equal(sc.robot.coulomb_friction, [0.0, 0.0, 0.0])
+    # M(q) gains exactly the armature on its diagonal
+    base = ctpdc.load_robot(FIXTURES / "drive_arm.urdf", armature=0.0)
+    q = np.array([0.3, -0.4, 0.05])
+    np.testing.assert_allclose(sc.robot.mass_matrix(q) - base.mass_matrix(q), np.diag([0.5, 0.25, 0.01]),
+                               atol=1e-12)
+
+
+def test_design_scenario_rebuilds_the_stored_robot_and_a_differing_plant():
+    from ctpdc.scenario import load_design_scenario
+
+    class Stub:  # what load_design_scenario reads of a design
+        robot = {"name": "gripper_arm", "load_options": {
+            "source": str(FIXTURES / "gripper_arm.urdf"), "lock_joints": [["finger_joint1", None]]}}
+
+    sc = load_design_scenario(Stub())
+    assert sc.robot.n == 2 and sc.plant is None and sc.true_robot is sc.robot
+    sc = load_design_scenario(Stub(), overrides={"robot.damping": 0.2})
+    assert sc.robot.n == 2 and np.all(sc.robot.damping == 0) and np.all(sc.plant.damping == 0.2)
+    assert sc.true_robot is sc.plant
