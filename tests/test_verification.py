@@ -14,7 +14,12 @@ import ctpdc
 from ctpdc.embedding import ConvexModel, Domain
 from ctpdc.embedding.mass import mass_model
 from ctpdc.errors import InputError
+from ctpdc.scheduling import controller_spec
 from ctpdc.verification import CHUNK, Verification, choose_nodes, evaluate, verify
+from ctpdc.verification.loop import ClosedLoops, ModelBlock
+from ctpdc.verification.plan import check_batch
+from ctpdc.verification.proofs import extremes
+from ctpdc.verification.workspace import FRESH, Workspace
 
 import rr_closed_form as rr_cf
 
@@ -208,43 +213,44 @@ def test_descriptor_model_check_uses_the_mass_models_reconstruction(rr, rr_desig
 
 
 @pytest.mark.parametrize("name", ["rr", "panda"])
-def test_kernel_parameter_maps_equal_the_models(name, rr, panda, rr_designs):
-    """The kernel's gather/scatter forms of θ(N1, N2) and of A(θ)'s lower block equal
-    ConvexModel.parameters and ConvexModel.A, and a model whose L mixes entries (no
-    gather form) still goes through ConvexModel.parameters."""
-    from ctpdc.verification import _Kernel
+def test_parameter_maps_equal_the_models(name, rr, panda, rr_designs):
+    """verify's gather forms of θ(N1, N2) (the scheduler's) and of A(θ)'s lower block
+    (ModelBlock) equal ConvexModel.parameters and ConvexModel.A, and a model whose L mixes
+    entries (no gather form) still goes through the dense map."""
     robot = {"rr": rr, "panda": panda}[name]
     designs = [cancelling_design(robot)] + ([rr_designs["descriptor"]] if name == "rr" else [])
     rng = np.random.default_rng(31)
     n = robot.n
     for d in designs:
-        k = _Kernel(d, robot)
-        assert k._theta_map is not None and k._lower_map is not None
+        sched = controller_spec(d, robot).scheduler
+        block = ModelBlock(d.model)
+        assert d.model.theta_map.gather is not None and block.gather is not None
         N1, N2 = rng.standard_normal((2, 50, n, n))
-        theta = k.parameters(N1, N2)
+        NN = np.concatenate([N1.reshape(50, -1), N2.reshape(50, -1)], axis=1)
+        theta = sched.scheduled(NN)[0]
         np.testing.assert_allclose(theta, d.model.parameters(N1, N2), rtol=1e-13, atol=1e-12)
-        low = k.model_lower(theta).reshape(50, n, 2 * n)
+        low = block.at(theta).reshape(50, n, 2 * n)
         np.testing.assert_allclose(low, d.model.A(theta)[:, n:], rtol=1e-13, atol=1e-12)
         mixed = dataclasses.replace(d.model, L=d.model.L + 0.01 * np.roll(d.model.L, 1, axis=1))
-        km = _Kernel(SimpleNamespace(**{**vars(d), "model": mixed}) if isinstance(d, SimpleNamespace)
-                     else dataclasses.replace(d, model=mixed), robot)
-        assert km._theta_map is None
-        np.testing.assert_allclose(km.parameters(N1, N2), mixed.parameters(N1, N2), rtol=1e-13, atol=1e-12)
+        dm = (SimpleNamespace(**{**vars(d), "model": mixed}) if isinstance(d, SimpleNamespace)
+              else dataclasses.replace(d, model=mixed))
+        assert mixed.theta_map.gather is None
+        np.testing.assert_allclose(controller_spec(dm, robot).scheduler.scheduled(NN)[0],
+                                   mixed.parameters(N1, N2), rtol=1e-13, atol=1e-12)
 
 
 def test_model_loop_is_the_true_loop_only_where_the_model_is_exact(rr, rr_designs):
     """rr's descriptor model reproduces A(q̄) and M(q) exactly, so verify takes its loop for
     the true one; with a constant entry of A(θ) moved, or a scheduled coefficient scaled,
     the model's loop is computed and equals the hand recomputation from ConvexModel.A."""
-    from ctpdc.verification import _Kernel
     d = rr_designs["descriptor"]
     q, v, qd, vd = d.domain.sample(6, np.random.default_rng(41))
-    k = _Kernel(d, rr)
-    k.nodes = choose_nodes(rr, d.domain)[0]
-    X, Xm = k.loops(*k.dynamics(rr, q, v, qd, vd))[:2]
+    loops = ClosedLoops(controller_spec(d, rr))
+    nodes = choose_nodes(rr, d.domain)[0]
+    X, Xm, _ = loops.blocks(loops.factors(rr, q, v, qd, vd, nodes))
     assert Xm is X
     n = rr.n
-    const = k._exact[0][0]  # a constant entry of A's lower block, as a flat (vec N1, vec N2) index
+    const = loops.block.constants[0][0]  # a constant entry of A's lower block, as a flat (vec N1, vec N2) index
     row, col = (const % (n * n)) // n, n * (const // (n * n)) + const % n
     Ac = d.model.A_const.copy()
     Ac[n + row, col] += 0.5
@@ -252,9 +258,8 @@ def test_model_loop_is_the_true_loop_only_where_the_model_is_exact(rr, rr_design
     G[0] *= 1.01
     for model in (dataclasses.replace(d.model, A_const=Ac), dataclasses.replace(d.model, G=G)):
         dd = dataclasses.replace(d, model=model)
-        kk = _Kernel(dd, rr)
-        kk.nodes = k.nodes
-        X2, Xm2 = kk.loops(*kk.dynamics(rr, q, v, qd, vd))[:2]
+        kk = ClosedLoops(controller_spec(dd, rr))
+        X2, Xm2, _ = kk.blocks(kk.factors(rr, q, v, qd, vd, nodes))
         assert Xm2 is not X2 and np.abs(Xm2 - X2).max() > 1e-3
         vals = evaluate(dd, rr, q, v, qd, vd)
         for b in range(6):
@@ -266,7 +271,7 @@ def test_model_loop_is_the_true_loop_only_where_the_model_is_exact(rr, rr_design
             H = dd.P @ Xh + (dd.P @ Xh).T
             ref = np.linalg.eigvalsh(H + 2 * dd.alpha * dd.P).max()
             assert vals.model_decay[b] == pytest.approx(ref, abs=1e-9 * (1 + abs(ref)))
-    assert _Kernel(dataclasses.replace(d, model=dataclasses.replace(d.model, G=G)), rr)._exact is None
+    assert ModelBlock(dataclasses.replace(d.model, G=G)).constants is None
 
 
 # ------------------------------------------------------------------ the check can fail
@@ -348,10 +353,13 @@ def test_vertex_gains_batched_equal_model_weights(rr):
     for b in range(3):
         ref = _by_hand(design, rr, q[b], v[b], qd[b], vd[b])
         assert vals.true_decay[b] == pytest.approx(ref["true_decay"], abs=1e-9 * (1 + abs(ref["true_decay"])))
-    # and verify refuses a design whose gain() disagrees with its F
+    # F(θ) has one source, the scheduler over design.F: a design object's own gain() is not consulted
     broken = SimpleNamespace(**{**vars(design), "gain": lambda th: np.zeros((2, 4))})
-    with pytest.raises(InputError, match="disagrees"):
-        verify(broken, rr, samples=10, adversarial=False, n_jobs=1)
+    runs = [verify(d, rr, samples=10, seed=1, adversarial=False, n_jobs=1).to_dict() for d in (design, broken)]
+    for r in runs:
+        for k in ("time", "sampling_time", "throughput"):
+            r.pop(k)
+    assert runs[0] == runs[1]
 
 
 # ------------------------------------------------------------------ counts, seeding, determinism
@@ -439,9 +447,8 @@ def test_chosen_node_count_makes_the_identity_exact(name, rr, panda):
     rng = np.random.default_rng(21)
     q, v, qd, vd = dom.sample(20, rng)
     q[:5], qd[:5] = dom.q_lower, dom.q_upper  # the longest segments
-    k = __import__("ctpdc.verification", fromlist=["_Kernel"])._Kernel(design, robot)
-    k.nodes = m
-    N1, N2, M = k.dynamics(robot, q, v, qd, vd)
+    f = ClosedLoops(controller_spec(design, robot)).factors(robot, q, v, qd, vd, m)
+    N1, N2, M = f.N1, f.N2, f.M
     for b in range(20):
         dN = robot.nonlinear_effects(qd[b], vd[b]) - robot.nonlinear_effects(q[b], v[b])
         res = dN - N1[b] @ (qd[b] - q[b]) - N2[b] @ (vd[b] - v[b])
@@ -469,27 +476,24 @@ def test_invalid_inputs_raise(rr, panda):
 @pytest.mark.parametrize("cond", [1.0, 30.0])
 @pytest.mark.parametrize("offset", [0.0, -20.0])
 def test_extremes_equal_brute_force(rr, cond, offset):
-    """_Kernel.extremes computes eigenvalues only where Cholesky tests cannot prove a state
+    """proofs.extremes computes eigenvalues only where Cholesky tests cannot prove a state
     below the best; it must give the brute-force maxima of λ_max(H + 2αP) and λ_max(H) with
     their states, count μ > −2α and μ > 0 exactly, and return the largest μ, for P near I
     and ill-conditioned, with ties, with violations (offset 0) and without (offset −20)."""
-    from ctpdc.verification import _Kernel
-    k = _Kernel(cancelling_design(rr), rr)
     rng = np.random.default_rng([int(cond), int(-offset)])
     Qm = np.linalg.qr(rng.standard_normal((4, 4)))[0]
-    k.P = Qm @ np.diag(np.geomspace(1.0, cond, 4)) @ Qm.T
-    k.L = np.linalg.cholesky(k.P)
-    k.Lt, k.Linv = k.L.T, np.linalg.inv(k.L)
+    P = Qm @ np.diag(np.geomspace(1.0, cond, 4)) @ Qm.T
+    L = np.linalg.cholesky(P)
+    Linv = np.linalg.inv(L)
     H = rng.standard_normal((3000, 4, 4))
-    H = H + np.swapaxes(H, 1, 2) + offset * k.P
+    H = H + np.swapaxes(H, 1, 2) + offset * P
     H[100:200] = H[0]  # ties
-    Hh = k.Linv @ H @ k.Linv.T
+    Hh = Linv @ H @ Linv.T
     mu = np.linalg.eigvalsh(Hh)[:, -1]
     for alpha in (0.0, 0.5, 2.5):
-        k.alpha = alpha
-        decay, plain, (top, at) = k.extremes(Hh, 8)
+        decay, plain, top, at = extremes(Hh, 8, alpha, L)
         for (lam, i, viol), shift in ((decay, 2 * alpha), (plain, 0.0)):
-            brute = np.linalg.eigvalsh(H + shift * k.P)[:, -1]
+            brute = np.linalg.eigvalsh(H + shift * P)[:, -1]
             assert lam == pytest.approx(brute.max(), abs=1e-12 * (1 + abs(lam)))
             assert brute[i] == pytest.approx(lam, abs=1e-12 * (1 + abs(lam)))
             assert viol == np.count_nonzero(mu + shift > 0) == np.count_nonzero(brute > 0)
@@ -499,38 +503,31 @@ def test_extremes_equal_brute_force(rr, cond, offset):
 
 
 @pytest.mark.parametrize("name", ["rr", "panda"])
-def test_chunks_on_kept_work_arrays_equal_fresh_ones(name, rr, panda, rr_designs):
-    """verify's chunks write their large intermediates into buffers kept across chunks
-    (_Kernel.reusing); two chunks in a row on one kernel give what fresh arrays give, so
-    nothing of one chunk leaks into the next, and the second chunk reallocates nothing.
+def test_batches_on_kept_work_arrays_equal_fresh_ones(name, rr, panda, rr_designs):
+    """verify's batches write their large intermediates into a Workspace kept across batches;
+    two batches in a row on one workspace give what fresh arrays give, so nothing of one
+    batch leaks into the next, and the second batch allocates no new buffer.
     rr: the real descriptor design (mass polytope); Panda: damped, the low-rank path."""
-    from ctpdc.verification import _block_part, _block_values, _Kernel
     robot = {"rr": rr, "panda": panda}[name]
     design = rr_designs["descriptor"] if name == "rr" else cancelling_design(panda)
+    loops = ClosedLoops(controller_spec(design, robot))
     nodes, _ = choose_nodes(robot, design.domain)
-    states = [design.domain.sample(300, np.random.default_rng([5, c])) for c in range(2)]
-    kept = _Kernel(design, robot)
-    kept.nodes = nodes
-    got = [_block_part(kept, robot, *map(np.ascontiguousarray, s)) for s in states[:1]]
-    ids = {k: id(v) for k, v in kept._work_arrays.items()}
-    got.append(_block_part(kept, robot, *map(np.ascontiguousarray, states[1])))
-    assert ids and {k: id(v) for k, v in kept._work_arrays.items()} == ids
-    assert kept.__dict__.get("_work") is None  # only within the block
+    states = [tuple(map(np.ascontiguousarray, design.domain.sample(300, np.random.default_rng([5, c]))))
+              for c in range(2)]
+    kept = Workspace()
+    got = [check_batch(loops, robot, nodes, *states[0], work=kept)]
+    held = dict(kept.buffers)
+    got.append(check_batch(loops, robot, nodes, *states[1], work=kept))
+    assert held and kept.buffers.keys() == held.keys()
+    assert all(kept.buffers[k] is held[k] for k in held)
     for s, part in zip(states, got):
-        fresh = _Kernel(design, robot)
-        fresh.nodes = nodes
-        want = _block_values(fresh, robot, *map(np.ascontiguousarray, s))
-        assert "_work_arrays" not in fresh.__dict__
-        _same(part, want)
+        _same(part, check_batch(loops, robot, nodes, *s, work=FRESH))
+    assert not FRESH.buffers
 
 
 def _same(a, b):
-    """a equals b to rounding: numbers, arrays, None, or tuples and dicts of them."""
-    if isinstance(b, dict):
-        assert isinstance(a, dict) and a.keys() == b.keys()
-        for key in b:
-            _same(a[key], b[key])
-    elif isinstance(b, tuple):
+    """a equals b to rounding: numbers, arrays, None, or (named) tuples of them."""
+    if isinstance(b, tuple):
         assert isinstance(a, tuple) and len(a) == len(b)
         for x, y in zip(a, b):
             _same(x, y)
@@ -540,27 +537,33 @@ def _same(a, b):
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-12)
 
 
-def test_workers_keep_one_warm_copy_of_the_kernel(rr):
-    """Each task of verify brings its own pickled copy of the kernel; a worker thread keeps
-    the first copy (its Pinocchio Data, call lists and work arrays) and uses it for the later
-    tasks of the same run, and drops it when another kernel arrives; an inline kernel is never
+def test_workers_keep_one_warm_copy_of_the_workspace(rr):
+    """Each task of verify brings its own pickled copy of the run's workspace (without
+    buffers); a worker thread keeps the first copy and uses it for the later tasks of the
+    same run, and drops it when a copy of another run arrives; an inline workspace is never
     held, so nothing of a run outlives it in the caller's process."""
     import pickle
+    from concurrent.futures import ThreadPoolExecutor
 
-    import ctpdc.verification as ver
     design = cancelling_design(rr)
-    k = ver._Kernel(design, rr)
-    k.nodes = 6
-    assert ver._resident(k) is k and getattr(ver._RESIDENT, "kernel", None) is not k
-    first, second = pickle.loads(pickle.dumps(k)), pickle.loads(pickle.dumps(k))
-    assert ver._resident(first) is first and ver._resident(second) is first
-    other = pickle.loads(pickle.dumps(ver._Kernel(design, rr)))
-    other.nodes = 6
-    assert ver._resident(other) is other and ver._resident(second) is second
+    loops = ClosedLoops(controller_spec(design, rr))
     q, v, qd, vd = design.domain.sample(50, np.random.default_rng(2))
-    for copy in (first, second):  # the warm copy gives what a cold one gives
-        part = ver._block_part(copy, rr, q, v, qd, vd)
-        _same(part, ver._block_part(k, rr, q, v, qd, vd))
+    work = Workspace()
+    check_batch(loops, rr, 6, q, v, qd, vd, work=work)
+    first, second = pickle.loads(pickle.dumps(work)), pickle.loads(pickle.dumps(work))
+    assert work.buffers and not first.buffers  # buffers do not travel
+
+    def in_a_worker():  # a fresh thread: nothing held yet
+        assert work.resident() is work  # inline: used as it is, never held
+        assert first.resident() is first and second.resident() is first
+        other = pickle.loads(pickle.dumps(Workspace()))
+        assert other.resident() is other and second.resident() is second
+        for _ in range(2):  # a cold copy, then the same copy warm, give what the inline one gives
+            _same(check_batch(loops, rr, 6, q, v, qd, vd, work=second.resident()),
+                  check_batch(loops, rr, 6, q, v, qd, vd, work=work))
+
+    with ThreadPoolExecutor(1) as pool:
+        pool.submit(in_a_worker).result()
 
 
 def test_results_do_not_depend_on_the_batch_size(rr, rr_designs, monkeypatch):
@@ -568,11 +571,11 @@ def test_results_do_not_depend_on_the_batch_size(rr, rr_designs, monkeypatch):
     certified rate and the adversarial search's starts (hence its result) are the same for
     batches of one chunk and of several, on the real designs (Theorem 1's violates at many
     states, so every state counts; a partial last chunk)."""
-    import ctpdc.verification as ver
+    import ctpdc.verification.plan as plan
     for design in (rr_designs["descriptor"], rr_designs["ignore"]):
         runs = []
-        for batch in (ver.CHUNK, 3 * ver.CHUNK, ver.BATCH):
-            monkeypatch.setattr(ver, "BATCH", batch)
+        for batch in (plan.CHUNK, 3 * plan.CHUNK, plan.BATCH):
+            monkeypatch.setattr(plan, "BATCH", batch)
             d = verify(design, rr, samples=5 * CHUNK + 300, seed=4, n_jobs=1).to_dict()
             for k in ("time", "sampling_time", "throughput"):
                 d.pop(k)

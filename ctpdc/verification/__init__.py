@@ -1,0 +1,148 @@
+"""Pipeline stage 5: a posteriori verification of a design on the TRUE closed loop.
+
+With u = F(θ) ē, θ = θ(N1, N2) the scheduled parameters, the real error system is
+(shared/DESIGN.md §5, §7; e = q_d − q, ē = [e; ė])
+
+    d/dt ē = D(q) (A(q̄) + B F(θ)) ē,   A = [[0, I], [−N1, −N2]],   D(q) = diag(I, M(q)⁻¹),
+
+with N1, N2 the exact factorization at q̄ = (q, v, q_d, v_d) and M the robot's
+mass matrix. V = ēᵀ P ē satisfies V̇ ≤ −2αV at q̄ for every ē iff
+
+    λ(q̄) = λ_max(He(P D (A + B F)) + 2αP) ≤ 0,     He(X) = X + Xᵀ.
+
+:func:`verify` samples Ω (``design.domain``), evaluates λ for the claimed α
+(``design.alpha``) and for α = 0 (plain V̇ < 0), on the true loop and on the
+design's model, counts θ outside the model's box, then maximizes λ by a
+bounded local search from the worst samples. The model check uses the
+design's model matrix A(θ) at the actual θ, with D = I for ``inertia="ignore"``
+(what the paper's Theorem 1 certifies) and, for ``inertia="descriptor"`` (whose
+LMIs include M(q)), D = diag(I, M̃⁻¹) with M̃ the mass model's reconstruction of
+M(q) (the real M for the norm-bounded ball, whose set contains it where
+‖M0^{-1/2}(M(q) − M0)M0^{-1/2}‖₂ ≤ δ), so the gap between what the design assumed and
+what the robot does is visible. Each check also gives the decay rate V certifies at
+the state, rate = −½ λ_max(L⁻¹ H L⁻ᵀ) with P = L Lᵀ, H = He(P D (A + B F)):
+V̇ ≤ −2·rate·V, and the claimed condition holds there iff rate ≥ α.
+
+N1, N2 use a fixed Gauss–Legendre node count chosen once per run on pilot states by the
+dynamics core (:func:`choose_nodes`); the adversarial worst state is re-evaluated with the
+adaptive :func:`ctpdc.factorize`. Per state the work is m calls of Pinocchio's RNEA
+derivatives and one crba (:meth:`ctpdc.dynamics.Dynamics.factors`); everything else is
+batched. The design is validated once (:func:`ctpdc.scheduling.controller_spec`), and θ,
+the box and F(θ) are its :class:`~ctpdc.scheduling.Scheduler`'s.
+
+The stage, module by module:
+
+- :mod:`.report`: the results (:class:`Verification`, :class:`ConditionCheck`,
+  :class:`AdversarialSearch`, :class:`State`, :class:`StateValues`) and their JSON;
+- :mod:`.plan`: the sampling plan (chunks, seeding ``default_rng([seed, c])``, tasks,
+  batches, the combination of their parts);
+- :mod:`.loop`: the closed loops (true and model) and the matrices the checks test;
+- :mod:`.proofs`: worst values and violation counts by Cholesky tests;
+- :mod:`.adversarial`: the local search;
+- :mod:`.workspace`: the work arrays kept across batches;
+- this module: :func:`verify`, :func:`evaluate`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..dynamics import Factors, choose_nodes
+from ..errors import InputError
+from ..factorization import factorize_batch
+from ..parallel import cpu_count, parallel_map
+from ..scheduling import controller_spec
+from .adversarial import EVALUATIONS_PER_DIMENSION, SearchTask, local_search, starts
+from .loop import ClosedLoops
+from .plan import BATCH, CHUNK, KEEP, combine, sample_task, tasks
+from .report import AdversarialSearch, ConditionCheck, State, StateValues, Verification
+
+__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "State", "StateValues", "verify", "evaluate",
+           "choose_nodes", "CHUNK", "BATCH", "KEEP", "ADVERSARIAL_STARTS"]
+
+#: Starts of the adversarial search.
+ADVERSARIAL_STARTS = 8
+
+
+def evaluate(design, robot, q, v, q_d, v_d, *, nodes: int | None = None) -> StateValues:
+    """λ_max of the four checks at given states (B, n) (or one state (n,)).
+
+    ``nodes=None`` uses the adaptive :func:`ctpdc.factorize_batch`; an integer fixes the
+    Gauss–Legendre node count (as :func:`verify` does after choosing it).
+    """
+    loops = ClosedLoops(controller_spec(design, robot, caller="evaluate"))
+    n = loops.n
+    arrs = [np.atleast_2d(np.asarray(x, float)) for x in (q, v, q_d, v_d)]
+    if any(a.ndim != 2 or a.shape[1] != n for a in arrs) or len({a.shape[0] for a in arrs}) != 1:
+        raise InputError(f"evaluate: q, v, q_d, v_d must all have shape (B, {n}) or ({n},)")
+    if nodes is not None and (int(nodes) != nodes or nodes < 1):
+        raise InputError(f"evaluate: nodes must be a positive integer or None, got {nodes}")
+    return loops.values(_factors(loops, robot, arrs, nodes))
+
+
+def _factors(loops: ClosedLoops, robot, arrs, nodes: int | None) -> Factors:
+    """N1, N2 and M at the states ``arrs`` (Q, V, Qd, Vd): adaptive (``nodes`` None) or fixed."""
+    if nodes is not None:
+        return loops.factors(robot, *(np.ascontiguousarray(a) for a in arrs), int(nodes))
+    fb = factorize_batch(robot, *arrs)
+    return Factors(np.stack([fb.N1, fb.N2], axis=1), np.stack([robot.mass_matrix(x) for x in arrs[0]]))
+
+
+def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial: bool = True,
+           n_jobs: int | None = None, backend: str | None = None, progress: bool = False) -> Verification:
+    """Check a design on the true closed loop d/dt ē = D(q)(A + B F) ē (module docstring).
+
+    Parameters
+    ----------
+    design : a ctpdc Design (P, alpha, gain_kind, F, model, domain, inertia, formulation)
+    robot : the Robot the design is for (its real M(q) and N(q, v) are used)
+    samples : uniform states of ``design.domain`` to check (≥ 1)
+    seed : non-negative integer; chunk c uses ``default_rng([seed, c])``
+    adversarial : run the bounded local search from the worst samples
+    n_jobs, backend : parallel execution (:func:`ctpdc.parallel.parallel_map`); results
+        do not depend on them
+    progress : show a progress bar on a terminal
+
+    Returns a :class:`Verification`; ``worst_eigenvalue`` and ``violation_fraction``
+    refer to the claimed condition V̇ ≤ −2·design.alpha·V on the true loop.
+    """
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise InputError(f"verify: samples must be a positive integer, got {samples!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"verify: seed must be a non-negative integer, got {seed!r}")
+    if not isinstance(adversarial, bool):
+        raise InputError(f"verify: adversarial must be True or False, got {adversarial!r}")
+    samples, seed = int(samples), int(seed)
+    t0 = time.perf_counter()
+    spec = controller_spec(design, robot, caller="verify")
+    loops = ClosedLoops(spec)
+    nodes, node_error = choose_nodes(robot, spec.domain, seed=seed)
+    ref = robot.options
+    workers = cpu_count() if n_jobs in (None, -1) else int(n_jobs) if isinstance(n_jobs, int) else 1
+    t1 = time.perf_counter()
+    parts = [p for r in parallel_map(sample_task, tasks(loops, ref, seed, nodes, samples, workers), n_jobs=n_jobs,
+                                     backend=backend, progress=progress, description="verify: sampling")
+             for p in r]
+    t_sampling = time.perf_counter() - t1
+    s = combine(parts, loops.alpha, samples)
+
+    adv = None
+    if adversarial:
+        first = s.true_decay.worst_state.row()  # the worst λ, then the smallest certified rates
+        todo = [SearchTask(loops, ref, nodes, x, EVALUATIONS_PER_DIMENSION * 4 * spec.n)
+                for x in starts(first, s.top_mu, s.top_states, ADVERSARIAL_STARTS)]
+        found = parallel_map(local_search, todo, n_jobs=n_jobs, backend=backend, progress=progress,
+                             description="verify: adversarial search")
+        best = max(found, key=lambda r: r.value)
+        st = State.of_row(best.state)
+        ev = loops.values(_factors(loops, robot, [a[None] for a in st.arrays()], None))  # adaptive rule
+        adv = AdversarialSearch(len(todo), sum(r.evaluations for r in found), float(ev.true_decay[0]), st,
+                                s.true_decay.worst, bool(ev.inside[0]))
+    total = time.perf_counter() - t0
+    return Verification(loops.alpha, s.true_decay, s.true_plain, s.model_decay, s.model_plain, s.true_rate,
+                        s.model_rate, s.theta_outside, s.theta_excess, s.mass_outside, adv, samples, seed, nodes,
+                        node_error, total, t_sampling, samples / t_sampling if t_sampling > 0 else math.inf,
+                        n_jobs, backend, spec.inertia, str(getattr(design, "formulation", "")), spec.gain_kind)

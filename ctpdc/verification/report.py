@@ -1,0 +1,284 @@
+"""Verification's results and their JSON: what :func:`ctpdc.verification.verify` and
+:func:`ctpdc.verification.evaluate` return.
+
+This module owns :class:`State` (a point q̄ of Ω), :class:`ConditionCheck` (one condition
+λ_max(He(P D (A + B F)) + 2αP) over the samples, on one loop), :class:`AdversarialSearch`,
+:class:`Verification` (the whole record, its summary and its exact JSON round trip) and
+:class:`StateValues` (per-state values). Frozen; no computation beyond derived fields.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["State", "ConditionCheck", "AdversarialSearch", "Verification", "StateValues"]
+
+@dataclass(frozen=True)
+class State:
+    """A point q̄ of Ω: q, v, q_d, v_d, each a tuple of n floats [rad|m, rad/s|m/s]."""
+
+    q: tuple
+    v: tuple
+    q_d: tuple
+    v_d: tuple
+
+    @classmethod
+    def of(cls, q, v, q_d, v_d) -> "State":
+        return cls(*(tuple(float(x) for x in np.asarray(a, float).reshape(-1)) for a in (q, v, q_d, v_d)))
+
+    @classmethod
+    def of_row(cls, x) -> "State":
+        """From one row x (4n,) = [q, v, q_d, v_d] (the layout of the sampling plan's states)."""
+        x = np.asarray(x, float).reshape(-1)
+        n = len(x) // 4
+        return cls.of(x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:])
+
+    def arrays(self) -> tuple:
+        return tuple(np.array(a, float) for a in (self.q, self.v, self.q_d, self.v_d))
+
+    def row(self) -> np.ndarray:
+        """[q, v, q_d, v_d] (4n,), the inverse of :meth:`of_row`."""
+        return np.concatenate(self.arrays())
+
+    def to_dict(self) -> dict:
+        return {"q": list(self.q), "v": list(self.v), "q_d": list(self.q_d), "v_d": list(self.v_d)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "State":
+        return cls.of(d["q"], d["v"], d["q_d"], d["v_d"])
+
+
+@dataclass(frozen=True)
+class ConditionCheck:
+    """λ_max(He(P D (A + B F)) + 2αP) over the sampled states, for one system and one α.
+
+    system : "true" (real M(q), exact N1, N2) or "model" (the design's model)
+    alpha : decay rate checked [1/s] (0: plain V̇ < 0)
+    worst : largest λ seen; worst_state : where
+    violations : states with λ > 0; samples : states checked
+    """
+
+    system: str
+    alpha: float
+    worst: float
+    worst_state: State
+    violations: int
+    samples: int
+
+    @property
+    def fraction(self) -> float:
+        """violations / samples."""
+        return self.violations / self.samples if self.samples else math.nan
+
+    def to_dict(self) -> dict:
+        return {"system": self.system, "alpha": self.alpha, "worst": self.worst,
+                "worst_state": self.worst_state.to_dict(), "violations": self.violations,
+                "samples": self.samples, "fraction": self.fraction}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ConditionCheck":
+        return cls(str(d["system"]), float(d["alpha"]), float(d["worst"]), State.from_dict(d["worst_state"]),
+                   int(d["violations"]), int(d["samples"]))
+
+
+@dataclass(frozen=True)
+class AdversarialSearch:
+    """Bounded local maximization of the claimed condition's λ on the true loop.
+
+    starts : local searches run (from the worst samples)
+    evaluations : λ evaluations made
+    worst : largest λ found, re-evaluated with the adaptive factorization
+    worst_state : where (inside Ω)
+    sampled_worst : the largest λ among the samples, for comparison
+    theta_inside : whether θ at worst_state lies in the model's box
+    """
+
+    starts: int
+    evaluations: int
+    worst: float
+    worst_state: State
+    sampled_worst: float
+    theta_inside: bool
+
+    def to_dict(self) -> dict:
+        return {"starts": self.starts, "evaluations": self.evaluations, "worst": self.worst,
+                "worst_state": self.worst_state.to_dict(), "sampled_worst": self.sampled_worst,
+                "theta_inside": self.theta_inside}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AdversarialSearch":
+        return cls(int(d["starts"]), int(d["evaluations"]), float(d["worst"]),
+                   State.from_dict(d["worst_state"]), float(d["sampled_worst"]), bool(d["theta_inside"]))
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Result of :func:`verify`.
+
+    alpha : the claimed decay rate [1/s]; the claimed condition is V̇ ≤ −2αV
+    true_decay, true_plain : checks of the real closed loop at α and at 0
+    model_decay, model_plain : the same for the design's model
+    true_rate, model_rate : the smallest decay rate V certifies over the sampled states,
+        min over states of max{r : V̇ ≤ −2rV at that state} [1/s]; the claimed
+        condition holds at the samples iff true_rate ≥ alpha (negative: V grows somewhere)
+    theta_outside : sampled states whose θ leaves the model's box
+    theta_excess : largest excursion beyond the box, in units of the parameter's span
+    mass_outside : descriptor designs with a mass model: sampled states whose M(q)
+        parameters φ leave the mass model's box, or for the mass ball whose
+        ‖M0^{-1/2}(M(q) − M0)M0^{-1/2}‖₂ exceeds δ (None otherwise)
+    adversarial : the local search (None when not run)
+    samples, seed : sampled states and seed
+    nodes : Gauss–Legendre nodes used for N1, N2; node_error : pilot estimate of their
+        relative error (max |rule(m) − rule(2m)| / (max |entry| + 1))
+    time : total wall time [s]; sampling_time : of the sampling stage [s]
+    throughput : sampled states per second of the sampling stage
+    n_jobs, backend : as requested
+    inertia, formulation, gain_kind : copied from the design
+    """
+
+    alpha: float
+    true_decay: ConditionCheck
+    true_plain: ConditionCheck
+    model_decay: ConditionCheck
+    model_plain: ConditionCheck
+    true_rate: float
+    model_rate: float
+    theta_outside: int
+    theta_excess: float
+    mass_outside: int | None
+    adversarial: AdversarialSearch | None
+    samples: int
+    seed: int
+    nodes: int
+    node_error: float
+    time: float
+    sampling_time: float
+    throughput: float
+    n_jobs: int | None
+    backend: str | None
+    inertia: str
+    formulation: str
+    gain_kind: str
+
+    @property
+    def worst_eigenvalue(self) -> float:
+        """Largest λ of the claimed condition on the true loop (samples and adversarial search)."""
+        w = self.true_decay.worst
+        if self.adversarial is not None:
+            w = max(w, self.adversarial.worst)
+        return w
+
+    @property
+    def worst_state(self) -> State:
+        """Where :attr:`worst_eigenvalue` occurs."""
+        if self.adversarial is not None and self.adversarial.worst > self.true_decay.worst:
+            return self.adversarial.worst_state
+        return self.true_decay.worst_state
+
+    @property
+    def violation_fraction(self) -> float:
+        """Fraction of sampled states violating the claimed condition on the true loop."""
+        return self.true_decay.fraction
+
+    @property
+    def holds(self) -> bool:
+        """True when no sampled or searched state violates the claimed condition."""
+        return self.worst_eigenvalue <= 0.0 and self.true_decay.violations == 0
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (plain floats, ints, strings, lists)."""
+        return {"alpha": self.alpha, "holds": self.holds, "worst_eigenvalue": self.worst_eigenvalue,
+                "violation_fraction": self.violation_fraction, "worst_state": self.worst_state.to_dict(),
+                "true_decay": self.true_decay.to_dict(), "true_plain": self.true_plain.to_dict(),
+                "model_decay": self.model_decay.to_dict(), "model_plain": self.model_plain.to_dict(),
+                "true_rate": self.true_rate, "model_rate": self.model_rate,
+                "theta_outside": self.theta_outside, "theta_excess": self.theta_excess,
+                "mass_outside": self.mass_outside,
+                "adversarial": None if self.adversarial is None else self.adversarial.to_dict(),
+                "samples": self.samples, "seed": self.seed, "nodes": self.nodes,
+                "node_error": self.node_error, "time": self.time, "sampling_time": self.sampling_time,
+                "throughput": self.throughput, "n_jobs": self.n_jobs, "backend": self.backend,
+                "inertia": self.inertia, "formulation": self.formulation, "gain_kind": self.gain_kind}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Verification":
+        """Inverse of :meth:`to_dict` (derived fields are recomputed, not read)."""
+        try:
+            adv = d["adversarial"]
+            return cls(float(d["alpha"]), ConditionCheck.from_dict(d["true_decay"]),
+                       ConditionCheck.from_dict(d["true_plain"]), ConditionCheck.from_dict(d["model_decay"]),
+                       ConditionCheck.from_dict(d["model_plain"]), float(d["true_rate"]),
+                       float(d["model_rate"]), int(d["theta_outside"]),
+                       float(d["theta_excess"]),
+                       None if d["mass_outside"] is None else int(d["mass_outside"]),
+                       None if adv is None else AdversarialSearch.from_dict(adv),
+                       int(d["samples"]), int(d["seed"]), int(d["nodes"]), float(d["node_error"]),
+                       float(d["time"]), float(d["sampling_time"]), float(d["throughput"]),
+                       d["n_jobs"], d["backend"], str(d["inertia"]), str(d["formulation"]),
+                       str(d["gain_kind"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"verification record: missing or malformed field ({exc}); "
+                             "re-run `ctpdc verify` to regenerate it") from exc
+
+    def summary(self) -> str:
+        """A one-screen text report."""
+        def line(c: ConditionCheck) -> str:
+            return (f"  {c.system:<5s} α = {c.alpha:<6.3g} worst λ = {c.worst:+.4e}   violations "
+                    f"{c.violations:>7d} / {c.samples} ({100 * c.fraction:.2f} %)")
+
+        def st(s: State) -> str:
+            f = lambda t: "[" + ", ".join(f"{x:+.3f}" for x in t) + "]"  # noqa: E731
+            return f"q = {f(s.q)}  v = {f(s.v)}\n    q_d = {f(s.q_d)}  v_d = {f(s.v_d)}"
+
+        verdict = "HOLDS" if self.holds else "VIOLATED"
+        out = [f"verification ({self.formulation}, inertia={self.inertia}, {self.gain_kind} gains): "
+               f"V̇ ≤ −2αV with α = {self.alpha:g} {verdict} on the true closed loop",
+               f"  worst λ_max(He(P D (A+BF)) + 2αP) = {self.worst_eigenvalue:+.4e}, "
+               f"violating fraction {100 * self.violation_fraction:.3f} %",
+               f"  worst state: {st(self.worst_state)}",
+               "checks over the sampled states (λ > 0 is a violation):",
+               line(self.true_decay), line(self.true_plain), line(self.model_decay), line(self.model_plain),
+               f"  certified decay rate over the samples: true loop {self.true_rate:+.4g} 1/s, "
+               f"model {self.model_rate:+.4g} 1/s (claimed {self.alpha:g})",
+               f"  θ outside the model's box at {self.theta_outside} / {self.samples} states "
+               f"(largest excursion {self.theta_excess:.3g} × span)"]
+        if self.mass_outside is not None:
+            out.append(f"  M(q) outside the mass model (polytope box, or ball ‖Δ‖ > δ) at {self.mass_outside} / "
+                       f"{self.samples} states")
+        if self.adversarial is not None:
+            a = self.adversarial
+            out.append(f"adversarial search: {a.starts} starts, {a.evaluations} evaluations, worst λ = "
+                       f"{a.worst:+.4e} (sampled worst {a.sampled_worst:+.4e})"
+                       + ("" if a.theta_inside else ", θ outside the box there"))
+        out.append(f"{self.samples} states, seed {self.seed}, {self.nodes} Gauss–Legendre nodes "
+                   f"(pilot error {self.node_error:.1e}); {self.time:.2f} s total, "
+                   f"{self.throughput:,.0f} states/s sampling")
+        return "\n".join(out)
+
+
+@dataclass(frozen=True)
+class StateValues:
+    """Per-state values from :func:`evaluate`; every array has leading dimension B.
+
+    true_decay, true_plain, model_decay, model_plain : (B,) λ_max values
+    theta : (B, p) scheduled parameters; inside : (B,) bool, θ within the model's box
+    mass_inside : (B,) bool, φ(M(q)) within the mass model's box, or M(q) within the mass ball
+        (descriptor designs), else None
+    true_rate, model_rate : (B,) the decay rate V certifies at the state: V̇ ≤ −2·rate·V
+        [1/s] (the claimed condition holds there iff rate ≥ alpha)
+    """
+
+    true_decay: np.ndarray
+    true_plain: np.ndarray
+    model_decay: np.ndarray
+    model_plain: np.ndarray
+    theta: np.ndarray
+    inside: np.ndarray
+    mass_inside: np.ndarray | None = None
+    true_rate: np.ndarray | None = None
+    model_rate: np.ndarray | None = None
