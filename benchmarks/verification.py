@@ -45,7 +45,11 @@ import ctpdc
 from ctpdc.embedding import ConvexModel, Domain
 from ctpdc.dynamics import gauss_legendre
 from ctpdc.parallel import parallel_map, worker_robot
-from ctpdc.verification import BATCH, CHUNK, _chunk_task, _Kernel, choose_nodes, verify
+from ctpdc.scheduling import controller_spec
+from ctpdc.verification import choose_nodes, verify
+from ctpdc.verification.loop import ClosedLoops
+from ctpdc.verification.plan import BATCH, CHUNK, SampleTask, chunks, sample_task
+from ctpdc.verification.workspace import Workspace
 
 
 def standin_design(robot, alpha=0.5):
@@ -134,13 +138,14 @@ def _read_task(task):
     return time.process_time() - c
 
 
-def _chunks(samples):
-    return [(c, min(CHUNK, samples - c * CHUNK)) for c in range(-(-samples // CHUNK))]
+def _verify_task(loops, robot, m, group, work):
+    """verify's sampling task over the chunks ``group`` (run inline, as with n_jobs=1)."""
+    return SampleTask(loops, robot.options, 0, m, tuple(group), work)
 
 
 def bare_rate(robot, domain, m, samples, n_jobs):
     """(CPU, wall) states/s of the bare loop: 1 job inline, or n_jobs through the pool (wall only)."""
-    tasks = [(robot.options, domain, m, c, k) for c, k in _chunks(samples)]
+    tasks = [(robot.options, domain, m, c, k) for c, k in chunks(samples)]
     if n_jobs == 1:
         times = [_bare_task(t) for t in tasks]
         return samples / sum(t[0] for t in times), samples / sum(t[1] for t in times)
@@ -154,10 +159,9 @@ def verify_rate(design, robot, m, samples, n_jobs):
     """(CPU, wall) states/s of verify's sampling stage. 1 job: the chunk tasks verify runs,
     timed here (CPU); n_jobs > 1: verify's own sampling throughput (wall)."""
     if n_jobs == 1:
-        kernel = _Kernel(design, robot)
-        kernel.nodes = m
+        task = _verify_task(ClosedLoops(controller_spec(design, robot)), robot, m, chunks(samples), Workspace())
         c, t = time.process_time(), time.perf_counter()
-        _chunk_task((kernel, robot.options, 0, _chunks(samples)))
+        sample_task(task)
         return samples / (time.process_time() - c), samples / (time.perf_counter() - t)
     res = verify(design, robot, samples=samples, seed=0, adversarial=False, n_jobs=n_jobs)
     return res.throughput, res.throughput
@@ -170,18 +174,19 @@ def interleaved_ratio(design, robot, m, samples, repeat, bare=None):
     bare states/s, verify states/s) over ``repeat`` passes. Interleaving batch by
     batch lets machine noise hit both sides alike. ``bare``: another baseline task
     (returning CPU seconds), e.g. :func:`_read_task`."""
-    kernel = _Kernel(design, robot)
-    kernel.nodes = m
+    loops = ClosedLoops(controller_spec(design, robot))
+    work = Workspace()  # kept across the batches, as one task of verify keeps it
     ratios, tb, tv = [], 0.0, 0.0
-    chunks = _chunks(samples)
+    cs = chunks(samples)
     per = max(1, BATCH // CHUNK)  # verify checks up to BATCH states at once
     for _ in range(repeat):
-        for i in range(0, len(chunks), per):
-            group = chunks[i:i + per]
+        for i in range(0, len(cs), per):
+            group = cs[i:i + per]
             tasks = [(robot.options, design.domain, m, c, k) for c, k in group]
             b = sum(_bare_task(t)[0] if bare is None else bare(t) for t in tasks)
+            task = _verify_task(loops, robot, m, group, work)
             t = time.process_time()
-            _chunk_task((kernel, robot.options, 0, group))
+            sample_task(task)
             v = time.process_time() - t
             ratios.append(b / v)
             tb, tv = tb + b, tv + v
@@ -216,7 +221,7 @@ def throughput(args):
                 med, b, v = interleaved_ratio(design, robot, m, args.samples, args.repeat)
                 print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {b:>14,.0f} {v:>16,.0f} {med:>6.2f}   "
                       "(median over batches, bare and verify interleaved)")
-                tasks = [(robot.options, design.domain, m, c, k) for c, k in _chunks(args.samples)]
+                tasks = [(robot.options, design.domain, m, c, k) for c, k in chunks(args.samples)]
                 read = max(args.samples / sum(_read_task(t) for t in tasks) for _ in range(args.repeat))
                 print(f"{'':<7} {'':>2} {'':>5} {'':>4} {'cpu':>5} {read:>14,.0f} {'':>16} "
                       f"{ver[0] / read:>6.2f}   (baseline: the calls + copying their results out)")

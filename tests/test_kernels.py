@@ -105,7 +105,7 @@ def test_kernel_arguments_are_checked():
 
 
 def SimpleDesign(robot, dom):
-    """The least a _Kernel needs: P = I, a zero affine gain over a one-entry model."""
+    """The least verify needs: P = I, a zero affine gain over a one-entry model."""
     from types import SimpleNamespace
 
     from ctpdc.embedding import ConvexModel
@@ -159,23 +159,22 @@ def test_spd_solve_and_positive_definite_match_numpy():
 
 
 @pytest.mark.parametrize("name", ["ur5", "panda"])
-def test_verify_loops_with_c_solves_equal_numpy(robots, name):
-    """_Kernel.loops solves M X = K by Cholesky in C; numpy's path gives the same blocks."""
-    import ctpdc.verification as ver
+def test_verify_loops_with_c_solves_equal_numpy(robots, name, monkeypatch):
+    """verify's loops solve M X = K by Cholesky in C and take θ from the C gather; numpy's
+    paths give the same blocks."""
+    import ctpdc.scheduling
+    import ctpdc.verification.loop as loop
     from ctpdc.embedding import Domain
+    from ctpdc.scheduling import controller_spec
     robot = robots[name]
     dom = Domain.from_robot(robot)
-    k = ver._Kernel(SimpleDesign(robot, dom), robot)
-    k.nodes = 6
-    dyn = k.dynamics(robot, *dom.sample(40, np.random.default_rng(3)))
-    a = k.loops(*dyn)
-    saved = ver._kernels
-    try:
-        ver._kernels = None
-        b = k.loops(*dyn)
-    finally:
-        ver._kernels = saved
-    for x, y in zip(a[:4], b[:4]):  # X, Xm, θ, θ's excursion
+    loops = loop.ClosedLoops(controller_spec(SimpleDesign(robot, dom), robot))
+    f = loops.factors(robot, *dom.sample(40, np.random.default_rng(3)), 6)
+    a = loops.blocks(f)
+    monkeypatch.setattr(loop, "_kernels", None)
+    monkeypatch.setattr(ctpdc.scheduling, "_kernels", None)
+    b = loops.blocks(f)
+    for x, y in zip((a.true, a.model, a.at.theta, a.at.excess), (b.true, b.model, b.at.theta, b.at.excess)):
         np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * (1 + np.abs(y).max()))
 
 
@@ -185,16 +184,16 @@ def test_theta_box_equals_the_gather_and_the_box_arithmetic(robots, name):
     box in one pass: the same numbers as numpy's gather and max(θ − hi, lo − θ)/span, for a
     model over every entry whose box is the sampled range but for one entry cut to its middle
     half (states inside and outside), with a NaN state; the argument checks."""
-    import ctpdc.verification as ver
     from types import SimpleNamespace
 
+    from ctpdc.dynamics import dynamics_of
     from ctpdc.embedding import ConvexModel, Domain
+    from ctpdc.scheduling import controller_spec
     robot = robots[name]
     n = robot.n
     dom = Domain.from_robot(robot)
-    k0 = ver._Kernel(SimpleDesign(robot, dom), robot)
-    k0.nodes = 6
-    N1, N2, M = k0.dynamics(robot, *dom.sample(64, np.random.default_rng(4)))
+    f = dynamics_of(robot).factors(*dom.sample(64, np.random.default_rng(4)), 6)
+    N1, N2 = f.N1, f.N2
     Z = -np.stack([N1, N2], axis=1)
     ent = np.array([(m, i, j) for m in range(2) for i in range(n) for j in range(n)])
     lo, hi = Z.min(axis=0)[tuple(ent.T)], Z.max(axis=0)[tuple(ent.T)]
@@ -203,11 +202,11 @@ def test_theta_box_equals_the_gather_and_the_box_arithmetic(robots, name):
     model = ConvexModel.from_entries(n, ent, lo - 1e-9, hi + 1e-9, constants=np.zeros((2, n, n)))
     design = SimpleNamespace(P=np.eye(2 * n), alpha=0.5, gain_kind="affine", F=np.zeros((model.p + 1, n, 2 * n)),
                              model=model, domain=dom, inertia="ignore")
-    k = ver._Kernel(design, robot)
-    NN = k._rows_of(N1, N2).copy()
+    sched = controller_spec(design, robot).scheduler
+    NN = f.rows.copy()
     NN[5, 3] = np.nan
-    theta, excess = k._scheduled(N1, N2, NN)
-    idx, scale, c = k._theta_map
+    theta, excess = sched.scheduled(NN)
+    (idx, scale), c = model.theta_map.gather, model.c
     want = NN[:, idx] * scale + c
     np.testing.assert_array_equal(theta, want)
     ok = np.arange(len(NN)) != 5  # the model's own map (a matrix product: NaN fills the row)
@@ -220,11 +219,11 @@ def test_theta_box_equals_the_gather_and_the_box_arithmetic(robots, name):
     assert np.array_equal(excess <= 0, inside) and np.count_nonzero(inside) > 16 and np.count_nonzero(~inside) > 16
     th, ex = np.empty_like(theta), np.empty(len(NN))
     with pytest.raises(ValueError, match="out of range"):
-        kern.theta_box(NN, idx + NN.shape[1], scale, c, *k._box, th, ex)
+        kern.theta_box(NN, idx + NN.shape[1], scale, c, *sched.box_arrays, th, ex)
     with pytest.raises(ValueError):
-        kern.theta_box(NN, idx.astype(np.float64), scale, c, *k._box, th, ex)
+        kern.theta_box(NN, idx.astype(np.float64), scale, c, *sched.box_arrays, th, ex)
     with pytest.raises(ValueError):
-        kern.theta_box(NN, idx, scale, c, *k._box, th[:-1], ex)
+        kern.theta_box(NN, idx, scale, c, *sched.box_arrays, th[:-1], ex)
 
 
 def test_schur_definite_lanes_are_independent():
