@@ -475,7 +475,7 @@ def test_invalid_inputs_raise(rr, panda):
 
 @pytest.mark.parametrize("cond", [1.0, 30.0])
 @pytest.mark.parametrize("offset", [0.0, -20.0])
-def test_extremes_equal_brute_force(rr, cond, offset):
+def test_extremes_equal_brute_force(cond, offset):
     """proofs.extremes computes eigenvalues only where Cholesky tests cannot prove a state
     below the best; it must give the brute-force maxima of λ_max(H + 2αP) and λ_max(H) with
     their states, count μ > −2α and μ > 0 exactly, and return the largest μ, for P near I
