@@ -46,7 +46,7 @@ try:  # θ and its excursion in one pass in C (arithmetic only)
 except ImportError:  # pragma: no cover - built without a C compiler: numpy
     _kernels = None
 
-__all__ = ["GAIN_KINDS", "gain_count", "GainSchedule", "Scheduler", "StepSchedule", "ControllerSpec",
+__all__ = ["GAIN_KINDS", "gain_count", "GainSchedule", "Scheduler", "StepSchedule", "StepInputs", "ControllerSpec",
            "controller_spec"]
 
 #: The gain laws F(θ) a design may carry.
@@ -213,10 +213,28 @@ class Scheduler:
         """F(θ) at one θ (p,) → (n, 2n)."""
         return self.law.gain(theta)
 
-    def step(self, damping=None) -> "StepSchedule":
+    def step(self, damping=None, inputs: "StepInputs | None" = None) -> "StepSchedule":
         """The single-state form (:class:`StepSchedule`); ``damping`` (n,): the joint damping
-        of rows whose N2 excludes it (folded into the map, as the controller's rows do)."""
-        return StepSchedule(self, damping)
+        of rows whose N2 excludes it (folded into the map, as the controller's rows do);
+        ``inputs``: the caller's work-vector layout (:class:`StepInputs`), else x = NN."""
+        return StepSchedule(self, damping, inputs)
+
+
+@dataclass(frozen=True, eq=False)
+class StepInputs:
+    """How a caller's work vector x (k,) holds what :class:`StepSchedule` reads, so that a step
+    is one matrix product on x (no copy into NN, no separate constant):
+
+    W : (2n², k)        NN = W · x, the rows (vec N1, vec N2) (e.g. quadrature weights over
+                        node records in Pinocchio's storage order: x holds the records)
+    one : int           an index with x[one] == 1.0 always: the constants ride on that column
+    extra : (k_e, k)    further affine rows of x wanted from the same product (the caller's, e.g.
+                        its domain's normalized coordinates; constants in column ``one``), or None
+    """
+
+    W: np.ndarray
+    one: int
+    extra: np.ndarray | None = None
 
 
 class StepSchedule:
@@ -224,25 +242,44 @@ class StepSchedule:
 
     - normalized parameters and their complements, [r; 1 − r] = R · NN + r0 (2p,), with
       r = (θ − lower)/span and NN = (vec N1, vec N2) (2n²,) — damping folded in when the
-      rows exclude it (:meth:`Scheduler.step`);
+      rows exclude it (:meth:`Scheduler.step`); with :class:`StepInputs`, R acts on the
+      caller's x instead (R ← R · W, r0 in column ``one``, r0 = 0) and the ``extra`` rows follow:
+      :meth:`memberships` gives [r; 1 − r; extra] (2p + k_e,) from one product;
     - F(θ) from the clipped memberships m = [r; 1 − r] (each in [0, 1]):
       vertex: w = exp(B_log · log m) (2^p,), B_log = [bits, 1 − bits], F = w · F_flat;
       affine: F = [1, r] · F_r with F_r = [F0 + Σ lower_k F_k; span_k F_k].
+      Both laws clip θ into the box (θ outside it has no certificate either way; the gain stays
+      bounded), unlike :meth:`GainSchedule.gains` whose affine F(θ) extrapolates.
 
-    Attributes: R (2p, 2n²), r0 (2p,), kind, B_log (2^p, 2p) or None, coefficients
-    (2^p | p+1, n·2n), lower, span (p,), last_weights (2^p,) (vertex) or None.
+    Attributes: R (2p + k_e, 2n² | k), r0 (2p + k_e,), kind, B_log (2^p, 2p) or None,
+    coefficients (2^p | p+1, n·2n), lower, span (p,), last_weights (2^p,) (vertex) or None.
     """
 
-    def __init__(self, scheduler: Scheduler, damping=None):
+    def __init__(self, scheduler: Scheduler, damping=None, inputs: StepInputs | None = None):
         model, law = scheduler.model, scheduler.law
         p, n = model.p, law.n
         T, c = model.theta_map.dense(damping)
         lo = np.array(model.lower, dtype=float)
         span = np.array(model.upper, dtype=float) - lo
         Tr = np.concatenate([T, (c - lo)[:, None]], axis=1) / span[:, None]   # r = Tr · [NN; 1]
-        self.R = np.concatenate([Tr[:, :-1], -Tr[:, :-1]], axis=0)
-        self.r0 = np.concatenate([Tr[:, -1], 1.0 - Tr[:, -1]])
+        R = np.concatenate([Tr[:, :-1], -Tr[:, :-1]], axis=0)
+        r0 = np.concatenate([Tr[:, -1], 1.0 - Tr[:, -1]])
+        if inputs is not None:  # act on the caller's x: R · W, the constants on column ``one``
+            W = np.asarray(inputs.W, float)
+            if W.ndim != 2 or W.shape[0] != R.shape[1] or not 0 <= inputs.one < W.shape[1]:
+                raise InputError(f"StepInputs: W must be ({R.shape[1]}, k) with 0 <= one < k, got W "
+                                 f"{W.shape}, one = {inputs.one}")
+            R = R @ W
+            R[:, inputs.one] += r0
+            r0 = np.zeros(len(r0))
+            if inputs.extra is not None:
+                E = np.asarray(inputs.extra, float)
+                if E.ndim != 2 or E.shape[1] != W.shape[1]:
+                    raise InputError(f"StepInputs: extra must be (k_e, {W.shape[1]}), got {E.shape}")
+                R, r0 = np.concatenate([R, E]), np.concatenate([r0, np.zeros(len(E))])
+        self.R, self.r0, self._add = R, r0, inputs is None
         self.kind, self.p, self.n = law.kind, p, n
+        self._vertex = law.kind == "vertex"
         self.lower, self.span = lo, span
         if law.kind == "vertex":
             bits = vertex_bits(p).astype(float)
@@ -258,35 +295,39 @@ class StepSchedule:
             Fr[1:] = span[:, None] * G[1:]
             self.B_log, self.coefficients, self.last_weights = None, Fr, None
             self._coef = np.ones(p + 1)
+            self._coef_r = self._coef[1:]
 
-    def memberships(self, NN, out: np.ndarray | None = None) -> np.ndarray:
-        """[r; 1 − r] (2p,) at the rows NN (2n²,), unclipped (R · NN + r0)."""
-        m = np.dot(self.R, NN, out=out)
-        m += self.r0
+    def memberships(self, x, out: np.ndarray | None = None) -> np.ndarray:
+        """[r; 1 − r] (2p,) at the rows NN (2n²,), unclipped (R · NN + r0); with
+        :class:`StepInputs`, [r; 1 − r; extra] (2p + k_e,) at the caller's x (k,) (R · x)."""
+        m = np.dot(self.R, x, out=out)
+        if self._add:
+            m += self.r0
         return m
 
     def clip(self, m: np.ndarray) -> np.ndarray:
-        """Clip [r; 1 − r] in place to memberships in [0, 1] (r clipped, 1 − r recomputed);
-        vertex: floored at 1e-300 (the log of a zero membership). Returns m."""
-        if min(m.tolist()) > 0.0:  # strictly inside the box: nothing to clip (the usual case)
+        """Clip [r; 1 − r] = m[:2p] in place to memberships in [0, 1] (r clipped, 1 − r
+        recomputed); vertex: floored at 1e-300 (the log of a zero membership). Nothing is
+        done when every entry of m (extra rows included) is > 0, the usual case. Returns m."""
+        if min(m.tolist()) > 0.0:  # strictly inside: nothing to clip (the usual case)
             return m
         p = self.p
         np.clip(m[:p], 0.0, 1.0, out=m[:p])
-        np.subtract(1.0, m[:p], out=m[p:])
+        np.subtract(1.0, m[:p], out=m[p:2 * p])
         if self.kind == "vertex":
-            np.maximum(m, 1e-300, out=m)
+            np.maximum(m[:2 * p], 1e-300, out=m[:2 * p])
         return m
 
     def gain(self, m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """F(θ) (n, 2n) from memberships m = [r; 1 − r] (2p,) in (0, 1] (:meth:`clip`);
-        ``out``: an (n, 2n) buffer."""
+        """F(θ) (n, 2n) from memberships m = [r; 1 − r] (2p,) in (0, 1] (:meth:`clip`; exactly
+        2p values: pass ``m[:2 * p]`` of a longer :meth:`memberships`); ``out``: an (n, 2n) buffer."""
         out = np.empty((self.n, 2 * self.n)) if out is None else out
-        if self.kind == "vertex":
-            w = np.dot(self.B_log, np.log(m[:2 * self.p], out=self._logm), out=self.last_weights)
+        if self._vertex:
+            w = np.dot(self.B_log, np.log(m, out=self._logm), out=self.last_weights)
             np.exp(w, out=w)
             np.dot(w, self.coefficients, out=out.reshape(-1))
         else:
-            self._coef[1:] = m[:self.p]
+            np.copyto(self._coef_r, m[:self.p])
             np.dot(self._coef, self.coefficients, out=out.reshape(-1))
         return out
 

@@ -242,6 +242,7 @@ def test_reduced_model_parameters_and_affine_gain(robots, standins, rng):
     z_lo, z_hi = base.lower, base.upper
     mid, rad = L @ (0.5 * (z_lo + z_hi)) + c, np.abs(L) @ (0.5 * (z_hi - z_lo))
     G = rng.standard_normal((p, 2 * robot.n, 2 * robot.n))
+    G[:, :robot.n] = 0.0       # A(θ) keeps its upper block [0 I] (controller_spec checks it)
     model = ConvexModel(n=robot.n, A_const=base.A_const.copy(), G=G, lower=mid - rad, upper=mid + rad,
                         names=tuple(f"theta{k}" for k in range(p)), entries=base.entries.copy(), L=L, c=c)
     F = rng.standard_normal((p + 1, robot.n, 2 * robot.n))

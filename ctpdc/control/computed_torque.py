@@ -21,7 +21,7 @@ import pinocchio as pin
 
 from ..errors import InputError
 
-__all__ = ["Controller", "ComputedTorque", "error_system", "pole_mismatch", "PAPER_CLASSICAL_K", "paper_classical_gain"]
+__all__ = ["Controller", "ComputedTorque", "check_gain", "error_system", "pole_mismatch", "PAPER_CLASSICAL_K", "paper_classical_gain"]
 
 #: The classical outer-loop gain printed in the paper (Section IV). It stabilizes with
 #: e = q − q_d; with ctpdc's e = q_d − q the same loop is F = −K (DESIGN §2).
@@ -139,7 +139,8 @@ class Controller:
         raise NotImplementedError
 
 
-def _check_gain(F, n, what="gain"):
+def check_gain(F, n, what="gain") -> np.ndarray:
+    """F as a float (n, 2n) array [1/s², 1/s] (u = F ē); raises InputError on shape or non-finite values."""
     F = np.array(F, dtype=float)
     if F.shape != (n, 2 * n):
         raise InputError(f"{what}: expected shape ({n}, {2 * n}) (u = F [e; ė]), got {F.shape}")
@@ -163,7 +164,7 @@ class ComputedTorque(Controller):
 
     def __init__(self, robot, gain):
         super().__init__(robot)
-        F = _check_gain(gain, self.n)
+        F = check_gain(gain, self.n)
         A0, B = error_system(self.n)
         eig = np.linalg.eigvals(A0 + B @ F)
         if not np.all(eig.real < 0):

@@ -15,12 +15,21 @@ with the limits box.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Domain"]
+__all__ = ["Domain", "UnitCoordinates"]
+
+
+class UnitCoordinates(NamedTuple):
+    """An affine map c = A x + b of x = [q; v; q_d; v_d] (4n,) with Ω = {x : 0 ≤ c ≤ 1}
+    (:meth:`Domain.unit_coordinates`). A (k, 4n), b (k,); k = 4n (box) or 6n (tube)."""
+
+    A: np.ndarray
+    b: np.ndarray
 
 
 def _arr(x, n, what):
@@ -144,6 +153,30 @@ class Domain:
         ok &= np.all(np.abs(q_d - q) <= self.e_max + tol, -1)
         ok &= np.all(np.abs(v_d - v) <= self.edot_max + tol, -1)
         return ok
+
+    def unit_coordinates(self) -> UnitCoordinates:
+        """Ω's normalized coordinates, each in [0, 1] exactly inside: (x_i − lo_i)/(hi_i − lo_i)
+        for x = [q; v; q_d; v_d] over the box that holds them (q, v over :meth:`state_box`; for a
+        tube q_d, v_d over the desired box, then (ē_i + max_i)/(2 max_i) for ē = [q_d − q; v_d − v]
+        over the error box). Used where membership is tested by one matrix product (a controller step).
+        A tube whose desired range is a single point in some joint has no finite coordinate there."""
+        n = self.n
+        if self.is_tube:
+            ql, qh, vl, vh = self.state_box()
+            lo = np.concatenate([ql, vl, self.qd_lower, self.vd_lower])
+            hi = np.concatenate([qh, vh, self.qd_upper, self.vd_upper])
+        else:
+            lo = np.concatenate([self.q_lower, self.v_lower, self.q_lower, self.v_lower])
+            hi = np.concatenate([self.q_upper, self.v_upper, self.q_upper, self.v_upper])
+        width = hi - lo
+        A, b = np.diag(1.0 / width), -lo / width
+        if self.is_tube:
+            half = 1.0 / (2 * np.concatenate([self.e_max, self.edot_max]))
+            At = np.zeros((2 * n, 4 * n))
+            At[:, :2 * n] = np.diag(-half)
+            At[:, 2 * n:] = np.diag(half)
+            A, b = np.concatenate([A, At]), np.concatenate([b, np.full(2 * n, 0.5)])
+        return UnitCoordinates(A, b)
 
     def to_dict(self) -> dict:
         d = {"kind": "tube" if self.is_tube else "box"}
