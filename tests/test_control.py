@@ -255,3 +255,117 @@ def test_reduced_model_parameters_and_affine_gain(robots, standins, rng):
         assert not ctrl.out_of_domain
         assert np.allclose(ctrl.last_theta, th, atol=1e-9 * (1 + np.abs(th).max()))
         assert np.allclose(Fg, F[0] + np.tensordot(th, F[1:], axes=1), atol=1e-8)
+
+
+# ----------------------------------------------------------------- against an independent computation
+DATA = __import__("pathlib").Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="module")
+def rr_designs():
+    """Design files of the rr arm: a vertex design (``ctpdc design rr``) and a cube (affine) one."""
+    return {kind: ctpdc.load_design(DATA / f) for kind, f in
+            (("vertex", "design_v1_rr_cli.json"), ("affine", "design_v1_rr_cube_stored.json"))}
+
+
+def _expected_torque(robot, design, q, v, qd, vd, ad, *, clip=True):
+    """(τ, θ): τ = M(q) a_d − F(θ) ē + N(q_d, v_d), θ (unclipped) from the adaptive
+    ctpdc.factorize and F from Design.gain at θ clipped into the box when ``clip`` (as the
+    controller does), else at θ itself."""
+    fac = ctpdc.factorize(robot, q, v, qd, vd)
+    theta = design.model.parameters(fac.N1, fac.N2)
+    F = design.gain(np.clip(theta, design.model.lower, design.model.upper) if clip else theta)
+    return robot.mass_matrix(q) @ ad - F @ np.r_[qd - q, vd - v] + robot.nonlinear_effects(qd, vd), theta
+
+
+@pytest.mark.parametrize("kind", ["vertex", "affine"])
+def test_torque_equals_the_formula_with_the_designs_gain(robots, rr_designs, kind):
+    robot, design = robots["rr"], rr_designs[kind]
+    ctrl = PDCComputedTorque(robot, design)
+    rng = np.random.default_rng(21)
+    q, v, qd, vd = design.domain.sample(30, rng)
+    ad = rng.uniform(-2, 2, (30, 2))
+    v[20:] *= 1.8                                   # some of the last ten leave the velocity box
+    clipped = 0
+    for k in range(30):
+        tau = ctrl.torque(q[k], v[k], qd[k], vd[k], ad[k]).copy()
+        want, theta = _expected_torque(robot, design, q[k], v[k], qd[k], vd[k], ad[k])
+        np.testing.assert_allclose(tau, want, rtol=0, atol=1e-9 * (1 + np.abs(want).max()))
+        outside = bool(np.any((theta < design.model.lower) | (theta > design.model.upper)))
+        assert ctrl.out_of_domain == (outside or not design.domain.contains(q[k], v[k], qd[k], vd[k]))
+        if kind == "affine" and outside:            # Design.gain extrapolates an affine F(θ), the controller clips
+            clipped += 1
+            free, _ = _expected_torque(robot, design, q[k], v[k], qd[k], vd[k], ad[k], clip=False)
+            assert np.abs(free - tau).max() > 1e-6
+    assert kind == "vertex" or clipped > 0
+    assert sum(not design.domain.contains(*x) for x in zip(q, v, qd, vd)) > 0
+
+
+def test_acceleration_law_is_the_formula(robots, rr_designs):
+    """law="acceleration": τ = M(q)(a_d − u) + N(q_d, v_d), so ë = u − M(q)⁻¹(N(q_d, v_d) − N(q, v))
+    (ABA); the same u as the torque law at the same state."""
+    robot, design = robots["rr"], rr_designs["vertex"]
+    torque_law, acc_law = PDCComputedTorque(robot, design), PDCComputedTorque(robot, design, law="acceleration")
+    assert torque_law.law.name == "torque" and acc_law.law.name == "acceleration"
+    rng = np.random.default_rng(4)
+    q, v, qd, vd = design.domain.sample(10, rng)
+    ad = rng.uniform(-2, 2, (10, 2))
+    for k in range(10):
+        tau = acc_law.torque(q[k], v[k], qd[k], vd[k], ad[k]).copy()
+        u = acc_law.last_u.copy()
+        torque_law.torque(q[k], v[k], qd[k], vd[k], ad[k])
+        np.testing.assert_array_equal(u, torque_law.last_u)
+        M = robot.mass_matrix(q[k])
+        np.testing.assert_allclose(tau, M @ (ad[k] - u) + robot.nonlinear_effects(qd[k], vd[k]),
+                                   rtol=1e-12, atol=1e-10)
+        edd = ad[k] - robot.forward_dynamics(q[k], v[k], tau)
+        dN = robot.nonlinear_effects(qd[k], vd[k]) - robot.nonlinear_effects(q[k], v[k])
+        want = u - np.linalg.solve(M, dN)
+        np.testing.assert_allclose(edd, want, rtol=1e-8, atol=1e-8 * (1 + np.abs(want).max()))
+    with pytest.raises(InputError, match="law must be one of 'torque', 'acceleration'"):
+        PDCComputedTorque(robot, design, law="velocity")
+
+
+@pytest.mark.parametrize("name", ["rr", "ur5"])
+def test_out_of_domain_is_the_domains_membership(robots, standins, name):
+    """out_of_domain ⟺ the state leaves Domain.contains or θ leaves the model's box, for the box
+    and for a tube (the controller's rows are the domain's unit coordinates)."""
+    robot = robots[name]
+    d = standins[name]
+    box = d.domain
+    mid = 0.5 * (box.q_lower + box.q_upper)
+    tube = box.tube(np.stack([mid - 0.3, mid + 0.3]), np.stack([-0.5 * box.v_upper, 0.5 * box.v_upper]), 0.2, 0.8)
+    rng = np.random.default_rng(8)
+    for dom in (box, tube):
+        ctrl = PDCComputedTorque(robot, type(d)(d.gain_kind, d.F, d.model, d.P, dom, d.F_lin), nodes=12)
+        q, v, qd, vd = dom.sample(40, rng)
+        widen = rng.uniform(0.8, 1.25, (4, 40, robot.n))   # about half the states leave the domain
+        q, v, qd, vd = mid + (q - mid) * widen[0], v * widen[1], mid + (qd - mid) * widen[2], vd * widen[3]
+        seen = set()
+        for k in range(40):
+            ctrl.torque(q[k], v[k], qd[k], vd[k], np.zeros(robot.n))
+            th = ctrl.last_theta
+            want = not dom.contains(q[k], v[k], qd[k], vd[k]) or bool(np.any((th < d.model.lower) |
+                                                                               (th > d.model.upper)))
+            assert ctrl.out_of_domain == want
+            seen.add(want)
+        assert seen == {True, False}
+
+
+def test_fused_and_unfused_layouts_agree(robots, standins, monkeypatch):
+    """Small robots fold the quadrature weights into the schedule's product, large ones sum NN
+    first: the same torques either way (to rounding)."""
+    import ctpdc.control.pdc as pdc_mod
+
+    for name in ("rr-vertex", "panda"):
+        robot = robots[name.split("-")[0]]
+        fused = PDCComputedTorque(robot, standins[name])
+        monkeypatch.setattr(pdc_mod, "_FUSED_SIZE", 0 if fused._fused else 10 ** 12)
+        other = PDCComputedTorque(robot, standins[name], nodes=fused.nodes)
+        monkeypatch.undo()
+        assert fused._fused != other._fused
+        rng = np.random.default_rng(2)
+        for s in zip(*_states(robot, rng, 5, scale=0.4)):
+            a, b = fused.torque(*s).copy(), other.torque(*s).copy()
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * (1 + np.abs(a).max()))
+            np.testing.assert_allclose(fused.last_schedule, other.last_schedule, rtol=0, atol=1e-12)
