@@ -8,33 +8,37 @@ model's box (sign convention e = q_d − q, u = F ē, shared/DESIGN.md §2).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from ..embedding.convex import ConvexModel
+from ..embedding.domain import Domain
 from ..errors import InputError
 from .computed_torque import check_gain, error_system
 
 __all__ = ["StandInDesign", "cancelling_design"]
 
 
+@dataclass(frozen=True, eq=False)
 class StandInDesign:
     """A PDC design that cancels the scheduled nonlinearity (no LMI; for tests, benchmarks, fallbacks).
 
     Gains F(θ) = F_lin − [A(θ)]_{bottom rows}, so that A(θ) + B F(θ) = A0 + B F_lin for every
-    θ inside the model's box: the error system becomes M(q) ë = F_lin ē. Attributes follow
-    the design contract: ``gain_kind``, ``F``, ``model``, ``P`` (solution of the Lyapunov
-    equation of A0 + B F_lin, a certificate of the nominal ë = F_lin ē only), ``domain``,
-    and ``F_lin``, ``note``.
+    θ inside the model's box: the error system becomes M(q) ë = F_lin ē. Fields follow
+    the design contract (:func:`ctpdc.scheduling.controller_spec`): ``gain_kind``, ``F``,
+    ``model``, ``P`` (solution of the Lyapunov equation of A0 + B F_lin, a certificate of the
+    nominal ë = F_lin ē only), ``domain``; and ``F_lin`` (n, 2n), ``note``.
     """
 
-    def __init__(self, gain_kind, F, model, P, domain, F_lin):
-        self.gain_kind = gain_kind
-        self.F = F
-        self.model = model
-        self.P = P
-        self.domain = domain
-        self.F_lin = F_lin
-        self.note = ("stand-in design (exact cancellation of the scheduled entries, no LMI, "
-                     "no certificate with M(q)^-1)")
+    gain_kind: str
+    F: np.ndarray
+    model: ConvexModel
+    P: np.ndarray
+    domain: Domain
+    F_lin: np.ndarray | None
+    note: str = ("stand-in design (exact cancellation of the scheduled entries, no LMI, "
+                 "no certificate with M(q)^-1)")
 
 
 def cancelling_design(robot, domain, F_lin, *, kind: str = "affine", margin: float = 0.1,
@@ -47,8 +51,6 @@ def cancelling_design(robot, domain, F_lin, *, kind: str = "affine", margin: flo
     ``kind`` "affine" or "vertex" (vertex needs p ≤ 12 here).
     """
     from scipy.linalg import solve_continuous_lyapunov
-
-    from ..embedding.convex import ConvexModel
 
     n = robot.n
     F_lin = check_gain(F_lin, n, "F_lin")
