@@ -22,7 +22,10 @@ This module owns:
   θ's excursion beyond the box, memberships, weights and F(θ), for batches of states;
 - :class:`StepSchedule`: the same for one state at a time in precomputed linear form
   (normalized parameters r = (θ − lower)/span by one matrix product; vertex weights as
-  exp(B_log · log[r; 1 − r])), cheap enough for a 1 kHz controller step.
+  exp(B_log · log[r; 1 − r])), cheap enough for a 1 kHz controller step; with
+  :class:`StepInputs` it reads a caller's work vector directly (quadrature weights, storage
+  order and constants folded into its matrix, the caller's own rows appended), so a
+  controller step's whole θ / box / domain test is one matrix product.
 
 The box arithmetic (memberships, weights, vertices) is :class:`~ctpdc.embedding.family.AffineFamily`'s;
 the θ-map is the model's. A new uncertainty model changes those, not this module.

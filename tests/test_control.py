@@ -369,3 +369,28 @@ def test_fused_and_unfused_layouts_agree(robots, standins, monkeypatch):
             a, b = fused.torque(*s).copy(), other.torque(*s).copy()
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * (1 + np.abs(a).max()))
             np.testing.assert_allclose(fused.last_schedule, other.last_schedule, rtol=0, atol=1e-12)
+
+
+def test_step_inputs_read_the_rows_through_a_layout(standins):
+    """StepInputs: memberships of x through NN = W x (a random layout, constants on x[one]) and
+    the extra rows equal memberships on NN itself plus E x."""
+    from ctpdc.scheduling import Scheduler, StepInputs
+
+    d = standins["rr-vertex"]
+    sched = Scheduler.of(d.model, d.gain_kind, d.F)
+    n, k = d.model.n, 11
+    rng = np.random.default_rng(5)
+    W = rng.standard_normal((2 * n * n, k))
+    W[:, -1] = 0.0
+    E = rng.standard_normal((3, k))
+    plain, laid = sched.step(), sched.step(inputs=StepInputs(W, k - 1, E))
+    for _ in range(5):
+        x = rng.standard_normal(k)
+        x[-1] = 1.0
+        got = laid.memberships(x)
+        np.testing.assert_allclose(got[:2 * d.model.p], plain.memberships(W @ x), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got[2 * d.model.p:], E @ x, rtol=1e-12, atol=1e-12)
+    with pytest.raises(InputError, match="StepInputs"):
+        sched.step(inputs=StepInputs(W[1:], 0))
+    with pytest.raises(InputError, match="extra"):
+        sched.step(inputs=StepInputs(W, 0, E[:, 1:]))

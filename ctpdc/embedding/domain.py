@@ -10,6 +10,9 @@ the range of a desired trajectory [qd_lower, qd_upper] × [vd_lower, vd_upper],
 and the error ē = (q_d − q, v_d − v) within |e| ≤ e_max, |ė| ≤ edot_max; q and
 v are then within the desired box widened by the error box and intersected
 with the limits box.
+
+Membership: :meth:`Domain.contains` (batches), :meth:`Domain.unit_coordinates` (Ω as
+{0 ≤ A x + b ≤ 1}, for a test by one matrix product in a controller step).
 """
 
 from __future__ import annotations
