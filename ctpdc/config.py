@@ -50,7 +50,6 @@ trajectory inside the robot's limits when the config gives none.
 
 from __future__ import annotations
 
-import importlib.resources
 import dataclasses
 import math
 import os

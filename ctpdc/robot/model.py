@@ -261,7 +261,6 @@ def load_robot(name_or_urdf, *, lock_joints=None, position_limits=None, velocity
     unknown name, :class:`~ctpdc.errors.URDFError` for a refused file.
     """
     src = str(name_or_urdf)
-    name = src
     entry = None
     if src in builtin_robots():
         entry = get_entry(src)
