@@ -66,7 +66,7 @@ def worker_robot(robot_or_options):
     model once and reuses it across tasks (one copy per thread: dask workers may
     run tasks in threads, and Pinocchio's data is not thread safe).
     """
-    from .robot.model import LoadOptions, _rebuild
+    from .robot.model import LoadOptions, rebuild
     if not isinstance(robot_or_options, LoadOptions):
         return robot_or_options
     cache = getattr(_LOCAL, "robots", None)
@@ -75,9 +75,9 @@ def worker_robot(robot_or_options):
     try:
         robot = cache.get(robot_or_options)
     except TypeError:  # unhashable options: rebuild every time
-        return _rebuild(robot_or_options)
+        return rebuild(robot_or_options)
     if robot is None:
-        robot = cache[robot_or_options] = _rebuild(robot_or_options)
+        robot = cache[robot_or_options] = rebuild(robot_or_options)
     return robot
 
 

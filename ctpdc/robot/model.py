@@ -30,7 +30,7 @@ from .drives import DRIVE_OPTIONS, Drives, coulomb_torque, drive_option, resolve
 from .registry import builtin_robots, get_entry
 from .urdf import check_built_model, limits_setting, read_urdf
 
-__all__ = ["Robot", "load_robot", "LoadOptions", "robot_from_options"]
+__all__ = ["Robot", "load_robot", "LoadOptions", "robot_from_options", "rebuild"]
 
 
 def _vec(x, n, what):
@@ -112,7 +112,7 @@ class Robot:
 
     # -- pickling: rebuild from the source, never pickle Pinocchio objects ----
     def __reduce__(self):
-        return (_rebuild, (self.options,))
+        return (rebuild, (self.options,))
 
     def __repr__(self) -> str:
         return f"Robot({self.name!r}, n={self.n})"
@@ -203,7 +203,7 @@ class Robot:
         drives' armature and friction are not scaled)."""
         if not (factor > 0 and math.isfinite(factor)):
             raise InputError(f"inertia scale must be a positive finite number, got {factor}")
-        return _rebuild(_replace(self.options, inertia_scale=self.options.inertia_scale * factor))
+        return rebuild(_replace(self.options, inertia_scale=self.options.inertia_scale * factor))
 
     def summary(self) -> str:
         """A few lines: joints, limits, masses, gravity."""
@@ -228,7 +228,8 @@ def _replace(opts: LoadOptions, **kw) -> LoadOptions:
     return dataclasses.replace(opts, **kw)
 
 
-def _rebuild(options: LoadOptions) -> Robot:
+def rebuild(options: LoadOptions) -> Robot:
+    """The robot ``options`` describe, loaded again (pickling, parallel workers)."""
     return _load(options)
 
 
