@@ -155,9 +155,17 @@ class Scheduler:
         return self.model.theta_map
 
     # -- θ ---------------------------------------------------------------------------------
-    def theta(self, N1, N2) -> np.ndarray:
-        """θ (..., p) from a factorization N1, N2 (..., n, n) (damping included in N2)."""
-        return self.model.theta_map.of(N1, N2)
+    def theta(self, N1, N2, M=None) -> np.ndarray:
+        """θ (..., p) from a factorization N1, N2 (..., n, n) (damping included in N2); M
+        (..., n, n), the mass matrix at q, is required when the model's θ is read from
+        M⁻¹N1, M⁻¹N2 (``model.feeds == "MinvN"``, the acceleration law) and ignored otherwise."""
+        return self.model.theta_map.of(N1, N2, M)
+
+    @property
+    def feeds(self) -> str:
+        """What θ is read from: 'N' (N1, N2) or 'MinvN' (M(q)⁻¹N1, M(q)⁻¹N2); the rows NN of
+        :meth:`theta_rows` and :meth:`scheduled` are of those matrices."""
+        return self.model.feeds
 
     def theta_rows(self, NN, out: np.ndarray | None = None) -> np.ndarray:
         """θ (B, p) from the rows NN = (vec N1, vec N2) (B, 2n²) (damping included in N2)."""
@@ -305,7 +313,8 @@ class ControllerSpec:
     model : ConvexModel
     mass_model : MassPolytope | MassBall | None   (descriptor designs only)
     domain : Domain
-    inertia : 'ignore' | 'descriptor'
+    inertia : 'ignore' | 'descriptor' | 'scheduled' (the acceleration law: M(q)⁻¹ inside θ,
+                                     whose model then has feeds 'MinvN')
     scheduler : Scheduler            θ, box and F(θ) of the design
     """
 
@@ -322,6 +331,8 @@ class ControllerSpec:
     scheduler: Scheduler
 
 
+#: The inertia a design may record (the synthesis options' values; 'scheduled': the acceleration law).
+INERTIAS = ("ignore", "descriptor", "scheduled")
 #: What every design must have, and what a certificate adds (verify).
 _REQUIRED = ("gain_kind", "F", "model", "P", "domain")
 _CERTIFICATE = ("alpha", "inertia")
@@ -376,8 +387,13 @@ def controller_spec(design, robot=None, *, caller: str = "verify", certificate: 
     if not np.all(np.isfinite(F)):
         raise InputError(f"{caller}: design.F has non-finite values")
     inertia = getattr(design, "inertia", "ignore")
-    if inertia not in ("ignore", "descriptor"):
-        raise InputError(f"{caller}: design.inertia must be 'ignore' or 'descriptor', got {inertia!r}")
+    if inertia not in INERTIAS:
+        raise InputError(f"{caller}: design.inertia must be one of {', '.join(map(repr, INERTIAS))}, "
+                         f"got {inertia!r}")
+    if (inertia == "scheduled") != (model.feeds == "MinvN"):
+        raise InputError(f"{caller}: design.inertia {inertia!r} does not match its model, whose θ is read "
+                         f"from {'M(q)⁻¹N1, M(q)⁻¹N2' if model.feeds == 'MinvN' else 'N1, N2'}; "
+                         "the design file is corrupt")
     top = np.hstack([np.zeros((n, n)), np.eye(n)])
     if not (np.array_equal(model.A_const[:n], top) and not np.any(model.G[:, :n])):
         raise InputError(f"{caller}: the design's model A(θ) must have the upper block [0 I] "

@@ -20,6 +20,8 @@ from test_synthesis import rr_domain, rr_e0, rr_model
 DOCUMENTED = {"formulation": "auto", "inertia": None, "mass": "auto", "alpha": 0.5, "mu": None, "e0": None,
               "objective": "feasibility", "solver": "CLARABEL", "descriptor_form": "reduced", "margin": 1e-5,
               "scaling": True, "alpha_tol": 1e-2, "alpha_max": 100.0, "diagnose": True, "samples": None, "seed": 0}
+#: The options issue #15 added (the law, the control rate and its region, the region of attraction).
+DOCUMENTED.update({"law": "torque", "rate": None, "speed": 0.3, "condition": 1e3, "roa": False})
 
 #: One bad value per option, and a fragment of the message it must give.
 BAD = [("formulation", "vertices", "must be one of 'auto'"), ("inertia", "rigid", "must be one of 'descriptor'"),
@@ -30,7 +32,10 @@ BAD = [("formulation", "vertices", "must be one of 'auto'"), ("inertia", "rigid"
        ("descriptor_form", "half", "must be one of 'reduced'"), ("margin", -1e-5, "must be a finite number >= 0"),
        ("scaling", 1, "must be true or false"), ("alpha_tol", 1.0, "in (0, 1)"),
        ("alpha_max", 0.0, "must be a finite number > 0"), ("diagnose", "yes", "must be true or false"),
-       ("samples", 0, "must be an integer >= 1"), ("seed", 1.5, "must be an integer >= 0")]
+       ("samples", 0, "must be an integer >= 1"), ("seed", 1.5, "must be an integer >= 0"),
+       ("law", "velocity", "must be one of 'torque', 'acceleration'"), ("rate", 0.0, "must be a finite number > 0 [Hz]"),
+       ("speed", 3.0, "must be a finite number in (0, 2]"), ("condition", 1.0, "must be a finite number > 1"),
+       ("roa", "yes", "must be true or false")]
 
 
 def test_defaults_are_the_documented_ones_and_design_shows_them():

@@ -9,6 +9,11 @@ affine function z = z0 + T θ of fewer parameters. Either way θ is computed
 from a factorization by the linear map θ = L z + c, with z the scheduled
 entries (``entries``) read from (N1, N2).
 
+What feeds θ (``feeds``): "N" (the torque law: z from N1, N2) or "MinvN" (the
+acceleration law, DESIGN.md §9: z from M(q)⁻¹N1, M(q)⁻¹N2, so that A(θ) = [[0, I],
+[−M⁻¹N1, −M⁻¹N2]] is the true closed loop's matrix); :meth:`ThetaMap.feed` turns a
+factorization (N1, N2, M) into the matrices θ is read from.
+
 This module owns the model: :class:`ConvexModel` = the affine family A(θ) over the box
 (:class:`~ctpdc.embedding.family.AffineFamily`, which owns vertices, memberships and
 weights) + its θ-map (:class:`ThetaMap`, the one computation of θ from (N1, N2)). F(θ)
@@ -28,7 +33,10 @@ import numpy as np
 from ..errors import InputError
 from .family import MAX_VERTEX_PARAMETERS, AffineFamily, vertex_bits
 
-__all__ = ["ConvexModel", "ThetaMap", "unit_basis", "vertex_bits", "MAX_VERTEX_PARAMETERS"]
+__all__ = ["ConvexModel", "ThetaMap", "unit_basis", "vertex_bits", "MAX_VERTEX_PARAMETERS", "FEEDS"]
+
+#: What θ is read from: the factorization's N1, N2 ("N") or M(q)⁻¹N1, M(q)⁻¹N2 ("MinvN").
+FEEDS = ("N", "MinvN")
 
 
 def unit_basis(n: int, entries: np.ndarray) -> np.ndarray:
@@ -50,16 +58,23 @@ class ThetaMap:
     nonzero (the usual case, each θ_k scaling one raw entry), θ is a gather:
     θ_k = NN[:, idx_k] · scale_k + c_k (``gather`` = (idx, scale), else None).
 
-    Attributes: n (joints), entries (q, 3) int, L (p, q), c (p,), columns (q,) int64,
-    gather (idx (p,) int64, scale (p,)) or None.
+    With ``feeds="MinvN"`` the matrices read are M(q)⁻¹N1, M(q)⁻¹N2 in place of N1, N2
+    (:meth:`feed`): :meth:`of` then takes M, and the rows NN of :meth:`of_rows` are
+    (vec M⁻¹N1, vec M⁻¹N2) (damping included in N2 before M⁻¹ is applied).
+
+    Attributes: n (joints), entries (q, 3) int, L (p, q), c (p,), feeds ('N' | 'MinvN'),
+    columns (q,) int64, gather (idx (p,) int64, scale (p,)) or None.
     """
 
     n: int
     entries: np.ndarray
     L: np.ndarray
     c: np.ndarray
+    feeds: str = "N"
 
     def __post_init__(self):
+        if self.feeds not in FEEDS:
+            raise InputError(f"ThetaMap: feeds must be one of {', '.join(map(repr, FEEDS))}, got {self.feeds!r}")
         n = self.n
         e = np.asarray(self.entries, int).reshape(-1, 3)
         cols = (e[:, 0] * n * n + e[:, 1] * n + e[:, 2]).astype(np.int64)
@@ -76,15 +91,28 @@ class ThetaMap:
         """Number of parameters θ."""
         return self.L.shape[0]
 
+    def feed(self, N1: np.ndarray, N2: np.ndarray, M: np.ndarray | None = None):
+        """The matrices θ is read from, (..., n, n) each: (N1, N2) for feeds 'N', or
+        (M⁻¹N1, M⁻¹N2) for feeds 'MinvN' (M (..., n, n) the mass matrix at q; required)."""
+        if self.feeds == "N":
+            return N1, N2
+        if M is None:
+            raise InputError("ThetaMap: this model's θ is read from M(q)⁻¹N1, M(q)⁻¹N2 (the acceleration "
+                             "law): pass the mass matrix M at q")
+        M = np.asarray(M, float)
+        G = np.linalg.solve(M[..., None, :, :], np.stack([np.asarray(N1, float), np.asarray(N2, float)], axis=-3))
+        return G[..., 0, :, :], G[..., 1, :, :]
+
     def values(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
         """z = the scheduled raw entries −N{m}[i, j]; N1, N2 (..., n, n) → (..., q)."""
         e = np.asarray(self.entries, int).reshape(-1, 3)
         stack = np.stack([N1, N2], axis=-3)  # (..., 2, n, n)
         return -stack[..., e[:, 0], e[:, 1], e[:, 2]]
 
-    def of(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
-        """θ from a factorization; N1, N2 (..., n, n) → (..., p)."""
-        N1, N2 = np.asarray(N1, float), np.asarray(N2, float)
+    def of(self, N1: np.ndarray, N2: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
+        """θ from a factorization; N1, N2 (..., n, n) → (..., p); M (..., n, n): the mass
+        matrix at q, required for feeds 'MinvN' (ignored for 'N')."""
+        N1, N2 = self.feed(np.asarray(N1, float), np.asarray(N2, float), M)
         if self.gather is None:
             return self.values(N1, N2) @ self.L.T + self.c
         lead, nn = N1.shape[:-2], self.n * self.n
@@ -108,6 +136,9 @@ class ThetaMap:
         ``damping`` (n,): the joint damping D of rows whose N2 excludes it (N2 + diag D is the
         factorization's): folded into c' = c + T vec(0, diag D)."""
         n, nn = self.n, self.n * self.n
+        if self.feeds == "MinvN" and damping is not None and np.any(np.asarray(damping) != 0):
+            raise InputError("ThetaMap.dense: θ is read from M(q)⁻¹N2, so the damping cannot be folded into "
+                             "a constant: give rows that include it")
         T = np.zeros((self.p, 2 * nn))
         for col, k in enumerate(self.columns):
             T[:, k] -= self.L[:, col]  # z = −N{m}[i, j]
@@ -138,6 +169,7 @@ class ConvexModel:
     names : tuple[str]        one per parameter, e.g. "-N1[0,1]" or "theta3"
     entries : (q, 3) int      scheduled raw entries (matrix 0|1, row, col) of N1|N2
     L : (p, q), c : (p,)      θ = L z + c, z_k = −N{matrix}[row, col]
+    feeds : 'N' | 'MinvN'     z from N1, N2, or from M(q)⁻¹N1, M(q)⁻¹N2 (the acceleration law)
     """
 
     n: int
@@ -149,6 +181,7 @@ class ConvexModel:
     entries: np.ndarray
     L: np.ndarray
     c: np.ndarray
+    feeds: str = "N"
 
     def __post_init__(self):
         p = len(self.names)
@@ -164,7 +197,7 @@ class ConvexModel:
         for a in (self.A_const, self.G, self.lower, self.upper, self.L, self.c):
             a.setflags(write=False)
         object.__setattr__(self, "family", AffineFamily(self.A_const, self.G, self.lower, self.upper, self.names))
-        object.__setattr__(self, "theta_map", ThetaMap(self.n, self.entries, self.L, self.c))
+        object.__setattr__(self, "theta_map", ThetaMap(self.n, self.entries, self.L, self.c, self.feeds))
 
     @property
     def p(self) -> int:
@@ -180,9 +213,9 @@ class ConvexModel:
         """z = the scheduled raw entries −N{m}[i, j]; N1, N2 (..., n, n) → (..., q)."""
         return self.theta_map.values(N1, N2)
 
-    def parameters(self, N1: np.ndarray, N2: np.ndarray) -> np.ndarray:
-        """θ = L z + c from a factorization; (..., n, n) → (..., p)."""
-        return self.theta_map.of(N1, N2)
+    def parameters(self, N1: np.ndarray, N2: np.ndarray, M: np.ndarray | None = None) -> np.ndarray:
+        """θ = L z + c from a factorization; (..., n, n) → (..., p) (M: for feeds 'MinvN')."""
+        return self.theta_map.of(N1, N2, M)
 
     def A(self, theta: np.ndarray) -> np.ndarray:
         """A(θ) = A_c + Σ θ_k G_k; θ (..., p) → (..., 2n, 2n)."""
@@ -219,7 +252,7 @@ class ConvexModel:
         """JSON-ready dict (lists of floats)."""
         return {"n": self.n, "A_const": self.A_const.tolist(), "G": self.G.tolist(),
                 "lower": self.lower.tolist(), "upper": self.upper.tolist(), "names": list(self.names),
-                "entries": self.entries.tolist(), "L": self.L.tolist(), "c": self.c.tolist()}
+                "entries": self.entries.tolist(), "L": self.L.tolist(), "c": self.c.tolist(), "feeds": self.feeds}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ConvexModel":
@@ -231,11 +264,13 @@ class ConvexModel:
                    G=np.asarray(d["G"], float).reshape(p, 2 * n, 2 * n),
                    lower=np.asarray(d["lower"], float), upper=np.asarray(d["upper"], float),
                    names=tuple(d["names"]), entries=ent,
-                   L=np.asarray(d["L"], float).reshape(p, len(ent)), c=np.asarray(d["c"], float))
+                   L=np.asarray(d["L"], float).reshape(p, len(ent)), c=np.asarray(d["c"], float),
+                   feeds=str(d.get("feeds", "N")))  # files written before feeds existed: "N"
 
     @classmethod
-    def from_entries(cls, n: int, entries, lower, upper, constants=None) -> "ConvexModel":
-        """The plain (unreduced) model: θ_k = z_k = −N{m}[i, j] for each scheduled entry.
+    def from_entries(cls, n: int, entries, lower, upper, constants=None, feeds: str = "N") -> "ConvexModel":
+        """The plain (unreduced) model: θ_k = z_k = −N{m}[i, j] for each scheduled entry
+        (−(M⁻¹N{m})[i, j] with ``feeds="MinvN"``).
 
         ``constants``: optional (2, n, n) values of −N1, −N2 for the entries that
         are not scheduled (0 where unknown).
@@ -248,8 +283,9 @@ class ConvexModel:
             C[ent[:, 0], ent[:, 1], ent[:, 2]] = 0.0
             A_c[n:, :n] = C[0]
             A_c[n:, n:] = C[1]
-        names = tuple(f"-N{m + 1}[{i},{j}]" for m, i, j in ent)
+        head = "-N" if feeds == "N" else "-MinvN"
+        names = tuple(f"{head}{m + 1}[{i},{j}]" for m, i, j in ent)
         p = len(ent)
         return cls(n=n, A_const=A_c, G=unit_basis(n, ent), lower=np.asarray(lower, float).copy(),
                    upper=np.asarray(upper, float).copy(), names=names, entries=ent,
-                   L=np.eye(p), c=np.zeros(p))
+                   L=np.eye(p), c=np.zeros(p), feeds=feeds)

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..embedding.mass import MassBall
 
-__all__ = ["check_certificate", "check_design", "petersen_matrix"]
+__all__ = ["check_certificate", "check_design", "petersen_matrix", "check_rate_region"]
 
 
 def _blk(M):
@@ -250,3 +250,74 @@ def check_design(design) -> dict:
     return check_certificate(formulation=design.formulation, inertia=design.inertia, model=design.model,
                              mass_model=design.mass_model, X=design.X, F=design.F,
                              multipliers=design.multipliers, alpha=design.alpha, mu=design.mu, e0=design.e0)
+
+
+def check_rate_region(*, formulation, model, X, F, multipliers, radius=None, condition=None, error_box=None) -> dict:
+    """Re-check the LMIs a rate and a region of attraction add (:mod:`.lmi`), in robot units:
+    {'lmis': [...], 'passed', 'cond_X', 'fastest'}.
+
+    - disk |λ| < ``radius`` [1/s]: λ_max of [[−rX, A X + B K], [*, −rX]] at every vertex
+      (vertex gains), or for the affine gain λ_max(D_c + Σ U_k') with the cube multipliers
+      ``multipliers['U']`` repaired as in :func:`check_certificate` (U_k' = U_k + τ_k I ⪰ ±D_k);
+      must be < 0;
+    - conditioning: cond(X) − ``condition`` (≤ 0, to a relative 1e-6);
+    - ``error_box`` (lo, hi) (2n,): max_i X_ii − b_i², b_i = min(−lo_i, hi_i) (≤ 0).
+
+    ``fastest`` is max |λ(A_i + B F_i)| over the vertices (vertex gains; an independent
+    eigenvalue check of the disk), else None. ``radius``/``condition``/``error_box`` None skip
+    their checks.
+    """
+    X = np.asarray(X, float)
+    F = np.asarray(F, float)
+    K = F @ X
+    B = model.B
+    out, fastest = [], None
+    if radius is not None:
+        r = float(radius)
+
+        def disk(M):
+            N = M.shape[:-2]
+            d = X.shape[0]
+            L = np.zeros(N + (2 * d, 2 * d))
+            L[..., :d, :d] = -r * X
+            L[..., d:, d:] = -r * X
+            L[..., :d, d:] = M
+            L[..., d:, :d] = np.swapaxes(M, -1, -2)
+            return L
+        if formulation in ("vertex", "paper"):
+            Av = model.vertices()
+            out.append(("disk |λ| < speed·rate (vertex)", len(Av), 2 * X.shape[0],
+                        float(_lmax(disk(Av @ X + B @ K)).max())))
+            fastest = float(np.abs(np.linalg.eigvals(Av + B @ F)).max())
+        else:
+            center, radius_k = model.center_radius()
+            Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
+            Khk = radius_k[:, None, None] * K[1:]
+            Dc = disk(model.A(center) @ X + B @ Kh0)
+            if model.p:
+                Dk = disk(radius_k[:, None, None] * model.G @ X + B @ Khk)
+                Dk[:, :X.shape[0], :X.shape[0]] = 0.0
+                Dk[:, X.shape[0]:, X.shape[0]:] = 0.0
+                d = Dc.shape[-1]
+                U = np.asarray(multipliers["U"], float).reshape(model.p, d, d)
+                raw = np.minimum(_lmin(U - Dk), _lmin(U + Dk))
+                tau = np.maximum(0.0, -raw)
+                Dc = Dc + (U + tau[:, None, None] * np.eye(d)).sum(axis=0)
+                out.append(("disk cube multiplier U_k ⪰ ±D_k (before repair)", 2 * model.p, d, float(-raw.min())))
+            out.append(("disk |λ| < speed·rate (cube center, repaired multipliers)", 1, Dc.shape[-1],
+                        float(_lmax(Dc))))
+    disk_ok = all(v < 0 for name, _, _, v in out if name.startswith("disk |"))
+    bounds = []
+    w = np.linalg.eigvalsh(0.5 * (X + X.T))
+    cond = float(w[-1] / w[0]) if w[0] > 0 else float("inf")
+    if condition is not None:
+        bounds.append(("conditioning cond(X) − condition", 1, X.shape[0], cond - float(condition)))
+    if error_box is not None:
+        lo, hi = (np.asarray(x, float).reshape(-1) for x in error_box)
+        half = np.minimum(-lo, hi)
+        bounds.append(("ellipsoid in the error box max(X_ii − b_i²)", X.shape[0], 1,
+                       float(np.max(np.diag(X) - np.maximum(half, 0.0) ** 2))))
+    tol = {"conditioning cond(X) − condition": 1e-6 * float(condition or 1.0)}
+    passed = bool(disk_ok and all(v <= tol.get(name, 0.0) for name, _, _, v in bounds))
+    lmis = [{"name": a, "count": int(b), "size": int(c), "max_eigenvalue": float(v)} for a, b, c, v in out + bounds]
+    return {"lmis": lmis, "passed": passed, "cond_X": cond, "fastest": fastest}

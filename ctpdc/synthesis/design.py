@@ -261,7 +261,7 @@ def load_design(path) -> Design:
     if d.get("schema_version") != SCHEMA_VERSION:
         _fail(path, f"field 'schema_version' is {d.get('schema_version')!r}; this ctpdc reads version "
                     f"{SCHEMA_VERSION} (re-run the design with this version)")
-    for key, allowed in (("formulation", ("paper", "vertex", "cube")), ("inertia", ("ignore", "descriptor")),
+    for key, allowed in (("formulation", ("paper", "vertex", "cube")), ("inertia", ("ignore", "descriptor", "scheduled")),
                          ("status", STATUSES), ("gain_kind", ("vertex", "affine"))):
         if d.get(key) not in allowed:
             _fail(path, f"field '{key}' is {d.get(key)!r}, expected one of {', '.join(allowed)}")
@@ -302,7 +302,7 @@ def load_design(path) -> Design:
     if not isinstance(raw, dict):
         _fail(path, "field 'multipliers' must be an object")
     for k, v in raw.items():
-        if k not in ("X3", "X4", "Y3", "Y4", "T", "S", "eps"):
+        if k not in ("X3", "X4", "Y3", "Y4", "T", "S", "eps", "U"):
             _fail(path, f"field 'multipliers' has an unknown entry {k!r}")
         a = _array(path, {f"multipliers.{k}": v}, f"multipliers.{k}", None)
         want = {"X3": (n2, n2), "X4": (n2, n2), "Y3": (n, n2), "Y4": (n, n)}.get(k)

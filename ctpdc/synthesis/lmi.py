@@ -68,6 +68,32 @@ chosen so that ‖Ũ‖₂ = 1; the unscaling congruence C (see :mod:`.synthesiz
 C Ũ = g ω U and Ṽ C = V / (g ω), so diag(C, g ω I) maps the scaled augmented LMI to the
 robot-units one with ε = ε̃ g² ω² (what :mod:`.check` re-checks).
 
+Rate region (``rate`` given; explicit loops only: law 'acceleration', or inertia 'ignore').
+Chilali & Gahinet (1996): with a common X ≻ 0, [[−rX, A X + B K], [(A X + B K)ᵀ, −rX]] ≺ 0
+is, by a Schur complement, (A + BF) X (A + BF)ᵀ ≺ r² X, which puts every eigenvalue of
+A + BF (F = K X⁻¹) in the disk |λ| < r; here r = speed · rate [1/s], so |λ|·T < speed at
+T = 1/rate for every frozen θ. It is affine in A, so it is imposed at the 2^p vertices
+(``vertex``, with the vertex gains: A(θ) + B F(θ) at any θ is Σ w_i (A_i + B F_i) with the
+same weights, so the LMI at θ is the convex sum of the vertex ones) or by the matrix cube
+over δ (``cube``: U_k ⪰ ±D_k, D_c + Σ U_k ≺ 0, D_k = [[0, G̃_k X̃ + B̃ K̂_k], [*, 0]]).
+Scaled coordinates: for the explicit forms R = I, so Ã = T⁻¹ A T, B̃ = T⁻¹ B S_u,
+X = T X̃ T and K = S_u K̃ T give A X + B K = T (Ã X̃ + B̃ K̃) T; the robot-units disk matrix
+is diag(T, T) · (the scaled one with the same r) · diag(T, T), a congruence. T = diag(I, ωI)
+scales states, not time: Ã + B̃ F̃ = T⁻¹ (A + BF) T is similar to A + BF, with the same
+eigenvalues, so the radius needs no scaling (it would if ω rescaled time, t̃ = ω t: then
+λ̃ = λ/ω and r̃ = r/ω). The multipliers in robot units are U = diag(T, T) Ũ diag(T, T).
+
+Conditioning (with a rate): t I / c ⪯ X ⪯ t I in robot units (c = ``condition``), i.e.
+X̃ ⪰ (t/c) T⁻² and X̃ ⪯ t T⁻²; t = 1 when nothing else fixes the scale of the homogeneous
+LMIs (no e0 and no μ: the builder's other normalization is then not added), else t is a
+variable. A P = X⁻¹ of bounded condition is what lets V also contract on the held loop
+(measured: with cond 1.4e7 the held loop at 1 kHz let V grow, with cond ≤ 1e3 it contracted).
+
+Region of attraction (``roa``, DESIGN.md §9): with [[1, ē0ᵀ], [ē0, X]] ⪰ 0 (below), the
+ellipsoid {ēᵀ X⁻¹ ē ≤ 1} contains e0; X_ii ≤ b_i² (b_i = min(−lo_i, hi_i) of the error box of
+:func:`~ctpdc.synthesis.roa.error_box`) keeps it inside that box, since the ellipsoid reaches
+ē_i = ±√X_ii. Scaled: X̃_ii ≤ b_i² / T_i². So e0 lies in a certified level set.
+
 Input bound (paper eq. 17): [[1, ē0ᵀ], [ē0, X]] ⪰ 0 and [[X, K_jᵀ], [K_j, μ² I]] ⪰ 0
 for every vertex gain; for the affine gain the second LMI is affine in δ and
 imposed by the matrix cube as well (S_k ⪰ ±N_k, N_c − Σ S_k ⪰ 0). Both get the
@@ -453,7 +479,7 @@ AUX_BOUND = 1e3
 @with_option_keywords(BUILD_DEFAULTS)
 def build_problem(model, options: DesignOptions | None = None, *, mass_model=None, scale: Scaling | None = None,
                   bound_margin: float = BOUND_MARGIN, aux_bound: float | None = AUX_BOUND,
-                  **changes) -> LMIProblem:
+                  error_box=None, **changes) -> LMIProblem:
     """Build the LMI problem for a :class:`~ctpdc.embedding.ConvexModel`.
 
     Parameters
@@ -473,6 +499,11 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
         with ``margin`` it keeps solver round-off from flipping the numpy check
     aux_bound : descriptor only: entry bound on the multipliers X3, X4 in scaled units
         (None: unbounded); makes infeasibility detectable, restricts the search negligibly
+    error_box : (lo, hi), each (2n,): the admissible error box of ``roa``
+        (:func:`~ctpdc.synthesis.roa.error_box`); required with ``roa``
+
+    With ``rate``: the disk |λ| < speed · rate and the conditioning bound (module docstring);
+    with ``roa``: X_ii ≤ b_i².
 
     One short function per formulation (:func:`_paper`, :func:`_vertex`, :func:`_cube`) poses
     the decay LMIs; the input bound (:func:`_input_bound`) and the normalization are shared.
@@ -481,19 +512,38 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     if isinstance(changes.get("scaling"), Scaling):
         scale = changes.pop("scaling")
     opts = DesignOptions.build(options if options is not None else BUILD_DEFAULTS, changes)
-    _check_context(model, opts, mass_model)
+    _check_context(model, opts, mass_model, error_box)
     b = _Builder(model, opts, mass_model, scale, bound_margin)
     if b.desc and aux_bound:
         _multiplier_bound(b, aux_bound)
     gains = {"paper": _paper, "vertex": _vertex, "cube": _cube}[opts.formulation](b)
     _input_bound(b, gains)
-    _normalization(b)
+    if opts.rate is not None:
+        _disk(b, gains)
+        _conditioning(b)
+    if opts.roa:
+        _roa_box(b, error_box)
+    if not b.scale_fixed:
+        _normalization(b)
     return b.problem(t0)
 
 
-def _check_context(model, opts: DesignOptions, mass_model):
+def _check_context(model, opts: DesignOptions, mass_model, error_box=None):
     """What the options cannot check alone: the builder's formulations and objectives, the mass
-    model, e0's length, the vertex count."""
+    model, e0's length, the vertex count, the model's θ feed against the law, the error box."""
+    feeds = getattr(model, "feeds", "N")
+    if (opts.law == "acceleration") != (feeds == "MinvN"):
+        want = "M(q)⁻¹N1, M(q)⁻¹N2 (feeds 'MinvN')" if opts.law == "acceleration" else "N1, N2 (feeds 'N')"
+        raise OptionError("law", f"law {opts.law!r} needs a model whose θ is read from {want}; this model's "
+                          f"feeds are {feeds!r}", hint="build the model for the law (for 'acceleration': "
+                          "ctpdc.embedding.acceleration_bounds), or set {0}",
+                          settings=(("law", "torque" if feeds == "N" else "acceleration"),))
+    if opts.rate is not None and opts.formulation == "paper":
+        raise OptionError("rate", "the rate's disk region is posed for 'vertex' and 'cube'",
+                          hint="use {0}", settings=(("formulation", "vertex"),))
+    if opts.roa and error_box is None:
+        raise InputError("roa=True needs the admissible error box: build_problem(..., error_box=(lo, hi)) "
+                         "(ctpdc.synthesis.error_box(domain))")
     if opts.formulation not in FORMULATIONS:
         raise OptionError("formulation", f"the LMI builder takes {', '.join(map(repr, FORMULATIONS))}, got "
                           f"{opts.formulation!r}", hint="'auto' is resolved by ctpdc.design")
@@ -565,6 +615,9 @@ class _Builder:
         self.Jb = np.eye(n2)[:, n:]                   # (2n, n)
         self.A0s = self.sA(np.block([[np.zeros((n, n)), np.eye(n)], [np.zeros((n, n2))]]))  # T⁻¹ A0 T
         self.ball_data = _ball_data(self) if self.ball else None
+        # the conditioning bound with t = 1 fixes the scale of X (no other normalization then)
+        self.scale_fixed = opts.rate is not None and opts.e0 is None and opts.mu is None \
+            and opts.objective != "min_mu"
 
     def sA(self, A):
         """Scaled state matrices R T⁻¹ A T (one (2n, 2n) or a batch)."""
@@ -596,7 +649,9 @@ class _Builder:
                 "mass": None if not self.desc else ("ball" if self.ball else "polytope"),
                 "ball": {"g": bd.g, "delta": bd.delta} if self.ball else None,
                 "lmis": [{"name": nm, "count": int(N), "size": int(d)} for nm, N, d in self.cones],
-                "variables": int(V.nx), "scaling": self.sc.to_dict()}
+                "variables": int(V.nx), "scaling": self.sc.to_dict(), "law": opts.law,
+                "rate": opts.rate, "disk_radius": opts.disk_radius,
+                "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa}
         prob = LMIProblem(formulation=opts.formulation, inertia=opts.effective_inertia, alpha=float(opts.alpha),
                           mu=opts.mu, objective=opts.objective, nx=V.nx, c=c, cones=self.cones, blocks=V.blocks,
                           scaling=self.sc, info=info, _lmis=self.lmis)
@@ -796,6 +851,69 @@ def _input_bound(b: _Builder, gains: _Gains):
         b.add("cube bound multiplier S_k + N_k", Sk + Nk - bI)
         Nc = Nc - Sk.sum_batch()
     b.add("input bound (cube center)", Nc - bI)
+
+
+# -- the rate region, conditioning and region of attraction (explicit forms) ------------------
+def _disk(b: _Builder, gains: _Gains):
+    """[[−rX̃, ÃX̃ + B̃K̃], [*, −rX̃]] ≺ 0, r = speed · rate (module docstring): at each vertex
+    with its gain, or by the matrix cube over δ with the affine gain (multipliers U_k)."""
+    if b.desc:
+        raise OptionError("rate", "the disk region is posed for the explicit loops, not the descriptor form",
+                          hint="set {0}", settings=(("law", "acceleration"),))
+    r, X1, n2, model = b.opts.disk_radius, b.X1, b.n2, b.model
+    if gains.vertex is not None:
+        Mv = X1.lmul(b.sA(model.vertices())) + gains.vertex.lmul(b.Bs)
+        rX = X1.scale(-r).broadcast(Mv.N)
+        _strict(b, "disk |λ| < speed·rate (vertex)", _Aff.block([[rX, Mv], [Mv.T, rX]]), 2 * n2)
+        return
+    center, radius = model.center_radius()
+    Mc = X1.lmul(b.sA(model.A(center))) + gains.center.lmul(b.Bs)
+    Dc = _Aff.block([[X1.scale(-r), Mc], [Mc.T, X1.scale(-r)]])
+    if b.p:
+        p = b.p
+        Gs = np.stack([b.sA(radius[k] * model.G[k]) for k in range(p)])
+        Mk = X1.lmul(Gs) + gains.deltas.lmul(b.Bs)
+        Z = _Aff.zeros(p, n2, n2)
+        Dk = _Aff.block([[Z, Mk], [Mk.T, Z]])
+        Uk = _Aff.var(b.V.add("U", (p, 2 * n2, 2 * n2), symmetric=True))
+        mI = _Aff.constant(b.margin * np.eye(2 * n2))
+        b.add("disk cube multiplier U_k - D_k", Uk - Dk - mI)
+        b.add("disk cube multiplier U_k + D_k", Uk + Dk - mI)
+        Dc = Dc + Uk.sum_batch()
+    _strict(b, "disk |λ| < speed·rate (cube center)", Dc, 2 * n2)
+
+
+def _conditioning(b: _Builder):
+    """t I / c ⪯ X ⪯ t I in robot units: X̃ − (t/c) T⁻² ⪰ 0 and t T⁻² − X̃ ⪰ 0 (t = 1 when
+    :attr:`_Builder.scale_fixed`, else a variable)."""
+    c, X1 = b.opts.condition, b.X1
+    Tinv2 = np.diag(1.0 / b.Tv ** 2)
+    if b.scale_fixed:
+        tI = _Aff.constant(Tinv2)
+    else:
+        tI = _scalar_mat(b.V.add("t", (1,)), Tinv2)
+    mI = _Aff.constant(b.bound_margin * np.eye(b.n2))
+    b.add("conditioning X ⪰ tI/c", X1 - tI.scale(1.0 / c) - mI)
+    b.add("conditioning X ⪯ tI", tI - X1 - mI)
+
+
+def _roa_box(b: _Builder, error_box):
+    """X_ii ≤ b_i² (robot units; scaled X̃_ii ≤ b_i² / T_i²), b_i = min(−lo_i, hi_i): the
+    ellipsoid {ēᵀX⁻¹ē ≤ 1} through e0 inside the error box. 2n scalar LMIs."""
+    lo, hi = (np.asarray(x, float).reshape(-1) for x in error_box)
+    if lo.shape != (b.n2,) or hi.shape != (b.n2,):
+        raise InputError(f"error_box: lo and hi need {b.n2} values each, got {lo.shape[0]} and {hi.shape[0]}")
+    half = np.minimum(-lo, hi)
+    if np.any(half <= 0):
+        i = int(np.argmin(half))
+        raise InputError(f"roa: the error box does not contain ē = 0 strictly (entry {i}: [{lo[i]:g}, {hi[i]:g}]); "
+                         "widen the domain or give a desired range inside it")
+    m_ = b.n2
+    idx = np.asarray(b.V.blocks["X1"])[np.arange(m_), np.arange(m_)]
+    diag = _Aff(m_, 1, 1, np.arange(m_), np.zeros(m_, dtype=np.int64), np.zeros(m_, dtype=np.int64),
+                idx.astype(np.int64), np.ones(m_), np.zeros((m_, 1, 1)))
+    cap = _Aff.constant((half ** 2 / b.Tv ** 2).reshape(m_, 1, 1))
+    b.add("ellipsoid in the error box b_i² − X_ii", cap - diag)
 
 
 def _normalization(b: _Builder):

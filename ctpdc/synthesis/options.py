@@ -251,7 +251,8 @@ def option(default, check: Callable, doc: str, *, unit: str = "", config: bool =
 
 
 FORMULATIONS = ("auto", "paper", "vertex", "cube")
-INERTIAS = ("descriptor", "ignore")
+INERTIAS = ("descriptor", "ignore", "scheduled")
+LAWS = ("torque", "acceleration")
 MASSES = ("auto", "polytope", "ball")
 OBJECTIVES = ("feasibility", "min_mu", "max_alpha")
 SOLVERS = ("CLARABEL", "SCS")
@@ -263,17 +264,29 @@ class DesignOptions:
     """Every option of a design (:func:`ctpdc.design`), validated on construction.
 
     Rules between options: ``formulation='paper'`` (Theorem 1 as printed) ignores M(q), so
-    it takes ``inertia='ignore'`` (the default for it); an input bound ``mu`` and the
-    objective 'min_mu' need the initial error ``e0`` (the bound holds on the ellipsoid
-    through e0, paper eq. 17). Sign convention: e0 = [q_d(0) − q(0); v_d(0) − v(0)].
+    it takes ``inertia='ignore'`` (the default for it); an input bound ``mu``, the
+    objective 'min_mu' and ``roa`` need the initial error ``e0`` (the bound holds on the
+    ellipsoid through e0, paper eq. 17). Sign convention: e0 = [q_d(0) − q(0); v_d(0) − v(0)].
+
+    The law: ``law='torque'`` is the paper's (inertia 'descriptor' or 'ignore');
+    ``law='acceleration'`` (DESIGN.md §9) makes the error loop d/dt ē = (A(θ) + B F(θ)) ē
+    exactly, with θ the entries of −M(q)⁻¹N1, −M(q)⁻¹N2, so its certificate needs no model
+    of M(q): its inertia is 'scheduled' (the only value it takes), and formulation 'paper'
+    is not for it. A ``rate`` [Hz] adds the disk |λ| < speed · rate for every frozen
+    closed-loop eigenvalue and cond(X) ≤ ``condition``; it needs an explicit loop (law
+    'acceleration', or inertia 'ignore'), not the descriptor form.
     """
 
+    law: str = option("torque", Choice(LAWS), flag=True, doc=(
+        "outer-loop law: 'torque' tau = M a_d - F e + N(q_d, v_d) (the paper's: u is a torque), "
+        "'acceleration' tau = M(q) (a_d - F e) + N(q_d, v_d) (DESIGN.md §9: gains in 1/s², 1/s)"))
     formulation: str = option("auto", Choice(FORMULATIONS), flag=True, doc=(
         "LMIs: 'auto' (vertex while 2^(p + r) <= 1024, else cube), 'paper' (Theorem 1's 3^p classes), "
         "'vertex' (2^p vertex LMIs), 'cube' (affine gain, matrix cube, 2p + 1 LMIs)"))
     inertia: str | None = option(None, Maybe(Choice(INERTIAS)), flag=True, doc=(
-        "'descriptor' (the certificate includes M(q)) or 'ignore' (Theorem 1 as printed); "
-        "None: descriptor, or ignore for formulation 'paper'"))
+        "law 'torque': 'descriptor' (the certificate includes M(q)) or 'ignore' (Theorem 1 as printed); "
+        "law 'acceleration': 'scheduled' (M(q)^-1 is inside theta: no model of M(q)); "
+        "None: descriptor (ignore for formulation 'paper'), scheduled for law 'acceleration'"))
     mass: str = option("auto", Choice(MASSES), flag=True, doc=(
         "descriptor model of M(q): 'polytope' (boxed entries; needs PD vertices), 'ball' (norm ball, any arm), "
         "'auto' (the polytope when its vertices are PD)"))
@@ -284,6 +297,18 @@ class DesignOptions:
     e0: tuple | None = option(None, Maybe(Vector(example="[-1.0, -1.2121, -2.7268, -2.2272]")),
                               unit="rad or m, rad/s or m/s", doc=(
         "(2n,) initial error [q_d(0) - q(0); v_d(0) - v(0)] of the input bound"))
+    rate: float | None = option(None, Maybe(Real(0, strict_lo=True, unit="Hz", example="1000.0")), unit="Hz",
+                                flag=True, doc=(
+        "control rate the design is made for: every frozen closed-loop eigenvalue gets |lambda| T <= speed "
+        "(T = 1/rate) and cond(X) <= condition; None: continuous time"))
+    speed: float = option(0.3, Real(0, 2, strict_lo=True, example="0.3"), unit="1", flag=True, doc=(
+        "with a rate: bound kappa on |lambda| T of every frozen closed-loop mode (the disk |lambda| < kappa rate)"))
+    condition: float = option(1e3, Real(1, strict_lo=True, example="1000.0"), unit="1", flag=True, doc=(
+        "with a rate: bound on the condition number of X = P^-1 (t I / condition <= X <= t I), so that "
+        "V = e'Pe also contracts on the held loop"))
+    roa: bool = option(False, Flag(), doc=(
+        "with e0: the certified ellipsoid through e0 stays inside the domain's error box (X_ii <= b_i^2, "
+        "DESIGN.md §9), so the region of attraction contains e0"))
     objective: str = option("feasibility", Choice(OBJECTIVES), flag=True, doc=(
         "'feasibility' (the paper), 'min_mu' (smallest mu at alpha), 'max_alpha' (largest alpha at mu; bisection)"))
     solver: str = option("CLARABEL", Choice(SOLVERS, upper=True), flag=True, doc="conic solver")
@@ -315,8 +340,12 @@ class DesignOptions:
             raise OptionError("formulation", "'paper' is Theorem 1 as printed, which ignores M(q)",
                               hint="set {0}, or {1} for the descriptor design",
                               settings=(("inertia", "ignore"), ("formulation", "vertex")))
+        self._check_law()
         if self._initial_error_given():
             return
+        if self.roa:
+            raise OptionError("roa", "the region-of-attraction LMIs need the initial error e0 (the ellipsoid "
+                              "through e0 must stay inside the error box)", hint="give e0, or remove roa")
         if self.mu is not None:
             raise OptionError("mu", "an input bound needs the initial error e0: the bound holds on the "
                               "ellipsoid through e0 (paper eq. 17)", hint="give e0, or remove mu")
@@ -324,16 +353,45 @@ class DesignOptions:
             raise OptionError("objective", "'min_mu' needs the initial error e0: the input bound holds on "
                               "the ellipsoid through e0", hint="give e0")
 
+    def _check_law(self):
+        """The rules tying ``law``, ``inertia``, ``formulation`` and ``rate`` together."""
+        if self.law == "acceleration":
+            if self.inertia not in (None, "scheduled"):
+                raise OptionError("inertia", f"{self.inertia!r} is for law 'torque'; the acceleration law's "
+                                  "certificate needs no model of M(q) (M(q)^-1 is inside theta)",
+                                  hint="set {0}, or remove inertia", settings=(("inertia", "scheduled"),))
+            if self.formulation == "paper":
+                raise OptionError("formulation", "'paper' is Theorem 1 for the torque law",
+                                  hint="use {0} or {1} with law 'acceleration'",
+                                  settings=(("formulation", "vertex"), ("formulation", "cube")))
+        elif self.inertia == "scheduled":
+            raise OptionError("inertia", "'scheduled' (M(q)^-1 inside theta) is the acceleration law's",
+                              hint="set {0}, or inertia 'descriptor' / 'ignore' for law 'torque'",
+                              settings=(("law", "acceleration"),))
+        if self.rate is not None and self.effective_inertia == "descriptor":
+            raise OptionError("rate", "the rate's LMI region is posed for the explicit loops d/dt e = (A + B F) e "
+                              "(law 'acceleration', or inertia 'ignore'), not the descriptor form",
+                              hint="set {0}", settings=(("law", "acceleration"),))
+
     def _initial_error_given(self) -> bool:
         """Whether the rules needing e0 are met (a config may give the initial state instead)."""
         return self.e0 is not None
 
     @property
     def effective_inertia(self) -> str:
-        """``inertia``, with None resolved: 'ignore' for formulation 'paper', else 'descriptor'."""
+        """``inertia``, with None resolved: 'scheduled' for law 'acceleration', 'ignore' for
+        formulation 'paper', else 'descriptor'."""
         if self.inertia is not None:
             return self.inertia
+        if self.law == "acceleration":
+            return "scheduled"
         return "ignore" if self.formulation == "paper" else "descriptor"
+
+    @property
+    def disk_radius(self) -> float | None:
+        """The radius r = speed · rate [1/s] of the disk |λ| < r every frozen closed-loop
+        eigenvalue must lie in, or None without a rate."""
+        return None if self.rate is None else self.speed * self.rate
 
     @property
     def e0_array(self) -> np.ndarray | None:

@@ -49,11 +49,11 @@ import numpy as np
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
 from ..errors import InputError, ModelError
-from .check import check_certificate
+from .check import check_certificate, check_rate_region
 from .design import Design
 from .lmi import LMIProblem, build_problem, solve_problem
 from .options import DesignOptions, with_option_keywords
-from .roa import region_of_attraction
+from .roa import error_box as _error_box_of, region_of_attraction
 
 __all__ = ["design", "AUTO_VERTEX_LIMIT"]
 
@@ -110,6 +110,9 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
             else:
                 C = T
             out["multipliers"]["T"] = C[None, :, None] * get("T") * C[None, None, :]
+        if "U" in blk:  # disk multipliers: U = diag(T, T) Ũ diag(T, T) (explicit forms, see lmi.py)
+            Cd = np.concatenate([T, T])
+            out["multipliers"]["U"] = Cd[None, :, None] * get("U") * Cd[None, None, :]
         if "S" in blk:
             Cb = np.concatenate([T, np.full(n, sc.sigma)])
             out["multipliers"]["S"] = Cb[None, :, None] * get("S") * Cb[None, None, :]
@@ -121,9 +124,9 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
 class _Attempt:
     """One build + solve + unscale + check with ``options`` (formulation and inertia resolved)."""
 
-    def __init__(self, model, mm, options: DesignOptions):
+    def __init__(self, model, mm, options: DesignOptions, error_box=None):
         self.alpha, self.objective = options.alpha, options.objective
-        self.problem = build_problem(model, options, mass_model=mm)
+        self.problem = build_problem(model, options, mass_model=mm, error_box=error_box)
         self.result = solve_problem(self.problem, options.solver)
         self.mu = options.mu
         self.values = None
@@ -138,6 +141,14 @@ class _Attempt:
                                                mu=self.mu, e0=options.e0_array)
             except np.linalg.LinAlgError as exc:
                 self.check = {"passed": False, "worst": float("nan"), "lmis": [], "error": str(exc)}
+            if self.check.get("lmis") and (options.rate is not None or options.roa):
+                extra = check_rate_region(formulation=options.formulation, model=model, X=self.values["X"],
+                                          F=self.values["F"], multipliers=self.values["multipliers"],
+                                          radius=options.disk_radius,
+                                          condition=options.condition if options.rate is not None else None,
+                                          error_box=error_box if options.roa else None)
+                self.check = dict(self.check, lmis=self.check["lmis"] + extra["lmis"],
+                                  passed=bool(self.check["passed"] and extra["passed"]), cond_X=extra["cond_X"])
 
     @property
     def status(self) -> str:
@@ -201,13 +212,14 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     r = mm.r if isinstance(mm, MassPolytope) else 0
     formulation, rule = _formulation(opts.formulation, model.p + r)
     e0 = opts.e0_array
+    box = _error_box_of(domain, desired_range)[:2] if opts.roa else None
     base = dataclasses.replace(opts, formulation=formulation, inertia=inertia)
     t_prep = time.perf_counter() - t_start
     attempts = []
 
     def attempt(a, m, obj):
         _say(quiet, f"[synthesis] {formulation}/{inertia}: alpha = {a:.4g}, mu = {m}, objective {obj}")
-        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj))
+        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj), box)
         attempts.append(at)
         return at
 
@@ -228,7 +240,7 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     diagnosis = None
     if not final.ok and opts.diagnose and final.status == "infeasible":
         diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
-    message = _message(final, mu, e0, diagnosis, objective, opts.alpha_max)
+    message = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts)
     build_time = sum(a.problem.build_time for a in attempts)
     solve_time = sum(a.result.solve_time for a in attempts)
     if final.values is not None:
@@ -251,7 +263,13 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
               "solver_message": final.result.message, "iterations": final.result.iterations,
               "prepare_time": t_prep, "mass_model": mass_info, "desired_range": None if desired_range is None else
               [np.asarray(x, float).tolist() for x in desired_range],
-              "requested": opts.to_dict(), "total_time": time.perf_counter() - t_start}
+              "requested": opts.to_dict(), "law": opts.law, "rate": opts.rate,
+              "speed": opts.speed if opts.rate is not None else None,
+              "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
+              "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed) if final.values is not None else None,
+              "total_time": time.perf_counter() - t_start}
+    if final.ok and opts.rate is not None and record["frozen_modes"]:
+        message += f"; fastest frozen mode found |λ|·T = {record['frozen_modes']['max_abs_T']:.3g}"
     return Design(formulation=formulation, inertia=inertia, status=final.status, certified=final.ok,
                   message=message, alpha=float(final.alpha), mu=None if final.mu is None else float(final.mu),
                   e0=e0, X=X, P=P, gain_kind=kind, F=F, model=model, mass_model=mm, domain=domain,
@@ -269,7 +287,13 @@ def _convex_model(robot, domain, bounds, model, opts: DesignOptions):
     if model is not None:
         return model, {"source": "model given"}
     info = {}
-    if bounds is None:
+    if bounds is None and opts.law == "acceleration":
+        if robot is None:
+            raise InputError("design: give a robot, bounds= or model=")
+        from ..embedding.acceleration import DEFAULT_SAMPLES, acceleration_bounds
+        bounds = acceleration_bounds(robot, domain, samples=opts.samples or DEFAULT_SAMPLES, seed=opts.seed)
+        info["source"] = "ctpdc.embedding.acceleration_bounds"
+    elif bounds is None:
         if robot is None:
             raise InputError("design: give a robot, bounds= or model=")
         bounds = _sector_bounds(robot, domain, opts.samples, opts.seed)
@@ -350,14 +374,22 @@ def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
     return d
 
 
-def _message(final, mu, e0, diagnosis, objective, alpha_max) -> str:
+def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions) -> str:
     st = final.status
     if final.ok:
         msg = f"certified: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"
+        if opts.law == "acceleration":
+            msg += " in continuous time on the true loop (acceleration law) while θ stays in its box"
         if final.mu is not None:
             msg += f", ‖u‖ ≤ μ = {final.mu:.6g} on the ellipsoid through e0"
         if objective == "max_alpha" and final.alpha >= alpha_max:
             msg += f" (α reached the cap alpha_max = {alpha_max})"
+        if opts.rate is not None:
+            msg += (f"; every frozen closed-loop eigenvalue |λ|·T < {opts.speed:g} at {opts.rate:g} Hz "
+                    f"(disk |λ| < {opts.disk_radius:g} 1/s), cond(X) ≤ {opts.condition:g}; the held loop at "
+                    "the rate is verify's check")
+        if opts.roa:
+            msg += "; e0 lies in a certified level set inside the domain's error box"
         return msg
     if st == "optimal":
         return ("solver reports optimal but the numpy re-check failed (worst eigenvalue "
@@ -377,8 +409,43 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max) -> str:
             fixes.append(f"decrease alpha to {diagnosis['max_alpha_at_mu']:.4g} (largest feasible found at this μ)")
         elif mu is not None and "alpha_bisection" in diagnosis:
             fixes.append("no α ≥ 0 is feasible at this μ: increase mu")
+    if mu is None and diagnosis and "alpha_bisection" in diagnosis:
+        best = diagnosis.get("max_alpha_at_mu")
+        fixes.append(f"decrease alpha to {best:.4g} (largest feasible found)" if best is not None else
+                     "no α ≥ 0 is feasible with these settings: relax the others")
+    elif mu is None:
+        fixes.append(f"lower alpha (now {final.alpha:.4g})")
+    if opts.rate is not None:
+        fixes.append(f"a lower rate or a larger speed (now rate = {opts.rate:g} Hz, speed = {opts.speed:g}: "
+                     f"modes within |λ| < {opts.disk_radius:g} 1/s) or a larger condition (now {opts.condition:g})")
+    if opts.roa:
+        fixes.append("a smaller e0, a larger domain (velocity box or tube widths) or roa = false")
     fixes.append("or tighten the domain (smaller joint/velocity box or a tube), which narrows the bounds")
     return parts[0] + ". Relax: " + "; ".join(fixes)
+
+
+#: Random θ of the box at which the frozen modes of a cube design are computed (plus as many corners).
+FROZEN_SAMPLES = 2000
+
+
+def _frozen_modes(model, kind, F, rate, seed) -> dict:
+    """The frozen closed-loop modes λ(A(θ) + B F(θ)): at the vertices when 2^p ≤ AUTO_VERTEX_LIMIT,
+    else at FROZEN_SAMPLES uniform θ and as many random corners of the box (seeded).
+    {'max_abs' [1/s], 'max_abs_T' (|λ|·T at the rate, or None), 'min_decay' (min −Re λ) [1/s],
+    'states', 'where'}."""
+    from ..scheduling import Scheduler  # lazy: the scheduling core imports the embedding stage
+    if 2 ** model.p <= AUTO_VERTEX_LIMIT:
+        theta, where = model.vertex_parameters(), "vertices"
+    else:
+        rng = np.random.default_rng([int(seed), 15])
+        lo, hi = model.lower, model.upper
+        corners = np.where(rng.random((FROZEN_SAMPLES, model.p)) < 0.5, lo, hi)
+        theta, where = np.vstack([rng.uniform(lo, hi, (FROZEN_SAMPLES, model.p)), corners]), "random θ and corners"
+    Acl = model.A(theta) + model.B @ Scheduler.of(model, kind, F).gains(theta)
+    lam = np.linalg.eigvals(Acl)
+    top = float(np.abs(lam).max())
+    return {"max_abs": top, "max_abs_T": None if rate is None else top / rate,
+            "min_decay": float((-lam.real).min()), "states": int(len(theta)), "where": where}
 
 
 def _mass_pd(mm):
@@ -442,7 +509,11 @@ def _no_mass_design(robot, model, domain, opts: DesignOptions, bounds_info, reas
                   gain_kind=kind, F=F, model=model, mass_model=None, domain=domain, robot=_robot_dict(robot),
                   bounds_info=bounds_info, check={}, roa=dict(_NO_ROA), verification=None,
                   options={"objective": opts.objective, "mass_model": {"kind": None, "reason": reason},
-                           "requested": opts.to_dict(), "total_time": time.perf_counter() - t_start})
+                           "requested": opts.to_dict(), "law": opts.law, "rate": opts.rate,
+              "speed": opts.speed if opts.rate is not None else None,
+              "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
+              "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed) if final.values is not None else None,
+              "total_time": time.perf_counter() - t_start})
 
 
 def _require_pd(mm):
