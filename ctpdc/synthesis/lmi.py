@@ -485,7 +485,8 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     Parameters
     ----------
     model : ConvexModel          A(θ) over the parameter box (p parameters)
-    options : :class:`~ctpdc.synthesis.DesignOptions` (default :data:`BUILD_DEFAULTS`: vertex, ignore);
+    options : :class:`~ctpdc.synthesis.DesignOptions` (default :data:`BUILD_DEFAULTS`: vertex, ignore;
+        with ``law="acceleration"`` as a keyword the inertia defaults to its 'scheduled');
         the builder reads formulation ('paper' | 'vertex' | 'cube'), inertia, alpha [1/s], mu [N·m]
         (None: no bound; X normalized, see COND_LIMIT), e0 (2n,), objective ('feasibility' |
         'min_mu': μ is a variable and ``mu`` is ignored), margin, scaling, descriptor_form
@@ -511,6 +512,8 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     t0 = time.perf_counter()
     if isinstance(changes.get("scaling"), Scaling):
         scale = changes.pop("scaling")
+    if options is None and changes.get("law") == "acceleration" and "inertia" not in changes:
+        changes = dict(changes, inertia=None)  # the builder's default inertia 'ignore' is the torque law's
     opts = DesignOptions.build(options if options is not None else BUILD_DEFAULTS, changes)
     _check_context(model, opts, mass_model, error_box)
     b = _Builder(model, opts, mass_model, scale, bound_margin)
