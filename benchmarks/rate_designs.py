@@ -60,7 +60,7 @@ def run(name: str, alpha: float, speed: float, formulation: str) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("robots", nargs="*", default=["rr", "panda", "ur5", "xarm7", "kinova"])
-    ap.add_argument("--alpha", type=float, default=3.0, help="decay rate [1/s] (rr: 0.5 unless given)")
+    ap.add_argument("--alpha", type=float, default=3.0, help="decay rate [1/s]")
     ap.add_argument("--speed", type=float, default=0.3, help="|λ|·T bound")
     ap.add_argument("--formulation", default="cube")
     ap.add_argument("--json", help="write the rows here")

@@ -75,7 +75,9 @@ A + BF (F = K X⁻¹) in the disk |λ| < r; here r = speed · rate [1/s], so |λ
 T = 1/rate for every frozen θ. It is affine in A, so it is imposed at the 2^p vertices
 (``vertex``, with the vertex gains: A(θ) + B F(θ) at any θ is Σ w_i (A_i + B F_i) with the
 same weights, so the LMI at θ is the convex sum of the vertex ones) or by the matrix cube
-over δ (``cube``: U_k ⪰ ±D_k, D_c + Σ U_k ≺ 0, D_k = [[0, G̃_k X̃ + B̃ K̂_k], [*, 0]]).
+over δ (``cube``: U_k ⪰ ±D_k, D_c + Σ U_k ≺ 0, D_k = [[0, G̃_k X̃ + B̃ K̂_k], [*, 0]], with
+block-diagonal U_k = diag(U1_k, U2_k), for which the one LMI [[U1_k, M_k], [M_kᵀ, U2_k]] ⪰ 0
+gives both signs by the congruence diag(I, −I): p LMIs of size 4n, not 2p).
 Scaled coordinates: for the explicit forms R = I, so Ã = T⁻¹ A T, B̃ = T⁻¹ B S_u,
 X = T X̃ T and K = S_u K̃ T give A X + B K = T (Ã X̃ + B̃ K̃) T; the robot-units disk matrix
 is diag(T, T) · (the scaled one with the same r) · diag(T, T), a congruence. T = diag(I, ωI)
@@ -876,13 +878,13 @@ def _disk(b: _Builder, gains: _Gains):
         p = b.p
         Gs = np.stack([b.sA(radius[k] * model.G[k]) for k in range(p)])
         Mk = X1.lmul(Gs) + gains.deltas.lmul(b.Bs)
-        Z = _Aff.zeros(p, n2, n2)
-        Dk = _Aff.block([[Z, Mk], [Mk.T, Z]])
-        Uk = _Aff.var(b.V.add("U", (p, 2 * n2, 2 * n2), symmetric=True))
+        # block-diagonal multipliers U_k = diag(U1_k, U2_k): [[U1, M_k], [M_kᵀ, U2]] ⪰ 0 is, by the
+        # congruence diag(I, −I), also [[U1, −M_k], [−M_kᵀ, U2]] ⪰ 0, so one LMI gives U_k ⪰ ±D_k
+        U1 = _Aff.var(b.V.add("U1", (p, n2, n2), symmetric=True))
+        U2 = _Aff.var(b.V.add("U2", (p, n2, n2), symmetric=True))
         mI = _Aff.constant(b.margin * np.eye(2 * n2))
-        b.add("disk cube multiplier U_k - D_k", Uk - Dk - mI)
-        b.add("disk cube multiplier U_k + D_k", Uk + Dk - mI)
-        Dc = Dc + Uk.sum_batch()
+        b.add("disk cube multiplier [[U1_k, M_k], [M_kᵀ, U2_k]]", _Aff.block([[U1, Mk], [Mk.T, U2]]) - mI)
+        Dc = Dc + _Aff.block([[U1.sum_batch(), None], [None, U2.sum_batch()]])
     _strict(b, "disk |λ| < speed·rate (cube center)", Dc, 2 * n2)
 
 

@@ -11,6 +11,17 @@ Listing the fields again as explicit keywords here would describe each option tw
 new option would have to be added to this signature too. The other parameters are the
 design's data (robot, domain, precomputed bounds and models), not options.
 
+The law (``law``): 'torque' is the paper's (θ from N1, N2 by :func:`ctpdc.sector_bounds`);
+'acceleration' (DESIGN.md §9) takes θ from M(q)⁻¹N1, M(q)⁻¹N2 (bounds by
+:func:`~ctpdc.embedding.acceleration_bounds` over Ω, the model's ``feeds`` 'MinvN'), whose
+loop d/dt ē = (A(θ) + B F(θ)) ē is exact, so the explicit LMIs certify the true loop while
+θ stays in its box; its inertia is 'scheduled' and no mass model is built. With a ``rate``
+the design also bounds every frozen closed-loop eigenvalue, |λ|·T < speed, and cond(X)
+(:mod:`.lmi`); ``options["frozen_modes"]`` reports the fastest mode found at the vertices or
+at sampled θ (:func:`_frozen_modes`, numpy eigenvalues), and the message states what is
+certified. The held loop at the rate is not checked here (that is :func:`ctpdc.verify`'s
+job). ``roa`` adds X_ii ≤ b_i² for the error box of the domain and ``desired_range``.
+
 Automatic formulation (``formulation="auto"``): ``vertex`` when the number of
 vertex LMIs 2^(p + r) is at most 1024 (p scheduled parameters of A, r of M(q)
 for the descriptor form; r = 0 otherwise), else ``cube``. ``paper`` is never
@@ -110,9 +121,11 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
             else:
                 C = T
             out["multipliers"]["T"] = C[None, :, None] * get("T") * C[None, None, :]
-        if "U" in blk:  # disk multipliers: U = diag(T, T) Ũ diag(T, T) (explicit forms, see lmi.py)
-            Cd = np.concatenate([T, T])
-            out["multipliers"]["U"] = Cd[None, :, None] * get("U") * Cd[None, None, :]
+        if "U1" in blk:  # disk multipliers U_k = diag(T U1_k T, T U2_k T) (explicit forms, see lmi.py)
+            U = np.zeros((model.p, 4 * n, 4 * n))
+            U[:, :2 * n, :2 * n] = T[None, :, None] * get("U1") * T[None, None, :]
+            U[:, 2 * n:, 2 * n:] = T[None, :, None] * get("U2") * T[None, None, :]
+            out["multipliers"]["U"] = U
         if "S" in blk:
             Cb = np.concatenate([T, np.full(n, sc.sigma)])
             out["multipliers"]["S"] = Cb[None, :, None] * get("S") * Cb[None, None, :]
@@ -174,17 +187,20 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     ----------
     robot : Robot, or None when ``model`` (and for the descriptor form ``mass_model``) is given
     options : :class:`DesignOptions` (default: its defaults)
-    **changes : any field of :class:`DesignOptions` (formulation, inertia, mass, alpha [1/s], mu [N·m],
-        e0 (2n,), objective, solver, descriptor_form, margin, scaling, alpha_tol, alpha_max, diagnose,
-        samples, seed), overriding ``options``; an unknown name is an :class:`OptionError`
+    **changes : any field of :class:`DesignOptions` (law, formulation, inertia, mass, alpha [1/s], mu [N·m],
+        e0 (2n,), rate [Hz], speed, condition, roa, objective, solver, descriptor_form, margin, scaling,
+        alpha_tol, alpha_max, diagnose, samples, seed), overriding ``options``; an unknown name is an
+        :class:`OptionError`
     domain : Domain (default: the robot's joint × velocity limits)
-    bounds : precomputed sector bounds (an object with ``.convex_model()``)
+    bounds : precomputed sector bounds (an object with ``.convex_model()``; for law 'acceleration'
+        an :class:`~ctpdc.embedding.AccelerationBounds`)
     model : precomputed ConvexModel (takes precedence over ``bounds``)
     mass_model : precomputed mass model for inertia='descriptor': a polytope
         (:class:`~ctpdc.embedding.MassModel`, M_const, H, lower, upper) or a norm-bounded ball
         (:class:`~ctpdc.embedding.MassBall`); used as it is, except that a polytope that is not
         positive definite is replaced by the ball under mass='auto'
-    desired_range : (qd_lower, qd_upper, vd_lower, vd_upper) for the region of attraction
+    desired_range : (qd_lower, qd_upper, vd_lower, vd_upper) for the region of attraction (and the
+        error box of ``roa``)
     quiet : no progress lines on stderr
 
     Returns a :class:`Design`; ``certified`` only when the solver says optimal and the
@@ -266,7 +282,8 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
               "requested": opts.to_dict(), "law": opts.law, "rate": opts.rate,
               "speed": opts.speed if opts.rate is not None else None,
               "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
-              "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed) if final.values is not None else None,
+              "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed)  # the explicit loops' modes
+              if final.values is not None and inertia != "descriptor" else None,
               "total_time": time.perf_counter() - t_start}
     if final.ok and opts.rate is not None and record["frozen_modes"]:
         message += f"; fastest frozen mode found |λ|·T = {record['frozen_modes']['max_abs_T']:.3g}"
@@ -512,7 +529,8 @@ def _no_mass_design(robot, model, domain, opts: DesignOptions, bounds_info, reas
                            "requested": opts.to_dict(), "law": opts.law, "rate": opts.rate,
               "speed": opts.speed if opts.rate is not None else None,
               "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
-              "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed) if final.values is not None else None,
+              "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed)  # the explicit loops' modes
+              if final.values is not None and inertia != "descriptor" else None,
               "total_time": time.perf_counter() - t_start})
 
 
