@@ -9,6 +9,7 @@ row per arm: status, design time (bounds + LMIs + solve), p, the fastest frozen 
 
     python benchmarks/rate_designs.py                 # rr panda ur5 xarm7 kinova
     python benchmarks/rate_designs.py panda --alpha 3 --json out.json
+    python benchmarks/rate_designs.py rr --alpha 0.5 --roa     # e0 (config q0, v0) in the certified set
 """
 
 from __future__ import annotations
@@ -40,13 +41,26 @@ def domain_for(robot, name: str):
     return ctpdc.Domain.from_robot(robot).tube(q, v, E_MAX, EDOT_MAX), f"tube e<={E_MAX}, edot<={EDOT_MAX}"
 
 
-def run(name: str, alpha: float, speed: float, formulation: str) -> dict:
+def initial_error(robot, name: str):
+    """(e0 (2n,), desired range) from the config's trajectory and [simulate] q0, v0 (rr: the paper's)."""
+    cfg = load_config(builtin_configs()["rr_paper" if name == "rr" else name])
+    traj = trajectory_from_config(cfg.simulate.trajectory, robot.n)
+    qd0, vd0, _ = traj.evaluate(0.0)
+    q0, v0 = np.asarray(cfg.simulate.q0, float), np.asarray(cfg.simulate.v0, float)
+    return np.concatenate([qd0 - q0, vd0 - v0]), traj.range(cfg.simulate.t_final)
+
+
+def run(name: str, alpha: float, speed: float, formulation: str, roa: bool = False) -> dict:
     robot = ctpdc.load_robot(name)
     rate = RATES.get(name, 1000.0)
     domain, what = domain_for(robot, name)
+    extra = {}
+    if roa:
+        e0, rng = initial_error(robot, name)
+        extra = {"e0": e0, "roa": True, "desired_range": rng}
     t0 = time.perf_counter()
     d = ctpdc.design(robot, domain=domain, law="acceleration", rate=rate, alpha=alpha, speed=speed,
-                     formulation=formulation)
+                     formulation=formulation, **extra)
     wall = time.perf_counter() - t0
     fm = d.options.get("frozen_modes") or {}
     return {"robot": name, "n": robot.n, "rate": rate, "alpha": alpha, "domain": what, "status": d.status,
@@ -54,7 +68,7 @@ def run(name: str, alpha: float, speed: float, formulation: str) -> dict:
             if isinstance(d.bounds_info.get("timings"), dict) else None,
             "solve_s": d.solve_time, "build_s": d.build_time, "p": d.model.p, "formulation": d.formulation,
             "fastest_lambda_T": fm.get("max_abs_T"), "slowest_decay": fm.get("min_decay"),
-            "cond_X": d.check.get("cond_X"), "message": d.message}
+            "cond_X": d.check.get("cond_X"), "e0_inside": d.roa.get("e0_inside"), "message": d.message}
 
 
 def main(argv=None):
@@ -63,18 +77,20 @@ def main(argv=None):
     ap.add_argument("--alpha", type=float, default=3.0, help="decay rate [1/s]")
     ap.add_argument("--speed", type=float, default=0.3, help="|λ|·T bound")
     ap.add_argument("--formulation", default="cube")
+    ap.add_argument("--roa", action="store_true", help="e0 from the config's q0, v0 inside the certified set")
     ap.add_argument("--json", help="write the rows here")
     args = ap.parse_args(argv)
     rows = []
-    print("| robot | rate Hz | alpha | p | status | design s (solve s) | max |λ|T | min decay 1/s | cond X |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| robot | rate Hz | alpha | p | status | design s (solve s) | max |λ|T | min decay 1/s | cond X | e0 inside |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.robots:
-        r = run(name, args.alpha, args.speed, args.formulation)
+        r = run(name, args.alpha, args.speed, args.formulation, args.roa)
         rows.append(r)
         fmt = lambda x, f: "n/a" if x is None else format(x, f)  # noqa: E731
         print(f"| {name} | {r['rate']:g} | {r['alpha']:g} | {r['p']} | {r['status']}"
               f"{'' if r['certified'] else ' (not certified)'} | {r['design_s']:.1f} ({r['solve_s']:.1f}) | "
-              f"{fmt(r['fastest_lambda_T'], '.3f')} | {fmt(r['slowest_decay'], '.2f')} | {fmt(r['cond_X'], '.3g')} |",
+              f"{fmt(r['fastest_lambda_T'], '.3f')} | {fmt(r['slowest_decay'], '.2f')} | {fmt(r['cond_X'], '.3g')} | "
+              f"{r['e0_inside']} |",
               flush=True)
         if not r["certified"]:
             print("   ", r["message"], flush=True)

@@ -161,3 +161,20 @@ def test_config_and_cli_take_the_new_options():
                                                                           "scheduled")
     args = build_parser().parse_args(["design", "rr", "--law", "acceleration", "--rate", "500", "--speed", "0.2"])
     assert (args.law, args.rate, args.speed) == ("acceleration", 500.0, 0.2)
+
+
+@pytest.mark.slow
+def test_panda_at_1khz_over_its_tube_is_certified_inside_the_disk():
+    """Panda over a tube around its config's sines (e_max 0.1 rad, edot_max 0.5 rad/s), α = 3,
+    1 kHz, the cube (p = 91): certified, and the frozen modes at sampled θ inside |λ| < 300."""
+    r = ctpdc.load_robot("panda")
+    c = np.array([0, 0, 0, -1.571, 0, 1.867, 0])
+    a = np.array([0.6, 0.5288, 0.6, 0.4503, 0.6, 0.5655, 0.6])
+    t = np.linspace(0, 2 * np.pi, 400)[:, None]
+    d = Domain.from_robot(r).tube(c + a * np.sin(t), a * np.cos(t), 0.1, 0.5)
+    b = acceleration_bounds(r, d, samples=8192, validate=4096)
+    assert b.validation_outside == 0
+    des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, alpha=3.0, formulation="cube")
+    assert des.certified, des.message
+    lam = np.linalg.eigvals(closed_loop(des, sampled_theta(des.model, 500, 1)))
+    assert np.abs(lam).max() < 300.0 and (-lam.real).min() > 0
