@@ -526,12 +526,7 @@ def _no_mass_design(robot, model, domain, opts: DesignOptions, bounds_info, reas
                   gain_kind=kind, F=F, model=model, mass_model=None, domain=domain, robot=_robot_dict(robot),
                   bounds_info=bounds_info, check={}, roa=dict(_NO_ROA), verification=None,
                   options={"objective": opts.objective, "mass_model": {"kind": None, "reason": reason},
-                           "requested": opts.to_dict(), "law": opts.law, "rate": opts.rate,
-              "speed": opts.speed if opts.rate is not None else None,
-              "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
-              "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed)  # the explicit loops' modes
-              if final.values is not None and inertia != "descriptor" else None,
-              "total_time": time.perf_counter() - t_start})
+                           "requested": opts.to_dict(), "total_time": time.perf_counter() - t_start})
 
 
 def _require_pd(mm):
