@@ -338,12 +338,16 @@ _REQUIRED = ("gain_kind", "F", "model", "P", "domain")
 _CERTIFICATE = ("alpha", "inertia")
 
 
-def controller_spec(design, robot=None, *, caller: str = "verify", certificate: bool = True) -> ControllerSpec:
+def controller_spec(design, robot=None, *, caller: str = "verify", certificate: bool = True,
+                    feeds: tuple = ("N",)) -> ControllerSpec:
     """The validated :class:`ControllerSpec` of ``design`` (a :class:`~ctpdc.synthesis.Design`
     or any object with its attributes), for ``robot`` (checked for the joint count) if given.
 
     ``caller`` prefixes the messages ("verify", "PDCComputedTorque"); ``certificate``
     (verify) also requires ``alpha`` and ``inertia`` (else alpha is None, inertia 'ignore').
+    ``feeds``: the θ feeds the caller computes θ from (the model's ``feeds``: 'N' rows of
+    N1, N2, or 'MinvN' rows of M(q)⁻¹N1, M(q)⁻¹N2); a design whose model needs another is
+    refused, so that no caller reads θ from the wrong matrices.
     Raises :class:`~ctpdc.errors.InputError` naming what is wrong and how to fix it.
     """
     want = _REQUIRED + (_CERTIFICATE if certificate else ())
@@ -390,6 +394,10 @@ def controller_spec(design, robot=None, *, caller: str = "verify", certificate: 
     if inertia not in INERTIAS:
         raise InputError(f"{caller}: design.inertia must be one of {', '.join(map(repr, INERTIAS))}, "
                          f"got {inertia!r}")
+    if model.feeds not in feeds:
+        raise InputError(f"{caller}: this design's θ is read from "
+                         f"{'M(q)⁻¹N1, M(q)⁻¹N2 (the acceleration law)' if model.feeds == 'MinvN' else 'N1, N2'}, "
+                         f"which {caller} does not compute yet; run it with a {feeds[0]!r}-fed design")
     if (inertia == "scheduled") != (model.feeds == "MinvN"):
         raise InputError(f"{caller}: design.inertia {inertia!r} does not match its model, whose θ is read "
                          f"from {'M(q)⁻¹N1, M(q)⁻¹N2' if model.feeds == 'MinvN' else 'N1, N2'}; "

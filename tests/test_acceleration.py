@@ -135,7 +135,9 @@ def test_controller_spec_accepts_the_scheduled_inertia_only_with_its_model(rr_bo
     r, d, b = rr_bounds
     des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", formulation="cube", alpha=0.5, rate=1000.0)
     assert des.certified and des.inertia == "scheduled"
-    spec = controller_spec(des, r)
+    with pytest.raises(InputError, match="does not compute yet"):  # callers that read θ from N rows
+        controller_spec(des, r)
+    spec = controller_spec(des, r, feeds=("N", "MinvN"))
     assert spec.inertia == "scheduled" and spec.scheduler.feeds == "MinvN"
     f = ctpdc.factorize(r, np.zeros(2), np.zeros(2), np.full(2, 0.1), np.zeros(2))
     M = r.mass_matrix(np.zeros(2))
@@ -143,4 +145,4 @@ def test_controller_spec_accepts_the_scheduled_inertia_only_with_its_model(rr_bo
     import dataclasses
     bad = dataclasses.replace(des, inertia="ignore")
     with pytest.raises(InputError, match="does not match its model"):
-        controller_spec(bad, r)
+        controller_spec(bad, r, feeds=("N", "MinvN"))
