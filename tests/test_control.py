@@ -301,29 +301,78 @@ def test_torque_equals_the_formula_with_the_designs_gain(robots, rr_designs, kin
     assert sum(not design.domain.contains(*x) for x in zip(q, v, qd, vd)) > 0
 
 
-def test_acceleration_law_is_the_formula(robots, rr_designs):
-    """law="acceleration": τ = M(q)(a_d − u) + N(q_d, v_d), so ë = u − M(q)⁻¹(N(q_d, v_d) − N(q, v))
-    (ABA); the same u as the torque law at the same state."""
-    robot, design = robots["rr"], rr_designs["vertex"]
-    torque_law, acc_law = PDCComputedTorque(robot, design), PDCComputedTorque(robot, design, law="acceleration")
-    assert torque_law.law.name == "torque" and acc_law.law.name == "acceleration"
+@pytest.fixture(scope="module")
+def rr_accel_design(robots):
+    """An acceleration-law cube design for RR at 1 kHz (box with |v| <= 7.5 rad/s; 0.3 s)."""
+    from ctpdc.embedding.acceleration import acceleration_bounds
+
+    r = robots["rr"]
+    v = 7.5 * np.ones(2)
+    dom = Domain.from_robot(r, v_lower=-v, v_upper=v)
+    b = acceleration_bounds(r, dom, samples=4096, validate=4096, seed=0)
+    d = ctpdc.design(r, domain=dom, bounds=b, law="acceleration", rate=1000.0, alpha=0.5, formulation="cube")
+    assert d.certified, d.message
+    return d
+
+
+def test_acceleration_design_runs_the_acceleration_law(robots, rr_accel_design):
+    """An acceleration design: τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) with θ from numpy's solve of
+    M(q)⁻¹[N1 N2] (factorize, robot.mass_matrix) and F from Design.gain; ë = u − M⁻¹(N(x_d) − N(x))
+    by ABA."""
+    robot, design = robots["rr"], rr_accel_design
+    ctrl = PDCComputedTorque(robot, design)
+    assert design.law == "acceleration" and ctrl.law.name == "acceleration" and ctrl.rate == 1000.0
     rng = np.random.default_rng(4)
     q, v, qd, vd = design.domain.sample(10, rng)
     ad = rng.uniform(-2, 2, (10, 2))
+    span = design.model.upper - design.model.lower
     for k in range(10):
-        tau = acc_law.torque(q[k], v[k], qd[k], vd[k], ad[k]).copy()
-        u = acc_law.last_u.copy()
-        torque_law.torque(q[k], v[k], qd[k], vd[k], ad[k])
-        np.testing.assert_array_equal(u, torque_law.last_u)
+        tau = ctrl.torque(q[k], v[k], qd[k], vd[k], ad[k]).copy()
+        u = ctrl.last_u.copy()
+        f = ctpdc.factorize(robot, q[k], v[k], qd[k], vd[k])
         M = robot.mass_matrix(q[k])
-        np.testing.assert_allclose(tau, M @ (ad[k] - u) + robot.nonlinear_effects(qd[k], vd[k]),
-                                   rtol=1e-12, atol=1e-10)
+        G = np.linalg.solve(M, np.hstack([f.N1, f.N2]))
+        e = design.model.entries
+        theta = -np.stack([G[:, :2], G[:, 2:]])[e[:, 0], e[:, 1], e[:, 2]]
+        np.testing.assert_allclose(ctrl.last_theta, theta, rtol=0, atol=1e-9 * span.max())
+        eb = np.r_[qd[k] - q[k], vd[k] - v[k]]
+        np.testing.assert_allclose(u, design.gain(theta) @ eb, rtol=1e-9, atol=1e-9)
+        want = M @ (ad[k] - design.gain(theta) @ eb) + robot.nonlinear_effects(qd[k], vd[k])
+        np.testing.assert_allclose(tau, want, rtol=1e-12, atol=1e-9 * (1 + np.abs(want).max()))
         edd = ad[k] - robot.forward_dynamics(q[k], v[k], tau)
         dN = robot.nonlinear_effects(qd[k], vd[k]) - robot.nonlinear_effects(q[k], v[k])
-        want = u - np.linalg.solve(M, dN)
-        np.testing.assert_allclose(edd, want, rtol=1e-8, atol=1e-8 * (1 + np.abs(want).max()))
+        np.testing.assert_allclose(edd, u - np.linalg.solve(M, dN), rtol=1e-8, atol=1e-8 * (1 + np.abs(u).max()))
+
+
+def test_acceleration_law_with_joint_damping(robots):
+    """Damping enters N2 before M⁻¹ (θ from M⁻¹(N2 + D)): the controller's θ equals numpy's."""
+    from ctpdc.embedding.acceleration import acceleration_bounds
+
+    r = ctpdc.load_robot("rr", damping=0.3)
+    v = 5.0 * np.ones(2)
+    dom = Domain.from_robot(r, v_lower=-v, v_upper=v)
+    b = acceleration_bounds(r, dom, samples=1024, validate=0, seed=0)
+    des = ctpdc.design(r, domain=dom, bounds=b, law="acceleration", alpha=0.5, formulation="cube")
+    ctrl = PDCComputedTorque(r, des)
+    rng = np.random.default_rng(3)
+    for q, vv, qd, vd in zip(*dom.sample(5, rng)):
+        ctrl.torque(q, vv, qd, vd, np.zeros(2))
+        f = ctpdc.factorize(r, q, vv, qd, vd)          # N2 includes the damping
+        theta = des.model.parameters(f.N1, f.N2, r.mass_matrix(q))
+        np.testing.assert_allclose(ctrl.last_theta, theta, rtol=0, atol=1e-9 * (1 + np.abs(theta).max()))
+
+
+def test_a_designs_law_is_the_controllers(robots, rr_designs, rr_accel_design):
+    """The certificate holds for the design's law only: another explicit law is an error."""
+    robot = robots["rr"]
+    assert PDCComputedTorque(robot, rr_designs["vertex"]).law.name == "torque"
+    assert PDCComputedTorque(robot, rr_designs["vertex"], law="torque").law.name == "torque"
+    with pytest.raises(InputError, match="certified for the 'torque' law"):
+        PDCComputedTorque(robot, rr_designs["vertex"], law="acceleration")
+    with pytest.raises(InputError, match="certified for the 'acceleration' law"):
+        PDCComputedTorque(robot, rr_accel_design, law="torque")
     with pytest.raises(InputError, match="law must be one of 'torque', 'acceleration'"):
-        PDCComputedTorque(robot, design, law="velocity")
+        PDCComputedTorque(robot, rr_designs["vertex"], law="velocity")
 
 
 @pytest.mark.parametrize("name", ["rr", "ur5"])

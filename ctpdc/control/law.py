@@ -10,9 +10,9 @@ the units of u = F(θ) ē (ē = [q_d − q; v_d − v], DESIGN.md §3, §9):
   the error system is ë = u − M(q)⁻¹(N(q_d, v_d) − N(q, v)).
 
 This module owns that one formula per law, and :func:`inner_law` (the name → law lookup).
-A design's certificate holds for the law it was made for: every design made so far is a
-torque-law design (an acceleration-law design side is issue #15), so nothing selects
-``"acceleration"`` by default. A new law is a new class here with one method.
+A design's certificate holds for the law it was made for (``Design.law``), and
+:class:`~ctpdc.control.PDCComputedTorque` runs that law and refuses another. A new law is a
+new class here with one method.
 """
 
 from __future__ import annotations

@@ -1,12 +1,15 @@
-"""The scheduled computed-torque controller with a PDC outer loop (paper eqs 6, 15).
+"""The scheduled computed-torque controller with a PDC outer loop (paper eqs 6, 15; DESIGN.md §9).
 
-    τ = M(q) a_d − u + N(q_d, v_d),   u = F(θ) ē,   ē = [q_d − q; v_d − v]
+    torque law:        τ = M(q) a_d − u + N(q_d, v_d)        ⇒  M(q) ë = u − (N(q_d, v_d) − N(q, v))
+    acceleration law:  τ = M(q)(a_d − u) + N(q_d, v_d)       ⇒  ë = u − M(q)⁻¹(N(q_d, v_d) − N(q, v))
 
-(the torque law; the inner loop is one piece, :mod:`ctpdc.control.law`), which gives the
-error dynamics M(q) ë = u − (N(q_d, v_d) − N(q, v)) (DESIGN §3). θ are the scheduling
-parameters of the design's convex model, from the exact factorization
-N(x_d) − N(x) = N1 e + N2 ė at the current (q, v, q_d, v_d): θ = L z + c, z the scheduled
-entries of −N1, −N2; F(θ) for vertex and affine gains as in :mod:`ctpdc.scheduling`.
+with u = F(θ) ē, ē = [q_d − q; v_d − v] (the inner loop is one piece, :mod:`ctpdc.control.law`).
+The law is the design's (:attr:`ctpdc.synthesis.Design.law`): a certificate holds only for the
+law it was made for. θ are the scheduling parameters of the design's convex model, from the
+exact factorization N(x_d) − N(x) = N1 e + N2 ė at the current (q, v, q_d, v_d): θ = L z + c,
+z the scheduled entries of −N1, −N2 (torque law, the model's ``feeds`` 'N') or of −M(q)⁻¹N1,
+−M(q)⁻¹N2 (acceleration law, ``feeds`` 'MinvN'); F(θ) for vertex and affine gains as in
+:mod:`ctpdc.scheduling`.
 
 This module owns the controller's step: which pieces it calls and the layout of its work
 vector. The pieces are the cores':
@@ -16,11 +19,14 @@ vector. The pieces are the cores':
   :class:`~ctpdc.dynamics.FixedRule`; the count is chosen once at construction by
   :func:`ctpdc.dynamics.choose_nodes` (m against 2m nodes on random states of the domain)
   so that θ is accurate to ``node_tol`` relative to each parameter's span (:func:`choose_nodes`);
+- for feeds 'MinvN', M(q)⁻¹[N1 N2] by one Cholesky solve (LAPACK dposv) of the n×n mass
+  matrix with 2n right-hand sides, in place in the work vector; the same M(q) then serves the law;
 - θ, the memberships, their clipping and F(θ), by the scheduling core's
   :class:`~ctpdc.scheduling.StepSchedule`, laid out on the controller's work vector
   (:class:`~ctpdc.scheduling.StepInputs`) so that one matrix product gives the normalized
   parameters and the domain's normalized coordinates (:meth:`ctpdc.Domain.unit_coordinates`);
-- τ from u by the inner law (:class:`~ctpdc.control.law.TorqueLaw` by default).
+- τ from u by the inner law (:class:`~ctpdc.control.law.TorqueLaw` or
+  :class:`~ctpdc.control.law.AccelerationLaw`).
 
 Outside the domain θ is clipped into the box, for vertex and for affine gains (the
 memberships in [0, 1], so a vertex gain stays in the convex hull of the F_j and an affine
@@ -35,6 +41,7 @@ import math
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg import lapack
 
 from .. import dynamics
 from ..errors import InputError
@@ -43,7 +50,7 @@ from .computed_torque import Controller
 from .law import inner_law
 from .standin import StandInDesign, cancelling_design  # noqa: F401  (their home before; still importable here)
 
-__all__ = ["PDCComputedTorque", "choose_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
+__all__ = ["PDCComputedTorque", "design_law", "choose_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
 
 #: Node counts tried by :func:`choose_nodes`, in order (the core's ladder).
 NODE_CANDIDATES = dynamics.NODE_LADDER
@@ -62,12 +69,30 @@ def choose_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
     """
     T, _ = model.theta_map.dense()
     span = np.asarray(model.upper, float) - np.asarray(model.lower, float)
+    measure = T / span[:, None]
+    if model.feeds == "MinvN":  # θ reads M(q)⁻¹[N1 N2]: the rows' errors through M⁻¹ at the domain's centre
+        ql, qh, _, _ = domain.state_box()
+        Minv = np.linalg.inv(robot.mass_matrix(0.5 * (ql + qh)))
+        n = robot.n
+        per = np.kron(np.eye(2), np.kron(Minv, np.eye(n)))  # vec(M⁻¹ N) = (M⁻¹ ⊗ I) vec N, row-major, per matrix
+        measure = measure @ per
     return dynamics.choose_nodes(robot, domain, tol=tol, pilot=samples, seed=seed,
-                                 measure=T / span[:, None], extremes=False, what="PDCComputedTorque")
+                                 measure=measure, extremes=False, what="PDCComputedTorque")
+
+
+def design_law(design) -> str:
+    """The inner law a design's certificate is for: its ``law`` ('torque' | 'acceleration'), or for
+    an object without one (stand-ins), 'acceleration' iff its model reads θ from M(q)⁻¹N1, M(q)⁻¹N2."""
+    law = getattr(design, "law", None)
+    if isinstance(law, str):
+        return law
+    model = getattr(design, "model", None)
+    return "acceleration" if getattr(model, "feeds", "N") == "MinvN" else "torque"
 
 
 class PDCComputedTorque(Controller):
-    """The scheduled law τ = M(q) a_d − F(θ) ē + N(q_d, v_d) for a design.
+    """The scheduled law for a design: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law) or
+    τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law), the design's law.
 
     Parameters
     ----------
@@ -77,32 +102,43 @@ class PDCComputedTorque(Controller):
         validated by :func:`ctpdc.scheduling.controller_spec`
     nodes : fixed quadrature node count; None chooses it with :func:`choose_nodes`
     node_tol, node_samples, seed : options of :func:`choose_nodes`
-    law : "torque" (default, the paper's and every design's so far) or "acceleration"
-        (τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d), :mod:`ctpdc.control.law`); a design's
-        certificate holds only for the law it was made for, which is not checked yet
+    law : None (the design's law, :func:`design_law`), or "torque" / "acceleration", which must
+        be the design's: an InputError otherwise. A certificate holds only for its law, and the
+        gains' units are the law's (N·m per rad for the torque law, 1/s² for the acceleration
+        law: M(q) between them, a factor up to 10³ on a light wrist), so running a design under
+        the other law is not a weaker guarantee but a wrong controller; it is refused, not warned.
 
     Attributes after construction: ``nodes``, ``node_error`` (worst relative θ error
-    measured, NaN if ``nodes`` was given), ``law``, ``spec`` (the ControllerSpec). After each
-    :meth:`torque` call: ``last_u`` (n,), ``last_theta`` (p,) (unclipped), ``last_schedule``
-    (p,) r = (θ − lower)/span (unclipped), ``last_weights`` (2^p,) for vertex designs (None
-    for affine), ``out_of_domain`` (θ outside the model's box or the state outside
-    ``design.domain``). ``schedule_scale`` = (lower, span).
+    measured, NaN if ``nodes`` was given), ``law``, ``spec`` (the ControllerSpec), ``rate``
+    (the design's control rate [Hz] or None). After each :meth:`torque` call: ``last_u`` (n,),
+    ``last_theta`` (p,) (unclipped), ``last_schedule`` (p,) r = (θ − lower)/span (unclipped),
+    ``last_weights`` (2^p,) for vertex designs (None for affine), ``out_of_domain`` (θ outside
+    the model's box or the state outside ``design.domain``). ``schedule_scale`` = (lower, span).
     """
 
     name = "proposed PDC-CT"
 
     def __init__(self, robot, design, *, nodes: int | None = None, node_tol: float = 1e-9,
-                 node_samples: int = 200, seed: int = 0, law="torque"):
+                 node_samples: int = 200, seed: int = 0, law=None):
         super().__init__(robot)
         spec = self.spec = controller_spec(design, robot, caller="PDCComputedTorque", certificate=False)
-        self.law = inner_law(law)
+        own = design_law(design)
+        if (own == "acceleration") != (spec.model.feeds == "MinvN"):
+            raise InputError(f"PDCComputedTorque: the design's law {own!r} does not match its model, whose θ is "
+                             f"read from {'M(q)⁻¹N' if spec.model.feeds == 'MinvN' else 'N'}; the design is corrupt")
+        if law is not None and inner_law(law).name != own:
+            raise InputError(f"PDCComputedTorque: the design is certified for the {own!r} law, not "
+                             f"{inner_law(law).name!r}; its gains are in the {own} law's units (leave law unset)")
+        self.law = inner_law(own)
         self.design = design
+        self.rate = getattr(design, "rate", None)
         self.gain_kind = spec.gain_kind
         self.P = spec.P
         self.domain = spec.domain
         self.convex_model = spec.model
         self.n_theta = spec.p
         self.n_weights = 2 ** spec.p if spec.gain_kind == "vertex" else 0
+        self._minv = spec.model.feeds == "MinvN"
         if nodes is None:
             nodes, err = choose_nodes(robot, spec.model, spec.domain, tol=node_tol, samples=node_samples, seed=seed)
         else:
@@ -131,13 +167,16 @@ class PDCComputedTorque(Controller):
         rule = self._rule
         n2, ns = n * n, 2 * n * n
         nst = 2 * m * n2
-        self._buf = np.zeros(nst + ns + 5 * n + 1)
+        ng = ns if self._minv else 0                 # the block M⁻¹[N1 N2] (feeds 'MinvN')
+        self._buf = np.zeros(nst + ns + ng + 5 * n + 1)
         self._buf[-1] = 1.0
         self._stack2 = self._buf[:nst].reshape(2 * m, n2)
         self._bstack = memoryview(self._buf).cast("B")[:8 * nst]
         flat = self._buf[nst:]
         self._NN = flat[:ns].reshape(2, n2)
-        self._X = flat[ns:ns + 5 * n].reshape(5, n)
+        # G region: (2n, n) C-order = the (n, 2n) Fortran matrix [N1 N2], overwritten in place by M⁻¹[N1 N2]
+        self._GT = flat[ns:ns + ng].reshape(2 * n, n) if ng else None
+        self._X = flat[ns + ng:ns + ng + 5 * n].reshape(5, n)
         self._Xflat = self._X.reshape(-1)
         self._rows = tuple(self._X[i] for i in range(5))
         self._X4 = self._X[:4].reshape(2, 2 * n)   # the segment [[q, v], [q_d, v_d]] the rule reads
@@ -148,10 +187,20 @@ class PDCComputedTorque(Controller):
         perm = np.arange(n2).reshape(n, n).T.ravel() if rule.transposed else np.arange(n2)
         coords = self.domain.unit_coordinates()
         k_rows = 2 * p + 2 * len(coords.b)
-        self._fused = k_rows * (nst + len(flat)) <= _FUSED_SIZE
-        x_len, x0 = (len(self._buf), nst) if self._fused else (len(flat), 0)   # x0: where flat starts in x
+        self._fused = not self._minv and k_rows * (nst + len(flat)) <= _FUSED_SIZE
+        # x: the part of the buffer the schedule reads; x0: where flat starts in x ('MinvN': x starts at G)
+        x_len, x0 = (len(self._buf), nst) if self._fused else (len(flat) - ng, -ng)
         W = np.zeros((ns, x_len))
-        for a in range(2):                           # NN[a n² + perm[t]] = Σ_k w_k stack[a m + k][t]
+        if self._minv:                               # rows (vec G1, vec G2) of G = M⁻¹[N1 N2], row-major:
+            i, j = np.divmod(np.arange(n2), n)       # G_a[i, j] sits at GT[a n + j, i]
+            for a in range(2):
+                W[a * n2 + np.arange(n2), (a * n + j) * n + i] = 1.0
+            self._N1, self._N2 = (self._NN[a].reshape(n, n) for a in range(2))
+            if rule.transposed:  # pragma: no cover - column-major storage
+                self._N1, self._N2 = self._N1.T, self._N2.T
+            self._Gf = self._GT.T                    # (n, 2n) Fortran view: dposv's right-hand side
+            self._D_diag = self._NN[1, ::n + 1]      # N2's diagonal (the same place in either storage)
+        for a in range(2 if not self._minv else 0):  # NN[a n² + perm[t]] = Σ_k w_k stack[a m + k][t]
             rows = a * n2 + perm
             if self._fused:
                 for k in range(m):
@@ -160,12 +209,14 @@ class PDCComputedTorque(Controller):
                 W[rows, a * n2 + np.arange(n2)] = 1.0
         one = x_len - 1
         E = np.zeros((len(coords.b), x_len))
-        E[:, x0 + ns:x0 + ns + 4 * n] = coords.A
+        E[:, x0 + ns + ng:x0 + ns + ng + 4 * n] = coords.A
         E[:, one] = coords.b
         E1 = -E
         E1[:, one] += 1.0
-        self._x = self._buf if self._fused else flat
-        self._step = self.spec.scheduler.step(self._damping, StepInputs(W, one, np.concatenate([E, E1])))
+        self._x = self._buf if self._fused else flat[ng:]
+        damping = None if self._minv else self._damping  # 'MinvN': added to N2 before M⁻¹ (:meth:`_schedule`)
+        self._step = self.spec.scheduler.step(damping, StepInputs(W, one, np.concatenate([E, E1])))
+        self._M = None
         self._R = np.zeros(k_rows)
         self._r = self._R[:p]
         self._mem = self._R[:2 * p]                  # memberships [r; 1 − r] after clipping
@@ -196,6 +247,8 @@ class PDCComputedTorque(Controller):
         self._rule.run(self._X4, self._bstack)
         if not self._fused:
             np.dot(self._W2, self._stack2, out=self._NN)
+        if self._minv:
+            self._inverse_mass_rows()
         R = self._step.memberships(self._x, out=self._R)
         if min(R.tolist()) > 0.0:                    # strictly inside: no clipping
             self._last_r = self._r
@@ -206,6 +259,23 @@ class PDCComputedTorque(Controller):
         self._step.clip(R)
         return out
 
+    def _mass(self, q) -> np.ndarray:
+        """M(q) (n, n), symmetric."""
+        M = pin.crba(self.model, self.data, q)
+        return np.triu(M) + np.triu(M, 1).T if self._sym else M
+
+    def _inverse_mass_rows(self) -> None:
+        """G = M(q)⁻¹[N1 N2] (damping in N2) into the work vector, by one Cholesky solve; keeps M(q)."""
+        if self._has_damping:
+            self._D_diag += self._damping
+        Gf = self._Gf
+        np.copyto(Gf[:, :self.n], self._N1)
+        np.copyto(Gf[:, self.n:], self._N2)
+        M = self._M = self._mass(self._X[0])
+        _, x, info = lapack.dposv(M, Gf, overwrite_b=1)   # upper triangle of M; Gf is Fortran: in place
+        if info != 0 or x is not Gf and not np.shares_memory(x, Gf):
+            np.copyto(Gf, np.linalg.solve(M, np.hstack([self._N1, self._N2])) if info != 0 else x)
+
     def gain(self, q, v, q_d, v_d) -> np.ndarray:
         """F(θ(q, v, q_d, v_d)), shape (n, 2n): u = F ē. Returns a copy."""
         self._load(q, v, q_d, v_d, self._zero)
@@ -213,14 +283,13 @@ class PDCComputedTorque(Controller):
         return self._step.gain(self._mem, out=self._Fout).copy()
 
     def torque(self, q, v, q_d, v_d, a_d) -> np.ndarray:
-        """τ (n,) [N·m|N] by the law: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law)."""
+        """τ (n,) [N·m|N] by the design's law: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law) or
+        τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law)."""
         q, v, q_d, v_d, a_d = self._load(q, v, q_d, v_d, a_d)
         self.out_of_domain = self._schedule()
         F = self._step.gain(self._mem, out=self._Fout)
         u = np.dot(F, self._ebar, out=self.last_u)
-        M = pin.crba(self.model, self.data, q)
-        if self._sym:
-            M = np.triu(M) + np.triu(M, 1).T
+        M = self._M if self._minv else self._mass(q)
         N_d = pin.rnea(self.model, self.data, q_d, v_d, self._zero)  # N(q_d, v_d) without damping
         tau = self.law.torque(M, a_d, u, N_d, self._tau)
         if self._has_damping:

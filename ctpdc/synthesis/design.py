@@ -88,6 +88,19 @@ class Design:
         return self.model.n
 
     @property
+    def law(self) -> str:
+        """The inner law the certificate is for: 'torque' or 'acceleration' (``options["law"]``;
+        a file written before the law was recorded: 'acceleration' iff inertia is 'scheduled')."""
+        law = (self.options or {}).get("law")
+        return str(law) if law else ("acceleration" if self.inertia == "scheduled" else "torque")
+
+    @property
+    def rate(self) -> float | None:
+        """The control rate [Hz] the design was made for (``options["rate"]``), None: continuous time."""
+        rate = (self.options or {}).get("rate")
+        return None if rate is None else float(rate)
+
+    @property
     def K(self) -> np.ndarray:
         """The LMI gain variables K = F X, same leading shape as F."""
         return self.F @ self.X
