@@ -257,10 +257,13 @@ def _holds_certified_design(path: Path) -> bool:
 
 
 def _verification_line(v: dict) -> str:
+    held = v.get("held")
+    at = "" if not held else (f"; held loop at {held.get('rate'):g} Hz: decay {held.get('decay'):+.4g} 1/s "
+                              f"(claimed {held.get('alpha'):g})")
     return (f"verification on the true closed loop ({v.get('samples')} states"
             f"{' + adversarial search' if v.get('adversarial') else ''}): worst eigenvalue "
-            f"{v.get('worst_eigenvalue'):+.4e}, violating fraction {100 * v.get('violation_fraction', float('nan')):.3f} %, "
-            f"holds: {v.get('holds')}")
+            f"{v.get('worst_eigenvalue'):+.4e}, violating fraction {100 * v.get('violation_fraction', float('nan')):.3f} %"
+            f"{at}, holds: {v.get('holds')}")
 
 
 _VERIFY_FLAGS = {"samples": "verify.samples", "seed": "verify.seed", "adversarial": "verify.adversarial"}
@@ -291,7 +294,9 @@ def _cmd_verify(args) -> int:
     note = _plant_note(sc)
     if note:
         console.print(note)
-    v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=_log(args))
+    rate = "design" if args.rate is None else args.rate
+    v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=_log(args),
+                   rate=rate)
     console.print(v.summary())
     if not args.no_save:
         design.with_verification(v.to_dict()).save(args.design)
@@ -301,7 +306,7 @@ def _cmd_verify(args) -> int:
 
 # -- simulate / demo / bench ------------------------------------------------------
 
-_SIM_FLAGS = {"t_final": "simulate.t_final", "control_rate": "simulate.control_rate", "dt": "simulate.dt",
+_SIM_FLAGS = {"t_final": "simulate.t_final", "rate": "simulate.control_rate", "dt": "simulate.dt",
               "mismatch": "simulate.mismatch", "noise": "simulate.noise", "initial_error": "simulate.initial_error",
               "saturation": "simulate.saturation"}
 
@@ -342,8 +347,9 @@ def _roa_words(sc, design) -> str:
 def _cmd_simulate(args) -> int:
     from rich.table import Table
 
-    from .scenario import load_design_scenario, load_scenario, run_comparison, run_design
+    from .scenario import comparison_rate, load_design_scenario, load_scenario, run_comparison, run_design
     from .simulation.plots import plot_errors, plot_torques, plot_tracking
+    from .simulation.simulator import rate_warning
     from .synthesis import load_design
 
     console = _console()
@@ -363,16 +369,22 @@ def _cmd_simulate(args) -> int:
             console.print("no certified design to simulate: relax the design options (see above)")
             return 1
     s = sc.config.simulate
+    rate, source = comparison_rate(sc, design, args.rate)
+    slow = rate_warning(design.rate, rate, "the PDC design")
+    if slow:  # before the run: a design run slower than its rate is not covered by its certificate
+        console.print(f"warning: {slow}")
     console.print(f"ctpdc simulate {sc.robot.name} (n = {sc.robot.n}) from {sc.config.source}: {s.t_final:g} s, "
-                  f"control rate {s.control_rate:g} Hz ([simulate] control_rate, --control-rate), plant step "
-                  f"dt = {s.dt:g} s, {_noise_words(sc)}, plant masses x{s.mismatch:g}")
+                  f"control rate {rate:g} Hz ({source}; --rate to change), law {design.law}, plant step "
+                  f"dt <= {s.dt:g} s, {_noise_words(sc)}, plant masses x{s.mismatch:g}")
     console.print(f"initial state: {sc.initial_state}")
     console.print(_torque_limits_words(sc))
     note = _plant_note(sc)
     if note:
         console.print(note)
     console.print(_roa_words(sc, design))
-    cmp = run_comparison(sc, design, progress=_progress(args))
+    cmp = run_comparison(sc, design, progress=_progress(args), rate=args.rate)
+    console.print(f"fastest closed-loop mode on the trajectory |λ| = {cmp.fastest_mode:.4g} 1/s: |λ|·T = "
+                  f"{cmp.hold_ratio:.3g} at {cmp.control_rate:g} Hz")
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     noise_start = getattr(sc.noise, "start", None)
@@ -398,6 +410,8 @@ def _cmd_simulate(args) -> int:
     console.print(table)
     for name, err in cmp.errors.items():
         console.print(f"{name}: stopped: {err}")
+    for w in cmp.warnings:
+        console.print(f"warning: {w}")
     console.print(f"plots in {out}/")
     return 0 if not cmp.errors else 1
 
@@ -499,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, help="seed (default: [verify] seed, 1)")
     v.add_argument("--no-adversarial", action="store_true", help="skip the adversarial search")
     v.add_argument("--no-save", action="store_true", help="do not store the result in the design file")
+    v.add_argument("--rate", type=float, metavar="HZ", help="control rate of the held-loop check [Hz] "
+                   "(default: the design's rate; a continuous-time design has none)")
     _add_robot_flags(v)
     v.set_defaults(func=_cmd_verify)
 
@@ -508,8 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("target", help="design file (.json) or robot name / URDF")
     s.add_argument("--out-dir", default="out/simulate")
     s.add_argument("--t-final", type=float, dest="t_final", help="simulated time [s] (default 10)")
-    s.add_argument("--control-rate", type=float, dest="control_rate",
-                   help="controller rate [Hz] (default: [simulate] control_rate, 1000)")
+    s.add_argument("--rate", "--control-rate", type=float, dest="rate", metavar="HZ",
+                   help="controller rate [Hz] (default: the design's rate; for a design without one, "
+                   "[simulate] control_rate, 1000); slower than the design's rate is a warning")
     s.add_argument("--dt", type=float, help="plant RK4 step [s]")
     s.add_argument("--noise", choices=["none", "paper", "gaussian"])
     s.add_argument("--mismatch", type=float, help="plant mass/inertia scale (1 = exact model)")

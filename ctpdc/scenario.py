@@ -22,7 +22,7 @@ from .errors import ConfigError, InputError
 
 __all__ = ["Scenario", "load_scenario", "load_design_scenario", "scenario_config", "robot_of_config",
            "default_config_name", "Comparison", "classical_controller", "run_design", "run_verify",
-           "run_comparison"]
+           "run_comparison", "comparison_rate", "design_options", "registry_rate", "closed_loop_speed"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,13 +245,23 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
 
     log = log or ProgressLog("off")
     c = sc.config
+    options = design_options(sc)
     with log.stage("bounds"):
-        bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
-                               margin=c.bounds.margin, validate=c.bounds.validate, n_jobs=n_jobs,
-                               backend=backend, progress=progress)
-        log.done(f"p = {len(bounds.names)} scheduled parameters (entries of N1, N2 that vary over the domain), "
-                 f"{c.bounds.samples} samples, {bounds.validation_outside} of {bounds.validate} held-out outside")
-    options = c.design.options(e0=sc.e0)
+        if options.law == "acceleration":  # θ from M(q)⁻¹N1, M(q)⁻¹N2, searched over Ω (4n dimensions)
+            from .embedding.acceleration import DEFAULT_MARGIN, acceleration_bounds
+            margin = max(c.bounds.margin, DEFAULT_MARGIN)
+            bounds = acceleration_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
+                                         margin=margin, validate=c.bounds.validate)
+            what = "entries of M(q)^-1 N1, M(q)^-1 N2"
+        else:
+            margin = c.bounds.margin
+            bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
+                                   margin=margin, validate=c.bounds.validate, n_jobs=n_jobs,
+                                   backend=backend, progress=progress)
+            what = "entries of N1, N2"
+        log.done(f"p = {len(bounds.names)} scheduled parameters ({what} that vary over the domain), margin "
+                 f"{margin:g}, {c.bounds.samples} samples, {bounds.validation_outside} of {bounds.validate} "
+                 "held-out outside")
     mm = None
     if options.effective_inertia == "descriptor" and options.mass != "ball":  # here: n_jobs/backend reach it
         from .embedding import mass_model
@@ -266,6 +276,29 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
     return bounds, d
 
 
+def registry_rate(sc: Scenario):
+    """(rate [Hz], where it comes from) of the scenario's robot when it is a built-in loaded by
+    name (the registry's :attr:`~ctpdc.robot.registry.RobotEntry.rate`), else (None, "")."""
+    from .robot import builtin_robots
+
+    name = sc.config.robot.name
+    entry = builtin_robots().get(name) if name is not None else None
+    return (None, "") if entry is None else (entry.rate, f"the registry's rate for {name} ({entry.rate_source})")
+
+
+def design_options(sc: Scenario):
+    """The :class:`~ctpdc.synthesis.DesignOptions` of a scenario: the config's [design], and for
+    an acceleration-law design of a built-in robot with no ``rate``, the registry's rate. A
+    torque-law design keeps the config's (continuous-time) options: the rate's LMI region is
+    not posed for the descriptor form."""
+    options = sc.config.design.options(e0=sc.e0)
+    if options.law == "acceleration" and options.rate is None:
+        rate, _ = registry_rate(sc)
+        if rate is not None:
+            options = dataclasses.replace(options, rate=rate)
+    return options
+
+
 def _desired_range(sc: Scenario):
     t = np.linspace(0.0, sc.config.simulate.t_final, 4001)
     qd, vd, _ = sc.trajectory.evaluate(t)
@@ -273,9 +306,10 @@ def _desired_range(sc: Scenario):
 
 
 def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, backend=None, samples=None,
-               log=None):
+               log=None, rate="design"):
     """Verify ``design`` on the scenario's true robot (:attr:`Scenario.true_robot`); returns the
-    Verification. ``log``: a :class:`~ctpdc.parallel.ProgressLog` for the stage line."""
+    Verification. ``log``: a :class:`~ctpdc.parallel.ProgressLog` for the stage line; ``rate``:
+    the held loop's control rate [Hz] ("design": the design's own, :func:`ctpdc.verify`)."""
     from .parallel import ProgressLog
     from .verification import verify
 
@@ -284,8 +318,9 @@ def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, bac
     n = int(samples or c.samples)
     with log.stage("verify"):
         v = verify(design, sc.true_robot, samples=n, seed=c.seed, adversarial=c.adversarial,
-                   n_jobs=n_jobs, backend=backend, progress=progress)
-        log.done(f"{n} states{' + adversarial search' if c.adversarial else ''}: holds {v.holds}")
+                   n_jobs=n_jobs, backend=backend, progress=progress, rate=rate)
+        at = "" if v.held is None else f", held loop at {v.held.rate:g} Hz: decay {v.held.decay:.4g} 1/s"
+        log.done(f"{n} states{' + adversarial search' if c.adversarial else ''}{at}: holds {v.holds}")
     return v
 
 
@@ -304,12 +339,9 @@ def classical_controller(robot):
 
 
 def closed_loop_speed(sc: Scenario, design, *, points: int = 41) -> float:
-    """Largest |λ| [1/s] of the true closed loop D(q)(A + B F) on the desired trajectory (ē = 0).
-
-    The certificate is for continuous time; a controller held for T seconds
-    (zero-order hold) only reproduces it when |λ|·T is well below 1. The PDC law
-    applies u as a torque, so light links (small eigenvalues of M) give fast modes.
-    """
+    """Largest |λ| [1/s] of the frozen true closed loop on the desired trajectory (ē = 0):
+    [[0, I], [X]] with X = M(q)⁻¹(F(θ) − [N1 N2]) (torque law) or F(θ) − M(q)⁻¹[N1 N2]
+    (acceleration law). |λ|·T of the fastest mode says how coarse a held period T is for it."""
     from .control import PDCComputedTorque
     from .factorization import factorize
 
@@ -319,23 +351,24 @@ def closed_loop_speed(sc: Scenario, design, *, points: int = 41) -> float:
     qd, vd, _ = sc.trajectory.evaluate(t)
     A = np.zeros((2 * n, 2 * n))
     A[:n, n:] = np.eye(n)
-    B = np.vstack([np.zeros((n, n)), np.eye(n)])
     worst = 0.0
     for q, v in zip(qd, vd):
         f = factorize(robot, q, v, q, v)
-        A[n:, :n], A[n:, n:] = -f.N1, -f.N2
         Minv = np.linalg.inv(robot.mass_matrix(q))
-        Acl = A + B @ ctrl.gain(q, v, q, v)
-        Acl[n:] = Minv @ Acl[n:]
-        worst = max(worst, float(np.abs(np.linalg.eigvals(Acl)).max()))
+        F = ctrl.gain(q, v, q, v)
+        N = np.hstack([f.N1, f.N2])
+        A[n:] = F - Minv @ N if ctrl.law.name == "acceleration" else Minv @ (F - N)
+        worst = max(worst, float(np.abs(np.linalg.eigvals(A)).max()))
     return worst
 
 
 @dataclass(frozen=True)
 class Comparison:
     """Classical vs proposed on one scenario: logs and metrics by controller name
-    ("classical", "proposed"), with the settings used (control rate [Hz], plant
-    step [s], simulated time [s], and the design's fastest closed-loop mode [1/s])."""
+    ("classical", "proposed"), with the settings used: control rate [Hz] and where it came
+    from (``rate_source``), the design's own rate [Hz] or None, plant step [s], simulated
+    time [s], the design's fastest closed-loop mode [1/s] on the trajectory and |λ|·T
+    (``hold_ratio``), and ``warnings`` (e.g. a design run slower than its rate)."""
 
     logs: dict
     metrics: dict
@@ -347,26 +380,48 @@ class Comparison:
     dt: float = 0.0
     t_final: float = 0.0
     fastest_mode: float = math.nan
+    rate_source: str = ""
+    design_rate: float | None = None
+    warnings: tuple = ()
+
+    @property
+    def hold_ratio(self) -> float:
+        """|λ|·T of the fastest closed-loop mode at the run's rate."""
+        return self.fastest_mode / self.control_rate if self.control_rate else math.nan
 
 
-#: With rate="auto", the control rate makes |λ|max · T at most this.
-HOLD_RATIO = 0.5
-#: With rate="auto", simulated time is cut so that a run has at most this many control steps.
-MAX_CONTROL_STEPS = 100_000
+def comparison_rate(sc: Scenario, design, rate=None) -> tuple[float, str]:
+    """(control rate [Hz], where it comes from) of a run: ``rate`` when given (e.g. ``--rate``),
+    else the design's own rate, else the config's [simulate] control_rate."""
+    if rate is not None:
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
+            raise InputError(f"run_comparison: rate must be a positive number [Hz] or None, got {rate!r}")
+        return float(rate), "given (--rate)"
+    own = getattr(design, "rate", None)
+    if own is not None:
+        return float(own), "the design's rate"
+    return float(sc.config.simulate.control_rate), "[simulate] control_rate (the design has no rate)"
 
 
 def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None = None,
-                   progress: bool = False, t_final: float | None = None, rate: str = "config") -> Comparison:
+                   progress: bool = False, t_final: float | None = None, rate=None,
+                   rate_source: str | None = None) -> Comparison:
     """Simulate classical CT and the PDC law on the scenario's plant (scaled by
-    ``mismatch``) tracking its trajectory; a run that diverges is kept as an error.
+    ``mismatch``) tracking its trajectory, both at the same control rate; a run that diverges
+    is kept as an error.
 
-    ``rate``: "config" uses the config's control rate; "auto" raises it (an integer
-    multiple) until |λ|max · T ≤ HOLD_RATIO for the design's fastest closed-loop mode
-    (:func:`closed_loop_speed`), shortening the run to MAX_CONTROL_STEPS steps if needed.
+    ``rate`` [Hz]: None runs at the design's rate, or without one at the config's
+    [simulate] control_rate (:func:`comparison_rate`); a number runs there (``rate_source``
+    says why, in words). The plant step is the config's dt, reduced to a whole fraction of the
+    control period when needed. A rate below the design's is run, with a warning in
+    :attr:`Comparison.warnings` (:class:`~ctpdc.simulation.SlowRateWarning`).
     """
+    import warnings as _warnings
+
     from .control import PDCComputedTorque
     from .errors import SimulationError
-    from .simulation import simulate, tracking_metrics
+    from .simulation import SlowRateWarning, simulate, tracking_metrics
+    from .simulation.simulator import rate_warning
 
     s = sc.config.simulate
     mismatch = s.mismatch if mismatch is None else mismatch
@@ -376,23 +431,23 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
     logs, metrics, errors = {}, {}, {}
     t0 = time.perf_counter()
     tf = float(t_final or s.t_final)
-    control_rate, dt = float(s.control_rate), float(s.dt)
-    fastest = math.nan
-    if rate == "auto":
-        fastest = closed_loop_speed(sc, design)
-        k = max(1, math.ceil(fastest / (HOLD_RATIO * control_rate)))
-        control_rate *= k
-        dt = min(dt, 1.0 / control_rate)
-        tf = min(tf, MAX_CONTROL_STEPS / control_rate)
-    elif rate != "config":
-        raise InputError(f"run_comparison: rate must be 'config' or 'auto', got {rate!r}")
+    control_rate, source = comparison_rate(sc, design, rate)
+    source = rate_source or source
+    Tc = 1.0 / control_rate
+    dt = Tc / max(1, math.ceil(Tc / float(s.dt) - 1e-9))  # a whole fraction of the period, <= the config's
+    fastest = closed_loop_speed(sc, design)
+    design_rate = getattr(design, "rate", None)
+    notes = [w for w in (rate_warning(design_rate, control_rate, "the PDC design"),) if w]
     sat = s.saturation
     if sat == "effort_limits":
         sat = "effort"
     for name, ctrl in ctrls.items():
         try:
-            log = simulate(plant, ctrl, sc.trajectory, t_final=tf, dt=dt, control_rate=control_rate,
-                           q0=sc.q0, v0=sc.v0, noise=noise, saturation=sat, seed=s.noise.seed, progress=progress)
+            with _warnings.catch_warnings():   # the slow-rate warning is in ``notes``, once
+                _warnings.simplefilter("ignore", SlowRateWarning)
+                log = simulate(plant, ctrl, sc.trajectory, t_final=tf, dt=dt, control_rate=control_rate,
+                               q0=sc.q0, v0=sc.v0, noise=noise, saturation=sat, seed=s.noise.seed,
+                               progress=progress)
         except SimulationError as exc:
             errors[name] = str(exc)
             continue
@@ -400,4 +455,4 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
         metrics[name] = tracking_metrics(log, noise_start=getattr(noise, "start", None),
                                          tail_start=min(5.0, 0.5 * tf))
     return Comparison(logs, metrics, errors, "none" if noise is None else type(noise).__name__, mismatch,
-                      time.perf_counter() - t0, control_rate, dt, tf, fastest)
+                      time.perf_counter() - t0, control_rate, dt, tf, fastest, source, design_rate, tuple(notes))

@@ -1,12 +1,10 @@
-"""The scenario layer: sampled-data rate choice, and the CLI keeping a certified design."""
-
-import math
+"""The scenario layer: the run's control rate, and the CLI keeping a certified design."""
 
 import numpy as np
 
 import ctpdc
 from ctpdc.cli import main
-from ctpdc.scenario import HOLD_RATIO, closed_loop_speed, load_scenario, run_comparison
+from ctpdc.scenario import closed_loop_speed, load_scenario, run_comparison
 
 FAST = {"bounds.samples": 4096, "bounds.validate": 4096, "verify.samples": 1000}
 
@@ -17,7 +15,7 @@ def _rr_design():
     return sc, ctpdc.design(sc.robot, domain=sc.domain, bounds=bounds, alpha=0.5, mu=200.0, e0=sc.e0)
 
 
-def test_closed_loop_speed_and_auto_rate():
+def test_closed_loop_speed_and_the_runs_rate():
     sc, d = _rr_design()
     fastest = closed_loop_speed(sc, d, points=11)
     # independent recomputation at one trajectory point
@@ -30,11 +28,16 @@ def test_closed_loop_speed_and_auto_rate():
     D = np.block([[np.eye(n), np.zeros((n, n))], [np.zeros((n, n)), np.linalg.inv(r.mass_matrix(qd))]])
     lam0 = np.abs(np.linalg.eigvals(D @ (A + B @ F))).max()
     assert fastest >= lam0 * (1 - 1e-9)
-    cmp = run_comparison(sc, d, rate="auto", t_final=0.5)
-    assert fastest / cmp.control_rate <= HOLD_RATIO + 1e-12
-    k = cmp.control_rate / sc.config.simulate.control_rate
-    assert k == math.floor(k) and cmp.dt <= 1 / cmp.control_rate + 1e-15
+    # no silent raise: a continuous-time design runs at the config's rate, a given rate wins
+    cmp = run_comparison(sc, d, t_final=0.5)
+    assert cmp.control_rate == sc.config.simulate.control_rate and "[simulate] control_rate" in cmp.rate_source
+    assert cmp.hold_ratio == cmp.fastest_mode / cmp.control_rate and not cmp.warnings
+    k = (1 / cmp.control_rate) / cmp.dt
+    assert abs(k - round(k)) < 1e-9 and cmp.dt <= sc.config.simulate.dt + 1e-15
     assert set(cmp.metrics) == {"classical", "proposed"} and not cmp.errors
+    cmp = run_comparison(sc, d, t_final=0.2, rate=4000.0)
+    assert cmp.control_rate == 4000.0 and cmp.rate_source == "given (--rate)"
+    assert all(log.control_rate == 4000.0 for log in cmp.logs.values())
 
 
 def test_failed_design_never_replaces_a_certified_one(tmp_path, capsys):

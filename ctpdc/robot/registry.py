@@ -21,10 +21,12 @@ else:  # pragma: no cover
 
 from ..errors import InputError, UnknownRobotError
 
-__all__ = ["RobotEntry", "builtin_robots", "left_out", "get_entry", "example_robot_data_dir"]
+__all__ = ["RobotEntry", "builtin_robots", "left_out", "get_entry", "example_robot_data_dir", "DEFAULT_RATE"]
 
 _ENTRY_KEYS = {"source", "urdf", "description", "lock", "velocity", "position", "allow", "notes",
-               "armature", "damping", "coulomb_friction"}
+               "armature", "damping", "coulomb_friction", "rate", "rate_source"}
+#: The control rate [Hz] of a built-in robot whose registry entry gives none.
+DEFAULT_RATE = 1000.0
 _DRIVE_KEYS = ("armature", "damping", "coulomb_friction")
 
 
@@ -35,15 +37,21 @@ def data_dir(package: str, folder: str) -> Path:
     ``ctpdc/`` shadows the installed package, it is the repository's top-level
     ``folder`` (robots/, configs/).
     """
+    root = Path(__file__).resolve().parents[2]
+    if (root / "pyproject.toml").is_file() and (root / folder).is_dir():  # this ctpdc's own checkout
+        return root / folder  # (an editable install of another checkout maps ctpdc.robots there)
     try:
         return Path(str(importlib.resources.files(package)))
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parents[2] / folder
+        return root / folder
 
 
 @dataclass(frozen=True)
 class RobotEntry:
-    """One built-in robot: where its URDF is and the options it loads with."""
+    """One built-in robot: where its URDF is, the options it loads with, and ``rate`` [Hz], the rate
+    of its control interface (``rate_source`` says where that figure comes from): the default
+    control rate of an acceleration-law design of it and of its runs (1 kHz unless the registry
+    says otherwise)."""
 
     name: str
     source: str
@@ -57,6 +65,8 @@ class RobotEntry:
     armature: float | tuple | None = None          # [kg·m² or kg], see ctpdc.robot.drives
     damping: float | tuple | None = None           # [N·m·s/rad or N·s/m]
     coulomb_friction: float | tuple | None = None  # [N·m or N]
+    rate: float = DEFAULT_RATE                     # [Hz] the rate of the robot's control interface
+    rate_source: str = "ctpdc's default (no interface rate recorded)"
 
     @property
     def path(self) -> Path:
@@ -106,6 +116,8 @@ def builtin_robots() -> dict[str, RobotEntry]:
             position=tuple(tuple(p) for p in raw["position"]) if "position" in raw else None,
             allow=tuple(raw.get("allow", ())),
             notes=raw.get("notes", ""),
+            rate=float(raw.get("rate", DEFAULT_RATE)),
+            rate_source=raw.get("rate_source", "ctpdc's default (no interface rate recorded)"),
             **{k: tuple(raw[k]) if isinstance(raw[k], list) else raw[k] for k in _DRIVE_KEYS if k in raw},
         )
     return out

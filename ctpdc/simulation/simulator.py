@@ -8,6 +8,11 @@ constant in between (zero-order hold). 1/control_rate must be a whole multiple o
 Model mismatch: pass a plant that differs from the controller's robot, e.g.
 ``robot.with_inertia_scale(1.2)``.
 
+A controller that states the control rate it was designed for (``controller.rate`` [Hz], e.g. a
+:class:`~ctpdc.control.PDCComputedTorque` of a design made with ``rate=``) and is run slower
+gets a :class:`SlowRateWarning` (a warning, and the message in ``SimulationLog.warnings``):
+the design's certificate at its rate does not cover the slower loop.
+
 The log holds one row per control instant t_k = k / control_rate, k = 0..K−1:
 the true state at t_k, the references, the measured state, the torque applied on
 [t_k, t_{k+1}), u, θ (and vertex weights), V(ē) = ēᵀPē of the true error when the
@@ -20,6 +25,7 @@ import math
 import numbers
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,10 +33,23 @@ import pinocchio as pin
 
 from ..errors import InputError, SimulationError
 
-__all__ = ["SimulationLog", "simulate"]
+__all__ = ["SimulationLog", "simulate", "SlowRateWarning", "rate_warning"]
 
 #: A run stops with SimulationError when ‖[q; v]‖₂ exceeds this (or is not finite).
 DIVERGENCE_BOUND = 1e4
+
+
+class SlowRateWarning(UserWarning):
+    """A controller run slower than the control rate its design was made for."""
+
+
+def rate_warning(design_rate, control_rate: float, what: str = "the controller") -> str | None:
+    """The warning text when ``control_rate`` [Hz] is below ``design_rate`` [Hz] (None: no rate), else None."""
+    if design_rate is None or not control_rate < float(design_rate) * (1.0 - 1e-9):
+        return None
+    return (f"{what} runs at {control_rate:g} Hz, slower than the {float(design_rate):g} Hz its design was made "
+            f"for: the certificate at that rate (|λ|·T, the held loop) does not cover this run; run it at "
+            f"{float(design_rate):g} Hz or make a design for {control_rate:g} Hz (rate = {control_rate:g})")
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,7 +62,8 @@ class SimulationLog:
     u (K, n); theta (K, p) or None; weights (K, 2^p) or None (vertex designs with
     2^p ≤ 1024); V (K,) or None; out_of_domain (K,) bool.
     completed: False if the run was stopped (``message`` says why);
-    wall_time [s]: time spent in the loop.
+    wall_time [s]: time spent in the loop; warnings: messages about the run (e.g. a
+    :class:`SlowRateWarning`'s).
     """
 
     t: np.ndarray
@@ -69,6 +89,7 @@ class SimulationLog:
     completed: bool
     message: str
     wall_time: float
+    warnings: tuple = ()
 
     @property
     def e(self) -> np.ndarray:
@@ -142,6 +163,9 @@ def simulate(robot_plant, controller, trajectory, *, t_final: float, dt: float =
     for val, what in ((t_final, "t_final"), (dt, "dt"), (control_rate, "control_rate")):
         if isinstance(val, bool) or not (isinstance(val, numbers.Real) and math.isfinite(val) and val > 0):
             raise InputError(f"simulate: {what} must be a positive number, got {val!r}")
+    slow = rate_warning(getattr(controller, "rate", None), float(control_rate), str(controller.name))
+    if slow is not None:
+        warnings.warn(slow, SlowRateWarning, stacklevel=2)
     Tc = 1.0 / control_rate
     sub = int(round(Tc / dt))
     if sub < 1 or abs(sub * dt - Tc) > 1e-9 * Tc:
@@ -300,7 +324,7 @@ def simulate(robot_plant, controller, trajectory, *, t_final: float, dt: float =
         theta=None if TH is None else TH[sl], weights=None if W is None else W[sl], V=Vlyap,
         out_of_domain=OOD[sl], controller=str(controller.name), control_rate=float(control_rate),
         dt=float(h), noise="none" if noise is None else noise.describe(), plant=repr(robot_plant),
-        completed=completed, message=message, wall_time=wall)
+        completed=completed, message=message, wall_time=wall, warnings=() if slow is None else (slow,))
     if not completed:
         raise SimulationError(f"simulation stopped: {message}", log)
     return log

@@ -45,6 +45,7 @@ The stage, module by module:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -58,9 +59,10 @@ from ..scheduling import controller_spec
 from .adversarial import EVALUATIONS_PER_DIMENSION, SearchTask, local_search, starts
 from .loop import ClosedLoops
 from .plan import BATCH, CHUNK, KEEP, combine, sample_task, tasks
-from .report import AdversarialSearch, ConditionCheck, State, StateValues, Verification
+from .report import AdversarialSearch, ConditionCheck, HeldCheck, State, StateValues, Verification
 
-__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "State", "StateValues", "verify", "evaluate",
+__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "HeldCheck", "State", "StateValues", "verify",
+           "evaluate", "held_rate",
            "choose_nodes", "CHUNK", "BATCH", "KEEP", "ADVERSARIAL_STARTS"]
 
 #: Starts of the adversarial search.
@@ -91,8 +93,27 @@ def _factors(loops: ClosedLoops, robot, arrs, nodes: int | None) -> Factors:
     return Factors(np.stack([fb.N1, fb.N2], axis=1), np.stack([robot.mass_matrix(x) for x in arrs[0]]))
 
 
+#: Evaluations of the held loop's adversarial search, per dimension of Ω (4n): one start.
+HELD_EVALUATIONS_PER_DIMENSION = 20
+
+
+def held_rate(design, rate="design") -> float | None:
+    """The rate [Hz] verify checks the held loop at: the design's own (``rate="design"``, None for
+    a continuous-time design), none (``rate=None``), or a positive number."""
+    if isinstance(rate, str) and rate == "design":
+        r = getattr(design, "rate", None)
+        return None if r is None else float(r)
+    if rate is None:
+        return None
+    if isinstance(rate, bool) or not isinstance(rate, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(float(rate)) or rate <= 0:
+        raise InputError(f"verify: rate must be a positive number [Hz], 'design' or None, got {rate!r}")
+    return float(rate)
+
+
 def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial: bool = True,
-           n_jobs: int | None = None, backend: str | None = None, progress: bool = False) -> Verification:
+           n_jobs: int | None = None, backend: str | None = None, progress: bool = False,
+           rate="design") -> Verification:
     """Check a design on the true closed loop d/dt ē = D(q)(A + B F) ē (module docstring).
 
     Parameters
@@ -105,9 +126,12 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
     n_jobs, backend : parallel execution (:func:`ctpdc.parallel.parallel_map`); results
         do not depend on them
     progress : show a progress bar on a terminal
+    rate : the control rate [Hz] of the held-loop check (:mod:`.held`): "design" (default) the
+        design's own rate (none for a continuous-time design), None no held check, or a number
 
     Returns a :class:`Verification`; ``worst_eigenvalue`` and ``violation_fraction``
-    refer to the claimed condition V̇ ≤ −2·design.alpha·V on the true loop.
+    refer to the claimed condition V̇ ≤ −2·design.alpha·V on the true loop; ``held`` to the
+    held loop at the rate, and ``holds`` requires both.
     """
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
         raise InputError(f"verify: samples must be a positive integer, got {samples!r}")
@@ -118,7 +142,7 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
     samples, seed = int(samples), int(seed)
     t0 = time.perf_counter()
     spec = controller_spec(design, robot, caller="verify")
-    loops = ClosedLoops(spec)
+    loops = ClosedLoops(spec, held_rate(design, rate))
     nodes, node_error = choose_nodes(robot, spec.domain, seed=seed)
     ref = robot.options
     workers = cpu_count() if n_jobs in (None, -1) else int(n_jobs) if isinstance(n_jobs, int) else 1
@@ -127,7 +151,8 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
                                      backend=backend, progress=progress, description="verify: sampling")
              for p in r]
     t_sampling = time.perf_counter() - t1
-    s = combine(parts, loops.alpha, samples)
+    s = combine(parts, loops.alpha, samples, loops.control_rate)
+    held = s.held
 
     adv = None
     if adversarial:
@@ -141,8 +166,15 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
         ev = loops.values(_factors(loops, robot, [a[None] for a in st.arrays()], None))  # adaptive rule
         adv = AdversarialSearch(len(todo), sum(r.evaluations for r in found), float(ev.true_decay[0]), st,
                                 s.true_decay.worst, bool(ev.inside[0]))
+        if held is not None:  # one start, the sampled worst ratio; re-evaluated with the adaptive rule
+            task = SearchTask(loops, ref, nodes, held.worst_state.row(), HELD_EVALUATIONS_PER_DIMENSION * 4 * spec.n,
+                              "held")
+            hs = State.of_row(local_search(task).state)
+            rho = float(loops.held(_factors(loops, robot, [a[None] for a in hs.arrays()], None))[0])
+            held = dataclasses.replace(held, searched_ratio=rho, searched_state=hs)
     total = time.perf_counter() - t0
     return Verification(loops.alpha, s.true_decay, s.true_plain, s.model_decay, s.model_plain, s.true_rate,
                         s.model_rate, s.theta_outside, s.theta_excess, s.mass_outside, adv, samples, seed, nodes,
                         node_error, total, t_sampling, samples / t_sampling if t_sampling > 0 else math.inf,
-                        n_jobs, backend, spec.inertia, str(getattr(design, "formulation", "")), spec.gain_kind)
+                        n_jobs, backend, spec.inertia, str(getattr(design, "formulation", "")), spec.gain_kind,
+                        held)

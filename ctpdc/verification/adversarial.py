@@ -78,14 +78,16 @@ def starts(first: np.ndarray, mu: np.ndarray, states: np.ndarray, count: int) ->
 @dataclass(frozen=True)
 class SearchTask:
     """One local search (picklable): from the state row ``start`` (4n,), at most about
-    ``budget`` λ evaluations on ``loops`` with the fixed ``nodes``-point rule; ``robot`` a
-    Robot or its LoadOptions."""
+    ``budget`` evaluations on ``loops`` with the fixed ``nodes``-point rule; ``robot`` a
+    Robot or its LoadOptions; ``objective`` 'claimed' (λ_max(H + 2αP), the continuous-time
+    condition) or 'held' (ln ρ / 2T of the held loop at the loops' rate, :meth:`ClosedLoops.held_decay`)."""
 
     loops: ClosedLoops
     robot: object
     nodes: int
     start: np.ndarray
     budget: int
+    objective: str = "claimed"
 
 
 class Found(NamedTuple):
@@ -97,18 +99,19 @@ class Found(NamedTuple):
 
 
 def local_search(task: SearchTask) -> Found:
-    """Maximize the claimed λ from ``task.start`` (module docstring)."""
+    """Maximize the task's objective from ``task.start`` (module docstring)."""
     from scipy.optimize import minimize
     loops, nodes = task.loops, task.nodes
     robot = worker_robot(task.robot)
     box = UnitBox(loops.spec.domain)
     dim = 4 * loops.n
     count = [0]
+    value = loops.held_decay if task.objective == "held" else loops.claimed
 
     def lam(U):
         count[0] += len(U)
         st = [np.stack(a) for a in zip(*(box.state(u) for u in U))]
-        return loops.claimed(loops.factors(robot, *st, nodes))
+        return value(loops.factors(robot, *st, nodes))
 
     def f_grad(u):
         u = np.clip(u, 0.0, 1.0)

@@ -3,14 +3,20 @@
 With u = F(θ) ē (e = q_d − q, ē = [e; ė]) the error system is d/dt ē = [[0, I], [X]] ē with
 lower block (shared/DESIGN.md §5, §7)
 
-    true loop:   X = M(q)⁻¹ (B F(θ) − [N1 N2])       (B F = F: B = [[0], [I]])
-    model loop:  X_m = A_low(θ) + F(θ)               (inertia "ignore": D = I, the paper's)
+    true loop, torque law:        X = M(q)⁻¹ (B F(θ) − [N1 N2])       (B F = F: B = [[0], [I]])
+    true loop, acceleration law:  X = F(θ) − M(q)⁻¹[N1 N2]            (inertia "scheduled")
+    model loop:  X_m = A_low(θ) + F(θ)               (inertia "ignore": D = I, the paper's; and
+                                                      "scheduled", where it is the true loop
+                                                      while θ = θ(M⁻¹N) is in the box)
                  X_m = M̃⁻¹ (A_low(θ) + F(θ))         (inertia "descriptor")
 
 with N1, N2 the exact factorization at q̄ = (q, v, q_d, v_d), A_low(θ) the lower block of the
 model's A(θ) and M̃ the mass model's M(q): the polytope's reconstruction M_c + Σ φ_l H_l, or
 for the norm-bounded ball (whose set contains M(q) wherever ‖M0^{-1/2}(M − M0)M0^{-1/2}‖₂ ≤ δ)
-the real M. θ, its box and F(θ) are the design's :class:`~ctpdc.scheduling.Scheduler`.
+the real M. θ, its box and F(θ) are the design's :class:`~ctpdc.scheduling.Scheduler`; for the
+acceleration law θ is read from the rows of M(q)⁻¹[N1 N2] (the model's ``feeds`` 'MinvN').
+With a control rate, :meth:`ClosedLoops.held` gives the held loop's contraction per period
+(:mod:`.held`).
 
 This module owns :class:`ClosedLoops`: the lower blocks (:meth:`~ClosedLoops.blocks`), the
 exactness shortcut (where the model's loop is the true one, one block serves both:
@@ -30,6 +36,7 @@ from ..dynamics import Factors, dynamics_of
 from ..embedding.convex import ConvexModel
 from ..embedding.mass import MassBall
 from ..scheduling import ControllerSpec
+from .held import contraction, held_maps
 from .report import StateValues
 from .workspace import FRESH, Workspace
 
@@ -172,11 +179,16 @@ class ClosedLoops:
     for batches of states. Picklable (sent to verify's workers).
 
     Attributes: spec, n, P (2n, 2n), alpha [1/s], L (P = L Lᵀ), Linv = L⁻¹, C0, block
-    (:class:`ModelBlock`), mass (:class:`ModelMass` or None).
+    (:class:`ModelBlock`), mass (:class:`ModelMass` or None), law ('torque' | 'acceleration':
+    'acceleration' for inertia 'scheduled'), control_rate [Hz] of the held-loop check or None, period
+    T = 1/rate [s] or None.
     """
 
-    def __init__(self, spec: ControllerSpec):
+    def __init__(self, spec: ControllerSpec, rate: float | None = None):
         n = spec.n
+        self.law = "acceleration" if spec.inertia == "scheduled" else "torque"
+        self.control_rate = None if rate is None else float(rate)
+        self.period = None if rate is None else 1.0 / float(rate)
         self.spec, self.n, self.P, self.alpha = spec, n, spec.P, float(spec.alpha)
         self.L = np.linalg.cholesky(self.P)
         self.Lt = self.L.T.copy()
@@ -201,11 +213,22 @@ class ClosedLoops:
         """The lower blocks X (B, n, 2n) of the true loop and (with ``model``) of the model's."""
         n, M = self.n, f.M
         B = len(M)
-        NN = f.rows
         sched = self.spec.scheduler
+        if self.law == "acceleration":  # θ from M⁻¹[N1 N2]; X = F(θ) − M⁻¹[N1 N2]
+            G = self.inverse_mass_rows(f, work)
+            NN = work.empty("NNG", (B, 2 * n * n))
+            NN[:, :n * n] = G[:, :, :n].reshape(B, -1)
+            NN[:, n * n:] = G[:, :, n:].reshape(B, -1)
+        else:
+            NN = f.rows
         theta, excess = sched.scheduled(NN, theta=work.empty("theta", (B, sched.p)), excess=work.empty("excess", (B,)))
         BF = sched.gains(theta, out=work.empty("BF", (B, n * 2 * n)))
-        X = solve(M, BF, f.N1, f.N2, out=work.empty("X", BF.shape))
+        if self.law == "acceleration":
+            X = np.subtract(BF.reshape(B, n, 2 * n), G, out=work.empty("X", (B, n, 2 * n)))
+            if model and self.block.exact(NN, work):
+                return Loops(X, X, Scheduled(theta, excess, None))  # the model's loop is the true loop
+        else:
+            X = solve(M, BF, f.N1, f.N2, out=work.empty("X", BF.shape))
         if not model:
             return Loops(X, None, Scheduled(theta, excess, None))
         Mm, mass_inside = M, None  # the design's model of M(q)
@@ -218,6 +241,38 @@ class ClosedLoops:
         if self.descriptor:
             Km = solve(Mm, Km)
         return Loops(X, Km, Scheduled(theta, excess, mass_inside))
+
+    def inverse_mass_rows(self, f: Factors, work: Workspace = FRESH) -> np.ndarray:
+        """G = M(q)⁻¹[N1 N2] (B, n, 2n) (N2 with damping): A_o's lower block is −G."""
+        B, n = len(f.M), self.n
+        K = work.empty("NK", (B, n, 2 * n))
+        K[:, :, :n] = f.N1
+        K[:, :, n:] = f.N2
+        return solve(f.M, K, out=work.empty("G", (B, n, 2 * n)))
+
+    def held(self, f: Factors, work: Workspace = FRESH) -> np.ndarray:
+        """ρ (B,): V(ē_{k+1}) ≤ ρ V(ē_k) over one held period T = 1/rate with the plant frozen at
+        each state (:mod:`.held`): u = F(θ) ē_k held, B_u = [0; I] (acceleration law) or
+        [0; M(q)⁻¹] (torque law). Requires a rate."""
+        if self.period is None:
+            raise ValueError("ClosedLoops.held: no rate given")
+        B, n = len(f.M), self.n
+        G = self.inverse_mass_rows(f, work)
+        sched = self.spec.scheduler
+        if self.law == "acceleration":
+            NN = np.concatenate([G[:, :, :n].reshape(B, -1), G[:, :, n:].reshape(B, -1)], axis=1)
+            Minv = None
+        else:
+            NN = f.rows
+            Minv = solve(f.M, np.broadcast_to(np.eye(n), (B, n, n)).copy())
+        theta, _ = sched.scheduled(NN)
+        F = sched.gains(theta).reshape(B, n, 2 * n)
+        return contraction(held_maps(G, F, self.period, Minv), self.L)
+
+    def held_decay(self, f: Factors) -> np.ndarray:
+        """−α_T (B,) = ln(ρ) / (2T) [1/s]: the held loop's certified decay rate with its sign
+        flipped (the quantity the adversarial search maximizes)."""
+        return np.log(self.held(f)) / (2.0 * self.period)
 
     def matrices(self, f: Factors, model: bool = True) -> Loops:
         """H = He(P D (A + B F)) (B, 2n, 2n) of the true loop and (with ``model``) the model's."""

@@ -25,11 +25,11 @@ import numpy as np
 from ..parallel import worker_robot
 from .loop import ClosedLoops
 from .proofs import extremes
-from .report import ConditionCheck, State
+from .report import ConditionCheck, HeldCheck, State
 from .workspace import Workspace
 
 __all__ = ["CHUNK", "BATCH", "KEEP", "Chunk", "chunks", "SampleTask", "tasks", "sample_task", "check_batch",
-           "Extreme", "BatchPart", "Sampled", "combine"]
+           "Extreme", "BatchPart", "HeldPart", "held_part", "Sampled", "combine"]
 
 #: States per chunk: the unit of work and of seeding (never depends on n_jobs).
 CHUNK = 2000
@@ -109,6 +109,7 @@ class BatchPart(NamedTuple):
     top_mu (KEEP,), top_states (KEEP, 4n) : the true loop's largest μ and their states
     outside : states with θ outside the box; excess : largest excursion (≥ 0, × span)
     mass_outside : states with M(q) outside the mass model, or None
+    held : the held loop at the run's rate (:class:`HeldPart`), or None without a rate
     """
 
     true_decay: Extreme
@@ -122,6 +123,26 @@ class BatchPart(NamedTuple):
     outside: int
     excess: float
     mass_outside: int | None
+    held: "HeldPart | None" = None
+
+
+class HeldPart(NamedTuple):
+    """The held loop over a batch: the largest ρ and its state x (4n,), the states with
+    ρ > e^{−2αT} (``violations``) and with ρ ≥ 1 (``diverging``)."""
+
+    ratio: float
+    state: np.ndarray
+    violations: int
+    diverging: int
+
+
+def held_part(loops: ClosedLoops, f, X: np.ndarray, work: Workspace) -> HeldPart:
+    """The :class:`HeldPart` of a batch (factors ``f``, state rows X (B, 4n))."""
+    rho = loops.held(f, work)
+    i = int(np.argmax(rho))
+    limit = np.exp(-2.0 * loops.alpha * loops.period)
+    return HeldPart(float(rho[i]), X[i].copy(), int(np.count_nonzero(~(rho <= limit))),
+                    int(np.count_nonzero(~(rho < 1.0))))
 
 
 def check_batch(loops: ClosedLoops, robot, nodes: int, Q, V, Qd, Vd, work: Workspace) -> BatchPart:
@@ -137,7 +158,8 @@ def check_batch(loops: ClosedLoops, robot, nodes: int, Q, V, Qd, Vd, work: Works
                        for w in (true.decay, true.plain, model.decay, model.plain)),
                      float(-0.5 * true.mu[0]), float(-0.5 * model.mu[0]), true.mu, X[true.top],
                      int(np.count_nonzero(~(excess <= 0.0))), float(np.maximum(excess.max(initial=-np.inf), 0.0)),
-                     None if inside is None else int(np.count_nonzero(~inside)))
+                     None if inside is None else int(np.count_nonzero(~inside)),
+                     None if loops.period is None else held_part(loops, f, X, work))
 
 
 class Sampled(NamedTuple):
@@ -156,10 +178,12 @@ class Sampled(NamedTuple):
     mass_outside: int | None
     top_mu: np.ndarray
     top_states: np.ndarray
+    held: HeldCheck | None = None
 
 
-def combine(parts: list[BatchPart], alpha: float, samples: int) -> Sampled:
-    """Reduce the parts of a run, in task order (the first of equal maxima wins)."""
+def combine(parts: list[BatchPart], alpha: float, samples: int, rate: float | None = None) -> Sampled:
+    """Reduce the parts of a run, in task order (the first of equal maxima wins); ``rate`` [Hz]:
+    the held loop's, when the parts have it."""
     def check(field, system, a):
         worst = max((getattr(p, field) for p in parts), key=lambda e: e.value)
         return ConditionCheck(system, a, worst.value, State.of_row(worst.state),
@@ -170,4 +194,13 @@ def combine(parts: list[BatchPart], alpha: float, samples: int) -> Sampled:
                    min(p.true_rate for p in parts), min(p.model_rate for p in parts),
                    sum(p.outside for p in parts), max(p.excess for p in parts),
                    None if parts[0].mass_outside is None else sum(p.mass_outside for p in parts),
-                   np.concatenate([p.top_mu for p in parts]), np.concatenate([p.top_states for p in parts]))
+                   np.concatenate([p.top_mu for p in parts]), np.concatenate([p.top_states for p in parts]),
+                   _held(parts, alpha, samples, rate))
+
+
+def _held(parts, alpha, samples, rate) -> HeldCheck | None:
+    if rate is None or parts[0].held is None:
+        return None
+    worst = max((p.held for p in parts), key=lambda h: h.ratio)
+    return HeldCheck(float(rate), alpha, worst.ratio, State.of_row(worst.state),
+                     sum(p.held.violations for p in parts), sum(p.held.diverging for p in parts), samples)

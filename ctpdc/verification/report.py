@@ -3,6 +3,7 @@
 
 This module owns :class:`State` (a point q̄ of Ω), :class:`ConditionCheck` (one condition
 λ_max(He(P D (A + B F)) + 2αP) over the samples, on one loop), :class:`AdversarialSearch`,
+:class:`HeldCheck` (the held loop at a control rate, :mod:`.held`),
 :class:`Verification` (the whole record, its summary and its exact JSON round trip) and
 :class:`StateValues` (per-state values). Frozen; no computation beyond derived fields.
 """
@@ -16,7 +17,7 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["State", "ConditionCheck", "AdversarialSearch", "Verification", "StateValues"]
+__all__ = ["State", "ConditionCheck", "AdversarialSearch", "HeldCheck", "Verification", "StateValues"]
 
 @dataclass(frozen=True)
 class State:
@@ -117,6 +118,89 @@ class AdversarialSearch:
 
 
 @dataclass(frozen=True)
+class HeldCheck:
+    """The held loop at a control rate (:mod:`ctpdc.verification.held`): u held over each period
+    T = 1/rate, the plant frozen at the state over one period, V(ē_{k+1}) ≤ ρ V(ē_k).
+
+    rate : the rate checked [Hz]; alpha : the claimed decay rate [1/s]
+    worst_ratio : the largest ρ over the sampled states; worst_state : where
+    violations : sampled states with ρ > e^{−2αT} (the claimed rate fails there at this rate)
+    diverging : sampled states with ρ ≥ 1 (V does not contract over a period)
+    samples : states checked
+    searched_ratio, searched_state : the largest ρ the adversarial search found from the
+        sampled worst (None when not run)
+    """
+
+    rate: float
+    alpha: float
+    worst_ratio: float
+    worst_state: State
+    violations: int
+    diverging: int
+    samples: int
+    searched_ratio: float | None = None
+    searched_state: State | None = None
+
+    @property
+    def period(self) -> float:
+        """T = 1/rate [s]."""
+        return 1.0 / self.rate
+
+    @property
+    def ratio(self) -> float:
+        """The largest ρ, samples and search."""
+        return self.worst_ratio if self.searched_ratio is None else max(self.worst_ratio, self.searched_ratio)
+
+    @property
+    def state(self) -> State:
+        """Where :attr:`ratio` occurs."""
+        if self.searched_ratio is not None and self.searched_ratio > self.worst_ratio:
+            return self.searched_state
+        return self.worst_state
+
+    @property
+    def decay(self) -> float:
+        """α_T = −ln(ρ) / (2T) [1/s] for the largest ρ: the held loop's certified decay rate
+        (V(ē_{k+1}) ≤ e^{−2 α_T T} V(ē_k) at every checked state)."""
+        return -math.log(self.ratio) / (2.0 * self.period) if self.ratio > 0 else math.inf
+
+    @property
+    def converges(self) -> bool:
+        """α_T > 0: V contracts over every checked period (the held loop converges there)."""
+        return self.ratio < 1.0 and self.diverging == 0
+
+    @property
+    def holds(self) -> bool:
+        """α_T ≥ α: the claimed decay rate holds for the held loop at this rate."""
+        return self.decay >= self.alpha and self.violations == 0
+
+    def to_dict(self) -> dict:
+        return {"rate": self.rate, "alpha": self.alpha, "worst_ratio": self.worst_ratio,
+                "worst_state": self.worst_state.to_dict(), "violations": self.violations,
+                "diverging": self.diverging, "samples": self.samples, "searched_ratio": self.searched_ratio,
+                "searched_state": None if self.searched_state is None else self.searched_state.to_dict(),
+                "decay": self.decay, "converges": self.converges, "holds": self.holds}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HeldCheck":
+        ss = d.get("searched_state")
+        sr = d.get("searched_ratio")
+        return cls(float(d["rate"]), float(d["alpha"]), float(d["worst_ratio"]), State.from_dict(d["worst_state"]),
+                   int(d["violations"]), int(d["diverging"]), int(d["samples"]),
+                   None if sr is None else float(sr), None if ss is None else State.from_dict(ss))
+
+    def summary(self) -> str:
+        """Two lines for people."""
+        verdict = "HOLDS" if self.holds else ("converges, below the claimed rate" if self.converges else "FAILS")
+        return (f"held loop at {self.rate:g} Hz (u held over T = {1e3 * self.period:.4g} ms, plant frozen over a "
+                f"period): {verdict}\n  certified held decay α_T = {self.decay:+.4g} 1/s (claimed α = "
+                f"{self.alpha:g}); worst V ratio per period {self.ratio:.6g} (e^(-2αT) = "
+                f"{math.exp(-2 * self.alpha * self.period):.6g}); {self.violations} / {self.samples} states "
+                f"below α, {self.diverging} not contracting"
+                + ("" if self.searched_ratio is None else f"; search worst ratio {self.searched_ratio:.6g}"))
+
+
+@dataclass(frozen=True)
 class Verification:
     """Result of :func:`verify`.
 
@@ -139,6 +223,7 @@ class Verification:
     throughput : sampled states per second of the sampling stage
     n_jobs, backend : as requested
     inertia, formulation, gain_kind : copied from the design
+    held : the held loop at ``rate`` (:class:`HeldCheck`), None when no rate was checked
     """
 
     alpha: float
@@ -164,6 +249,12 @@ class Verification:
     inertia: str
     formulation: str
     gain_kind: str
+    held: HeldCheck | None = None
+
+    @property
+    def rate(self) -> float | None:
+        """The control rate [Hz] the held loop was checked at, or None (continuous time only)."""
+        return None if self.held is None else self.held.rate
 
     @property
     def worst_eigenvalue(self) -> float:
@@ -187,8 +278,10 @@ class Verification:
 
     @property
     def holds(self) -> bool:
-        """True when no sampled or searched state violates the claimed condition."""
-        return self.worst_eigenvalue <= 0.0 and self.true_decay.violations == 0
+        """True when no sampled or searched state violates the claimed condition, and, when a
+        rate was checked, the held loop keeps the claimed rate there (:attr:`HeldCheck.holds`)."""
+        continuous = self.worst_eigenvalue <= 0.0 and self.true_decay.violations == 0
+        return continuous and (self.held is None or self.held.holds)
 
     def to_dict(self) -> dict:
         """JSON-ready dict (plain floats, ints, strings, lists)."""
@@ -203,7 +296,8 @@ class Verification:
                 "samples": self.samples, "seed": self.seed, "nodes": self.nodes,
                 "node_error": self.node_error, "time": self.time, "sampling_time": self.sampling_time,
                 "throughput": self.throughput, "n_jobs": self.n_jobs, "backend": self.backend,
-                "inertia": self.inertia, "formulation": self.formulation, "gain_kind": self.gain_kind}
+                "inertia": self.inertia, "formulation": self.formulation, "gain_kind": self.gain_kind,
+                "rate": self.rate, "held": None if self.held is None else self.held.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Verification":
@@ -220,7 +314,7 @@ class Verification:
                        int(d["samples"]), int(d["seed"]), int(d["nodes"]), float(d["node_error"]),
                        float(d["time"]), float(d["sampling_time"]), float(d["throughput"]),
                        d["n_jobs"], d["backend"], str(d["inertia"]), str(d["formulation"]),
-                       str(d["gain_kind"]))
+                       str(d["gain_kind"]), None if d.get("held") is None else HeldCheck.from_dict(d["held"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"verification record: missing or malformed field ({exc}); "
                              "re-run `ctpdc verify` to regenerate it") from exc
@@ -236,8 +330,9 @@ class Verification:
             return f"q = {f(s.q)}  v = {f(s.v)}\n    q_d = {f(s.q_d)}  v_d = {f(s.v_d)}"
 
         verdict = "HOLDS" if self.holds else "VIOLATED"
+        at = "" if self.held is None else f" and at {self.held.rate:g} Hz"
         out = [f"verification ({self.formulation}, inertia={self.inertia}, {self.gain_kind} gains): "
-               f"V̇ ≤ −2αV with α = {self.alpha:g} {verdict} on the true closed loop",
+               f"V̇ ≤ −2αV with α = {self.alpha:g} {verdict} on the true closed loop{at}",
                f"  worst λ_max(He(P D (A+BF)) + 2αP) = {self.worst_eigenvalue:+.4e}, "
                f"violating fraction {100 * self.violation_fraction:.3f} %",
                f"  worst state: {st(self.worst_state)}",
@@ -255,6 +350,10 @@ class Verification:
             out.append(f"adversarial search: {a.starts} starts, {a.evaluations} evaluations, worst λ = "
                        f"{a.worst:+.4e} (sampled worst {a.sampled_worst:+.4e})"
                        + ("" if a.theta_inside else ", θ outside the box there"))
+        if self.held is not None:
+            out.append(self.held.summary())
+        else:
+            out.append("held loop: not checked (no control rate: continuous time only)")
         out.append(f"{self.samples} states, seed {self.seed}, {self.nodes} Gauss–Legendre nodes "
                    f"(pilot error {self.node_error:.1e}); {self.time:.2f} s total, "
                    f"{self.throughput:,.0f} states/s sampling")
