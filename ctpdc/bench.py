@@ -7,11 +7,12 @@ and a closed-loop comparison with classical computed torque. Every number in
 the table is produced by the run that writes it; a robot that fails at some
 stage stays in the table with the stage and the reason.
 
-The certificate is for continuous time. The PDC law applies u as a torque, so
-on arms with light links (small eigenvalues of M(q)) its closed loop has fast
-modes; the comparison runs the controllers at the config's rate raised to an
-integer multiple that keeps |λ|max · T ≤ 0.5 (columns "fastest mode" and
-"control Hz"), with the simulated time cut to at most 100,000 control steps.
+Every arm runs at its own control rate: the registry's (:attr:`ctpdc.robot.registry.RobotEntry.rate`,
+1 kHz unless the robot's interface says otherwise; UR3/UR5/UR10 500 Hz), both controllers at
+that rate, with no raise of the rate for fast modes. The table says the rate, the design's
+law, its domain (box or tube), the certified decay (the true loop's over the verified samples
+and, with a design rate, the held loop's), |λ|·T of the fastest closed-loop mode on the
+trajectory at the run's rate, and RMS error and ∫‖τ‖² for both controllers.
 """
 
 from __future__ import annotations
@@ -31,9 +32,9 @@ from .errors import CtpdcError
 
 __all__ = ["BenchRow", "BenchResult", "bench_robot", "run_bench", "COLUMNS"]
 
-COLUMNS = ["robot", "dof", "p", "formulation", "inertia", "lmi_count", "lmi_max_size", "bounds_s", "design_s",
-           "verify_s", "simulate_s", "certified", "verified", "worst_eigenvalue", "violation_fraction",
-           "fastest_mode", "control_hz", "sim_time",
+COLUMNS = ["robot", "dof", "p", "formulation", "inertia", "law", "domain", "lmi_count", "lmi_max_size", "bounds_s",
+           "design_s", "verify_s", "simulate_s", "certified", "verified", "worst_eigenvalue", "violation_fraction",
+           "certified_decay", "held_decay", "fastest_mode", "lambda_T", "rate_hz", "sim_time",
            "rms_classical", "rms_proposed", "energy_classical", "energy_proposed", "stage", "reason"]
 
 #: Settings of a quick run (``--quick``) and of the standard run.
@@ -50,6 +51,8 @@ class BenchRow:
     p: int = 0
     formulation: str = ""
     inertia: str = ""
+    law: str = ""
+    domain: str = ""
     lmi_count: int = 0
     lmi_max_size: int = 0
     bounds_s: float = math.nan
@@ -60,8 +63,11 @@ class BenchRow:
     verified: bool | None = None
     worst_eigenvalue: float = math.nan
     violation_fraction: float = math.nan
+    certified_decay: float = math.nan
+    held_decay: float = math.nan
     fastest_mode: float = math.nan
-    control_hz: float = math.nan
+    lambda_T: float = math.nan
+    rate_hz: float = math.nan
     sim_time: float = math.nan
     rms_classical: float = math.nan
     rms_proposed: float = math.nan
@@ -82,17 +88,18 @@ class BenchResult:
 
     @property
     def markdown(self) -> str:
-        head = ("| robot | dof | p | formulation | LMIs (max size) | bounds s | design s | verify s | "
-                "certified | verified | worst λ | fastest mode 1/s | control Hz (sim s) | RMS e CT | RMS e PDC | "
-                "∫τ² CT | ∫τ² PDC | stage: reason |")
-        lines = [head, "|" + "---|" * 18]
+        head = ("| robot | dof | p | rate Hz (sim s) | law | domain | formulation | LMIs (max size) | bounds s | "
+                "design s | verify s | certified | verified | worst λ | decay 1/s (held) | |λ|·T | RMS e CT | "
+                "RMS e PDC | ∫τ² CT | ∫τ² PDC | stage: reason |")
+        lines = [head, "|" + "---|" * 21]
         for r in self.rows:
             lines.append(
-                f"| {r.robot} | {r.dof} | {r.p} | {r.formulation} {r.inertia} | {r.lmi_count} ({r.lmi_max_size}) | "
+                f"| {r.robot} | {r.dof} | {r.p} | {_f(r.rate_hz, '.0f')} ({_f(r.sim_time, '.2g')}) | {r.law} | "
+                f"{r.domain} | {r.formulation} {r.inertia} | {r.lmi_count} ({r.lmi_max_size}) | "
                 f"{_f(r.bounds_s, '.1f')} | {_f(r.design_s, '.1f')} | {_f(r.verify_s, '.1f')} | "
                 f"{'yes' if r.certified else 'no'} | {'-' if r.verified is None else ('yes' if r.verified else 'NO')} | "
-                f"{_f(r.worst_eigenvalue, '.3g')} | {_f(r.fastest_mode, '.4g')} | "
-                f"{_f(r.control_hz, '.0f')} ({_f(r.sim_time, '.2g')}) | "
+                f"{_f(r.worst_eigenvalue, '.3g')} | {_f(r.certified_decay, '.3g')} ({_f(r.held_decay, '.3g')}) | "
+                f"{_f(r.lambda_T, '.3g')} | "
                 f"{_f(r.rms_classical, '.3g')} | {_f(r.rms_proposed, '.3g')} | "
                 f"{_f(r.energy_classical, '.4g')} | {_f(r.energy_proposed, '.4g')} | "
                 f"{r.stage}{': ' + r.reason if r.reason else ''} |")
@@ -115,7 +122,7 @@ def _f(x, fmt):
 
 def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_jobs=None, backend=None) -> BenchRow:
     """Run one robot's standard scenario; never raises for a stage failure (it is recorded)."""
-    from .scenario import default_config_name, load_scenario, run_comparison, run_design, run_verify
+    from .scenario import default_config_name, load_scenario, registry_rate, run_comparison, run_design, run_verify
 
     row = BenchRow(robot=name)
     stage = "config"
@@ -135,6 +142,7 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         row.design_s = float(design.options.get("total_time", design.build_time + design.solve_time))
         row.bounds_s = time.perf_counter() - t0 - row.design_s
         row.p, row.formulation, row.inertia = design.model.p, design.formulation, design.inertia
+        row.law, row.domain = design.law, "tube" if design.domain.is_tube else "box"
         lmis = design.options.get("lmis", [])
         row.lmi_count = int(sum(x.get("count", 0) for x in lmis))
         row.lmi_max_size = int(max((x.get("size", 0) for x in lmis), default=0))
@@ -149,18 +157,25 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         row.verified = bool(v.holds)
         row.worst_eigenvalue = float(v.worst_eigenvalue)
         row.violation_fraction = float(v.violation_fraction)
+        row.certified_decay = float(v.true_rate)
+        row.held_decay = math.nan if v.held is None else float(v.held.decay)
         stage = "simulate"
         t0 = time.perf_counter()
-        cmp = run_comparison(sc, design, progress=progress, rate="auto")
+        rate, source = registry_rate(sc)  # the arm's own rate, for both controllers
+        cmp = run_comparison(sc, design, progress=progress, rate=rate, rate_source=source)
         row.simulate_s = time.perf_counter() - t0
-        row.fastest_mode, row.control_hz, row.sim_time = cmp.fastest_mode, cmp.control_rate, cmp.t_final
+        row.fastest_mode, row.rate_hz, row.sim_time = cmp.fastest_mode, cmp.control_rate, cmp.t_final
+        row.lambda_T = cmp.hold_ratio
+        if cmp.warnings:
+            row.reason = "; ".join(cmp.warnings)
         for ctrl in ("classical", "proposed"):
             m = cmp.metrics.get(ctrl)
             if m is not None:
                 setattr(row, f"rms_{ctrl}", m.rms_error)
                 setattr(row, f"energy_{ctrl}", m.torque_energy)
         if cmp.errors:
-            row.stage, row.reason = "simulate", "; ".join(f"{k}: {v}" for k, v in cmp.errors.items())
+            row.stage = "simulate"
+            row.reason = "; ".join([f"{k}: {v}" for k, v in cmp.errors.items()] + list(cmp.warnings))
     except CtpdcError as exc:
         row.stage, row.reason = stage, str(exc)
     except Exception as exc:  # a crash in one robot must not lose the others' rows

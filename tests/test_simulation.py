@@ -343,3 +343,34 @@ def test_config_bridges():
     assert isinstance(g, GaussianNoise) and g.std_v == (0.3, 0.4) and g.start == 1.0
     with pytest.raises(InputError, match="level"):
         noise_from_config(NS(kind="gaussian", level=None, start=0.0), 2)
+
+
+# -- the rate of a run (issue #15) --------------------------------------------------------------
+
+def test_registry_rates_and_the_design_default():
+    """UR arms 500 Hz (RTDE), Panda 1 kHz (libfranka), others 1 kHz; an acceleration-law design of a
+    built-in takes the registry's rate when the config gives none, a torque-law design keeps none."""
+    from ctpdc.robot.registry import DEFAULT_RATE, builtin_robots
+    from ctpdc.scenario import design_options, load_scenario
+
+    reg = builtin_robots()
+    assert {n: reg[n].rate for n in ("ur3", "ur5", "ur10", "panda", "xarm7", "kinova")} == \
+        {"ur3": 500.0, "ur5": 500.0, "ur10": 500.0, "panda": 1000.0, "xarm7": DEFAULT_RATE, "kinova": DEFAULT_RATE}
+    assert "RTDE" in reg["ur5"].rate_source and "libfranka" in reg["panda"].rate_source
+    assert design_options(load_scenario("ur5")).rate is None                       # torque law: no rate
+    acc = design_options(load_scenario("ur5", overrides={"design.law": "acceleration", "design.inertia": "scheduled"}))
+    assert acc.law == "acceleration" and acc.rate == 500.0
+    given = design_options(load_scenario("ur5", overrides={"design.law": "acceleration", "design.inertia": "scheduled",
+                                                          "design.rate": 250.0}))
+    assert given.rate == 250.0
+
+
+def test_bench_runs_an_arm_at_its_own_rate():
+    """No silent raise: the bench runs RR at the registry's 1 kHz and reports |λ|·T there."""
+    from ctpdc.bench import bench_robot
+
+    row = bench_robot("rr", quick=True, n_jobs=1)
+    assert row.stage == "done", row.reason
+    assert row.rate_hz == 1000.0 and row.law == "torque" and row.domain == "box"
+    assert row.lambda_T == pytest.approx(row.fastest_mode / 1000.0, rel=1e-12)
+    assert np.isfinite(row.rms_classical) and np.isfinite(row.rms_proposed) and row.certified_decay > 0
