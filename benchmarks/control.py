@@ -15,6 +15,15 @@ controller at 1 kHz with zero-order hold, plant RK4 with dt = 1 ms.
 
 Stand-in designs (``ctpdc.control.cancelling_design``): affine gains that cancel the scheduled
 entries (the numpy work of a cube design of the same size).
+
+``--rate-design``: the issue #15 figure, Panda's acceleration-law design at 1 kHz
+(``ctpdc.design(panda, domain=<tube around configs/panda.toml's trajectory>, law="acceleration",
+rate=1000.0, alpha=3.0, formulation="cube")``, cached by benchmarks/rate_run.py under /tmp):
+per-call step times of the PDC law and of classical CT measured in the same run (interleaved),
+median and 99th percentile, at the node count choose_nodes picks over the design's domain and
+at ``--nodes`` fewer.
+
+    python benchmarks/control.py --rate-design --nodes 2 3
 """
 
 from __future__ import annotations
@@ -106,14 +115,58 @@ def sim_speed(robot, ctrl, repeat):
     return best, log
 
 
+def rate_design_steps(count: int = 4000, extra_nodes=()):
+    """Median and 99th percentile of the PDC step and classical CT's, interleaved per state, on
+    Panda's 1 kHz acceleration design; prints one line per node count."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import rate_run
+
+    from ctpdc.scenario import classical_controller
+
+    robot, design = rate_run.design_for("panda", 1000.0)
+    ct = classical_controller(robot)
+    rng = np.random.default_rng(0)
+    q, v, qd, vd = design.domain.sample(count, rng)
+    ad = rng.uniform(-1, 1, q.shape)
+    states = list(zip(q, v, qd, vd, ad))
+    print(f"\n== panda, acceleration-law cube design at {design.rate:g} Hz (p = {design.model.p}, domain "
+          f"{'tube' if design.domain.is_tube else 'box'}), {count} states; per call [us]")
+    for nodes in (None, *extra_nodes):
+        pdc = PDCComputedTorque(robot, design, nodes=nodes)
+        tp, tc = np.empty(count), np.empty(count)
+        clock = time.perf_counter
+        for k, s in enumerate(states * 2):   # the first pass warms up
+            t0 = clock()
+            pdc.torque(*s)
+            t1 = clock()
+            ct.torque(*s)
+            t2 = clock()
+            if k >= count:
+                tp[k - count], tc[k - count] = t1 - t0, t2 - t1
+        tp, tc = 1e6 * tp, 1e6 * tc
+        label = f"{pdc.nodes} nodes" + (" (choose_nodes)" if nodes is None else " (given)")
+        print(f"  {label:22s} PDC median {np.median(tp):6.1f}  p99 {np.percentile(tp, 99):6.1f} | classical CT "
+              f"median {np.median(tc):5.1f}  p99 {np.percentile(tc, 99):5.1f} | median ratio "
+              f"{np.median(tp) / np.median(tc):.2f} (target <= 3), p99 {np.percentile(tp, 99) / 1e3:.3f} ms "
+              f"(target <= 0.3); θ error of the rule {pdc.node_error:.1e} x span")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rate-design", action="store_true", help="only the Panda 1 kHz acceleration design's step")
+    ap.add_argument("--nodes", type=int, nargs="*", default=[], help="further node counts for --rate-design")
     ap.add_argument("--robots", nargs="+", default=["rr", "ur5", "panda"])
     ap.add_argument("--design", choices=["auto", "standin", "real"], default="auto")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--zoh", action="store_true", help="ZOH error vs control rate, with the independent simulator")
     args = ap.parse_args()
     print(f"ctpdc {ctpdc.__version__}, pinocchio {pin.__version__}")
+    if args.rate_design:
+        rate_design_steps(extra_nodes=args.nodes)
+        return
     for name in args.robots:
         robot = ctpdc.load_robot(name)
         t0 = time.perf_counter()

@@ -6,8 +6,11 @@ Kinova 1 kHz, UR5 500 Hz) over a tube around ``configs/<arm>.toml``'s trajectory
 and the held loop, :func:`ctpdc.verify`), then simulated at that rate from the config's
 initial state, nominal and with the paper's measurement noise scaled per robot (its
 amplitudes times the ratio of the arm's smallest joint range to RR's 2π), beside classical
-CT (poles −6 ± 6i, −3 ± 3i alternating). Prints, per arm and noise: RMS ‖e‖ after 2 s,
-∫‖τ‖² dt, peak |τ| against the URDF's effort limits, |λ|·T of the fastest frozen mode.
+CT (poles −6 ± 6i, −3 ± 3i alternating), no torque saturation (the peak is compared with the
+URDF's effort limits instead). The noise is the paper's eq. 18 from t = 0 scaled by the ratio of
+the arm's largest trajectory amplitude to the paper's RR trajectory's. Prints, per arm and
+noise: RMS ‖e‖ over t ≥ 2 s, ∫‖τ‖² dt, peak |τ| / effort limit (worst joint), |λ|·T of the
+fastest closed-loop mode on the trajectory; and the verification at the rate.
 
     python benchmarks/rate_run.py                     # panda ur5 xarm7 kinova
     python benchmarks/rate_run.py panda --t-final 4
@@ -24,6 +27,7 @@ import numpy as np
 
 import ctpdc
 from ctpdc.config import builtin_configs, load_config
+from ctpdc.control import PDCComputedTorque
 from ctpdc.simulation.trajectory import trajectory_from_config
 
 CACHE = Path("/tmp/ctpdc_rate_designs")
@@ -63,5 +67,69 @@ def design_for(name: str, rate: float | None = None, alpha: float = 3.0, quiet: 
     return robot, d
 
 
-if __name__ == "__main__" and False:  # replaced below
-    pass
+def noise_scale(sc) -> float:
+    """The paper's eq. 18 noise scaled to the arm: its largest trajectory amplitude over RR's."""
+    t = np.linspace(0.0, 2 * np.pi, 2001)
+    ref = ctpdc.paper_trajectory().evaluate(t)[0]
+    q = sc.trajectory.evaluate(t)[0]
+    return float(np.ptp(q, axis=0).max() / np.ptp(ref, axis=0).max())
+
+
+def run(name: str, t_final: float, samples: int, adversarial: bool) -> list[dict]:
+    from ctpdc.scenario import classical_controller, closed_loop_speed, load_scenario
+    from ctpdc.simulation import PaperNoise, simulate
+
+    robot, design = design_for(name)
+    rate = float(design.rate)
+    t0 = time.perf_counter()
+    v = ctpdc.verify(design, robot, samples=samples, adversarial=adversarial)
+    t_verify = time.perf_counter() - t0
+    sc = load_scenario(name)
+    lam = closed_loop_speed(sc, design)
+    print(f"\n== {name} (n = {robot.n}) at {rate:g} Hz: design {design.status}, certified {design.certified}, "
+          f"α = {design.alpha:g} 1/s, p = {design.model.p}, design time {design.options.get('total_time', 0):.1f} s")
+    print(f"   verify ({samples} states{' + adversarial' if adversarial else ''}, {t_verify:.1f} s): holds {v.holds}; "
+          f"true-loop decay {v.true_rate:.3g} 1/s, θ outside the box at {v.theta_outside}; "
+          + (v.held.summary().replace("\n", ";") if v.held is not None else "no held check"))
+    print(f"   fastest closed-loop mode on the trajectory |λ| = {lam:.4g} 1/s: |λ|·T = {lam / rate:.3g}; "
+          f"initial state: {sc.initial_state}")
+    scale = noise_scale(sc)
+    limits = np.asarray(robot.effort_limit, float)
+    rows = []
+    for noise in (None, PaperNoise(start=0.0, scale=scale)):
+        for label, ctrl in (("classical CT", classical_controller(robot)), ("PDC", PDCComputedTorque(robot, design))):
+            t1 = time.perf_counter()
+            try:
+                log = simulate(robot, ctrl, sc.trajectory, t_final=t_final, dt=1.0 / rate, control_rate=rate,
+                               q0=sc.q0, v0=sc.v0, noise=noise, seed=0)
+            except ctpdc.SimulationError as exc:
+                print(f"   {label:13s} {'noise x%.3g' % scale if noise else 'nominal':12s} DIVERGED: {exc}")
+                rows.append({"robot": name, "controller": label, "noise": noise is not None, "diverged": True})
+                continue
+            late = log.t >= 2.0
+            rms = float(np.sqrt(np.mean(log.e[late] ** 2)))
+            energy = float(np.sum(log.tau[:-1] ** 2) / rate)
+            peak = float((np.abs(log.tau).max(axis=0) / limits).max())
+            rows.append({"robot": name, "controller": label, "noise": noise is not None, "rms": rms,
+                         "energy": energy, "peak_over_limit": peak, "rate": rate, "lambda_T": lam / rate})
+            print(f"   {label:13s} {'noise x%.3g' % scale if noise else 'nominal':12s} RMS e (t >= 2 s) {rms:.3e} rad  "
+                  f"∫‖τ‖² {energy:10.4g}  peak |τ|/limit {peak:.3g}  ({time.perf_counter() - t1:.1f} s)")
+        pdc, ct = rows[-1], rows[-2]
+        if "rms" in pdc and "rms" in ct:
+            print(f"   -> PDC / CT ({'noise' if noise else 'nominal'}): RMS {pdc['rms'] / ct['rms']:.3g}, "
+                  f"∫‖τ‖² {pdc['energy'] / ct['energy']:.3g}")
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("robots", nargs="*", default=["panda", "ur5", "xarm7", "kinova"])
+    ap.add_argument("--t-final", type=float, default=4.0, help="simulated time [s]")
+    ap.add_argument("--samples", type=int, default=20000, help="verify's sampled states")
+    ap.add_argument("--adversarial", action="store_true", help="also verify's adversarial search")
+    args = ap.parse_args(argv)
+    for name in args.robots:
+        run(name, args.t_final, args.samples, args.adversarial)
+
+if __name__ == "__main__":
+    main()

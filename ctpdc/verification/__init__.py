@@ -23,6 +23,18 @@ what the robot does is visible. Each check also gives the decay rate V certifies
 the state, rate = −½ λ_max(L⁻¹ H L⁻ᵀ) with P = L Lᵀ, H = He(P D (A + B F)):
 V̇ ≤ −2·rate·V, and the claimed condition holds there iff rate ≥ α.
 
+For the acceleration law (inertia "scheduled", DESIGN.md §9) the true loop is
+d/dt ē = (A(q̄) + B F(θ)) ē with A = [[0, I], [−M⁻¹N1, −M⁻¹N2]] (D = I) and θ read from
+M(q)⁻¹N1, M(q)⁻¹N2; the model's loop is then the true one wherever θ is in the box.
+
+**The held loop at a rate** (:mod:`.held`): with ``rate`` (the design's own by default), u is
+held over each period T = 1/rate and, with the plant frozen at each sampled state for one
+period, ē_k ↦ Φ ē_k; verify computes ρ = λ_max(L⁻¹ΦᵀPΦL⁻ᵀ) (V(ē_{k+1}) ≤ ρ V(ē_k)) at every
+sampled state and, with the adversarial search, maximizes it from the worst sample, and reports
+the held decay rate α_T = −ln(ρ)/(2T). ``Verification.holds`` then also requires α_T ≥ α.
+What it proves: the frozen-plant sampled-data loop contracts V at α_T at the checked states;
+not the loop whose state moves during a period, nor states between samples.
+
 N1, N2 use a fixed Gauss–Legendre node count chosen once per run on pilot states by the
 dynamics core (:func:`choose_nodes`); the adversarial worst state is re-evaluated with the
 adaptive :func:`ctpdc.factorize`. Per state the work is m calls of Pinocchio's RNEA
@@ -38,6 +50,7 @@ The stage, module by module:
   batches, the combination of their parts);
 - :mod:`.loop`: the closed loops (true and model) and the matrices the checks test;
 - :mod:`.proofs`: worst values and violation counts by Cholesky tests;
+- :mod:`.held`: the held loop at a control rate (Φ, ρ, a batched matrix exponential);
 - :mod:`.adversarial`: the local search;
 - :mod:`.workspace`: the work arrays kept across batches;
 - this module: :func:`verify`, :func:`evaluate`.
