@@ -6,7 +6,8 @@ Kinova 1 kHz, UR5 500 Hz) over a tube around ``configs/<arm>.toml``'s trajectory
 and the held loop, :func:`ctpdc.verify`), then simulated at that rate from the config's
 initial state, nominal and with the paper's measurement noise scaled per robot (its
 amplitudes times the ratio of the arm's smallest joint range to RR's 2π), beside classical
-CT (poles −6 ± 6i, −3 ± 3i alternating), no torque saturation (the peak is compared with the
+CT (poles −6 ± 6i, −3 ± 3i alternating), plant RK4 at the config's dt or finer where the
+drives' damping makes it stiff (a whole fraction of the period), no torque saturation (the peak is compared with the
 URDF's effort limits instead). The noise is the paper's eq. 18 from t = 0 scaled by the ratio of
 the arm's largest trajectory amplitude to the paper's RR trajectory's. Prints, per arm and
 noise: RMS ‖e‖ over t ≥ 2 s, ∫‖τ‖² dt, peak |τ| / effort limit (worst joint), |λ|·T of the
@@ -19,32 +20,26 @@ fastest closed-loop mode on the trajectory; and the verification at the rate.
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
+
+import sys
 
 import numpy as np
 
 import ctpdc
-from ctpdc.config import builtin_configs, load_config
 from ctpdc.control import PDCComputedTorque
-from ctpdc.simulation.trajectory import trajectory_from_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import rate_designs  # noqa: E402  (the design domains, beside this script)
 
 CACHE = Path("/tmp/ctpdc_rate_designs")
-#: The tube around the desired trajectory: |e| <= E_MAX [rad], |ė| <= EDOT_MAX [rad/s].
-E_MAX, EDOT_MAX = 0.1, 0.5
 
 
 def domain_for(robot, name: str):
-    """RR: its box with |v| <= 7.5 rad/s; else the tube around the config's trajectory (one period)."""
-    if name == "rr":
-        v = 7.5 * np.ones(robot.n)
-        return ctpdc.Domain.from_robot(robot, v_lower=-v, v_upper=v)
-    traj = trajectory_from_config(load_config(builtin_configs()[name]).simulate.trajectory, robot.n)
-    freq = np.asarray(getattr(traj, "frequency", 0.0), float)
-    period = 2 * np.pi / float(freq[freq > 0].min()) if np.any(freq > 0) else 10.0
-    q, v, _ = traj.evaluate(np.linspace(0.0, period, 2001))
-    return ctpdc.Domain.from_robot(robot).tube(q, v, E_MAX, EDOT_MAX)
+    """RR: its box with |v| <= 7.5 rad/s; else the tube around the config's trajectory (one
+    period; |e| <= 0.1 rad, |ė| <= 0.5 rad/s): benchmarks/rate_designs.py's domains."""
+    return rate_designs.domain_for(robot, name)[0]
 
 
 def design_for(name: str, rate: float | None = None, alpha: float = 3.0, quiet: bool = True):
@@ -94,13 +89,19 @@ def run(name: str, t_final: float, samples: int, adversarial: bool) -> list[dict
     print(f"   fastest closed-loop mode on the trajectory |λ| = {lam:.4g} 1/s: |λ|·T = {lam / rate:.3g}; "
           f"initial state: {sc.initial_state}")
     scale = noise_scale(sc)
+    # plant step: the config's, or finer where the drives' viscous damping makes explicit RK4 stiff
+    # (h · max D / λ_min(M(q0)) <= 1; xArm7's wrist: D/λ_min ≈ 7e4 1/s)
+    stiff = float(np.max(np.asarray(robot.damping, float)) / np.linalg.eigvalsh(robot.mass_matrix(sc.q0))[0])
+    dt_max = min(sc.config.simulate.dt, 1.0 / stiff) if stiff > 0 else sc.config.simulate.dt
+    dt = (1.0 / rate) / np.ceil((1.0 / rate) / dt_max - 1e-9)
+    print(f"   plant RK4 step {dt:.3g} s ({round(1.0 / (rate * dt))} per control period)")
     limits = np.asarray(robot.effort_limit, float)
     rows = []
     for noise in (None, PaperNoise(start=0.0, scale=scale)):
         for label, ctrl in (("classical CT", classical_controller(robot)), ("PDC", PDCComputedTorque(robot, design))):
             t1 = time.perf_counter()
             try:
-                log = simulate(robot, ctrl, sc.trajectory, t_final=t_final, dt=1.0 / rate, control_rate=rate,
+                log = simulate(robot, ctrl, sc.trajectory, t_final=t_final, dt=dt, control_rate=rate,
                                q0=sc.q0, v0=sc.v0, noise=noise, seed=0)
             except ctpdc.SimulationError as exc:
                 print(f"   {label:13s} {'noise x%.3g' % scale if noise else 'nominal':12s} DIVERGED: {exc}")
