@@ -52,6 +52,8 @@ from .standin import StandInDesign, cancelling_design  # noqa: F401  (their home
 
 __all__ = ["PDCComputedTorque", "design_law", "choose_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
 
+#: What θ is computed from here: N1, N2 (torque law) or M(q)⁻¹N1, M(q)⁻¹N2 (acceleration law).
+FEEDS = ("N", "MinvN")
 #: Node counts tried by :func:`choose_nodes`, in order (the core's ladder).
 NODE_CANDIDATES = dynamics.NODE_LADDER
 #: Largest fused matrix (rows × work-vector length) for which the quadrature weights are folded
@@ -121,7 +123,8 @@ class PDCComputedTorque(Controller):
     def __init__(self, robot, design, *, nodes: int | None = None, node_tol: float = 1e-9,
                  node_samples: int = 200, seed: int = 0, law=None):
         super().__init__(robot)
-        spec = self.spec = controller_spec(design, robot, caller="PDCComputedTorque", certificate=False)
+        spec = self.spec = controller_spec(design, robot, caller="PDCComputedTorque", certificate=False,
+                                           feeds=FEEDS)
         own = design_law(design)
         if (own == "acceleration") != (spec.model.feeds == "MinvN"):
             raise InputError(f"PDCComputedTorque: the design's law {own!r} does not match its model, whose θ is "

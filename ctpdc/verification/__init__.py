@@ -78,6 +78,8 @@ __all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "HeldCheck", "
            "evaluate", "held_rate",
            "choose_nodes", "CHUNK", "BATCH", "KEEP", "ADVERSARIAL_STARTS"]
 
+#: What θ is computed from here: N1, N2 (torque law) or M(q)⁻¹N1, M(q)⁻¹N2 (acceleration law).
+FEEDS = ("N", "MinvN")
 #: Starts of the adversarial search.
 ADVERSARIAL_STARTS = 8
 
@@ -88,7 +90,7 @@ def evaluate(design, robot, q, v, q_d, v_d, *, nodes: int | None = None) -> Stat
     ``nodes=None`` uses the adaptive :func:`ctpdc.factorize_batch`; an integer fixes the
     Gauss–Legendre node count (as :func:`verify` does after choosing it).
     """
-    loops = ClosedLoops(controller_spec(design, robot, caller="evaluate"))
+    loops = ClosedLoops(controller_spec(design, robot, caller="evaluate", feeds=FEEDS))
     n = loops.n
     arrs = [np.atleast_2d(np.asarray(x, float)) for x in (q, v, q_d, v_d)]
     if any(a.ndim != 2 or a.shape[1] != n for a in arrs) or len({a.shape[0] for a in arrs}) != 1:
@@ -154,7 +156,7 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
         raise InputError(f"verify: adversarial must be True or False, got {adversarial!r}")
     samples, seed = int(samples), int(seed)
     t0 = time.perf_counter()
-    spec = controller_spec(design, robot, caller="verify")
+    spec = controller_spec(design, robot, caller="verify", feeds=FEEDS)
     loops = ClosedLoops(spec, held_rate(design, rate))
     nodes, node_error = choose_nodes(robot, spec.domain, seed=seed)
     ref = robot.options
