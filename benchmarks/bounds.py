@@ -12,9 +12,17 @@ of raw, 2 cores ≥ 1.6× 1 core. The machine may be shared: each figure is the
 best of ``--repeat`` runs, and the CPU seconds spent inside the sampling tasks
 are reported too (a busy machine slows wall time, not CPU time).
 
-Then Panda's full sector bounds (sample, refine, validate): how much the
-refinement widened the sampled bounds (median and max as a fraction of the
-span) and how many held-out samples fall outside.
+Then Panda's full sector bounds over its full limits with the defaults its config uses
+(20000 samples, 20000 held out, seed 0, margin floor 0.01): wall time, how much the
+refinement widened the sampled bounds, the adversarial pass's largest excess and the margin
+set from it, and how many held-out samples fall outside (issue 16: under 60 s).
+
+    python benchmarks/bounds.py --independent panda ur5 xarm7
+
+runs, for each robot, the default bounds and then an independent multistart search
+(tests/independent_search.py: 5 uniform random starts per bound, scipy L-BFGS-B with its own
+finite differences, 60 iterations, over the full limits) and prints the largest excess it
+found beyond the bounds (negative: none found; issue 16).
 """
 
 from __future__ import annotations
@@ -30,7 +38,7 @@ import pinocchio as pin
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from ctpdc import Domain, load_robot, sector_bounds  # noqa: E402
-from ctpdc.embedding.bounds import _Chunk, _chunks, _sample_chunk, _search, _seed_stream, sobol_points  # noqa: E402
+from ctpdc.embedding.search import Chunk, sample_chunk, sample_extremes, seed_stream, sobol_points, task_layout  # noqa: E402
 from ctpdc.parallel import cpu_count, parallel_map  # noqa: E402
 
 
@@ -41,14 +49,14 @@ def _noop(x):
 def _timed_chunk(task):
     """A sampling task that also reports (pid, CPU seconds) of the worker that ran it."""
     t0 = time.process_time()
-    _sample_chunk(task)
+    sample_chunk(task)
     return os.getpid(), time.process_time() - t0
 
 
 def cpu_accounting(robot, lo, hi, count, seed, n_jobs):
     """CPU seconds spent in sampling tasks (summed over workers) and the busiest worker's share."""
     ref = robot if n_jobs == 1 else robot.options
-    tasks = [_Chunk(ref, "rnea", lo, hi, _seed_stream(seed, 0), off, cnt) for off, cnt in _chunks(count, n_jobs, None)]
+    tasks = [Chunk(ref, "rnea", lo, hi, seed_stream(seed, 0), off, cnt) for off, cnt in task_layout(count, n_jobs, None)]
     per = {}
     for pid, cpu in parallel_map(_timed_chunk, tasks, n_jobs=n_jobs):
         per[pid] = per.get(pid, 0.0) + cpu
@@ -57,7 +65,7 @@ def cpu_accounting(robot, lo, hi, count, seed, n_jobs):
 
 def raw_rate(robot, lo, hi, count, seed) -> float:
     """Derivative calls per second of a bare loop over the same Sobol states."""
-    X = sobol_points(lo, hi, _seed_stream(seed, 0), 0, count)
+    X = sobol_points(lo, hi, seed_stream(seed, 0), 0, count)
     n = robot.n
     Q, V = np.ascontiguousarray(X[:, :n]), np.ascontiguousarray(X[:, n:])
     model, data, zero = robot.model, robot.data, np.zeros(n)
@@ -70,7 +78,7 @@ def raw_rate(robot, lo, hi, count, seed) -> float:
 
 def sampling_rate(robot, lo, hi, count, seed, n_jobs) -> float:
     t = time.perf_counter()
-    _search(robot, "rnea", lo, hi, samples=count, seed=seed, n_jobs=n_jobs, backend=None, progress=False,
+    sample_extremes(robot, "rnea", lo, hi, samples=count, seed=seed, n_jobs=n_jobs, backend=None, progress=False,
             what="bench")
     return count / (time.perf_counter() - t)
 
@@ -83,8 +91,12 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-refine", action="store_true", help="skip the Panda refinement study")
-    ap.add_argument("--refine-samples", type=int, default=100_000)
+    ap.add_argument("--refine-samples", type=int, default=20_000)
+    ap.add_argument("--independent", nargs="+", metavar="ROBOT",
+                    help="only: default bounds, then an independent multistart search against them")
     args = ap.parse_args(argv)
+    if args.independent:
+        return independent(args.independent)
     print(f"cores available: {cpu_count()}; load average {os.getloadavg()}")
     parallel_map(_noop, list(range(4)), n_jobs=2)  # start the worker pool once (not timed)
     for name in args.robots:
@@ -115,6 +127,7 @@ def main(argv=None):
                             validate=args.refine_samples, seed=args.seed, n_jobs=2)
         print(f"panda sector bounds ({args.refine_samples} samples, 2 cores, {time.perf_counter() - t:.1f} s: "
               + ", ".join(f"{k} {v:.1f}" for k, v in bnd.timings.items()) + ")")
+        print("  " + bnd.summary())
         print(f"  {bnd.p} scheduled entries, {len(bnd.const_entries)} constant; "
               f"refinement widened the sampled bounds by a median {100 * bnd.widening_median:.1f}% and a max "
               f"{100 * bnd.widening_max:.1f}% of the span; {int(np.sum(bnd.widening > 0))} of {bnd.p} entries widened "
@@ -125,6 +138,21 @@ def main(argv=None):
         red = bnd.reduction
         if red is not None:
             print(f"  reduction: rank {red.rank} of {bnd.p} (exact: {red.exact}, residual {red.residual:.1e})")
+
+
+def independent(names, samples=20_000):
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+    from independent_search import beyond
+    for name in names:
+        robot = load_robot(name)
+        t = time.perf_counter()
+        bnd = sector_bounds(robot, Domain.from_robot(robot), samples=samples, validate=samples, seed=0)
+        tb = time.perf_counter() - t
+        t = time.perf_counter()
+        worst, where, count, runs = beyond(robot, bnd, starts=5, maxiter=60)
+        print(f"{name}: bounds {tb:.1f} s ({bnd.summary()})")
+        print(f"  independent search ({runs} L-BFGS-B runs, {time.perf_counter() - t:.1f} s): largest excess "
+              f"beyond the bounds {100 * worst:+.3f} % of span (at {where}); {count} entries beyond")
 
 
 if __name__ == "__main__":

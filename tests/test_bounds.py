@@ -93,12 +93,41 @@ def test_rr_validation_no_held_out_sample_outside(rr_bounds):
     assert b.validation_outside_refined == 0
 
 
-def test_rr_margin_is_explicit(rr_bounds):
+def test_rr_bounds_are_proven_and_tight(rr_bounds):
+    """RR (2 joints): a proof, no margin; the enclosure contains the analytic range and is at most
+    proof_tol (1e-3) of the span wider than it."""
     b = rr_bounds
+    assert b.kind == "proven" and b.proven and b.margin == 0.0, b.proof
+    assert "branch and bound" in b.proof
+    for k, nm in enumerate(b.names):
+        exp = RR_EXPECTED[nm]
+        assert b.lower[k] <= -exp and b.upper[k] >= exp, nm
+        assert b.upper[k] - exp <= 1.1e-3 * 2 * exp and -exp - b.lower[k] <= 1.1e-3 * 2 * exp, nm
+    assert b.const_max_deviation < 1e-9
+
+
+def test_searched_margin_follows_the_adversarial_pass(rr):
+    """prove=False: margin = max(floor, k × the largest adversarial excess), applied to the reached range."""
+    b = sector_bounds(rr, Domain.from_robot(rr), samples=4096, validate=4096, n_jobs=1, prove=False,
+                      margin=0.004, margin_factor=3.0)
+    assert b.kind == "searched" and "prove=False" in b.proof
+    assert b.adversarial_excess.shape == (b.p,) and np.all(b.adversarial_excess >= 0)
+    assert b.margin == pytest.approx(max(0.004, 3.0 * b.largest_excess))
     span = b.refined_upper - b.refined_lower
-    np.testing.assert_allclose(b.lower, b.refined_lower - 0.01 * span, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(b.upper, b.refined_upper + 0.01 * span, rtol=0, atol=1e-12)
-    assert b.margin == 0.01
+    np.testing.assert_allclose(b.lower, b.refined_lower - b.margin * span, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b.upper, b.refined_upper + b.margin * span, rtol=0, atol=1e-12)
+    assert b.margin_floor == 0.004 and b.margin_factor == 3.0 and b.adversarial_starts == 3
+    # the reached range is attained: never beyond the analytic one
+    for k, nm in enumerate(b.names):
+        assert -RR_EXPECTED[nm] - 1e-9 <= b.refined_lower[k] and b.refined_upper[k] <= RR_EXPECTED[nm] + 1e-9
+    again = SectorBounds_from(b)
+    assert again.kind == "searched" and again.margin == b.margin
+    np.testing.assert_array_equal(again.adversarial_excess, b.adversarial_excess)
+
+
+def SectorBounds_from(b):
+    from ctpdc.embedding import SectorBounds
+    return SectorBounds.from_dict(b.to_dict())
 
 
 def test_rr_closed_form_jacobians_inside_bounds(rr_bounds):
@@ -113,7 +142,7 @@ def test_rr_closed_form_jacobians_inside_bounds(rr_bounds):
 
 def test_refinement_widens_sampled_bounds(rr):
     """Sampling alone underestimates z2 = −N1[0,1] (its max sits on the velocity box's corner)."""
-    b = sector_bounds(rr, Domain.from_robot(rr), samples=4096, validate=0, n_jobs=1)
+    b = sector_bounds(rr, Domain.from_robot(rr), samples=4096, validate=0, n_jobs=1, prove=False)
     k = b.names.index("-N1[0,1]")
     exp = RR_EXPECTED["-N1[0,1]"]
     assert b.sampled_upper[k] < exp * (1 - 1e-3)
@@ -165,9 +194,14 @@ def test_tube_bounds_inside_box_bounds(rr):
     bt = sector_bounds(rr, tube, samples=8192, validate=8192, n_jobs=1, margin=0.0)
     bb = sector_bounds(rr, box, samples=8192, validate=0, n_jobs=1, margin=0.0)
     assert bt.validation_outside == 0
+    assert bt.proven and bb.proven
     for k, nm in enumerate(bt.names):
         kb = bb.names.index(nm)
-        assert bt.lower[k] >= bb.lower[kb] - 1e-9 and bt.upper[k] <= bb.upper[kb] + 1e-9
+        # both are enclosures at most proof_tol (1e-3) x span above attained values: the tube's reached
+        # range lies in the box's, its enclosure in the box's up to that tolerance
+        tol = 1e-3 * (bb.upper[kb] - bb.lower[kb]) + 1e-9
+        assert bt.refined_lower[k] >= bb.lower[kb] and bt.refined_upper[k] <= bb.upper[kb]
+        assert bt.lower[k] >= bb.lower[kb] - tol and bt.upper[k] <= bb.upper[kb] + tol
     assert np.sum(bt.upper - bt.lower) < 0.8 * np.sum(bb.upper - bb.lower)
     # states of the tube: Jacobian entries inside the tube's bounds
     rng = np.random.default_rng(2)
@@ -234,3 +268,61 @@ def test_table_one_write(rr_bounds, tmp_path):
 def test_progress_flag_quiet_off_terminal(rr):
     b = sector_bounds(rr, Domain.from_robot(rr), samples=1024, validate=1024, n_jobs=1, progress=True)
     assert b.p == 7
+
+
+@pytest.mark.slow
+def test_independent_multistart_finds_nothing_beyond_default_bounds():
+    """Issue 16: an independent multistart (5 random starts per bound, scipy L-BFGS-B with its own finite
+    differences, over the full limits; tests/independent_search.py) finds no entry beyond the default
+    searched bounds of so100 (5 joints; Panda, UR5, xArm7: ``python benchmarks/bounds.py --independent``)."""
+    from independent_search import beyond
+    robot = load_robot("so100")
+    b = sector_bounds(robot, Domain.from_robot(robot), samples=20_000, validate=20_000, seed=0)
+    assert b.kind == "searched" and "joints" in b.proof
+    assert b.margin == pytest.approx(max(0.01, 2.0 * b.largest_excess))
+    worst, where, count, runs = beyond(robot, b, starts=5, maxiter=60)
+    assert runs == 2 * 5 * b.p
+    assert count == 0 and worst <= 0, (worst, where)
+
+
+def test_proof_encloses_a_known_expansion():
+    """The branch and bound on an expansion with a closed-form range (independent of any robot):
+    f(u, t) = 3 cos u sin u + 2 t² cos 2u − t over u ∈ [−1, 2] (trig), t ∈ [−1, 1]."""
+    from ctpdc.embedding.proof import Expansion, enclose
+    C = np.zeros((1, 5, 3))
+    C[0, 4, 0] = 1.5           # 3 cos u sin u = 1.5 sin 2u
+    C[0, 3, 2] = 2.0           # 2 t² cos 2u
+    C[0, 0, 1] = -1.0          # −t
+    exp = Expansion(("trig", "poly"), np.array([0.0, 0.0]), np.array([1.0, 1.0]), C, np.zeros(1), np.zeros(1))
+    lo, hi = np.array([-1.0, -1.0]), np.array([2.0, 1.0])
+    u, t = np.meshgrid(np.linspace(-1, 2, 601), np.linspace(-1, 1, 401), indexing="ij")
+    f = 1.5 * np.sin(2 * u) + 2 * t ** 2 * np.cos(2 * u) - t
+    np.testing.assert_allclose(exp.values(np.c_[u.ravel()[::97], t.ravel()[::97]])[:, 0], f.ravel()[::97], atol=1e-12)
+    tol = 1e-4 * (f.max() - f.min())
+    enc = enclose(exp, [0], lo, hi, attained_min=[0.0], attained_max=[0.0], tol=[tol])
+    assert enc.complete
+    assert enc.lower[0] <= f.min() and enc.upper[0] >= f.max()
+    assert enc.upper[0] - f.max() <= 2 * tol and f.min() - enc.lower[0] <= 2 * tol
+
+
+def test_proof_refused_beyond_three_joints():
+    from ctpdc.embedding.proof import proof_obstacle
+    assert proof_obstacle(load_robot("rr")) is None
+    assert "7 joints" in proof_obstacle(load_robot("panda"))
+    robot = load_robot("so100")
+    with pytest.raises(InputError, match="cannot be proven"):
+        sector_bounds(robot, Domain.from_robot(robot), samples=512, validate=0, refine=False, prove=True)
+
+
+def test_rr_mass_model_proven_contains_closed_form():
+    """The RR mass polytope is proven: its one parameter (an entry of M depending on cos q2 only,
+    DESIGN.md §8) has the closed-form range over q2 ∈ [−π, π] inside its bounds, within 1e-3 of span."""
+    from ctpdc.embedding import MassPolytope, mass_model
+    rr = load_robot("rr")
+    mm = mass_model(rr, Domain.from_robot(rr), samples=2048, validate=2048)
+    assert mm.kind == "proven" and mm.margin == 0.0 and mm.r == 1
+    base, amp = {"M[0,0]": ((M1 + M2) * A1 ** 2 + M2 * A2 ** 2, 2 * C), "M[0,1]": (M2 * A2 ** 2, C)}[mm.names[0]]
+    lo_true, hi_true = base - amp, base + amp
+    assert mm.lower[0] <= lo_true and mm.upper[0] >= hi_true
+    assert mm.upper[0] - hi_true <= 1.1e-3 * (hi_true - lo_true) and lo_true - mm.lower[0] <= 1.1e-3 * (hi_true - lo_true)
+    assert MassPolytope.from_dict(mm.to_dict()).kind == "proven"

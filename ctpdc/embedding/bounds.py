@@ -1,4 +1,4 @@
-"""Validated sector bounds of the entries of −N1, −N2 over a domain (shared/DESIGN.md §5).
+"""Sector bounds of the entries of −N1, −N2 over a domain (shared/DESIGN.md §5): proven or searched.
 
 N1, N2 are averages of the Jacobians ∂N/∂q, ∂N/∂v along the segment from
 (q, v) to (q_d, v_d). Over a box domain the segment stays in the box and
@@ -9,24 +9,30 @@ in 2n dimensions. For a tube domain the same search runs over the tube's
 in that box, so the bounds are valid, but they over-approximate the tube's
 true ranges.
 
-The search, for every entry at once:
+The stage, for every entry at once (the search itself lives in :mod:`.search`):
 
-1. sampling: a scrambled, seeded Sobol sequence over the box, in tasks of
-   whole segments of 8192 samples (each task fast-forwards the same sequence
-   to its own offset, so the result does not depend on ``n_jobs``, the task
-   layout or the back end), streaming min/max in stacked blocks (a task holds
-   at most 16 segments of states; the result keeps only each segment's
-   extremes and their states), parallel through
-   :func:`ctpdc.parallel.parallel_map`;
-2. refinement: bounded local optimization (L-BFGS-B, central-difference
-   gradients, objective scaled by the entry's span) of each entry's min and
-   max, started from the extremes of its ``refine_starts`` best segments;
-   every value kept is the entry evaluated at a state in the box, so refined
-   bounds are still attained values (inner bounds of the true range);
-3. an explicit safety margin, a fraction of each entry's span added on both
-   sides (reported; 0 allowed);
-4. validation on fresh held-out Sobol samples (another seed stream),
-   counting samples outside the final bounds and outside the refined bounds.
+1. sampling: seeded scrambled Sobol states of the box, streaming min/max;
+2. refinement: multistart L-BFGS-B of each entry's min and max from the extremes of its
+   ``refine_starts`` best segments and ``random_starts`` uniform random states (budget ∝ p);
+3. an adversarial pass: an independent multistart (``adversarial_starts`` random states per
+   bound and round, its own seed stream) trying to beat step 2; its first round's excess beyond
+   the refined extremes, per entry as a fraction of the span, is reported
+   (:attr:`SectorBounds.adversarial_excess`) and sets the margin; later rounds search again the
+   entries the previous round beat (``last_round_excess``: what the last one still found), and
+   every value attained joins the reached range;
+4. bounds, of one of two kinds (:attr:`SectorBounds.kind`):
+
+   - ``"proven"`` (arms of up to 3 joints, ``prove`` not False): a rigorous enclosure of every
+     entry over the box by :mod:`.proof` (exact finite expansion of the entries + branch and
+     bound); no margin is added: the bounds contain the range by proof, and are at most
+     ``proof_tol`` × span wider than a value the arm attains;
+   - ``"searched"``: the reached range widened on both sides by the margin
+     m = max(``margin``, ``margin_factor`` × the largest adversarial excess) × span: an explicit,
+     reported choice (:attr:`SectorBounds.margin`); the true range may still exceed them;
+     used when no proof is attempted or the proof does not complete within its cell budget;
+
+5. validation on fresh held-out Sobol samples (another seed stream), counting samples outside
+   the final bounds and outside the reached range.
 
 Entries whose span is at most ``const_tol`` times the largest magnitude of
 their matrix (at least 1) are constant and not scheduled.
@@ -34,279 +40,26 @@ their matrix (at least 1) are constant and not scheduled.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize
-from scipy.stats import qmc
 
 from ..dynamics import dynamics_of
 from ..errors import InputError
-from ..parallel import parallel_map, worker_robot
 from .convex import ConvexModel
 from .domain import Domain
+from .proof import DEFAULT_MAX_CELLS, DEFAULT_PROOF_TOL, Expansion, enclose, expansion
+from .search import (DEFAULT_ADVERSARIAL_STARTS, DEFAULT_CONST_TOL, DEFAULT_MARGIN, DEFAULT_MARGIN_FACTOR,
+                     DEFAULT_RANDOM_STARTS, adversarial_pass, check_search_options, held_out, margin_from_excess,
+                     one_blas_thread, refine_extremes, sample_extremes, seed_stream, sobol_points)
 
-__all__ = ["SectorBounds", "sector_bounds", "convex_model", "DEFAULT_MARGIN", "DEFAULT_CONST_TOL"]
+__all__ = ["SectorBounds", "sector_bounds", "convex_model", "DEFAULT_MARGIN", "DEFAULT_MARGIN_FACTOR",
+           "DEFAULT_CONST_TOL", "BOUND_KINDS"]
 
-#: Default safety margin, as a fraction of each entry's span, added on both sides.
-DEFAULT_MARGIN = 0.01
-#: Default relative tolerance under which an entry is constant.
-DEFAULT_CONST_TOL = 1e-9
-#: Samples per segment: extremes are kept per segment (the refinement starts from the
-#: best segments' extremes). A power of 2 keeps Sobol's balance.
-SEGMENT = 8192
-#: Most segments per task (bounds a task's memory: its states, (count, d)).
-MAX_SEGMENTS_PER_TASK = 16
-#: Samples per stacked min/max update in the inner loop.
-BLOCK = 128
-
-
-# -- the inner loop ----------------------------------------------------------------
-@dataclass(frozen=True)
-class _Chunk:
-    robot: object          # Robot (inline) or LoadOptions (rebuilt once per worker)
-    quantity: str          # "rnea": [∂N/∂q, ∂N/∂v] without damping, (2n²,); "mass": M(q), (n²,)
-    lo: np.ndarray         # (d,) state box, d = 2n (q, v) or n (q)
-    hi: np.ndarray
-    seed: int
-    offset: int
-    count: int
-    check_lo: np.ndarray | None = None   # (k, F) feature boxes: count samples outside each
-    check_hi: np.ndarray | None = None
-
-
-def sobol_points(lo, hi, seed: int, offset: int, count: int) -> np.ndarray:
-    """Points ``offset … offset+count−1`` of a scrambled Sobol sequence scaled to [lo, hi]; (count, d)."""
-    lo = np.asarray(lo, float)
-    hi = np.asarray(hi, float)
-    eng = qmc.Sobol(len(lo), scramble=True, seed=seed)
-    if offset:
-        eng.fast_forward(offset)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # balance warning for counts not 2^m
-        u = eng.random(count)
-    return lo + u * (hi - lo)
-
-
-def _sample_chunk(task: _Chunk):
-    """Streaming min/max of the features over one chunk of Sobol states, per segment.
-
-    A chunk covers whole segments of :data:`SEGMENT` samples (the last may be
-    short). Returns (min (S, F), max (S, F), argmin states (S, F, d), argmax
-    states (S, F, d), outside counts (k,) or None) for its S segments.
-    """
-    robot = worker_robot(task.robot)
-    dyn, n = dynamics_of(robot), robot.n
-    X = sobol_points(task.lo, task.hi, task.seed, task.offset, task.count)
-    nn = n * n
-    F = 2 * nn if task.quantity == "rnea" else nn
-    B = min(BLOCK, task.count)
-    ar = np.arange(F)
-    checks = task.check_lo is not None
-    outside = np.zeros(len(task.check_lo), dtype=np.int64) if checks else None
-    Q = np.ascontiguousarray(X[:, :n])
-    V = np.ascontiguousarray(X[:, n:])
-    feats = np.empty((min(SEGMENT, task.count), F))  # one segment's features, from the dynamics core
-    seg_mn, seg_mx, seg_xmn, seg_xmx = [], [], [], []
-    for g0 in range(0, task.count, SEGMENT):
-        g1 = min(g0 + SEGMENT, task.count)
-        mn = np.full(F, np.inf)
-        mx = np.full(F, -np.inf)
-        imn = np.zeros(F, dtype=np.int64)
-        imx = np.zeros(F, dtype=np.int64)
-        seg = feats[:g1 - g0]
-        if task.quantity == "rnea":
-            dyn.derivatives(Q[g0:g1], V[g0:g1], out=seg)
-        else:
-            dyn.mass(Q[g0:g1], out=seg.reshape(-1, n, n))
-        for s in range(g0, g1, B):
-            e = min(B, g1 - s)
-            blk = seg[s - g0:s - g0 + e]
-            i0 = blk.argmin(0)
-            i1 = blk.argmax(0)
-            lo_b = blk[i0, ar]
-            hi_b = blk[i1, ar]
-            u = lo_b < mn                       # strict: ties keep the first sample
-            mn[u] = lo_b[u]
-            imn[u] = s + i0[u]
-            u = hi_b > mx
-            mx[u] = hi_b[u]
-            imx[u] = s + i1[u]
-            if checks:
-                for c in range(len(outside)):
-                    outside[c] += int(np.count_nonzero(
-                        np.any((blk < task.check_lo[c]) | (blk > task.check_hi[c]), axis=1)))
-        seg_mn.append(mn)
-        seg_mx.append(mx)
-        seg_xmn.append(X[imn])
-        seg_xmx.append(X[imx])
-    return np.array(seg_mn), np.array(seg_mx), np.array(seg_xmn), np.array(seg_xmx), outside
-
-
-def _features(robot, quantity: str, x: np.ndarray) -> np.ndarray:
-    """The raw features at one state x (d,): flat [∂N/∂q, ∂N/∂v] (no damping) or flat M(q) (symmetric)."""
-    dyn = dynamics_of(robot)
-    if quantity == "rnea":
-        return dyn.derivatives_at(x[:robot.n], x[robot.n:])
-    return dyn.mass_at(x[:robot.n]).reshape(-1)
-
-
-@dataclass(frozen=True)
-class _Refine:
-    robot: object
-    quantity: str
-    lo: np.ndarray
-    hi: np.ndarray
-    jobs: tuple            # ((feature index, sign ±1, x0 (d,), scale > 0), ...)
-    maxiter: int = 100
-
-
-def _one_blas_thread():
-    """Limit BLAS to one thread: L-BFGS-B's tiny BLAS calls slow down ~25x with a threaded
-    OpenBLAS on a busy machine (measured). No-op without threadpoolctl."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover
-        return contextlib.nullcontext()
-    return threadpool_limits(1)
-
-
-def _refine_task(task: _Refine):
-    """Bounded local optimization of sign·f_k from x0 for each job (k, sign, x0, scale):
-    [(best value of f_k seen at a state in the box, that state, derivative calls), ...].
-
-    The objective is divided by ``scale`` (the feature's sampled span) so that the
-    optimizer's tolerances are relative to the feature, whatever its units and size.
-    """
-    robot = worker_robot(task.robot)
-    lo, hi = task.lo, task.hi
-    d = len(lo)
-    h = 1e-6 * np.maximum(1.0, np.abs(hi - lo))
-    out = []
-    for k, sign, x0, scale in task.jobs:
-        x0 = np.clip(np.asarray(x0, float), lo, hi)
-        best = [sign * _features(robot, task.quantity, x0)[k], x0.copy(), 1]
-
-        def fun(x, k=k, sign=sign, best=best, scale=scale):
-            x = np.clip(x, lo, hi)
-            f0 = sign * _features(robot, task.quantity, x)[k]
-            if f0 < best[0]:
-                best[0], best[1] = f0, x.copy()
-            g = np.empty(d)
-            for i in range(d):
-                xp = x.copy()
-                xm = x.copy()
-                xp[i] += h[i]
-                xm[i] -= h[i]
-                g[i] = (_features(robot, task.quantity, xp)[k] - _features(robot, task.quantity, xm)[k]) / (2 * h[i])
-            best[2] += 1 + 2 * d
-            return f0 / scale, sign * g / scale
-
-        with _one_blas_thread():
-            minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                     options={"maxiter": task.maxiter, "ftol": 1e-12, "gtol": 1e-8})
-        out.append((sign * best[0], best[1], best[2]))
-    return out
-
-
-# -- the search shared by sector bounds and the mass model --------------------------
-@dataclass(frozen=True, eq=False)
-class _Search:
-    """Sampled extremes: global (F,), the states attaining them (F, d), and per segment
-    (S, F) / (S, F, d) for multi-start refinement."""
-
-    sampled_min: np.ndarray
-    sampled_max: np.ndarray
-    x_min: np.ndarray
-    x_max: np.ndarray
-    seg_min: np.ndarray
-    seg_max: np.ndarray
-    seg_xmin: np.ndarray
-    seg_xmax: np.ndarray
-    timings: dict
-
-    def starts(self, k: int, sign: int, count: int) -> list:
-        """Up to ``count`` start states for minimizing (sign +1) or maximizing (−1) feature k:
-        the extremes of the best segments, best first."""
-        vals = self.seg_min[:, k] if sign > 0 else -self.seg_max[:, k]
-        order = np.argsort(vals, kind="stable")[:count]
-        xs = self.seg_xmin if sign > 0 else self.seg_xmax
-        return [xs[g, k] for g in order]
-
-
-def _seed_stream(seed: int, stream: int) -> int:
-    return int(np.random.SeedSequence([int(seed), stream]).generate_state(1)[0])
-
-
-def _chunks(count: int, n_jobs, backend):
-    """(offset, count) of each task: whole segments, about 4 tasks per worker (the layout
-    never changes results: segments are fixed and ties keep the earliest sample)."""
-    segs = -(-count // SEGMENT)
-    jobs = 1 if (n_jobs == 1 and backend in (None, "local")) else _jobs_hint(n_jobs)
-    per = max(1, min(MAX_SEGMENTS_PER_TASK, -(-segs // (4 * jobs))))
-    step = per * SEGMENT
-    return [(off, min(step, count - off)) for off in range(0, count, step)]
-
-
-def _robot_ref(robot, n_jobs, backend):
-    inline = n_jobs == 1 and backend in (None, "local")
-    return robot if inline else robot.options
-
-
-def _search(robot, quantity, lo, hi, *, samples, seed, n_jobs, backend, progress, what) -> _Search:
-    """Sampled min/max of the raw features and the states attaining them."""
-    ref = _robot_ref(robot, n_jobs, backend)
-    t0 = time.perf_counter()
-    s_seed = _seed_stream(seed, 0)
-    tasks = [_Chunk(ref, quantity, lo, hi, s_seed, off, cnt) for off, cnt in _chunks(samples, n_jobs, backend)]
-    res = parallel_map(_sample_chunk, tasks, n_jobs=n_jobs, backend=backend, progress=progress,
-                       description=f"{what}: sampling")
-    smn = np.concatenate([r[0] for r in res])
-    smx = np.concatenate([r[1] for r in res])
-    sxmn = np.concatenate([r[2] for r in res])
-    sxmx = np.concatenate([r[3] for r in res])
-    ar = np.arange(smn.shape[1])
-    i0, i1 = smn.argmin(0), smx.argmax(0)     # first occurrence: ties keep the earliest segment
-    t1 = time.perf_counter()
-    return _Search(smn[i0, ar], smx[i1, ar], sxmn[i0, ar], sxmx[i1, ar], smn, smx, sxmn, sxmx,
-                   {"sample_s": t1 - t0})
-
-
-def _jobs_hint(n_jobs) -> int:
-    from ..parallel import cpu_count
-    return cpu_count() if n_jobs in (None, -1) else int(n_jobs)
-
-
-def _validate(robot, quantity, lo, hi, *, count, seed, check_lo, check_hi, n_jobs, backend, progress, what):
-    """Held-out Sobol samples (stream 1): (outside counts (k,), min (F,), max (F,))."""
-    ref = _robot_ref(robot, n_jobs, backend)
-    v_seed = _seed_stream(seed, 1)
-    tasks = [_Chunk(ref, quantity, lo, hi, v_seed, off, cnt, check_lo, check_hi)
-             for off, cnt in _chunks(count, n_jobs, backend)]
-    res = parallel_map(_sample_chunk, tasks, n_jobs=n_jobs, backend=backend, progress=progress,
-                       description=f"{what}: validating")
-    outside = sum(r[4] for r in res)
-    return (outside, np.concatenate([r[0] for r in res]).min(0), np.concatenate([r[1] for r in res]).max(0))
-
-
-def check_search_options(samples, seed, margin, validate, const_tol, refine_starts=1):
-    """Shared input checks (InputError naming the field)."""
-    if isinstance(refine_starts, bool) or not isinstance(refine_starts, (int, np.integer)) or refine_starts < 1:
-        raise InputError(f"refine_starts must be a positive integer, got {refine_starts!r}")
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise InputError(f"samples must be a positive integer, got {samples!r}")
-    if isinstance(validate, bool) or not isinstance(validate, (int, np.integer)) or validate < 0:
-        raise InputError(f"validate must be a non-negative integer (0 skips validation), got {validate!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
-    if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
-        raise InputError(f"margin must be a finite number >= 0 (fraction of each span), got {margin!r}")
-    if not (isinstance(const_tol, (int, float)) and math.isfinite(const_tol) and const_tol >= 0):
-        raise InputError(f"const_tol must be a finite number >= 0, got {const_tol!r}")
+#: What :attr:`SectorBounds.kind` can be.
+BOUND_KINDS = ("proven", "searched")
 
 
 # -- public result ----------------------------------------------------------------
@@ -322,22 +75,37 @@ class SectorBounds:
     n : int                          joints
     names : tuple[str]               e.g. "-N1[0,1]", one per scheduled entry (p of them)
     entries : (p, 3) int             (matrix 0|1 for N1|N2, row, col)
-    lower, upper : (p,)              final bounds: refined, widened by ``margin`` × span each side
+    lower, upper : (p,)              final bounds: the proof's enclosure (kind "proven") or the
+                                     reached range widened by ``margin`` × span each side ("searched")
+    kind : str                       "proven" | "searched" (module docstring)
     sampled_lower, sampled_upper     extremes of the Sobol samples
-    refined_lower, refined_upper     after local optimization (attained values; before margin)
-    margin : float                   safety margin as a fraction of each span (refined_upper − refined_lower)
+    refined_lower, refined_upper     reached range: values attained at states of the box by the
+                                     refinement and the adversarial pass (inner bounds)
+    margin : float                   the margin used, fraction of each span (refined_upper −
+                                     refined_lower): max(margin_floor, margin_factor × the largest
+                                     adversarial excess) when searched, 0 when proven
+    margin_floor, margin_factor      the requested floor and factor k of that rule
+    adversarial_excess : (p,)        per entry, how far the adversarial pass (its first round) got beyond
+                                     the refinement's extremes, fraction of the span (0: nothing beyond)
+    last_round_excess : (p,)         the same for the last round that searched the entry, beyond
+                                     everything found before it
+    adversarial_rounds : int         rounds of the adversarial pass (later rounds: the entries beaten)
+    random_starts, adversarial_starts : int   random starts per bound of the two multistarts
+    proof : str                      how the kind was reached: the proof's method and cells, or
+                                     why there is no proof
     const_entries : (c, 3) int       entries with span ≤ const_tol × scale: not scheduled
     const_values : (c,)              their values of −N1 / −N2 (mid-range)
     samples, validate, seed : int    sample counts and the seed
     validation_outside : int         held-out samples with some entry outside [lower, upper]
     validation_outside_refined : int held-out samples outside [refined_lower, refined_upper]
     validation_excess : float        largest held-out excursion beyond the refined bounds, fraction of span
-    const_max_deviation : float      largest held-out deviation of a constant entry from its value
+    const_max_deviation : float      largest deviation of a constant entry from its value (held-out, or
+                                     the proof's bound when proven)
     widening : (p,)                  per entry, (sampled span → refined span) widening as a fraction
                                      of the refined span
     widening_median, widening_max : float
-    refine_evaluations : int         derivative calls spent in refinement
-    timings : dict                   seconds: sample_s, refine_s, validate_s, total_s
+    refine_evaluations : int         feature evaluations spent in refinement and the adversarial pass
+    timings : dict                   seconds: sample_s, refine_s, adversarial_s, proof_s, validate_s, total_s
     domain : Domain                  the domain the bounds hold on (a tube: via its state box)
     robot_name : str
     reduction : Reduction or None    affine dependence among the scheduled entries (:mod:`.reduction`)
@@ -370,11 +138,37 @@ class SectorBounds:
     domain: Domain
     robot_name: str = ""
     reduction: object = field(default=None)
+    kind: str = "searched"
+    margin_floor: float | None = None
+    margin_factor: float | None = None
+    adversarial_excess: np.ndarray | None = None
+    last_round_excess: np.ndarray | None = None
+    adversarial_rounds: int = 0
+    random_starts: int = 0
+    adversarial_starts: int = 0
+    proof: str = ""
+
+    def __post_init__(self):
+        if self.kind not in BOUND_KINDS:
+            raise InputError(f"SectorBounds: kind must be one of {', '.join(BOUND_KINDS)}, got {self.kind!r}")
+        for name in ("adversarial_excess", "last_round_excess"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(len(self.names)))
 
     @property
     def p(self) -> int:
         """Number of scheduled entries."""
         return len(self.names)
+
+    @property
+    def proven(self) -> bool:
+        """Whether the bounds contain every entry's range by proof (:mod:`.proof`)."""
+        return self.kind == "proven"
+
+    @property
+    def largest_excess(self) -> float:
+        """The largest adversarial excess over the entries (fraction of span; 0 when none)."""
+        return float(np.max(self.adversarial_excess)) if self.p else 0.0
 
     def constants(self) -> np.ndarray:
         """(2, n, n) values of −N1, −N2 at the constant entries (0 elsewhere)."""
@@ -388,13 +182,29 @@ class SectorBounds:
         """The plain convex model: θ = the scheduled entries, constants in A_const."""
         return ConvexModel.from_entries(self.n, self.entries, self.lower, self.upper, self.constants())
 
+    def summary(self) -> str:
+        """One line for people: kind, entries, margin rule, adversarial excess, validation."""
+        if self.proven:
+            how = f"proven ({self.proof})"
+        else:
+            how = (f"searched, margin {self.margin:.4g} of span = max(floor {self.margin_floor:g}, "
+                   f"{self.margin_factor:g} x largest adversarial excess {self.largest_excess:.3g})")
+        return (f"sector bounds: {self.p} scheduled entries, {how}; {self.validation_outside} of {self.validate} "
+                f"held-out samples outside")
+
     def to_dict(self) -> dict:
         """JSON-ready summary (no reduction samples)."""
         d = {"robot": self.robot_name, "n": self.n, "names": list(self.names),
              "entries": self.entries.tolist(), "lower": self.lower.tolist(), "upper": self.upper.tolist(),
+             "kind": self.kind, "proof": self.proof,
              "sampled_lower": self.sampled_lower.tolist(), "sampled_upper": self.sampled_upper.tolist(),
              "refined_lower": self.refined_lower.tolist(), "refined_upper": self.refined_upper.tolist(),
-             "margin": self.margin, "const_entries": self.const_entries.tolist(),
+             "margin": self.margin, "margin_floor": self.margin_floor, "margin_factor": self.margin_factor,
+             "adversarial_excess": np.asarray(self.adversarial_excess).tolist(),
+             "last_round_excess": np.asarray(self.last_round_excess).tolist(),
+             "adversarial_rounds": self.adversarial_rounds,
+             "largest_excess": self.largest_excess, "random_starts": self.random_starts,
+             "adversarial_starts": self.adversarial_starts, "const_entries": self.const_entries.tolist(),
              "const_values": self.const_values.tolist(), "samples": self.samples, "validate": self.validate,
              "seed": self.seed, "validation_outside": self.validation_outside,
              "validation_outside_refined": self.validation_outside_refined,
@@ -408,10 +218,11 @@ class SectorBounds:
 
     @classmethod
     def from_dict(cls, d: dict) -> "SectorBounds":
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict` (records without the kind fields are read as searched)."""
         from .reduction import Reduction
         arr = lambda k: np.asarray(d[k], float)  # noqa: E731
         ent = lambda k: np.asarray(d[k], int).reshape(-1, 3)  # noqa: E731
+        opt = lambda k: None if d.get(k) is None else float(d[k])  # noqa: E731
         try:
             return cls(n=int(d["n"]), names=tuple(d["names"]), entries=ent("entries"), lower=arr("lower"),
                        upper=arr("upper"), sampled_lower=arr("sampled_lower"), sampled_upper=arr("sampled_upper"),
@@ -425,7 +236,16 @@ class SectorBounds:
                        widening_median=float(d["widening_median"]), widening_max=float(d["widening_max"]),
                        refine_evaluations=int(d["refine_evaluations"]), timings=dict(d["timings"]),
                        domain=Domain.from_dict(d["domain"]), robot_name=str(d.get("robot", "")),
-                       reduction=Reduction.from_dict(d["reduction"]) if "reduction" in d else None)
+                       reduction=Reduction.from_dict(d["reduction"]) if "reduction" in d else None,
+                       kind=str(d.get("kind", "searched")), margin_floor=opt("margin_floor"),
+                       margin_factor=opt("margin_factor"),
+                       adversarial_excess=(np.asarray(d["adversarial_excess"], float)
+                                           if "adversarial_excess" in d else None),
+                       last_round_excess=(np.asarray(d["last_round_excess"], float)
+                                           if "last_round_excess" in d else None),
+                       adversarial_rounds=int(d.get("adversarial_rounds", 0)),
+                       random_starts=int(d.get("random_starts", 0)),
+                       adversarial_starts=int(d.get("adversarial_starts", 0)), proof=str(d.get("proof", "")))
         except KeyError as exc:
             raise InputError(f"SectorBounds.from_dict: missing field {exc.args[0]!r}") from exc
 
@@ -434,21 +254,32 @@ def _entry_names(entries) -> tuple:
     return tuple(f"-N{m + 1}[{i},{j}]" for m, i, j in entries)
 
 
+def _check_prove(prove):
+    if prove not in ("auto", True, False):
+        raise InputError(f"prove must be 'auto', True or False, got {prove!r}")
+
+
 def sector_bounds(robot, domain: Domain, *, samples: int = 100_000, seed: int = 0,
                   margin: float = DEFAULT_MARGIN, refine: bool = True, validate: int = 100_000,
                   n_jobs: int | None = None, backend: str | None = None, progress: bool = False,
                   const_tol: float = DEFAULT_CONST_TOL, reduce_samples: int = 1024,
-                  reduce_tol: float = 1e-9, refine_starts: int = 2) -> SectorBounds:
-    """Validated bounds of every non-constant entry of −N1, −N2 over ``domain``.
+                  reduce_tol: float = 1e-9, refine_starts: int = 2, random_starts: int = DEFAULT_RANDOM_STARTS,
+                  adversarial_starts: int = DEFAULT_ADVERSARIAL_STARTS,
+                  margin_factor: float = DEFAULT_MARGIN_FACTOR, prove="auto",
+                  proof_tol: float = DEFAULT_PROOF_TOL, proof_cells: int = DEFAULT_MAX_CELLS) -> SectorBounds:
+    """Bounds of every non-constant entry of −N1, −N2 over ``domain``, proven or searched (module docstring).
 
     Parameters
     ----------
     robot : Robot
     domain : Domain                  box (exact ranges) or tube (valid over its state box)
     samples : int                    Sobol samples of the (q, v) state box
-    seed : int                       seeds the sampling (stream 0), validation (1) and reduction (2, 3)
-    margin : float                   safety margin, fraction of each span added on both sides (0 allowed)
-    refine : bool                    local optimization from the most extreme samples
+    seed : int                       seeds the sampling (stream 0), validation (1), reduction (2, 3),
+                                     refinement starts (4), adversarial starts (5), proof check (6)
+    margin : float                   floor of the safety margin of searched bounds, fraction of each span
+                                     added on both sides (0 allowed)
+    margin_factor : float            k in margin = max(floor, k × largest adversarial excess)
+    refine : bool                    multistart local optimization (refinement and adversarial pass)
     validate : int                   held-out samples counted against the bounds (0 skips)
     n_jobs, backend                  see :func:`ctpdc.parallel.parallel_map`; results do not depend on them
     progress : bool                  rich progress bars (terminal only)
@@ -457,35 +288,92 @@ def sector_bounds(robot, domain: Domain, *, samples: int = 100_000, seed: int = 
     reduce_samples : int             states (fit and as many held out) for detecting affine
                                      dependence among the entries (0 skips; see :mod:`.reduction`)
     reduce_tol : float               relative tolerance of that detection
-    refine_starts : int              local optimizations per bound, started from the extremes of
-                                     the best segments of 8192 samples
+    refine_starts : int              local optimizations per bound from the extremes of the best
+                                     segments of 8192 samples
+    random_starts : int              more per bound from uniform random states
+    adversarial_starts : int         random starts per bound of the adversarial pass (0 skips it)
+    prove : 'auto' | True | False    'auto'/True: prove the bounds when the arm allows it (up to 3
+                                     revolute/prismatic joints, :func:`.proof.proof_obstacle`); True
+                                     raises when it does not; False: searched bounds only
+    proof_tol : float                the proof's tolerance, fraction of each span
+    proof_cells : int                branch-and-bound cells per entry before the proof gives up
 
     Damping D adds the constant D to the diagonal of ∂N/∂v (so of N2). For a tube domain the
     search covers the tube's (q, v) state box: valid, but wider than the tube's true ranges.
     """
-    check_search_options(samples, seed, margin, validate, const_tol, refine_starts)
+    check_search_options(samples, seed, margin, validate, const_tol, refine_starts, random_starts=random_starts,
+                         adversarial_starts=adversarial_starts, margin_factor=margin_factor)
+    _check_prove(prove)
     if isinstance(reduce_samples, bool) or not isinstance(reduce_samples, (int, np.integer)) or reduce_samples < 0:
         raise InputError(f"reduce_samples must be a non-negative integer (0 skips), got {reduce_samples!r}")
+    if not (isinstance(proof_tol, (int, float)) and math.isfinite(proof_tol) and proof_tol > 0):
+        raise InputError(f"proof_tol must be a finite number > 0 (fraction of each span), got {proof_tol!r}")
+    if isinstance(proof_cells, bool) or not isinstance(proof_cells, (int, np.integer)) or proof_cells < 1:
+        raise InputError(f"proof_cells must be a positive integer, got {proof_cells!r}")
     if not isinstance(domain, Domain):
         raise InputError(f"domain must be a ctpdc.Domain, got {type(domain).__name__}")
     if domain.n != robot.n:
         raise InputError(f"domain has {domain.n} joints but robot {robot.name!r} has {robot.n}")
-    with _one_blas_thread():
-        return _sector_bounds(robot, domain, samples, seed, margin, refine, validate, n_jobs, backend, progress,
-                              const_tol, reduce_samples, reduce_tol, refine_starts)
+    search = _Plan(samples, seed, margin, margin_factor, refine, refine_starts, random_starts, adversarial_starts,
+                   prove, proof_tol, int(proof_cells))
+    with one_blas_thread():
+        return _sector_bounds(robot, domain, search, validate, n_jobs, backend, progress, const_tol,
+                              reduce_samples, reduce_tol)
 
 
-def _sector_bounds(robot, domain, samples, seed, margin, refine, validate, n_jobs, backend, progress,
-                   const_tol, reduce_samples, reduce_tol, refine_starts) -> SectorBounds:
+@dataclass(frozen=True)
+class _Plan:
+    """The search options of one call (validated)."""
+
+    samples: int
+    seed: int
+    margin: float
+    margin_factor: float
+    refine: bool
+    refine_starts: int
+    random_starts: int
+    adversarial_starts: int
+    prove: object
+    proof_tol: float
+    proof_cells: int
+
+
+def _prove(robot, quantity, lo, hi, plan: _Plan, features, rmn, rmx, seed):
+    """(Enclosure or None, note): the proof of ``features`` (raw) over the box, or why there is none."""
+    if plan.prove is False:
+        return None, "not attempted (prove=False)"
+    exp = expansion(robot, quantity, lo, hi, seed=seed)
+    if not isinstance(exp, Expansion):
+        if plan.prove is True:
+            raise InputError(f"prove=True: the bounds of {robot.name!r} cannot be proven: {exp}")
+        return None, f"no proof: {exp}"
+    span = np.maximum(rmx[features] - rmn[features], 0.0)
+    scale = max(1.0, float(np.max(np.abs(np.r_[rmn[features], rmx[features]])))) if len(features) else 1.0
+    tol = np.maximum(plan.proof_tol * span, 1e-12 * scale)
+    enc = enclose(exp, features, lo, hi, attained_min=rmn[features], attained_max=rmx[features], tol=tol,
+                  max_cells=plan.proof_cells)
+    if not enc.complete:
+        if plan.prove is True:
+            raise InputError(f"prove=True: the proof did not reach proof_tol = {plan.proof_tol:g} within "
+                             f"proof_cells = {plan.proof_cells} cells per entry; raise proof_cells or proof_tol")
+        return None, (f"proof incomplete: {plan.proof_cells} cells per entry did not reach {plan.proof_tol:g} "
+                      f"of span ({enc.cells} cells, {enc.seconds:.1f} s); bounds searched")
+    return enc, (f"exact trigonometric/polynomial expansion + branch and bound, within {plan.proof_tol:g} "
+                 f"of span of attained values, {enc.cells} cells")
+
+
+def _sector_bounds(robot, domain, plan: _Plan, validate, n_jobs, backend, progress, const_tol,
+                   reduce_samples, reduce_tol) -> SectorBounds:
     n, nn = robot.n, robot.n ** 2
     t_start = time.perf_counter()
+    seed = plan.seed
     ql, qh, vl, vh = domain.state_box()
     lo, hi = np.concatenate([ql, vl]), np.concatenate([qh, vh])
     offset = np.concatenate([np.zeros(nn), np.diag(robot.damping).ravel()])  # damping on ∂N/∂v
 
     # constant detection from the samples, then refinement of the rest
-    pre = _search(robot, "rnea", lo, hi, samples=samples, seed=seed, n_jobs=n_jobs, backend=backend,
-                  progress=progress, what="sector bounds")
+    pre = sample_extremes(robot, "rnea", lo, hi, samples=plan.samples, seed=seed, n_jobs=n_jobs, backend=backend,
+                          progress=progress, what="sector bounds")
     fmin, fmax = pre.sampled_min + offset, pre.sampled_max + offset
     scale = np.repeat([max(1.0, np.abs(np.r_[fmin[:nn], fmax[:nn]]).max()),
                        max(1.0, np.abs(np.r_[fmin[nn:], fmax[nn:]]).max())], nn)
@@ -494,20 +382,42 @@ def _sector_bounds(robot, domain, samples, seed, margin, refine, validate, n_job
     rmn, rmx = pre.sampled_min.copy(), pre.sampled_max.copy()
     evals = 0
     t_ref = time.perf_counter()
-    if refine and len(sched):
+    if plan.refine and len(sched):
         rmn, rmx, evals = refine_extremes(robot, "rnea", lo, hi, pre, sched, n_jobs, backend, progress,
-                                          refine_starts)
+                                          plan.refine_starts, random_starts=plan.random_starts, seed=seed)
     t_ref = time.perf_counter() - t_ref
+    excess_f = last_f = np.zeros(len(sched))
+    t_adv, rounds = 0.0, 0
+    if plan.refine and plan.adversarial_starts and len(sched):
+        adv = adversarial_pass(robot, "rnea", lo, hi, sched, rmn, rmx, starts=plan.adversarial_starts, seed=seed,
+                               n_jobs=n_jobs, backend=backend, progress=progress)
+        rmn, rmx, excess_f, evals, t_adv = adv.minimum, adv.maximum, adv.excess, evals + adv.evaluations, adv.seconds
+        last_f, rounds = adv.last_excess, adv.rounds
+    # the proof covers the scheduled and the constant entries (raw features, no damping offset)
+    t_proof = time.perf_counter()
+    allf = np.concatenate([sched, const]).astype(int)
+    enc, note = _prove(robot, "rnea", lo, hi, plan, allf, rmn, rmx, seed)
+    t_proof = time.perf_counter() - t_proof
     # features f → entries z = −f
     to_entry = lambda k: (k // nn, (k % nn) // n, k % n)  # noqa: E731
     entries = np.array([to_entry(k) for k in sched], dtype=int).reshape(-1, 3)
     s_lo, s_hi = -(pre.sampled_max + offset)[sched], -(pre.sampled_min + offset)[sched]
     r_lo, r_hi = -(rmx + offset)[sched], -(rmn + offset)[sched]
     span = r_hi - r_lo
-    lower, upper = r_lo - margin * span, r_hi + margin * span
-    widening = ((s_lo - r_lo) + (r_hi - s_hi)) / span if len(sched) else np.zeros(0)
     c_entries = np.array([to_entry(k) for k in const], dtype=int).reshape(-1, 3)
     c_values = -(0.5 * (fmin + fmax))[const] + 0.0  # no −0
+    if enc is not None:
+        m = len(sched)
+        lower, upper = -(enc.upper[:m] + offset[sched]), -(enc.lower[:m] + offset[sched])
+        used_margin, kind = 0.0, "proven"
+        proven_dev = (float(np.max(np.maximum(np.abs(-(enc.upper[m:] + offset[const]) - c_values),
+                                              np.abs(-(enc.lower[m:] + offset[const]) - c_values))))
+                      if len(const) else 0.0)
+    else:
+        used_margin = margin_from_excess(plan.margin, plan.margin_factor, excess_f)
+        lower, upper = r_lo - used_margin * span, r_hi + used_margin * span
+        kind, proven_dev = "searched", None
+    widening = ((s_lo - r_lo) + (r_hi - s_hi)) / span if len(sched) else np.zeros(0)
 
     # validation on held-out samples: counts against final and refined bounds (features space)
     t_val = time.perf_counter()
@@ -518,9 +428,9 @@ def _sector_bounds(robot, domain, samples, seed, margin, refine, validate, n_job
         chk_lo, chk_hi = np.tile(-big, (2, 1)), np.tile(big, (2, 1))
         chk_lo[0, sched], chk_hi[0, sched] = -upper - offset[sched], -lower - offset[sched]
         chk_lo[1, sched], chk_hi[1, sched] = -r_hi - offset[sched], -r_lo - offset[sched]
-        cnt, vmn, vmx = _validate(robot, "rnea", lo, hi, count=validate, seed=seed, check_lo=chk_lo,
-                                  check_hi=chk_hi, n_jobs=n_jobs, backend=backend, progress=progress,
-                                  what="sector bounds")
+        cnt, vmn, vmx = held_out(robot, "rnea", lo, hi, count=validate, seed=seed, check_lo=chk_lo,
+                                 check_hi=chk_hi, n_jobs=n_jobs, backend=backend, progress=progress,
+                                 what="sector bounds")
         outside, outside_ref = int(cnt[0]), int(cnt[1])
         if len(sched):
             z_lo, z_hi = -(vmx + offset)[sched], -(vmn + offset)[sched]
@@ -529,48 +439,30 @@ def _sector_bounds(robot, domain, samples, seed, margin, refine, validate, n_job
             dev = float(np.max(np.maximum(np.abs(-(vmx + offset)[const] - c_values),
                                           np.abs(-(vmn + offset)[const] - c_values))))
     t_val = time.perf_counter() - t_val
+    if proven_dev is not None:
+        dev = max(dev, proven_dev)
 
     reduction = None
     if reduce_samples and len(sched) > 1:
         from .reduction import find_reduction
-        Zf = -scheduled_jacobian_samples(robot, lo, hi, sched, offset, reduce_samples, _seed_stream(seed, 2))
-        Zc = -scheduled_jacobian_samples(robot, lo, hi, sched, offset, reduce_samples, _seed_stream(seed, 3))
+        Zf = -scheduled_jacobian_samples(robot, lo, hi, sched, offset, reduce_samples, seed_stream(seed, 2))
+        Zc = -scheduled_jacobian_samples(robot, lo, hi, sched, offset, reduce_samples, seed_stream(seed, 3))
         reduction = find_reduction(Zf, Zc, span, tol=reduce_tol, names=_entry_names(entries))
-    timings = {"sample_s": pre.timings["sample_s"], "refine_s": t_ref, "validate_s": t_val,
-               "total_s": time.perf_counter() - t_start}
+    timings = {"sample_s": pre.timings["sample_s"], "refine_s": t_ref, "adversarial_s": t_adv,
+               "proof_s": t_proof, "validate_s": t_val, "total_s": time.perf_counter() - t_start}
     return SectorBounds(
         n=n, names=_entry_names(entries), entries=entries, lower=lower, upper=upper,
-        sampled_lower=s_lo, sampled_upper=s_hi, refined_lower=r_lo, refined_upper=r_hi, margin=float(margin),
-        const_entries=c_entries, const_values=c_values, samples=int(samples), validate=int(validate),
+        sampled_lower=s_lo, sampled_upper=s_hi, refined_lower=r_lo, refined_upper=r_hi, margin=float(used_margin),
+        const_entries=c_entries, const_values=c_values, samples=int(plan.samples), validate=int(validate),
         seed=int(seed), validation_outside=outside, validation_outside_refined=outside_ref,
         validation_excess=excess, const_max_deviation=dev, widening=widening,
         widening_median=float(np.median(widening)) if len(widening) else 0.0,
         widening_max=float(np.max(widening)) if len(widening) else 0.0, refine_evaluations=int(evals),
-        timings=timings, domain=domain, robot_name=robot.name, reduction=reduction)
-
-
-def refine_extremes(robot, quantity, lo, hi, pre: _Search, features, n_jobs, backend, progress, starts=2):
-    """Local optimization of min and max of each raw feature in ``features``, from the extremes
-    of its ``starts`` best segments: (min (F,), max (F,), evaluations); the other features keep
-    their sampled values."""
-    ref = _robot_ref(robot, n_jobs, backend)
-    rmn, rmx = pre.sampled_min.copy(), pre.sampled_max.copy()
-    span = np.maximum(pre.sampled_max - pre.sampled_min, 1e-300)
-    jobs = [(int(k), sign, x0, float(span[k])) for k in features for sign in (1, -1)
-            for x0 in pre.starts(k, sign, starts)]
-    groups = max(1, min(len(jobs), 4 * _jobs_hint(n_jobs)))
-    split = [tuple(jobs[g::groups]) for g in range(groups)]
-    out = parallel_map(_refine_task, [_Refine(ref, quantity, lo, hi, s) for s in split],
-                       n_jobs=n_jobs, backend=backend, progress=progress, description="refining")
-    evals = 0
-    for g, group in enumerate(split):
-        for (k, sign, _, _), (val, x, ne) in zip(group, out[g]):
-            evals += ne
-            if sign > 0 and val < rmn[k]:
-                rmn[k] = val
-            elif sign < 0 and val > rmx[k]:
-                rmx[k] = val
-    return rmn, rmx, evals
+        timings=timings, domain=domain, robot_name=robot.name, reduction=reduction, kind=kind,
+        margin_floor=float(plan.margin), margin_factor=float(plan.margin_factor),
+        adversarial_excess=np.asarray(excess_f, float), last_round_excess=np.asarray(last_f, float),
+        adversarial_rounds=int(rounds), random_starts=int(plan.random_starts),
+        adversarial_starts=int(plan.adversarial_starts if plan.refine else 0), proof=note)
 
 
 def scheduled_jacobian_samples(robot, lo, hi, features, offset, count: int, seed: int) -> np.ndarray:

@@ -7,8 +7,10 @@ the q box of the domain (a tube: its state box, a valid over-approximation).
 Constant entries go to M_c; affine dependence among the others is removed
 as in :mod:`.reduction` (φ are independent entries of M themselves, e.g. for
 the RR arm M depends on cos q2 only: one parameter, φ = M[0,0]). Bounds of φ
-come from the same sample + refine + margin + validate search as the sector
-bounds. The descriptor LMI needs every vertex M(φ^i) ≻ 0:
+come from the same search as the sector bounds (:mod:`.search`: sampling, multistart refinement,
+adversarial pass, margin = max(floor, 2 × the largest adversarial excess), held-out validation),
+or, for arms of up to 3 joints, from a proof (:mod:`.proof`; the constant entries and the
+reduction m = z0 + T φ are then identities of the exact expansion): :attr:`MassPolytope.kind`. The descriptor LMI needs every vertex M(φ^i) ≻ 0:
 :attr:`MassPolytope.min_vertex_eigenvalue` and :attr:`MassPolytope.positive_definite`
 say whether they are. Units: kg·m² (revolute), kg (prismatic).
 
@@ -27,8 +29,10 @@ import numpy as np
 
 from ..dynamics import dynamics_of
 from ..errors import InputError
-from .bounds import (DEFAULT_CONST_TOL, DEFAULT_MARGIN, _one_blas_thread, _search, _seed_stream,
-                     _validate, check_search_options, refine_extremes, sobol_points)
+from .proof import DEFAULT_MAX_CELLS, DEFAULT_PROOF_TOL, Expansion, enclose, expansion
+from .search import (DEFAULT_ADVERSARIAL_STARTS, DEFAULT_CONST_TOL, DEFAULT_MARGIN, DEFAULT_MARGIN_FACTOR,
+                     DEFAULT_RANDOM_STARTS, adversarial_pass, check_search_options, held_out, margin_from_excess,
+                     one_blas_thread, refine_extremes, sample_extremes, seed_stream, sobol_points)
 from .family import MAX_VERTEX_PARAMETERS, AffineFamily
 from .domain import Domain
 from .reduction import find_reduction
@@ -61,12 +65,13 @@ class MassPolytope:
     names : tuple[str]          e.g. "M[0,0]" (default "phi0", "phi1", ...)
     n : int                     joints (from M_const when not given)
     min_vertex_eigenvalue : float | None   smallest eigenvalue of M over all vertices
+    kind : str | None           'proven' | 'searched' (how :func:`mass_model` got the φ bounds), None unknown
     positive_definite : bool | None        every vertex M(φ^i) ≻ 0 (needed by the descriptor LMI)
     the search record (all given or none, :data:`SEARCH_FIELDS`):
     entries : (t, 2) int        (row, col), row ≤ col: the non-constant upper-triangle entries m
     L : (r, t), c : (r,)        φ = L m + c
     sampled_lower, sampled_upper, refined_lower, refined_upper : (r,)
-    margin : float              fraction of each span added on both sides
+    margin : float              fraction of each span added on both sides (0 when proven)
     validation_outside : int    held-out q samples with some φ outside [lower, upper]
     validate : int
     reduction_residual : float  largest held-out |m − reconstruction| / span
@@ -91,6 +96,7 @@ class MassPolytope:
     reduction_residual: float | None = None
     min_vertex_eigenvalue: float | None = None
     positive_definite: bool | None = None
+    kind: str | None = None
 
     def __post_init__(self):
         M = np.asarray(self.M_const, float)
@@ -200,8 +206,8 @@ class MassPolytope:
         the affine form (:meth:`affine_dict`) without the search record."""
         if not self.searched:
             return self.affine_dict()
-        d = {k: getattr(self, k) for k in ("n", "margin", "validation_outside", "validate",
-                                             "reduction_residual", "min_vertex_eigenvalue", "positive_definite")}
+        d = {k: getattr(self, k) for k in ("n", "margin", "validation_outside", "validate", "reduction_residual",
+                                             "min_vertex_eigenvalue", "positive_definite", "kind")}
         for k in ("M_const", "H", "lower", "upper", "entries", "L", "c", "sampled_lower", "sampled_upper",
                   "refined_lower", "refined_upper"):
             d[k] = np.asarray(getattr(self, k)).tolist()
@@ -224,7 +230,7 @@ class MassPolytope:
                    validation_outside=int(d["validation_outside"]), validate=int(d["validate"]),
                    reduction_residual=float(d["reduction_residual"]),
                    min_vertex_eigenvalue=float(d["min_vertex_eigenvalue"]),
-                   positive_definite=bool(d["positive_definite"]))
+                   positive_definite=bool(d["positive_definite"]), kind=d.get("kind"))
 
 
 #: The name :func:`mass_model`'s result had before the polytope types were merged.
@@ -234,10 +240,13 @@ MassModel = MassPolytope
 def mass_model(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, margin: float = DEFAULT_MARGIN,
                refine: bool = True, validate: int = 20_000, n_jobs: int | None = None,
                backend: str | None = None, progress: bool = False, const_tol: float = DEFAULT_CONST_TOL,
-               reduce_samples: int = 512, reduce_tol: float = 1e-9, refine_starts: int = 2) -> MassPolytope:
+               reduce_samples: int = 512, reduce_tol: float = 1e-9, refine_starts: int = 2,
+               prove: bool = True) -> MassPolytope:
     """The convex model of M(q) over the q box of ``domain`` (see the module docstring).
 
-    Parameters as :func:`ctpdc.sector_bounds`; ``samples``/``validate`` count q samples.
+    Parameters as :func:`ctpdc.sector_bounds`; ``samples``/``validate`` count q samples; ``margin`` is
+    the floor of the searched margin (max(floor, 2 × the largest adversarial excess)); ``prove``:
+    prove the bounds when the arm allows it (:mod:`.proof`; ``kind`` says which).
     """
     check_search_options(samples, seed, margin, validate, const_tol, refine_starts)
     if not isinstance(domain, Domain):
@@ -246,19 +255,19 @@ def mass_model(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, m
         raise InputError(f"domain has {domain.n} joints but robot {robot.name!r} has {robot.n}")
     if isinstance(reduce_samples, bool) or not isinstance(reduce_samples, int) or reduce_samples < 1:
         raise InputError(f"mass_model: reduce_samples must be a positive integer, got {reduce_samples!r}")
-    with _one_blas_thread():
+    with one_blas_thread():
         return _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, backend, progress,
-                           const_tol, reduce_samples, reduce_tol, refine_starts)
+                           const_tol, reduce_samples, reduce_tol, refine_starts, bool(prove))
 
 
 def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, backend, progress,
-                const_tol, reduce_samples, reduce_tol, refine_starts) -> MassPolytope:
+                const_tol, reduce_samples, reduce_tol, refine_starts, prove) -> MassPolytope:
     n = robot.n
     ql, qh, _, _ = domain.state_box()
     iu, ju = np.triu_indices(n)
     tri = iu * n + ju                                   # flat indices of the upper triangle
-    pre = _search(robot, "mass", ql, qh, samples=samples, seed=seed, n_jobs=n_jobs, backend=backend,
-                  progress=progress, what="mass model")
+    pre = sample_extremes(robot, "mass", ql, qh, samples=samples, seed=seed, n_jobs=n_jobs, backend=backend,
+                          progress=progress, what="mass model")
     fmin, fmax = pre.sampled_min[tri], pre.sampled_max[tri]
     scale = max(1.0, float(np.abs(np.r_[fmin, fmax]).max()))
     sched = np.flatnonzero(fmax - fmin > const_tol * scale)   # into the triangle
@@ -278,7 +287,7 @@ def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, 
         return dynamics_of(robot).mass(X).reshape(len(X), -1)[:, tri[sched]]
     span0 = fmax[sched] - fmin[sched]
     if t > 1:
-        red = find_reduction(msamples(_seed_stream(seed, 2)), msamples(_seed_stream(seed, 3)), span0,
+        red = find_reduction(msamples(seed_stream(seed, 2)), msamples(seed_stream(seed, 3)), span0,
                              tol=reduce_tol)
         sel, T, z0, resid = red.selected, red.T, red.z0, red.residual
         if not red.exact:  # no exact reduction: every scheduled entry is a parameter
@@ -289,19 +298,28 @@ def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, 
         sel, T, z0, resid = np.arange(t), np.eye(t), np.zeros(t), 0.0
     feat = tri[sched][sel]                              # raw features of the parameters φ
     rmn, rmx = pre.sampled_min.copy(), pre.sampled_max.copy()
+    excess = np.zeros(len(feat))
     if refine:
         rmn, rmx, _ = refine_extremes(robot, "mass", ql, qh, pre, feat, n_jobs, backend, progress,
-                                     refine_starts)
+                                     refine_starts, random_starts=DEFAULT_RANDOM_STARTS, seed=seed)
+        adv = adversarial_pass(robot, "mass", ql, qh, feat, rmn, rmx, starts=DEFAULT_ADVERSARIAL_STARTS,
+                               seed=seed, n_jobs=n_jobs, backend=backend, progress=progress)
+        rmn, rmx, excess = adv.minimum, adv.maximum, adv.excess
     s_lo, s_hi = pre.sampled_min[feat], pre.sampled_max[feat]
     r_lo, r_hi = rmn[feat], rmx[feat]
     span = r_hi - r_lo
-    lower, upper = r_lo - margin * span, r_hi + margin * span
+    enc = _prove_mass(robot, ql, qh, seed, tri, sched, const, cval, sel, T, z0, feat, rmn, rmx) if prove else None
+    if enc is not None:
+        lower, upper, margin, kind = enc.lower, enc.upper, 0.0, "proven"
+    else:
+        margin = margin_from_excess(margin, DEFAULT_MARGIN_FACTOR, excess)
+        lower, upper, kind = r_lo - margin * span, r_hi + margin * span, "searched"
     outside = 0
     if validate:
         F = n * n
         chk_lo, chk_hi = np.full((1, F), -np.inf), np.full((1, F), np.inf)
         chk_lo[0, feat], chk_hi[0, feat] = lower, upper
-        cnt, _, _ = _validate(robot, "mass", ql, qh, count=validate, seed=seed, check_lo=chk_lo, check_hi=chk_hi,
+        cnt, _, _ = held_out(robot, "mass", ql, qh, count=validate, seed=seed, check_lo=chk_lo, check_hi=chk_hi,
                               n_jobs=n_jobs, backend=backend, progress=progress, what="mass model")
         outside = int(cnt[0])
     # M(φ) = M_c + Σ_j z0_j S_j + Σ_l φ_l Σ_j T_jl S_j, S_j symmetric unit at entries[j]
@@ -318,12 +336,35 @@ def _mass_model(robot, domain, samples, seed, margin, refine, validate, n_jobs, 
         lam = float(np.min(np.linalg.eigvalsh(AffineFamily(M_c, H, lower, upper, names).vertices())))
     else:  # too many vertices to list: the box's worst case by interval bound (a lower bound)
         lam = float(np.linalg.eigvalsh(M_c + np.tensordot(0.5 * (lower + upper), H, axes=1))[0]
-                    - np.sum(0.5 * span * (1 + 2 * margin) * np.abs(np.linalg.eigvalsh(H)).max(-1)))
+                    - np.sum(0.5 * (upper - lower) * np.abs(np.linalg.eigvalsh(H)).max(-1)))
     return MassPolytope(n=n, M_const=M_c, H=H, lower=lower, upper=upper, names=names, entries=entries, L=L,
                         c=np.zeros(r), sampled_lower=s_lo, sampled_upper=s_hi, refined_lower=r_lo,
                         refined_upper=r_hi, margin=float(margin), validation_outside=outside,
                         validate=int(validate), reduction_residual=float(resid), min_vertex_eigenvalue=lam,
-                        positive_definite=bool(lam > 0))
+                        positive_definite=bool(lam > 0), kind=kind)
+
+
+def _prove_mass(robot, ql, qh, seed, tri, sched, const, cval, sel, T, z0, feat, rmn, rmx):
+    """The proof of the polytope (:mod:`.proof`): the constant entries are constant and the reduction
+    m = z0 + T φ is an identity (both read off the exact expansion's coefficients, to the rounding
+    allowance), and the enclosure of φ. None when the arm or the budget does not allow it."""
+    exp = expansion(robot, "mass", ql, qh, seed=seed)
+    if not isinstance(exp, Expansion):
+        return None
+    C = exp.C.reshape(exp.C.shape[0], -1)
+    unit = np.zeros(C.shape[1])
+    unit[0] = 1.0                               # the constant basis function (index 0 on every axis)
+    scale = max(1.0, float(np.max(np.abs(C))))
+    for k in const:                             # a constant entry: no coefficient but the constant one
+        if np.max(np.abs(C[tri[k]] - cval[k] * unit)) > 1e-9 * scale:
+            return None
+    ident = C[tri[sched]] - z0[:, None] * unit - T @ C[feat]
+    if np.max(np.abs(ident)) > 1e-9 * scale:
+        return None
+    span = np.maximum(rmx[feat] - rmn[feat], 0.0)
+    enc = enclose(exp, feat, ql, qh, attained_min=rmn[feat], attained_max=rmx[feat],
+                  tol=np.maximum(DEFAULT_PROOF_TOL * span, 1e-12 * scale), max_cells=DEFAULT_MAX_CELLS)
+    return enc if enc.complete else None
 
 
 # =============================================================================================
@@ -606,8 +647,8 @@ def mass_ball(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, ma
         raise InputError(f"mass_ball: center must be 'sdp' or 'mean', got {center!r}")
     ql, qh, _, _ = domain.state_box()
     ql, qh = np.asarray(ql, float), np.asarray(qh, float)
-    with _one_blas_thread():
-        Q = sobol_points(ql, qh, _seed_stream(seed, 20), 0, samples)
+    with one_blas_thread():
+        Q = sobol_points(ql, qh, seed_stream(seed, 20), 0, samples)
         Ms = _mass_batch(robot, Q)
         lam_min = float(np.linalg.eigvalsh(Ms)[:, 0].min())
         if not lam_min > 0:
@@ -633,7 +674,7 @@ def mass_ball(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, ma
         delta = (b - a) / (b + a)
         outside, vmax = 0, 0.0
         if validate:
-            Qv = sobol_points(ql, qh, _seed_stream(seed, 21), 0, validate)
+            Qv = sobol_points(ql, qh, seed_stream(seed, 21), 0, validate)
             Wi0 = _isqrt(M0)
             dev = np.abs(_gen_eigs(_mass_batch(robot, Qv), Wi0) - 1.0).max(axis=1)
             outside, vmax = int(np.count_nonzero(dev > delta)), float(dev.max())
