@@ -137,6 +137,7 @@ def _cmd_design(args) -> int:
     console.print(design.summary())
     if design.verification is not None:
         console.print(_verification_line(design.verification))
+    console.print(design.headline())
     console.print(f"design written to {out}")
     return 0 if good else 1
 
@@ -160,6 +161,12 @@ def _verification_line(v: dict) -> str:
             f"holds: {v.get('holds')}")
 
 
+def _refuse(path, design, what) -> int:
+    """Exit 1 with one line: a design that is not certified (as stored, or on load) is not run."""
+    print(f"ctpdc: {path}: refusing to {what} a design that is not certified: {design.message}", file=sys.stderr)
+    return 1
+
+
 def _robot_of(design):
     from .robot import load_robot, robot_from_options
 
@@ -178,10 +185,13 @@ def _cmd_verify(args) -> int:
 
     console = _console()
     design = load_design(args.design)
+    if not design.certified:
+        return _refuse(args.design, design, "verify")
     robot = _robot_of(design)
     v = verify(design, robot, samples=args.samples, seed=args.seed, adversarial=not args.no_adversarial,
                n_jobs=args.jobs, backend=_backend(args), progress=_progress(args))
     console.print(v.summary())
+    console.print(design.headline())
     if not args.no_save:
         design.with_verification(v.to_dict()).save(args.design)
         console.print(f"verification stored in {args.design}")
@@ -206,6 +216,8 @@ def _cmd_simulate(args) -> int:
     design = None
     if target.endswith(".json"):  # a design file (load_design reports a missing or bad one)
         design = load_design(target)
+        if not design.certified:
+            return _refuse(target, design, "simulate")
         info = design.robot or {}
         robot_name = (info.get("load_options") or {}).get("source") or info.get("name")  # a URDF path or a name
         sc = load_scenario(robot_name, config=args.config, overrides=_overrides(args, _SIM_FLAGS))

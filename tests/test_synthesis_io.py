@@ -108,3 +108,89 @@ def test_corrupted_descriptor_multipliers(designs, tmp_path):
         load_design(path)
     path = _corrupt(tmp_path, designs["cube-desc"], lambda r: r["multipliers"]["T"].pop())
     assert load_design(path).multipliers["T"].shape[0] == len(designs["cube-desc"].multipliers["T"]) - 1
+
+
+# -- design files that carry their proof (issue 16) ---------------------------------------------
+DATA = __import__("pathlib").Path(__file__).parent / "data"
+
+
+def _narrow(r):
+    lo, hi = r["model"]["lower"], r["model"]["upper"]
+    lo[0] += 0.1 * (hi[0] - lo[0])
+
+
+@pytest.mark.parametrize("edit, why", [
+    (lambda r: r.update(F=(100 * np.asarray(r["F"])).tolist()), "re-check of its LMIs fails"),   # gains ×100
+    (lambda r: r["P"][0].__setitem__(0, r["P"][0][0] * 1.01), "P is not X⁻¹"),                   # P perturbed
+    (lambda r: r.update(alpha=2 * r["alpha"]), "digest"),                                         # α raised
+    (_narrow, "digest"),                                                                          # a bound narrowed
+])
+@pytest.mark.parametrize("which", ["vertex", "cube-desc"])
+def test_tampered_file_loads_uncertified(designs, tmp_path, which, edit, why):
+    d = designs[which]
+    assert d.certified
+    e = load_design(_corrupt(tmp_path, d, edit))
+    assert not e.certified
+    assert e.message.startswith("not certified on load: ") and why in e.message and "\n" not in e.message
+    assert e.headline().startswith("NOT certified: not certified on load")
+
+
+def test_untampered_file_verifies_its_digest(designs, tmp_path):
+    d = designs["vertex-desc-full"]
+    raw = d.to_dict()
+    assert raw["digest"].startswith("sha256:") and len(raw["digest"]) == 7 + 64
+    e = load_design(d.save(tmp_path / "d.json"))
+    assert e.certified and e.integrity.startswith("digest verified; LMIs re-checked")
+    from ctpdc.synthesis.design import certificate_digest
+    assert certificate_digest(e) == raw["digest"]
+    # the digest depends on the content only: same design, same digest; another α, another digest
+    import dataclasses
+    assert certificate_digest(dataclasses.replace(d, message="x")) == raw["digest"]
+    assert certificate_digest(dataclasses.replace(d, alpha=d.alpha * 1.0000001)) != raw["digest"]
+
+
+def test_files_of_the_previous_version_load_and_are_rechecked():
+    """No digest: re-checked, certified as stored when the LMIs still hold (tests/data, and /work/ref when present)."""
+    paths = sorted(DATA.glob("design_v1_*.json"))
+    ref = __import__("pathlib").Path("/work/ref")
+    paths += sorted(ref.glob("*_design.json")) if ref.is_dir() else []
+    assert len(paths) >= 3
+    for p in paths:
+        raw = json.loads(p.read_text())
+        assert "digest" not in raw
+        e = load_design(p)
+        assert e.certified == raw["certified"], p
+        assert e.integrity.startswith("no digest (file from an earlier ctpdc); LMIs re-checked"), p
+        # the re-check is independent of the solver's stored verdict and agrees with it
+        assert e.check["passed"] and e.check["worst"] == pytest.approx(raw["check"]["worst"], rel=1e-9), p
+
+
+def test_previous_version_file_tampered_is_caught_by_the_recheck(tmp_path):
+    raw = json.loads((DATA / "design_v1_rr_cli.json").read_text())
+    raw["F"] = (100 * np.asarray(raw["F"])).tolist()
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(raw))
+    e = load_design(path)
+    assert not e.certified and "re-check of its LMIs fails" in e.message
+
+
+def test_headline_says_what_is_certified(designs):
+    d = designs["vertex"]
+    h = d.headline()
+    assert "\n" not in h and h.startswith("certified (")
+    assert "α = 0.5 1/s in continuous time" in h and f"c = {d.roa['level']:.4g}" in h
+    assert ("e0 inside" in h) == bool(d.roa["e0_inside"]) and ("e0 OUTSIDE" in h) == (not d.roa["e0_inside"])
+    import dataclasses
+    no_e0 = dataclasses.replace(d, roa=dict(d.roa, e0_inside=None, e0_level=None))
+    assert "no e0 given" in no_e0.headline() and "None" not in no_e0.headline()
+    assert "no e0 given" in no_e0.summary() and "e0 inside: None" not in no_e0.summary()
+    assert "at a control rate of 1000 Hz" in dataclasses.replace(d, rate=1000.0).headline()
+
+
+def test_cli_refuses_an_uncertified_file(designs, tmp_path, capsys):
+    from ctpdc.cli import main
+    path = _corrupt(tmp_path, designs["vertex"], lambda r: r.update(F=(100 * np.asarray(r["F"])).tolist()))
+    for cmd in (["verify", str(path), "--samples", "10", "--no-save"], ["simulate", str(path)]):
+        assert main(cmd) == 1
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "refusing to" in err and "not certified on load" in err

@@ -207,7 +207,9 @@ class MassPolytope:
         if not self.searched:
             return self.affine_dict()
         d = {k: getattr(self, k) for k in ("n", "margin", "validation_outside", "validate", "reduction_residual",
-                                             "min_vertex_eigenvalue", "positive_definite", "kind")}
+                                             "min_vertex_eigenvalue", "positive_definite")}
+        if self.kind is not None:  # records written before the kind existed save back unchanged
+            d["kind"] = self.kind
         for k in ("M_const", "H", "lower", "upper", "entries", "L", "c", "sampled_lower", "sampled_upper",
                   "refined_lower", "refined_upper"):
             d[k] = np.asarray(getattr(self, k)).tolist()

@@ -116,9 +116,17 @@ def table_one(bounds, paper: bool = False) -> TableOne:
             if row["paper_width_ratio"] > 1.5:
                 wider.append(f"{var} ({row['paper_width_ratio']:.2f}x)")
         rows.append(row)
+    how = ("proven: enclosures, no margin" if bounds.proven else
+           f"searched: margin {100 * bounds.margin:.3g}% of span")
     title = (f"Table I: sector bounds of -N1, -N2 for {bounds.robot_name or 'the robot'} "
-             f"({bounds.samples} samples, seed {bounds.seed}, margin {100 * bounds.margin:g}% of span)")
-    notes = ["reached = refined extremes (attained in the domain); lower/upper include the margin"]
+             f"({bounds.samples} samples, seed {bounds.seed}, {how})")
+    if bounds.proven:
+        notes = ["reached = refined extremes (attained in the domain); lower/upper = the proof's enclosure "
+                 f"({bounds.proof})"]
+    else:
+        notes = ["reached = refined extremes (attained in the domain); lower/upper include the margin "
+                 f"max(floor {100 * (bounds.margin_floor or 0):g}%, {bounds.margin_factor or 0:g} x the largest "
+                 f"adversarial excess {100 * bounds.largest_excess:.3g}%) of the span; {bounds.proof}"]
     if len(bounds.const_entries):
         cs = ", ".join(f"-N{m + 1}[{i},{j}] = {v:.6g}" for (m, i, j), v in zip(bounds.const_entries,
                                                                               bounds.const_values))
@@ -128,6 +136,10 @@ def table_one(bounds, paper: bool = False) -> TableOne:
                      f"the bounds ({bounds.validation_outside_refined} outside the reached range)")
     notes.append(f"refinement widened the sampled bounds by a median {100 * bounds.widening_median:.2f}% "
                  f"(max {100 * bounds.widening_max:.2f}%) of the span")
+    if bounds.adversarial_rounds:
+        notes.append(f"adversarial pass ({bounds.adversarial_starts} random starts per bound, "
+                     f"{bounds.adversarial_rounds} round(s)): largest excess beyond the refinement "
+                     f"{100 * bounds.largest_excess:.3g}% of the span")
     if paper:
         notes.append("paper's Table I excludes values the arm reaches for: " + (", ".join(excl) or "none"))
         notes.append("paper's Table I is much wider than needed for: " + (", ".join(wider) or "none"))

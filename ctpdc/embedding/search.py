@@ -65,6 +65,8 @@ DEFAULT_RANDOM_STARTS = 2
 DEFAULT_ADVERSARIAL_STARTS = 3
 #: Default most rounds of the adversarial pass (later rounds search the features the previous one beat).
 DEFAULT_ADVERSARIAL_ROUNDS = 8
+#: An excess (fraction of span) at most this is round-off, not a miss of the search.
+ROUND_OFF = 1e-9
 #: L-BFGS-B iterations per local search.
 LOCAL_MAXITER = 100
 #: Samples per segment: extremes are kept per segment (the refinement starts from the
@@ -448,6 +450,7 @@ def adversarial_pass(robot, quantity, lo, hi, features, rmn, rmx, *, starts=DEFA
         excess[todo] = np.maximum(0.0, np.maximum(amx[f] - bmx[f], bmn[f] - amn[f]) / span[f])
         if done == 0:
             first = excess.copy()
+        excess[excess <= ROUND_OFF] = 0.0         # a gain of round-off size is no gain
         todo = todo[excess[todo] > 0]
         done += 1
     return Adversary(amn, amx, first, excess, done, int(starts), int(evals), time.perf_counter() - t0)

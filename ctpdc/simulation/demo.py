@@ -182,8 +182,8 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
                               bounds=bounds)
         t_design = time.perf_counter() - t0
         certified = bool(design.certified)
-        design_source = (f"ctpdc.design: vertex, inertia={design.inertia}, α = {design.alpha:g}, "
-                         f"μ = {_fmt(design.mu)}, status {design.status}, certified {design.certified}")
+        design_source = (f"ctpdc.design: vertex, inertia={design.inertia}, μ = {_fmt(design.mu)}, "
+                         f"status {design.status}; {design.headline()}")
         if not quick:
             _progress(progress, "design (Theorem 1 as printed: inertia ignored)")
             design_thm1 = ctpdc.design(robot, domain=domain, formulation="vertex", inertia="ignore",
@@ -197,8 +197,12 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         certified = False
 
     add("## 2. Sector bounds (ours beside the paper's Table I)\n")
-    add("Ours are the bounds of the design's convex model (exact ranges over the box, with the stage's "
-        "safety margin); the paper's come from its Taylor-series factorization.\n")
+    kind = (design.bounds_info or {}).get("kind") if hasattr(design, "bounds_info") else None
+    add("Ours are the bounds of the design's convex model over the box: "
+        + ("proven enclosures of the exact ranges (no margin: an exact trigonometric/polynomial expansion of the "
+           "entries and branch and bound, at most 0.1 % of the span wider than values the arm attains)"
+           if kind == "proven" else "the reached ranges widened by the stage's safety margin")
+        + "; the paper's come from its Taylor-series factorization.\n")
     add("| term | entry | paper lower | paper upper | ours lower | ours upper |")
     add("|---|---|---|---|---|---|")
     names = list(design.model.names)

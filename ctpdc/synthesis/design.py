@@ -4,11 +4,23 @@ Sign convention: u = F(θ) ē with ē = [q_d − q; v_d − v] (2n,), and the cl
 d/dt ē = D(q) (A(θ) + B F(θ)) ē, D = diag(I, M(q)⁻¹). The certificate is
 V = ēᵀ P ē with V̇ ≤ −2αV (for inertia="descriptor" on the true loop with M(q)
 in its convex model; for inertia="ignore", the paper's, only with D = I).
+
+A design file carries its proof: a sha256 digest (:func:`certificate_digest`) over a canonical
+form of the certified content (:func:`certified_content`: formulation, inertia, α, μ, e0, X, P,
+the gains, the convex model, the mass model, the domain, the multipliers, the bounds' kind and
+the control rate when there is one). :func:`load_design` recomputes the numpy re-check of the
+LMIs (:func:`~ctpdc.synthesis.check.check_certificate`, robot units), checks P = X⁻¹ and the
+digest; a file whose numbers no longer satisfy them loads with ``certified`` False and the
+one-line reason in ``message`` (and ``integrity``). The digest is integrity, not authenticity:
+it catches content changed without re-deriving the certificate (a narrowed bound, which the
+LMIs alone cannot see); the re-check is what proves the numbers. Files of the previous
+version (no digest) still load and are re-checked.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -23,7 +35,7 @@ from ..embedding.mass import MassBall, MassPolytope
 from ..errors import DesignFileError, InputError
 from ..scheduling import GainSchedule
 
-__all__ = ["Design", "load_design", "StoredMassModel", "SCHEMA_VERSION"]
+__all__ = ["Design", "load_design", "StoredMassModel", "SCHEMA_VERSION", "certified_content", "certificate_digest"]
 
 SCHEMA_VERSION = 1
 FORMAT = "ctpdc-design"
@@ -52,8 +64,12 @@ class Design:
                   'Y3' (n, 2n), 'Y4' (n, n) for the reduced form), 'eps' (Petersen multipliers
                   ε > 0 of the mass ball: one per vertex LMI, or one for the cube),
                   'T' (cube decay multipliers), 'S' (cube input-bound multipliers)
-    check, roa, verification, bounds_info, options : JSON-ready dicts
+    check, roa, verification, bounds_info, options : JSON-ready dicts (bounds_info["kind"]: 'proven' |
+                  'searched', how the sector bounds were obtained, :mod:`ctpdc.embedding.bounds`)
     build_time, solve_time : [s]
+    rate : the control rate [Hz] the certificate holds at; None: continuous time (the LMIs here)
+    integrity : how :func:`load_design` established ``certified`` (digest, re-check), or why it did not;
+                "" for a design not read from a file
     """
 
     formulation: str
@@ -81,6 +97,8 @@ class Design:
     solve_time: float = 0.0
     options: dict = field(default_factory=dict)
     multipliers: dict = field(default_factory=dict)
+    rate: float | None = None
+    integrity: str = ""
 
     # -- gains ----------------------------------------------------------------
     @property
@@ -131,6 +149,8 @@ class Design:
             "build_time": float(self.build_time), "solve_time": float(self.solve_time),
             "options": _jsonable(self.options),
             "multipliers": {k: np.asarray(v, float).tolist() for k, v in self.multipliers.items()} if ok else {},
+            "rate": None if self.rate is None else float(self.rate),
+            "digest": certificate_digest(self),
         }
 
     def save(self, path) -> Path:
@@ -161,9 +181,62 @@ class Design:
             w = self.check.get("worst")
             lines.append(f"  check: worst eigenvalue {_fmt(w, '.3e')}, passed {self.check.get('passed')}")
         if self.roa:
+            inside = self.roa.get("e0_inside")
             lines.append(f"  region of attraction: level c = {_fmt(self.roa.get('level'), '.4g')}, "
-                         f"e0 inside: {self.roa.get('e0_inside')}")
+                         + ("no e0 given" if inside is None else f"e0 inside: {inside}"))
         return "\n".join(lines)
+
+    def headline(self) -> str:
+        """One line saying what is certified: the decay rate, the rate it holds at, the level set
+        {ēᵀ P ē ≤ c} and whether ē(0) lies in it, and the kind of bounds; or why nothing is."""
+        if not self.certified:
+            return f"NOT certified: {self.message}"
+        rate = "in continuous time" if self.rate is None else f"at a control rate of {self.rate:g} Hz"
+        kind = (self.bounds_info or {}).get("kind")
+        kind = f"{kind} bounds" if kind else f"bounds: {(self.bounds_info or {}).get('source', 'unknown')}"
+        roa = self.roa or {}
+        c = roa.get("level")
+        inside, lev = roa.get("e0_inside"), roa.get("e0_level")
+        if inside is None:
+            e0 = "no e0 given"
+        elif inside:
+            e0 = f"e0 inside it (e0ᵀPe0 = {_fmt(lev, '.4g')})"
+        else:
+            e0 = f"e0 OUTSIDE it (e0ᵀPe0 = {_fmt(lev, '.4g')} > c)"
+        mu = "" if self.mu is None else f", ‖u‖ ≤ μ = {self.mu:.4g}"
+        return (f"certified ({kind}): V̇ ≤ −2αV with α = {self.alpha:.4g} 1/s {rate}{mu}, on the level set "
+                f"ēᵀPē ≤ c = {_fmt(c, '.4g')}; {e0}")
+
+
+def _mass_content(mm):
+    if isinstance(mm, MassBall):
+        return {"kind": "ball", "ball": _jsonable(mm.to_dict())}
+    if isinstance(mm, MassPolytope):
+        return {"kind": "polytope", "affine": _jsonable(mm.affine_dict())}
+    return None
+
+
+def certified_content(design) -> dict:
+    """The canonical form of what a design certifies (module docstring): plain JSON types,
+    arrays as nested lists of floats (non-finite → None)."""
+    arr = lambda a: _jsonable(np.asarray(a, float))  # noqa: E731
+    d = {"formulation": design.formulation, "inertia": design.inertia, "alpha": float(design.alpha),
+         "mu": None if design.mu is None else float(design.mu),
+         "e0": None if design.e0 is None else arr(design.e0), "X": arr(design.X), "P": arr(design.P),
+         "gain_kind": design.gain_kind, "F": arr(design.F), "model": _jsonable(design.model.to_dict()),
+         "mass_model": _mass_content(design.mass_model), "domain": _jsonable(design.domain.to_dict()),
+         "multipliers": {k: arr(v) for k, v in sorted(design.multipliers.items())},
+         "bounds_kind": (design.bounds_info or {}).get("kind")}
+    if design.rate is not None:
+        d["rate"] = float(design.rate)
+    return d
+
+
+def certificate_digest(design) -> str:
+    """'sha256:<hex>' of :func:`certified_content` as compact JSON with sorted keys (floats by repr,
+    so a JSON round trip keeps the digest)."""
+    text = json.dumps(certified_content(design), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return "sha256:" + hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def _fmt(x, spec) -> str:
@@ -322,10 +395,57 @@ def load_design(path) -> Design:
     for key in ("robot", "bounds_info", "check", "roa", "options"):
         if not isinstance(d.get(key, {}), dict):
             _fail(path, f"field '{key}' must be an object")
-    return Design(formulation=d["formulation"], inertia=d["inertia"], status=d["status"], certified=certified,
-                  message=str(d.get("message", "")), alpha=float(alpha), mu=None if mu is None else float(mu),
-                  e0=e0, X=X, P=P, gain_kind=d["gain_kind"], F=F, model=model, mass_model=mass, domain=domain,
-                  robot=d.get("robot") or {}, bounds_info=d.get("bounds_info") or {}, check=d.get("check") or {},
-                  roa=d.get("roa") or {}, verification=d.get("verification"), solver=str(d.get("solver", "")),
-                  build_time=float(d.get("build_time", 0.0)), solve_time=float(d.get("solve_time", 0.0)),
-                  options=d.get("options") or {}, multipliers=mult)
+    rate = d.get("rate")
+    if rate is not None and (not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0):
+        _fail(path, f"field 'rate' must be a positive number [Hz] or null, got {rate!r}")
+    stored = d.get("digest")
+    if stored is not None and not isinstance(stored, str):
+        _fail(path, "field 'digest' must be a string")
+    design = Design(formulation=d["formulation"], inertia=d["inertia"], status=d["status"], certified=certified,
+                    message=str(d.get("message", "")), alpha=float(alpha), mu=None if mu is None else float(mu),
+                    e0=e0, X=X, P=P, gain_kind=d["gain_kind"], F=F, model=model, mass_model=mass, domain=domain,
+                    robot=d.get("robot") or {}, bounds_info=d.get("bounds_info") or {}, check=d.get("check") or {},
+                    roa=d.get("roa") or {}, verification=d.get("verification"), solver=str(d.get("solver", "")),
+                    build_time=float(d.get("build_time", 0.0)), solve_time=float(d.get("solve_time", 0.0)),
+                    options=d.get("options") or {}, multipliers=mult, rate=None if rate is None else float(rate))
+    return _established(design, stored)
+
+
+#: Largest |P X − I| accepted as P = X⁻¹ (relative to 1; the file stores both to full precision).
+P_INVERSE_TOL = 1e-6
+
+
+def _established(design: Design, stored_digest) -> Design:
+    """The loaded design with ``certified`` recomputed (module docstring) and ``integrity`` saying how."""
+    if not design.certified:
+        return dataclasses.replace(design, integrity="stored as not certified")
+    from .check import check_design
+    reasons = []
+    check = design.check
+    if design.status != "optimal":
+        reasons.append(f"status is {design.status!r}, not 'optimal'")
+    try:
+        check = check_design(design)
+        if not check["passed"]:
+            reasons.append(f"the numpy re-check of its LMIs fails (worst decay eigenvalue {check['worst']:.3e}"
+                           + "".join(f"; {g['name']} {g['max_eigenvalue']:.3e}" for g in check["lmis"]
+                                     if not g["name"].startswith("decay") and g["max_eigenvalue"] > 0) + ")")
+    except (np.linalg.LinAlgError, KeyError, ValueError) as exc:
+        reasons.append(f"the numpy re-check of its LMIs cannot run ({exc})")
+    off = float(np.max(np.abs(design.P @ design.X - np.eye(design.X.shape[0]))))
+    if not off <= P_INVERSE_TOL:
+        reasons.append(f"P is not X⁻¹ (max |P X − I| = {off:.3g})")
+    digest = certificate_digest(design)
+    if stored_digest is None:
+        how = "no digest (file from an earlier ctpdc)"
+    elif stored_digest != digest:
+        how = "digest mismatch"
+        reasons.append("its digest does not match its content: the certified numbers were changed after the "
+                       "design was written")
+    else:
+        how = "digest verified"
+    if reasons:
+        why = "not certified on load: " + "; ".join(reasons)
+        return dataclasses.replace(design, certified=False, message=why, check=check, integrity=f"{how}; {why}")
+    return dataclasses.replace(design, check=check,
+                               integrity=f"{how}; LMIs re-checked on load (worst decay eigenvalue {check['worst']:.3e})")
