@@ -90,11 +90,13 @@ def test_rr_mass_model_one_parameter():
     mm = mass_model(robot, Domain.from_robot(robot), samples=4096, validate=4096, n_jobs=1)
     assert mm.r == 1
     assert mm.validation_outside == 0
-    # φ = M[0,0] = 1.5 + cos q2 ∈ [0.5, 2.5]; margin 1% of the span 2 on both sides
+    # φ = M[0,0] = 1.5 + cos q2 ∈ [0.5, 2.5]; proven (issue 16): an enclosure, no margin, within
+    # the proof's tolerance (1e-3 of the span 2) of the exact range
     assert mm.names == ("M[0,0]",)
     assert mm.refined_lower[0] == pytest.approx(0.5, abs=1e-9)
     assert mm.refined_upper[0] == pytest.approx(2.5, abs=1e-9)
-    assert mm.lower[0] == pytest.approx(0.48, abs=1e-9) and mm.upper[0] == pytest.approx(2.52, abs=1e-9)
+    assert mm.kind == "proven" and mm.margin == 0.0
+    assert 0.5 - 2e-3 <= mm.lower[0] <= 0.5 and 2.5 <= mm.upper[0] <= 2.5 + 2e-3
     rng = np.random.default_rng(1)
     for q2 in rng.uniform(-np.pi, np.pi, 20):
         M = rr_mass(q2)

@@ -184,7 +184,10 @@ def test_headline_says_what_is_certified(designs):
     no_e0 = dataclasses.replace(d, roa=dict(d.roa, e0_inside=None, e0_level=None))
     assert "no e0 given" in no_e0.headline() and "None" not in no_e0.headline()
     assert "no e0 given" in no_e0.summary() and "e0 inside: None" not in no_e0.summary()
-    assert "at a control rate of 1000 Hz" in dataclasses.replace(d, rate=1000.0).headline()
+    at_rate = dataclasses.replace(d, options=dict(d.options, rate=1000.0))
+    assert "at a control rate of 1000 Hz" in at_rate.headline()
+    from ctpdc.synthesis.design import certificate_digest
+    assert certificate_digest(at_rate) != certificate_digest(d)
 
 
 def test_cli_refuses_an_uncertified_file(designs, tmp_path, capsys):

@@ -35,10 +35,13 @@ def data_dir(package: str, folder: str) -> Path:
     ``ctpdc/`` shadows the installed package, it is the repository's top-level
     ``folder`` (robots/, configs/).
     """
+    root = Path(__file__).resolve().parents[2]
+    if (root / "pyproject.toml").is_file() and (root / folder).is_dir():  # this ctpdc's own checkout
+        return root / folder  # (an editable install of another checkout maps ctpdc.robots there)
     try:
         return Path(str(importlib.resources.files(package)))
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parents[2] / folder
+        return root / folder
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,8 @@ in its convex model; for inertia="ignore", the paper's, only with D = I).
 
 A design file carries its proof: a sha256 digest (:func:`certificate_digest`) over a canonical
 form of the certified content (:func:`certified_content`: formulation, inertia, α, μ, e0, X, P,
-the gains, the convex model, the mass model, the domain, the multipliers, the bounds' kind and
-the control rate when there is one). :func:`load_design` recomputes the numpy re-check of the
+the gains, the convex model, the mass model, the domain, the multipliers, the bounds' kind, and
+the control rate and inner law when the design records them). :func:`load_design` recomputes the numpy re-check of the
 LMIs (:func:`~ctpdc.synthesis.check.check_certificate`, robot units), checks P = X⁻¹ and the
 digest; a file whose numbers no longer satisfy them loads with ``certified`` False and the
 one-line reason in ``message`` (and ``integrity``). The digest is integrity, not authenticity:
@@ -67,7 +67,6 @@ class Design:
     check, roa, verification, bounds_info, options : JSON-ready dicts (bounds_info["kind"]: 'proven' |
                   'searched', how the sector bounds were obtained, :mod:`ctpdc.embedding.bounds`)
     build_time, solve_time : [s]
-    rate : the control rate [Hz] the certificate holds at; None: continuous time (the LMIs here)
     integrity : how :func:`load_design` established ``certified`` (digest, re-check), or why it did not;
                 "" for a design not read from a file
     """
@@ -97,13 +96,18 @@ class Design:
     solve_time: float = 0.0
     options: dict = field(default_factory=dict)
     multipliers: dict = field(default_factory=dict)
-    rate: float | None = None
     integrity: str = ""
 
     # -- gains ----------------------------------------------------------------
     @property
     def n(self) -> int:
         return self.model.n
+
+    @property
+    def rate(self) -> float | None:
+        """The control rate [Hz] the design was made for (``options["rate"]``), None: continuous time."""
+        rate = (self.options or {}).get("rate")
+        return None if rate is None else float(rate)
 
     @property
     def K(self) -> np.ndarray:
@@ -149,7 +153,6 @@ class Design:
             "build_time": float(self.build_time), "solve_time": float(self.solve_time),
             "options": _jsonable(self.options),
             "multipliers": {k: np.asarray(v, float).tolist() for k, v in self.multipliers.items()} if ok else {},
-            "rate": None if self.rate is None else float(self.rate),
             "digest": certificate_digest(self),
         }
 
@@ -227,8 +230,11 @@ def certified_content(design) -> dict:
          "mass_model": _mass_content(design.mass_model), "domain": _jsonable(design.domain.to_dict()),
          "multipliers": {k: arr(v) for k, v in sorted(design.multipliers.items())},
          "bounds_kind": (design.bounds_info or {}).get("kind")}
-    if design.rate is not None:
+    if design.rate is not None:       # a design for a control rate (issue 15): part of what it certifies
         d["rate"] = float(design.rate)
+    law = (design.options or {}).get("law")
+    if law:
+        d["law"] = str(law)
     return d
 
 
@@ -395,9 +401,6 @@ def load_design(path) -> Design:
     for key in ("robot", "bounds_info", "check", "roa", "options"):
         if not isinstance(d.get(key, {}), dict):
             _fail(path, f"field '{key}' must be an object")
-    rate = d.get("rate")
-    if rate is not None and (not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0):
-        _fail(path, f"field 'rate' must be a positive number [Hz] or null, got {rate!r}")
     stored = d.get("digest")
     if stored is not None and not isinstance(stored, str):
         _fail(path, "field 'digest' must be a string")
@@ -407,7 +410,7 @@ def load_design(path) -> Design:
                     robot=d.get("robot") or {}, bounds_info=d.get("bounds_info") or {}, check=d.get("check") or {},
                     roa=d.get("roa") or {}, verification=d.get("verification"), solver=str(d.get("solver", "")),
                     build_time=float(d.get("build_time", 0.0)), solve_time=float(d.get("solve_time", 0.0)),
-                    options=d.get("options") or {}, multipliers=mult, rate=None if rate is None else float(rate))
+                    options=d.get("options") or {}, multipliers=mult)
     return _established(design, stored)
 
 
