@@ -26,7 +26,8 @@ round-off means a model outside the theorem's hypotheses, and the proof is refus
 
 **Enclosure.** On a cell X = c + [−r, r] of the box, f(X) ⊆ f(c) + Σ_i D_i(X) [−r_i, r_i],
 where D_i(X) ⊇ {∂f/∂x_i(x): x ∈ X} is the interval evaluation of the differentiated expansion
-(exact ranges of each basis function over the cell's interval, interval products and sums);
+(exact ranges of each basis function over the cell's interval, then midpoint-radius interval products
+and sums, which contain the exact interval results);
 the plain interval evaluation is intersected with it. :func:`enclose` branches and bounds:
 a cell is kept for the max (min) side while its upper (lower) bound exceeds the best attained
 value by more than the tolerance; kept cells are bisected along the variable with the largest
