@@ -20,7 +20,6 @@ flags or [robot] keys of a given ``--config`` change the plant only (see
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -240,6 +239,7 @@ def _cmd_design(args) -> int:
     console.print(design.summary())
     if design.verification is not None:
         console.print(_verification_line(design.verification))
+    console.print(design.headline())
     console.print(f"design written to {out} (with the robot's load options: verify and simulate reload them)")
     return 0 if good else 1
 
@@ -266,6 +266,12 @@ def _verification_line(v: dict) -> str:
             f"{at}, holds: {v.get('holds')}")
 
 
+def _refuse(path, design, what) -> int:
+    """Exit 1 with one line: a design that is not certified (as stored, or on load) is not run."""
+    print(f"ctpdc: {path}: refusing to {what} a design that is not certified: {design.message}", file=sys.stderr)
+    return 1
+
+
 _VERIFY_FLAGS = {"samples": "verify.samples", "seed": "verify.seed", "adversarial": "verify.adversarial"}
 
 
@@ -287,6 +293,8 @@ def _cmd_verify(args) -> int:
 
     console = _console()
     design = load_design(args.design)
+    if not design.certified:
+        return _refuse(args.design, design, "verify")
     args.adversarial = False if args.no_adversarial else None
     sc = load_design_scenario(design, config=args.config,
                               overrides={**_overrides(args, _VERIFY_FLAGS), **_robot_overrides(args)},
@@ -298,6 +306,7 @@ def _cmd_verify(args) -> int:
     v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=_log(args),
                    rate=rate)
     console.print(v.summary())
+    console.print(design.headline())
     if not args.no_save:
         design.with_verification(v.to_dict()).save(args.design)
         console.print(f"verification stored in {args.design}")
@@ -359,6 +368,8 @@ def _cmd_simulate(args) -> int:
     flags = _flags(_SIM_FLAGS, _ROBOT_FLAGS)
     if target.endswith(".json"):  # a design file (load_design reports a missing or bad one)
         design = load_design(target)
+        if not design.certified:
+            return _refuse(target, design, "simulate")
         sc = load_design_scenario(design, config=args.config, overrides=overrides, flags=flags)
     else:
         sc = load_scenario(target, config=args.config, overrides=overrides, flags=flags)
