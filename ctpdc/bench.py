@@ -148,7 +148,7 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         row.lmi_max_size = int(max((x.get("size", 0) for x in lmis), default=0))
         row.certified = bool(design.certified)
         if not design.certified:
-            row.stage, row.reason = "design", f"{design.status}: {design.message}"
+            row.stage, row.reason = "design", f"{design.status}: {design.message_in('cli')}"  # as ctpdc design flags
             return row
         stage = "verify"
         t0 = time.perf_counter()

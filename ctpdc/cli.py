@@ -236,10 +236,10 @@ def _cmd_design(args) -> int:
         out = out.with_name(out.stem + ".failed.json")  # never replace a good design with a failed one
         console.print(f"{args.out} holds a certified design: this failed one goes to {out} instead")
     design.save(out)
-    console.print(design.summary())
+    console.print(design.summary("cli"))
     if design.verification is not None:
         console.print(_verification_line(design.verification))
-    console.print(design.headline())
+    console.print(design.headline("cli"))
     console.print(f"design written to {out} (with the robot's load options: verify and simulate reload them)")
     return 0 if good else 1
 
@@ -268,7 +268,8 @@ def _verification_line(v: dict) -> str:
 
 def _refuse(path, design, what) -> int:
     """Exit 1 with one line: a design that is not certified (as stored, or on load) is not run."""
-    print(f"ctpdc: {path}: refusing to {what} a design that is not certified: {design.message}", file=sys.stderr)
+    print(f"ctpdc: {path}: refusing to {what} a design that is not certified: "
+          f"{design.message_in('cli')}", file=sys.stderr)
     return 1
 
 
@@ -306,7 +307,7 @@ def _cmd_verify(args) -> int:
     v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=_log(args),
                    rate=rate)
     console.print(v.summary())
-    console.print(design.headline())
+    console.print(design.headline("cli"))
     if not args.no_save:
         design.with_verification(v.to_dict()).save(args.design)
         console.print(f"verification stored in {args.design}")
@@ -376,7 +377,7 @@ def _cmd_simulate(args) -> int:
         _, design = run_design(sc, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args),
                                log=_log(args))
         if not design.certified:
-            console.print(design.summary())
+            console.print(design.summary("cli"))
             console.print("no certified design to simulate: relax the design options (see above)")
             return 1
     s = sc.config.simulate

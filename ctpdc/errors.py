@@ -11,16 +11,26 @@ Hints in the user's syntax: an error whose fix is a setting carries it as
 each setting as the front end spells it (:func:`spell`): ``lock_joints=['j7']``
 for the API, ``[robot] lock = ["j7"]`` in a TOML file, ``--lock j7`` on the
 command line. ``str(err)`` is the API's.
+
+Advice as data: an :class:`Advice` is such a hint on its own (a template and its settings),
+kept by a result that suggests settings (a design's message, :class:`ctpdc.synthesis.Design`)
+and by an error raised with :meth:`CtpdcError.advised`; :meth:`Advice.render` is the one
+rendering, by :func:`spell`. A fix that is no single option (the design's domain: a
+``Domain`` object in the API, ``[domain]`` keys in a file) is a :class:`Spelling`, its text
+in each style.
 """
 
 from __future__ import annotations
 
+from string import Formatter
 from typing import NamedTuple
 
 __all__ = [
     "Setting",
     "Literal",
+    "Spelling",
     "spell",
+    "Advice",
     "CtpdcError",
     "InputError",
     "URDFError",
@@ -72,11 +82,24 @@ def _literal(value, style: str) -> str:
     return repr(list(value) if isinstance(value, tuple) else value)
 
 
-def spell(setting: Setting, style: str = "api") -> str:
+class Spelling(NamedTuple):
+    """A suggestion that is no single option, written out per style: ``api`` (Python),
+    ``toml`` (config keys), ``cli`` (the command line; '' : the TOML text, as for a setting
+    without a flag)."""
+
+    api: str
+    toml: str
+    cli: str = ""
+
+
+def spell(setting: Setting | Spelling, style: str = "api") -> str:
     """``setting`` as written in ``style``: 'api' ``name=value``, 'toml' ``[section] key = value``
-    (without the section when it is ''), 'cli' ``--key value`` (the TOML form when there is no flag)."""
+    (without the section when it is ''), 'cli' ``--key value`` (the TOML form when there is no flag).
+    A :class:`Spelling` gives its own text for the style."""
     if style not in STYLES:
         raise ValueError(f"style must be one of {', '.join(STYLES)}, got {style!r}")
+    if isinstance(setting, Spelling):
+        return setting.cli or setting.toml if style == "cli" else getattr(setting, style)
     key = setting.key or setting.name
     if style == "cli" and setting.flag:
         return f"--{key.replace('_', '-')} {_literal(setting.value, 'cli')}"
@@ -86,15 +109,94 @@ def spell(setting: Setting, style: str = "api") -> str:
     return f"{setting.name}={_literal(setting.value, 'api')}"
 
 
+def _escaped(text: str) -> str:
+    return text.replace("{", "{{").replace("}", "}}")
+
+
+class Advice(NamedTuple):
+    """A message that suggests settings: ``text`` with ``{0}``, ``{1}``, ... where the
+    ``settings`` (:class:`Setting` or :class:`Spelling`) go, each written by :func:`spell` in the
+    style of :meth:`render`. Literal braces in ``text`` are doubled (``{{``), as for
+    :meth:`str.format`; :meth:`plain` and :meth:`join` do it for text they are given."""
+
+    text: str = ""
+    settings: tuple = ()
+
+    @classmethod
+    def plain(cls, text: str) -> "Advice":
+        """Text without settings (braces in it kept as they are)."""
+        return cls(_escaped(str(text)))
+
+    @classmethod
+    def join(cls, parts, sep: str = "") -> "Advice":
+        """One advice of ``parts`` (Advice, or str taken as plain text) joined by ``sep``: the
+        placeholders of each part are renumbered after the settings of the parts before it."""
+        text, settings = [], []
+        for part in parts:
+            if not isinstance(part, Advice):
+                part = cls.plain(part)
+            for literal, fld, spec, conv in Formatter().parse(part.text):
+                text.append(_escaped(literal))
+                if fld is not None:
+                    if not fld.isdigit() or spec or conv:
+                        raise ValueError(f"advice placeholders are {{0}}, {{1}}, ...; got {{{fld}}} in {part.text!r}")
+                    text.append("{" + str(int(fld) + len(settings)) + "}")
+            settings.extend(part.settings)
+            text.append(_escaped(sep))
+        if text and sep:
+            text.pop()
+        return cls("".join(text), tuple(settings))
+
+    def render(self, style: str = "api") -> str:
+        """The text with each setting as written in ``style`` ('api', 'toml' or 'cli')."""
+        return self.text.format(*(spell(s, style) for s in self.settings))
+
+    def to_dict(self) -> dict:
+        """JSON-ready form; :meth:`from_dict` reads it back (a :class:`Literal` value stays one)."""
+        def one(s):
+            if isinstance(s, Spelling):
+                return {"spelling": s._asdict()}
+            value = list(s.value) if isinstance(s.value, tuple) else s.value
+            return {**s._asdict(), "value": value, "literal": isinstance(s.value, Literal)}
+        return {"text": self.text, "settings": [one(s) for s in self.settings]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Advice":
+        """The advice written by :meth:`to_dict`; raises ValueError (or KeyError, TypeError) for another form."""
+        def one(s):
+            if "spelling" in s:
+                return Spelling(**s["spelling"])
+            s = dict(s)
+            literal = s.pop("literal", False)
+            value = Literal(s["value"]) if literal else s["value"]
+            return Setting(**{**s, "value": value})
+        if not isinstance(d, dict) or not isinstance(d.get("text"), str):
+            raise ValueError("advice needs a text")
+        out = cls(d["text"], tuple(one(s) for s in d.get("settings", ())))
+        out.render("api")  # a placeholder without its setting fails here, not when shown
+        return out
+
+
 class CtpdcError(Exception):
-    """Base class of every error raised on purpose by ctpdc."""
+    """Base class of every error raised on purpose by ctpdc.
+
+    ``advice``: the message as an :class:`Advice` when its fix is a setting (see :meth:`advised`),
+    else None."""
 
     exit_code = 1
+    advice: Advice | None = None
+
+    @classmethod
+    def advised(cls, advice: Advice) -> "CtpdcError":
+        """The error whose message is ``advice`` (``str()`` the API's, :meth:`render` any style)."""
+        err = cls(advice.render("api"))
+        err.advice = advice
+        return err
 
     def render(self, style: str = "api") -> str:
         """The message with its suggested settings in ``style`` ('api', 'toml' or 'cli'); ``str()``
         is 'api'. Errors without settings read the same in every style."""
-        return str(self)
+        return str(self) if self.advice is None else self.advice.render(style)
 
 
 class InputError(CtpdcError, ValueError):

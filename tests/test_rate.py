@@ -111,7 +111,7 @@ def test_an_infeasible_rate_design_says_what_to_relax(rr):
     des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, speed=0.001, alpha=3.0,
                        formulation="vertex", diagnose=False)
     assert not des.certified and des.status == "infeasible"
-    assert "lower alpha" in des.message and "a lower rate or a larger speed" in des.message
+    assert "lower alpha" in des.message and "a higher rate or a larger speed" in des.message
 
 
 def test_options_rules_for_the_law_and_the_rate(rr):

@@ -15,6 +15,13 @@ one-line reason in ``message`` (and ``integrity``). The digest is integrity, not
 it catches content changed without re-deriving the certificate (a narrowed bound, which the
 LMIs alone cannot see); the re-check is what proves the numbers. Files of the previous
 version (no digest) still load and are re-checked.
+
+The message's suggestions are data: ``advice`` (:class:`~ctpdc.errors.Advice`, the message
+with its settings as :class:`~ctpdc.errors.Setting`) is stored beside ``message`` and shown in
+the reader's syntax by :meth:`Design.message_in` (``summary`` and ``headline`` take the same
+style): ``mu=12.5`` for the API, ``[design] mu = 12.5`` for a config file, ``--mu 12.5`` on
+the command line. It is not certified content (the digest does not cover it); a file
+without it (an earlier ctpdc) shows its message as written.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ from .._io import atomic_write_text
 from ..embedding.convex import ConvexModel
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
-from ..errors import DesignFileError, InputError
+from ..errors import Advice, DesignFileError, InputError
 from ..scheduling import GainSchedule
 
 __all__ = ["Design", "load_design", "StoredMassModel", "SCHEMA_VERSION", "certified_content", "certificate_digest"]
@@ -69,6 +76,8 @@ class Design:
     build_time, solve_time : [s]
     integrity : how :func:`load_design` established ``certified`` (digest, re-check), or why it did not;
                 "" for a design not read from a file
+    advice : ``message`` as an :class:`~ctpdc.errors.Advice` (its suggested settings as data), or None;
+             used while its API rendering is ``message`` (:meth:`message_in`)
     """
 
     formulation: str
@@ -97,6 +106,7 @@ class Design:
     options: dict = field(default_factory=dict)
     multipliers: dict = field(default_factory=dict)
     integrity: str = ""
+    advice: Advice | None = None
 
     # -- gains ----------------------------------------------------------------
     @property
@@ -129,6 +139,14 @@ class Design:
             object.__setattr__(self, "_law", law)
         return law.gains(theta)
 
+    def message_in(self, style: str = "api") -> str:
+        """``message`` with its suggested settings as written in ``style``: 'api' (``mu=12.5``),
+        'toml' (``[design] mu = 12.5``) or 'cli' (``--mu 12.5``). ``message`` itself when the design
+        has no advice or the message was replaced since (e.g. 'not certified on load: ...')."""
+        if self.advice is None or self.advice.render("api") != self.message:
+            return self.message
+        return self.advice.render(style)
+
     def with_verification(self, verification: dict) -> "Design":
         """A copy with ``verification`` filled (by :func:`ctpdc.verify`)."""
         return dataclasses.replace(self, verification=verification)
@@ -160,6 +178,7 @@ class Design:
             "build_time": float(self.build_time), "solve_time": float(self.solve_time),
             "options": _jsonable(self.options),
             "multipliers": {k: np.asarray(v, float).tolist() for k, v in self.multipliers.items()} if ok else {},
+            "advice": None if self.advice is None else _jsonable(self.advice.to_dict()),
             "digest": certificate_digest(self),
         }
 
@@ -168,13 +187,13 @@ class Design:
         text = json.dumps(self.to_dict(), allow_nan=False, separators=(",", ":"))
         return atomic_write_text(path, text)
 
-    def summary(self) -> str:
-        """A few lines for people."""
+    def summary(self, style: str = "api") -> str:
+        """A few lines for people; the message's settings as written in ``style`` (:meth:`message_in`)."""
         lines = [f"design: formulation {self.formulation}, inertia {self.inertia}, status {self.status}, "
                  f"certified {self.certified}",
                  f"  alpha = {self.alpha:.6g} 1/s, mu = {self.mu if self.mu is None else f'{self.mu:.6g}'}, "
                  f"{self.F.shape[0]} {self.gain_kind} gain matrices, p = {self.model.p}",
-                 f"  {self.message}"]
+                 f"  {self.message_in(style)}"]
         if self.inertia == "descriptor":
             info = (self.options or {}).get("mass_model") or {}
             if isinstance(self.mass_model, MassBall):
@@ -196,11 +215,12 @@ class Design:
                          + ("no e0 given" if inside is None else f"e0 inside: {inside}"))
         return "\n".join(lines)
 
-    def headline(self) -> str:
+    def headline(self, style: str = "api") -> str:
         """One line saying what is certified: the decay rate, the rate it holds at, the level set
-        {ēᵀ P ē ≤ c} and whether ē(0) lies in it, and the kind of bounds; or why nothing is."""
+        {ēᵀ P ē ≤ c} and whether ē(0) lies in it, and the kind of bounds; or why nothing is (the
+        message's settings as written in ``style``, :meth:`message_in`)."""
         if not self.certified:
-            return f"NOT certified: {self.message}"
+            return f"NOT certified: {self.message_in(style)}"
         rate = "in continuous time"
         if self.rate is not None:  # the LMIs hold in continuous time; the rate is in the disk and verify's held loop
             speed = (self.options or {}).get("speed")
@@ -417,6 +437,7 @@ def load_design(path) -> Design:
     for key in ("robot", "bounds_info", "check", "roa", "options"):
         if not isinstance(d.get(key, {}), dict):
             _fail(path, f"field '{key}' must be an object")
+    advice = _load_advice(path, d.get("advice"))
     stored = d.get("digest")
     if stored is not None and not isinstance(stored, str):
         _fail(path, "field 'digest' must be a string")
@@ -426,8 +447,18 @@ def load_design(path) -> Design:
                     robot=d.get("robot") or {}, bounds_info=d.get("bounds_info") or {}, check=d.get("check") or {},
                     roa=d.get("roa") or {}, verification=d.get("verification"), solver=str(d.get("solver", "")),
                     build_time=float(d.get("build_time", 0.0)), solve_time=float(d.get("solve_time", 0.0)),
-                    options=d.get("options") or {}, multipliers=mult)
+                    options=d.get("options") or {}, multipliers=mult, advice=advice)
     return _established(design, stored)
+
+
+def _load_advice(path, d) -> Advice | None:
+    """The stored advice (None for a file without it); one line naming the field if malformed."""
+    if d is None:
+        return None
+    try:
+        return Advice.from_dict(d)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        _fail(path, f"field 'advice' is invalid ({exc})")
 
 
 #: Largest |P X − I| accepted as P = X⁻¹ (relative to 1; the file stores both to full precision).

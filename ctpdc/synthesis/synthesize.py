@@ -46,6 +46,12 @@ the smallest feasible μ at the requested α (one solve) and the largest feasibl
 message says which option to relax. "Infeasible" is the solver's verdict on
 the posed problem (for the descriptor form that includes the entry bound
 ``aux_bound`` on its multipliers, see :func:`~ctpdc.synthesis.lmi.build_problem`).
+
+Messages: every suggestion of a design's message that is an option is a
+:class:`~ctpdc.errors.Setting` of [design] (with its flag when the command line has one), and
+a change of the domain a :class:`~ctpdc.errors.Spelling` (a ``Domain`` in the API, the
+[domain] keys in a file); the message is an :class:`~ctpdc.errors.Advice` kept as
+``Design.advice``, so that each front end shows it in its own syntax (``Design.message_in``).
 """
 
 from __future__ import annotations
@@ -59,11 +65,11 @@ import numpy as np
 
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
-from ..errors import InputError, ModelError
+from ..errors import Advice, InputError, ModelError, Setting, Spelling
 from .check import check_certificate, check_rate_region
 from .design import Design
 from .lmi import LMIProblem, build_problem, solve_problem
-from .options import DesignOptions, with_option_keywords
+from .options import DesignOptions, option_specs, with_option_keywords
 from .roa import error_box as _error_box_of, region_of_attraction
 
 __all__ = ["design", "AUTO_VERTEX_LIMIT"]
@@ -72,6 +78,29 @@ __all__ = ["design", "AUTO_VERTEX_LIMIT"]
 AUTO_VERTEX_LIMIT = 1024
 #: relative increase of μ when the min-μ optimum is only reached at reduced accuracy
 MIN_MU_RELAX = 1e-3
+
+
+#: Design options with a command-line flag (the others are suggested as [design] keys).
+_FLAGGED = frozenset(o.name for o in option_specs() if o.flag)
+#: The domain changes a message suggests (no flag: a config's [domain] keys, a Domain in the API).
+SMALLER_BOX = Spelling("domain=Domain.from_robot(robot, q_lower=..., q_upper=..., v_lower=..., v_upper=...)",
+                       "[domain] q_lower, q_upper, v_lower, v_upper")
+TUBE = Spelling("domain=Domain.from_robot(robot).tube(q_d, v_d, e_max, edot_max)",
+                '[domain] kind = "tube" with e_max, edot_max')
+
+
+def _option(name: str, value) -> Setting:
+    """The design option ``name`` set to ``value``, as a message suggests it."""
+    return Setting(name, value, "design", flag=name in _FLAGGED)
+
+
+def _rounded(x: float, digits: int, up: bool) -> float:
+    """``x`` to ``digits`` significant digits, rounded up or down (a suggested value stays on the
+    feasible side of the one found)."""
+    if not math.isfinite(x) or x == 0:
+        return float(x)
+    step = 10.0 ** (math.floor(math.log10(abs(x))) - digits + 1)
+    return float(f"{(math.ceil if up else math.floor)(x / step) * step:.{digits}g}")
 
 
 def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
@@ -256,7 +285,7 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     diagnosis = None
     if not final.ok and opts.diagnose and final.status == "infeasible":
         diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
-    message = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts)
+    advice = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts)
     build_time = sum(a.problem.build_time for a in attempts)
     solve_time = sum(a.result.solve_time for a in attempts)
     if final.values is not None:
@@ -286,9 +315,11 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
               if final.values is not None and inertia != "descriptor" else None,
               "total_time": time.perf_counter() - t_start}
     if final.ok and opts.rate is not None and record["frozen_modes"]:
-        message += f"; fastest frozen mode found |λ|·T = {record['frozen_modes']['max_abs_T']:.3g}"
+        advice = Advice.join([advice, f"; fastest frozen mode found |λ|·T = "
+                                      f"{record['frozen_modes']['max_abs_T']:.3g}"])
     return Design(formulation=formulation, inertia=inertia, status=final.status, certified=final.ok,
-                  message=message, alpha=float(final.alpha), mu=None if final.mu is None else float(final.mu),
+                  message=advice.render("api"), advice=advice, alpha=float(final.alpha),
+                  mu=None if final.mu is None else float(final.mu),
                   e0=e0, X=X, P=P, gain_kind=kind, F=F, model=model, mass_model=mm, domain=domain,
                   robot=_robot_dict(robot), bounds_info=bounds_info, check=final.check, roa=roa, verification=None,
                   solver=final.result.solver, build_time=build_time, solve_time=solve_time, options=record,
@@ -391,7 +422,8 @@ def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
     return d
 
 
-def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions) -> str:
+def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions) -> Advice:
+    """What the design certifies, or why not and which settings would help (module docstring)."""
     st = final.status
     if final.ok:
         msg = f"certified: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"
@@ -407,38 +439,62 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
                     "the rate is verify's check")
         if opts.roa:
             msg += "; e0 lies in a certified level set inside the domain's error box"
-        return msg
+        return Advice.plain(msg)
+    other = _option("solver", "SCS" if opts.solver == "CLARABEL" else "CLARABEL")
     if st == "optimal":
-        return ("solver reports optimal but the numpy re-check failed (worst eigenvalue "
-                f"{final.check.get('worst', float('nan')):.3e}): not certified; try a larger margin or solver='SCS'")
+        return Advice.join(["solver reports optimal but the numpy re-check failed (worst eigenvalue "
+                            f"{final.check.get('worst', float('nan')):.3e}): not certified; ",
+                            Advice("try a larger margin ({0}) or {1}",
+                                   (_option("margin", _rounded(10 * max(opts.margin, 1e-6), 2, True)), other))])
     if st == "optimal_inaccurate":
-        return (f"solver reached reduced accuracy only ({final.result.message}); not certified "
-                f"(numpy check {'passed' if final.check.get('passed') else 'failed'}); try the other solver")
+        return Advice.join([f"solver reached reduced accuracy only ({final.result.message}); not certified "
+                            f"(numpy check {'passed' if final.check.get('passed') else 'failed'}); ",
+                            Advice("try the other solver, {0}", (other,))])
     if st == "unknown":
-        return f"no verdict: {final.result.message}; try solver='SCS' (or 'CLARABEL') or rescale the problem"
-    parts = [f"infeasible: no certificate for α = {final.alpha:.6g} 1/s"
-             + (f" with ‖u‖ ≤ μ = {mu:.6g} from e0" if mu is not None else "")]
+        rescale = Advice("{0}", (_option("scaling", True),)) if not opts.scaling else Advice("rescale the problem")
+        return Advice.join([f"no verdict: {final.result.message}; ", Advice("try {0}", (other,)), " or ", rescale])
+    head = (f"infeasible: no certificate for α = {final.alpha:.6g} 1/s"
+            + (f" with ‖u‖ ≤ μ = {mu:.6g} from e0" if mu is not None else ""))
+    return Advice.join([head, ". Relax: ", Advice.join(_relax(final, mu, diagnosis, opts), "; ")])
+
+
+def _relax(final, mu, diagnosis, opts: DesignOptions) -> list:
+    """The fixes of an infeasible design, each an :class:`~ctpdc.errors.Advice`: the diagnosed μ
+    and α (rounded to the feasible side), else the options to move, then the rate, roa and the domain."""
     fixes = []
     if diagnosis:
         if diagnosis.get("min_mu_at_alpha") is not None:
-            fixes.append(f"increase mu to at least {diagnosis['min_mu_at_alpha']:.6g} (smallest feasible at this α)")
+            fixes.append(Advice("increase mu: {0} (the smallest feasible at this α)",
+                                (_option("mu", _rounded(diagnosis["min_mu_at_alpha"], 6, True)),)))
         if diagnosis.get("max_alpha_at_mu") is not None and mu is not None:
-            fixes.append(f"decrease alpha to {diagnosis['max_alpha_at_mu']:.4g} (largest feasible found at this μ)")
-        elif mu is not None and "alpha_bisection" in diagnosis:
-            fixes.append("no α ≥ 0 is feasible at this μ: increase mu")
+            fixes.append(Advice("decrease alpha: {0} (the largest feasible found at this μ)",
+                                (_option("alpha", _rounded(diagnosis["max_alpha_at_mu"], 4, False)),)))
+        elif mu is not None and "alpha_bisection" in diagnosis and diagnosis.get("min_mu_at_alpha") is None:
+            fixes.append(Advice("no α ≥ 0 is feasible at this μ: increase mu (now {0})", (_option("mu", mu),)))
     if mu is None and diagnosis and "alpha_bisection" in diagnosis:
         best = diagnosis.get("max_alpha_at_mu")
-        fixes.append(f"decrease alpha to {best:.4g} (largest feasible found)" if best is not None else
-                     "no α ≥ 0 is feasible with these settings: relax the others")
+        fixes.append(Advice("decrease alpha: {0} (the largest feasible found)",
+                            (_option("alpha", _rounded(best, 4, False)),)) if best is not None else
+                     Advice("no α ≥ 0 is feasible with these settings: relax the others"))
     elif mu is None:
-        fixes.append(f"lower alpha (now {final.alpha:.4g})")
+        fixes.append(Advice("lower alpha (now {0}; {1} finds the largest feasible)",
+                            (_option("alpha", final.alpha), _option("objective", "max_alpha"))))
+    elif not diagnosis:
+        fixes.append(Advice("increase mu or lower alpha (now {0}, {1}; {2} finds the smallest feasible μ and the "
+                            "largest feasible α)", (_option("mu", mu), _option("alpha", final.alpha),
+                                                     _option("diagnose", True))))
     if opts.rate is not None:
-        fixes.append(f"a lower rate or a larger speed (now rate = {opts.rate:g} Hz, speed = {opts.speed:g}: "
-                     f"modes within |λ| < {opts.disk_radius:g} 1/s) or a larger condition (now {opts.condition:g})")
+        # the disk |λ| < speed · rate grows with the rate: a faster control loop admits faster modes
+        fixes.append(Advice.join([Advice("a higher rate or a larger speed (now {0}, {1}", (
+            _option("rate", opts.rate), _option("speed", opts.speed))),
+            f": modes within |λ| < {opts.disk_radius:g} 1/s) or a larger condition ",
+            Advice("(now {0})", (_option("condition", opts.condition),))]))
     if opts.roa:
-        fixes.append("a smaller e0, a larger domain (velocity box or tube widths) or roa = false")
-    fixes.append("or tighten the domain (smaller joint/velocity box or a tube), which narrows the bounds")
-    return parts[0] + ". Relax: " + "; ".join(fixes)
+        fixes.append(Advice("a smaller e0, a larger domain (velocity box or tube widths) or {0}",
+                            (_option("roa", False),)))
+    fixes.append(Advice("or tighten the domain (a smaller joint/velocity box: {0}; or a tube: {1}), which narrows "
+                        "the bounds", (SMALLER_BOX, TUBE)))
+    return fixes
 
 
 #: Random θ of the box at which the frozen modes of a cube design are computed (plus as many corners).
@@ -495,7 +551,7 @@ def _choose_mass(robot, domain, given, mass, seed):
         raise InputError("design: inertia='descriptor' needs a robot or mass_model=")
     if mass == "ball":
         ball = mass_ball(robot, domain, seed=seed)
-        return ball, {"kind": "ball", "reason": "requested (mass='ball')", "delta": float(ball.delta)}
+        return ball, {"kind": "ball", "reason": "requested (mass 'ball')", "delta": float(ball.delta)}
     try:
         poly = _mass_model(robot, domain, seed=seed)
     except InputError as exc:  # e.g. M constant over the domain
@@ -519,9 +575,9 @@ def _no_mass_design(robot, model, domain, opts: DesignOptions, bounds_info, reas
     formulation = _formulation(opts.formulation, model.p)[0]
     kind = "affine" if formulation == "cube" else "vertex"
     X, P, F = _nan_certificate(model, kind)
-    msg = (f"no verdict: {reason}; use inertia='ignore' (no M(q) in the certificate) "
-           "or tighten the domain")
-    return Design(formulation=formulation, inertia="descriptor", status="unknown", certified=False, message=msg,
+    advice = Advice.join([f"no verdict: {reason}; ", _NO_MASS_FIX])
+    return Design(formulation=formulation, inertia="descriptor", status="unknown", certified=False,
+                  message=advice.render("api"), advice=advice,
                   alpha=float(opts.alpha), mu=opts.mu, e0=opts.e0_array, X=X, P=P,
                   gain_kind=kind, F=F, model=model, mass_model=None, domain=domain, robot=_robot_dict(robot),
                   bounds_info=bounds_info, check={}, roa=dict(_NO_ROA), verification=None,
@@ -529,15 +585,20 @@ def _no_mass_design(robot, model, domain, opts: DesignOptions, bounds_info, reas
                            "requested": opts.to_dict(), "total_time": time.perf_counter() - t_start})
 
 
+#: What to do when the descriptor form has no mass model: a certificate without M(q), or a smaller domain.
+_NO_MASS_FIX = Advice("use {0} (no M(q) in the certificate) or {1} (its certificate needs no model of M(q)), "
+                      "or tighten the domain ({2}; or {3})",
+                      (_option("inertia", "ignore"), _option("law", "acceleration"), SMALLER_BOX, TUBE))
+
+
 def _require_pd(mm):
     """The descriptor LMI needs E(φ) = diag(I, M(φ)) invertible over the whole φ box
     (its block −He(M X4) ≺ 0); a box with a singular M(φ) makes it infeasible."""
     pd, lam = _mass_pd(mm)
     if pd is False:
-        raise ModelError(f"the mass model's box contains matrices M(φ) that are not positive definite "
-                         f"(smallest vertex eigenvalue {lam:.4g}): the descriptor LMI cannot be feasible; "
-                         "tighten the domain (smaller joint box or a tube) or use inertia='ignore' "
-                         "(no M(q) in the certificate)")
+        raise ModelError.advised(Advice.join([
+            f"the mass model's box contains matrices M(φ) that are not positive definite (smallest vertex "
+            f"eigenvalue {lam:.4g}): the descriptor LMI cannot be feasible; ", _NO_MASS_FIX]))
 
 
 def _sector_bounds(robot, domain, samples, seed):
