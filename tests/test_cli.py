@@ -380,6 +380,25 @@ def test_infeasible_design_exits_1_and_says_what_to_relax(capsys, tmp_path):
     assert "relax" in text and "increase mu" in text
 
 
+def test_design_messages_print_flags(capsys, tmp_path):
+    """On the command line a design's suggestions are flags (or, without one, the config key), in
+    `design`'s summary and headline and in `verify`'s refusal of the file."""
+    import re
+    path = tmp_path / "inf.json"
+    rc, out, err = run(capsys, ["design", "rr", "--mu", "1e-3", "--formulation", "cube", "--inertia", "ignore",
+                                "--no-verify", "--out", path, *FAST])
+    assert rc == 1, out + err
+    d = ctpdc.load_design(path)
+    want = d.options["diagnosis"]["min_mu_at_alpha"]  # the diagnosis's smallest feasible μ at α
+    for line in ([ln for ln in out.splitlines() if ln.strip().startswith("infeasible")][0],
+                 [ln for ln in out.splitlines() if ln.startswith("NOT certified")][0]):
+        got = float(re.search(r"increase mu: --mu ([0-9.e+-]+) ", line).group(1))
+        assert want <= got <= want * (1 + 1e-5), line
+        assert "mu=" not in line and "[design] mu" not in line and '[domain] kind = "tube"' in line
+    rc, out, err = run(capsys, ["verify", path, "--samples", "10", "--no-save"])
+    assert rc == 1 and "refusing to verify" in err and "increase mu: --mu " in err and "mu=" not in err
+
+
 @pytest.fixture(scope="module")
 def arm3_design(tmp_path_factory):
     """`ctpdc design arm3.urdf --inertia ignore` with no config: (design path, exit code, stdout, stderr)."""

@@ -200,3 +200,128 @@ def test_cli_refuses_an_uncertified_file(designs, tmp_path, capsys):
         assert main(cmd) == 1
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and "refusing to" in err and "not certified on load" in err
+
+
+# -- the message's suggestions as data (issue 17: hints in the syntax of where the user is) ---------
+
+@pytest.fixture(scope="module")
+def infeasible_rr():
+    """The paper's RR request with ‖u‖ ≤ 1 N·m: infeasible, diagnosed (the smallest μ at α = 0.5)."""
+    return paper_design("vertex", mu=1.0)
+
+
+def _suggested_mu(text, head, tail):
+    """The number between ``head`` and ``tail`` of the first 'increase mu' fix."""
+    import re
+    m = re.search(re.escape("increase mu: " + head) + r"([0-9.e+-]+)" + re.escape(tail), text)
+    assert m, text
+    return float(m.group(1))
+
+
+def test_infeasible_message_names_the_option_in_each_style(infeasible_rr):
+    d = infeasible_rr
+    assert d.status == "infeasible" and d.advice is not None and d.message_in("api") == d.message
+    # the smallest feasible μ at α, found independently by the min-μ objective
+    want = paper_design("vertex", objective="min_mu").mu
+    for style, head, tail in (("api", "mu=", " "), ("toml", "[design] mu = ", " "), ("cli", "--mu ", " ")):
+        text = d.message_in(style)
+        got = _suggested_mu(text, head, tail)
+        assert want <= got <= want * (1 + 1e-5), (style, got, want)  # rounded up: on the feasible side
+        assert "\n" not in text
+    assert "mu=" not in d.message_in("cli") and "--mu" not in d.message_in("api")
+    assert "[design] mu = " not in d.message_in("cli") and "--" not in d.message_in("toml")
+    # a change of the domain has no flag: the config's [domain] keys on the command line, a Domain in the API
+    assert '[domain] kind = "tube"' in d.message_in("cli") and '[domain] kind = "tube"' in d.message_in("toml")
+    assert "Domain.from_robot(robot).tube(" in d.message_in("api")
+    # summary and headline render the same advice
+    assert d.message_in("cli") in d.summary("cli") and d.headline("cli") == "NOT certified: " + d.message_in("cli")
+    assert d.summary() == d.summary("api") and d.message in d.summary()
+
+
+def test_suggestions_without_a_flag_name_the_config_key():
+    # no diagnosis, no μ: lower α, or let the bisection find the largest; roa has no flag
+    d = paper_design("vertex", mu=None, e0=rr_e0(), alpha=500.0, diagnose=False, roa=True)
+    assert d.status == "infeasible"
+    cli, toml, api = d.message_in("cli"), d.message_in("toml"), d.message_in("api")
+    assert "lower alpha (now --alpha 500.0; --objective max_alpha finds" in cli
+    assert "[design] objective = \"max_alpha\"" in toml and "objective='max_alpha'" in api
+    assert "[design] roa = false" in cli and "roa=False" in api
+
+
+def test_advice_round_trips_through_the_design_file(infeasible_rr, tmp_path):
+    d = infeasible_rr
+    path = d.save(tmp_path / "inf.json")
+    raw = json.loads(path.read_text())
+    assert raw["advice"]["settings"][0] == {"name": "mu", "value": pytest.approx(d.advice.settings[0].value),
+                                            "section": "design", "key": "", "flag": True, "literal": False}
+    e = load_design(path)
+    assert e.advice == d.advice and e.message == d.message
+    for style in ("api", "toml", "cli"):
+        assert e.message_in(style) == d.message_in(style)
+    # a file without advice (an earlier ctpdc) shows its message as written, in every style
+    raw.pop("advice")
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(raw))
+    o = load_design(old)
+    assert o.advice is None and o.message_in("cli") == o.message == d.message
+    # a malformed advice names its field
+    raw["advice"] = {"text": "set {0}", "settings": []}
+    old.write_text(json.dumps(raw))
+    with pytest.raises(DesignFileError, match="field 'advice'"):
+        load_design(old)
+
+
+def test_a_replaced_message_is_shown_as_written(infeasible_rr):
+    import dataclasses
+    d = dataclasses.replace(infeasible_rr, message="not certified on load: x")
+    assert d.message_in("cli") == d.message and d.headline("cli") == "NOT certified: not certified on load: x"
+
+
+def test_advice_is_not_certified_content(designs, tmp_path):
+    """The digest of a certified design does not see the advice: a file written by ctpdc before the
+    advice existed (tests/data/design_main_rr_cube.json, `paper_design("cube")` saved by main at
+    56e6bf6) verifies, and the same design saved again (with its advice) has the same digest."""
+    import dataclasses
+    from ctpdc.errors import Advice, Setting
+    from ctpdc.synthesis.design import certificate_digest
+    path = DATA / "design_main_rr_cube.json"
+    raw = json.loads(path.read_text())
+    assert "advice" not in raw
+    e = load_design(path)
+    assert e.certified and e.integrity.startswith("digest verified") and e.advice is None
+    fresh = paper_design("cube")  # the same design made here: its advice does not enter the digest
+    assert fresh.advice is not None and fresh.certified
+    assert certificate_digest(dataclasses.replace(fresh, advice=None)) == certificate_digest(fresh)
+    other = Advice("try {0}", (Setting("solver", "SCS", "design"),))
+    assert certificate_digest(dataclasses.replace(e, advice=other)) == raw["digest"]
+    again = json.loads(dataclasses.replace(e, advice=other).save(tmp_path / "again.json").read_text())
+    assert again["digest"] == raw["digest"] and again["advice"]["settings"][0]["value"] == "SCS"
+    assert load_design(tmp_path / "again.json").integrity.startswith("digest verified")
+
+
+def test_advice_joins_renumber_and_keep_braces():
+    from ctpdc.errors import Advice, Literal, Setting, Spelling
+    mu, tube = Setting("mu", 12.5, "design"), Spelling("domain=D", '[domain] kind = "tube"')
+    a = Advice.join(["θ in {lo, hi}: ", Advice("set {0}", (mu,)), Advice("or {0}", (tube,))], "; ")
+    assert a.settings == (mu, tube)
+    assert a.render("api") == "θ in {lo, hi}: ; set mu=12.5; or domain=D"
+    assert a.render("toml") == 'θ in {lo, hi}: ; set [design] mu = 12.5; or [domain] kind = "tube"'
+    assert a.render("cli") == 'θ in {lo, hi}: ; set --mu 12.5; or [domain] kind = "tube"'
+    lit = Advice("give {0}", (Setting("position_limits", Literal("[[lower, upper], ...]"), "robot", flag=False),))
+    back = Advice.from_dict(json.loads(json.dumps(lit.to_dict())))
+    assert back == lit and isinstance(back.settings[0].value, Literal)
+    assert back.render("cli") == "give [robot] position_limits = [[lower, upper], ...]"
+
+
+def test_mass_model_error_names_the_options_in_each_style():
+    """The descriptor form refused for an indefinite polytope: its fix as flags on the command line."""
+    r = ctpdc.load_robot("finger_edu")
+    dom = ctpdc.Domain.from_robot(r)
+    from ctpdc.embedding import mass_model
+    poly = mass_model(r, dom, samples=2000, validate=0)
+    with pytest.raises(ctpdc.ModelError) as ei:
+        ctpdc.design(r, domain=dom, mass_model=poly, mass="polytope", alpha=0.5, samples=2048)
+    err = ei.value
+    assert "inertia='ignore'" in str(err) and "law='acceleration'" in str(err)
+    assert "--inertia ignore" in err.render("cli") and "--law acceleration" in err.render("cli")
+    assert '[design] inertia = "ignore"' in err.render("toml") and "inertia='ignore'" not in err.render("cli")

@@ -426,20 +426,21 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
     """What the design certifies, or why not and which settings would help (module docstring)."""
     st = final.status
     if final.ok:
-        msg = f"certified: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"
+        parts = [f"certified: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"]
         if opts.law == "acceleration":
-            msg += " in continuous time on the true loop (acceleration law) while θ stays in its box"
+            parts.append(" in continuous time on the true loop (acceleration law) while θ stays in its box")
         if final.mu is not None:
-            msg += f", ‖u‖ ≤ μ = {final.mu:.6g} on the ellipsoid through e0"
-        if objective == "max_alpha" and final.alpha >= alpha_max:
-            msg += f" (α reached the cap alpha_max = {alpha_max})"
+            parts.append(f", ‖u‖ ≤ μ = {final.mu:.6g} on the ellipsoid through e0")
+        if objective == "max_alpha" and final.alpha >= alpha_max:  # the bisection stopped at its cap
+            parts.append(Advice(" (α reached the cap {0}; raise it to search further)",
+                                (_option("alpha_max", alpha_max),)))
         if opts.rate is not None:
-            msg += (f"; every frozen closed-loop eigenvalue |λ|·T < {opts.speed:g} at {opts.rate:g} Hz "
-                    f"(disk |λ| < {opts.disk_radius:g} 1/s), cond(X) ≤ {opts.condition:g}; the held loop at "
-                    "the rate is verify's check")
+            parts.append(f"; every frozen closed-loop eigenvalue |λ|·T < {opts.speed:g} at {opts.rate:g} Hz "
+                         f"(disk |λ| < {opts.disk_radius:g} 1/s), cond(X) ≤ {opts.condition:g}; the held loop at "
+                         "the rate is verify's check")
         if opts.roa:
-            msg += "; e0 lies in a certified level set inside the domain's error box"
-        return Advice.plain(msg)
+            parts.append("; e0 lies in a certified level set inside the domain's error box")
+        return Advice.join(parts)
     other = _option("solver", "SCS" if opts.solver == "CLARABEL" else "CLARABEL")
     if st == "optimal":
         return Advice.join(["solver reports optimal but the numpy re-check failed (worst eigenvalue "
