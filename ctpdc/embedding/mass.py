@@ -600,6 +600,22 @@ def _sdp_center(Ms, Mmean, k_mean, rounds: int = BALL_SDP_ROUNDS):
     return best, how
 
 
+#: Largest number of q-box corners the mass ball's refinement evaluates (2^12).
+MAX_CORNERS = 4096
+
+
+def _box_corners(ql, qh) -> np.ndarray:
+    """The corners of the q box [ql, qh] (2^m, n) over its m non-degenerate joints, or (0, n)
+    when there are more than :data:`MAX_CORNERS`."""
+    free = np.flatnonzero(ql < qh)
+    if 2 ** len(free) > MAX_CORNERS:
+        return np.empty((0, len(ql)))
+    bits = ((np.arange(2 ** len(free))[:, None] >> np.arange(len(free))[None, :]) & 1).astype(bool)
+    C = np.tile(np.asarray(ql, float), (len(bits), 1))
+    C[:, free] = np.where(bits, qh[free], ql[free])
+    return C
+
+
 def _refine_gen(robot, ql, qh, Wi, starts, sign, maxiter=60):
     """Bounded local optimization of λ_min (sign +1: minimize) or −λ_max (sign −1) of
     M0^{−1/2} M(q) M0^{−1/2} from the given q starts; returns the best value found."""
@@ -666,9 +682,17 @@ def mass_ball(robot, domain: Domain, *, samples: int = 20_000, seed: int = 0, ma
         s_lo, s_hi = float(ev[:, 0].min()), float(ev[:, -1].max())
         r_lo, r_hi = s_lo, s_hi
         if refine:
+            # starts: the most extreme samples and the most extreme corners of the q box (M(q)'s
+            # extremes often sit at joint limits, where Sobol points rarely land: Panda's default
+            # ball was left at q2 = q4 = lower limit by 1.4e-5 with sampled starts only)
             k = min(refine_starts, samples)
-            r_lo = min(r_lo, _refine_gen(robot, ql, qh, Wi, list(Q[np.argsort(ev[:, 0])[:k]]), +1))
-            r_hi = max(r_hi, _refine_gen(robot, ql, qh, Wi, list(Q[np.argsort(ev[:, -1])[::-1][:k]]), -1))
+            C = _box_corners(ql, qh)
+            evc = _gen_eigs(_mass_batch(robot, C), Wi) if len(C) else np.empty((0, robot.n))
+            r_lo, r_hi = min(r_lo, float(evc[:, 0].min(initial=r_lo))), max(r_hi, float(evc[:, -1].max(initial=r_hi)))
+            lo_starts = list(Q[np.argsort(ev[:, 0])[:k]]) + list(C[np.argsort(evc[:, 0])[:k]])
+            hi_starts = list(Q[np.argsort(ev[:, -1])[::-1][:k]]) + list(C[np.argsort(evc[:, -1])[::-1][:k]])
+            r_lo = min(r_lo, _refine_gen(robot, ql, qh, Wi, lo_starts, +1))
+            r_hi = max(r_hi, _refine_gen(robot, ql, qh, Wi, hi_starts, -1))
         span = math.log(r_hi / r_lo)
         a, b = r_lo * math.exp(-margin * span), r_hi * math.exp(margin * span)
         c = 0.5 * (a + b)
