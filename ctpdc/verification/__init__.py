@@ -13,7 +13,10 @@ mass matrix. V = ēᵀ P ē satisfies V̇ ≤ −2αV at q̄ for every ē iff
 :func:`verify` samples Ω (``design.domain``), evaluates λ for the claimed α
 (``design.alpha``) and for α = 0 (plain V̇ < 0), on the true loop and on the
 design's model, counts θ outside the model's box, then maximizes λ by a
-bounded local search from the worst samples. The model check uses the
+bounded local search from the worst samples, and searches the same way for states where the
+robot leaves the design's model (θ outside its box; for descriptor designs M(q) outside the
+mass model): the certificate covers only the model, so a verification holds only where the
+robot stays in it (:attr:`Verification.model_holds`). The model check uses the
 design's model matrix A(θ) at the actual θ, with D = I for ``inertia="ignore"``
 (what the paper's Theorem 1 certifies) and, for ``inertia="descriptor"`` (whose
 LMIs include M(q)), D = diag(I, M̃⁻¹) with M̃ the mass model's reconstruction of
@@ -51,7 +54,7 @@ The stage, module by module:
 - :mod:`.loop`: the closed loops (true and model) and the matrices the checks test;
 - :mod:`.proofs`: worst values and violation counts by Cholesky tests;
 - :mod:`.held`: the held loop at a control rate (Φ, ρ, a batched matrix exponential);
-- :mod:`.adversarial`: the local search;
+- :mod:`.adversarial`: the local searches (the claimed λ, the held loop, the model's excursions);
 - :mod:`.workspace`: the work arrays kept across batches;
 - this module: :func:`verify`, :func:`evaluate`.
 """
@@ -69,12 +72,13 @@ from ..errors import InputError
 from ..factorization import factorize_batch
 from ..parallel import cpu_count, parallel_map
 from ..scheduling import controller_spec
-from .adversarial import EVALUATIONS_PER_DIMENSION, SearchTask, local_search, starts
+from .adversarial import EVALUATIONS_PER_DIMENSION, SearchTask, local_search, model_tasks, starts
 from .loop import ClosedLoops
 from .plan import BATCH, CHUNK, KEEP, combine, sample_task, tasks
-from .report import AdversarialSearch, ConditionCheck, HeldCheck, State, StateValues, Verification
+from .report import AdversarialSearch, ConditionCheck, HeldCheck, ModelSearch, State, StateValues, Verification
 
-__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "HeldCheck", "State", "StateValues", "verify",
+__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "ModelSearch", "HeldCheck", "State", "StateValues",
+           "verify",
            "evaluate", "held_rate",
            "choose_nodes", "CHUNK", "BATCH", "KEEP", "ADVERSARIAL_STARTS"]
 
@@ -137,7 +141,8 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
     robot : the Robot the design is for (its real M(q) and N(q, v) are used)
     samples : uniform states of ``design.domain`` to check (≥ 1)
     seed : non-negative integer; chunk c uses ``default_rng([seed, c])``
-    adversarial : run the bounded local search from the worst samples
+    adversarial : run the bounded local searches: of the claimed λ from the worst samples, of the
+        held loop's ratio, and of the robot's excursions beyond the design's model
     n_jobs, backend : parallel execution (:func:`ctpdc.parallel.parallel_map`); results
         do not depend on them
     progress : show a progress bar on a terminal
@@ -146,7 +151,9 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
 
     Returns a :class:`Verification`; ``worst_eigenvalue`` and ``violation_fraction``
     refer to the claimed condition V̇ ≤ −2·design.alpha·V on the true loop; ``held`` to the
-    held loop at the rate, and ``holds`` requires both.
+    held loop at the rate; ``theta_search``, ``mass_search`` to the model searches; ``holds``
+    requires the condition, the held loop and that the robot stays in the model (no sampled
+    θ or M(q) outside it, no searched excursion > 0).
     """
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
         raise InputError(f"verify: samples must be a positive integer, got {samples!r}")
@@ -169,7 +176,7 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
     s = combine(parts, loops.alpha, samples, loops.control_rate)
     held = s.held
 
-    adv = None
+    adv = theta_search = mass_search = None
     if adversarial:
         first = s.true_decay.worst_state.row()  # the worst λ, then the smallest certified rates
         todo = [SearchTask(loops, ref, nodes, x, EVALUATIONS_PER_DIMENSION * 4 * spec.n)
@@ -187,9 +194,32 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
             hs = State.of_row(local_search(task).state)
             rho = float(loops.held(_factors(loops, robot, [a[None] for a in hs.arrays()], None))[0])
             held = dataclasses.replace(held, searched_ratio=rho, searched_state=hs)
+        if spec.scheduler.p:
+            theta_search = _model_search(loops, robot, ref, nodes, "theta", s.theta_top, seed, n_jobs, backend,
+                                         progress)
+        if s.mass_top is not None:
+            mass_search = _model_search(loops, robot, ref, nodes, "mass", s.mass_top, seed, n_jobs, backend,
+                                        progress)
     total = time.perf_counter() - t0
     return Verification(loops.alpha, s.true_decay, s.true_plain, s.model_decay, s.model_plain, s.true_rate,
                         s.model_rate, s.theta_outside, s.theta_excess, s.mass_outside, adv, samples, seed, nodes,
                         node_error, total, t_sampling, samples / t_sampling if t_sampling > 0 else math.inf,
                         n_jobs, backend, spec.inertia, str(getattr(design, "formulation", "")), spec.gain_kind,
-                        held)
+                        held, theta_search, mass_search)
+
+
+def _model_search(loops: ClosedLoops, robot, ref, nodes: int, model: str, top, seed: int, n_jobs, backend,
+                  progress) -> ModelSearch:
+    """The search for states where the robot leaves the design's model (``model`` 'theta' or
+    'mass', :func:`.adversarial.model_tasks`) from the sampled largest excursions ``top``
+    (:class:`.plan.Top`); the best state is re-evaluated with the adaptive factorization."""
+    todo = model_tasks(loops, ref, nodes, model, top.values, top.states, seed)
+    found = parallel_map(local_search, todo, n_jobs=n_jobs, backend=backend, progress=progress,
+                         description=f"verify: {'θ' if model == 'theta' else 'M(q)'} outside the model")
+    best = max(found, key=lambda r: -np.inf if np.isnan(r.value) else r.value)
+    st = State.of_row(best.state)
+    f = _factors(loops, robot, [a[None] for a in st.arrays()], None)
+    excess = loops.theta_excursion(f) if model == "theta" else loops.mass_excursion(f)
+    return ModelSearch(model, float(excess[0]), st, loops.worst_parameter(model, f),
+                       model == "theta" or not loops.mass.ball, float(np.nanmax(top.values)), len(todo),
+                       sum(r.evaluations for r in found))

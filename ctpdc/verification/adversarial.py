@@ -1,4 +1,5 @@
-"""The adversarial search: bounded local maximization of the claimed λ on the true loop.
+"""The adversarial searches: bounded local maximization of the claimed λ on the true loop, and
+of the robot's excursion beyond the design's model.
 
 λ(q̄) = λ_max(He(P D (A + B F)) + 2αP) is maximized over Ω from a few starts (the sampled
 worst state, then the states of the smallest certified rates), on the unit-cube
@@ -7,8 +8,20 @@ gradient one batch of 4n + 1 states, then a derivative-free Powell polish (λ_ma
 smooth where the largest eigenvalue is multiple). N1, N2 use the run's fixed node count;
 :func:`ctpdc.verification.verify` re-evaluates the best state found with the adaptive rule.
 
-This module owns :class:`UnitBox`, :func:`starts`, :class:`SearchTask`, :func:`local_search`
-and its result :class:`Found`.
+The model searches (objectives 'theta' and 'mass', :func:`model_tasks`) maximize the same way,
+by the same :func:`local_search`,
+
+    g(q̄) = max_k max(θ_k − upper_k, lower_k − θ_k) / span_k          (θ from N1, N2 or
+                                                                      M(q)⁻¹N1, M(q)⁻¹N2)
+
+and, for descriptor designs with a mass model, how far M(q) leaves it
+(:meth:`~ctpdc.verification.loop.ModelMass.excursion`): g > 0 where the robot leaves the model
+the certificate was made for. They start from the sampled states of the largest excursion and
+from :data:`MODEL_RANDOM_STARTS` states drawn from ``default_rng([seed, 0, 1])`` (the sampling
+chunks draw from two-word seeds [seed, c]), so they are deterministic given the seed.
+
+This module owns :class:`UnitBox`, :func:`starts`, :class:`SearchTask`, :func:`local_search`,
+its result :class:`Found`, :func:`model_tasks` and the search budgets.
 """
 
 from __future__ import annotations
@@ -21,10 +34,19 @@ import numpy as np
 from ..parallel import worker_robot
 from .loop import ClosedLoops
 
-__all__ = ["UnitBox", "starts", "SearchTask", "Found", "local_search", "EVALUATIONS_PER_DIMENSION"]
+__all__ = ["UnitBox", "starts", "SearchTask", "Found", "local_search", "model_tasks", "EVALUATIONS_PER_DIMENSION",
+           "MODEL_EVALUATIONS_PER_DIMENSION", "MODEL_SAMPLED_STARTS", "MODEL_RANDOM_STARTS", "OBJECTIVES"]
 
 #: Budget of λ evaluations per dimension of the search (4n dimensions).
 EVALUATIONS_PER_DIMENSION = 60
+#: Budget of the model searches per start and dimension (4n dimensions).
+MODEL_EVALUATIONS_PER_DIMENSION = 40
+#: Starts of each model search from the sampled states of the largest excursion ...
+MODEL_SAMPLED_STARTS = 4
+#: ... and from seeded random states of Ω.
+MODEL_RANDOM_STARTS = 2
+#: What a :class:`SearchTask` maximizes (:class:`SearchTask`).
+OBJECTIVES = ("claimed", "held", "theta", "mass")
 #: Forward-difference step on the unit cube.
 _STEP = 1e-6
 
@@ -80,7 +102,9 @@ class SearchTask:
     """One local search (picklable): from the state row ``start`` (4n,), at most about
     ``budget`` evaluations on ``loops`` with the fixed ``nodes``-point rule; ``robot`` a
     Robot or its LoadOptions; ``objective`` 'claimed' (λ_max(H + 2αP), the continuous-time
-    condition) or 'held' (ln ρ / 2T of the held loop at the loops' rate, :meth:`ClosedLoops.held_decay`)."""
+    condition), 'held' (ln ρ / 2T of the held loop at the loops' rate, :meth:`ClosedLoops.held_decay`),
+    'theta' (θ's excursion beyond the box × span, :meth:`ClosedLoops.theta_excursion`) or 'mass'
+    (M(q)'s beyond the mass model, :meth:`ClosedLoops.mass_excursion`)."""
 
     loops: ClosedLoops
     robot: object
@@ -90,8 +114,13 @@ class SearchTask:
     objective: str = "claimed"
 
 
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"SearchTask: objective must be one of {OBJECTIVES}, got {self.objective!r}")
+
+
 class Found(NamedTuple):
-    """A local search's result: the largest λ found, its state row x (4n,), λ evaluations made."""
+    """A local search's result: the largest value found, its state row x (4n,), evaluations made."""
 
     value: float
     state: np.ndarray
@@ -106,7 +135,8 @@ def local_search(task: SearchTask) -> Found:
     box = UnitBox(loops.spec.domain)
     dim = 4 * loops.n
     count = [0]
-    value = loops.held_decay if task.objective == "held" else loops.claimed
+    value = {"claimed": loops.claimed, "held": loops.held_decay, "theta": loops.theta_excursion,
+             "mass": loops.mass_excursion}[task.objective]
 
     def lam(U):
         count[0] += len(U)
@@ -134,3 +164,18 @@ def local_search(task: SearchTask) -> Found:
     if res.fun < best:
         best_u, best = np.clip(res.x, 0.0, 1.0), float(res.fun)
     return Found(-best, np.concatenate(box.state(best_u)), count[0])
+
+
+def model_tasks(loops: ClosedLoops, robot, nodes: int, objective: str, values: np.ndarray, states: np.ndarray,
+                seed: int) -> list[SearchTask]:
+    """The local searches of one model search ('theta' or 'mass'): from the
+    :data:`MODEL_SAMPLED_STARTS` distinct sampled states of the largest excursion (``values``
+    (k,), ``states`` (k, 4n)) and :data:`MODEL_RANDOM_STARTS` states of Ω drawn from
+    ``default_rng([seed, 0, 1])``; each start's budget is
+    :data:`MODEL_EVALUATIONS_PER_DIMENSION` · 4n evaluations."""
+    values = np.nan_to_num(values, nan=-np.inf)
+    rows = starts(states[int(np.argmax(values))], values, states, MODEL_SAMPLED_STARTS)
+    drawn = loops.spec.domain.sample(MODEL_RANDOM_STARTS, np.random.default_rng([seed, 0, 1]))
+    rows += list(np.concatenate(drawn, axis=1))
+    budget = MODEL_EVALUATIONS_PER_DIMENSION * 4 * loops.n
+    return [SearchTask(loops, robot, nodes, x, budget, objective) for x in rows]

@@ -173,6 +173,26 @@ class ModelMass:
             return M, inside  # the reconstruction is M to rounding
         return Mm, inside
 
+    def excursion(self, M: np.ndarray) -> np.ndarray:
+        """How far M(q) (B, n, n) leaves the model (B,), ≤ 0 inside: for the polytope φ(M)'s largest
+        excursion beyond its box in units of each span, max_l max(φ_l − upper_l, lower_l − φ_l) /
+        span_l; for the ball ‖M0^{-1/2}(M − M0)M0^{-1/2}‖₂ − δ (dimensionless)."""
+        mm = self.mass_model
+        if self.ball:
+            return mm.deviation(M) - float(mm.delta)
+        lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
+        phi = np.asarray(mm.parameters(M), float)
+        return np.max(np.maximum(phi - hi, lo - phi) / np.where(hi > lo, hi - lo, 1.0), axis=-1)
+
+    def worst_parameter(self, M: np.ndarray) -> str:
+        """The name of the φ that leaves its box most at one M(q) (n, n); for the ball its norm."""
+        if self.ball:
+            return "‖M0^-½ (M − M0) M0^-½‖₂ − δ"
+        mm = self.mass_model
+        phi = np.asarray(mm.parameters(M), float)
+        lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
+        return str(mm.names[int(np.argmax(np.maximum(phi - hi, lo - phi) / np.where(hi > lo, hi - lo, 1.0)))])
+
 
 class ClosedLoops:
     """The true loop and the model's loop of a validated design (:class:`~ctpdc.scheduling.ControllerSpec`),
@@ -214,13 +234,7 @@ class ClosedLoops:
         n, M = self.n, f.M
         B = len(M)
         sched = self.spec.scheduler
-        if self.law == "acceleration":  # θ from M⁻¹[N1 N2]; X = F(θ) − M⁻¹[N1 N2]
-            G = self.inverse_mass_rows(f, work)
-            NN = work.empty("NNG", (B, 2 * n * n))
-            NN[:, :n * n] = G[:, :, :n].reshape(B, -1)
-            NN[:, n * n:] = G[:, :, n:].reshape(B, -1)
-        else:
-            NN = f.rows
+        NN, G = self.feed_rows(f, work)  # acceleration law: θ from M⁻¹[N1 N2]; X = F(θ) − M⁻¹[N1 N2]
         theta, excess = sched.scheduled(NN, theta=work.empty("theta", (B, sched.p)), excess=work.empty("excess", (B,)))
         BF = sched.gains(theta, out=work.empty("BF", (B, n * 2 * n)))
         if self.law == "acceleration":
@@ -242,6 +256,40 @@ class ClosedLoops:
             Km = solve(Mm, Km)
         return Loops(X, Km, Scheduled(theta, excess, mass_inside))
 
+    def feed_rows(self, f: Factors, work: Workspace = FRESH) -> tuple[np.ndarray, np.ndarray | None]:
+        """(NN (B, 2n²), G): the rows θ is read from, (vec N1, vec N2) for the torque law (G None)
+        or (vec M⁻¹N1, vec M⁻¹N2) for the acceleration law (the model's ``feeds``), with
+        G = M(q)⁻¹[N1 N2] (B, n, 2n) (:meth:`inverse_mass_rows`)."""
+        if self.law != "acceleration":
+            return f.rows, None
+        B, n = len(f.M), self.n
+        G = self.inverse_mass_rows(f, work)
+        NN = work.empty("NNG", (B, 2 * n * n))
+        NN[:, :n * n] = G[:, :, :n].reshape(B, -1)
+        NN[:, n * n:] = G[:, :, n:].reshape(B, -1)
+        return NN, G
+
+    def theta_excursion(self, f: Factors) -> np.ndarray:
+        """θ's largest excursion beyond the model's box (B,), in units of each parameter's span:
+        max_k max(θ_k − upper_k, lower_k − θ_k) / span_k (≤ 0 exactly inside; −inf for p = 0)."""
+        return self.spec.scheduler.scheduled(self.feed_rows(f)[0])[1]
+
+    def mass_excursion(self, f: Factors) -> np.ndarray:
+        """M(q)'s excursion beyond the mass model (B,) (:meth:`ModelMass.excursion`); requires one."""
+        if self.mass is None:
+            raise ValueError("ClosedLoops.mass_excursion: the design has no mass model")
+        return self.mass.excursion(f.M)
+
+    def worst_parameter(self, model: str, f: Factors) -> str:
+        """The name of the parameter that leaves its range most at the first state of ``f``:
+        a θ of the model's box (``model`` 'theta') or of the mass model ('mass')."""
+        if model == "mass":
+            return self.mass.worst_parameter(f.M[0])
+        sched = self.spec.scheduler
+        theta = sched.scheduled(self.feed_rows(f)[0][:1])[0][0]
+        lo, hi, inv_span = sched.box_arrays
+        return str(self.spec.model.names[int(np.argmax(np.maximum(theta - hi, lo - theta) * inv_span))])
+
     def inverse_mass_rows(self, f: Factors, work: Workspace = FRESH) -> np.ndarray:
         """G = M(q)⁻¹[N1 N2] (B, n, 2n) (N2 with damping): A_o's lower block is −G."""
         B, n = len(f.M), self.n
@@ -257,13 +305,11 @@ class ClosedLoops:
         if self.period is None:
             raise ValueError("ClosedLoops.held: no rate given")
         B, n = len(f.M), self.n
-        G = self.inverse_mass_rows(f, work)
+        NN, G = self.feed_rows(f)
         sched = self.spec.scheduler
-        if self.law == "acceleration":
-            NN = np.concatenate([G[:, :, :n].reshape(B, -1), G[:, :, n:].reshape(B, -1)], axis=1)
-            Minv = None
-        else:
-            NN = f.rows
+        Minv = None
+        if G is None:
+            G = self.inverse_mass_rows(f, work)
             Minv = solve(f.M, np.broadcast_to(np.eye(n), (B, n, n)).copy())
         theta, _ = sched.scheduled(NN)
         F = sched.gains(theta).reshape(B, n, 2 * n)

@@ -29,7 +29,7 @@ from .report import ConditionCheck, HeldCheck, State
 from .workspace import Workspace
 
 __all__ = ["CHUNK", "BATCH", "KEEP", "Chunk", "chunks", "SampleTask", "tasks", "sample_task", "check_batch",
-           "Extreme", "BatchPart", "HeldPart", "held_part", "Sampled", "combine"]
+           "Extreme", "Top", "top", "BatchPart", "HeldPart", "held_part", "Sampled", "combine"]
 
 #: States per chunk: the unit of work and of seeding (never depends on n_jobs).
 CHUNK = 2000
@@ -37,7 +37,7 @@ CHUNK = 2000
 #: batch, so the per-batch work of the proofs and of the numpy calls is shared (UR5 and Panda
 #: tube designs: 0.75 of the bare calls at 2,000 states, 0.82 at 8,000).
 BATCH = 8000
-#: Worst states kept per batch (starts for the adversarial search come from these).
+#: Worst states kept per batch (starts for the adversarial searches come from these).
 KEEP = 8
 
 
@@ -101,6 +101,21 @@ class Extreme(NamedTuple):
     violations: int
 
 
+class Top(NamedTuple):
+    """The largest values of a per-state quantity over a batch (k,), largest first, and their
+    states (k, 4n): where the model searches start."""
+
+    values: np.ndarray
+    states: np.ndarray
+
+
+def top(values: np.ndarray, X: np.ndarray, keep: int = KEEP) -> Top:
+    """The ``keep`` largest of ``values`` (B,) (NaN last; the first of equal values first) and
+    their rows of X (B, 4n), as fresh arrays."""
+    i = np.argsort(-np.nan_to_num(values, nan=-np.inf), kind="stable")[:keep]
+    return Top(values[i].copy(), X[i].copy())
+
+
 class BatchPart(NamedTuple):
     """What one batch contributes (:func:`check_batch`).
 
@@ -110,6 +125,9 @@ class BatchPart(NamedTuple):
     outside : states with θ outside the box; excess : largest excursion (≥ 0, × span)
     mass_outside : states with M(q) outside the mass model, or None
     held : the held loop at the run's rate (:class:`HeldPart`), or None without a rate
+    theta_top : the largest θ excursions (× span) and their states (:class:`Top`)
+    mass_top : the largest excursions of M(q) beyond the mass model (descriptor designs with
+        one, :meth:`~ctpdc.verification.loop.ModelMass.excursion`), or None
     """
 
     true_decay: Extreme
@@ -124,6 +142,8 @@ class BatchPart(NamedTuple):
     excess: float
     mass_outside: int | None
     held: "HeldPart | None" = None
+    theta_top: Top | None = None
+    mass_top: Top | None = None
 
 
 class HeldPart(NamedTuple):
@@ -159,13 +179,16 @@ def check_batch(loops: ClosedLoops, robot, nodes: int, Q, V, Qd, Vd, work: Works
                      float(-0.5 * true.mu[0]), float(-0.5 * model.mu[0]), true.mu, X[true.top],
                      int(np.count_nonzero(~(excess <= 0.0))), float(np.maximum(excess.max(initial=-np.inf), 0.0)),
                      None if inside is None else int(np.count_nonzero(~inside)),
-                     None if loops.period is None else held_part(loops, f, X, work))
+                     None if loops.period is None else held_part(loops, f, X, work), top(excess, X),
+                     None if inside is None else top(loops.mass.excursion(f.M), X))
 
 
 class Sampled(NamedTuple):
     """The sampling stage's results (:func:`combine`): the four :class:`ConditionCheck`,
-    the smallest certified rates, θ and M(q) outside their models, and the true loop's
-    largest μ with their states (top_mu (k,), top_states (k, 4n), k = KEEP per batch)."""
+    the smallest certified rates, θ and M(q) outside their models, the true loop's
+    largest μ with their states (top_mu (k,), top_states (k, 4n), k = KEEP per batch), and the
+    largest excursions beyond the models with their states (:class:`Top`, KEEP per batch;
+    ``mass_top`` None without a mass model)."""
 
     true_decay: ConditionCheck
     true_plain: ConditionCheck
@@ -179,6 +202,8 @@ class Sampled(NamedTuple):
     top_mu: np.ndarray
     top_states: np.ndarray
     held: HeldCheck | None = None
+    theta_top: Top | None = None
+    mass_top: Top | None = None
 
 
 def combine(parts: list[BatchPart], alpha: float, samples: int, rate: float | None = None) -> Sampled:
@@ -195,7 +220,14 @@ def combine(parts: list[BatchPart], alpha: float, samples: int, rate: float | No
                    sum(p.outside for p in parts), max(p.excess for p in parts),
                    None if parts[0].mass_outside is None else sum(p.mass_outside for p in parts),
                    np.concatenate([p.top_mu for p in parts]), np.concatenate([p.top_states for p in parts]),
-                   _held(parts, alpha, samples, rate))
+                   _held(parts, alpha, samples, rate), _top([p.theta_top for p in parts]),
+                   _top([p.mass_top for p in parts]))
+
+
+def _top(tops: list) -> Top | None:
+    if tops[0] is None:
+        return None
+    return Top(np.concatenate([t.values for t in tops]), np.concatenate([t.states for t in tops]))
 
 
 def _held(parts, alpha, samples, rate) -> HeldCheck | None:

@@ -3,6 +3,7 @@
 
 This module owns :class:`State` (a point q̄ of Ω), :class:`ConditionCheck` (one condition
 λ_max(He(P D (A + B F)) + 2αP) over the samples, on one loop), :class:`AdversarialSearch`,
+:class:`ModelSearch` (the search for states where the robot leaves the design's model),
 :class:`HeldCheck` (the held loop at a control rate, :mod:`.held`),
 :class:`Verification` (the whole record, its summary and its exact JSON round trip) and
 :class:`StateValues` (per-state values). Frozen; no computation beyond derived fields.
@@ -17,7 +18,8 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["State", "ConditionCheck", "AdversarialSearch", "HeldCheck", "Verification", "StateValues"]
+__all__ = ["State", "ConditionCheck", "AdversarialSearch", "ModelSearch", "HeldCheck", "Verification",
+           "StateValues"]
 
 @dataclass(frozen=True)
 class State:
@@ -45,6 +47,12 @@ class State:
     def row(self) -> np.ndarray:
         """[q, v, q_d, v_d] (4n,), the inverse of :meth:`of_row`."""
         return np.concatenate(self.arrays())
+
+    def text(self, sep: str = ", ", middle: str | None = None) -> str:
+        """q = [...], v = [...], q_d = [...], v_d = [...] to 3 decimals, joined by ``sep``
+        (``middle`` between v and q_d, when given)."""
+        f = lambda k: f"{k} = [" + ", ".join(f"{x:+.3f}" for x in getattr(self, k)) + "]"  # noqa: E731
+        return f"{f('q')}{sep}{f('v')}{sep if middle is None else middle}{f('q_d')}{sep}{f('v_d')}"
 
     def to_dict(self) -> dict:
         return {"q": list(self.q), "v": list(self.v), "q_d": list(self.q_d), "v_d": list(self.v_d)}
@@ -115,6 +123,59 @@ class AdversarialSearch:
     def from_dict(cls, d: dict) -> "AdversarialSearch":
         return cls(int(d["starts"]), int(d["evaluations"]), float(d["worst"]),
                    State.from_dict(d["worst_state"]), float(d["sampled_worst"]), bool(d["theta_inside"]))
+
+
+@dataclass(frozen=True)
+class ModelSearch:
+    """Bounded local maximization of how far the robot leaves the design's model over Ω
+    (:func:`ctpdc.verification.adversarial.model_tasks`).
+
+    model : "theta" (θ against the model's box: max_k max(θ_k − upper_k, lower_k − θ_k) / span_k)
+        or "mass" (M(q) against the mass model: φ(M(q)) against the polytope's box, in spans, or
+        ‖M0^{-1/2}(M(q) − M0)M0^{-1/2}‖₂ − δ for the ball)
+    excess : the largest excursion found, re-evaluated with the adaptive factorization; > 0: the
+        robot leaves the model at ``state``, ≤ 0: it stays inside everywhere searched
+    state : where (inside Ω)
+    parameter : the parameter that leaves its range most there (its name in the model)
+    per_span : whether ``excess`` is in units of the parameter's span (else dimensionless: the ball)
+    sampled_excess : the largest excursion among the sampled states, for comparison
+    starts : local searches run; evaluations : excursion evaluations made
+    """
+
+    model: str
+    excess: float
+    state: State
+    parameter: str
+    per_span: bool
+    sampled_excess: float
+    starts: int
+    evaluations: int
+
+    @property
+    def inside(self) -> bool:
+        """The robot stays in the model at every state searched (excess ≤ 0; False for NaN)."""
+        return self.excess <= 0.0
+
+    def line(self) -> str:
+        """One line for people."""
+        what, where = ("θ", "the model's box") if self.model == "theta" else ("M(q)", "the mass model")
+        unit = " × span" if self.per_span else ""
+        tail = (f"({self.starts} starts, {self.evaluations} evaluations; sampled largest "
+                f"{self.sampled_excess:+.3g}{unit})")
+        if self.inside:
+            return f"{what} stays in {where}: largest excursion found {self.excess:+.3g}{unit} {tail}"
+        return (f"{what} leaves {where} at {self.state.text(', ')} by {self.excess:.3g}{unit} ({self.parameter}) "
+                f"{tail}")
+
+    def to_dict(self) -> dict:
+        return {"model": self.model, "excess": self.excess, "state": self.state.to_dict(),
+                "parameter": self.parameter, "per_span": self.per_span, "sampled_excess": self.sampled_excess,
+                "starts": self.starts, "evaluations": self.evaluations, "inside": self.inside}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelSearch":
+        return cls(str(d["model"]), float(d["excess"]), State.from_dict(d["state"]), str(d["parameter"]),
+                   bool(d["per_span"]), float(d["sampled_excess"]), int(d["starts"]), int(d["evaluations"]))
 
 
 @dataclass(frozen=True)
@@ -224,6 +285,9 @@ class Verification:
     n_jobs, backend : as requested
     inertia, formulation, gain_kind : copied from the design
     held : the held loop at ``rate`` (:class:`HeldCheck`), None when no rate was checked
+    theta_search : the search for θ outside the model's box (:class:`ModelSearch`), None when
+        not run (no adversarial search, or no parameters)
+    mass_search : the same for M(q) and the mass model (descriptor designs with one), else None
     """
 
     alpha: float
@@ -250,6 +314,8 @@ class Verification:
     formulation: str
     gain_kind: str
     held: HeldCheck | None = None
+    theta_search: ModelSearch | None = None
+    mass_search: ModelSearch | None = None
 
     @property
     def rate(self) -> float | None:
@@ -277,11 +343,24 @@ class Verification:
         return self.true_decay.fraction
 
     @property
-    def holds(self) -> bool:
-        """True when no sampled or searched state violates the claimed condition, and, when a
-        rate was checked, the held loop keeps the claimed rate there (:attr:`HeldCheck.holds`)."""
+    def model_holds(self) -> bool:
+        """The robot stays in the design's model at every sampled and searched state: θ in the
+        model's box and (descriptor designs with a mass model) M(q) in the mass model."""
+        searched = all(s is None or s.inside for s in (self.theta_search, self.mass_search))
+        return self.theta_outside == 0 and not self.mass_outside and searched
+
+    @property
+    def condition_holds(self) -> bool:
+        """No sampled or searched state violates the claimed condition on the true loop, and, when
+        a rate was checked, the held loop keeps the claimed rate there (:attr:`HeldCheck.holds`)."""
         continuous = self.worst_eigenvalue <= 0.0 and self.true_decay.violations == 0
         return continuous and (self.held is None or self.held.holds)
+
+    @property
+    def holds(self) -> bool:
+        """:attr:`condition_holds` and :attr:`model_holds`: the claimed condition holds at every
+        checked state and the robot stays in the design's model there (the certificate's premise)."""
+        return self.condition_holds and self.model_holds
 
     def to_dict(self) -> dict:
         """JSON-ready dict (plain floats, ints, strings, lists)."""
@@ -297,13 +376,19 @@ class Verification:
                 "node_error": self.node_error, "time": self.time, "sampling_time": self.sampling_time,
                 "throughput": self.throughput, "n_jobs": self.n_jobs, "backend": self.backend,
                 "inertia": self.inertia, "formulation": self.formulation, "gain_kind": self.gain_kind,
-                "rate": self.rate, "held": None if self.held is None else self.held.to_dict()}
+                "rate": self.rate, "held": None if self.held is None else self.held.to_dict(),
+                "model_holds": self.model_holds,
+                "theta_search": None if self.theta_search is None else self.theta_search.to_dict(),
+                "mass_search": None if self.mass_search is None else self.mass_search.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Verification":
-        """Inverse of :meth:`to_dict` (derived fields are recomputed, not read)."""
+        """Inverse of :meth:`to_dict` (derived fields are recomputed, not read). Records written
+        before the model searches (no ``theta_search``, ``mass_search``) load with them absent."""
         try:
             adv = d["adversarial"]
+            searches = [None if d.get(k) is None else ModelSearch.from_dict(d[k]) for k in ("theta_search",
+                                                                                          "mass_search")]
             return cls(float(d["alpha"]), ConditionCheck.from_dict(d["true_decay"]),
                        ConditionCheck.from_dict(d["true_plain"]), ConditionCheck.from_dict(d["model_decay"]),
                        ConditionCheck.from_dict(d["model_plain"]), float(d["true_rate"]),
@@ -314,7 +399,8 @@ class Verification:
                        int(d["samples"]), int(d["seed"]), int(d["nodes"]), float(d["node_error"]),
                        float(d["time"]), float(d["sampling_time"]), float(d["throughput"]),
                        d["n_jobs"], d["backend"], str(d["inertia"]), str(d["formulation"]),
-                       str(d["gain_kind"]), None if d.get("held") is None else HeldCheck.from_dict(d["held"]))
+                       str(d["gain_kind"]), None if d.get("held") is None else HeldCheck.from_dict(d["held"]),
+                       *searches)
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"verification record: missing or malformed field ({exc}); "
                              "re-run `ctpdc verify` to regenerate it") from exc
@@ -326,14 +412,20 @@ class Verification:
                     f"{c.violations:>7d} / {c.samples} ({100 * c.fraction:.2f} %)")
 
         def st(s: State) -> str:
-            f = lambda t: "[" + ", ".join(f"{x:+.3f}" for x in t) + "]"  # noqa: E731
-            return f"q = {f(s.q)}  v = {f(s.v)}\n    q_d = {f(s.q_d)}  v_d = {f(s.v_d)}"
+            return s.text("  ", "\n    ")
 
-        verdict = "HOLDS" if self.holds else "VIOLATED"
         at = "" if self.held is None else f" and at {self.held.rate:g} Hz"
+        verdict = ("HOLDS" if self.holds else "VIOLATED" if not self.condition_holds
+                   else "DOES NOT HOLD (the robot leaves the design's model inside Ω)")
         out = [f"verification ({self.formulation}, inertia={self.inertia}, {self.gain_kind} gains): "
-               f"V̇ ≤ −2αV with α = {self.alpha:g} {verdict} on the true closed loop{at}",
-               f"  worst λ_max(He(P D (A+BF)) + 2αP) = {self.worst_eigenvalue:+.4e}, "
+               f"V̇ ≤ −2αV with α = {self.alpha:g} {verdict} on the true closed loop{at}"]
+        for srch, outside, what in ((self.theta_search, self.theta_outside, "θ outside the model's box"),
+                                    (self.mass_search, self.mass_outside, "M(q) outside the mass model")):
+            if srch is not None and not srch.inside:
+                out.append(f"  {srch.line()}")
+            elif outside:
+                out.append(f"  {what} at {outside} / {self.samples} sampled states")
+        out += [f"  worst λ_max(He(P D (A+BF)) + 2αP) = {self.worst_eigenvalue:+.4e}, "
                f"violating fraction {100 * self.violation_fraction:.3f} %",
                f"  worst state: {st(self.worst_state)}",
                "checks over the sampled states (λ > 0 is a violation):",
@@ -350,6 +442,7 @@ class Verification:
             out.append(f"adversarial search: {a.starts} starts, {a.evaluations} evaluations, worst λ = "
                        f"{a.worst:+.4e} (sampled worst {a.sampled_worst:+.4e})"
                        + ("" if a.theta_inside else ", θ outside the box there"))
+        out += [f"model search: {srch.line()}" for srch in (self.theta_search, self.mass_search) if srch is not None]
         if self.held is not None:
             out.append(self.held.summary())
         else:
