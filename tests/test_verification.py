@@ -145,11 +145,104 @@ def test_descriptor_design_holds_on_fresh_states_and_adversarially(rr, rr_design
     assert v.true_decay.violations == 0 and v.true_plain.violations == 0
     assert v.adversarial is not None and v.adversarial.worst < 0 and v.worst_eigenvalue < 0
     assert v.holds and v.true_rate >= d.alpha
-    assert v.mass_outside == 0
+    assert v.mass_outside == 0 and v.theta_outside == 0 and v.model_holds
+    # the model searches find the robot inside its model (RR: bounds and mass polytope proven)
+    for s in (v.theta_search, v.mass_search):
+        assert s is not None and s.excess <= 0 and s.inside and s.evaluations > 0
+        assert s.excess >= s.sampled_excess - 1e-9  # it starts from the sampled largest excursion
+    assert "θ stays in the model's box: largest excursion found" in v.summary()
     # stored in the design file and read back
     stored = d.with_verification(v.to_dict())
     text = json.dumps(stored.to_dict(), allow_nan=False)
     assert Verification.from_dict(json.loads(text)["verification"]) == v
+    # a record written before the model searches loads with them absent
+    old = json.loads(text)["verification"]
+    for k in ("theta_search", "mass_search", "model_holds"):
+        old.pop(k)
+    assert Verification.from_dict(old) == dataclasses.replace(v, theta_search=None, mass_search=None)
+
+
+def _excursion(theta, lower, upper):
+    """max_k max(θ_k − upper_k, lower_k − θ_k) / span_k, by hand."""
+    return float(np.max(np.maximum(theta - upper, lower - theta) / (upper - lower)))
+
+
+def test_narrowed_model_box_is_reported_with_the_state(rr, rr_designs, tmp_path):
+    """A saved RR design whose model's largest θ range is cut at its middle (through the API:
+    the design re-saved and loaded) does not hold, and verify names a state where θ leaves the
+    box, by as much as ctpdc.factorize and the model's θ map say there."""
+    d = rr_designs["descriptor"]
+    m = d.model
+    k = int(np.argmax(m.upper - m.lower))
+    upper = m.upper.copy()
+    upper[k] = 0.5 * (m.lower[k] + m.upper[k])
+    path = dataclasses.replace(d, model=dataclasses.replace(m, upper=upper)).save(tmp_path / "narrowed.json")
+    loaded = ctpdc.load_design(path)
+    assert np.array_equal(loaded.model.upper, upper)
+    v = verify(loaded, rr, samples=500, seed=6, adversarial=True, n_jobs=1)
+    assert v.theta_outside > 0 and not v.model_holds and not v.holds
+    s = v.theta_search
+    assert s.excess > 0 and not s.inside and s.parameter == m.names[k]
+    assert s.excess >= s.sampled_excess - 1e-9
+    q, qv, qd, vd = s.state.arrays()
+    assert loaded.domain.contains(q, qv, qd, vd)
+    f = ctpdc.factorize(rr, q, qv, qd, vd)
+    theta = loaded.model.parameters(f.N1, f.N2)
+    assert theta[k] > upper[k] and not loaded.model.in_domain(theta)
+    assert s.excess == pytest.approx(_excursion(theta, m.lower, upper), abs=1e-9)
+    text = v.summary()
+    assert s.line() in text and f"θ leaves the model's box at {s.state.text(', ')}" in s.line()
+    back = Verification.from_dict(json.loads(json.dumps(v.to_dict(), allow_nan=False)))
+    assert back == v and not back.holds
+
+
+def test_model_search_finds_an_excursion_the_samples_miss(rr, rr_designs):
+    """The bound that the intact design's search comes closest to is moved inside past the θ found
+    there, by half the gap between the searched and the sampled largest excursions (so every
+    sampled θ stays inside): 200 samples see no θ outside the box, the search does, and the
+    verification does not hold."""
+    d = rr_designs["descriptor"]
+    m = d.model
+    s0 = verify(d, rr, samples=200, seed=3, adversarial=True, n_jobs=1).theta_search
+    k = m.names.index(s0.parameter)
+    f = ctpdc.factorize(rr, *s0.state.arrays())
+    theta_k, span = m.parameters(f.N1, f.N2)[k], m.upper[k] - m.lower[k]
+    cut = 0.5 * (s0.excess - s0.sampled_excess) * span
+    assert cut > 0
+    lower, upper = m.lower.copy(), m.upper.copy()
+    if upper[k] - theta_k < theta_k - lower[k]:
+        upper[k] = theta_k - cut
+    else:
+        lower[k] = theta_k + cut
+    narrowed = dataclasses.replace(d, model=dataclasses.replace(m, lower=lower, upper=upper))
+    v = verify(narrowed, rr, samples=200, seed=3, adversarial=True, n_jobs=1)
+    assert v.theta_outside == 0 and v.theta_search.excess > 0 and not v.holds
+    assert v.theta_search.parameter == m.names[k]
+    f = ctpdc.factorize(rr, *v.theta_search.state.arrays())
+    assert v.theta_search.excess == pytest.approx(_excursion(narrowed.model.parameters(f.N1, f.N2), lower, upper),
+                                                  abs=1e-9)
+    first = v.summary().splitlines()
+    assert ("DOES NOT HOLD: the robot leaves the design's model" in first[0] or "VIOLATED" in first[0])
+    assert v.theta_search.line() == first[1].strip()  # the state, right under the verdict
+
+
+def test_narrowed_mass_model_is_reported_with_the_state(rr, rr_designs):
+    """A descriptor design whose mass polytope has one φ range cut at its middle: M(q) leaves
+    it, at a state where φ(M(q)) from the closed-form RR mass matrix is outside the box."""
+    d = rr_designs["descriptor"]
+    mm = d.mass_model
+    j = int(np.argmax(mm.upper - mm.lower))
+    upper = mm.upper.copy()
+    upper[j] = 0.5 * (mm.lower[j] + mm.upper[j])
+    narrowed = dataclasses.replace(d, mass_model=dataclasses.replace(mm, upper=upper))
+    v = verify(narrowed, rr, samples=300, seed=7, adversarial=True, n_jobs=1)
+    assert v.mass_outside > 0 and not v.model_holds and not v.holds
+    s = v.mass_search
+    assert s.model == "mass" and s.per_span and s.excess > 0 and s.parameter == mm.names[j]
+    phi = narrowed.mass_model.parameters(rr_cf.mass_matrix(np.array(s.state.q)))
+    assert phi[j] > upper[j]
+    assert s.excess == pytest.approx(_excursion(phi, mm.lower, upper), abs=1e-9)
+    assert s.line() in v.summary()
 
 
 def test_loaded_design_verifies_identically(rr, rr_designs, tmp_path):

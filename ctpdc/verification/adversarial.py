@@ -8,8 +8,9 @@ gradient one batch of 4n + 1 states, then a derivative-free Powell polish (λ_ma
 smooth where the largest eigenvalue is multiple). N1, N2 use the run's fixed node count;
 :func:`ctpdc.verification.verify` re-evaluates the best state found with the adaptive rule.
 
-The model searches (objectives 'theta' and 'mass', :func:`model_tasks`) maximize the same way,
-by the same :func:`local_search`,
+The model searches (objectives 'theta' and 'mass', :func:`model_tasks`) maximize, by the same
+:func:`local_search` with L-BFGS-B only (its batched gradients; a Powell pass costs one state
+per evaluation and the excursion is a max of smooth entries, which the multistart covers),
 
     g(q̄) = max_k max(θ_k − upper_k, lower_k − θ_k) / span_k          (θ from N1, N2 or
                                                                       M(q)⁻¹N1, M(q)⁻¹N2)
@@ -31,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..dynamics import Factors, dynamics_of
 from ..parallel import worker_robot
 from .loop import ClosedLoops
 
@@ -104,7 +106,8 @@ class SearchTask:
     Robot or its LoadOptions; ``objective`` 'claimed' (λ_max(H + 2αP), the continuous-time
     condition), 'held' (ln ρ / 2T of the held loop at the loops' rate, :meth:`ClosedLoops.held_decay`),
     'theta' (θ's excursion beyond the box × span, :meth:`ClosedLoops.theta_excursion`) or 'mass'
-    (M(q)'s beyond the mass model, :meth:`ClosedLoops.mass_excursion`)."""
+    (M(q)'s beyond the mass model, :meth:`ClosedLoops.mass_excursion`); ``polish``: end with the
+    derivative-free Powell pass (one state per evaluation), else spend the budget on L-BFGS-B."""
 
     loops: ClosedLoops
     robot: object
@@ -112,6 +115,7 @@ class SearchTask:
     start: np.ndarray
     budget: int
     objective: str = "claimed"
+    polish: bool = True
 
 
     def __post_init__(self):
@@ -135,13 +139,16 @@ def local_search(task: SearchTask) -> Found:
     box = UnitBox(loops.spec.domain)
     dim = 4 * loops.n
     count = [0]
-    value = {"claimed": loops.claimed, "held": loops.held_decay, "theta": loops.theta_excursion,
-             "mass": loops.mass_excursion}[task.objective]
+    if task.objective == "mass":  # M(q) only: no factorization
+        dyn = dynamics_of(robot)
+        value = lambda st: loops.mass_excursion(Factors(None, dyn.mass(st[0])))  # noqa: E731
+    else:
+        of = {"claimed": loops.claimed, "held": loops.held_decay, "theta": loops.theta_excursion}[task.objective]
+        value = lambda st: of(loops.factors(robot, *st, nodes))  # noqa: E731
 
     def lam(U):
         count[0] += len(U)
-        st = [np.stack(a) for a in zip(*(box.state(u) for u in U))]
-        return value(loops.factors(robot, *st, nodes))
+        return value([np.stack(a) for a in zip(*(box.state(u) for u in U))])
 
     def f_grad(u):
         u = np.clip(u, 0.0, 1.0)
@@ -154,10 +161,13 @@ def local_search(task: SearchTask) -> Found:
 
     u0 = box.unit(task.start)
     best_u, best = u0, f(u0)
+    share = 2 if task.polish else 1  # of the budget, L-BFGS-B's: a half, or all of it
     res = minimize(f_grad, u0, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * dim,
-                   options={"maxfun": max(10, task.budget // (2 * (dim + 1)))})
+                   options={"maxfun": max(10, task.budget // (share * (dim + 1)))})
     if res.fun < best:
         best_u, best = np.clip(res.x, 0.0, 1.0), float(res.fun)
+    if not task.polish:
+        return Found(-best, np.concatenate(box.state(best_u)), count[0])
     rest = max(task.budget - count[0], 4 * dim)
     res = minimize(f, best_u, method="Powell", bounds=[(0.0, 1.0)] * dim,
                    options={"maxfev": rest, "xtol": 1e-6, "ftol": 1e-12})
@@ -178,4 +188,4 @@ def model_tasks(loops: ClosedLoops, robot, nodes: int, objective: str, values: n
     drawn = loops.spec.domain.sample(MODEL_RANDOM_STARTS, np.random.default_rng([seed, 0, 1]))
     rows += list(np.concatenate(drawn, axis=1))
     budget = MODEL_EVALUATIONS_PER_DIMENSION * 4 * loops.n
-    return [SearchTask(loops, robot, nodes, x, budget, objective) for x in rows]
+    return [SearchTask(loops, robot, nodes, x, budget, objective, polish=False) for x in rows]

@@ -415,10 +415,13 @@ class Verification:
             return s.text("  ", "\n    ")
 
         at = "" if self.held is None else f" and at {self.held.rate:g} Hz"
-        verdict = ("HOLDS" if self.holds else "VIOLATED" if not self.condition_holds
-                   else "DOES NOT HOLD (the robot leaves the design's model inside Ω)")
-        out = [f"verification ({self.formulation}, inertia={self.inertia}, {self.gain_kind} gains): "
-               f"V̇ ≤ −2αV with α = {self.alpha:g} {verdict} on the true closed loop{at}"]
+        head = (f"verification ({self.formulation}, inertia={self.inertia}, {self.gain_kind} gains): "
+                f"V̇ ≤ −2αV with α = {self.alpha:g}")
+        if self.holds or not self.condition_holds:
+            out = [f"{head} {'HOLDS' if self.holds else 'VIOLATED'} on the true closed loop{at}"]
+        else:
+            out = [f"{head} DOES NOT HOLD: the robot leaves the design's model inside Ω (the condition "
+                   f"itself holds at the checked states of the true closed loop{at})"]
         for srch, outside, what in ((self.theta_search, self.theta_outside, "θ outside the model's box"),
                                     (self.mass_search, self.mass_outside, "M(q) outside the mass model")):
             if srch is not None and not srch.inside:
