@@ -22,7 +22,10 @@ This module owns :class:`ClosedLoops`: the lower blocks (:meth:`~ClosedLoops.blo
 exactness shortcut (where the model's loop is the true one, one block serves both:
 :class:`ModelBlock`, :class:`ModelMass`), H = He(P D (A + B F)) (:meth:`~ClosedLoops.matrices`)
 and the normalized stacks Ĥ = L⁻¹ H L⁻ᵀ, P = L Lᵀ, that the proofs test
-(:meth:`~ClosedLoops.normalized`), and the solves M⁻¹ K (:func:`solve`).
+(:meth:`~ClosedLoops.normalized`), how far the robot leaves the design's model (θ beyond its
+box, :meth:`~ClosedLoops.theta_excursion`; M(q) beyond the mass model,
+:meth:`~ClosedLoops.mass_excursion`; the parameter furthest out, :func:`furthest`), and the
+solves M⁻¹ K (:func:`solve`).
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ try:  # the solves M X = K (arithmetic on numpy buffers, ctpdc/_kernels.c)
 except ImportError:  # pragma: no cover - built without a C compiler: numpy
     _kernels = None
 
-__all__ = ["ClosedLoops", "Loops", "Scheduled", "ModelBlock", "ModelMass", "solve", "SAME_LOOP"]
+__all__ = ["ClosedLoops", "Loops", "Scheduled", "ModelBlock", "ModelMass", "solve", "furthest", "SAME_LOOP"]
 
 #: Relative difference up to which the model's M̃ and constant entries are taken for the true ones.
 SAME_LOOP = 1e-14
@@ -180,18 +183,13 @@ class ModelMass:
         mm = self.mass_model
         if self.ball:
             return mm.deviation(M) - float(mm.delta)
-        lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
-        phi = np.asarray(mm.parameters(M), float)
-        return np.max(np.maximum(phi - hi, lo - phi) / np.where(hi > lo, hi - lo, 1.0), axis=-1)
+        return mm.family.excursion(mm.parameters(M))
 
     def worst_parameter(self, M: np.ndarray) -> str:
         """The name of the φ that leaves its box most at one M(q) (n, n); for the ball its norm."""
         if self.ball:
             return "‖M0^-½ (M − M0) M0^-½‖₂ − δ"
-        mm = self.mass_model
-        phi = np.asarray(mm.parameters(M), float)
-        lo, hi = np.asarray(mm.lower, float), np.asarray(mm.upper, float)
-        return str(mm.names[int(np.argmax(np.maximum(phi - hi, lo - phi) / np.where(hi > lo, hi - lo, 1.0)))])
+        return furthest(self.mass_model.family, self.mass_model.parameters(M))
 
 
 class ClosedLoops:
@@ -285,10 +283,7 @@ class ClosedLoops:
         a θ of the model's box (``model`` 'theta') or of the mass model ('mass')."""
         if model == "mass":
             return self.mass.worst_parameter(f.M[0])
-        sched = self.spec.scheduler
-        theta = sched.scheduled(self.feed_rows(f)[0][:1])[0][0]
-        lo, hi, inv_span = sched.box_arrays
-        return str(self.spec.model.names[int(np.argmax(np.maximum(theta - hi, lo - theta) * inv_span))])
+        return furthest(self.spec.model.family, self.spec.scheduler.scheduled(self.feed_rows(f)[0][:1])[0][0])
 
     def inverse_mass_rows(self, f: Factors, work: Workspace = FRESH) -> np.ndarray:
         """G = M(q)⁻¹[N1 N2] (B, n, 2n) (N2 with damping): A_o's lower block is −G."""
@@ -370,6 +365,13 @@ class ClosedLoops:
         lam = lambda H, c: np.linalg.eigvalsh(H + c * P)[:, -1]  # noqa: E731
         return StateValues(lam(Ht, a2), lam(Ht, 0.0), lam(Hm, a2), lam(Hm, 0.0), at.theta, at.excess <= 0.0,
                            at.mass_inside, -0.5 * self.rate(Ht), -0.5 * self.rate(Hm))
+
+
+def furthest(family, values: np.ndarray) -> str:
+    """The name of the parameter of ``family`` (an :class:`~ctpdc.embedding.family.AffineFamily`)
+    furthest beyond its range at ``values`` (p,), in units of each span (as ``family.excursion``)."""
+    values = np.asarray(values, float)
+    return str(family.names[int(np.argmax(np.maximum(values - family.upper, family.lower - values) / family.span))])
 
 
 def max_abs(a: np.ndarray) -> float:
