@@ -180,7 +180,24 @@ def check_batch(loops: ClosedLoops, robot, nodes: int, Q, V, Qd, Vd, work: Works
                      int(np.count_nonzero(~(excess <= 0.0))), float(np.maximum(excess.max(initial=-np.inf), 0.0)),
                      None if inside is None else int(np.count_nonzero(~inside)),
                      None if loops.period is None else held_part(loops, f, X, work), top(excess, X),
-                     None if inside is None else top(loops.mass.excursion(f.M), X))
+                     None if inside is None else mass_top(loops, f.M, inside, X))
+
+
+#: For the mass ball, the excursion ‖M0^{-1/2}(M − M0)M0^{-1/2}‖₂ − δ costs an eigenvalue problem
+#: per state (2.9 µs on Panda, about a fifth of its per-state Pinocchio work in a tube design):
+#: only every this-many-th state of a batch, and every state found outside, is ranked for the
+#: search's starts. Membership itself is exact at every state (Cholesky tests in the loop).
+MASS_RANK_STRIDE = 16
+
+
+def mass_top(loops: ClosedLoops, M: np.ndarray, inside: np.ndarray, X: np.ndarray) -> Top:
+    """The :class:`Top` of M(q)'s excursion beyond the mass model over a batch (M (B, n, n),
+    ``inside`` (B,) exact membership, X (B, 4n)): every state for the polytope, for the ball
+    the states outside and every :data:`MASS_RANK_STRIDE`-th one."""
+    if not loops.mass.ball:
+        return top(loops.mass.excursion(M), X)
+    idx = np.union1d(np.flatnonzero(~inside), np.arange(0, len(M), MASS_RANK_STRIDE))
+    return top(loops.mass.excursion(M[idx]), X[idx])
 
 
 class Sampled(NamedTuple):

@@ -138,7 +138,8 @@ class ModelSearch:
     state : where (inside Ω)
     parameter : the parameter that leaves its range most there (its name in the model)
     per_span : whether ``excess`` is in units of the parameter's span (else dimensionless: the ball)
-    sampled_excess : the largest excursion among the sampled states, for comparison
+    sampled_excess : the largest excursion among the sampled states, for comparison (for the
+        mass ball: among the states ranked, :data:`~ctpdc.verification.plan.MASS_RANK_STRIDE`)
     starts : local searches run; evaluations : excursion evaluations made
     """
 
