@@ -17,25 +17,15 @@ import scipy.linalg as sl
 import ctpdc
 from ctpdc.cli import main
 from ctpdc.control import PDCComputedTorque
-from ctpdc.embedding import Domain
-from ctpdc.embedding.acceleration import acceleration_bounds
 from ctpdc.simulation import SlowRateWarning
 from ctpdc.verification import Verification, evaluate
 from ctpdc.verification.held import contraction, expm_batch, held_maps
 
 
 @pytest.fixture(scope="module")
-def rr_setup():
-    r = ctpdc.load_robot("rr")
-    v = 7.5 * np.ones(2)
-    dom = Domain.from_robot(r, v_lower=-v, v_upper=v)
-    return r, dom, acceleration_bounds(r, dom, samples=4096, validate=4096, seed=0)
-
-
-@pytest.fixture(scope="module")
-def fast_design(rr_setup):
+def fast_design(rr_acceleration):
     """A 1 kHz acceleration design pushed to its largest decay rate (|λ|·T < 0.3 at 1 kHz)."""
-    r, dom, b = rr_setup
+    r, dom, b = rr_acceleration
     d = ctpdc.design(r, domain=dom, bounds=b, law="acceleration", rate=1000.0, objective="max_alpha", alpha=0.5,
                      formulation="cube")
     assert d.certified and d.alpha > 5.0, d.message
@@ -94,10 +84,10 @@ def test_contraction_is_the_largest_generalized_eigenvalue():
     np.testing.assert_allclose(got, want, rtol=1e-10)
 
 
-def test_true_loop_of_the_acceleration_law(rr_setup, fast_design):
+def test_true_loop_of_the_acceleration_law(rr_acceleration, fast_design):
     """verify's true loop for law 'acceleration': λ_max(He(P A) + 2αP) with A = [[0, I], [F(θ) − M⁻¹[N1 N2]]],
     θ from M⁻¹[N1 N2] (numpy solve of factorize's N1, N2 with robot.mass_matrix)."""
-    r, dom, _ = rr_setup
+    r, dom, _ = rr_acceleration
     d = fast_design
     rng = np.random.default_rng(3)
     Q, V, Qd, Vd = dom.sample(6, rng)
@@ -113,10 +103,10 @@ def test_true_loop_of_the_acceleration_law(rr_setup, fast_design):
         assert ev.model_decay[k] == pytest.approx(ev.true_decay[k], rel=1e-12, abs=1e-12)  # exact in the box
 
 
-def test_verify_at_the_design_rate_and_at_a_tenth_of_it(rr_setup, fast_design):
+def test_verify_at_the_design_rate_and_at_a_tenth_of_it(rr_acceleration, fast_design):
     """A 1 kHz design holds at 1 kHz (α_T ≥ α) and fails verify at 100 Hz (α_T < α); the held
     decay equals −ln ρ / 2T of the frozen loop recomputed with scipy's expm at the worst state."""
-    r, _, _ = rr_setup
+    r, _, _ = rr_acceleration
     d = fast_design
     at_rate = ctpdc.verify(d, r, samples=2000, seed=0, n_jobs=1)
     assert at_rate.rate == 1000.0 and at_rate.held is not None
@@ -145,8 +135,8 @@ def test_verify_at_the_design_rate_and_at_a_tenth_of_it(rr_setup, fast_design):
         ctpdc.verify(d, r, samples=10, rate=-1.0)
 
 
-def test_a_design_run_slower_than_its_rate_is_flagged(rr_setup, fast_design):
-    r, _, _ = rr_setup
+def test_a_design_run_slower_than_its_rate_is_flagged(rr_acceleration, fast_design):
+    r, _, _ = rr_acceleration
     ctrl = PDCComputedTorque(r, fast_design)
     traj = ctpdc.paper_trajectory()
     with pytest.warns(SlowRateWarning, match="100 Hz, slower than the 1000 Hz"):

@@ -22,14 +22,6 @@ from ctpdc.synthesis.check import check_rate_region
 E0 = np.array([-1.0, -1.2121, -2.7268, -2.2272])  # the paper's ē(0) (DESIGN.md §8)
 
 
-@pytest.fixture(scope="module")
-def rr():
-    r = ctpdc.load_robot("rr")
-    v = 7.5 * np.ones(2)
-    d = Domain.from_robot(r, v_lower=-v, v_upper=v)
-    return r, d, acceleration_bounds(r, d, samples=4096, validate=4096, seed=0)
-
-
 def paper_range():
     tr = ctpdc.paper_trajectory()
     q, v, _ = tr.evaluate(np.linspace(0, 2 * np.pi, 4001))
@@ -48,8 +40,8 @@ def sampled_theta(model, count, seed):
 
 
 @pytest.fixture(scope="module", params=["vertex", "cube"])
-def rate_design(request, rr):
-    r, d, b = rr
+def rate_design(request, rr_acceleration):
+    r, d, b = rr_acceleration
     return ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, alpha=0.5,
                         formulation=request.param)
 
@@ -75,8 +67,8 @@ def test_the_conditioning_bound_holds_on_the_returned_X(rate_design):
     assert rate_design.check["cond_X"] == pytest.approx(w[-1] / w[0])
 
 
-def test_a_tight_disk_and_condition_are_met_with_and_without_scaling(rr):
-    r, d, b = rr
+def test_a_tight_disk_and_condition_are_met_with_and_without_scaling(rr_acceleration):
+    r, d, b = rr_acceleration
     for scaling in (True, False):
         des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, speed=0.06, condition=50.0,
                            alpha=0.5, formulation="vertex", scaling=scaling)
@@ -87,8 +79,8 @@ def test_a_tight_disk_and_condition_are_met_with_and_without_scaling(rr):
         assert w[-1] / w[0] <= 50.0 * (1 + 1e-6)
 
 
-def test_the_region_of_attraction_contains_e0(rr):
-    r, d, b = rr
+def test_the_region_of_attraction_contains_e0(rr_acceleration):
+    r, d, b = rr_acceleration
     dr = paper_range()
     des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, alpha=0.5, formulation="cube",
                        e0=E0, roa=True, desired_range=dr)
@@ -105,8 +97,8 @@ def test_the_region_of_attraction_contains_e0(rr):
     assert plain.certified and (E0 @ plain.P @ E0 > plain.roa["level"])
 
 
-def test_an_infeasible_rate_design_says_what_to_relax(rr):
-    r, d, b = rr
+def test_an_infeasible_rate_design_says_what_to_relax(rr_acceleration):
+    r, d, b = rr_acceleration
     # decay α = 3 1/s cannot fit in the disk |λ| < 1 1/s
     des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, speed=0.001, alpha=3.0,
                        formulation="vertex", diagnose=False)
@@ -114,8 +106,8 @@ def test_an_infeasible_rate_design_says_what_to_relax(rr):
     assert "lower alpha" in des.message and "a higher rate or a larger speed" in des.message
 
 
-def test_options_rules_for_the_law_and_the_rate(rr):
-    r, d, b = rr
+def test_options_rules_for_the_law_and_the_rate(rr_acceleration):
+    r, d, b = rr_acceleration
     cases = [(dict(rate=1000.0), "rate", "descriptor"),
              (dict(law="acceleration", inertia="descriptor"), "inertia", "needs no model of M(q)"),
              (dict(inertia="scheduled"), "inertia", "acceleration law"),
@@ -138,8 +130,8 @@ def test_options_rules_for_the_law_and_the_rate(rr):
                       inertia="ignore", rate=1000.0)
 
 
-def test_design_file_round_trip_with_law_and_rate(tmp_path, rr):
-    r, d, b = rr
+def test_design_file_round_trip_with_law_and_rate(tmp_path, rr_acceleration):
+    r, d, b = rr_acceleration
     des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, alpha=0.5, formulation="cube")
     des.save(tmp_path / "d.json")
     back = load_design(tmp_path / "d.json")

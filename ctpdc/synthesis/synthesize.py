@@ -70,7 +70,7 @@ from .check import check_certificate, check_rate_region
 from .design import Design
 from .lmi import LMIProblem, build_problem, solve_problem
 from .options import DesignOptions, option_specs, with_option_keywords
-from .roa import error_box as _error_box_of, region_of_attraction
+from .roa import error_box as roa_error_box, region_of_attraction
 
 __all__ = ["design", "AUTO_VERTEX_LIMIT"]
 
@@ -257,7 +257,7 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     r = mm.r if isinstance(mm, MassPolytope) else 0
     formulation, rule = _formulation(opts.formulation, model.p + r)
     e0 = opts.e0_array
-    box = _error_box_of(domain, desired_range)[:2] if opts.roa else None
+    box = roa_error_box(domain, desired_range)[:2] if opts.roa else None
     base = dataclasses.replace(opts, formulation=formulation, inertia=inertia)
     t_prep = time.perf_counter() - t_start
     attempts = []
@@ -530,7 +530,7 @@ def _mass_pd(mm):
 def _choose_mass(robot, domain, given, mass, seed):
     """(mass model, info dict) for the descriptor design: the polytope when its vertices are
     positive definite, else the norm-bounded ball (module docstring)."""
-    from ..embedding.mass import mass_ball, mass_model as _mass_model  # lazy: another stage
+    from ..embedding.mass import mass_ball, mass_model as mass_polytope  # lazy: another stage
     if given is not None:
         if not isinstance(given, (MassBall, MassPolytope)):
             raise InputError(f"design: mass_model must be a MassPolytope or a MassBall, got {type(given).__name__}; "
@@ -554,7 +554,7 @@ def _choose_mass(robot, domain, given, mass, seed):
         ball = mass_ball(robot, domain, seed=seed)
         return ball, {"kind": "ball", "reason": "requested (mass 'ball')", "delta": float(ball.delta)}
     try:
-        poly = _mass_model(robot, domain, seed=seed)
+        poly = mass_polytope(robot, domain, seed=seed)
     except InputError as exc:  # e.g. M constant over the domain
         if mass == "polytope":
             raise
