@@ -22,6 +22,9 @@ DOCUMENTED = {"formulation": "auto", "inertia": None, "mass": "auto", "alpha": 0
               "scaling": True, "alpha_tol": 1e-2, "alpha_max": 100.0, "diagnose": True, "samples": None, "seed": 0}
 #: The options issue #15 added (the law, the control rate and its region, the region of attraction).
 DOCUMENTED.update({"law": "torque", "rate": None, "speed": 0.3, "condition": 1e3, "roa": False})
+#: The options issue #18 added (uncertain inertial parameters: a payload, the links' relative error).
+DOCUMENTED.update({"payload_mass": None, "payload_link": None, "payload_com": None, "payload_com_box": None,
+                   "inertia_error": None})
 
 #: One bad value per option, and a fragment of the message it must give.
 BAD = [("formulation", "vertices", "must be one of 'auto'"), ("inertia", "rigid", "must be one of 'descriptor'"),
@@ -35,7 +38,10 @@ BAD = [("formulation", "vertices", "must be one of 'auto'"), ("inertia", "rigid"
        ("samples", 0, "must be an integer >= 1"), ("seed", 1.5, "must be an integer >= 0"),
        ("law", "velocity", "must be one of 'torque', 'acceleration'"), ("rate", 0.0, "must be a finite number > 0 [Hz]"),
        ("speed", 3.0, "must be a finite number in (0, 2]"), ("condition", 1.0, "must be a finite number > 1"),
-       ("roa", "yes", "must be true or false")]
+       ("roa", "yes", "must be true or false"), ("payload_mass", [0.0], "a list of 2 non-negative"),
+       ("payload_mass", [0.0, -1.0], "entry 2 is -1.0"), ("payload_link", "", "must be a non-empty string"),
+       ("payload_com", [0.0, 0.0], "a list of 3"), ("payload_com_box", [0.0, 0.0, -0.1], "entry 3 is -0.1"),
+       ("inertia_error", 1.0, "in [0, 1)")]
 
 
 def test_defaults_are_the_documented_ones_and_design_shows_them():
@@ -178,3 +184,14 @@ def test_cli_has_a_flag_for_each_flagged_option(capsys):
         assert f"--{name.replace('_', '-')}" in out, name
     args = build_parser().parse_args(["design", "rr", "--alpha", "0.7", "--mass", "ball"])
     assert (args.alpha, args.mass) == (0.7, "ball")
+
+
+def test_uncertain_parameters_need_the_acceleration_law_and_a_mass_range():
+    assert DesignOptions(law="acceleration", payload_mass=[0.0, 3.0]).uncertain_parameters
+    assert DesignOptions(law="acceleration", inertia_error=0.2).uncertain_parameters
+    assert not DesignOptions(law="acceleration", inertia_error=0.0).uncertain_parameters
+    for changes, fragment in [({"payload_mass": [0.0, 3.0]}, "posed for the acceleration law"),
+                              ({"law": "acceleration", "payload_mass": [3.0, 1.0]}, "lo <= hi"),
+                              ({"law": "acceleration", "payload_link": "tool"}, "mass range is not given")]:
+        with pytest.raises(OptionError, match=fragment):
+            DesignOptions(**changes)

@@ -42,7 +42,7 @@ import numpy as np
 from ..errors import InputError, Setting, spell
 
 __all__ = ["DesignOptions", "OptionError", "OptionSpec", "option_specs", "with_option_keywords",
-           "BadValue", "Real", "Integer", "Flag", "Choice", "Vector", "Maybe", "fmt_value", "suggest"]
+           "BadValue", "Real", "Integer", "Flag", "Choice", "Vector", "Text", "Maybe", "fmt_value", "suggest"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,6 +180,18 @@ class Vector:
 
 
 @dataclass(frozen=True)
+class Text:
+    """A non-empty string → str."""
+
+    example: str = "'name'"
+
+    def __call__(self, v) -> str:
+        if not isinstance(v, str) or not v.strip():
+            raise BadValue(f"must be a non-empty string, got {fmt_value(v)}", example=self.example)
+        return v
+
+
+@dataclass(frozen=True)
 class Maybe:
     """None, or a value that passes ``check`` (API only: a TOML file has no None)."""
 
@@ -297,6 +309,20 @@ class DesignOptions:
     roa: bool = option(False, Flag(), doc=(
         "with e0: the certified ellipsoid through e0 stays inside the domain's error box (X_ii <= b_i^2, "
         "DESIGN.md §9), so the region of attraction contains e0"))
+    payload_mass: tuple | None = option(None, Maybe(Vector(length=2, nonneg=True, unit="kg", example="[0.0, 3.0]")),
+                                        unit="kg", doc=(
+        "[lo, hi] mass range of a payload the certificate covers (issue #18; a point mass on payload_link); "
+        "None: no payload"))
+    payload_link: str | None = option(None, Maybe(Text(example="'panda_link8'")), doc=(
+        "URDF link carrying the payload; None: the flange (the last joint's child link)"))
+    payload_com: tuple | None = option(None, Maybe(Vector(length=3, unit="m", example="[0.0, 0.0, 0.05]")),
+                                       unit="m", doc="payload centre of mass in the link frame; None: the origin")
+    payload_com_box: tuple | None = option(None, Maybe(Vector(length=3, nonneg=True, unit="m",
+                                                              example="[0.02, 0.02, 0.02]")), unit="m", doc=(
+        "half-widths of the box around payload_com the centre of mass may be anywhere in; None: zero"))
+    inertia_error: float | None = option(None, Maybe(Real(0, 1, strict_hi=True, example="0.2")), unit="1", doc=(
+        "relative error rho of every link's inertial parameters (each link scaled by s in [1 - rho, 1 + rho]); "
+        "None: the URDF's values are exact"))
     objective: str = option("feasibility", Choice(OBJECTIVES), flag=True, doc=(
         "'feasibility' (the paper), 'min_mu' (smallest mu at alpha), 'max_alpha' (largest alpha at mu; bisection)"))
     solver: str = option("CLARABEL", Choice(SOLVERS, upper=True), flag=True, doc="conic solver")
@@ -356,6 +382,16 @@ class DesignOptions:
             raise OptionError("inertia", "'scheduled' (M(q)^-1 inside theta) is the acceleration law's",
                               hint="set {0}, or inertia 'descriptor' / 'ignore' for law 'torque'",
                               settings=(("law", "acceleration"),))
+        if self.uncertain_parameters and self.law != "acceleration":
+            raise OptionError("payload_mass" if self.payload_mass is not None else "inertia_error",
+                              "the certificate for uncertain inertial parameters (DESIGN.md §9, issue #18) is "
+                              "posed for the acceleration law", hint="set {0}", settings=(("law", "acceleration"),))
+        if self.payload_mass is not None and self.payload_mass[0] > self.payload_mass[1]:
+            raise OptionError("payload_mass", f"must be [lo, hi] with lo <= hi, got {list(self.payload_mass)}",
+                              example="[0.0, 3.0]")
+        if self.payload_mass is None and (self.payload_link, self.payload_com, self.payload_com_box) != (None,) * 3:
+            raise OptionError("payload_mass", "payload_link, payload_com and payload_com_box describe a payload "
+                              "whose mass range is not given", example="[0.0, 3.0]")
         if self.rate is not None and self.effective_inertia == "descriptor":
             raise OptionError("rate", "the rate's LMI region is posed for the explicit loops d/dt e = (A + B F) e "
                               "(law 'acceleration', or inertia 'ignore'), not the descriptor form",
@@ -374,6 +410,12 @@ class DesignOptions:
         if self.law == "acceleration":
             return "scheduled"
         return "ignore" if self.formulation == "paper" else "descriptor"
+
+    @property
+    def uncertain_parameters(self) -> bool:
+        """Whether the design covers inertial parameters off their nominal values (a payload range,
+        a relative error on the links)."""
+        return self.payload_mass is not None or bool(self.inertia_error)
 
     @property
     def disk_radius(self) -> float | None:
