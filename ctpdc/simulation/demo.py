@@ -6,8 +6,19 @@ q(0) = [1, 1], v(0) = [4, 4]) and, in the full run, the paper's Theorem 1 as pri
 (inertia ignored); verification on the true closed loop; simulation of classical
 computed torque (the paper's gain, poles −6 ± 6i, −3 ± 3i) against the proposed law
 without noise, with the paper's noise (eq. 18, from 4 s), and with the plant's masses
-and inertias scaled by 0.8 and 1.2; plots (paper Figs 3–5, errors and V(ē)); and a
-markdown report whose every number comes from the run that wrote it.
+and inertias scaled by 0.8 and 1.2; plots (paper Figs 3–5, errors and V(ē)); the paper's RR at 1 kHz
+(section 6); and a markdown report whose every number comes from the run that wrote it.
+
+At 1 kHz (issue #15, report section 6): the design of ``configs/rr_paper_1khz.toml`` (law
+'acceleration', τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d); certified at the rate with the disk
+|λ| < 8.485 1/s, classical CT's fastest mode; α = 1.15 1/s; ē(0) inside the certified set over
+the box |q| ≤ π, |v| ≤ 7.5 rad/s), verified with the held loop at 1 kHz, saved as
+``design_1khz.json`` and run at 1 kHz from the paper's initial state beside classical CT (the
+paper's gain, the baseline of section 5) and the paper's own design, without and with the
+paper's noise. Convergence is the first time max_i |e_i| ≤ 1e-3 rad: at 1 kHz neither law
+stays in that band (the hold leaves a first-order error, below), so "enters and stays" is
+reported too but only says where the run's last excursion ends. ∫‖τ‖² is set beside the
+trajectory's own ∫‖τ_d‖² (:func:`trajectory_torque_energy`), the same for every law.
 
 Zero-order hold and the control rate: the controller's torque is held for 1/rate s,
 while the reference keeps moving, so the error after the transient does not vanish.
@@ -30,11 +41,12 @@ import numpy as np
 from .._io import atomic_write_text
 from .metrics import rms, tracking_metrics
 from .noise import PaperNoise
-from .plots import plot_errors, plot_torques, plot_tracking
+from .plots import plot_energy, plot_errors, plot_torques, plot_tracking
 from .simulator import simulate
 from .trajectory import paper_trajectory
 
-__all__ = ["DemoResult", "run_demo", "PAPER_TABLE_I", "rr_closed_form", "zoh_reference_error"]
+__all__ = ["DemoResult", "RateResult", "run_demo", "PAPER_TABLE_I", "RATE_CONFIG", "rr_closed_form",
+           "zoh_reference_error", "trajectory_torque", "trajectory_torque_energy", "first_entry"]
 
 #: The paper's Table I: name → (entry in ctpdc's naming, lower, upper).
 PAPER_TABLE_I = (
@@ -46,6 +58,12 @@ PAPER_TABLE_I = (
 Q0 = (1.0, 1.0)
 V0 = (4.0, 4.0)
 NOISE_START = 4.0
+#: The built-in config of the 1 kHz design (configs/rr_paper_1khz.toml).
+RATE_CONFIG = "rr_paper_1khz"
+#: The error band of the convergence times [rad].
+BAND = 1e-3
+#: Labels of the controllers at 1 kHz.
+CLASSICAL, PAPER, AT_RATE = "classical CT", "paper's design (torque law)", "1 kHz design (acceleration law)"
 _M1 = _M2 = 2.0
 _A1 = _A2 = 0.5
 _G = 9.81
@@ -96,6 +114,80 @@ def zoh_reference_error(control_rate: float, *, t_final: float = 10.0, tail_star
     return worst
 
 
+def trajectory_torque(robot, trajectory, t) -> np.ndarray:
+    """(K, n) the trajectory's own torque τ_d = M(q_d) a_d + N(q_d, v_d) [N·m] at the times ``t`` (K,) [s]."""
+    q, v, a = trajectory.evaluate(np.asarray(t, float))
+    return np.array([robot.mass_matrix(qk) @ ak + robot.nonlinear_effects(qk, vk) for qk, vk, ak in zip(q, v, a)])
+
+
+def trajectory_torque_energy(robot, trajectory, t_final: float, control_rate: float) -> float:
+    """∫‖τ_d‖² dt [N²·m²·s] of the trajectory's own torque (:func:`trajectory_torque`), held over each
+    period like a run's torque (Σ_k ‖τ_d(t_k)‖² / rate, t_k = k / rate, k = 0..K−1 with
+    K = t_final · rate): what exact tracking from ē(0) = 0 needs with any law."""
+    K = int(math.floor(t_final * control_rate + 1e-9))
+    return float(np.sum(trajectory_torque(robot, trajectory, np.arange(K) / control_rate) ** 2) / control_rate)
+
+
+def first_entry(log, band: float = BAND) -> float:
+    """First control instant t_k [s] with max_i |e_i(t_k)| ≤ ``band`` [rad] (NaN if never)."""
+    inside = np.abs(log.e).max(axis=1) <= band
+    return float(log.t[np.argmax(inside)]) if inside.any() else math.nan
+
+
+@dataclass(frozen=True)
+class RateResult:
+    """The paper's RR at 1 kHz (report section 6).
+
+    config : the built-in config of the design (``RATE_CONFIG``); rate [Hz]; t_final, dt [s]
+    design : the design (law 'acceleration', certified at ``rate``), with its verification
+    design_file : its JSON, which ``ctpdc verify`` and ``ctpdc simulate`` read
+    alpha_max : the largest α [1/s] with ē(0) inside (objective 'max_alpha'; NaN in quick runs)
+    verification : :class:`~ctpdc.verification.Verification` of ``design`` (held loop at ``rate``)
+    paper_held : the held loop of the paper's design at ``rate`` (HeldCheck, or None without one)
+    fastest : {label: fastest frozen closed-loop mode on the trajectory [1/s]} of both designs
+    metrics : {scenario ("nominal", "noise"): {label: TrackingMetrics}} at ``rate``
+    entry : {scenario: {label: first t with max |e| ≤ BAND [s]}} (:func:`first_entry`)
+    trajectory_energy : ∫‖τ_d‖² dt of the trajectory itself [N²m²s] (:func:`trajectory_torque_energy`)
+    stays_2khz : {label: enter-and-stay time in |e| ≤ BAND [s] at 2 kHz} for classical CT and the
+        1 kHz design (full run; empty in quick runs)
+    """
+
+    config: str
+    rate: float
+    t_final: float
+    dt: float
+    design: object
+    design_file: Path
+    alpha_max: float
+    verification: object
+    paper_held: object
+    fastest: dict
+    metrics: dict
+    entry: dict
+    trajectory_energy: float
+    stays_2khz: dict
+
+    def energy_change(self, scenario: str) -> float:
+        """∫‖τ‖² of the 1 kHz design over classical CT's, minus 1 (−0.15: 15 % less)."""
+        m = self.metrics[scenario]
+        return m[AT_RATE].torque_energy / m[CLASSICAL].torque_energy - 1.0
+
+    def excess_change(self, scenario: str) -> float:
+        """The same for the energy above the trajectory's own (E − ∫‖τ_d‖²): the transient's and the noise's."""
+        m, ed = self.metrics[scenario], self.trajectory_energy
+        return (m[AT_RATE].torque_energy - ed) / (m[CLASSICAL].torque_energy - ed) - 1.0
+
+    @property
+    def entry_ratio(self) -> float:
+        """First entry into |e| ≤ BAND of the 1 kHz design over classical CT's (nominal)."""
+        return self.entry["nominal"][AT_RATE] / self.entry["nominal"][CLASSICAL]
+
+    @property
+    def e0_inside(self) -> bool:
+        """ē(0) lies in the design's certified level set inside the domain's error box."""
+        return bool((self.design.roa or {}).get("e0_inside"))
+
+
 @dataclass(frozen=True)
 class DemoResult:
     """What :func:`run_demo` produced.
@@ -106,6 +198,8 @@ class DemoResult:
     less_energy, less_peak : {scenario: True when the proposed law's ∫‖τ‖²dt (max_t ‖τ‖∞) is smaller}
     zoh : ((rate [Hz], ours [rad], independent reference [rad] or NaN), ...)
     wall_time : [s]
+    at_rate : the paper's RR at 1 kHz (:class:`RateResult`), None when that section failed (the
+        report says why)
     """
 
     out_dir: Path
@@ -118,6 +212,183 @@ class DemoResult:
     less_peak: dict
     zoh: tuple
     wall_time: float
+    at_rate: RateResult | None
+
+
+def _at_rate(out: Path, paper_design, *, quick: bool, t_final: float, reuse: dict, reuse_at: tuple,
+             progress: bool):
+    """Section 6: the 1 kHz design of ``RATE_CONFIG`` and the runs at its rate; (RateResult, logs).
+
+    ``reuse``: {scenario: {label: SimulationLog}} of section 5, run at ``reuse_at`` = (rate [Hz],
+    plant step [s]) for ``t_final``; used when that is this section's rate and step (quick runs),
+    so they are not run twice. Quick runs compute the bounds and the verification on fewer
+    samples and skip the α bisection and the 2 kHz runs.
+    """
+    import dataclasses
+
+    import ctpdc
+    from ..control import ComputedTorque, PDCComputedTorque
+    from ..scenario import closed_loop_speed, design_options, load_scenario, run_design, run_verify
+
+    few = {"bounds.samples": 20_000, "bounds.validate": 20_000, "verify.samples": 1000,
+           "verify.adversarial": False}
+    sc = load_scenario(config=RATE_CONFIG, overrides=few if quick else None)
+    rate, dt = float(sc.config.design.rate), float(sc.config.simulate.dt)
+    if tuple(map(float, reuse_at)) != (rate, dt):
+        reuse = {}
+    _progress(progress, f"design at {rate:g} Hz ({RATE_CONFIG})")
+    bounds, design = run_design(sc)
+    alpha_max = math.nan
+    if not quick:
+        _progress(progress, "largest alpha with e0 inside (max_alpha)")
+        best = ctpdc.design(sc.robot, options=dataclasses.replace(design_options(sc), objective="max_alpha"),
+                            domain=sc.domain, bounds=bounds, desired_range=design.options["desired_range"])
+        alpha_max = best.alpha if best.certified else math.nan
+    _progress(progress, f"verify the {rate:g} Hz design (held loop at {rate:g} Hz)")
+    ver = run_verify(sc, design)
+    design = design.with_verification(ver.to_dict())
+    design_file = design.save(out / "design_1khz.json")
+    paper_held = ctpdc.verify(paper_design, sc.robot, samples=1000 if quick else 20_000, seed=1, adversarial=False,
+                              n_jobs=1, rate=rate).held if hasattr(paper_design, "status") else None
+    paper_sc = load_scenario(config="rr_paper")
+    fastest = {PAPER: closed_loop_speed(paper_sc, paper_design), AT_RATE: closed_loop_speed(sc, design)}
+
+    robot, traj = sc.robot, sc.trajectory
+    ctrls = {CLASSICAL: ComputedTorque.paper(robot), PAPER: PDCComputedTorque(robot, paper_design),
+             AT_RATE: PDCComputedTorque(robot, design)}
+    logs, metrics, entry = {}, {}, {}
+    for name, noise in (("nominal", None), ("noise", PaperNoise(start=NOISE_START))):
+        logs[name], metrics[name], entry[name] = {}, {}, {}
+        for label, ctrl in ctrls.items():
+            lg = reuse.get(name, {}).get(label)
+            if lg is None:
+                _progress(progress, f"simulate {label} at {rate:g} Hz, {name}")
+                lg = simulate(robot, ctrl, traj, t_final=t_final, dt=dt, control_rate=rate, q0=sc.q0, v0=sc.v0,
+                              noise=noise, seed=0)   # section 5's noise and seed (reuse)
+            logs[name][label] = lg
+            metrics[name][label] = tracking_metrics(lg, noise_start=NOISE_START if noise else None,
+                                                    tail_start=5.0, band=BAND)
+            entry[name][label] = first_entry(lg)
+    stays = {}
+    if not quick:  # the hold's error halves at 2 kHz (section 8): does the band then hold?
+        for label in (CLASSICAL, AT_RATE):
+            _progress(progress, f"simulate {label} at 2 kHz, nominal")
+            lg = simulate(robot, ctrls[label], traj, t_final=t_final, dt=5e-4, control_rate=2000.0,
+                          q0=sc.q0, v0=sc.v0)
+            stays[label] = tracking_metrics(lg, tail_start=5.0, band=BAND).settling_time
+    res = RateResult(config=RATE_CONFIG, rate=rate, t_final=t_final, dt=dt, design=design, design_file=design_file,
+                     alpha_max=alpha_max, verification=ver, paper_held=paper_held, fastest=fastest,
+                     metrics=metrics, entry=entry,
+                     trajectory_energy=trajectory_torque_energy(robot, traj, t_final, rate), stays_2khz=stays)
+    return res, logs
+
+
+def _stays_sentence(classical: float, ours: float, rate: float, t_final: float) -> str:
+    """Whether the hold lets each law stay in |e| ≤ BAND after the transient (max |e| on t ≥ 5 s [rad])."""
+    tail = f"max |e| on t ≥ 5 s is {classical:.3e} rad (classical) and {ours:.3e} rad ({rate:g} Hz design)"
+    out = [c for c, x in (("classical CT", classical), (f"the {rate:g} Hz design", ours)) if x > BAND]
+    if not out:
+        return f"Both stay in the band on this run's t ≥ 5 s: {tail}."
+    who = " and ".join(out)
+    return (f"{who[0].upper()}{who[1:]} {'do' if len(out) > 1 else 'does'} not stay in the band at {rate:g} Hz: "
+            f"{tail}; the hold leaves an error first order in the period (section 8), so the enter-and-stay "
+            "column only says where this run's last excursion ends"
+            + ("" if t_final - 5.0 >= 2 * math.pi else " (t ≥ 5 s covers less than one period of the trajectory, 2π s)")
+            + ".")
+
+
+def _yes(ok) -> str:
+    return "YES" if ok else "NO"
+
+
+def _rate_report(add, res: RateResult, paper_design, paper_rate: float) -> None:
+    """Section 6 of the report: the two designs side by side, the runs at the rate, the targets."""
+    d, r = res.design, res.rate
+    roa_p, roa_r = (paper_design.roa or {}), (d.roa or {})
+    dom_p, dom_r = paper_design.domain, d.domain
+    held = res.verification.held
+    add(f"## 6. The paper's RR at {r:g} Hz: a design certified at the rate\n")
+    add(f"`configs/{res.config}.toml` (`ctpdc design rr --config configs/{res.config}.toml` makes the same "
+        f"design; this run's is `{res.design_file.name}`). The law in acceleration units, "
+        "τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d), θ from M(q)⁻¹N1, M(q)⁻¹N2; the rate is in the design: "
+        f"every frozen closed-loop eigenvalue in the disk |λ| < {d.options['speed'] * r:.4g} 1/s, the fastest "
+        "mode of classical CT (poles −6 ± 6i), so the certified loop is no faster than the baseline; "
+        f"ē(0) inside the certified set (`roa`). The velocity box is ±{dom_r.v_upper[0]:g} rad/s: with the "
+        f"paper's ±{dom_p.v_upper[0]:g} rad/s, ē(0)'s velocity error {abs(float(d.e0[2])):.3g} rad/s leaves no "
+        "certified set through ē(0) (DESIGN.md §9). "
+        + (f"The largest α with ē(0) inside is {res.alpha_max:.4g} 1/s (objective max_alpha); "
+           if math.isfinite(res.alpha_max) else "")
+        + f"{'the' if math.isfinite(res.alpha_max) else 'The'} design asks α = {d.alpha:g} 1/s (objective "
+        f"{d.options['objective']}), which the held loop at {r:g} Hz keeps.\n")
+    add(f"| | paper's setting (`configs/rr_paper.toml`) | {r:g} Hz design (`configs/{res.config}.toml`) |")
+    add("|---|---|---|")
+    add(f"| law, formulation, inertia | {(paper_design.options or {}).get('law') or 'torque'}, "
+        f"{paper_design.formulation}, {paper_design.inertia} | {d.options['law']}, {d.formulation}, {d.inertia} |")
+    add(f"| domain | \\|q\\| ≤ π, \\|v\\| ≤ {dom_p.v_upper[0]:g} rad/s | \\|q\\| ≤ π, \\|v\\| ≤ {dom_r.v_upper[0]:g} rad/s |")
+    add(f"| rate in the certificate | none (continuous time) | {r:g} Hz: \\|λ\\|·T < {d.options['speed']:.4g}, "
+        f"cond(X) ≤ {d.options['condition']:g} |")
+    add(f"| certified | {paper_design.certified}, α = {paper_design.alpha:g} 1/s | {d.certified}, "
+        f"α = {d.alpha:g} 1/s |")
+    add(f"| certified level c; ē(0)ᵀPē(0); ē(0) inside | {_fmt(roa_p.get('level'))}; "
+        f"{_fmt(roa_p.get('e0_level'))}; {roa_p.get('e0_inside')} | {_fmt(roa_r.get('level'))}; "
+        f"{_fmt(roa_r.get('e0_level'))}; {roa_r.get('e0_inside')} |")
+    ph = res.paper_held
+    add(f"| held loop at {r:g} Hz (verify, {held.samples if held else 0} states) | "
+        + ("not checked" if ph is None else f"{'holds' if ph.holds else 'fails'}, decay {ph.decay:.4g} 1/s")
+        + " | " + ("not checked" if held is None else f"{'holds' if held.holds else 'fails'}, decay {held.decay:.4g} 1/s")
+        + f"; true loop holds {res.verification.holds} |")
+    add(f"| fastest closed-loop mode on the trajectory \\|λ\\| [1/s]; \\|λ\\|·T at {r:g} Hz | "
+        f"{res.fastest[PAPER]:.4g}; {res.fastest[PAPER] / r:.3g} | {res.fastest[AT_RATE]:.4g}; "
+        f"{res.fastest[AT_RATE] / r:.3g} |")
+    add("")
+    add(f"Runs at {r:g} Hz, {res.t_final:g} s from q(0) = {list(Q0)}, v(0) = {list(V0)}, plant RK4 dt = "
+        f"{res.dt:g} s; classical CT with the paper's gain (section 5's baseline, decay 3 1/s, faster than "
+        f"either certificate); the paper's design is section 5's, here at {r:g} Hz. The trajectory's own "
+        f"torque, the same for every law: ∫‖τ_d‖²dt = {res.trajectory_energy:.1f} N²m²s.\n")
+    add(f"| scenario | controller | ∫‖τ‖²dt [N²m²s] | vs classical | above ∫‖τ_d‖² [N²m²s] | peak \\|τ1\\|, \\|τ2\\| "
+        f"[N·m] | first \\|e\\| ≤ {BAND:g} at [s] | enters and stays in \\|e\\| ≤ {BAND:g} at [s] | "
+        "max \\|e\\| t ≥ 5 s [rad] | RMS ‖e‖ from 4 s [rad] | out of domain |")
+    add("|---|---|---|---|---|---|---|---|---|---|---|")
+    for s, per in res.metrics.items():
+        ec = per[CLASSICAL].torque_energy
+        for label, m in per.items():
+            add(f"| {s} | {label} | {m.torque_energy:.1f} | {100 * (m.torque_energy / ec - 1):+.1f} % | "
+                f"{m.torque_energy - res.trajectory_energy:.1f} | {m.peak_torque[0]:.2f}, {m.peak_torque[1]:.2f} | "
+                f"{_fmt(res.entry[s][label], '.3f')} | {_fmt(m.settling_time, '.3f')} | {m.max_error_tail:.3e} | "
+                f"{_fmt(m.rms_error_after, '.3e')} | {100 * m.out_of_domain_fraction:.1f} % |")
+    nom = res.metrics["nominal"]
+    ct, ours = nom[CLASSICAL], nom[AT_RATE]
+    ec_n, ep_n = res.entry["nominal"][CLASSICAL], res.entry["nominal"][AT_RATE]
+    add(f"\n### Targets at {r:g} Hz (issue #15)\n")
+    add(f"- **Convergence**: the {r:g} Hz design first enters |e| ≤ {BAND:g} rad at {_fmt(ep_n, '.3f')} s, classical "
+        f"CT at {_fmt(ec_n, '.3f')} s: ratio {_fmt(res.entry_ratio, '.3f')} — "
+        f"{_yes(res.entry_ratio <= 1.1)}, within 1.1×. With noise (from {NOISE_START:g} s"
+        f"{', after both entries' if max(ep_n, ec_n) < NOISE_START else ''}): "
+        f"{_fmt(res.entry['noise'][AT_RATE], '.3f')} s and {_fmt(res.entry['noise'][CLASSICAL], '.3f')} s. "
+        + _stays_sentence(ct.max_error_tail, ours.max_error_tail, r, res.t_final)
+        + (f" At 2 kHz (half the hold's error) the band is entered and kept from "
+           f"{_fmt(res.stays_2khz[AT_RATE], '.3f')} s by the {r:g} Hz design and from "
+           f"{_fmt(res.stays_2khz[CLASSICAL], '.3f')} s by classical CT (ratio "
+           f"{_fmt(res.stays_2khz[AT_RATE] / res.stays_2khz[CLASSICAL], '.3f')})."
+           if res.stays_2khz else ""))
+    for s in res.metrics:
+        ch, ex = res.energy_change(s), res.excess_change(s)
+        per = res.metrics[s]
+        add(f"- **Torque, {s}**: ∫‖τ‖²dt {per[AT_RATE].torque_energy:.1f} vs {per[CLASSICAL].torque_energy:.1f} "
+            f"N²m²s over {res.t_final:g} s, {100 * ch:+.1f} % — {_yes(ch <= -0.15)}, at least 15 % below. "
+            f"Above the trajectory's own ∫‖τ_d‖²dt = {res.trajectory_energy:.1f} (what the transient"
+            f"{' and the noise' if s == 'noise' else ''} cost): {per[AT_RATE].torque_energy - res.trajectory_energy:.1f} vs "
+            f"{per[CLASSICAL].torque_energy - res.trajectory_energy:.1f}, {100 * ex:+.1f} %"
+            + ("" if ch <= -0.15 else
+               f"; the trajectory's own torque is {100 * res.trajectory_energy / per[CLASSICAL].torque_energy:.0f} % "
+               f"of classical CT's, so 15 % below needs the rest cut by "
+               f"{100 * 0.15 * per[CLASSICAL].torque_energy / (per[CLASSICAL].torque_energy - res.trajectory_energy):.0f} %")
+            + ".")
+    pp = nom[PAPER]
+    add(f"- The paper's design at {r:g} Hz (for comparison): first entry {_fmt(res.entry['nominal'][PAPER], '.3f')} s "
+        f"(ratio {_fmt(res.entry['nominal'][PAPER] / ec_n, '.3f')}), ∫‖τ‖²dt {100 * (pp.torque_energy / ct.torque_energy - 1):+.1f} % "
+        f"nominal, {100 * (res.metrics['noise'][PAPER].torque_energy / res.metrics['noise'][CLASSICAL].torque_energy - 1):+.1f} % "
+        f"with noise; its certified set does not contain ē(0) (section 3); section 5 runs it at {paper_rate:g} Hz.\n")
 
 
 def _fmt(x, spec=".4g"):
@@ -134,7 +405,9 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
     """Run the paper's RR example end to end into ``out_dir`` (created); return a :class:`DemoResult`.
 
     ``quick``: 6 s runs at 1 kHz (dt 1 ms), fewer verification samples, no Theorem-1 design and
-    no independent ZOH reference; the full run uses 10 s at 2 kHz (dt 0.5 ms).
+    no independent ZOH reference; the full run uses 10 s at 2 kHz (dt 0.5 ms). Section 6 (1 kHz)
+    runs for the same duration; quick runs there use fewer bound and verification samples, no α
+    bisection and no 2 kHz runs, and reuse section 5's 1 kHz runs.
     """
     import ctpdc
     from ..control import ComputedTorque, PDCComputedTorque
@@ -316,7 +589,17 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         + (", with the proposed law converging later." if sp > sc else
            ", with the proposed law converging no later." if sp <= sc else ".") + "\n")
 
-    # 6. plots ------------------------------------------------------------------
+    # 6. at 1 kHz ----------------------------------------------------------------
+    reuse = {s: {CLASSICAL: logs[s]["classical CT"], PAPER: logs[s]["proposed PDC-CT"]} for s in ("nominal", "noise")}
+    at_rate, rate_logs = None, None
+    try:
+        at_rate, rate_logs = _at_rate(out, design, quick=quick, t_final=t_final, reuse=reuse, reuse_at=(rate, dt),
+                                      progress=progress)
+        _rate_report(add, at_rate, design, rate)
+    except Exception as exc:  # noqa: BLE001 - the demo reports what failed and carries on
+        add(f"## 6. The paper's RR at 1 kHz\n\nNot available: {type(exc).__name__}: {exc}\n")
+
+    # 7. plots ------------------------------------------------------------------
     _progress(progress, "plots")
     figs = [
         plot_tracking(logs["noise"], out / "fig3_positions.png", kind="position", noise_start=NOISE_START,
@@ -330,12 +613,23 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         plot_errors(logs["noise"], out / "errors_noise.png", noise_start=NOISE_START,
                     title="tracking error and V(ē), paper noise from 4 s"),
     ]
-    add("## 6. Figures\n")
+    if rate_logs is not None:
+        r = at_rate.rate
+        t_ref = np.arange(int(round(at_rate.t_final * r)) + 1) / r
+        e_ref = np.r_[0.0, np.cumsum(np.sum(trajectory_torque(robot, traj, t_ref[:-1]) ** 2, axis=1)) / r]
+        figs += [
+            plot_errors(rate_logs["nominal"], out / "rate_errors_1khz.png", band=BAND,
+                        title=f"tracking error and V(ē) at {r:g} Hz, no noise (each design's own P)"),
+            plot_energy(rate_logs, out / "rate_energy_1khz.png", reference=(t_ref, e_ref), noise_start=NOISE_START,
+                        title=f"cumulative ∫‖τ‖² at {r:g} Hz (dashed: the trajectory's own torque)"),
+            plot_torques(rate_logs["nominal"], out / "rate_torques_1khz.png", title=f"applied torques at {r:g} Hz, no noise"),
+        ]
+    add("## 7. Figures\n")
     for f in figs:
         add(f"![{f.stem}]({f.name})")
     add("")
 
-    # 7. zero-order hold ----------------------------------------------------------
+    # 8. zero-order hold ----------------------------------------------------------
     _progress(progress, "zero-order-hold scaling")
     zoh = []
     rates = (500.0, 1000.0, 2000.0, 4000.0) if not quick else (1000.0, 2000.0)
@@ -344,7 +638,7 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         ours = float(np.abs(lg.e[lg.t >= 5.0]).max())
         ref = zoh_reference_error(r) if (not quick and r <= 2000.0) else math.nan
         zoh.append((r, ours, ref))
-    add("## 7. Error left by the zero-order hold (classical CT, no noise)\n")
+    add("## 8. Error left by the zero-order hold (classical CT, no noise)\n")
     add("max |e| over t ∈ [5, 10] s; the reference column is an independent simulator (closed-form RR "
         "dynamics, scipy DOP853 per hold interval)" + (" (not run in quick mode)" if quick else "") + ".\n")
     add("| control rate [Hz] | ours [rad] | independent [rad] | ours × rate [rad·Hz] |")
@@ -357,4 +651,4 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
     report = atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return DemoResult(out_dir=out, report=report, figures=tuple(figs), design_source=design_source,
                       certified=certified, metrics=metrics, less_energy=less_energy, less_peak=less_peak,
-                      zoh=tuple(zoh), wall_time=wall)
+                      zoh=tuple(zoh), wall_time=wall, at_rate=at_rate)

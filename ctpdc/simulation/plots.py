@@ -14,7 +14,7 @@ import numpy as np
 from .._io import atomic_write_bytes
 from ..errors import InputError
 
-__all__ = ["plot_tracking", "plot_torques", "plot_errors"]
+__all__ = ["plot_tracking", "plot_torques", "plot_errors", "plot_energy"]
 
 _COLORS = ("tab:blue", "black", "tab:red", "tab:green", "tab:purple", "tab:orange")
 
@@ -94,8 +94,10 @@ def plot_torques(logs: dict, path, *, noise_start: float | None = None, title: s
     return _save(fig, path)
 
 
-def plot_errors(logs: dict, path, *, noise_start: float | None = None, title: str | None = None) -> Path:
-    """‖e‖₂ (top) and V(ē) = ēᵀPē where available (bottom), log scale."""
+def plot_errors(logs: dict, path, *, noise_start: float | None = None, title: str | None = None,
+                band: float | None = None) -> Path:
+    """‖e‖₂ (top) and V(ē) = ēᵀPē where available (bottom), log scale; ``band`` [rad]: a dashed
+    line at that error on the top panel (e.g. the band of the convergence times)."""
     _check(logs)
     plt = _plt()
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.6), sharex=True)
@@ -104,6 +106,8 @@ def plot_errors(logs: dict, path, *, noise_start: float | None = None, title: st
         axes[0].semilogy(lg.t, np.maximum(np.linalg.norm(lg.e, axis=1), tiny), color=c, lw=1.0, label=label)
         if lg.V is not None:
             axes[1].semilogy(lg.t, np.maximum(lg.V, tiny), color=c, lw=1.0, label=label)
+    if band is not None:
+        axes[0].axhline(band, color="0.4", lw=0.8, ls="--", label=f"{band:g} rad")
     axes[0].set_ylabel("‖e‖ [rad]")
     axes[1].set_ylabel("V(ē) = ēᵀPē")
     if not any(lg.V is not None for lg in logs.values()):
@@ -116,4 +120,38 @@ def plot_errors(logs: dict, path, *, noise_start: float | None = None, title: st
             ax.legend(loc="upper right", fontsize=8)
     axes[1].set_xlabel("t [s]")
     fig.suptitle(title or "tracking error and Lyapunov function")
+    return _save(fig, path)
+
+
+def plot_energy(panels: dict, path, *, reference=None, noise_start: float | None = None,
+                title: str | None = None) -> Path:
+    """Cumulative ∫₀ᵗ ‖τ‖² ds [N²·m²·s] of each run, one panel per entry of ``panels``
+    ({panel title: {label: SimulationLog}}, e.g. {"nominal": ..., "noise": ...}).
+
+    ``reference``: (t (K,) [s], cumulative (K,) [N²·m²·s]) drawn dashed in every panel, e.g.
+    the trajectory's own torque (the part no law can save)."""
+    if not panels:
+        raise InputError("plot_energy: need at least one panel")
+    for logs in panels.values():
+        _check(logs)
+    plt = _plt()
+    k = len(panels)
+    fig, axes = plt.subplots(1, k, figsize=(5.2 * k, 3.8), sharey=True, squeeze=False)
+    for ax, (name, logs) in zip(axes[0], panels.items()):
+        for c, (label, lg) in zip(_COLORS, logs.items()):
+            held = np.sum(lg.tau[:-1] ** 2, axis=1) / lg.control_rate   # energy of each held interval
+            ax.plot(lg.t, np.r_[0.0, np.cumsum(held)], color=c, lw=1.1, label=label)
+        if reference is not None:
+            t_ref, e_ref = (np.asarray(x, float) for x in reference)
+            if t_ref.shape != e_ref.shape:
+                raise InputError(f"plot_energy: reference t and cumulative differ in shape {t_ref.shape}, "
+                                 f"{e_ref.shape}")
+            ax.plot(t_ref, e_ref, color="tab:gray", lw=1.4, ls="--", label="trajectory's own τ_d")
+        _noise_line(ax, noise_start)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("∫‖τ‖² dt [N²·m²·s]")
+    axes[0, 0].legend(loc="upper left", fontsize=8)
+    fig.suptitle(title or "cumulative torque energy")
     return _save(fig, path)
