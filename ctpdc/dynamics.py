@@ -18,7 +18,8 @@ URDF's viscous damping D (∂(D v)/∂v = D). It holds:
   :func:`ctpdc.factorize` (:meth:`Dynamics.factorize`), the fixed-rule batch
   (Q, V, Qd, Vd) (B, n) → N1, N2 [, M] (:meth:`Dynamics.factors`, used by verify and
   :func:`choose_nodes`), the raw batches of the bounds search (:meth:`Dynamics.derivatives`,
-  :meth:`Dynamics.mass`) and the single-state fixed rule of a controller step
+  :meth:`Dynamics.mass`), the inertial-parameter regressors of the payload bounds
+  (:meth:`Dynamics.regressors`) and the single-state fixed rule of a controller step
   (:class:`FixedRule`).
 
 How results are read: Pinocchio (through eigenpy) returns numpy arrays that alias the
@@ -245,6 +246,7 @@ class Dynamics:
     - :meth:`factors`: the fixed m-node rule for a batch, N1, N2 (B, n, n) and M (B, n, n);
     - :meth:`derivatives`: ∂N/∂q, ∂N/∂v (no damping) at states (B, n), (B, 2n²);
     - :meth:`mass`: M(q) (symmetric) at (B, n), (B, n, n);
+    - :meth:`regressors`: the joint-torque regressor Y(q, v, a) at (B, n), (B, n, 10 n);
     - :meth:`fixed_rule`: a :class:`FixedRule` for one state at a time.
 
     Not thread safe (one per robot object, :func:`dynamics_of`). Arrays returned are fresh
@@ -450,6 +452,18 @@ class Dynamics:
             QB[:b1 - b0] = Q[b0:b1]
             flat[b0:b1] = self._masses(rounds, b1 - b0)
         self._mirror(flat)
+        return out
+
+    def regressors(self, Q, V, A, out: np.ndarray | None = None) -> np.ndarray:
+        """Pinocchio's joint-torque regressor Y(q, v, a) at the rows of Q, V, A (B, n) each:
+        (B, n, 10 n), with RNEA(q, v, a) = Y π for π the bodies' ten inertial parameters each
+        (:meth:`ctpdc.robot.Robot.inertial_parameters`, flattened); armature and damping are not in
+        Y (they are the drives'). ``out``: a (B, n, 10 n) array to write into."""
+        B, n = Q.shape
+        out = np.empty((B, n, 10 * n)) if out is None else out
+        model, data, reg = self.model, self.data, pin.computeJointTorqueRegressor
+        for b in range(B):
+            out[b] = reg(model, data, Q[b], V[b], A[b])
         return out
 
     def derivatives_at(self, q, v) -> np.ndarray:

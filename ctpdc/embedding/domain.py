@@ -13,6 +13,10 @@ with the limits box.
 
 Membership: :meth:`Domain.contains` (batches), :meth:`Domain.unit_coordinates` (Ω as
 {0 ≤ A x + b ≤ 1}, for a test by one matrix product in a controller step).
+
+Desired accelerations (optional, either kind): ``ad_lower ≤ a_d ≤ ad_upper`` [rad/s² | m/s²],
+the range a payload's disturbance is bounded over (:mod:`.payload`; issue #18); not part of
+membership (Ω is a set of states).
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ class Domain:
     ``q_lower, q_upper, v_lower, v_upper`` bound q and q_d, v and v_d (the box).
     For a tube, ``qd_lower, qd_upper, vd_lower, vd_upper`` bound the desired
     signals and ``e_max, edot_max`` the error; otherwise they are None.
+    ``ad_lower, ad_upper`` (n,) [rad/s² | m/s²] bound the desired accelerations, or are None.
     """
 
     q_lower: np.ndarray
@@ -64,6 +69,8 @@ class Domain:
     vd_upper: np.ndarray | None = None
     e_max: np.ndarray | None = None
     edot_max: np.ndarray | None = None
+    ad_lower: np.ndarray | None = None
+    ad_upper: np.ndarray | None = None
 
     def __post_init__(self):
         n = np.asarray(self.q_lower).reshape(-1).shape[0]
@@ -76,6 +83,13 @@ class Domain:
             raise InputError(f"Domain: a tube needs all of {', '.join(tube)}; missing {', '.join(missing)}")
         for f in tube if all(given) else ():
             object.__setattr__(self, f, _arr(getattr(self, f), n, f))
+        if (self.ad_lower is None) != (self.ad_upper is None):
+            raise InputError("Domain: desired-acceleration bounds need both ad_lower and ad_upper")
+        if self.ad_lower is not None:
+            for f in ("ad_lower", "ad_upper"):
+                object.__setattr__(self, f, _arr(getattr(self, f), n, f))
+            if np.any(self.ad_lower > self.ad_upper):
+                raise InputError("Domain: need ad_lower <= ad_upper for every joint")
         if np.any(self.q_lower >= self.q_upper) or np.any(self.v_lower >= self.v_upper):
             raise InputError("Domain: need q_lower < q_upper and v_lower < v_upper for every joint")
         if self.is_tube:
@@ -89,22 +103,31 @@ class Domain:
 
     # -- constructors -----------------------------------------------------
     @classmethod
-    def from_robot(cls, robot, *, q_lower=None, q_upper=None, v_lower=None, v_upper=None) -> "Domain":
-        """The box of the robot's joint limits × velocity limits, with optional overrides."""
+    def from_robot(cls, robot, *, q_lower=None, q_upper=None, v_lower=None, v_upper=None, a_lower=None,
+                   a_upper=None) -> "Domain":
+        """The box of the robot's joint limits × velocity limits, with optional overrides, and
+        optional desired-acceleration bounds ``a_lower``, ``a_upper`` (n,) [rad/s² | m/s²]."""
         return cls(robot.q_lower if q_lower is None else q_lower,
                    robot.q_upper if q_upper is None else q_upper,
                    -robot.v_limit if v_lower is None else v_lower,
-                   robot.v_limit if v_upper is None else v_upper)
+                   robot.v_limit if v_upper is None else v_upper, ad_lower=a_lower, ad_upper=a_upper)
 
-    def tube(self, q_d, v_d, e_max, edot_max) -> "Domain":
-        """A tube around a sampled desired trajectory q_d, v_d (T, n) with error box e_max, edot_max."""
+    def tube(self, q_d, v_d, e_max, edot_max, a=None) -> "Domain":
+        """A tube around a sampled desired trajectory q_d, v_d (T, n) with error box e_max, edot_max;
+        ``a`` (T, n): its desired accelerations, whose range becomes ad_lower, ad_upper (None:
+        this domain's, if any)."""
         q_d = np.atleast_2d(np.asarray(q_d, float))
         v_d = np.atleast_2d(np.asarray(v_d, float))
         n = self.n
         e_max = np.broadcast_to(np.asarray(e_max, float), (n,))
         edot_max = np.broadcast_to(np.asarray(edot_max, float), (n,))
+        if a is None:
+            a_lo, a_hi = self.ad_lower, self.ad_upper
+        else:
+            a = np.atleast_2d(np.asarray(a, float))
+            a_lo, a_hi = a.min(0), a.max(0)
         return Domain(self.q_lower, self.q_upper, self.v_lower, self.v_upper,
-                      q_d.min(0), q_d.max(0), v_d.min(0), v_d.max(0), e_max, edot_max)
+                      q_d.min(0), q_d.max(0), v_d.min(0), v_d.max(0), e_max, edot_max, a_lo, a_hi)
 
     # -- queries ----------------------------------------------------------
     @property
@@ -114,6 +137,11 @@ class Domain:
     @property
     def is_tube(self) -> bool:
         return self.e_max is not None
+
+    @property
+    def has_accelerations(self) -> bool:
+        """Whether the desired accelerations are bounded (ad_lower, ad_upper given)."""
+        return self.ad_lower is not None
 
     def state_box(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The (q, v) box every state of Ω lies in: (q_lo, q_hi, v_lo, v_hi), each (n,)."""
@@ -184,7 +212,7 @@ class Domain:
     def to_dict(self) -> dict:
         d = {"kind": "tube" if self.is_tube else "box"}
         for f in ("q_lower", "q_upper", "v_lower", "v_upper", "qd_lower", "qd_upper",
-                  "vd_lower", "vd_upper", "e_max", "edot_max"):
+                  "vd_lower", "vd_upper", "e_max", "edot_max", "ad_lower", "ad_upper"):
             val = getattr(self, f)
             if val is not None:
                 d[f] = val.tolist()
@@ -193,7 +221,7 @@ class Domain:
     @classmethod
     def from_dict(cls, d: dict) -> "Domain":
         keys = {"q_lower", "q_upper", "v_lower", "v_upper", "qd_lower", "qd_upper",
-                "vd_lower", "vd_upper", "e_max", "edot_max"}
+                "vd_lower", "vd_upper", "e_max", "edot_max", "ad_lower", "ad_upper"}
         extra = set(d) - keys - {"kind"}
         if extra:
             raise InputError(f"Domain: unknown field(s) {sorted(extra)}")

@@ -4,7 +4,10 @@ A *feature* is one entry of a raw quantity evaluated through the dynamics core
 (:mod:`ctpdc.dynamics`) at a state x of a box [lo, hi] (d,):
 
 - ``"rnea"``: x = (q, v), d = 2n, the features are vec ∂N/∂q, vec ∂N/∂v without damping (2n²,);
-- ``"mass"``: x = q, d = n, the features are vec M(q) (n²,), symmetric.
+- ``"mass"``: x = q, d = n, the features are vec M(q) (n²,), symmetric;
+- an object with ``count(robot) -> F`` and ``batch(robot, X (B, d)) -> (B, F)`` (picklable, for
+  the workers): features of another quantity over a box of its own (e.g. the payload
+  disturbance of :mod:`.payload`).
 
 This module owns how the extremes of every feature over the box are searched:
 
@@ -47,7 +50,7 @@ from ..dynamics import dynamics_of
 from ..errors import InputError
 from ..parallel import cpu_count, parallel_map, worker_robot
 
-__all__ = ["SEGMENT", "Extremes", "Chunk", "Adversary", "sobol_points", "sample_chunk", "features_at",
+__all__ = ["SEGMENT", "Extremes", "Chunk", "Adversary", "sobol_points", "sample_chunk", "feature_count", "features_at",
            "features_batch", "one_blas_thread", "seed_stream", "task_layout", "robot_ref", "sample_extremes",
            "held_out", "check_search_options", "refine_extremes", "adversarial_pass", "margin_from_excess",
            "DEFAULT_MARGIN", "DEFAULT_MARGIN_FACTOR", "DEFAULT_CONST_TOL", "DEFAULT_RANDOM_STARTS",
@@ -81,18 +84,29 @@ STREAM_SAMPLES, STREAM_HELD_OUT, STREAM_REFINE, STREAM_ADVERSARY = 0, 1, 4, 5
 
 
 # -- features at states -------------------------------------------------------------
-def features_at(robot, quantity: str, x: np.ndarray) -> np.ndarray:
+def feature_count(robot, quantity) -> int:
+    """F, the number of raw features of ``quantity`` (module docstring)."""
+    if not isinstance(quantity, str):
+        return int(quantity.count(robot))
+    return 2 * robot.n ** 2 if quantity == "rnea" else robot.n ** 2
+
+
+def features_at(robot, quantity, x: np.ndarray) -> np.ndarray:
     """The raw features at one state x (d,): flat [∂N/∂q, ∂N/∂v] (no damping) or flat M(q) (symmetric)."""
+    if not isinstance(quantity, str):
+        return quantity.batch(robot, np.asarray(x, float)[None])[0]
     dyn = dynamics_of(robot)
     if quantity == "rnea":
         return dyn.derivatives_at(x[:robot.n], x[robot.n:])
     return dyn.mass_at(x[:robot.n]).reshape(-1)
 
 
-def features_batch(robot, quantity: str, X: np.ndarray) -> np.ndarray:
+def features_batch(robot, quantity, X: np.ndarray) -> np.ndarray:
     """The raw features at the rows of X (B, d) → (B, F), one batch through the dynamics core."""
     dyn, n = dynamics_of(robot), robot.n
     X = np.asarray(X, float)
+    if not isinstance(quantity, str):
+        return quantity.batch(robot, X)
     if quantity == "rnea":
         return dyn.derivatives(np.ascontiguousarray(X[:, :n]), np.ascontiguousarray(X[:, n:]))
     return dyn.mass(np.ascontiguousarray(X[:, :n])).reshape(len(X), -1)
@@ -132,7 +146,7 @@ class Chunk:
     """One sampling task: ``count`` Sobol states from ``offset`` of the sequence ``seed``."""
 
     robot: object          # Robot (inline) or LoadOptions (rebuilt once per worker)
-    quantity: str          # "rnea" | "mass" (module docstring)
+    quantity: object       # "rnea" | "mass" | a feature object (module docstring)
     lo: np.ndarray         # (d,) state box
     hi: np.ndarray
     seed: int
@@ -152,8 +166,7 @@ def sample_chunk(task: Chunk):
     robot = worker_robot(task.robot)
     dyn, n = dynamics_of(robot), robot.n
     X = sobol_points(task.lo, task.hi, task.seed, task.offset, task.count)
-    nn = n * n
-    F = 2 * nn if task.quantity == "rnea" else nn
+    F = feature_count(robot, task.quantity)
     B = min(BLOCK, task.count)
     ar = np.arange(F)
     checks = task.check_lo is not None
@@ -169,7 +182,9 @@ def sample_chunk(task: Chunk):
         imn = np.zeros(F, dtype=np.int64)
         imx = np.zeros(F, dtype=np.int64)
         seg = feats[:g1 - g0]
-        if task.quantity == "rnea":
+        if not isinstance(task.quantity, str):
+            seg[...] = task.quantity.batch(robot, X[g0:g1])
+        elif task.quantity == "rnea":
             dyn.derivatives(Q[g0:g1], V[g0:g1], out=seg)
         else:
             dyn.mass(Q[g0:g1], out=seg.reshape(-1, n, n))
@@ -376,16 +391,19 @@ def _fold(jobs, results, rmn, rmx):
 
 
 def refine_extremes(robot, quantity, lo, hi, pre: Extremes, features, n_jobs, backend, progress, starts=2, *,
-                    random_starts=DEFAULT_RANDOM_STARTS, seed=0):
+                    random_starts=DEFAULT_RANDOM_STARTS, seed=0, signs=(1, -1)):
     """Multistart local optimization of min and max of each raw feature in ``features``, from the
     extremes of its ``starts`` best segments and ``random_starts`` uniform random states (stream 4):
-    (min (F,), max (F,), evaluations); the other features keep their sampled values."""
+    (min (F,), max (F,), evaluations); the other features keep their sampled values. ``signs``:
+    the bounds searched, +1 the min and −1 the max ((−1,) for features bounded from above only)."""
     rmn, rmx = pre.sampled_min.copy(), pre.sampled_max.copy()
     span = np.maximum(pre.sampled_max - pre.sampled_min, 1e-300)
     rand = _random_starts(lo, hi, features, random_starts, seed, STREAM_REFINE)
     jobs = []
     for i, k in enumerate(features):
         for b, sign in enumerate((1, -1)):
+            if sign not in signs:
+                continue
             for x0 in list(pre.starts(k, sign, starts)) + list(rand[i, b]):
                 jobs.append((int(k), sign, x0, float(span[k])))
     res = _multistart(robot, quantity, lo, hi, jobs, n_jobs, backend, progress, "refining")
@@ -420,7 +438,7 @@ class Adversary(NamedTuple):
 
 def adversarial_pass(robot, quantity, lo, hi, features, rmn, rmx, *, starts=DEFAULT_ADVERSARIAL_STARTS,
                      rounds=DEFAULT_ADVERSARIAL_ROUNDS, seed=0, n_jobs=None, backend=None,
-                     progress=False) -> Adversary:
+                     progress=False, signs=(1, -1)) -> Adversary:
     """An independent multistart search trying to beat the refined extremes ``rmn``, ``rmx`` (F,) of the
     raw features ``features``; see :class:`Adversary`.
 
@@ -428,7 +446,8 @@ def adversarial_pass(robot, quantity, lo, hi, features, rmn, rmx, *, starts=DEFA
     refinement) for every feature; each later round (up to ``rounds``) runs as many fresh ones for
     the features the previous round beat, so a feature whose extremes are hard to find gets more
     search. The first round measures how much the refinement misses (``excess``); the later
-    rounds only improve the extremes (their values join ``minimum``/``maximum``).
+    rounds only improve the extremes (their values join ``minimum``/``maximum``). ``signs`` as
+    :func:`refine_extremes`'.
     """
     t0 = time.perf_counter()
     features = np.asarray(features, int)
@@ -442,7 +461,7 @@ def adversarial_pass(robot, quantity, lo, hi, features, rmn, rmx, *, starts=DEFA
         f = features[todo]
         rand = _random_starts(lo, hi, f, starts, seed, STREAM_ADVERSARY + 100 * done)
         jobs = [(int(k), sign, x0, float(span[k])) for i, k in enumerate(f)
-                for b, sign in enumerate((1, -1)) for x0 in rand[i, b]]
+                for b, sign in enumerate((1, -1)) if sign in signs for x0 in rand[i, b]]
         bmn, bmx = amn.copy(), amx.copy()
         res = _multistart(robot, quantity, lo, hi, jobs, n_jobs, backend, progress, "adversarial search")
         evals += _fold(jobs, res, amn, amx)

@@ -18,9 +18,11 @@ rebuild a robot: a design file stores them) and the loaders.
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -30,7 +32,7 @@ from .drives import DRIVE_OPTIONS, Drives, coulomb_torque, drive_option, resolve
 from .registry import builtin_robots, get_entry
 from .urdf import check_built_model, limits_setting, read_urdf
 
-__all__ = ["Robot", "load_robot", "LoadOptions", "robot_from_options", "rebuild"]
+__all__ = ["Robot", "load_robot", "LoadOptions", "LinkPlacement", "UnknownLinkError", "robot_from_options", "rebuild"]
 
 
 def _vec(x, n, what):
@@ -42,6 +44,67 @@ def _vec(x, n, what):
     return a
 
 
+class LinkPlacement(NamedTuple):
+    """Where a URDF link is in the model: ``joint`` the index (1 … n) of the joint whose body
+    carries it (Pinocchio merges links fixed to each other into one body), and the link
+    frame's placement in that joint's frame, x_joint = ``rotation`` @ x_link + ``translation``
+    (rotation (3, 3), translation (3,) [m])."""
+
+    link: str
+    joint: int
+    rotation: np.ndarray
+    translation: np.ndarray
+
+
+class UnknownLinkError(InputError):
+    """A link name the model does not have: ``name``, the ``close`` names (up to 3, closest
+    first) and every ``valid`` one."""
+
+    def __init__(self, what: str, name: str, valid: list):
+        self.what, self.name, self.valid = what, name, list(valid)
+        self.close = difflib.get_close_matches(str(name), self.valid, n=3, cutoff=0.4)
+        self.listing = (f"did you mean {', '.join(map(repr, self.close))}? " if self.close else "") + \
+            "links: " + ", ".join(self.valid)
+        super().__init__(f"{what}: no link {name!r} in the model ({self.listing})")
+
+
+def _link_names(model) -> list:
+    return [f.name for f in model.frames if f.type == pin.FrameType.BODY]
+
+
+def _flange(model) -> str:
+    """The child link of the last joint: the body frame whose parent frame is joint n's frame."""
+    last = model.njoints - 1
+    for f in model.frames:
+        if f.type == pin.FrameType.BODY and f.parentJoint == last and \
+                model.frames[f.parentFrame].type == pin.FrameType.JOINT:
+            return f.name
+    raise ModelError(f"no child link of the last joint {model.names[last]!r} in the model")  # pragma: no cover
+
+
+def _link_placement(model, link: str | None, what: str = "payload link") -> LinkPlacement:
+    name = _flange(model) if link is None else link
+    names = _link_names(model)
+    if name not in names:
+        raise UnknownLinkError(what, name, names)
+    f = model.frames[model.getFrameId(name, pin.FrameType.BODY)]
+    if f.parentJoint == 0:
+        raise InputError(f"{what}: link {name!r} is fixed to the base: a mass there moves no joint "
+                         f"(the flange is {_flange(model)!r})")
+    return LinkPlacement(name, int(f.parentJoint), np.array(f.placement.rotation),
+                         np.array(f.placement.translation))
+
+
+def _check_scales(scales, n) -> tuple:
+    try:
+        s = np.asarray(scales, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        s = np.full(0, np.nan)
+    if s.shape != (n,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise InputError(f"link scales: expected {n} positive finite numbers (one per joint's body), got {scales!r}")
+    return tuple(s.tolist())
+
+
 @dataclass(frozen=True)
 class LoadOptions:
     """How a robot was loaded, so it can be rebuilt (pickling, parallel workers, design files).
@@ -49,6 +112,12 @@ class LoadOptions:
     ``armature``, ``damping``, ``coulomb_friction``: None (the file's values,
     else 0), one number for every joint, or a tuple of one per joint; units in
     :data:`ctpdc.robot.drives.DRIVE_OPTIONS`. They override the file's values.
+
+    The inertial parameters of a mismatched plant (issue #18; drives never change):
+    ``inertia_scale`` scales every moving body's ten inertial parameters, ``link_scales``
+    (n,) each body's by its own factor (body i: everything fixed to joint i's child link),
+    then a point mass ``payload_mass`` [kg] is added at ``payload_com`` [m] in the frame of
+    the link ``payload_link`` (None: :attr:`Robot.flange`).
     """
 
     source: str
@@ -62,6 +131,10 @@ class LoadOptions:
     armature: float | tuple | None = None
     damping: float | tuple | None = None
     coulomb_friction: float | tuple | None = None
+    link_scales: tuple | None = None
+    payload_mass: float = 0.0
+    payload_com: tuple = (0.0, 0.0, 0.0)
+    payload_link: str | None = None
 
 
 class Robot:
@@ -205,6 +278,56 @@ class Robot:
             raise InputError(f"inertia scale must be a positive finite number, got {factor}")
         return rebuild(_replace(self.options, inertia_scale=self.options.inertia_scale * factor))
 
+    # -- inertial parameters (issue #18) ---------------------------------------
+    @property
+    def link_names(self) -> tuple:
+        """The URDF's link names (Pinocchio's body frames), in model order."""
+        return tuple(_link_names(self.model))
+
+    @property
+    def flange(self) -> str:
+        """The link a payload goes on by default: the child link of the last joint (found as the
+        body frame whose parent frame is joint n's own frame; e.g. Panda's 'panda_link7')."""
+        return _flange(self.model)
+
+    def link_placement(self, link: str | None = None) -> LinkPlacement:
+        """The joint whose body carries ``link`` (None: :attr:`flange`) and the link frame's
+        placement in that joint's frame. Raises :class:`UnknownLinkError` (close names listed)
+        for a name the model lacks, InputError for a link fixed to the base."""
+        return _link_placement(self.model, link)
+
+    def inertial_parameters(self) -> np.ndarray:
+        """Each joint's body's ten inertial parameters (n, 10) in Pinocchio's order
+        (m [kg], m c [kg·m], I_xx, I_xy, I_yy, I_xz, I_yz, I_zz [kg·m²] about the joint frame's
+        origin, in that frame): the columns of ``computeJointTorqueRegressor`` they multiply."""
+        return np.array([self.model.inertias[i].toDynamicParameters() for i in range(1, self.model.njoints)])
+
+    def with_payload(self, mass: float, com=(0.0, 0.0, 0.0), link: str | None = None) -> "Robot":
+        """A copy carrying a point mass ``mass`` [kg] at ``com`` [m] in the frame of ``link``
+        (None: :attr:`flange`), in place of any payload this robot had; drives unchanged
+        (the simulator's mismatched plant)."""
+        if isinstance(mass, bool) or not isinstance(mass, (int, float)) or not (math.isfinite(mass) and mass >= 0):
+            raise InputError(f"payload mass must be a finite number >= 0 [kg], got {mass!r}")
+        c = _vec(com, 3, "payload com")
+        _link_placement(self.model, link)  # a bad link fails here, naming it
+        return rebuild(_replace(self.options, payload_mass=float(mass), payload_com=tuple(c.tolist()),
+                                payload_link=link))
+
+    def with_link_scales(self, scales) -> "Robot":
+        """A copy whose body i's ten inertial parameters (mass, first moment, rotational
+        inertia: centre of mass unchanged) are scaled by ``scales[i]`` (n,) > 0, on top of any
+        scales it had; drives and payload unchanged."""
+        s = np.asarray(_check_scales(scales, self.n))
+        old = np.ones(self.n) if self.options.link_scales is None else np.asarray(self.options.link_scales)
+        return rebuild(_replace(self.options, link_scales=tuple((old * s).tolist())))
+
+    @property
+    def payload(self) -> tuple:
+        """(mass [kg], com (3,) [m], link name) of the payload this robot carries ((0.0, …) if none)."""
+        o = self.options
+        return o.payload_mass, np.array(o.payload_com, float), _flange(self.model) if o.payload_link is None \
+            else o.payload_link
+
     def summary(self) -> str:
         """A few lines: joints, limits, masses, gravity."""
         lines = [f"robot {self.name}: n = {self.n} joints, gravity {self.gravity.tolist()} m/s^2"]
@@ -339,10 +462,7 @@ def _load(opts: LoadOptions) -> Robot:
     if opts.gravity is not None:
         g = _vec(opts.gravity, 3, "gravity")
         model.gravity = pin.Motion(g, np.zeros(3))
-    if opts.inertia_scale != 1.0:
-        for i in range(1, model.njoints):
-            I = model.inertias[i]
-            model.inertias[i] = pin.Inertia(I.mass * opts.inertia_scale, I.lever, I.inertia * opts.inertia_scale)
+    _apply_parameters(model, opts)
     lo, hi, vmax = model.lowerPositionLimit, model.upperPositionLimit, model.velocityLimit
     names = [model.names[i] for i in range(1, model.njoints)]
     for i in range(n):
@@ -366,6 +486,22 @@ def _load(opts: LoadOptions) -> Robot:
                      "a design's certificate does not cover it")
     return Robot(model, name=name, options=opts, xml=checked.xml, drives=drives, notes=tuple(notes),
                  link_masses=checked.link_masses)
+
+
+def _apply_parameters(model, opts: LoadOptions) -> None:
+    """Scale the bodies (``inertia_scale`` × ``link_scales``) and add the payload, in place."""
+    n = model.njoints - 1
+    scales = np.full(n, float(opts.inertia_scale))
+    if opts.link_scales is not None:
+        scales *= np.asarray(_check_scales(opts.link_scales, n))
+    for i in range(1, model.njoints):
+        if scales[i - 1] != 1.0:
+            I = model.inertias[i]
+            model.inertias[i] = pin.Inertia(I.mass * scales[i - 1], I.lever, I.inertia * scales[i - 1])
+    if opts.payload_mass:
+        at = _link_placement(model, opts.payload_link)
+        c = at.rotation @ _vec(opts.payload_com, 3, "payload com") + at.translation
+        model.inertias[at.joint] = model.inertias[at.joint] + pin.Inertia(float(opts.payload_mass), c, np.zeros((3, 3)))
 
 
 def robot_from_options(options: dict) -> Robot:
