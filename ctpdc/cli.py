@@ -56,7 +56,7 @@ def _overrides(args, mapping: dict) -> dict:
 
 
 #: Flags whose name is not --<dest>.
-_FLAG_OF_DEST = {"saturation": "--no-torque-limits", "adversarial": "--no-adversarial"}
+_FLAG_OF_DEST = {"saturation": "--no-torque-limits", "adversarial": "--no-adversarial", "payload_mass": "--payload"}
 
 
 def _flags(*mappings) -> dict:
@@ -186,16 +186,42 @@ def _option_flags() -> list:
     return [o for o in option_specs() if o.flag]
 
 
+def _vector(text: str) -> list:
+    """'0,3' or '0:3' → [0.0, 3.0] (argparse type of a list-valued design option; the length is
+    the option's check's)."""
+    try:
+        values = [float(x) for x in text.replace(":", ",").split(",") if x.strip()]
+    except ValueError:
+        values = []
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas (or lo:hi), got {text!r}")
+    return values
+
+
+def _mass_range(text: str) -> list:
+    """--payload: 'lo:hi' (or 'lo,hi') [kg] → [lo, hi]; one mass 'm' → [m, m]."""
+    values = _vector(text)
+    return values * 2 if len(values) == 1 else values
+
+
+#: Design options with a shorter flag besides --<option>, and the argparse type of that option.
+_OPTION_ALIASES = {"payload_mass": (("--payload",), _mass_range)}
+
+
 def _add_option_flags(parser) -> None:
     """``--<option>`` for each flagged design option: its choices or type, its meaning and unit."""
-    from .synthesis.options import Choice, Integer, Maybe, Real
+    from .synthesis.options import Choice, Integer, Maybe, Real, Vector
 
     for o in _option_flags():
         check = o.check.check if isinstance(o.check, Maybe) else o.check
         kw = {"choices": list(check.options)} if isinstance(check, Choice) else \
-            {"type": float} if isinstance(check, Real) else {"type": int} if isinstance(check, Integer) else {}
+            {"type": float} if isinstance(check, Real) else {"type": int} if isinstance(check, Integer) else \
+            {"type": _vector, "metavar": "X[,X...]"} if isinstance(check, Vector) else {}
+        aliases, kind = _OPTION_ALIASES.get(o.name, ((), None))
+        if kind is not None:
+            kw.update(type=kind, metavar="LO:HI")
         doc = o.doc + (f" [{o.unit}]" if o.unit else "")
-        parser.add_argument("--" + o.name.replace("_", "-"), dest=o.name, help=doc.replace("%", "%%"), **kw)
+        parser.add_argument("--" + o.name.replace("_", "-"), *aliases, dest=o.name, help=doc.replace("%", "%%"), **kw)
 
 
 def _design_flags() -> dict:
@@ -317,7 +343,8 @@ def _cmd_verify(args) -> int:
 # -- simulate / demo / bench ------------------------------------------------------
 
 _SIM_FLAGS = {"t_final": "simulate.t_final", "rate": "simulate.control_rate", "dt": "simulate.dt",
-              "mismatch": "simulate.mismatch", "noise": "simulate.noise", "initial_error": "simulate.initial_error",
+              "mismatch": "simulate.mismatch", "payload": "simulate.payload", "noise": "simulate.noise",
+              "initial_error": "simulate.initial_error",
               "saturation": "simulate.saturation"}
 
 _NOISE_WORDS = {"none": "no measurement noise", "paper": "the paper's measurement noise (eq. 18)",
@@ -354,6 +381,15 @@ def _roa_words(sc, design) -> str:
             f"level set" + ("" if where == "inside" else " (convergence from there is not certified)"))
 
 
+def _payload_words(sc, design) -> str:
+    """', payload 1.5 kg on <link>' when the simulated plant carries one ([simulate] payload)."""
+    mass = sc.config.simulate.payload
+    if not mass:
+        return ""
+    link = (design.options or {}).get("payload_link") or sc.robot.flange
+    return f", payload {mass:g} kg on {link}"
+
+
 def _cmd_simulate(args) -> int:
     from rich.table import Table
 
@@ -387,7 +423,7 @@ def _cmd_simulate(args) -> int:
         console.print(f"warning: {slow}")
     console.print(f"ctpdc simulate {sc.robot.name} (n = {sc.robot.n}) from {sc.config.source}: {s.t_final:g} s, "
                   f"control rate {rate:g} Hz ({source}; --rate to change), law {design.law}, plant step "
-                  f"dt <= {s.dt:g} s, {_noise_words(sc)}, plant masses x{s.mismatch:g}")
+                  f"dt <= {s.dt:g} s, {_noise_words(sc)}, plant masses x{s.mismatch:g}{_payload_words(sc, design)}")
     console.print(f"initial state: {sc.initial_state}")
     console.print(_torque_limits_words(sc))
     note = _plant_note(sc)
@@ -542,6 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dt", type=float, help="plant RK4 step [s]")
     s.add_argument("--noise", choices=["none", "paper", "gaussian"])
     s.add_argument("--mismatch", type=float, help="plant mass/inertia scale (1 = exact model)")
+    s.add_argument("--payload", type=float, metavar="KG", help="mass the plant carries at the design's payload link "
+                   "and com (its flange and origin if it has none) [kg]")
     s.add_argument("--initial-error", type=_numbers, dest="initial_error", metavar="E[,E...]",
                    help="e(0) = q_d(0) - q(0) per joint when the config gives no q0 [rad or m] (default 0.05)")
     s.add_argument("--no-torque-limits", action="store_true", dest="no_torque_limits",

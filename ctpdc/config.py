@@ -30,7 +30,8 @@ Sections (all optional except [robot]; units: rad or m, rad/s or m/s, s, Hz):
 - [verify]: ``samples``, ``seed``, ``adversarial``
 - [simulate]: ``t_final``, ``dt``, ``control_rate`` [Hz], ``q0``, ``v0``,
   ``initial_error`` (e(0) = q_d(0) − q(0) per joint when q0 is not given, default
-  0.05 rad or m), ``mismatch`` (plant mass and inertia scale), ``saturation`` (true =
+  0.05 rad or m), ``mismatch`` (plant mass and inertia scale), ``payload`` (a mass [kg] the plant
+  carries at the design's payload link and com), ``saturation`` (true =
   the URDF's effort limits, the default; false; or a bound per joint); [simulate.trajectory]
   ``kind`` = "paper" | "sines" (``center``, ``amplitude``, ``omega`` [rad/s],
   ``phase``: q_d = center + amplitude sin(omega t + phase)) | "quintic"
@@ -221,6 +222,7 @@ class SimulateConfig:
     initial_error: float | Vec = DEFAULT_INITIAL_ERROR
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     mismatch: float = 1.0
+    payload: float = 0.0
     saturation: str | float | Vec | None = "effort_limits"
 
 
@@ -695,6 +697,8 @@ _SCHEMA = {
                             "without q0, v0: start at q(0) = q_d(0) - initial_error, v(0) = v_d(0)"),
         "mismatch": _K(_real(0, strict_lo=True, unit="", example="1.2"),
                        "scale of the plant's masses and inertias (1 = the controller's model)", unit="1"),
+        "payload": _K(_real(0, unit="kg", example="1.5"), "point mass the plant carries at the design's payload "
+                      "link and com (its flange and origin if it has none); 0: none", unit="kg"),
         "saturation": _K(_saturation, "torque limits: true (the URDF's effort limits), false, or one bound per "
                          "joint", "true, false, or a list of positive numbers", "N·m or N"),
         "trajectory": _TRAJECTORY,

@@ -405,10 +405,11 @@ def comparison_rate(sc: Scenario, design, rate=None) -> tuple[float, str]:
 
 def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None = None,
                    progress: bool = False, t_final: float | None = None, rate=None,
-                   rate_source: str | None = None) -> Comparison:
+                   rate_source: str | None = None, payload: float | None = None) -> Comparison:
     """Simulate classical CT and the PDC law on the scenario's plant (scaled by
-    ``mismatch``) tracking its trajectory, both at the same control rate; a run that diverges
-    is kept as an error.
+    ``mismatch``, carrying ``payload`` [kg] at the design's payload link and com: None, the
+    config's [simulate] payload) tracking its trajectory, both at the same control rate; a run
+    that diverges is kept as an error.
 
     ``rate`` [Hz]: None runs at the design's rate, or without one at the config's
     [simulate] control_rate (:func:`comparison_rate`); a number runs there (``rate_source``
@@ -419,6 +420,7 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
     import warnings as _warnings
 
     from .control import PDCComputedTorque
+    from .embedding.payload import payload_plant
     from .errors import SimulationError
     from .simulation import SlowRateWarning, simulate, tracking_metrics
     from .simulation.simulator import rate_warning
@@ -427,6 +429,7 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
     mismatch = s.mismatch if mismatch is None else mismatch
     noise = sc.noise if noise is None else (None if noise is False else noise)
     plant = sc.true_robot if mismatch == 1.0 else sc.true_robot.with_inertia_scale(mismatch)
+    plant = payload_plant(plant, s.payload if payload is None else payload, design.options or {})
     ctrls = {"classical": classical_controller(sc.robot), "proposed": PDCComputedTorque(sc.robot, design)}
     logs, metrics, errors = {}, {}, {}
     t0 = time.perf_counter()

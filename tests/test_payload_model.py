@@ -235,6 +235,52 @@ def test_true_loop_identity(name, request):
             np.testing.assert_allclose(pred, edd, atol=1e-9 * max(1.0, np.abs(edd).max()))
 
 
+class _FixedGainLaw(ctpdc.control.computed_torque.Controller):
+    """The acceleration law with a constant gain on the nominal model: τ = M0(q)(a_d − F ē) + N0(q_d, v_d)."""
+
+    name = "fixed gain"
+
+    def __init__(self, robot, F):
+        super().__init__(robot)
+        self.F = F
+
+    def torque(self, q, v, q_d, v_d, a_d):
+        self.last_u = self.F @ np.concatenate([q_d - q, v_d - v])
+        return AccelerationLaw().torque(self.robot.mass_matrix(q), a_d, self.last_u,
+                                        self.robot.nonlinear_effects(q_d, v_d), np.empty(self.n))
+
+
+@pytest.mark.parametrize("name", ["rr_drives", "panda"])
+def test_one_simulated_step_follows_the_identity(name, request):
+    """One control period T of the simulator on the true plant: (ė(T) − ė(0)) / T = G z + d at t = 0, to O(T)."""
+    from ctpdc.simulation import simulate
+    from ctpdc.simulation.trajectory import SineTrajectory
+
+    robot = request.getfixturevalue(name)
+    n = robot.n
+    rng = np.random.default_rng(8)
+    ps = _sets(robot)[3]
+    theta = ps.sample(n, 1, rng)[0]
+    plant = true_plant(robot, ps, theta)
+    centre = 0.5 * (robot.q_lower + robot.q_upper)
+    traj = SineTrajectory(centre, 0.3 * np.ones(n), np.ones(n))
+    F = -np.hstack([100.0 * np.eye(n), 20.0 * np.eye(n)])
+    q0, v0 = centre + rng.uniform(-0.05, 0.05, n), rng.uniform(-0.2, 0.2, n)
+    T = 1e-5
+    log = simulate(plant, _FixedGainLaw(robot, F), traj, t_final=T, dt=T / 4, control_rate=1 / T, q0=q0, v0=v0)
+    edot = log.v_d - log.v
+    measured = (edot[1] - edot[0]) / T
+    qd, vd, ad = traj.evaluate(0.0)
+    ebar = np.concatenate([qd - q0, vd - v0])
+    z = F @ ebar - np.linalg.solve(robot.mass_matrix(q0), robot.nonlinear_effects(qd, vd) - robot.nonlinear_effects(q0, v0))
+    t = disturbance_terms(robot, ps, q0[None], v0[None], theta[None])
+    pred = t.G[0, 0] @ z + t.d(ad[None])[0, 0]
+    tol = 2e-3 * max(1.0, np.abs(pred).max())
+    np.testing.assert_allclose(measured, pred, rtol=0, atol=tol)
+    # both parts of the error are far above the tolerance: neither d nor G − I could be left out
+    assert np.abs(t.d(ad[None])[0, 0]).max() > 50 * tol and np.abs(t.gain[0, 0] @ z).max() > 50 * tol
+
+
 def test_nominal_parameters_give_no_disturbance(panda):
     ps = ParameterSet(Payload(panda.flange, 0.0, 3.0), relative=0.2)
     rng = np.random.default_rng(5)
@@ -303,3 +349,57 @@ def test_panda_flange_payload_bounds(panda):
     d_max, norm = _held_out_check(panda, dom, ps, dist, 4000, seed=7)
     assert dist.delta < 1.0
     print(f"panda 0-3 kg at {panda.flange}: delta {dist.delta:.4f} (fitted W), d_bar {np.round(dist.d_bar, 3)}")
+
+
+# -- front ends ------------------------------------------------------------------------------
+def test_cli_payload_flags_parse():
+    from ctpdc.cli import build_parser
+
+    p = build_parser()
+    a = p.parse_args(["design", "panda", "--payload", "0:3", "--payload-link", "panda_link8",
+                      "--payload-com", "0,0,0.1", "--payload-com-box", "0.01,0.01,0.02", "--inertia-error", "0.2"])
+    assert a.payload_mass == [0.0, 3.0] and a.payload_link == "panda_link8" and a.payload_com == [0.0, 0.0, 0.1]
+    assert a.payload_com_box == [0.01, 0.01, 0.02] and a.inertia_error == 0.2
+    assert p.parse_args(["design", "panda", "--payload-mass", "1,2"]).payload_mass == [1.0, 2.0]
+    assert p.parse_args(["design", "panda", "--payload", "2"]).payload_mass == [2.0, 2.0]
+    assert p.parse_args(["simulate", "d.json", "--payload", "1.5"]).payload == 1.5
+
+
+@pytest.mark.parametrize("argv, fragments", [
+    (["design", "rr", "--law", "acceleration", "--inertia", "scheduled", "--payload", "0:3:4"],
+     ("--payload ([design] payload_mass)", "2 non-negative", "e.g. --payload 0.0,3.0")),
+    (["design", "rr", "--payload", "heavy"], ("--payload", "lo:hi")),
+    (["design", "rr", "--payload", "0:3"], ("payload_mass", "acceleration")),
+    (["simulate", "rr", "--payload", "-1"], ("--payload ([simulate] payload)", ">= 0 [kg]", "e.g. --payload 1.5")),
+])
+def test_cli_payload_errors_are_one_line(capsys, tmp_path, argv, fragments):
+    from ctpdc.cli import main
+
+    rc = main(argv + ["--quiet", "--out" if argv[0] == "design" else "--out-dir", str(tmp_path / "x")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "Traceback" not in err, err
+    for f in fragments:
+        assert f in err, (f, err)
+
+
+def test_config_payload_keys():
+    from ctpdc.config import parse_config
+
+    cfg = parse_config('schema = 1\n[robot]\nname = "panda"\n[design]\nlaw = "acceleration"\n'
+                       'payload_mass = [0.0, 3.0]\npayload_link = "panda_link8"\npayload_com = [0.0, 0.0, 0.05]\n'
+                       'inertia_error = 0.1\n[simulate]\npayload = 1.5\n')
+    assert cfg.design.payload_mass == (0.0, 3.0) and cfg.design.payload_link == "panda_link8"
+    assert cfg.design.inertia_error == 0.1 and cfg.simulate.payload == 1.5
+    ps = parameter_set(cfg.design.options(), ctpdc.load_robot("panda"))
+    assert ps.payload.link == "panda_link8" and ps.payload.com == (0.0, 0.0, 0.05)
+
+
+def test_payload_plant_follows_the_design(panda):
+    from ctpdc.embedding.payload import payload_plant
+
+    o = DesignOptions(law="acceleration", payload_mass=(0.0, 3.0), payload_link="panda_link8", payload_com=(0, 0, 0.1))
+    plant = payload_plant(panda, 1.5, o.to_dict())
+    assert plant.payload[0] == 1.5 and plant.payload[2] == "panda_link8"
+    np.testing.assert_array_equal(plant.payload[1], [0, 0, 0.1])
+    assert payload_plant(panda, 0.0, o) is panda
+    assert payload_plant(panda, 2.0, {}).payload[2] == panda.flange

@@ -64,7 +64,7 @@ from .search import (DEFAULT_ADVERSARIAL_STARTS, DEFAULT_MARGIN, DEFAULT_MARGIN_
 
 __all__ = ["Payload", "ParameterSet", "Disturbance", "ParameterModel", "DisturbanceTerms", "DisturbanceFeatures",
            "parameter_set", "parameter_model", "parameter_vertices", "fit_weight", "point_mass_parameters", "disturbance_terms",
-           "disturbance_bounds", "true_plant", "THETA_LAYOUT", "VERTEX_CAP"]
+           "disturbance_bounds", "true_plant", "payload_plant", "THETA_LAYOUT", "VERTEX_CAP"]
 
 #: The layout of a parameter point θ (4 + n,): payload mass [kg], its centre of mass in the link frame [m],
 #: then one scale [1] per joint's body.
@@ -258,6 +258,17 @@ def true_plant(robot, parameters: ParameterSet, theta) -> object:
     if parameters.payload is not None and theta[0] > 0:
         out = out.with_payload(float(theta[0]), theta[1:4], parameters.payload.link)
     return out
+
+
+def payload_plant(robot, mass: float, design_options) -> object:
+    """``robot`` carrying a point mass ``mass`` [kg] where a design puts its payload: at its
+    payload_com (None: the origin) in its payload_link (None: the flange); ``design_options`` a
+    :class:`~ctpdc.synthesis.options.DesignOptions` or the dict a design file stores. ``mass`` 0:
+    ``robot`` itself. The simulator's mismatched plant (``[simulate] payload``)."""
+    o = design_options if isinstance(design_options, dict) else design_options.to_dict()
+    if not mass:
+        return robot
+    return robot.with_payload(float(mass), o.get("payload_com") or (0.0, 0.0, 0.0), o.get("payload_link"))
 
 
 # -- the parameter model on a robot -------------------------------------------------------

@@ -32,7 +32,7 @@ from .drives import DRIVE_OPTIONS, Drives, coulomb_torque, drive_option, resolve
 from .registry import builtin_robots, get_entry
 from .urdf import check_built_model, limits_setting, read_urdf
 
-__all__ = ["Robot", "load_robot", "LoadOptions", "LinkPlacement", "UnknownLinkError", "robot_from_options", "rebuild"]
+__all__ = ["Robot", "load_robot", "LoadOptions", "LinkPlacement", "Attached", "UnknownLinkError", "robot_from_options", "rebuild"]
 
 
 def _vec(x, n, what):
@@ -54,6 +54,15 @@ class LinkPlacement(NamedTuple):
     joint: int
     rotation: np.ndarray
     translation: np.ndarray
+
+
+class Attached(NamedTuple):
+    """A point mass a robot carries (:attr:`Robot.payload`): ``mass`` [kg] at ``com`` (3,) [m] in the
+    frame of the link ``link``."""
+
+    mass: float
+    com: np.ndarray
+    link: str
 
 
 class UnknownLinkError(InputError):
@@ -322,11 +331,11 @@ class Robot:
         return rebuild(_replace(self.options, link_scales=tuple((old * s).tolist())))
 
     @property
-    def payload(self) -> tuple:
-        """(mass [kg], com (3,) [m], link name) of the payload this robot carries ((0.0, …) if none)."""
+    def payload(self) -> "Attached":
+        """The payload this robot carries (mass 0.0 if none; link the flange when its options give none)."""
         o = self.options
-        return o.payload_mass, np.array(o.payload_com, float), _flange(self.model) if o.payload_link is None \
-            else o.payload_link
+        return Attached(o.payload_mass, np.array(o.payload_com, float),
+                        _flange(self.model) if o.payload_link is None else o.payload_link)
 
     def summary(self) -> str:
         """A few lines: joints, limits, masses, gravity."""

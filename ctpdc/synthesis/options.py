@@ -310,17 +310,20 @@ class DesignOptions:
         "with e0: the certified ellipsoid through e0 stays inside the domain's error box (X_ii <= b_i^2, "
         "DESIGN.md §9), so the region of attraction contains e0"))
     payload_mass: tuple | None = option(None, Maybe(Vector(length=2, nonneg=True, unit="kg", example="[0.0, 3.0]")),
-                                        unit="kg", doc=(
+                                        unit="kg", flag=True, doc=(
         "[lo, hi] mass range of a payload the certificate covers (issue #18; a point mass on payload_link); "
         "None: no payload"))
-    payload_link: str | None = option(None, Maybe(Text(example="'panda_link8'")), doc=(
+    payload_link: str | None = option(None, Maybe(Text(example="'panda_link8'")), flag=True, doc=(
         "URDF link carrying the payload; None: the flange (the last joint's child link)"))
     payload_com: tuple | None = option(None, Maybe(Vector(length=3, unit="m", example="[0.0, 0.0, 0.05]")),
-                                       unit="m", doc="payload centre of mass in the link frame; None: the origin")
+                                       unit="m", flag=True,
+                                       doc="payload centre of mass in the link frame; None: the origin")
     payload_com_box: tuple | None = option(None, Maybe(Vector(length=3, nonneg=True, unit="m",
-                                                              example="[0.02, 0.02, 0.02]")), unit="m", doc=(
+                                                              example="[0.02, 0.02, 0.02]")), unit="m", flag=True,
+                                           doc=(
         "half-widths of the box around payload_com the centre of mass may be anywhere in; None: zero"))
-    inertia_error: float | None = option(None, Maybe(Real(0, 1, strict_hi=True, example="0.2")), unit="1", doc=(
+    inertia_error: float | None = option(None, Maybe(Real(0, 1, strict_hi=True, example="0.2")), unit="1",
+                                         flag=True, doc=(
         "relative error rho of every link's inertial parameters (each link scaled by s in [1 - rho, 1 + rho]); "
         "None: the URDF's values are exact"))
     objective: str = option("feasibility", Choice(OBJECTIVES), flag=True, doc=(
