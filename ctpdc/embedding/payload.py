@@ -11,9 +11,13 @@ M_t = M0 + ΔM, N_t = N0 + ΔN, both linear in the inertial parameters, so ΔM(q
 (From M_t(a_d − ë) + N_t(q, v) = M0(a_d − F ē) + N0(q_d, v_d) and N0(q_d, v_d) − N0(q, v) = N1 e + N2 ė.)
 d depends on the state and the trajectory, not on the closed loop, so it is bounded on the
 domain; G − I is a multiplicative error bounded in a constant weighting W:
-‖W (G(q) − I) W⁻¹‖₂ ≤ δ. With W = M0(q_c)^½ and a payload (ΔM ⪰ 0), W(G − I)W⁻¹ is close to
-the symmetric −(I + Δs)⁻¹Δs, Δs = M0^-½ ΔM M0^-½, whose norm is below 1; the plain 2-norm
-(W = I) of M_t⁻¹ΔM can exceed 1 on light wrists.
+‖W (G(q) − I) W⁻¹‖₂ ≤ δ. At one q, G − I = −M0^-½ (I + Δs)⁻¹Δs M0^½ with Δs = M0^-½ ΔM M0^-½
+(q): with a payload (ΔM ⪰ 0) the weight M0(q)^½ of that same q gives the symmetric
+−(I + Δs)⁻¹Δs, of norm below 1. A constant W multiplies that by up to cond(W M0(q)^-½), which
+grows with the domain: measured on Panda, 0–3 kg at the flange, over a tube around its
+config's sines (e 0.1 rad, ė 0.5 rad/s), δ = 4.2 with W = M0(q_c)^½ (the spectral radius of
+G − I is 0.53 there); the plain 2-norm (W = I) of M_t⁻¹ΔM exceeds 1 as well. :func:`fit_weight`
+finds a constant W that contracts every sampled G − I (δ = 0.91 on that tube).
 
 This module owns the parameter set (:class:`ParameterSet`: :class:`Payload` and the relative
 box on every link; :func:`parameter_set` from the design options), its coordinates θ, the
