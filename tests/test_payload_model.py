@@ -272,7 +272,8 @@ def test_one_simulated_step_follows_the_identity(name, request):
     measured = (edot[1] - edot[0]) / T
     qd, vd, ad = traj.evaluate(0.0)
     ebar = np.concatenate([qd - q0, vd - v0])
-    z = F @ ebar - np.linalg.solve(robot.mass_matrix(q0), robot.nonlinear_effects(qd, vd) - robot.nonlinear_effects(q0, v0))
+    dN = robot.nonlinear_effects(qd, vd) - robot.nonlinear_effects(q0, v0)
+    z = F @ ebar - np.linalg.solve(robot.mass_matrix(q0), dN)
     t = disturbance_terms(robot, ps, q0[None], v0[None], theta[None])
     pred = t.G[0, 0] @ z + t.d(ad[None])[0, 0]
     tol = 2e-3 * max(1.0, np.abs(pred).max())

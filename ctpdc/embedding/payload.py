@@ -67,7 +67,8 @@ from .search import (DEFAULT_ADVERSARIAL_STARTS, DEFAULT_MARGIN, DEFAULT_MARGIN_
                      refine_extremes, sample_extremes, seed_stream)
 
 __all__ = ["Payload", "ParameterSet", "Disturbance", "ParameterModel", "DisturbanceTerms", "DisturbanceFeatures",
-           "parameter_set", "parameter_model", "parameter_vertices", "fit_weight", "point_mass_parameters", "disturbance_terms",
+           "parameter_set", "parameter_model", "parameter_vertices", "fit_weight", "point_mass_parameters",
+           "disturbance_terms",
            "disturbance_bounds", "true_plant", "payload_plant", "THETA_LAYOUT", "VERTEX_CAP"]
 
 #: The layout of a parameter point θ (4 + n,): payload mass [kg], its centre of mass in the link frame [m],
@@ -318,7 +319,8 @@ class ParameterModel:
         return out.reshape(theta.shape[:-1] + (self.k,))
 
     def delta_pi(self, theta) -> np.ndarray:
-        """Δπ at points θ (P, 4 + n) → (P, 10 n): the bodies' parameter errors, flattened as the regressor's columns."""
+        """Δπ at points θ (P, 4 + n) → (P, 10 n): the bodies' parameter errors, flattened as the
+        regressor's columns."""
         ph = self.phi(np.atleast_2d(theta))
         out = (ph[:, :self.n, None] * self.nominal[None]).reshape(len(ph), -1)
         if self.joint >= 0:
@@ -459,7 +461,8 @@ class DisturbanceFeatures:
         for b0 in range(0, len(X), _BLOCK):
             Xb = X[b0:b0 + _BLOCK]
             B = len(Xb)
-            Phi = np.concatenate([np.broadcast_to(phv, (B,) + phv.shape), self.model.phi(self.theta_of(Xb))[:, None]], 1)
+            own = self.model.phi(self.theta_of(Xb))[:, None]
+            Phi = np.concatenate([np.broadcast_to(phv, (B,) + phv.shape), own], 1)
             t = _terms(*_regressor_terms(robot, self.model, np.ascontiguousarray(Xb[:, :n]),
                                          np.ascontiguousarray(Xb[:, n:2 * n])), Phi)
             dmax = np.abs(t.offset + t.gain @ self.a_mid) + np.abs(t.gain) @ self.a_half   # (B, P, n)

@@ -32,7 +32,8 @@ from .drives import DRIVE_OPTIONS, Drives, coulomb_torque, drive_option, resolve
 from .registry import builtin_robots, get_entry
 from .urdf import check_built_model, limits_setting, read_urdf
 
-__all__ = ["Robot", "load_robot", "LoadOptions", "LinkPlacement", "Attached", "UnknownLinkError", "robot_from_options", "rebuild"]
+__all__ = ["Robot", "load_robot", "LoadOptions", "LinkPlacement", "Attached", "UnknownLinkError", "robot_from_options",
+           "rebuild"]
 
 
 def _vec(x, n, what):
