@@ -20,8 +20,9 @@ entries (the numpy work of a cube design of the same size).
 (``ctpdc.design(panda, domain=<tube around configs/panda.toml's trajectory>, law="acceleration",
 rate=1000.0, alpha=3.0, formulation="cube")``, cached by benchmarks/rate_run.py under /tmp):
 per-call step times of the PDC law and of classical CT measured in the same run (interleaved),
-median and 99th percentile, at the node count choose_nodes picks over the design's domain and
-at ``--nodes`` fewer.
+median and 99th percentile, with the controller's node counts by segment size
+(:func:`ctpdc.control.pdc.step_nodes`) and at ``--nodes`` fixed counts, on uniform states of
+the design's tube and on the states of closed-loop runs at 1 kHz (nominal, with noise).
 
     python benchmarks/control.py --rate-design --nodes 2 3
 """
@@ -115,9 +116,30 @@ def sim_speed(robot, ctrl, repeat):
     return best, log
 
 
+def run_states(robot, design, t_final: float, noise: bool):
+    """The states (q, v, q_d, v_d, a_d) the PDC step sees along a closed-loop run at the design's rate:
+    configs/panda.toml's trajectory from its initial state (benchmarks/rate_run.py's run), nominal or
+    with the paper's measurement noise scaled to the arm, one row per control period."""
+    import rate_run
+
+    from ctpdc.scenario import load_scenario
+    from ctpdc.simulation import PaperNoise
+
+    sc = load_scenario("panda")
+    rate = float(design.rate)
+    log = simulate(robot, PDCComputedTorque(robot, design), sc.trajectory, t_final=t_final, dt=1.0 / rate,
+                   control_rate=rate, q0=sc.q0, v0=sc.v0, seed=0,
+                   noise=PaperNoise(start=0.0, scale=rate_run.noise_scale(sc)) if noise else None)
+    rows = slice(0, len(log.t) - 1)
+    return list(zip(log.q_meas[rows], log.v_meas[rows], log.q_d[rows], log.v_d[rows], log.a_d[rows]))
+
+
 def rate_design_steps(count: int = 4000, extra_nodes=()):
     """Median and 99th percentile of the PDC step and classical CT's, interleaved per state, on
-    Panda's 1 kHz acceleration design; prints one line per node count."""
+    Panda's 1 kHz acceleration design; prints one line per state set and node count. State sets:
+    ``tube`` ``count`` uniform random states of the design's domain (errors up to the tube's
+    |e| <= 0.1 rad, |ė| <= 0.5 rad/s: long segments, the most nodes); ``run`` and ``run+noise``
+    the states of a closed-loop run at 1 kHz (:func:`run_states`, ``count`` / 1000 s each)."""
     import sys
     from pathlib import Path
 
@@ -131,27 +153,34 @@ def rate_design_steps(count: int = 4000, extra_nodes=()):
     rng = np.random.default_rng(0)
     q, v, qd, vd = design.domain.sample(count, rng)
     ad = rng.uniform(-1, 1, q.shape)
-    states = list(zip(q, v, qd, vd, ad))
+    sets = {"tube": list(zip(q, v, qd, vd, ad)),
+            "run": run_states(robot, design, count / design.rate, noise=False),
+            "run+noise": run_states(robot, design, count / design.rate, noise=True)}
     print(f"\n== panda, acceleration-law cube design at {design.rate:g} Hz (p = {design.model.p}, domain "
-          f"{'tube' if design.domain.is_tube else 'box'}), {count} states; per call [us]")
+          f"{'tube' if design.domain.is_tube else 'box'}); per call [us]")
     for nodes in (None, *extra_nodes):
         pdc = PDCComputedTorque(robot, design, nodes=nodes)
-        tp, tc = np.empty(count), np.empty(count)
-        clock = time.perf_counter
-        for k, s in enumerate(states * 2):   # the first pass warms up
-            t0 = clock()
-            pdc.torque(*s)
-            t1 = clock()
-            ct.torque(*s)
-            t2 = clock()
-            if k >= count:
-                tp[k - count], tc[k - count] = t1 - t0, t2 - t1
-        tp, tc = 1e6 * tp, 1e6 * tc
-        label = f"{pdc.nodes} nodes" + (" (choose_nodes)" if nodes is None else " (given)")
-        print(f"  {label:22s} PDC median {np.median(tp):6.1f}  p99 {np.percentile(tp, 99):6.1f} | classical CT "
-              f"median {np.median(tc):5.1f}  p99 {np.percentile(tc, 99):5.1f} | median ratio "
-              f"{np.median(tp) / np.median(tc):.2f} (target <= 3), p99 {np.percentile(tp, 99) / 1e3:.3f} ms "
-              f"(target <= 0.3); θ error of the rule {pdc.node_error:.1e} x span")
+        label = ("by segment size " + "/".join(map(str, pdc.step_nodes.counts)) if nodes is None
+                 else f"{pdc.nodes} nodes (given)")
+        print(f"  nodes: {label}; θ error of the domain's count {pdc.node_error:.1e} x span")
+        for name, states in sets.items():
+            count = len(states)
+            tp, tc, used = np.empty(count), np.empty(count), np.empty(count, int)
+            clock = time.perf_counter
+            for k, s in enumerate(states * 2):   # the first pass warms up
+                t0 = clock()
+                pdc.torque(*s)
+                t1 = clock()
+                ct.torque(*s)
+                t2 = clock()
+                if k >= count:
+                    tp[k - count], tc[k - count], used[k - count] = t1 - t0, t2 - t1, pdc.last_nodes
+            tp, tc = 1e6 * tp, 1e6 * tc
+            mix = ", ".join(f"{m}: {np.mean(used == m):.0%}" for m in np.unique(used))
+            print(f"    {name:10s} ({count} states; nodes {mix})\n      PDC median {np.median(tp):6.1f}  p99 "
+                  f"{np.percentile(tp, 99):6.1f} | classical CT median {np.median(tc):5.1f}  p99 "
+                  f"{np.percentile(tc, 99):5.1f} | median ratio {np.median(tp) / np.median(tc):.2f} (target <= 3), "
+                  f"p99 {np.percentile(tp, 99) / 1e3:.3f} ms (target <= 0.3)")
 
 
 def main():

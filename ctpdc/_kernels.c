@@ -8,7 +8,10 @@
  * this module is not built; tests compare both paths. verify uses the same module:
  * theta_box gathers θ and its excursion beyond the box, and positive_definite,
  * schur_definite and spd_solve do its small-matrix tests and solves, where numpy's
- * per-matrix LAPACK calls cost more in overhead than in arithmetic. Arithmetic only:
+ * per-matrix LAPACK calls cost more in overhead than in arithmetic; a controller step uses
+ * unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F) and segment_size
+ * (the size that picks its node count).
+ * Arithmetic only:
  * nothing here calls Python (the loops of Pinocchio calls are ctpdc.dynamics').
  */
 #define PY_SSIZE_T_CLEAN
@@ -241,18 +244,19 @@ done:
     return res;
 }
 
-/* A C-contiguous float64 stack (B, d, d), or NULL with an exception. */
+/* A C-contiguous float64 stack (B, d, d) (or one (d, d) matrix, B = 1), or NULL with an exception. */
 static const double *square_stack(PyObject *obj, Py_buffer *view, Py_ssize_t *B, Py_ssize_t *d, const char *what) {
     if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return NULL;
-    if (view->ndim != 3 || view->shape[1] != view->shape[2] || view->itemsize != (Py_ssize_t)sizeof(double) ||
-        view->format == NULL || strcmp(view->format, "d") != 0) {
-        PyErr_Format(PyExc_ValueError, "_kernels: %s must be a (B, d, d) float64 array", what);
+    const int k = view->ndim == 2; /* a (d, d) matrix: a stack of one */
+    if ((view->ndim != 3 && !k) || view->shape[1 - k] != view->shape[2 - k] ||
+        view->itemsize != (Py_ssize_t)sizeof(double) || view->format == NULL || strcmp(view->format, "d") != 0) {
+        PyErr_Format(PyExc_ValueError, "_kernels: %s must be a (B, d, d) or (d, d) float64 array", what);
         PyBuffer_Release(view);
         return NULL;
     }
-    *B = view->shape[0];
-    *d = view->shape[1];
+    *B = k ? 1 : view->shape[0];
+    *d = view->shape[1 - k];
     return (const double *)view->buf;
 }
 
@@ -395,7 +399,8 @@ static int strided_square(PyObject *obj, Py_buffer *view, Py_ssize_t B, Py_ssize
  * M_i, or with N1, N2 given out_i = M_i^-1 (K_i - [N1_i N2_i]) (verify's loop blocks
  * M^-1 (B F - [N1 N2])), by Cholesky and row-wise substitutions; False where some M_i is not
  * definite (out is then incomplete: use a general solver). M: (B, n, n); K, out: (B, n, c),
- * c = 2n with N1, N2; float64, C order; N1, N2: float64 (B, n, n), any strides. */
+ * c = 2n with N1, N2; float64, C order; N1, N2: float64 (B, n, n), any strides. M may be one
+ * (n, n) matrix for B = 1. */
 static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 3 && nargs != 5) {
         PyErr_SetString(PyExc_TypeError, "spd_solve(M, K, out[, N1, N2])");
@@ -609,6 +614,160 @@ done:
     return res;
 }
 
+/* unit_rows(indptr, indices, data, x, out) -> min over i of min(out[i], 1 - out[i])
+ *
+ * out = R x for R in compressed-row form (R[i, indices[k]] = data[k], k in [indptr[i], indptr[i + 1])),
+ * and how far inside the unit box out lies (> 0 iff every entry is strictly inside (0, 1); NaN if
+ * some entry is NaN; +inf for no rows): a controller step's normalized parameters and domain
+ * coordinates, and whether all are inside.
+ * indptr: (r + 1,) int64, indptr[0] = 0, non-decreasing, indptr[r] = len(indices); indices: int64,
+ * 0 <= indices < len(x); data: float64 like indices; x: (k,) float64; out: writable (r,) float64. */
+static PyObject *unit_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "unit_rows(indptr, indices, data, x, out)");
+        return NULL;
+    }
+    Py_buffer bufs[5];
+    int held = 0;
+    PyObject *res = NULL;
+    for (; held < 5; held++) {
+        if (PyObject_GetBuffer(args[held], &bufs[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                                           (held == 4 ? PyBUF_WRITABLE : 0)) < 0)
+            goto done;
+        const char *f = bufs[held].format;
+        int ok = bufs[held].itemsize == 8 &&
+                 (held < 2 ? f != NULL && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0)
+                           : f != NULL && strcmp(f, "d") == 0);
+        if (!ok) {
+            PyErr_SetString(PyExc_ValueError, "unit_rows: int64 indptr, indices and float64 data, x, out expected");
+            held++;
+            goto done;
+        }
+    }
+    const Py_ssize_t r = bufs[4].len / 8, nnz = bufs[1].len / 8, k = bufs[3].len / 8;
+    const long long *indptr = bufs[0].buf, *indices = bufs[1].buf;
+    if (bufs[0].len != (r + 1) * 8 || bufs[2].len != nnz * 8 || indptr[0] != 0 || indptr[r] != nnz) {
+        PyErr_SetString(PyExc_ValueError, "unit_rows: indptr (r + 1,) from 0 to len(indices), data like indices, out (r,)");
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < r; i++)
+        if (indptr[i + 1] < indptr[i]) {
+            PyErr_SetString(PyExc_ValueError, "unit_rows: indptr must be non-decreasing");
+            goto done;
+        }
+    for (Py_ssize_t j = 0; j < nnz; j++)
+        if (indices[j] < 0 || indices[j] >= k) {
+            PyErr_SetString(PyExc_ValueError, "unit_rows: indices out of range of x");
+            goto done;
+        }
+    const double *data = bufs[2].buf, *x = bufs[3].buf;
+    double *out = bufs[4].buf, low = INFINITY;
+    int nan = 0;
+    for (Py_ssize_t i = 0; i < r; i++) {
+        double s = 0.0;
+        for (long long j = indptr[i]; j < indptr[i + 1]; j++)
+            s += data[j] * x[indices[j]];
+        out[i] = s;
+        nan |= s != s;
+        const double in = s < 1.0 - s ? s : 1.0 - s;
+        low = in < low ? in : low;
+    }
+    res = PyFloat_FromDouble(nan ? NAN : low);
+done:
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
+/* segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| * inv_scale[j]
+ *
+ * X: (2k,) float64 = [x; x_d], inv_scale: (k,) float64 (>= 0): the size of the segment from x to
+ * x_d in the norm a controller step picks its node count by (NaN if some difference is NaN). */
+static PyObject *segment_size(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "segment_size(X, inv_scale)");
+        return NULL;
+    }
+    Py_buffer sb, xb;
+    const double *w = doubles(args[1], &sb, -1, 0, "inv_scale");
+    if (w == NULL)
+        return NULL;
+    const Py_ssize_t k = sb.len / (Py_ssize_t)sizeof(double);
+    const double *x = doubles(args[0], &xb, 2 * k, 0, "X");
+    if (x == NULL) {
+        PyBuffer_Release(&sb);
+        return NULL;
+    }
+    double m = 0.0;
+    int nan = 0;
+    for (Py_ssize_t j = 0; j < k; j++) {
+        const double d = fabs(x[k + j] - x[j]) * w[j];
+        nan |= d != d;
+        m = d > m ? d : m;
+    }
+    PyBuffer_Release(&xb);
+    PyBuffer_Release(&sb);
+    return PyFloat_FromDouble(nan ? NAN : m);
+}
+
+/* affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, the affine gain F(r) applied to e
+ * without forming F, with C_1..C_p given by their nonzeros: C_k[i, j] = val[t] for idx[t] = (k - 1, i, j)
+ * (the controller step's u = F(θ) ē for affine gains, whose C_k have a few nonzeros each).
+ * C0: (n, c) float64; r: (>= p,) (a longer buffer's first p values are read); e: (c,); idx: (nnz, 3)
+ * int64, 0 <= k < len(r), 0 <= i < n, 0 <= j < c;
+ * val: (nnz,) float64; out: writable (n,) float64; C order. */
+static PyObject *affine_apply(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "affine_apply(C0, r, e, idx, val, out)");
+        return NULL;
+    }
+    Py_buffer bufs[6];
+    int held = 0;
+    PyObject *res = NULL;
+    for (; held < 6; held++) {
+        if (PyObject_GetBuffer(args[held], &bufs[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                                           (held == 5 ? PyBUF_WRITABLE : 0)) < 0)
+            goto done;
+        const char *f = bufs[held].format;
+        int ok = bufs[held].itemsize == 8 &&
+                 (held == 3 ? f != NULL && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0)
+                            : f != NULL && strcmp(f, "d") == 0);
+        if (!ok) {
+            PyErr_SetString(PyExc_ValueError, "affine_apply: float64 arrays (idx: int64) expected");
+            held++;
+            goto done;
+        }
+    }
+    const Py_ssize_t p = bufs[1].len / 8, c = bufs[2].len / 8, n = bufs[5].len / 8, nnz = bufs[4].len / 8;
+    if (bufs[0].len != n * c * 8 || bufs[3].len != 3 * nnz * 8) {
+        PyErr_SetString(PyExc_ValueError, "affine_apply: C0 (n, c) for out (n,), e (c,); idx (nnz, 3) for val (nnz,)");
+        goto done;
+    }
+    const long long *idx = bufs[3].buf;
+    for (Py_ssize_t t = 0; t < nnz; t++)
+        if (idx[3 * t] < 0 || idx[3 * t] >= p || idx[3 * t + 1] < 0 || idx[3 * t + 1] >= n || idx[3 * t + 2] < 0 ||
+            idx[3 * t + 2] >= c) {
+            PyErr_SetString(PyExc_ValueError, "affine_apply: idx out of range");
+            goto done;
+        }
+    const double *C0 = bufs[0].buf, *r = bufs[1].buf, *e = bufs[2].buf, *val = bufs[4].buf;
+    double *out = bufs[5].buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double acc = 0.0;
+        for (Py_ssize_t j = 0; j < c; j++)
+            acc += C0[i * c + j] * e[j];
+        out[i] = acc;
+    }
+    for (Py_ssize_t t = 0; t < nnz; t++)
+        out[idx[3 * t + 1]] += val[t] * r[idx[3 * t]] * e[idx[3 * t + 2]];
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
@@ -620,6 +779,12 @@ static PyMethodDef methods[] = {
      "spd_solve(M, K, out[, N1, N2]) -> bool: out = M^-1 K (or M^-1 (K - [N1 N2])) by Cholesky; False if some M_i is not definite"},
     {"schur_definite", (PyCFunction)(void (*)(void))schur_definite, METH_FASTCALL,
      "schur_definite(Jit, E21, E22, V, ok): ok[i] = E22 - V2_i - V2_i^T - F F^T > 0, F = (E21 - V1_i) Jit"},
+    {"unit_rows", (PyCFunction)(void (*)(void))unit_rows, METH_FASTCALL,
+     "unit_rows(indptr, indices, data, x, out) -> min(out, 1 - out): out = R x, R in compressed-row form"},
+    {"affine_apply", (PyCFunction)(void (*)(void))affine_apply, METH_FASTCALL,
+     "affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, C_k by their nonzeros"},
+    {"segment_size", (PyCFunction)(void (*)(void))segment_size, METH_FASTCALL,
+     "segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| inv_scale[j]"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,
      "residual(b, dx, tau_d, tau, dN): ||dN - N1 dq - N2 dv||, dN = tau_d - tau written"},
     {NULL, NULL, 0, NULL}};

@@ -12,14 +12,18 @@ URDF's viscous damping D (∂(D v)/∂v = D). It holds:
 
 - the rules: :func:`gauss_legendre` (nodes and weights on [0, 1]), the adaptive rule's
   node counts (:func:`initial_nodes`, :func:`next_nodes`) and the one chooser of a fixed
-  count for a domain, :func:`choose_nodes` (compares m and 2m nodes on pilot states);
+  count for a domain, :func:`choose_nodes` (compares m and 2m nodes on pilot states), with
+  its controller form :func:`choose_step_nodes` (→ :class:`StepNodes`: the domain's count and
+  fewer nodes for short segments, by the same comparison on pilot segments of a given size,
+  :func:`segment_scale`);
 - :class:`Dynamics`, one per robot object (:func:`dynamics_of`), which owns the Data
   objects and work buffers: the adaptive single-state factorization behind
   :func:`ctpdc.factorize` (:meth:`Dynamics.factorize`), the fixed-rule batch
   (Q, V, Qd, Vd) (B, n) → N1, N2 [, M] (:meth:`Dynamics.factors`, used by verify and
   :func:`choose_nodes`), the raw batches of the bounds search (:meth:`Dynamics.derivatives`,
   :meth:`Dynamics.mass`) and the single-state fixed rule of a controller step
-  (:class:`FixedRule`).
+  (:class:`FixedRule`: its records, or with :mod:`ctpdc._kernels` its weighted sums read in C
+  straight from the Data objects, :meth:`FixedRule.sums`).
 
 How results are read: Pinocchio (through eigenpy) returns numpy arrays that alias the
 Data's own matrices, which do not move between calls. Each Data's dtau_dq, dtau_dv and M
@@ -52,6 +56,7 @@ except ImportError:  # pragma: no cover - built without a C compiler: the numpy 
     _kernels = None
 
 __all__ = ["Dynamics", "Factorization", "Factors", "FixedRule", "NodeChoice", "choose_nodes", "dynamics_of", "pilot_states",
+           "StepNodes", "choose_step_nodes", "segment_scale", "STEP_COUNTS", "STEP_MARGIN",
            "gauss_legendre", "initial_nodes", "next_nodes", "DEFAULT_TOL", "MAX_NODES", "NODE_TOL",
            "NODE_LADDER"]
 
@@ -480,6 +485,7 @@ class FixedRule:
     records into ``out`` with one ``bytes.join``: 2m blocks of n² float64, ∂N/∂q at nodes
     0…m−1 then ∂N/∂v at nodes 0…m−1, each in Pinocchio's storage order (transposed when
     :attr:`transposed`); the caller applies the weights :attr:`w` (no damping).
+    :meth:`sums` makes the same calls and writes the weighted sums (vec N1, vec N2) instead.
     Raises RuntimeError at construction if Pinocchio's buffers are not viewable.
     """
 
@@ -497,17 +503,39 @@ class FixedRule:
             raise RuntimeError("Pinocchio's derivative buffers are not contiguous")
         self.transposed = slots[0].transposed
         self._views = [sl.dq for sl in slots] + [sl.dv for sl in slots]
+        self._pairs = [v for sl in slots for v in (sl.dq, sl.dv)]   # node by node: rule_sums' order
         self._jobs = [(sl.data, self._QV[k, 0], self._QV[k, 1]) for k, sl in enumerate(slots)]
+        self._W = self.w[None, :].copy()
+        self._W2 = np.kron(np.eye(2), self._W)                      # (2, 2m): the numpy path's sums
+        self._nn = n * n
         self.size = 2 * m * n * n  # float64 values written by run
 
-    def run(self, X4: np.ndarray, out) -> None:
-        """Records of the m nodes on the segment X4 (2, 2n) into ``out`` (a writable byte
-        memoryview of :attr:`size` float64); :attr:`delta` holds x_d − x afterwards."""
+    def _calls(self, X4: np.ndarray) -> None:
         np.dot(self._S, X4, out=self._QVflat)
         model, rnea_d, zero = self._model, pin.computeRNEADerivatives, self._zero
         for data, qk, vk in self._jobs:
             rnea_d(model, data, qk, vk, zero)
+
+    def run(self, X4: np.ndarray, out) -> None:
+        """Records of the m nodes on the segment X4 (2, 2n) into ``out`` (a writable byte
+        memoryview of :attr:`size` float64); :attr:`delta` holds x_d − x afterwards."""
+        self._calls(X4)
         out[:] = b"".join(self._views)
+
+    def sums(self, X4: np.ndarray, out: np.ndarray) -> None:
+        """The rule's sums (vec N1, vec N2) without damping, each in Pinocchio's storage order
+        (transposed when :attr:`transposed`), on the segment X4 (2, 2n) into ``out`` (2n²,)
+        (C-contiguous float64); :attr:`delta` holds x_d − x afterwards. With :mod:`ctpdc._kernels`
+        the weights are applied in C straight from the Data's memory (no gathered records)."""
+        np.dot(self._S, X4, out=self._QVflat)   # _calls, inlined: this is a controller step's hot path
+        model, rnea_d, zero = self._model, pin.computeRNEADerivatives, self._zero
+        for data, qk, vk in self._jobs:
+            rnea_d(model, data, qk, vk, zero)
+        if _kernels is not None:
+            _kernels.rule_sums(self._pairs, self._W, out, self._nn)
+        else:
+            rec = np.frombuffer(b"".join(self._views)).reshape(len(self._views), self._nn)
+            np.dot(self._W2, rec, out=out.reshape(2, self._nn))
 
 
 _CACHE: dict = {}
@@ -765,6 +793,18 @@ def pilot_states(domain, count: int, rng: np.random.Generator, extremes: bool = 
     return tuple(np.ascontiguousarray(np.vstack(p)) for p in ((q, q2), (v, v2), (qd, qd2), (vd, vd2)))
 
 
+def _pilot_error(a: np.ndarray, b: np.ndarray, T: np.ndarray | None) -> float:
+    """The error of rule rows ``a`` against the finer rule's ``b`` (B, 2n²) as :func:`choose_nodes`
+    measures it: relative to max |entry| + 1 per state (``T`` None) or max |T (a − b)|."""
+    if T is None:
+        return float((np.abs(a - b).max(axis=1) / (np.abs(b).max(axis=1) + 1.0)).max(initial=0.0))
+    return float(np.abs((a - b) @ T.T).max(initial=0.0))
+
+
+def _measure_rows(dyn: Dynamics, measure) -> np.ndarray | None:
+    return None if measure is None else np.asarray(measure, float).reshape(-1, dyn.nn2)
+
+
 def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed: int = 0,
                  measure: np.ndarray | None = None, extremes: bool = True, what: str = "verify") -> NodeChoice:
     """The smallest node count m of :data:`NODE_LADDER` whose rule agrees with the 2m-node rule
@@ -781,7 +821,7 @@ def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed:
     Q, V, Qd, Vd = pilot_states(domain, pilot, rng, extremes)
     dyn = dynamics_of(robot)
     B = len(Q)
-    T = None if measure is None else np.asarray(measure, float).reshape(-1, dyn.nn2)
+    T = _measure_rows(dyn, measure)
 
     def rule(m):
         out = np.empty((B, dyn.nn2))
@@ -792,13 +832,110 @@ def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed:
     for m in NODE_LADDER:
         a = prev if prev_m == m else rule(m)
         b = rule(2 * m)
-        if T is None:
-            est = float((np.abs(a - b).max(axis=1) / (np.abs(b).max(axis=1) + 1.0)).max())
-        else:
-            est = float(np.abs((a - b) @ T.T).max(initial=0.0))
+        est = _pilot_error(a, b, T)
         if est <= tol:
             return NodeChoice(m, est)
         prev_m, prev = 2 * m, b
     raise InputError(f"{what}: no Gauss–Legendre rule up to {2 * NODE_LADDER[-1]} nodes reaches {tol:g} "
                      f"over the domain (error {est:.2e}); shrink the domain (its segments are too long)"
                      + (" or loosen the tolerance" if measure is not None else ""))
+
+
+# ---------------------------------------------------------------- node counts by segment size
+#: Counts below the domain's that a controller step may use on short segments (:func:`choose_step_nodes`).
+STEP_COUNTS = (1, 2, 3, 4, 6, 8)
+#: A count's size limit is where the pilot states meet this fraction of the tolerance (the margin
+#: for states the pilots miss; the m-node error grows as size^(2m), so it costs 2^(-1/2m) in size).
+STEP_MARGIN = 0.5
+
+
+def segment_scale(domain) -> np.ndarray:
+    """(2n,) the extent of x_d − x in Ω per coordinate [rad|m, rad/s|m/s]: a tube's (e_max, ė_max),
+    a box's ranges (q_upper − q_lower, v_upper − v_lower). The size of a segment x → x_d is
+    max_j |x_d − x|_j / scale_j (≤ 1 inside Ω)."""
+    if domain.is_tube:
+        scale = np.concatenate([domain.e_max, domain.edot_max])
+    else:
+        scale = np.concatenate([domain.q_upper - domain.q_lower, domain.v_upper - domain.v_lower])
+    return np.asarray(scale, float)
+
+
+class StepNodes(NamedTuple):
+    """A controller step's node count by the size h of its segment (:func:`choose_step_nodes`).
+
+    counts : (m_1 < … < m_D)     the counts; m_D the domain's (:func:`choose_nodes`)
+    sizes : (h_1, …, h_{D−1}, ∞) m_i serves the segments with h ≤ h_i (the first i that does)
+    scale : (2n,)                h = max_j |x_d − x|_j / scale_j (:func:`segment_scale`)
+    error : float                the pilot error of m_D (:class:`NodeChoice`)
+    """
+
+    counts: tuple
+    sizes: tuple
+    scale: np.ndarray
+    error: float
+
+    def count(self, size: float) -> int:
+        """The node count for a segment of size ``size`` (NaN: the domain's)."""
+        for h, m in zip(self.sizes, self.counts):
+            if size <= h:
+                return m
+        return self.counts[-1]
+
+
+def choose_step_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed: int = 0,
+                      measure: np.ndarray | None = None, counts=STEP_COUNTS,
+                      what: str = "controller") -> StepNodes:
+    """The node counts of a controller step: the domain's count m_D (:func:`choose_nodes` without
+    the extreme segments) and, for each m of ``counts`` below it, the largest segment size h_m
+    at which the m-node rule still meets ``tol`` in the same error measure (m against 2m nodes).
+
+    The m-node Gauss rule's error on a segment of size h is O(h^(2m)) (its integrand is smooth in
+    s), so short segments — small tracking errors — need few nodes. h_m is found on ``pilot``
+    random states of ``domain`` (``default_rng([seed, 7919, 1])``) whose segments x → x_d are
+    rescaled, keeping x_d and the direction, to size h: the largest h on a geometric grid (ratio
+    2^(1/4), from the O(h^(2m)) estimate down) where their error is ≤ :data:`STEP_MARGIN` · ``tol``.
+    A count whose h_m is no larger than the previous count's is dropped. ``tol``, ``measure``,
+    ``what`` as in :func:`choose_nodes`."""
+    full = choose_nodes(robot, domain, tol=tol, pilot=pilot, seed=seed, measure=measure, extremes=False, what=what)
+    scale = segment_scale(domain)
+    rng = np.random.default_rng([int(seed), 7919, 1])
+    Q, V, Qd, Vd = pilot_states(domain, pilot, rng, extremes=False)
+    n = Q.shape[1]
+    X, Xd = np.hstack([Q, V]), np.hstack([Qd, Vd])
+    size = (np.abs(Xd - X) / scale).max(axis=1)
+    keep = size > 0
+    U = (Xd - X)[keep] / size[keep, None]           # unit-size directions
+    Xd = np.ascontiguousarray(Xd[keep])
+    dyn = dynamics_of(robot)
+    T = _measure_rows(dyn, measure)
+    goal = STEP_MARGIN * tol
+
+    def error(m: int, h: float) -> float:
+        Xh = Xd - h * U
+        a, b = (np.empty((len(Xd), dyn.nn2)) for _ in range(2))
+        args = (np.ascontiguousarray(Xh[:, :n]), np.ascontiguousarray(Xh[:, n:]),
+                np.ascontiguousarray(Xd[:, :n]), np.ascontiguousarray(Xd[:, n:]))
+        dyn._sums(*args, m, a)
+        dyn._sums(*args, 2 * m, b)
+        return _pilot_error(a, b, T)
+
+    out_m, out_h = [], []
+    step = 2.0 ** -0.25
+    for m in sorted(set(int(c) for c in counts)):
+        if not 1 <= m < full.nodes:
+            continue
+        e1 = error(m, 1.0)
+        if e1 <= goal:
+            h = 1.0
+        else:  # from the O(h^(2m)) estimate, down the grid until the pilots meet the goal
+            h = 2.0 ** (math.floor(4 * math.log2((goal / e1) ** (1.0 / (2 * m)))) / 4)
+            while h > 1e-9 and error(m, h) > goal:
+                h *= step
+            if h <= 1e-9:
+                continue
+        if out_h and h <= out_h[-1]:
+            continue
+        out_m.append(m)
+        out_h.append(h)
+    scale.setflags(write=False)
+    return StepNodes(tuple(out_m) + (full.nodes,), tuple(out_h) + (math.inf,), scale, full.error)

@@ -25,7 +25,8 @@ This module owns:
   exp(B_log · log[r; 1 − r])), cheap enough for a 1 kHz controller step; with
   :class:`StepInputs` it reads a caller's work vector directly (quadrature weights, storage
   order and constants folded into its matrix, the caller's own rows appended), so a
-  controller step's whole θ / box / domain test is one matrix product.
+  controller step's whole θ / box / domain test is one matrix product
+  (:meth:`StepSchedule.locate`: in C on its nonzeros, with :mod:`ctpdc._kernels`).
 
 The box arithmetic (memberships, weights, vertices) is :class:`~ctpdc.embedding.family.AffineFamily`'s;
 the θ-map is the model's. A new uncertainty model changes those, not this module.
@@ -54,6 +55,12 @@ __all__ = ["GAIN_KINDS", "gain_count", "GainSchedule", "Scheduler", "StepSchedul
 
 #: The gain laws F(θ) a design may carry.
 GAIN_KINDS = ("vertex", "affine")
+#: Largest fraction of nonzero entries in an affine gain's F_1..F_p for which :meth:`StepSchedule.apply`
+#: works on their nonzeros (in C) rather than forming F(θ).
+SPARSE_GAIN = 0.25
+#: The relative size of the entries of an affine gain's F_1..F_p that :meth:`StepSchedule.apply` drops
+#: (:func:`_gain_support`): far below an LMI solver's accuracy and the controller's θ tolerance.
+GAIN_DROP = 1e-12
 #: Vertex weights held at once by :meth:`GainSchedule.gains` (memory bound, ~32 MB).
 _WEIGHTS_AT_ONCE = 1 << 22
 
@@ -231,6 +238,24 @@ class Scheduler:
         return StepSchedule(self, damping, inputs)
 
 
+def _gain_support(Ck: np.ndarray) -> np.ndarray:
+    """The entries of an affine gain's F_1..F_p (p, n, c) that :meth:`StepSchedule.apply` keeps: in
+    each row i, all but the smallest whose |·| sum to at most :data:`GAIN_DROP` · max |F_k|, so that
+    |Δu_i| ≤ GAIN_DROP · max |F_k| · max |e| for memberships in [0, 1] (an LMI solver's gains carry
+    entries of 1e-20…1e-12 where the design has none). Boolean (p, n, c)."""
+    A = np.abs(Ck)
+    keep = A > 0
+    budget = GAIN_DROP * (float(A.max()) if A.size else 0.0)
+    for i in range(A.shape[1]):
+        row = A[:, i, :].ravel()
+        order = np.argsort(row, kind="stable")
+        small = order[np.cumsum(row[order]) <= budget]
+        kept = keep[:, i, :].reshape(-1)
+        kept[small] = False
+        keep[:, i, :] = kept.reshape(A.shape[0], A.shape[2])
+    return keep
+
+
 @dataclass(frozen=True, eq=False)
 class StepInputs:
     """How a caller's work vector x (k,) holds what :class:`StepSchedule` reads, so that a step
@@ -240,7 +265,8 @@ class StepInputs:
                         node records in Pinocchio's storage order: x holds the records)
     one : int           an index with x[one] == 1.0 always: the constants ride on that column
     extra : (k_e, k)    further affine rows of x wanted from the same product (the caller's, e.g.
-                        its domain's normalized coordinates; constants in column ``one``), or None
+                        its domain's normalized coordinates; constants in column ``one``), or None;
+                        :meth:`StepSchedule.locate` tells whether they are all inside (0, 1)
     """
 
     W: np.ndarray
@@ -251,18 +277,20 @@ class StepInputs:
 class StepSchedule:
     """One state at a time, in precomputed linear form (no allocation per call):
 
-    - normalized parameters and their complements, [r; 1 − r] = R · NN + r0 (2p,), with
-      r = (θ − lower)/span and NN = (vec N1, vec N2) (2n²,) — damping folded in when the
-      rows exclude it (:meth:`Scheduler.step`); with :class:`StepInputs`, R acts on the
-      caller's x instead (R ← R · W, r0 in column ``one``, r0 = 0) and the ``extra`` rows follow:
-      :meth:`memberships` gives [r; 1 − r; extra] (2p + k_e,) from one product;
-    - F(θ) from the clipped memberships m = [r; 1 − r] (each in [0, 1]):
+    - normalized parameters r = R · NN + r0 (p,), r = (θ − lower)/span and NN = (vec N1, vec N2)
+      (2n²,) — damping folded in when the rows exclude it (:meth:`Scheduler.step`); with
+      :class:`StepInputs`, R acts on the caller's x instead (R ← R · W, r0 in column ``one``,
+      r0 = 0) and the ``extra`` rows follow: :meth:`locate` gives [r; extra] (p + k_e,) from one
+      product (in C on R's nonzeros, with :mod:`ctpdc._kernels`) and whether all lie strictly
+      inside (0, 1); :meth:`memberships` the memberships [r; 1 − r; extra];
+    - F(θ) from r clipped into [0, 1] (:meth:`clip`), memberships m = [r; 1 − r]:
       vertex: w = exp(B_log · log m) (2^p,), B_log = [bits, 1 − bits], F = w · F_flat;
-      affine: F = [1, r] · F_r with F_r = [F0 + Σ lower_k F_k; span_k F_k].
+      affine: F = [1, r] · F_r with F_r = [F0 + Σ lower_k F_k; span_k F_k]; u = F(θ) e by
+      :meth:`apply` (affine gains whose F_k are mostly zero: on their nonzeros, in C).
       Both laws clip θ into the box (θ outside it has no certificate either way; the gain stays
       bounded), unlike :meth:`GainSchedule.gains` whose affine F(θ) extrapolates.
 
-    Attributes: R (2p + k_e, 2n² | k), r0 (2p + k_e,), kind, B_log (2^p, 2p) or None,
+    Attributes: R (p + k_e, 2n² | k), r0 (p + k_e,), kind, B_log (2^p, 2p) or None,
     coefficients (2^p | p+1, n·2n), lower, span (p,), last_weights (2^p,) (vertex) or None.
     """
 
@@ -273,8 +301,7 @@ class StepSchedule:
         lo = np.array(model.lower, dtype=float)
         span = np.array(model.upper, dtype=float) - lo
         Tr = np.concatenate([T, (c - lo)[:, None]], axis=1) / span[:, None]   # r = Tr · [NN; 1]
-        R = np.concatenate([Tr[:, :-1], -Tr[:, :-1]], axis=0)
-        r0 = np.concatenate([Tr[:, -1], 1.0 - Tr[:, -1]])
+        R, r0 = Tr[:, :-1].copy(), Tr[:, -1].copy()
         if inputs is not None:  # act on the caller's x: R · W, the constants on column ``one``
             W = np.asarray(inputs.W, float)
             if W.ndim != 2 or W.shape[0] != R.shape[1] or not 0 <= inputs.one < W.shape[1]:
@@ -289,6 +316,14 @@ class StepSchedule:
                     raise InputError(f"StepInputs: extra must be (k_e, {W.shape[1]}), got {E.shape}")
                 R, r0 = np.concatenate([R, E]), np.concatenate([r0, np.zeros(len(E))])
         self.R, self.r0, self._add = R, r0, inputs is None
+        # the product in compressed-row form, in C: R is mostly gathers (θ of one entry each, the
+        # domain's coordinates of one or two state entries), so its few nonzeros are all the work
+        self._csr = None
+        self._unit = _kernels.unit_rows if _kernels is not None else None
+        if _kernels is not None and not self._add:
+            rows, cols = np.nonzero(R)
+            self._csr = (np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(R)))]).astype(np.int64),
+                         cols.astype(np.int64), np.ascontiguousarray(R[rows, cols]))
         self.kind, self.p, self.n = law.kind, p, n
         self._vertex = law.kind == "vertex"
         self.lower, self.span = lo, span
@@ -307,34 +342,68 @@ class StepSchedule:
             self.B_log, self.coefficients, self.last_weights = None, Fr, None
             self._coef = np.ones(p + 1)
             self._coef_r = self._coef[1:]
+        self._F = np.empty((n, 2 * n))
+        self._apply = None
+        if _kernels is not None and not self._vertex:
+            # u = F(θ) ē from the nonzeros of F_r[1:] where they are few (a cube design's F_k mostly
+            # cancel one θ_k each: ~4 % nonzero on Panda's), else F by one product then F ē
+            C = self.coefficients.reshape(p + 1, n, 2 * n)
+            keep = _gain_support(C[1:])
+            if keep.sum() <= SPARSE_GAIN * keep.size:
+                nz = np.nonzero(keep)
+                self._apply = _kernels.affine_apply
+                self._sparse = (np.ascontiguousarray(C[0]), np.ascontiguousarray(np.stack(nz, 1), dtype=np.int64),
+                                np.ascontiguousarray(C[1:][nz]))
 
     def memberships(self, x, out: np.ndarray | None = None) -> np.ndarray:
         """[r; 1 − r] (2p,) at the rows NN (2n²,), unclipped (R · NN + r0); with
         :class:`StepInputs`, [r; 1 − r; extra] (2p + k_e,) at the caller's x (k,) (R · x)."""
-        m = np.dot(self.R, x, out=out)
+        y = np.empty(len(self.R))
+        self.locate(x, y)
+        p = self.p
+        out = np.empty(p + len(y)) if out is None else out
+        out[:p], out[2 * p:] = y[:p], y[p:]
+        np.subtract(1.0, y[:p], out=out[p:2 * p])
+        return out
+
+    def locate(self, x, out: np.ndarray) -> float:
+        """[r; extra] (p + k_e,) = R · x (+ r0) into ``out`` (C-contiguous float64), unclipped, and how
+        far inside the unit box they lie, min_i min(out_i, 1 − out_i): > 0 iff θ is strictly
+        inside the box and every ``extra`` row strictly inside (0, 1) (for the domain's unit
+        coordinates: the state inside the domain); NaN if some entry is NaN."""
+        if self._csr is not None:
+            return self._unit(*self._csr, x, out)
+        np.dot(self.R, x, out=out)
         if self._add:
-            m += self.r0
-        return m
+            out += self.r0
+        return min(float(out.min()), 1.0 - float(out.max()))
 
     def clip(self, m: np.ndarray) -> np.ndarray:
-        """Clip [r; 1 − r] = m[:2p] in place to memberships in [0, 1] (r clipped, 1 − r
-        recomputed); vertex: floored at 1e-300 (the log of a zero membership). Nothing is
-        done when every entry of m (extra rows included) is > 0, the usual case. Returns m."""
-        if min(m.tolist()) > 0.0:  # strictly inside: nothing to clip (the usual case)
-            return m
-        p = self.p
-        np.clip(m[:p], 0.0, 1.0, out=m[:p])
-        np.subtract(1.0, m[:p], out=m[p:2 * p])
-        if self.kind == "vertex":
-            np.maximum(m[:2 * p], 1e-300, out=m[:2 * p])
+        """Clip r = m[:p] in place into [0, 1] (m: :meth:`locate`'s or :meth:`memberships`'
+        output; the rest is left alone: :meth:`gain` and :meth:`apply` read r only). Returns m."""
+        np.clip(m[:self.p], 0.0, 1.0, out=m[:self.p])
         return m
 
+    def apply(self, m: np.ndarray, e: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """u = F(θ) e (n,) into ``out`` from memberships m as for :meth:`gain` (a longer
+        :meth:`memberships` may be passed whole) and e (2n,); affine gains with
+        :mod:`ctpdc._kernels` without forming F (in C), else F by :meth:`gain` then F e."""
+        if self._apply is not None:
+            C0, idx, val = self._sparse
+            self._apply(C0, m, e, idx, val, out)   # reads m[:p] only (idx's k < p)
+            return out
+        return np.dot(self.gain(m, out=self._F), e, out=out)
+
     def gain(self, m: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """F(θ) (n, 2n) from memberships m = [r; 1 − r] (2p,) in (0, 1] (:meth:`clip`; exactly
-        2p values: pass ``m[:2 * p]`` of a longer :meth:`memberships`); ``out``: an (n, 2n) buffer."""
+        """F(θ) (n, 2n) from r = m[:p] in [0, 1] (:meth:`clip`; m: :meth:`locate`'s or
+        :meth:`memberships`' output, read up to p); ``out``: an (n, 2n) buffer."""
         out = np.empty((self.n, 2 * self.n)) if out is None else out
         if self._vertex:
-            w = np.dot(self.B_log, np.log(m, out=self._logm), out=self.last_weights)
+            p, logm = self.p, self._logm
+            np.copyto(logm[:p], m[:p])
+            np.subtract(1.0, m[:p], out=logm[p:])
+            np.maximum(logm, 1e-300, out=logm)         # the log of a zero membership
+            w = np.dot(self.B_log, np.log(logm, out=logm), out=self.last_weights)
             np.exp(w, out=w)
             np.dot(w, self.coefficients, out=out.reshape(-1))
         else:

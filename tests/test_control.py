@@ -401,23 +401,43 @@ def test_out_of_domain_is_the_domains_membership(robots, standins, name):
         assert seen == {True, False}
 
 
-def test_fused_and_unfused_layouts_agree(robots, standins, monkeypatch):
-    """Small robots fold the quadrature weights into the schedule's product, large ones sum NN
-    first: the same torques either way (to rounding)."""
+@pytest.mark.parametrize("name", ["rr-vertex", "panda", "rr-accel"])
+def test_kernels_and_numpy_step_agree(robots, standins, rr_accel_design, monkeypatch, name):
+    """The step with ctpdc._kernels (rule sums, M⁻¹[N1 N2], the schedule's product and the
+    segment size in C) equals the numpy path: the same node counts, torques and θ to rounding,
+    inside and outside the domain."""
+    pytest.importorskip("ctpdc._kernels")
     import ctpdc.control.pdc as pdc_mod
+    import ctpdc.dynamics as dyn_mod
+    import ctpdc.scheduling as sched_mod
 
-    for name in ("rr-vertex", "panda"):
-        robot = robots[name.split("-")[0]]
-        fused = PDCComputedTorque(robot, standins[name])
-        monkeypatch.setattr(pdc_mod, "_FUSED_SIZE", 0 if fused._fused else 10 ** 12)
-        other = PDCComputedTorque(robot, standins[name], nodes=fused.nodes)
-        monkeypatch.undo()
-        assert fused._fused != other._fused
-        rng = np.random.default_rng(2)
-        for s in zip(*_states(robot, rng, 5, scale=0.4)):
-            a, b = fused.torque(*s).copy(), other.torque(*s).copy()
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * (1 + np.abs(a).max()))
-            np.testing.assert_allclose(fused.last_schedule, other.last_schedule, rtol=0, atol=1e-12)
+    robot = robots[name.split("-")[0]]
+    design = rr_accel_design if name == "rr-accel" else standins[name]
+    rng = np.random.default_rng(2)
+    q, v, qd, vd = design.domain.sample(12, rng)
+    shrink = np.geomspace(1.0, 1e-4, 12)[:, None]    # long and short segments: several node counts
+    q, v = qd - shrink * (qd - q), vd - shrink * (vd - v)
+    v[:3] *= 3.0                                      # and some states outside the domain
+    states = list(zip(q, v, qd, vd, rng.uniform(-1, 1, q.shape)))
+
+    def run(ctrl):
+        out = []
+        for s in states:
+            tau = ctrl.torque(*s).copy()
+            out.append((tau, ctrl.last_schedule.copy(), ctrl.last_nodes, ctrl.out_of_domain))
+        return out
+
+    fast = run(PDCComputedTorque(robot, design))
+    for mod in (pdc_mod, dyn_mod, sched_mod):
+        monkeypatch.setattr(mod, "_kernels", None)
+    slow = run(PDCComputedTorque(robot, design))
+    counts = set()
+    for (a, ra, ma, oa), (b, rb, mb, ob) in zip(fast, slow):
+        assert (ma, oa) == (mb, ob)
+        counts.add(ma)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * (1 + np.abs(a).max()))
+        np.testing.assert_allclose(ra, rb, rtol=0, atol=1e-12)
+    assert len(counts) > 1
 
 
 def test_step_inputs_read_the_rows_through_a_layout(standins):

@@ -15,12 +15,17 @@ This module owns the controller's step: which pieces it calls and the layout of 
 vector. The pieces are the cores':
 
 - the design is validated once by :func:`ctpdc.scheduling.controller_spec`;
-- N1, N2 at a fixed Gauss–Legendre node count, by the dynamics core's
-  :class:`~ctpdc.dynamics.FixedRule`; the count is chosen once at construction by
-  :func:`ctpdc.dynamics.choose_nodes` (m against 2m nodes on random states of the domain)
-  so that θ is accurate to ``node_tol`` relative to each parameter's span (:func:`choose_nodes`);
-- for feeds 'MinvN', M(q)⁻¹[N1 N2] by one Cholesky solve (LAPACK dposv) of the n×n mass
-  matrix with 2n right-hand sides, in place in the work vector; the same M(q) then serves the law;
+- N1, N2 by a Gauss–Legendre rule of the dynamics core (:meth:`ctpdc.dynamics.FixedRule.sums`)
+  whose node count depends on the segment's size h = max_j |x_d − x|_j / scale_j: the counts
+  and their size limits are chosen once at construction by :func:`ctpdc.dynamics.choose_step_nodes`
+  (:func:`step_nodes`: m against 2m nodes on random states of the domain and on shorter
+  segments) so that θ is accurate to ``node_tol`` relative to each parameter's span, the
+  domain's count (:func:`choose_nodes`) on long segments and fewer on short ones (small
+  tracking errors: the m-node error is O(h^(2m)); tests/test_step.py checks the claim against
+  a 96-node reference on Panda, UR5 and RR);
+- for feeds 'MinvN', −M(q)⁻¹[N1, N2 + D] by one Cholesky solve of the n×n mass matrix with 2n
+  right-hand sides (:func:`ctpdc._kernels.spd_solve`, into the work vector); the same M(q) then
+  serves the law;
 - θ, the memberships, their clipping and F(θ), by the scheduling core's
   :class:`~ctpdc.scheduling.StepSchedule`, laid out on the controller's work vector
   (:class:`~ctpdc.scheduling.StepInputs`) so that one matrix product gives the normalized
@@ -41,7 +46,6 @@ import math
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import lapack
 
 from .. import dynamics
 from ..errors import InputError
@@ -50,15 +54,40 @@ from .computed_torque import Controller
 from .law import inner_law
 from .standin import StandInDesign, cancelling_design  # noqa: F401  (their home before; still importable here)
 
-__all__ = ["PDCComputedTorque", "design_law", "choose_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
+try:  # the step's Cholesky solve and segment size in C (arithmetic only)
+    from .. import _kernels
+except ImportError:  # pragma: no cover - built without a C compiler: numpy
+    _kernels = None
+
+
+def _segment_size(X: np.ndarray, inv_scale: np.ndarray) -> float:
+    """max_j |X[k + j] − X[j]| · inv_scale[j] for X = [x; x_d] (2k,): the size by which a step picks
+    its nodes (ctpdc._kernels.segment_size's numpy twin)."""
+    k = len(inv_scale)
+    return float((np.abs(X[k:] - X[:k]) * inv_scale).max())
+
+
+__all__ = ["PDCComputedTorque", "design_law", "choose_nodes", "step_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
 
 #: What θ is computed from here: N1, N2 (torque law) or M(q)⁻¹N1, M(q)⁻¹N2 (acceleration law).
 FEEDS = ("N", "MinvN")
 #: Node counts tried by :func:`choose_nodes`, in order (the core's ladder).
 NODE_CANDIDATES = dynamics.NODE_LADDER
-#: Largest fused matrix (rows × work-vector length) for which the quadrature weights are folded
-#: into the schedule's product; above it the rows NN are summed first (fewer flops).
-_FUSED_SIZE = 40000
+
+
+def _theta_measure(robot, model, domain) -> np.ndarray:
+    """θ's map over each parameter's span, acting on the rows (vec N1, vec N2): (p, 2n²); for
+    feeds 'MinvN' through M⁻¹ at the domain's centre (θ reads M(q)⁻¹[N1 N2])."""
+    T, _ = model.theta_map.dense()
+    span = np.asarray(model.upper, float) - np.asarray(model.lower, float)
+    measure = T / span[:, None]
+    if model.feeds == "MinvN":  # θ reads M(q)⁻¹[N1 N2]: the rows' errors through M⁻¹ at the domain's centre
+        ql, qh, _, _ = domain.state_box()
+        Minv = np.linalg.inv(robot.mass_matrix(0.5 * (ql + qh)))
+        n = robot.n
+        per = np.kron(np.eye(2), np.kron(Minv, np.eye(n)))  # vec(M⁻¹ N) = (M⁻¹ ⊗ I) vec N, row-major, per matrix
+        measure = measure @ per
+    return measure
 
 
 def choose_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
@@ -69,17 +98,18 @@ def choose_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
     segments verify adds for its certificate, so a controller keeps the count it had).
     Returns ``(nodes, worst_error)``; raises InputError if even the largest candidate misses ``tol``.
     """
-    T, _ = model.theta_map.dense()
-    span = np.asarray(model.upper, float) - np.asarray(model.lower, float)
-    measure = T / span[:, None]
-    if model.feeds == "MinvN":  # θ reads M(q)⁻¹[N1 N2]: the rows' errors through M⁻¹ at the domain's centre
-        ql, qh, _, _ = domain.state_box()
-        Minv = np.linalg.inv(robot.mass_matrix(0.5 * (ql + qh)))
-        n = robot.n
-        per = np.kron(np.eye(2), np.kron(Minv, np.eye(n)))  # vec(M⁻¹ N) = (M⁻¹ ⊗ I) vec N, row-major, per matrix
-        measure = measure @ per
     return dynamics.choose_nodes(robot, domain, tol=tol, pilot=samples, seed=seed,
-                                 measure=measure, extremes=False, what="PDCComputedTorque")
+                                 measure=_theta_measure(robot, model, domain), extremes=False,
+                                 what="PDCComputedTorque")
+
+
+def step_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
+               seed: int = 0) -> dynamics.StepNodes:
+    """The node counts of a step by its segment's size (:func:`ctpdc.dynamics.choose_step_nodes`)
+    in the θ measure of :func:`choose_nodes`: the domain's count (that of :func:`choose_nodes`)
+    and fewer nodes for short segments, each where it keeps θ within ``tol`` × span."""
+    return dynamics.choose_step_nodes(robot, domain, tol=tol, pilot=samples, seed=seed,
+                                      measure=_theta_measure(robot, model, domain), what="PDCComputedTorque")
 
 
 def design_law(design) -> str:
@@ -102,17 +132,20 @@ class PDCComputedTorque(Controller):
     design : a ctpdc Design or an object with ``gain_kind`` ("vertex"|"affine"), ``F``
         (2^p | p+1, n, 2n), ``model`` (ConvexModel), ``P`` (2n, 2n) and ``domain`` (Domain);
         validated by :func:`ctpdc.scheduling.controller_spec`
-    nodes : fixed quadrature node count; None chooses it with :func:`choose_nodes`
-    node_tol, node_samples, seed : options of :func:`choose_nodes`
+    nodes : fixed quadrature node count; None chooses the counts by segment size with
+        :func:`step_nodes`
+    node_tol, node_samples, seed : options of :func:`step_nodes` (and :func:`choose_nodes`)
     law : None (the design's law, :func:`design_law`), or "torque" / "acceleration", which must
         be the design's: an InputError otherwise. A certificate holds only for its law, and the
         gains' units are the law's (N·m per rad for the torque law, 1/s² for the acceleration
         law: M(q) between them, a factor up to 10³ on a light wrist), so running a design under
         the other law is not a weaker guarantee but a wrong controller; it is refused, not warned.
 
-    Attributes after construction: ``nodes``, ``node_error`` (worst relative θ error
-    measured, NaN if ``nodes`` was given), ``law``, ``spec`` (the ControllerSpec), ``rate``
-    (the design's control rate [Hz] or None). After each :meth:`torque` call: ``last_u`` (n,),
+    Attributes after construction: ``nodes`` (the domain's count, used on long segments),
+    ``step_nodes`` (:class:`~ctpdc.dynamics.StepNodes`: the counts by segment size; one count
+    if ``nodes`` was given), ``node_error`` (worst relative θ error measured, NaN if ``nodes``
+    was given), ``law``, ``spec`` (the ControllerSpec), ``rate`` (the design's control rate
+    [Hz] or None). After each :meth:`torque` call: ``last_nodes`` (the count used), ``last_u`` (n,),
     ``last_theta`` (p,) (unclipped), ``last_schedule`` (p,) r = (θ − lower)/span (unclipped),
     ``last_weights`` (2^p,) for vertex designs (None for affine), ``out_of_domain`` (θ outside
     the model's box or the state outside ``design.domain``). ``schedule_scale`` = (lower, span).
@@ -143,86 +176,84 @@ class PDCComputedTorque(Controller):
         self.n_weights = 2 ** spec.p if spec.gain_kind == "vertex" else 0
         self._minv = spec.model.feeds == "MinvN"
         if nodes is None:
-            nodes, err = choose_nodes(robot, spec.model, spec.domain, tol=node_tol, samples=node_samples, seed=seed)
+            counts = step_nodes(robot, spec.model, spec.domain, tol=node_tol, samples=node_samples, seed=seed)
         else:
             if int(nodes) != nodes or not 1 <= nodes <= 512:
                 raise InputError(f"PDCComputedTorque: nodes must be an integer in [1, 512], got {nodes}")
-            nodes, err = int(nodes), math.nan
-        self.nodes = nodes
-        self.node_error = err
-        self._rule = dynamics.dynamics_of(robot).fixed_rule(nodes)
+            counts = dynamics.StepNodes((int(nodes),), (math.inf,), dynamics.segment_scale(spec.domain), math.nan)
+        self.step_nodes = counts
+        self.nodes = counts.counts[-1]
+        self.node_error = counts.error
+        self.last_nodes = self.nodes
+        dyn = dynamics.dynamics_of(robot)
+        self._ladder = tuple((h, dyn.fixed_rule(m)) for h, m in zip(counts.sizes, counts.counts))
+        self._rule = self._ladder[-1][1]
+        self._by_size = len(self._ladder) > 1
+        self._inv_scale = 1.0 / counts.scale
+        self._size = _kernels.segment_size if _kernels is not None else _segment_size
+        self._solve = _kernels.spd_solve if _kernels is not None else None
         self._layout()
         # crba in this Pinocchio fills the full matrix; symmetrize only if it does not
         M = pin.crba(robot.model, self.data, 0.5 * (robot.q_lower + robot.q_upper) + 0.1)
         self._sym = not np.allclose(np.tril(M, -1), np.triu(M, 1).T)
+        if not (self._sym or M.flags.c_contiguous):  # pragma: no cover - another binding layout
+            self._solve = None
 
     def _layout(self):
         """The work vector and the schedule on it.
 
-        buffer = [stack (2m n²) | NN (2n²) | X (5n: q, v, q_d, v_d, a_d) | 1]: the rule writes
-        the 2m node records (∂N/∂q at nodes 0…m−1, then ∂N/∂v, in Pinocchio's storage order)
-        into the stack. The schedule reads NN = W · x with x the whole buffer (small robots:
-        the quadrature weights folded into its matrix) or x = [NN | X | 1] after NN = W2 · stack
-        (larger ones). Its extra rows are the domain's normalized coordinates c and 1 − c, so
-        that min(product) > 0 ⟺ θ strictly inside the box and the state inside the domain.
+        buffer = [NN (2n²) | G (2n², feeds 'MinvN') | X (5n: q, v, q_d, v_d, a_d) | 1]: the rule
+        writes its sums NN = (vec N1, vec N2) (without damping, Pinocchio's storage order); for
+        feeds 'MinvN' the solve writes G = −M(q)⁻¹[N1, N2 + D] (n, 2n), row-major. The schedule
+        reads x = the buffer from NN ('N') or from G ('MinvN') and maps it by one product to
+        r and the domain's normalized coordinates c, so that min(product, 1 − product) > 0 ⟺
+        θ strictly inside the box and the state inside the domain.
         """
-        n, m, p = self.n, self.nodes, self.n_theta
+        n, p = self.n, self.n_theta
         rule = self._rule
         n2, ns = n * n, 2 * n * n
-        nst = 2 * m * n2
-        ng = ns if self._minv else 0                 # the block M⁻¹[N1 N2] (feeds 'MinvN')
-        self._buf = np.zeros(nst + ns + ng + 5 * n + 1)
+        ng = ns if self._minv else 0
+        self._buf = np.zeros(ns + ng + 5 * n + 1)
         self._buf[-1] = 1.0
-        self._stack2 = self._buf[:nst].reshape(2 * m, n2)
-        self._bstack = memoryview(self._buf).cast("B")[:8 * nst]
-        flat = self._buf[nst:]
-        self._NN = flat[:ns].reshape(2, n2)
-        # G region: (2n, n) C-order = the (n, 2n) Fortran matrix [N1 N2], overwritten in place by M⁻¹[N1 N2]
-        self._GT = flat[ns:ns + ng].reshape(2 * n, n) if ng else None
-        self._X = flat[ns + ng:ns + ng + 5 * n].reshape(5, n)
+        self._NN = self._buf[:ns]
+        rest = self._buf[ns:]
+        self._X = rest[ng:ng + 5 * n].reshape(5, n)
         self._Xflat = self._X.reshape(-1)
         self._rows = tuple(self._X[i] for i in range(5))
         self._X4 = self._X[:4].reshape(2, 2 * n)   # the segment [[q, v], [q_d, v_d]] the rule reads
+        self._X4flat = self._X4.reshape(-1)
         self._ebar = rule.delta                      # [q_d − q; v_d − v] (2n,), after each run
-        self._W2 = np.zeros((2, 2 * m))
-        self._W2[0, :m] = self._W2[1, m:] = rule.w
-        # storage position t of a record holds entry perm[t] of the row-major matrix
-        perm = np.arange(n2).reshape(n, n).T.ravel() if rule.transposed else np.arange(n2)
-        coords = self.domain.unit_coordinates()
-        k_rows = 2 * p + 2 * len(coords.b)
-        self._fused = not self._minv and k_rows * (nst + len(flat)) <= _FUSED_SIZE
-        # x: the part of the buffer the schedule reads; x0: where flat starts in x ('MinvN': x starts at G)
-        x_len, x0 = (len(self._buf), nst) if self._fused else (len(flat) - ng, -ng)
-        W = np.zeros((ns, x_len))
-        if self._minv:                               # rows (vec G1, vec G2) of G = M⁻¹[N1 N2], row-major:
-            i, j = np.divmod(np.arange(n2), n)       # G_a[i, j] sits at GT[a n + j, i]
-            for a in range(2):
-                W[a * n2 + np.arange(n2), (a * n + j) * n + i] = 1.0
-            self._N1, self._N2 = (self._NN[a].reshape(n, n) for a in range(2))
+        self._x = rest if self._minv else self._buf
+        x0 = 0 if self._minv else ns                 # where G ('MinvN') or X ('N') starts in x
+        W = np.zeros((ns, len(self._x)))
+        if self._minv:
+            # K = [0 | −D] and the solve's N1, N2 views (storage order undone): G = M⁻¹(K − [N1 N2])
+            self._K = np.zeros((1, n, 2 * n))
+            self._K[0, :, n:] = -np.diag(self._damping)
+            self._G = rest[:ng].reshape(1, n, 2 * n)
+            N1, N2 = (self._NN[a * n2:(a + 1) * n2].reshape(1, n, n) for a in range(2))
             if rule.transposed:  # pragma: no cover - column-major storage
-                self._N1, self._N2 = self._N1.T, self._N2.T
-            self._Gf = self._GT.T                    # (n, 2n) Fortran view: dposv's right-hand side
-            self._D_diag = self._NN[1, ::n + 1]      # N2's diagonal (the same place in either storage)
-        for a in range(2 if not self._minv else 0):  # NN[a n² + perm[t]] = Σ_k w_k stack[a m + k][t]
-            rows = a * n2 + perm
-            if self._fused:
-                for k in range(m):
-                    W[rows, (a * m + k) * n2 + np.arange(n2)] = rule.w[k]
-            else:
-                W[rows, a * n2 + np.arange(n2)] = 1.0
-        one = x_len - 1
-        E = np.zeros((len(coords.b), x_len))
-        E[:, x0 + ns + ng:x0 + ns + ng + 4 * n] = coords.A
+                N1, N2 = N1.transpose(0, 2, 1), N2.transpose(0, 2, 1)
+            self._N1, self._N2 = N1, N2
+            i, j = np.divmod(np.arange(n2), n)      # rows (vec G1, vec G2) of M⁻¹[N1, N2 + D] = −G
+            for a in range(2):
+                W[a * n2 + np.arange(n2), i * 2 * n + a * n + j] = -1.0
+        else:                                        # NN[a n² + perm[t]] is stored at a n² + t
+            perm = np.arange(n2).reshape(n, n).T.ravel() if rule.transposed else np.arange(n2)
+            for a in range(2):
+                W[a * n2 + perm, a * n2 + np.arange(n2)] = 1.0
+        coords = self.domain.unit_coordinates()
+        one = len(self._x) - 1
+        E = np.zeros((len(coords.b), len(self._x)))
+        E[:, x0 + ng:x0 + ng + 4 * n] = coords.A
         E[:, one] = coords.b
-        E1 = -E
-        E1[:, one] += 1.0
-        self._x = self._buf if self._fused else flat[ng:]
-        damping = None if self._minv else self._damping  # 'MinvN': added to N2 before M⁻¹ (:meth:`_schedule`)
-        self._step = self.spec.scheduler.step(damping, StepInputs(W, one, np.concatenate([E, E1])))
+        damping = None if self._minv else self._damping  # 'MinvN': in K, before M⁻¹
+        self._step = self.spec.scheduler.step(damping, StepInputs(W, one, E))
         self._M = None
-        self._R = np.zeros(k_rows)
+        self._Dv = np.zeros(n)
+        self._R = np.zeros(p + len(coords.b))       # [r; c]: the schedule and the domain's coordinates
         self._r = self._R[:p]
-        self._mem = self._R[:2 * p]                  # memberships [r; 1 − r] after clipping
+        self._mem = self._R                          # the gain reads r = [:p] (clipped)
         self._r_raw = np.zeros(p)
         self._last_r = self._r
         self._Fout = np.zeros((n, 2 * n))
@@ -247,37 +278,37 @@ class PDCComputedTorque(Controller):
     # -- a step ---------------------------------------------------------------
     def _schedule(self) -> bool:
         """The clipped memberships at the buffered state; returns True if outside the domain."""
-        self._rule.run(self._X4, self._bstack)
-        if not self._fused:
-            np.dot(self._W2, self._stack2, out=self._NN)
-        if self._minv:
-            self._inverse_mass_rows()
-        R = self._step.memberships(self._x, out=self._R)
-        if min(R.tolist()) > 0.0:                    # strictly inside: no clipping
+        rule = self._rule
+        if self._by_size:  # the fewest nodes that keep θ to the tolerance on a segment this short
+            h = self._size(self._X4flat, self._inv_scale)
+            for size, rule in self._ladder:
+                if h <= size:
+                    break
+            self._ebar = rule.delta
+            self.last_nodes = rule.nodes
+        rule.sums(self._X4, self._NN)
+        if self._minv:  # G = −M(q)⁻¹[N1, N2 + D], by Cholesky in C; keeps M(q) for the law
+            M = self._M = pin.crba(self.model, self.data, self._rows[0]) if not self._sym else self._mass(self._rows[0])
+            if self._solve is None or not self._solve(M, self._K, self._G, self._N1, self._N2):
+                self._solve_numpy(M)
+        low = self._step.locate(self._x, self._R)
+        if low > 0.0:                                # strictly inside: no clipping
             self._last_r = self._r
             return False
         self._r_raw[:] = self._r
         self._last_r = self._r_raw
-        out = bool(R.min() < 0.0)
-        self._step.clip(R)
-        return out
+        self._step.clip(self._R)
+        return bool(low < 0.0)
 
     def _mass(self, q) -> np.ndarray:
         """M(q) (n, n), symmetric."""
         M = pin.crba(self.model, self.data, q)
         return np.triu(M) + np.triu(M, 1).T if self._sym else M
 
-    def _inverse_mass_rows(self) -> None:
-        """G = M(q)⁻¹[N1 N2] (damping in N2) into the work vector, by one Cholesky solve; keeps M(q)."""
-        if self._has_damping:
-            self._D_diag += self._damping
-        Gf = self._Gf
-        np.copyto(Gf[:, :self.n], self._N1)
-        np.copyto(Gf[:, self.n:], self._N2)
-        M = self._M = self._mass(self._X[0])
-        _, x, info = lapack.dposv(M, Gf, overwrite_b=1)   # upper triangle of M; Gf is Fortran: in place
-        if info != 0 or x is not Gf and not np.shares_memory(x, Gf):
-            np.copyto(Gf, np.linalg.solve(M, np.hstack([self._N1, self._N2])) if info != 0 else x)
+    def _solve_numpy(self, M) -> None:
+        """G = −M⁻¹[N1, N2 + D] by numpy's solve (without ctpdc._kernels, or where M(q) is not
+        numerically definite)."""
+        np.copyto(self._G[0], np.linalg.solve(M, self._K[0] - np.hstack([self._N1[0], self._N2[0]])))
 
     def gain(self, q, v, q_d, v_d) -> np.ndarray:
         """F(θ(q, v, q_d, v_d)), shape (n, 2n): u = F ē. Returns a copy."""
@@ -290,11 +321,9 @@ class PDCComputedTorque(Controller):
         τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law)."""
         q, v, q_d, v_d, a_d = self._load(q, v, q_d, v_d, a_d)
         self.out_of_domain = self._schedule()
-        F = self._step.gain(self._mem, out=self._Fout)
-        u = np.dot(F, self._ebar, out=self.last_u)
+        u = self._step.apply(self._mem, self._ebar, self.last_u)
         M = self._M if self._minv else self._mass(q)
-        N_d = pin.rnea(self.model, self.data, q_d, v_d, self._zero)  # N(q_d, v_d) without damping
-        tau = self.law.torque(M, a_d, u, N_d, self._tau)
+        N_d = pin.nonLinearEffects(self.model, self.data, q_d, v_d)  # N(q_d, v_d) without damping
         if self._has_damping:
-            tau += self._damping * v_d
-        return tau
+            N_d += np.multiply(self._damping, v_d, out=self._Dv)
+        return self.law.torque(M, a_d, u, N_d, self._tau)
