@@ -3,9 +3,10 @@
 Machine load inflates Python overhead more than the C++ calls: run on a quiet machine.
 
 Per step, the proposed controller (PDCComputedTorque) makes m calls of
-computeRNEADerivatives (the fixed-node factorization), one crba and one rnea; the
-classical one (ComputedTorque) makes one rnea. The "raw" loops below make exactly
-those calls on the same states and nothing else. Best of ``--repeat`` interleaved
+computeRNEADerivatives (m by the segment's size: the domain's count on long segments, fewer on
+short ones), one crba and one nonLinearEffects; the classical one (ComputedTorque) makes one
+rnea. The "raw" loops below make those calls, at the domain's count, on the same states and
+nothing else. Best of ``--repeat`` interleaved
 runs, in the same process. Simulator speed: simulated seconds per wall second,
 controller at 1 kHz with zero-order hold, plant RK4 with dt = 1 ms.
 

@@ -39,6 +39,26 @@ static const double *doubles(PyObject *obj, Py_buffer *view, Py_ssize_t n, int w
     return (const double *)view->buf;
 }
 
+/* Acquire the buffers of args[0..count) into bufs: C-contiguous, 8-byte items, int64 where bit k of
+ * ``ints`` is set and float64 elsewhere, writable where bit k of ``writable`` is set. Returns how
+ * many are held (release them); fewer than count with an exception naming ``what``. */
+static int acquire(PyObject *const *args, Py_buffer *bufs, int count, unsigned ints, unsigned writable,
+                   const char *what) {
+    for (int k = 0; k < count; k++) {
+        if (PyObject_GetBuffer(args[k], &bufs[k], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
+                                                      ((writable >> k) & 1 ? PyBUF_WRITABLE : 0)) < 0)
+            return k;
+        const char *f = bufs[k].format;
+        int ok = bufs[k].itemsize == 8 && f != NULL &&
+                 ((ints >> k) & 1 ? strcmp(f, "q") == 0 || strcmp(f, "l") == 0 : strcmp(f, "d") == 0);
+        if (!ok) {
+            PyErr_Format(PyExc_ValueError, "%s: float64 arrays (and int64 indices) expected", what);
+            return k + 1;
+        }
+    }
+    return count;
+}
+
 /* rule_sums(views, W, out, L) -> tuple of max |out[i, :]|
  *
  * views: list of 2T memoryviews of L doubles, node k's records a_k = views[2k], b_k = views[2k + 1]
@@ -188,21 +208,8 @@ static PyObject *theta_box(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
     Py_buffer bufs[9];
     int held = 0;
     PyObject *res = NULL;
-    for (; held < 9; held++) {
-        int w = held >= 7;
-        if (PyObject_GetBuffer(args[held], &bufs[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
-                                                           (w ? PyBUF_WRITABLE : 0)) < 0)
-            goto done;
-        const char *f = bufs[held].format;
-        int ok = bufs[held].itemsize == 8 &&
-                 (held == 1 ? f != NULL && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0)
-                            : f != NULL && strcmp(f, "d") == 0);
-        if (!ok) {
-            PyErr_SetString(PyExc_ValueError, "theta_box: float64 arrays (idx: int64) expected");
-            held++;
-            goto done;
-        }
-    }
+    if ((held = acquire(args, bufs, 9, 0x2u, 0x180u, "theta_box")) < 9)
+        goto done;
     Py_ssize_t p = bufs[1].len / 8, B = bufs[8].len / 8;
     Py_ssize_t W = (B > 0 && p > 0) ? bufs[0].len / 8 / B : 0;
     int shapes = p > 0 && B > 0 && W > 0 && bufs[0].len == B * W * 8 && bufs[7].len == B * p * 8;
@@ -630,20 +637,8 @@ static PyObject *unit_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
     Py_buffer bufs[5];
     int held = 0;
     PyObject *res = NULL;
-    for (; held < 5; held++) {
-        if (PyObject_GetBuffer(args[held], &bufs[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
-                                                           (held == 4 ? PyBUF_WRITABLE : 0)) < 0)
-            goto done;
-        const char *f = bufs[held].format;
-        int ok = bufs[held].itemsize == 8 &&
-                 (held < 2 ? f != NULL && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0)
-                           : f != NULL && strcmp(f, "d") == 0);
-        if (!ok) {
-            PyErr_SetString(PyExc_ValueError, "unit_rows: int64 indptr, indices and float64 data, x, out expected");
-            held++;
-            goto done;
-        }
-    }
+    if ((held = acquire(args, bufs, 5, 0x3u, 0x10u, "unit_rows")) < 5)
+        goto done;
     const Py_ssize_t r = bufs[4].len / 8, nnz = bufs[1].len / 8, k = bufs[3].len / 8;
     const long long *indptr = bufs[0].buf, *indices = bufs[1].buf;
     if (bufs[0].len != (r + 1) * 8 || bufs[2].len != nnz * 8 || indptr[0] != 0 || indptr[r] != nnz) {
@@ -724,20 +719,8 @@ static PyObject *affine_apply(PyObject *Py_UNUSED(self), PyObject *const *args, 
     Py_buffer bufs[6];
     int held = 0;
     PyObject *res = NULL;
-    for (; held < 6; held++) {
-        if (PyObject_GetBuffer(args[held], &bufs[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT |
-                                                           (held == 5 ? PyBUF_WRITABLE : 0)) < 0)
-            goto done;
-        const char *f = bufs[held].format;
-        int ok = bufs[held].itemsize == 8 &&
-                 (held == 3 ? f != NULL && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0)
-                            : f != NULL && strcmp(f, "d") == 0);
-        if (!ok) {
-            PyErr_SetString(PyExc_ValueError, "affine_apply: float64 arrays (idx: int64) expected");
-            held++;
-            goto done;
-        }
-    }
+    if ((held = acquire(args, bufs, 6, 0x8u, 0x20u, "affine_apply")) < 6)
+        goto done;
     const Py_ssize_t p = bufs[1].len / 8, c = bufs[2].len / 8, n = bufs[5].len / 8, nnz = bufs[4].len / 8;
     if (bufs[0].len != n * c * 8 || bufs[3].len != 3 * nnz * 8) {
         PyErr_SetString(PyExc_ValueError, "affine_apply: C0 (n, c) for out (n,), e (c,); idx (nnz, 3) for val (nnz,)");

@@ -56,7 +56,7 @@ except ImportError:  # pragma: no cover - built without a C compiler: the numpy 
     _kernels = None
 
 __all__ = ["Dynamics", "Factorization", "Factors", "FixedRule", "NodeChoice", "choose_nodes", "dynamics_of", "pilot_states",
-           "StepNodes", "choose_step_nodes", "segment_scale", "STEP_COUNTS", "STEP_MARGIN",
+           "StepNodes", "choose_step_nodes", "segment_scale", "inverse_scale", "STEP_COUNTS", "STEP_MARGIN",
            "gauss_legendre", "initial_nodes", "next_nodes", "DEFAULT_TOL", "MAX_NODES", "NODE_TOL",
            "NODE_LADDER"]
 
@@ -860,12 +860,19 @@ def segment_scale(domain) -> np.ndarray:
     return np.asarray(scale, float)
 
 
+def inverse_scale(scale: np.ndarray) -> np.ndarray:
+    """1 / scale, 0 where a coordinate has no extent (it does not count in a segment's size)."""
+    scale = np.asarray(scale, float)
+    return np.divide(1.0, scale, out=np.zeros_like(scale), where=scale > 0)
+
+
 class StepNodes(NamedTuple):
     """A controller step's node count by the size h of its segment (:func:`choose_step_nodes`).
 
     counts : (m_1 < … < m_D)     the counts; m_D the domain's (:func:`choose_nodes`)
     sizes : (h_1, …, h_{D−1}, ∞) m_i serves the segments with h ≤ h_i (the first i that does)
-    scale : (2n,)                h = max_j |x_d − x|_j / scale_j (:func:`segment_scale`)
+    scale : (2n,)                h = max_j |x_d − x|_j / scale_j (:func:`segment_scale`; a
+                                 coordinate of scale 0 does not count, :func:`inverse_scale`)
     error : float                the pilot error of m_D (:class:`NodeChoice`)
     """
 
@@ -902,7 +909,7 @@ def choose_step_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, 
     Q, V, Qd, Vd = pilot_states(domain, pilot, rng, extremes=False)
     n = Q.shape[1]
     X, Xd = np.hstack([Q, V]), np.hstack([Qd, Vd])
-    size = (np.abs(Xd - X) / scale).max(axis=1)
+    size = (np.abs(Xd - X) * inverse_scale(scale)).max(axis=1)
     keep = size > 0
     U = (Xd - X)[keep] / size[keep, None]           # unit-size directions
     Xd = np.ascontiguousarray(Xd[keep])

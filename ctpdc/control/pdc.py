@@ -189,7 +189,7 @@ class PDCComputedTorque(Controller):
         self._ladder = tuple((h, dyn.fixed_rule(m)) for h, m in zip(counts.sizes, counts.counts))
         self._rule = self._ladder[-1][1]
         self._by_size = len(self._ladder) > 1
-        self._inv_scale = 1.0 / counts.scale
+        self._inv_scale = dynamics.inverse_scale(counts.scale)
         self._size = _kernels.segment_size if _kernels is not None else _segment_size
         self._solve = _kernels.spd_solve if _kernels is not None else None
         self._layout()
