@@ -22,8 +22,7 @@ URDF's viscous damping D (∂(D v)/∂v = D). It holds:
   (Q, V, Qd, Vd) (B, n) → N1, N2 [, M] (:meth:`Dynamics.factors`, used by verify and
   :func:`choose_nodes`), the raw batches of the bounds search (:meth:`Dynamics.derivatives`,
   :meth:`Dynamics.mass`) and the single-state fixed rule of a controller step
-  (:class:`FixedRule`: its records, or with :mod:`ctpdc._kernels` its weighted sums read in C
-  straight from the Data objects, :meth:`FixedRule.sums`).
+  (:class:`FixedRule`).
 
 How results are read: Pinocchio (through eigenpy) returns numpy arrays that alias the
 Data's own matrices, which do not move between calls. Each Data's dtau_dq, dtau_dv and M
@@ -33,8 +32,10 @@ of calls on K Data objects is then gathered with one ``bytes.join``; from
 :data:`_ONE_DATA_N` joints on, one Data with a memoryview copy after each call is used
 (fewer cache misses). If the views cannot be built (another binding layout), the batches
 fall back to copying ``np.array(data.dtau_dq)`` after each call (:attr:`Dynamics.viewed`
-is False) and :class:`FixedRule` raises. Not thread safe: one :class:`Dynamics` per robot
-object per thread (:func:`ctpdc.parallel.worker_robot` gives each thread its own robot).
+is False) and :class:`FixedRule` raises. A controller step's :meth:`FixedRule.sums` reads the
+views in C (:mod:`ctpdc._kernels`: the weighted sums straight from the Data objects).
+Not thread safe: one :class:`Dynamics` per robot object per thread
+(:func:`ctpdc.parallel.worker_robot` gives each thread its own robot).
 """
 
 from __future__ import annotations
