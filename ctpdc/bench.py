@@ -1,18 +1,23 @@
 """The benchmark suite across the built-in robots (``ctpdc bench``, ``benchmarks/suite.py``).
 
-For each robot, its standard scenario (``configs/<robot>.toml``: domain from its
-limits, a trajectory within them, α and μ chosen per robot in ``[bench]``)
-goes through bounds, design (formulation chosen automatically), verification
-and a closed-loop comparison with classical computed torque. Every number in
-the table is produced by the run that writes it; a robot that fails at some
-stage stays in the table with the stage and the reason.
+For each robot, its standard scenario (``configs/<robot>.toml``: its law and domain (Panda,
+UR5, xArm7, Kinova: the acceleration law and the tube around the trajectory; the others: the
+torque law over the limits box), a trajectory within the limits, α and μ chosen per robot in
+``[bench]``) goes through bounds, design (formulation chosen automatically), verification and a
+closed-loop comparison with classical computed torque. Every number in the table is produced by
+the run that writes it; a robot that fails at some stage stays in the table with the stage and
+the reason, and a weak certified design (α well below classical CT's decay) or one whose level
+set excludes the initial error says what to relax (:func:`ctpdc.scenario.design_advice`).
 
 Every arm runs at its own control rate: the registry's (:attr:`ctpdc.robot.registry.RobotEntry.rate`,
 1 kHz unless the robot's interface says otherwise; UR3/UR5/UR10 500 Hz), both controllers at
 that rate, with no raise of the rate for fast modes. The table says the rate, the design's
 law, its domain (box or tube), the certified decay (the true loop's over the verified samples
 and, with a design rate, the held loop's), |λ|·T of the fastest closed-loop mode on the
-trajectory at the run's rate, and RMS error and ∫‖τ‖² for both controllers.
+trajectory at the run's rate, and for both controllers the RMS error (whole run, and over
+t ≥ 2 s: :data:`ctpdc.scenario.TAIL_START`), ∫‖τ‖² and the worst joint's peak |τ| over its
+effort limit. The figure (bench.png): stage times, and the PDC law's ∫‖τ‖² and RMS error after
+2 s relative to classical CT's, per robot.
 """
 
 from __future__ import annotations
@@ -35,7 +40,8 @@ __all__ = ["BenchRow", "BenchResult", "bench_robot", "run_bench", "COLUMNS"]
 COLUMNS = ["robot", "dof", "p", "formulation", "inertia", "law", "domain", "lmi_count", "lmi_max_size", "bounds_s",
            "design_s", "verify_s", "simulate_s", "certified", "verified", "worst_eigenvalue", "violation_fraction",
            "certified_decay", "held_decay", "fastest_mode", "lambda_T", "rate_hz", "sim_time",
-           "rms_classical", "rms_proposed", "energy_classical", "energy_proposed", "stage", "reason"]
+           "rms_classical", "rms_proposed", "rms_tail_classical", "rms_tail_proposed", "energy_classical",
+           "energy_proposed", "peak_ratio_classical", "peak_ratio_proposed", "stage", "reason"]
 
 #: Settings of a quick run (``--quick``) and of the standard run.
 QUICK = {"bounds.samples": 8192, "bounds.validate": 8192, "verify.samples": 5000, "simulate.t_final": 4.0}
@@ -71,8 +77,12 @@ class BenchRow:
     sim_time: float = math.nan
     rms_classical: float = math.nan
     rms_proposed: float = math.nan
+    rms_tail_classical: float = math.nan   # RMS ‖e‖ over t >= TAIL_START (2 s) [rad or m]
+    rms_tail_proposed: float = math.nan
     energy_classical: float = math.nan
     energy_proposed: float = math.nan
+    peak_ratio_classical: float = math.nan  # worst joint's peak |τ| / effort limit
+    peak_ratio_proposed: float = math.nan
     stage: str = "done"
     reason: str = ""
 
@@ -89,9 +99,9 @@ class BenchResult:
     @property
     def markdown(self) -> str:
         head = ("| robot | dof | p | rate Hz (sim s) | law | domain | formulation | LMIs (max size) | bounds s | "
-                "design s | verify s | certified | verified | worst λ | decay 1/s (held) | |λ|·T | RMS e CT | "
-                "RMS e PDC | ∫τ² CT | ∫τ² PDC | stage: reason |")
-        lines = [head, "|" + "---|" * 21]
+                "design s | verify s | certified | verified | worst λ | decay 1/s (held) | |λ|·T | RMS e CT "
+                "(t ≥ 2 s) | RMS e PDC (t ≥ 2 s) | ∫τ² CT | ∫τ² PDC | peak/limit CT, PDC | stage: reason |")
+        lines = [head, "|" + "---|" * 22]
         for r in self.rows:
             lines.append(
                 f"| {r.robot} | {r.dof} | {r.p} | {_f(r.rate_hz, '.0f')} ({_f(r.sim_time, '.2g')}) | {r.law} | "
@@ -100,8 +110,10 @@ class BenchResult:
                 f"{'yes' if r.certified else 'no'} | {'-' if r.verified is None else ('yes' if r.verified else 'NO')} | "
                 f"{_f(r.worst_eigenvalue, '.3g')} | {_f(r.certified_decay, '.3g')} ({_f(r.held_decay, '.3g')}) | "
                 f"{_f(r.lambda_T, '.3g')} | "
-                f"{_f(r.rms_classical, '.3g')} | {_f(r.rms_proposed, '.3g')} | "
+                f"{_f(r.rms_classical, '.3g')} ({_f(r.rms_tail_classical, '.3g')}) | "
+                f"{_f(r.rms_proposed, '.3g')} ({_f(r.rms_tail_proposed, '.3g')}) | "
                 f"{_f(r.energy_classical, '.4g')} | {_f(r.energy_proposed, '.4g')} | "
+                f"{_f(r.peak_ratio_classical, '.2g')}, {_f(r.peak_ratio_proposed, '.2g')} | "
                 f"{r.stage}{': ' + r.reason if r.reason else ''} |")
         lines.append("")
         lines.append(f"total wall time {self.wall_time:.1f} s; settings {self.settings}")
@@ -122,7 +134,8 @@ def _f(x, fmt):
 
 def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_jobs=None, backend=None) -> BenchRow:
     """Run one robot's standard scenario; never raises for a stage failure (it is recorded)."""
-    from .scenario import default_config_name, load_scenario, registry_rate, run_comparison, run_design, run_verify
+    from .scenario import (default_config_name, design_advice, load_scenario, peak_ratio, registry_rate, run_comparison,
+                           run_design, run_verify)
 
     row = BenchRow(robot=name)
     stage = "config"
@@ -159,6 +172,10 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         row.violation_fraction = float(v.violation_fraction)
         row.certified_decay = float(v.true_rate)
         row.held_decay = math.nan if v.held is None else float(v.held.decay)
+        notes = []
+        advice = design_advice(sc, design)
+        if advice is not None:  # weak, or e0 outside the certified set: what to relax
+            notes.append(advice.render("cli"))
         stage = "simulate"
         t0 = time.perf_counter()
         rate, source = registry_rate(sc)  # the arm's own rate, for both controllers
@@ -166,16 +183,20 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         row.simulate_s = time.perf_counter() - t0
         row.fastest_mode, row.rate_hz, row.sim_time = cmp.fastest_mode, cmp.control_rate, cmp.t_final
         row.lambda_T = cmp.hold_ratio
-        if cmp.warnings:
-            row.reason = "; ".join(cmp.warnings)
+        notes += list(cmp.warnings)
+        row.reason = "; ".join(notes)
+        limits = np.asarray(sc.true_robot.effort_limit, float)
         for ctrl in ("classical", "proposed"):
             m = cmp.metrics.get(ctrl)
             if m is not None:
                 setattr(row, f"rms_{ctrl}", m.rms_error)
+                setattr(row, f"rms_tail_{ctrl}", m.rms_error_tail)
                 setattr(row, f"energy_{ctrl}", m.torque_energy)
+                ratio = peak_ratio(m.peak_torque, limits)
+                setattr(row, f"peak_ratio_{ctrl}", math.nan if ratio is None else ratio)
         if cmp.errors:
             row.stage = "simulate"
-            row.reason = "; ".join([f"{k}: {v}" for k, v in cmp.errors.items()] + list(cmp.warnings))
+            row.reason = "; ".join([f"{k}: {v}" for k, v in cmp.errors.items()] + notes)
     except CtpdcError as exc:
         row.stage, row.reason = stage, str(exc)
     except Exception as exc:  # a crash in one robot must not lose the others' rows
@@ -218,7 +239,7 @@ def plot_bench(res: BenchResult, path) -> Path:
     import matplotlib.pyplot as plt
 
     rows = res.rows
-    names = [r.robot for r in rows]
+    names = [f"{r.robot} ({_f(r.rate_hz, '.0f')} Hz, {r.law or '-'})" for r in rows]  # each at its own rate
     x = np.arange(len(rows))
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
     bottom = np.zeros(len(rows))
@@ -231,9 +252,9 @@ def plot_bench(res: BenchResult, path) -> Path:
     axes[0].set_title("time per stage")
     axes[0].legend()
     ratio_e = np.array([r.energy_proposed / r.energy_classical for r in rows], float)
-    ratio_r = np.array([r.rms_proposed / r.rms_classical for r in rows], float)
+    ratio_r = np.array([r.rms_tail_proposed / r.rms_tail_classical for r in rows], float)
     axes[1].bar(x - 0.2, ratio_e, 0.4, label="∫‖τ‖² PDC / CT")
-    axes[1].bar(x + 0.2, ratio_r, 0.4, label="RMS ‖e‖ PDC / CT")
+    axes[1].bar(x + 0.2, ratio_r, 0.4, label="RMS ‖e‖ (t ≥ 2 s) PDC / CT")
     axes[1].axhline(1.0, color="k", lw=0.8)
     axes[1].set_xticks(x, names, rotation=45, ha="right")
     axes[1].set_yscale("log")

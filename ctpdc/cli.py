@@ -43,8 +43,9 @@ def _log(args):
 def _console():
     from rich.console import Console
 
-    # no markup: brackets in units ("[rad]") and messages ("‖[q; v]‖") are text
-    return Console(highlight=False, soft_wrap=True, markup=False)
+    # no markup: brackets in units ("[rad]") and messages ("‖[q; v]‖") are text; piped output is
+    # 160 columns wide, so that tables keep their numbers whole
+    return Console(highlight=False, soft_wrap=True, markup=False, width=None if sys.stdout.isatty() else 160)
 
 
 def _backend(args):
@@ -211,8 +212,18 @@ def _verification_ok(design) -> bool:
     return v is None or bool(v.get("holds"))
 
 
+def _rate_words(sc) -> str:
+    """Where a design's rate came from: [design] rate (or --rate), or the registry's."""
+    from .scenario import registry_rate
+
+    if sc.config.design.rate is not None:
+        return "[design] rate or --rate"
+    rate, source = registry_rate(sc)
+    return source if rate is not None else "given"
+
+
 def _cmd_design(args) -> int:
-    from .scenario import load_scenario, run_design, run_verify
+    from .scenario import domain_words, design_advice, load_scenario, run_design, run_verify
 
     console = _console()
     if Path(args.out).is_dir():  # before the work, not after it
@@ -224,9 +235,12 @@ def _cmd_design(args) -> int:
                        flags=_flags(_design_flags(), _ROBOT_FLAGS))
     console.print(f"ctpdc design {sc.robot.name} (n = {sc.robot.n}) from {sc.config.source}")
     bounds, design = run_design(sc, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=log)
-    console.print(f"sector bounds: p = {len(bounds.names)} scheduled parameters (the entries of N1, N2 that vary "
-                  f"over the domain), margin {bounds.margin:g}, {bounds.validation_outside} of {bounds.validate} "
+    entries = "M(q)^-1 N1, M(q)^-1 N2" if design.law == "acceleration" else "N1, N2"
+    console.print(f"sector bounds: p = {len(bounds.names)} scheduled parameters (the entries of {entries} that "
+                  f"vary over the domain), margin {bounds.margin:g}, {bounds.validation_outside} of {bounds.validate} "
                   f"held-out samples outside")
+    console.print(f"domain: {domain_words(design.domain)}; law {design.law}, "
+                  + ("continuous time" if design.rate is None else f"rate {design.rate:g} Hz ({_rate_words(sc)})"))
     if design.certified and not args.no_verify:
         v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=log)
         design = design.with_verification(v.to_dict())
@@ -240,6 +254,9 @@ def _cmd_design(args) -> int:
     if design.verification is not None:
         console.print(_verification_line(design.verification))
     console.print(design.headline("cli"))
+    advice = design_advice(sc, design)
+    if advice is not None:
+        console.print(advice.render("cli"))
     console.print(f"design written to {out} (with the robot's load options: verify and simulate reload them)")
     return 0 if good else 1
 
@@ -341,7 +358,10 @@ def _torque_limits_words(sc) -> str:
 
 
 def _roa_words(sc, design) -> str:
-    """The certified level set and where the simulation's ē0 is in it, in words."""
+    """The certified level set and where the simulation's ē0 is in it (and in the tube), in words,
+    with what would cover ē0 when it is outside (:func:`ctpdc.scenario.design_advice`)."""
+    from .scenario import design_advice
+
     level = (design.roa or {}).get("level")
     if level is None or not np.all(np.isfinite(design.P)):
         return "region of attraction: none (the design has no certificate)"
@@ -349,15 +369,27 @@ def _roa_words(sc, design) -> str:
     e0 = np.concatenate([qd0 - sc.q0, vd0 - sc.v0])
     v0 = float(e0 @ design.P @ e0)
     where = "inside" if v0 <= level else "outside"
-    return (f"region of attraction: the certified level set V(ē) = ēᵀ P ē <= c = {level:.4g}; the simulation's "
+    text = (f"region of attraction: the certified level set V(ē) = ēᵀ P ē <= c = {level:.4g}; the simulation's "
             f"initial error ē0 = [q_d(0) - q(0); v_d(0) - v(0)] has V(ē0) = {v0:.4g}: e0 {where} the certified "
-            f"level set" + ("" if where == "inside" else " (convergence from there is not certified)"))
+            f"level set")
+    dom = design.domain
+    if dom.is_tube:
+        width = np.concatenate([dom.e_max, dom.edot_max])
+        out = np.flatnonzero(np.abs(e0) > width)
+        if out.size:
+            i = int(out[0])
+            what = "e" if i < sc.robot.n else "ė"
+            text += (f"; ē0 is outside the design's tube ({what}0 of joint {i % sc.robot.n + 1} is "
+                     f"{abs(e0[i]):.4g} > {width[i]:g})")
+    advice = design_advice(sc, design, e0) if where == "outside" else None
+    return text + ("" if advice is None else f". {advice.render('cli')}")
 
 
 def _cmd_simulate(args) -> int:
     from rich.table import Table
 
-    from .scenario import comparison_rate, load_design_scenario, load_scenario, run_comparison, run_design
+    from .scenario import (TAIL_START, comparison_rate, domain_words, load_design_scenario, load_scenario, peak_ratio,
+                           run_comparison, run_design)
     from .simulation.plots import plot_errors, plot_torques, plot_tracking
     from .simulation.simulator import rate_warning
     from .synthesis import load_design
@@ -393,6 +425,7 @@ def _cmd_simulate(args) -> int:
     note = _plant_note(sc)
     if note:
         console.print(note)
+    console.print(f"design: {design.law} law, domain {domain_words(design.domain)}")
     console.print(_roa_words(sc, design))
     cmp = run_comparison(sc, design, progress=_progress(args), rate=args.rate)
     console.print(f"fastest closed-loop mode on the trajectory |λ| = {cmp.fastest_mode:.4g} 1/s: |λ|·T = "
@@ -411,14 +444,17 @@ def _cmd_simulate(args) -> int:
                     title=f"tracking error and V(ē): {what}")
     table = Table(title=f"{sc.robot.name}: classical CT vs proposed PDC ({_noise_words(sc)}, "
                         f"plant masses x{cmp.mismatch:g}, {cmp.control_rate:g} Hz)")
-    tail = min(5.0, 0.5 * cmp.t_final)
+    tail = min(TAIL_START, 0.5 * cmp.t_final)
+    limits = np.asarray(sc.true_robot.effort_limit, float)
     for col in ("controller", "RMS ‖e‖ [rad or m]", f"RMS ‖e‖ after {tail:g} s [rad or m]",
-                "∫‖τ‖² dt [N²·m²·s]", "peak |τ| [N·m or N]", "settling [s] (max |e_i| <= 1e-3)"):
+                "∫‖τ‖² dt [N²·m²·s]", "peak |τ| [N·m or N]", "peak |τ| / effort limit (worst joint)",
+                "settling [s] (max |e_i| <= 1e-3)"):
         table.add_column(col)
     for name, m in cmp.metrics.items():
         settled = "not settled" if not np.isfinite(m.settling_time) else f"{m.settling_time:.3g}"
+        ratio = peak_ratio(m.peak_torque, limits)
         table.add_row(name, f"{m.rms_error:.4g}", f"{m.rms_error_tail:.3g}", f"{m.torque_energy:.4g}",
-                      f"{max(m.peak_torque):.4g}", settled)
+                      f"{max(m.peak_torque):.4g}", "-" if ratio is None else f"{ratio:.3g}", settled)
     console.print(table)
     for name, err in cmp.errors.items():
         console.print(f"{name}: stopped: {err}")

@@ -21,8 +21,9 @@ from .config import Config, builtin_configs, load_config, parse_config
 from .errors import ConfigError, InputError
 
 __all__ = ["Scenario", "load_scenario", "load_design_scenario", "scenario_config", "robot_of_config",
-           "default_config_name", "Comparison", "classical_controller", "run_design", "run_verify",
-           "run_comparison", "comparison_rate", "design_options", "registry_rate", "closed_loop_speed"]
+           "default_config_name", "task_times", "Comparison", "classical_controller", "run_design", "run_verify",
+           "run_comparison", "comparison_rate", "design_options", "registry_rate", "closed_loop_speed",
+           "domain_words", "classical_decay", "design_advice", "peak_ratio", "WEAK_FRACTION", "TAIL_START"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,8 +168,7 @@ def _materialize(cfg: Config, robot=None) -> Scenario:
     d = cfg.domain
     box = Domain.from_robot(robot, q_lower=d.q_lower, q_upper=d.q_upper, v_lower=d.v_lower, v_upper=d.v_upper)
     if d.kind == "tube":
-        t = np.linspace(0.0, cfg.simulate.t_final, 4001)
-        qd, vd, _ = trajectory.evaluate(t)
+        qd, vd, _ = trajectory.evaluate(task_times(cfg))
         box = box.tube(qd, vd, d.e_max, d.edot_max)
     q0 = _vec(cfg.design.q0 if cfg.design.q0 is not None else cfg.simulate.q0, n)
     v0 = _vec(cfg.design.v0 if cfg.design.v0 is not None else cfg.simulate.v0, n)
@@ -299,9 +299,22 @@ def design_options(sc: Scenario):
     return options
 
 
+def task_times(cfg: Config, samples: int = 4001) -> np.ndarray:
+    """The times [s] at which the task's desired signals are sampled for a tube domain and the
+    region of attraction's error box: [0, t_end] on ``samples`` points, t_end = [simulate] t_final,
+    or one period of the slowest joint of a sines trajectory when that is longer (so the tube
+    covers every q_d, v_d the trajectory reaches, whatever the run's length)."""
+    t_end = float(cfg.simulate.t_final)
+    traj = cfg.simulate.trajectory
+    if traj.kind == "sines":
+        omega = np.abs(np.atleast_1d(np.asarray(traj.omega, float)))
+        if np.any(omega > 0):
+            t_end = max(t_end, 2.0 * math.pi / float(omega[omega > 0].min()))
+    return np.linspace(0.0, t_end, int(samples))
+
+
 def _desired_range(sc: Scenario):
-    t = np.linspace(0.0, sc.config.simulate.t_final, 4001)
-    qd, vd, _ = sc.trajectory.evaluate(t)
+    qd, vd, _ = sc.trajectory.evaluate(task_times(sc.config))
     return qd.min(0), qd.max(0), vd.min(0), vd.max(0)
 
 
@@ -338,6 +351,88 @@ def classical_controller(robot):
     return ComputedTorque.from_poles(robot, poles)
 
 
+def domain_words(domain) -> str:
+    """Which domain Ω a design used, in words: the tube's error widths [rad or m, rad/s or m/s]
+    around the desired range, or the box of the limits (or the [domain] overrides)."""
+    def vec(x):
+        x = np.asarray(x, float)
+        return f"{x[0]:g}" if np.all(x == x[0]) else "[" + ", ".join(f"{v:g}" for v in x) + "]"
+
+    if domain.is_tube:
+        return (f"tube around the trajectory: |e| <= {vec(domain.e_max)} rad or m, |ė| <= "
+                f"{vec(domain.edot_max)} rad/s or m/s around q_d, v_d's range (within the limits)")
+    return "box: q, q_d and v, v_d anywhere in the limits (or the [domain] overrides)"
+
+
+def peak_ratio(peak, limits) -> float | None:
+    """max_i peak_i / limit_i: the worst joint's peak |τ| over its effort limit (URDF), over the
+    joints with a positive limit; None when no joint has one. ``peak``, ``limits`` (n,) [N·m or N]."""
+    peak, limits = np.asarray(peak, float), np.asarray(limits, float)
+    ok = limits > 0
+    return float(np.max(peak[ok] / limits[ok])) if ok.any() else None
+
+
+def classical_decay(robot) -> float:
+    """The slowest decay rate min −Re λ [1/s] of classical CT's error loop ë = F ē
+    (:func:`classical_controller`'s poles): what a design's certified α is compared with."""
+    return float(np.min(-np.real(classical_controller(robot).poles)))
+
+
+#: A certified α below this fraction of classical CT's slowest decay (:func:`classical_decay`) is weak.
+WEAK_FRACTION = 0.5
+
+
+def design_advice(sc: Scenario, design, e0=None):
+    """What to relax when a certified design is weak or does not cover the run's initial error,
+    as an :class:`~ctpdc.errors.Advice` (None when neither): weak when its α is below
+    :data:`WEAK_FRACTION` × classical CT's slowest decay (then: a larger α or the largest one,
+    the acceleration law at a rate, a tube); ``e0`` ((2n,), [q_d(0) − q(0); v_d(0) − v(0)],
+    default the design's) outside the certified level set (then: roa, a smaller initial error, a
+    wider tube). Uncertified designs carry their own advice (:attr:`Design.advice`)."""
+    from .errors import Advice, Setting, Spelling
+    from .synthesis.options import option_specs
+    from .synthesis.synthesize import TUBE
+
+    if not design.certified:
+        return None
+    flagged = {o.name for o in option_specs() if o.flag}
+
+    def opt(name, value):
+        return Setting(name, value, "design", flag=name in flagged)
+
+    parts = []
+    ct = classical_decay(sc.robot)
+    if design.alpha < WEAK_FRACTION * ct:
+        fixes = [Advice("a larger alpha (now {0}; {1} finds the largest)",
+                        (opt("alpha", design.alpha), opt("objective", "max_alpha")))]
+        if design.law != "acceleration":
+            rate = registry_rate(sc)[0] or sc.config.simulate.control_rate
+            fixes.append(Advice("the acceleration law at the control rate ({0}, {1}: gains in 1/s², no M(q)⁻¹ "
+                                "amplification)", (opt("law", "acceleration"), opt("rate", rate))))
+        if not design.domain.is_tube:
+            fixes.append(Advice("a tube around the trajectory ({0}), which narrows the bounds", (TUBE,)))
+        parts.append(Advice.join([f"weak: certified decay α = {design.alpha:.4g} 1/s, below {WEAK_FRACTION:g} × "
+                                  f"classical CT's {ct:.4g} 1/s; for a faster certificate try ",
+                                  Advice.join(fixes, "; ")]))
+    e0 = design.e0 if e0 is None else e0
+    roa = design.roa or {}
+    if e0 is not None and roa.get("level") is not None:
+        e0 = np.asarray(e0, float)
+        lev = float(e0 @ design.P @ e0)
+        if lev > roa["level"]:
+            smaller = Spelling("an initial error closer to 0 (q0, v0 nearer q_d(0), v_d(0))",
+                               "[simulate] q0, v0 nearer q_d(0), v_d(0) (or [simulate] initial_error)")
+            wider = (Spelling("a wider tube (larger e_max, edot_max in Domain.tube)", "[domain] e_max, edot_max larger")
+                     if design.domain.is_tube else TUBE)
+            fixes = [Advice("{0} (the certified ellipsoid through e0, inside the domain's error box)",
+                            (opt("roa", True),))] if not (design.options or {}).get("roa") else []
+            fixes += [Advice("{0}", (smaller,)), Advice("{0}", (wider,))]
+            parts.append(Advice.join([f"e0 outside the certified level set (e0ᵀPe0 = {lev:.4g} > c = "
+                                      f"{roa['level']:.4g}): convergence from it is not certified; to cover it: ",
+                                      Advice.join(fixes, "; ")]))
+    return Advice.join(parts, ". ") if parts else None
+
+
 def closed_loop_speed(sc: Scenario, design, *, points: int = 41) -> float:
     """Largest |λ| [1/s] of the frozen true closed loop on the desired trajectory (ē = 0):
     [[0, I], [X]] with X = M(q)⁻¹(F(θ) − [N1 N2]) (torque law) or F(θ) − M(q)⁻¹[N1 N2]
@@ -360,6 +455,11 @@ def closed_loop_speed(sc: Scenario, design, *, points: int = 41) -> float:
         A[n:] = F - Minv @ N if ctrl.law.name == "acceleration" else Minv @ (F - N)
         worst = max(worst, float(np.abs(np.linalg.eigvals(A)).max()))
     return worst
+
+
+#: Start [s] of the tail over which a comparison's RMS error is also reported (the issue's "RMS
+#: error after 2 s"; at most half the run).
+TAIL_START = 2.0
 
 
 @dataclass(frozen=True)
@@ -453,6 +553,6 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
             continue
         logs[name] = log
         metrics[name] = tracking_metrics(log, noise_start=getattr(noise, "start", None),
-                                         tail_start=min(5.0, 0.5 * tf))
+                                         tail_start=min(TAIL_START, 0.5 * tf))
     return Comparison(logs, metrics, errors, "none" if noise is None else type(noise).__name__, mismatch,
                       time.perf_counter() - t0, control_rate, dt, tf, fastest, source, design_rate, tuple(notes))

@@ -43,7 +43,11 @@ def test_builtin_config_loads_and_fits_its_robot(robots, name):
     c = load_config(builtin_configs()[name])
     robot = robots[c.robot.name]
     c.check_robot(robot)
-    assert c.design.alpha >= 0 and c.bench.alpha is not None and c.bench.mu > 0
+    assert c.design.alpha >= 0 and c.bench.alpha is not None
+    if c.design.law == "torque":  # an input bound in N·m for the paper's law
+        assert c.bench.mu > 0, name
+    else:  # the acceleration-law scenarios bound the modes by the rate, not u by mu
+        assert c.design.mu is None and c.bench.mu is None, name
     t = c.simulate.trajectory
     if t.kind == "sines":  # sample the trajectory itself (not the analytic range the code uses)
         ts = np.linspace(0, c.simulate.t_final, 4001)[:, None]
@@ -56,6 +60,48 @@ def test_builtin_config_loads_and_fits_its_robot(robots, name):
         q0, v0 = np.asarray(c.simulate.q0), np.asarray(c.simulate.v0)
         assert np.all(q0 >= robot.q_lower) and np.all(q0 <= robot.q_upper), name
         assert np.all(np.abs(v0) <= robot.v_limit), name
+
+
+#: The arms whose configs are designs for their interface's rate (issue #15), and that rate [Hz].
+RATE_ARMS = {"panda": 1000.0, "ur5": 500.0, "xarm7": 1000.0, "kinova": 1000.0}
+
+
+@pytest.mark.parametrize("name", sorted(RATE_ARMS))
+def test_rate_arm_config_designs_for_its_rate_over_the_trajectorys_tube(name):
+    """Acceleration law, cube, roa, the registry's rate (not written in the file), the tube
+    |e| <= 0.1, |ė| <= 0.5 around the sines' whole range, and an initial error inside the tube."""
+    from ctpdc.scenario import design_options, load_scenario
+
+    sc = load_scenario(name)
+    c = sc.config
+    assert c.design.rate is None and c.simulate.control_rate == RATE_ARMS[name]
+    opts = design_options(sc)
+    assert (opts.law, opts.formulation, opts.roa, opts.rate) == ("acceleration", "cube", True, RATE_ARMS[name])
+    assert opts.alpha == c.bench.alpha and opts.alpha >= 2.0
+    d = sc.domain
+    assert d.is_tube and np.all(d.e_max == 0.1) and np.all(d.edot_max == 0.5)
+    t = c.simulate.trajectory  # the desired range over a whole period: center ± amplitude, ± amplitude·ω
+    center, amp, w = (np.asarray(x, float) for x in (t.center, t.amplitude, t.omega))
+    np.testing.assert_allclose(d.qd_lower, center - amp, atol=1e-6)
+    np.testing.assert_allclose(d.qd_upper, center + amp, atol=1e-6)
+    np.testing.assert_allclose(d.vd_upper, amp * w, atol=1e-6)
+    np.testing.assert_allclose(d.vd_lower, -amp * w, atol=1e-6)
+    n = sc.robot.n
+    assert np.all(np.abs(sc.e0[:n]) <= d.e_max) and np.all(np.abs(sc.e0[n:]) <= d.edot_max)
+    np.testing.assert_allclose(np.abs(sc.e0[:n]), 0.05, atol=1e-3)
+
+
+def test_tube_covers_a_whole_period_whatever_the_run_length():
+    """Kinova's slowest sine has a period of 2π/0.4189 = 15 s > t_final = 10 s: the tube still holds
+    its whole range, and a shorter run (the bench's) gives the same tube."""
+    from ctpdc.scenario import load_scenario, task_times
+
+    sc = load_scenario("kinova")
+    assert task_times(sc.config)[-1] == pytest.approx(2 * math.pi / 0.4189)
+    short = load_scenario("kinova", overrides={"simulate.t_final": 4.0})
+    for f in ("qd_lower", "qd_upper", "vd_lower", "vd_upper"):
+        np.testing.assert_array_equal(getattr(short.domain, f), getattr(sc.domain, f))
+    np.testing.assert_allclose(sc.domain.qd_upper - sc.domain.qd_lower, 1.2, atol=1e-6)
 
 
 def test_rr_paper_config_is_the_papers_example():
