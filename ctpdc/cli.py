@@ -8,6 +8,11 @@ never a traceback, with their hints written as command-line flags
 elapsed time (and the solver's iterations every few seconds) otherwise
 (:class:`ctpdc.parallel.ProgressLog`).
 
+``design`` and ``simulate`` say which domain the design used (box or tube, :func:`ctpdc.scenario.domain_words`),
+its law and rate, and for a weak certified design (α far below classical CT's decay) or an initial
+error outside the certified level set what to relax, as flags (:func:`ctpdc.scenario.design_advice`);
+``simulate`` also gives each controller's peak |τ| over the URDF's effort limits.
+
 Robot options are one set (:class:`ctpdc.robot.LoadOptions`): ``--allow``,
 ``--lock``, ``--armature``, ``--damping``, ``--coulomb-friction`` and the
 config's [robot] keys, on ``info``, ``design``, ``verify`` and ``simulate``.

@@ -18,7 +18,9 @@ Sections (all optional except [robot]; units: rad or m, rad/s or m/s, s, Hz):
   ``armature``, ``damping``, ``coulomb_friction`` (drive dynamics: one number or
   one per joint; :class:`ctpdc.robot.LoadOptions`)
 - [domain]: ``kind`` ("box" | "tube"), ``q_lower``, ``q_upper``, ``v_lower``,
-  ``v_upper`` (overrides of the robot's limits), ``e_max``, ``edot_max`` (tube)
+  ``v_upper`` (overrides of the robot's limits), ``e_max``, ``edot_max`` (tube: |e| ≤ e_max,
+  |ė| ≤ edot_max around the range of [simulate.trajectory] over t_final, or over one period of
+  its slowest sine when longer; :func:`ctpdc.scenario.task_times`)
 - [bounds]: ``samples``, ``seed``, ``margin``, ``validate``
 - [design]: the fields of :class:`~ctpdc.synthesis.DesignOptions` (their meaning, default,
   unit and check are written there once): ``formulation`` ("auto" | "paper" | "vertex" |
