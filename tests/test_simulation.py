@@ -136,7 +136,7 @@ def rr_design(robots):
     e0 = np.r_[qd0 - Q0, vd0 - V0]
     dom = Domain(-np.pi * np.ones(2), np.pi * np.ones(2), -5 * np.ones(2), 5 * np.ones(2))
     if hasattr(ctpdc, "design"):
-        d = ctpdc.design(robot, domain=dom, formulation="vertex", alpha=0.5, mu=200.0, e0=e0)
+        d = ctpdc.design(robot, law="torque", domain=dom, formulation="vertex", alpha=0.5, mu=200.0, e0=e0)
         assert d.certified
         return d
     return cancelling_design(robot, dom, paper_classical_gain(), kind="vertex")  # pragma: no cover
@@ -357,8 +357,9 @@ def test_registry_rates_and_the_design_default():
     assert {n: reg[n].rate for n in ("ur3", "ur5", "ur10", "panda", "xarm7", "kinova")} == \
         {"ur3": 500.0, "ur5": 500.0, "ur10": 500.0, "panda": 1000.0, "xarm7": DEFAULT_RATE, "kinova": DEFAULT_RATE}
     assert "RTDE" in reg["ur5"].rate_source and "libfranka" in reg["panda"].rate_source
-    assert design_options(load_scenario("ur5")).rate is None                       # torque law: no rate
-    acc = design_options(load_scenario("ur5", overrides={"design.law": "acceleration", "design.inertia": "scheduled"}))
+    torque = design_options(load_scenario("ur5", overrides={"design.law": "torque", "design.inertia": "descriptor"}))
+    assert torque.rate is None                                                       # torque law: no rate
+    acc = design_options(load_scenario("ur5"))  # configs/ur5.toml: the acceleration law, no [design] rate
     assert acc.law == "acceleration" and acc.rate == 500.0
     given = design_options(load_scenario("ur5", overrides={"design.law": "acceleration", "design.inertia": "scheduled",
                                                           "design.rate": 250.0}))
