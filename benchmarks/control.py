@@ -48,12 +48,14 @@ def make_design(robot, kind):
         if kind in ("auto", "real") and hasattr(ctpdc, "design"):
             qd0, vd0, _ = paper_trajectory().evaluate(0.0)
             e0 = np.r_[qd0 - 1.0, vd0 - 4.0]
-            return ctpdc.design(robot, domain=dom, formulation="vertex", alpha=0.5, mu=200.0, e0=e0), "real vertex"
+            return (ctpdc.design(robot, law="torque", domain=dom, formulation="vertex", alpha=0.5, mu=200.0, e0=e0),
+                    "real vertex")
         return cancelling_design(robot, dom, paper_classical_gain(), kind="vertex"), "stand-in vertex"
     dom = Domain.from_robot(robot)
     if kind == "real" and hasattr(ctpdc, "design"):
         # the descriptor form needs M(q) ≻ 0 over its mass-model box, which fails on the full box here
-        return ctpdc.design(robot, domain=dom, formulation="cube", inertia="ignore"), "real cube (inertia ignored)"
+        return (ctpdc.design(robot, law="torque", domain=dom, formulation="cube", inertia="ignore"),
+                "real cube (inertia ignored)")
     M0 = robot.mass_matrix(0.5 * (robot.q_lower + robot.q_upper))
     F = M0 @ np.hstack([-64.0 * np.eye(robot.n), -16.0 * np.eye(robot.n)])
     return cancelling_design(robot, dom, F, kind="affine", samples=2000), "stand-in affine"

@@ -62,7 +62,7 @@ def run_case(case: str, with_mu: bool = False) -> dict:
     bounds = ctpdc.sector_bounds(robot, dom, samples=20_000, validate=20_000, seed=0)
     t_bounds = time.perf_counter() - t0
     t1 = time.perf_counter()
-    d = design(robot, domain=dom, bounds=bounds, formulation="cube", alpha=0.5, mu=mu, e0=e0,
+    d = design(robot, law="torque", domain=dom, bounds=bounds, formulation="cube", alpha=0.5, mu=mu, e0=e0,
                objective="feasibility", diagnose=False)
     t_design = time.perf_counter() - t1
     out = {"case": case, "mu": mu, "n": robot.n, "p": d.model.p, "bounds_time_s": t_bounds, "design_time_s": t_design,

@@ -53,7 +53,7 @@ def line(name, d, total, extra=""):
 
 def run(name, **kw):
     t = time.perf_counter()
-    d = design(**kw)
+    d = design(law="torque", **kw)
     line(name, d, time.perf_counter() - t)
     return d
 

@@ -80,12 +80,12 @@ def real_design(robot, cache=None):
     if path is not None and path.exists():
         return ctpdc.load_design(path)
     if robot.n <= 2:
-        d = ctpdc.design(robot, formulation="vertex", inertia="descriptor")
+        d = ctpdc.design(robot, law="torque", formulation="vertex", inertia="descriptor")
     elif robot.name in TUBES:
-        d = ctpdc.design(robot, formulation="cube", inertia="descriptor", alpha=0.5,
+        d = ctpdc.design(robot, law="torque", formulation="cube", inertia="descriptor", alpha=0.5,
                          domain=sine_tube(robot, *TUBES[robot.name]))
     else:
-        d = ctpdc.design(robot, formulation="cube", inertia="descriptor")
+        d = ctpdc.design(robot, law="torque", formulation="cube", inertia="descriptor")
     if not np.all(np.isfinite(d.P)):
         sys.exit(f"{robot.name}: the design has no solution ({d.status}): use --design standin")
     if path is not None:
@@ -268,7 +268,7 @@ def figures(args):
         print(f"\n== {robot.name}: ctpdc.design({', '.join(f'{k}={v!r}' for k, v in shown.items())}){where}")
         t = time.perf_counter()
         try:
-            d = ctpdc.design(robot, **kw)
+            d = ctpdc.design(robot, law="torque", **kw)
         except ctpdc.CtpdcError as exc:
             print(f"   no design: {exc}")
             continue

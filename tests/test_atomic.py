@@ -153,10 +153,10 @@ def test_interrupted_design_save_leaves_the_old_design_readable(tmp_path, monkey
 
     model = ConvexModel.from_entries(1, [[0, 0, 0]], [-2.0], [3.0])
     domain = Domain([-1.0], [1.0], [-1.0], [1.0])
-    first = synthesis.design(model=model, domain=domain, formulation="vertex", inertia="ignore", alpha=0.5,
-                             diagnose=False)
-    second = synthesis.design(model=model, domain=domain, formulation="vertex", inertia="ignore", alpha=1.0,
-                              diagnose=False)
+    first = synthesis.design(law="torque", model=model, domain=domain, formulation="vertex", inertia="ignore",
+                             alpha=0.5, diagnose=False)
+    second = synthesis.design(law="torque", model=model, domain=domain, formulation="vertex", inertia="ignore",
+                              alpha=1.0, diagnose=False)
     path = tmp_path / "design.json"
     first.save(path)
     real = os.fdopen

@@ -401,14 +401,14 @@ def test_design_messages_print_flags(capsys, tmp_path):
 
 @pytest.fixture(scope="module")
 def arm3_design(tmp_path_factory):
-    """`ctpdc design arm3.urdf --inertia ignore` with no config: (design path, exit code, stdout, stderr)."""
+    """`ctpdc design arm3.urdf --law torque --inertia ignore` with no config: (design path, exit code, stdout, stderr)."""
     folder = tmp_path_factory.mktemp("arm3")
     urdf = folder / "arm3.urdf"
     urdf.write_text(_arm3_urdf())
     path = folder / "arm3.json"
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(["design", str(urdf), "--inertia", "ignore", "--verify-samples", "500", "--out", str(path),
+        rc = main(["design", str(urdf), "--law", "torque", "--inertia", "ignore", "--verify-samples", "500", "--out", str(path),
                    *FAST])
     return path, rc, out.getvalue(), err.getvalue()
 

@@ -21,7 +21,7 @@ DOCUMENTED = {"formulation": "auto", "inertia": None, "mass": "auto", "alpha": 0
               "objective": "feasibility", "solver": "CLARABEL", "descriptor_form": "reduced", "margin": 1e-5,
               "scaling": True, "alpha_tol": 1e-2, "alpha_max": 100.0, "diagnose": True, "samples": None, "seed": 0}
 #: The options issue #15 added (the law, the control rate and its region, the region of attraction).
-DOCUMENTED.update({"law": "torque", "rate": None, "speed": 0.3, "condition": 1e3, "roa": False})
+DOCUMENTED.update({"law": "acceleration", "rate": None, "speed": 0.3, "condition": 1e3, "roa": False})
 #: The options issue #18 added (uncertain inertial parameters: a payload, the links' relative error).
 DOCUMENTED.update({"payload_mass": None, "payload_link": None, "payload_com": None, "payload_com_box": None,
                    "inertia_error": None})
@@ -47,8 +47,9 @@ BAD = [("formulation", "vertices", "must be one of 'auto'"), ("inertia", "rigid"
 def test_defaults_are_the_documented_ones_and_design_shows_them():
     opts = DesignOptions()
     assert {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)} == DOCUMENTED
-    assert opts.effective_inertia == "descriptor"
-    assert DesignOptions(formulation="paper").effective_inertia == "ignore"
+    assert opts.effective_inertia == "scheduled"  # the default law is 'acceleration'
+    assert DesignOptions(law="torque").effective_inertia == "descriptor"
+    assert DesignOptions(law="torque", formulation="paper").effective_inertia == "ignore"
     params = inspect.signature(design).parameters
     for name, default in DOCUMENTED.items():
         assert params[name].kind is inspect.Parameter.KEYWORD_ONLY and params[name].default == default, name
@@ -113,7 +114,7 @@ def test_builder_rejects_what_only_design_resolves():
 
 
 def test_options_object_and_keywords_give_the_same_design():
-    kw = dict(formulation="cube", inertia="ignore", alpha=0.5, mu=200.0, e0=tuple(rr_e0()))
+    kw = dict(law="torque", formulation="cube", inertia="ignore", alpha=0.5, mu=200.0, e0=tuple(rr_e0()))
     a = design(model=rr_model(), domain=rr_domain(), **kw)
     b = design(model=rr_model(), domain=rr_domain(), options=DesignOptions(**kw))
     c = design(model=rr_model(), domain=rr_domain(), options=DesignOptions(**dict(kw, alpha=0.1)), alpha=0.5)
@@ -146,7 +147,7 @@ def test_config_errors_name_file_section_and_key(text, match):
 
 
 def test_round_trip_config_to_options_to_design_file(tmp_path):
-    text = ('[robot]\nname = "rr"\n[design]\nformulation = "cube"\ninertia = "ignore"\nalpha = 0.4\n'
+    text = ('[robot]\nname = "rr"\n[design]\nlaw = "torque"\nformulation = "cube"\ninertia = "ignore"\nalpha = 0.4\n'
             'objective = "min_mu"\nsolver = "clarabel"\nmargin = 2e-5\nalpha_tol = 0.02\ndiagnose = false\n'
             f'e0 = {[float(x) for x in rr_e0()]}\n')
     c = parse_config(text)
@@ -166,7 +167,7 @@ def test_round_trip_config_to_options_to_design_file(tmp_path):
 
 
 def test_a_design_file_without_the_recorded_options_still_loads(tmp_path):
-    d = design(model=rr_model(), domain=rr_domain(), formulation="cube", inertia="ignore")
+    d = design(model=rr_model(), domain=rr_domain(), law="torque", formulation="cube", inertia="ignore")
     old = dataclasses.replace(d, options={k: v for k, v in d.options.items() if k != "requested"})
     old.save(tmp_path / "old.json")
     back = load_design(tmp_path / "old.json")
@@ -190,7 +191,7 @@ def test_uncertain_parameters_need_the_acceleration_law_and_a_mass_range():
     assert DesignOptions(law="acceleration", payload_mass=[0.0, 3.0]).uncertain_parameters
     assert DesignOptions(law="acceleration", inertia_error=0.2).uncertain_parameters
     assert not DesignOptions(law="acceleration", inertia_error=0.0).uncertain_parameters
-    for changes, fragment in [({"payload_mass": [0.0, 3.0]}, "posed for the acceleration law"),
+    for changes, fragment in [({"law": "torque", "payload_mass": [0.0, 3.0]}, "posed for the acceleration law"),
                               ({"law": "acceleration", "payload_mass": [3.0, 1.0]}, "lo <= hi"),
                               ({"law": "acceleration", "payload_link": "tool"}, "mass range is not given")]:
         with pytest.raises(OptionError, match=fragment):

@@ -108,15 +108,15 @@ def test_an_infeasible_rate_design_says_what_to_relax(rr_acceleration):
 
 def test_options_rules_for_the_law_and_the_rate(rr_acceleration):
     r, d, b = rr_acceleration
-    cases = [(dict(rate=1000.0), "rate", "descriptor"),
+    cases = [(dict(law="torque", rate=1000.0), "rate", "descriptor"),
              (dict(law="acceleration", inertia="descriptor"), "inertia", "needs no model of M(q)"),
-             (dict(inertia="scheduled"), "inertia", "acceleration law"),
+             (dict(law="torque", inertia="scheduled"), "inertia", "acceleration law"),
              (dict(law="acceleration", formulation="paper"), "formulation", "torque law"),
              (dict(roa=True), "roa", "need the initial error e0")]
     for kw, name, fragment in cases:
         err = pytest.raises(OptionError, DesignOptions, **kw).value
         assert err.option == name and fragment in str(err), str(err)
-    assert DesignOptions(rate=1000.0, inertia="ignore").disk_radius == 300.0
+    assert DesignOptions(law="torque", rate=1000.0, inertia="ignore").disk_radius == 300.0
     assert DesignOptions(law="acceleration").effective_inertia == "scheduled"
     model = b.convex_model()
     with pytest.raises(OptionError, match="law 'torque' needs a model whose θ is read from N1, N2"):

@@ -12,7 +12,7 @@ FAST = {"bounds.samples": 4096, "bounds.validate": 4096, "verify.samples": 1000}
 def _rr_design():
     sc = load_scenario("rr", overrides=FAST)
     bounds = ctpdc.sector_bounds(sc.robot, sc.domain, samples=4096, validate=4096, n_jobs=1)
-    return sc, ctpdc.design(sc.robot, domain=sc.domain, bounds=bounds, alpha=0.5, mu=200.0, e0=sc.e0)
+    return sc, ctpdc.design(sc.robot, law="torque", domain=sc.domain, bounds=bounds, alpha=0.5, mu=200.0, e0=sc.e0)
 
 
 def test_closed_loop_speed_and_the_runs_rate():

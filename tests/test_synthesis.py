@@ -60,7 +60,7 @@ def rr_e0():
 
 
 def paper_design(formulation, **kw):
-    opts = dict(model=rr_model(), domain=rr_domain(), formulation=formulation, inertia="ignore",
+    opts = dict(model=rr_model(), domain=rr_domain(), law="torque", formulation=formulation, inertia="ignore",
                 alpha=0.5, mu=200.0, e0=rr_e0())
     opts.update(kw)
     return design(**opts)
@@ -213,7 +213,7 @@ def test_unknown_options_are_errors():
     with pytest.raises(InputError, match="objective"):
         paper_design("vertex", objective="fast")
     with pytest.raises(InputError, match="e0"):
-        design(model=rr_model(), domain=rr_domain(), formulation="vertex", inertia="ignore", mu=200.0)
+        design(law="torque", model=rr_model(), domain=rr_domain(), formulation="vertex", inertia="ignore", mu=200.0)
     with pytest.raises(InputError, match="paper"):
         paper_design("paper", inertia="descriptor", mass_model=rr_mass())
 
@@ -267,7 +267,8 @@ def test_descriptor_cube_and_max_alpha(rng, form):
 
 
 def test_auto_rule():
-    d = design(model=rr_model(), domain=rr_domain(), mass_model=rr_mass(), alpha=0.5, mu=200.0, e0=rr_e0())
+    d = design(law="torque", model=rr_model(), domain=rr_domain(), mass_model=rr_mass(), alpha=0.5, mu=200.0,
+               e0=rr_e0())
     assert d.inertia == "descriptor" and d.formulation == "vertex"  # 2^(7+1) ≤ 1024
     assert d.options["auto_rule"].startswith("auto")
 

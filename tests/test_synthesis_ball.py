@@ -31,7 +31,7 @@ def rr_ball():
 @pytest.fixture(scope="module")
 def finger():
     r, dom, b = _ball("finger_edu")
-    d = design(r, domain=dom, alpha=0.5, samples=4096, seed=0, mass_model=b)
+    d = design(r, law="torque", domain=dom, alpha=0.5, samples=4096, seed=0, mass_model=b)
     return r, dom, b, d
 
 
@@ -138,7 +138,7 @@ def _assert_implies(d, rng, count=40):
 
 @pytest.mark.parametrize("formulation,form", [("vertex", "reduced"), ("vertex", "full"), ("cube", "reduced")])
 def test_petersen_implies_original_lmi_rr(rr_ball, formulation, form):
-    d = design(None, domain=rr_domain(), model=rr_model(), mass_model=rr_ball, formulation=formulation,
+    d = design(None, law="torque", domain=rr_domain(), model=rr_model(), mass_model=rr_ball, formulation=formulation,
                alpha=0.5, mu=200.0, e0=rr_e0(), descriptor_form=form)
     assert d.certified, d.message
     assert d.options["mass_model"]["kind"] == "ball"
@@ -154,7 +154,7 @@ def test_petersen_implies_original_lmi_finger_edu(finger):
 
 
 def test_check_recomputes_augmented_lmi_and_detects_tampering(rr_ball):
-    d = design(None, domain=rr_domain(), model=rr_model(), mass_model=rr_ball, formulation="cube",
+    d = design(None, law="torque", domain=rr_domain(), model=rr_model(), mass_model=rr_ball, formulation="cube",
                alpha=0.5, mu=200.0, e0=rr_e0())
     ch = check_design(d)
     assert ch["passed"] and ch["worst"] < 0
@@ -168,7 +168,7 @@ def test_check_recomputes_augmented_lmi_and_detects_tampering(rr_ball):
 
 
 def test_ball_design_file_roundtrip(rr_ball, tmp_path):
-    d = design(None, domain=rr_domain(), model=rr_model(), mass_model=rr_ball, formulation="vertex",
+    d = design(None, law="torque", domain=rr_domain(), model=rr_model(), mass_model=rr_ball, formulation="vertex",
                alpha=0.5, mu=200.0, e0=rr_e0())
     path = d.save(tmp_path / "ball.json")
     d2 = load_design(path)
@@ -182,7 +182,7 @@ def test_ball_design_file_roundtrip(rr_ball, tmp_path):
 # -- automatic choice -------------------------------------------------------------------------
 def test_auto_mass_choice_keeps_pd_polytope_and_replaces_indefinite_one():
     # a PD polytope is used as given
-    d = design(None, domain=rr_domain(), model=rr_model(), mass_model=rr_mass(), formulation="vertex",
+    d = design(None, law="torque", domain=rr_domain(), model=rr_model(), mass_model=rr_mass(), formulation="vertex",
                alpha=0.5, mu=200.0, e0=rr_e0())
     assert d.options["mass_model"]["kind"] == "polytope" and isinstance(d.mass_model, MassPolytope)
     # finger_edu's polytope over its limits has an indefinite vertex: 'auto' replaces it by the ball
@@ -191,11 +191,11 @@ def test_auto_mass_choice_keeps_pd_polytope_and_replaces_indefinite_one():
     from ctpdc.embedding import mass_model
     poly = mass_model(r, dom, samples=2000, validate=0)
     assert not poly.positive_definite
-    d = design(r, domain=dom, mass_model=poly, alpha=0.5, samples=2048, diagnose=False)
+    d = design(r, law="torque", domain=dom, mass_model=poly, alpha=0.5, samples=2048, diagnose=False)
     assert d.options["mass_model"]["kind"] == "ball" and "not positive definite" in d.options["mass_model"]["reason"]
     assert "ball" in d.summary()
     with pytest.raises(ctpdc.ModelError):
-        design(r, domain=dom, mass_model=poly, mass="polytope", alpha=0.5, samples=2048)
+        design(r, law="torque", domain=dom, mass_model=poly, mass="polytope", alpha=0.5, samples=2048)
 
 
 def test_no_mass_model_gives_uncertified_design(monkeypatch):
@@ -205,7 +205,7 @@ def test_no_mass_model_gives_uncertified_design(monkeypatch):
         raise ctpdc.InputError("mass_ball: synthetic failure")
     monkeypatch.setattr(mass_mod, "mass_ball", boom)
     r = ctpdc.load_robot("finger_edu")
-    d = design(r, alpha=0.5, samples=2048)
+    d = design(r, law="torque", alpha=0.5, samples=2048)
     assert not d.certified and d.status == "unknown"
     assert "synthetic failure" in d.message
     text = d.summary()  # no TypeError on roa level None
@@ -244,7 +244,7 @@ def test_ball_membership_in_verify_matches_the_spectral_norm(finger):
 # -- (4) the paper's RR settings with the ball forced -----------------------------------------
 def test_rr_ball_forced_feasible_at_paper_settings(rr_ball):
     r = ctpdc.load_robot("rr")
-    d = design(r, domain=rr_domain(), model=rr_model(), mass="ball", alpha=0.5, mu=200.0, e0=rr_e0(),
+    d = design(r, law="torque", domain=rr_domain(), model=rr_model(), mass="ball", alpha=0.5, mu=200.0, e0=rr_e0(),
                formulation="vertex")
     assert d.certified, d.message
     assert isinstance(d.mass_model, MassBall)

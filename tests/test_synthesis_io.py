@@ -85,7 +85,7 @@ def test_pipeline_from_the_builtin_rr_robot(tmp_path):
     """design(robot) computes the bounds and the mass model itself (lazy imports)."""
     robot = ctpdc.load_robot("rr")
     dom = ctpdc.Domain([-np.pi] * 2, [np.pi] * 2, [-5.0] * 2, [5.0] * 2)
-    d = ctpdc.design(robot, domain=dom, alpha=0.5, mu=200.0, e0=rr_e0(), samples=2000)
+    d = ctpdc.design(robot, law="torque", domain=dom, alpha=0.5, mu=200.0, e0=rr_e0(), samples=2000)
     assert d.inertia == "descriptor" and d.formulation == "vertex"
     assert d.model.p == 7 and d.certified, d.message
     assert d.robot["name"] == robot.name and "load_options" in d.robot
@@ -320,7 +320,7 @@ def test_mass_model_error_names_the_options_in_each_style():
     from ctpdc.embedding import mass_model
     poly = mass_model(r, dom, samples=2000, validate=0)
     with pytest.raises(ctpdc.ModelError) as ei:
-        ctpdc.design(r, domain=dom, mass_model=poly, mass="polytope", alpha=0.5, samples=2048)
+        ctpdc.design(r, law="torque", domain=dom, mass_model=poly, mass="polytope", alpha=0.5, samples=2048)
     err = ei.value
     assert "inertia='ignore'" in str(err) and "law='acceleration'" in str(err)
     assert "--inertia ignore" in err.render("cli") and "--law acceleration" in err.render("cli")

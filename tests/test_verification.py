@@ -119,8 +119,8 @@ def rr_designs(rr):
     masses = mass_model(rr, dom, samples=5000, validate=5000, n_jobs=1)
     out = {}
     for inertia in ("ignore", "descriptor"):
-        d = ctpdc.design(rr, formulation="vertex", inertia=inertia, alpha=0.5, mu=200.0, e0=e0, bounds=bounds,
-                         mass_model=masses if inertia == "descriptor" else None)
+        d = ctpdc.design(rr, law="torque", formulation="vertex", inertia=inertia, alpha=0.5, mu=200.0, e0=e0,
+                         bounds=bounds, mass_model=masses if inertia == "descriptor" else None)
         assert d.certified, d.message
         out[inertia] = d
     return out

@@ -472,7 +472,7 @@ class SolveResult:
 
 
 #: The builder's own defaults (Theorem 1's setting); :func:`~ctpdc.design` resolves 'auto' and the inertia.
-BUILD_DEFAULTS = DesignOptions(formulation="vertex", inertia="ignore")
+BUILD_DEFAULTS = DesignOptions(law="torque", formulation="vertex", inertia="ignore")
 #: Strictness margin of the input-bound LMIs and their cube multipliers (scaled units).
 BOUND_MARGIN = 1e-6
 #: Descriptor only: entry bound on the multipliers X3, X4 (scaled units).

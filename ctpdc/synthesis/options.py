@@ -269,7 +269,7 @@ class DesignOptions:
     ellipsoid through e0, paper eq. 17). Sign convention: e0 = [q_d(0) − q(0); v_d(0) − v(0)].
 
     The law: ``law='torque'`` is the paper's (inertia 'descriptor' or 'ignore');
-    ``law='acceleration'`` (DESIGN.md §9) makes the error loop d/dt ē = (A(θ) + B F(θ)) ē
+    ``law='acceleration'`` (the default: it wins ``ctpdc bench`` at the arms' rates; DESIGN.md §9) makes the error loop d/dt ē = (A(θ) + B F(θ)) ē
     exactly, with θ the entries of −M(q)⁻¹N1, −M(q)⁻¹N2, so its certificate needs no model
     of M(q): its inertia is 'scheduled' (the only value it takes), and formulation 'paper'
     is not for it. A ``rate`` [Hz] adds the disk |λ| < speed · rate for every frozen
@@ -277,7 +277,7 @@ class DesignOptions:
     'acceleration', or inertia 'ignore'), not the descriptor form.
     """
 
-    law: str = option("torque", Choice(LAWS), flag=True, doc=(
+    law: str = option("acceleration", Choice(LAWS), flag=True, doc=(
         "outer-loop law: 'torque' tau = M a_d - F e + N(q_d, v_d) (the paper's: u is a torque), "
         "'acceleration' tau = M(q) (a_d - F e) + N(q_d, v_d) (DESIGN.md §9: gains in 1/s², 1/s)"))
     formulation: str = option("auto", Choice(FORMULATIONS), flag=True, doc=(
@@ -373,7 +373,8 @@ class DesignOptions:
             if self.inertia not in (None, "scheduled"):
                 raise OptionError("inertia", f"{self.inertia!r} is for law 'torque'; the acceleration law's "
                                   "certificate needs no model of M(q) (M(q)^-1 is inside theta)",
-                                  hint="set {0}, or remove inertia", settings=(("inertia", "scheduled"),))
+                                  hint="set {0} for the paper's law, or remove inertia",
+                                  settings=(("law", "torque"),))
             if self.formulation == "paper":
                 raise OptionError("formulation", "'paper' is Theorem 1 for the torque law",
                                   hint="use {0} or {1} with law 'acceleration'",
