@@ -269,10 +269,10 @@ class DesignOptions:
     ellipsoid through e0, paper eq. 17). Sign convention: e0 = [q_d(0) − q(0); v_d(0) − v(0)].
 
     The law: ``law='torque'`` is the paper's (inertia 'descriptor' or 'ignore');
-    ``law='acceleration'`` (the default: it wins ``ctpdc bench`` at the arms' rates; DESIGN.md §9) makes the error loop d/dt ē = (A(θ) + B F(θ)) ē
-    exactly, with θ the entries of −M(q)⁻¹N1, −M(q)⁻¹N2, so its certificate needs no model
-    of M(q): its inertia is 'scheduled' (the only value it takes), and formulation 'paper'
-    is not for it. A ``rate`` [Hz] adds the disk |λ| < speed · rate for every frozen
+    ``law='acceleration'`` (the default: it wins ``ctpdc bench`` at the arms' rates; DESIGN.md §9)
+    makes the error loop d/dt ē = (A(θ) + B F(θ)) ē exactly, with θ the entries of −M(q)⁻¹N1,
+    −M(q)⁻¹N2, so its certificate needs no model of M(q): its inertia is 'scheduled' (the only
+    value it takes), and formulation 'paper' is not for it. A ``rate`` [Hz] adds the disk |λ| < speed · rate for every frozen
     closed-loop eigenvalue and cond(X) ≤ ``condition``; it needs an explicit loop (law
     'acceleration', or inertia 'ignore'), not the descriptor form.
     """
@@ -377,8 +377,8 @@ class DesignOptions:
                                   settings=(("law", "torque"),))
             if self.formulation == "paper":
                 raise OptionError("formulation", "'paper' is Theorem 1 for the torque law",
-                                  hint="use {0} or {1} with law 'acceleration'",
-                                  settings=(("formulation", "vertex"), ("formulation", "cube")))
+                                  hint="set {0}, or use {1} or {2} with law 'acceleration'",
+                                  settings=(("law", "torque"), ("formulation", "vertex"), ("formulation", "cube")))
         elif self.inertia == "scheduled":
             raise OptionError("inertia", "'scheduled' (M(q)^-1 inside theta) is the acceleration law's",
                               hint="set {0}, or inertia 'descriptor' / 'ignore' for law 'torque'",
