@@ -451,7 +451,7 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         from ..embedding.report import table_one
         table = table_one(bounds, paper=True)
         t0 = time.perf_counter()
-        design = ctpdc.design(robot, domain=domain, formulation="vertex", alpha=0.5, mu=200.0, e0=e0,
+        design = ctpdc.design(robot, domain=domain, law="torque", formulation="vertex", alpha=0.5, mu=200.0, e0=e0,
                               bounds=bounds)
         t_design = time.perf_counter() - t0
         certified = bool(design.certified)
@@ -459,7 +459,7 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
                          f"status {design.status}; {design.headline()}")
         if not quick:
             _progress(progress, "design (Theorem 1 as printed: inertia ignored)")
-            design_thm1 = ctpdc.design(robot, domain=domain, formulation="vertex", inertia="ignore",
+            design_thm1 = ctpdc.design(robot, domain=domain, law="torque", formulation="vertex", inertia="ignore",
                                        alpha=0.5, mu=200.0, e0=e0, bounds=bounds)
     except Exception as exc:  # noqa: BLE001 - the demo reports what failed and carries on
         from ..control.computed_torque import paper_classical_gain
