@@ -288,6 +288,34 @@ def _plant_note(sc) -> str | None:
         ("; ".join(diff) or "same options")
 
 
+def _mass_range(text: str) -> tuple:
+    """'0:6' → (0.0, 6.0) [kg] (argparse type of verify's --payload)."""
+    lo, sep, hi = text.partition(":")
+    try:
+        out = (float(lo), float(hi))
+    except ValueError:
+        out = None
+    if not sep or out is None or not 0 <= out[0] <= out[1]:
+        raise argparse.ArgumentTypeError(f"expected LO:HI with 0 <= LO <= HI [kg], got {text!r}")
+    return out
+
+
+def _payload_parameters(design, masses):
+    """The parameter set verify checks with ``--payload LO:HI``: the design's, with that mass range."""
+    import dataclasses
+
+    from .embedding.payload import ParameterSet
+    from .errors import InputError
+
+    if masses is None:
+        return None
+    ub = design.ultimate
+    if ub is None or ub.parameters.payload is None:
+        raise InputError("--payload: the design has no payload range to check (design it with payload_mass)")
+    pl = dataclasses.replace(ub.parameters.payload, mass_lo=masses[0], mass_hi=masses[1])
+    return ParameterSet(pl, ub.parameters.relative)
+
+
 def _cmd_verify(args) -> int:
     from .scenario import load_design_scenario, run_verify
     from .synthesis import load_design
@@ -296,6 +324,7 @@ def _cmd_verify(args) -> int:
     design = load_design(args.design)
     if not design.certified:
         return _refuse(args.design, design, "verify")
+    parameters = _payload_parameters(design, args.payload)
     args.adversarial = False if args.no_adversarial else None
     sc = load_design_scenario(design, config=args.config,
                               overrides={**_overrides(args, _VERIFY_FLAGS), **_robot_overrides(args)},
@@ -305,7 +334,7 @@ def _cmd_verify(args) -> int:
         console.print(note)
     rate = "design" if args.rate is None else args.rate
     v = run_verify(sc, design, progress=_progress(args), n_jobs=args.jobs, backend=_backend(args), log=_log(args),
-                   rate=rate)
+                   rate=rate, parameters=parameters)
     console.print(v.summary())
     console.print(design.headline("cli"))
     if not args.no_save:
@@ -527,6 +556,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--no-save", action="store_true", help="do not store the result in the design file")
     v.add_argument("--rate", type=float, metavar="HZ", help="control rate of the held-loop check [Hz] "
                    "(default: the design's rate; a continuous-time design has none)")
+    v.add_argument("--payload", type=_mass_range, metavar="LO:HI", help="a payload design: check its ultimate bound "
+                   "for this payload mass range [kg] (default: the design's own; a wider one shows what it does not "
+                   "cover)")
     _add_robot_flags(v)
     v.set_defaults(func=_cmd_verify)
 

@@ -306,10 +306,11 @@ def _desired_range(sc: Scenario):
 
 
 def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, backend=None, samples=None,
-               log=None, rate="design"):
+               log=None, rate="design", parameters=None):
     """Verify ``design`` on the scenario's true robot (:attr:`Scenario.true_robot`); returns the
     Verification. ``log``: a :class:`~ctpdc.parallel.ProgressLog` for the stage line; ``rate``:
-    the held loop's control rate [Hz] ("design": the design's own, :func:`ctpdc.verify`)."""
+    the held loop's control rate [Hz] ("design": the design's own, :func:`ctpdc.verify`);
+    ``parameters``: the parameter set a payload design's ultimate bound is checked for (None: its own)."""
     from .parallel import ProgressLog
     from .verification import verify
 
@@ -318,7 +319,7 @@ def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, bac
     n = int(samples or c.samples)
     with log.stage("verify"):
         v = verify(design, sc.true_robot, samples=n, seed=c.seed, adversarial=c.adversarial,
-                   n_jobs=n_jobs, backend=backend, progress=progress, rate=rate)
+                   n_jobs=n_jobs, backend=backend, progress=progress, rate=rate, parameters=parameters)
         at = "" if v.held is None else f", held loop at {v.held.rate:g} Hz: decay {v.held.decay:.4g} 1/s"
         log.done(f"{n} states{' + adversarial search' if c.adversarial else ''}{at}: holds {v.holds}")
     return v

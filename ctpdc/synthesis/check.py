@@ -21,11 +21,14 @@ negative (decay conditions: strictly; input-bound conditions, stated as
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..embedding.mass import MassBall
 
-__all__ = ["check_certificate", "check_design", "petersen_matrix", "check_rate_region"]
+__all__ = ["check_certificate", "check_design", "petersen_matrix", "check_rate_region", "ultimate_bound_matrix",
+           "check_ultimate_bound"]
 
 
 def _blk(M):
@@ -321,3 +324,85 @@ def check_rate_region(*, formulation, model, X, F, multipliers, radius=None, con
     passed = bool(disk_ok and all(v <= tol.get(name, 0.0) for name, _, _, v in bounds))
     lmis = [{"name": a, "count": int(b), "size": int(c), "max_eigenvalue": float(v)} for a, b, c, v in out + bounds]
     return {"lmis": lmis, "passed": passed, "cond_X": cond, "fastest": fastest}
+
+
+# --------------------------------------------------------------------------------------------
+# the ultimate bound under uncertain inertial parameters (issue #18; :func:`.lmi._ultimate_bound`)
+# --------------------------------------------------------------------------------------------
+def ultimate_bound_matrix(Z, X, alpha, disturbance, eps, nu):
+    """The ultimate-bound LMI in robot units, batched over Z = A(θ) X + B K(θ) (N, 2n, 2n) and ε (N,):
+    [[He(Z) + 2αX + ε B W⁻¹W⁻ᵀBᵀ, δ (W S_v Z)ᵀ, B D], [δ W S_v Z, −εI, 0], [D Bᵀ, 0, −diag ν]]
+    (size 4n), W, δ, D = diag(d̄) from ``disturbance``. λ_max ≤ 0 proves, for the state x = ē of
+    ẋ = (Z X⁻¹ + B W⁻¹ΔW S_v Z X⁻¹) x + B d with ‖Δ‖ ≤ δ, |d_i| ≤ d̄_i, that
+    V̇ + 2αV ≤ Σ ν_i (d_i/d̄_i)² ≤ Σ ν_i for V = xᵀ X⁻¹ x (:mod:`.lmi`, the derivation)."""
+    Z = np.asarray(Z, float)
+    N, n2 = Z.shape[0], Z.shape[-1]
+    n = n2 // 2
+    W = np.asarray(disturbance.weight, float)
+    Wi = np.linalg.inv(W)
+    eps = np.asarray(eps, float).reshape(-1)
+    out = np.zeros((N, 4 * n, 4 * n))
+    out[:, :n2, :n2] = _he(Z) + 2 * alpha * X
+    out[:, n:n2, n:n2] += eps[:, None, None] * (Wi @ Wi.T)
+    mid = float(disturbance.delta) * W @ Z[:, n:, :]       # δ W S_v Z (N, n, 2n)
+    out[:, n2:n2 + n, :n2] = mid
+    out[:, :n2, n2:n2 + n] = np.swapaxes(mid, 1, 2)
+    out[:, n2:n2 + n, n2:n2 + n] = -eps[:, None, None] * np.eye(n)
+    D = np.diag(np.asarray(disturbance.d_bar, float))
+    out[:, n:n2, n2 + n:] = D
+    out[:, n2 + n:, n:n2] = D
+    out[:, n2 + n:, n2 + n:] = -np.diag(np.asarray(nu, float))
+    return out
+
+
+def check_ultimate_bound(*, formulation, model, X, F, multipliers, alpha, disturbance, P=None) -> dict:
+    """Re-check the ultimate-bound LMIs of a design for uncertain inertial parameters, in robot units:
+    {'lmis': [...], 'passed', 'level', 'bound'}.
+
+    Vertex gains: λ_max of :func:`ultimate_bound_matrix` at every vertex with its ε_i; affine gain:
+    λ_max(L_c + Σ T_k') at the cube centre with the multipliers ``multipliers['Tb']`` repaired as in
+    :func:`check_certificate` (T_k' = T_k + τ_k I ⪰ ±L_k on the first 3n rows, where L_k is not
+    zero). Must be ≤ 0 (the bound needs the non-strict inequality). ``level`` V∞ = Σν/(2α) and
+    ``bound`` (n,) |e_i| ≤ √(V∞ (P⁻¹)_ii) [rad | m] are recomputed from ν and P (``P`` default X⁻¹):
+    V̇ ≤ −2α(V − V∞) on the domain, so {V ≤ V∞} is invariant and every level above it is entered.
+    """
+    X = np.asarray(X, float)
+    F = np.asarray(F, float)
+    K = F @ X
+    B = model.B
+    n = model.n
+    eps = np.asarray(multipliers["eps_bound"], float).reshape(-1)
+    nu = np.asarray(multipliers["nu"], float).reshape(-1)
+    out = []
+    if formulation in ("vertex", "paper"):
+        Z = model.vertices() @ X + B @ K
+        L = ultimate_bound_matrix(Z, X, alpha, disturbance, np.broadcast_to(eps, (len(Z),)), nu)
+        out.append(("ultimate bound (vertex)", len(Z), 4 * n, float(_lmax(L).max())))
+    else:
+        center, radius = model.center_radius()
+        Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
+        Lc = ultimate_bound_matrix((model.A(center) @ X + B @ Kh0)[None], X, alpha, disturbance, eps[:1], nu)[0]
+        if model.p:
+            m = 3 * n
+            Zk = radius[:, None, None] * model.G @ X + B @ (radius[:, None, None] * K[1:])
+            Lk = np.zeros((model.p, m, m))
+            Lk[:, :2 * n, :2 * n] = _he(Zk)
+            mid = float(disturbance.delta) * np.asarray(disturbance.weight, float) @ Zk[:, n:, :]
+            Lk[:, 2 * n:, :2 * n] = mid
+            Lk[:, :2 * n, 2 * n:] = np.swapaxes(mid, 1, 2)
+            T = np.asarray(multipliers["Tb"], float).reshape(model.p, m, m)
+            raw = np.minimum(_lmin(T - Lk), _lmin(T + Lk))
+            tau = np.maximum(0.0, -raw)
+            Lc[:m, :m] += (T + tau[:, None, None] * np.eye(m)).sum(axis=0)
+            out.append(("ultimate bound cube multiplier T_k ⪰ ±L_k (before repair)", 2 * model.p, m,
+                        float(-raw.min())))
+        out.append(("ultimate bound (cube center, repaired multipliers)", 1, 4 * n, float(_lmax(Lc))))
+    bound_lmis = [v for name, _, _, v in out if not name.endswith("(before repair)")]
+    level = float(nu.sum() / (2.0 * alpha)) if alpha > 0 else float("inf")
+    Xp = np.linalg.inv(np.asarray(P, float)) if P is not None else X
+    diag = np.diag(Xp)[:n]
+    bound = np.sqrt(level * np.clip(diag, 0.0, None))
+    passed = bool(all(v <= 0 for v in bound_lmis) and np.all(nu >= 0) and np.all(eps > 0) and alpha > 0
+                  and np.all(diag > 0) and math.isfinite(level))
+    lmis = [{"name": a, "count": int(b), "size": int(c), "max_eigenvalue": float(v)} for a, b, c, v in out]
+    return {"lmis": lmis, "passed": passed, "level": level, "bound": bound.tolist()}

@@ -39,10 +39,12 @@ from .._io import atomic_write_text
 from ..embedding.convex import ConvexModel
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
+from ..embedding.payload import Disturbance, ParameterSet, Payload
 from ..errors import Advice, DesignFileError, InputError
 from ..scheduling import GainSchedule
 
-__all__ = ["Design", "load_design", "StoredMassModel", "SCHEMA_VERSION", "certified_content", "certificate_digest"]
+__all__ = ["Design", "load_design", "StoredMassModel", "SCHEMA_VERSION", "certified_content", "certificate_digest",
+           "UltimateBound", "parameters_text"]
 
 SCHEMA_VERSION = 1
 FORMAT = "ctpdc-design"
@@ -51,6 +53,90 @@ STATUSES = ("optimal", "optimal_inaccurate", "infeasible", "unknown")
 
 #: The name this module gave a polytope read from a design file; one type now (:class:`MassPolytope`).
 StoredMassModel = MassPolytope
+
+
+def parameters_text(ps: ParameterSet) -> str:
+    """The parameter set in words: 'payload 0–3 kg on panda_link8' (with its centre-of-mass box),
+    'every link's inertial parameters ±20 %', joined by 'and'; 'the nominal parameters' for neither."""
+    parts = []
+    if ps.payload is not None:
+        pl = ps.payload
+        com = "" if not any(pl.com) and not any(pl.com_box) else \
+            f" (centre of mass {list(pl.com)} ± {list(pl.com_box)} m)"
+        parts.append(f"payload {pl.mass_lo:g}–{pl.mass_hi:g} kg on {pl.link}{com}")
+    if ps.relative:
+        parts.append(f"every link's inertial parameters ±{100 * ps.relative:g} %")
+    return " and ".join(parts) or "the nominal parameters"
+
+
+def _parameters_dict(ps: ParameterSet) -> dict:
+    pl = ps.payload
+    return {"payload": None if pl is None else {"link": pl.link, "mass_lo": float(pl.mass_lo),
+                                                "mass_hi": float(pl.mass_hi), "com": [float(x) for x in pl.com],
+                                                "com_box": [float(x) for x in pl.com_box]},
+            "relative": None if ps.relative is None else float(ps.relative)}
+
+
+def _parameters_from(d: dict) -> ParameterSet:
+    pl = d.get("payload")
+    payload = None if pl is None else Payload(str(pl["link"]), float(pl["mass_lo"]), float(pl["mass_hi"]),
+                                              tuple(float(x) for x in pl["com"]),
+                                              tuple(float(x) for x in pl["com_box"]))
+    rel = d.get("relative")
+    return ParameterSet(payload, None if rel is None else float(rel))
+
+
+@dataclass(frozen=True, eq=False)
+class UltimateBound:
+    """What a design for uncertain inertial parameters certifies (issue #18): for every parameter in
+    ``parameters`` and every state of the domain, V̇ ≤ −2α(V − V∞) on the true loop, V = ēᵀ P ē, so
+    {V ≤ V∞} is invariant, every level set above it is entered in finite time, and once inside
+    |e_i| ≤ ``bound``_i = √(V∞ (P⁻¹)_ii) [rad | m].
+
+    parameters : the :class:`~ctpdc.embedding.payload.ParameterSet` covered
+    disturbance : its :class:`~ctpdc.embedding.payload.Disturbance` over the domain (d̄, δ, W)
+    level : V∞ = Σν/(2α) [1]; bound : (n,) the ultimate bound on |e_i|
+    roa_level : the largest c with {V ≤ c} inside the domain's error box (the region of attraction),
+        None without a certificate; the bound is covered (:attr:`covered`) only when c ≥ V∞: then
+        every trajectory starting in {V ≤ c} stays in the domain, where d̄ and δ hold
+    """
+
+    parameters: ParameterSet
+    disturbance: Disturbance
+    level: float
+    bound: np.ndarray
+    roa_level: float | None = None
+
+    @property
+    def covered(self) -> bool:
+        """The ellipsoid {V ≤ V∞} lies inside the domain's error box (roa_level ≥ level)."""
+        return self.roa_level is not None and float(self.roa_level) >= self.level
+
+    def text(self) -> str:
+        """'ultimate bound |e_i| ≤ [...] rad for payload 0–3 kg on LINK (V∞ = ..., from the level set c = ...)'."""
+        b = ", ".join(f"{x:.3g}" for x in self.bound)
+        c = "n/a" if self.roa_level is None else f"{float(self.roa_level):.4g}"
+        return (f"ultimate bound |e_i| ≤ [{b}] rad for {parameters_text(self.parameters)} "
+                f"(V̇ ≤ −2α(V − V∞), V∞ = {self.level:.4g}; from every ē with ēᵀPē ≤ c = {c})")
+
+    def to_dict(self) -> dict:
+        dist = self.disturbance
+        return {"parameters": _parameters_dict(self.parameters),
+                "disturbance": {"d_bar": _jsonable(np.asarray(dist.d_bar, float)), "delta": float(dist.delta),
+                                "weight": _jsonable(np.asarray(dist.weight, float)), "samples": int(dist.samples),
+                                "margin": float(dist.margin)},
+                "level": float(self.level), "bound": _jsonable(np.asarray(self.bound, float)),
+                "roa_level": None if self.roa_level is None else float(self.roa_level),
+                "covered": self.covered}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "UltimateBound":
+        ps = _parameters_from(d["parameters"])
+        dd = d["disturbance"]
+        dist = Disturbance(np.asarray(dd["d_bar"], float), float(dd["delta"]), np.asarray(dd["weight"], float), ps,
+                           int(dd.get("samples", 0)), float(dd.get("margin", 0.0)))
+        roa = d.get("roa_level")
+        return cls(ps, dist, float(d["level"]), np.asarray(d["bound"], float), None if roa is None else float(roa))
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,6 +164,9 @@ class Design:
                 "" for a design not read from a file
     advice : ``message`` as an :class:`~ctpdc.errors.Advice` (its suggested settings as data), or None;
              used while its API rendering is ``message`` (:meth:`message_in`)
+    ultimate : uncertain inertial parameters (issue #18): the certified ultimate bound per joint, the
+               parameter set and its disturbance (:class:`UltimateBound`); None otherwise. Its multipliers
+               are 'nu' (n,), 'eps_bound' (one per vertex, or one) and 'Tb' (cube)
     """
 
     formulation: str
@@ -107,6 +196,7 @@ class Design:
     multipliers: dict = field(default_factory=dict)
     integrity: str = ""
     advice: Advice | None = None
+    ultimate: UltimateBound | None = None
 
     # -- gains ----------------------------------------------------------------
     @property
@@ -179,6 +269,7 @@ class Design:
             "options": _jsonable(self.options),
             "multipliers": {k: np.asarray(v, float).tolist() for k, v in self.multipliers.items()} if ok else {},
             "advice": None if self.advice is None else _jsonable(self.advice.to_dict()),
+            "ultimate": None if self.ultimate is None else self.ultimate.to_dict(),
             "digest": certificate_digest(self),
         }
 
@@ -221,6 +312,8 @@ class Design:
         message's settings as written in ``style``, :meth:`message_in`)."""
         if not self.certified:
             return f"NOT certified: {self.message_in(style)}"
+        if self.ultimate is not None:
+            return self._bound_headline()
         rate = "in continuous time"
         if self.rate is not None:  # the LMIs hold in continuous time; the rate is in the disk and verify's held loop
             speed = (self.options or {}).get("speed")
@@ -247,6 +340,18 @@ class Design:
                 f"ēᵀPē ≤ c = {_fmt(c, '.4g')}; {e0}")
 
 
+    def _bound_headline(self) -> str:
+        """The headline of a design for uncertain inertial parameters: the ultimate bound, for the rate,
+        domain, model and parameter set it was made for."""
+        ub = self.ultimate
+        kind = (self.bounds_info or {}).get("kind") or (self.bounds_info or {}).get("source", "unknown")
+        rate = "in continuous time" if self.rate is None else f"with every frozen mode |λ|·T < " \
+            f"{(self.options or {}).get('speed', float('nan')):g} at {self.rate:g} Hz"
+        dom = "tube" if self.domain.is_tube else "box"
+        return (f"certified ({kind} bounds, {dom} domain): {ub.text()}; on the true loop {rate} with α = "
+                f"{self.alpha:.4g} 1/s, while the state stays in the domain and θ in the model's box")
+
+
 def _mass_content(mm):
     if isinstance(mm, MassBall):
         return {"kind": "ball", "ball": _jsonable(mm.to_dict())}
@@ -271,6 +376,9 @@ def certified_content(design) -> dict:
     law = (design.options or {}).get("law")
     if law:
         d["law"] = str(law)
+    ub = getattr(design, "ultimate", None)
+    if ub is not None:               # uncertain inertial parameters (issue 18): the set, d̄, δ, W, the bound
+        d["ultimate"] = _jsonable({k: v for k, v in ub.to_dict().items() if k != "covered"})
     return d
 
 
@@ -417,11 +525,15 @@ def load_design(path) -> Design:
     if not isinstance(raw, dict):
         _fail(path, "field 'multipliers' must be an object")
     for k, v in raw.items():
-        if k not in ("X3", "X4", "Y3", "Y4", "T", "S", "eps", "U"):
+        if k not in ("X3", "X4", "Y3", "Y4", "T", "S", "eps", "U", "nu", "eps_bound", "Tb"):
             _fail(path, f"field 'multipliers' has an unknown entry {k!r}")
         a = _array(path, {f"multipliers.{k}": v}, f"multipliers.{k}", None)
-        want = {"X3": (n2, n2), "X4": (n2, n2), "Y3": (n, n2), "Y4": (n, n)}.get(k)
-        if k == "eps":
+        want = {"X3": (n2, n2), "X4": (n2, n2), "Y3": (n, n2), "Y4": (n, n), "nu": (n,)}.get(k)
+        if k == "eps_bound" and (a.ndim != 1 or a.size < 1):
+            _fail(path, "field 'multipliers.eps_bound' must be a non-empty list of numbers")
+        elif k == "eps_bound":
+            pass
+        elif k == "eps":
             if a.ndim != 1 or a.size < 1 or np.any(a <= 0):
                 _fail(path, "field 'multipliers.eps' must be a non-empty list of positive numbers")
         elif want is not None and a.shape != want or want is None and (a.ndim != 3 or a.shape[1] != a.shape[2]):
@@ -438,6 +550,17 @@ def load_design(path) -> Design:
         if not isinstance(d.get(key, {}), dict):
             _fail(path, f"field '{key}' must be an object")
     advice = _load_advice(path, d.get("advice"))
+    ultimate = None
+    if d.get("ultimate") is not None:
+        try:
+            ultimate = UltimateBound.from_dict(d["ultimate"])
+        except (KeyError, TypeError, ValueError, InputError) as exc:
+            _fail(path, f"field 'ultimate' is invalid ({exc})")
+        if ultimate.bound.shape != (n,) or np.asarray(ultimate.disturbance.d_bar).shape != (n,) \
+                or np.asarray(ultimate.disturbance.weight).shape != (n, n):
+            _fail(path, f"field 'ultimate' does not match the model's n = {n} joints")
+        if has and not {"nu", "eps_bound"} <= set(mult):
+            _fail(path, "field 'multipliers' needs nu and eps_bound for a design with an ultimate bound")
     stored = d.get("digest")
     if stored is not None and not isinstance(stored, str):
         _fail(path, "field 'digest' must be a string")
@@ -447,7 +570,7 @@ def load_design(path) -> Design:
                     robot=d.get("robot") or {}, bounds_info=d.get("bounds_info") or {}, check=d.get("check") or {},
                     roa=d.get("roa") or {}, verification=d.get("verification"), solver=str(d.get("solver", "")),
                     build_time=float(d.get("build_time", 0.0)), solve_time=float(d.get("solve_time", 0.0)),
-                    options=d.get("options") or {}, multipliers=mult, advice=advice)
+                    options=d.get("options") or {}, multipliers=mult, advice=advice, ultimate=ultimate)
     return _established(design, stored)
 
 
@@ -482,6 +605,8 @@ def _established(design: Design, stored_digest) -> Design:
                                      if not g["name"].startswith("decay") and g["max_eigenvalue"] > 0) + ")")
     except (np.linalg.LinAlgError, KeyError, ValueError) as exc:
         reasons.append(f"the numpy re-check of its LMIs cannot run ({exc})")
+    if design.ultimate is not None:
+        reasons += _bound_reasons(design)
     off = float(np.max(np.abs(design.P @ design.X - np.eye(design.X.shape[0]))))
     if not off <= P_INVERSE_TOL:
         reasons.append(f"P is not X⁻¹ (max |P X − I| = {off:.3g})")
@@ -499,3 +624,36 @@ def _established(design: Design, stored_digest) -> Design:
         return dataclasses.replace(design, certified=False, message=why, check=check, integrity=f"{how}; {why}")
     return dataclasses.replace(design, check=check,
                                integrity=f"{how}; LMIs re-checked on load (worst decay eigenvalue {check['worst']:.3e})")
+
+
+#: Relative amount by which the bound recomputed on load may exceed the stored one (rounding).
+BOUND_TOL = 1e-9
+
+
+def _bound_reasons(design: Design) -> list:
+    """Why a design's stored ultimate bound does not hold (empty when it does): its LMIs re-checked from
+    X, the gains and the multipliers; the level V∞ and the bound recomputed from ν and P; the region of
+    attraction recomputed from P and the domain must contain {V ≤ V∞}."""
+    from .check import check_ultimate_bound
+    from .roa import region_of_attraction
+    ub = design.ultimate
+    try:
+        res = check_ultimate_bound(formulation=design.formulation, model=design.model, X=design.X, F=design.F,
+                                   multipliers=design.multipliers, alpha=design.alpha, disturbance=ub.disturbance,
+                                   P=design.P)
+    except (np.linalg.LinAlgError, KeyError, ValueError) as exc:
+        return [f"the re-check of its ultimate bound cannot run ({exc})"]
+    out = []
+    if not res["passed"]:
+        worst = max(g["max_eigenvalue"] for g in res["lmis"] if not g["name"].endswith("(before repair)"))
+        out.append(f"the re-check of its ultimate-bound LMIs fails (largest eigenvalue {worst:.3e})")
+    if res["level"] > ub.level * (1 + BOUND_TOL) or \
+            np.any(np.asarray(res["bound"]) > np.asarray(ub.bound) * (1 + BOUND_TOL) + 1e-300):
+        out.append(f"its stored ultimate bound is smaller than the one its numbers give "
+                   f"({np.asarray(ub.bound).tolist()} < {res['bound']})")
+    rng = (design.options or {}).get("desired_range")
+    roa = region_of_attraction(design.P, design.domain, None if rng is None else tuple(np.asarray(x, float)
+                                                                                      for x in rng))
+    if roa["level"] is None or roa["level"] < res["level"]:
+        out.append(f"the ellipsoid V ≤ V∞ = {res['level']:.4g} leaves the domain's error box (c = {roa['level']})")
+    return out

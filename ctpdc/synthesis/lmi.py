@@ -100,6 +100,50 @@ Input bound (paper eq. 17): [[1, ē0ᵀ], [ē0, X]] ⪰ 0 and [[X, K_jᵀ], [K_j
 for every vertex gain; for the affine gain the second LMI is affine in δ and
 imposed by the matrix cube as well (S_k ⪰ ±N_k, N_c − Σ S_k ⪰ 0). Both get the
 small margin ``bound_margin``.
+
+Ultimate bound under uncertain inertial parameters (``options.uncertain_parameters``, law
+'acceleration'; issue #18, :mod:`ctpdc.embedding.payload`; :func:`_ultimate_bound`). With the
+nominal model in the law the true loop is, for x = ē,
+
+    ẋ = A_cl x + B (G − I) z + B d,   A_cl = A(θ) + B F(θ),   z = S_v A_cl x,
+
+(S_v: the velocity rows, B = [0; I]; θ is the nominal model's, so A_cl is in the design's
+polytope), with G − I = W⁻¹ Δ W, ‖Δ‖₂ ≤ δ, and |d_i| ≤ d̄_i over the domain and the parameter set
+(:class:`~ctpdc.embedding.payload.Disturbance`). Write d = D w, D = diag(d̄), |w_i| ≤ 1. For
+V = xᵀ P x, P = X⁻¹, and any ν ∈ Rⁿ,
+
+    V̇ + 2αV − Σ ν_i w_i² = [x; w]ᵀ [[He(P A_cl) + 2αP + He(U Δ V_), P B D], [D Bᵀ P, −diag ν]] [x; w]
+
+with U = P B W⁻¹, V_ = W S_v A_cl. (1) For ‖Δ‖ ≤ δ and any ε > 0, He(U Δ V_) ⪯ ε U Uᵀ + ε⁻¹ δ² V_ᵀ V_
+(Petersen: 0 ⪯ (√ε Uᵀ − Δ V_/√ε)ᵀ(...) and ΔᵀΔ ⪯ δ² I). (2) The congruence diag(X, I) turns the
+bounding matrix into [[He(Z) + 2αX + ε B W⁻¹W⁻ᵀBᵀ + ε⁻¹δ² (W S_v Z)ᵀ(W S_v Z), B D], [D Bᵀ, −diag ν]],
+Z = A_cl X = A(θ) X + B K(θ) (K = F X). (3) A Schur complement on the ε⁻¹ term gives the LMI
+
+    L(θ) = [[He(Z) + 2αX + ε B W⁻¹W⁻ᵀBᵀ, δ (W S_v Z)ᵀ, B D],
+            [δ W S_v Z,                  −ε I,         0  ],
+            [D Bᵀ,                       0,        −diag ν]] ⪯ 0,
+
+affine in (X, K, ε, ν) and in Z. Vertex: Z(θ) = Σ w_i Z_i with the vertex gains' weights, so
+L(θ) = Σ w_i L_i (with ε = Σ w_i ε_i): one LMI per vertex, each with its own ε_i. Cube: L(δ) =
+L_c + Σ δ_k L_k, the matrix cube with multipliers T_b,k ⪰ ±L_k on the first 3n rows and columns
+(L_k is zero on the w block). Then, at every state of the domain and for every parameter of the set,
+V̇ ≤ −2αV + Σ ν_i w_i² ≤ −2α(V − V∞), V∞ = Σν/(2α), so V(t) ≤ V∞ + (V(0) − V∞) e^{−2αt}: {V ≤ V∞}
+is invariant, every level above it is entered in finite time, and inside it |e_i| ≤ √(V∞ X_ii)
+(the ellipsoid's reach). The premise, that the state stays in the domain where d̄ and δ hold, holds
+from every level set {V ≤ c} inside the domain's error box with c ≥ V∞ (the region of attraction,
+:mod:`.roa`; :mod:`.synthesize` checks c ≥ V∞); with the domain's error box b the LMIs
+X_ii ≤ κ b_i² make it so (V∞ ≤ 1/κ, so the ellipsoid's reach √(V∞ X_ii) ≤ b_i). One ν_i per component of w instead of one
+μ‖D⁻¹d‖² ≤ μn is the S-procedure on the box |w_i| ≤ 1: never worse (ν_i = μ recovers it).
+
+Scale: (X, K, ε, ν) ↦ (sX, sK, sε, ν/s) keeps L ⪯ 0 (congruence diag(√s I, √s I, I/√s)) and the
+bound √(V∞ X_ii) unchanged, so Σν ≤ 2α/κ fixes the scale of X at no loss (κ = (ω²/max d̄)², for
+X̃ of order 1; no other normalization is then added); objective 'min_bound' minimizes Σ_i X_ii over
+the position rows (at its optimum Σν = 2α/κ, so the sum of the squared bounds times κ). The rate's
+disk and conditioning LMIs are homogeneous in (X, K) and stay as they are; the nominal decay LMIs
+are implied by L's (1,1) block and stay too. Scaled coordinates (R = I): with Z = T Z̃ T,
+W_n = c_w W (‖W_n‖ = ‖W_n⁻¹‖; W's scale does not matter: it moves into ε) and the congruence
+C = diag(T, (ω/c_w) I, ω⁻¹ I), L = C L̃ C where L̃ is the same matrix in X̃, Z̃, W_n, the plain
+B = [0; I] and ε̃ = ε c_w²/ω², ν̃ = ω² ν (T B = ω B). :mod:`.check` re-checks L in robot units.
 """
 
 from __future__ import annotations
@@ -117,11 +161,11 @@ from ..embedding.mass import MassBall
 from ..parallel import solver_callback
 from .options import DesignOptions, OptionError, with_option_keywords
 
-__all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem",
+__all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem", "BoundScaling",
            "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
 
 FORMULATIONS = ("paper", "vertex", "cube")
-OBJECTIVES = ("feasibility", "min_mu")
+OBJECTIVES = ("feasibility", "min_mu", "min_bound")
 SOLVERS = ("CLARABEL", "SCS")
 
 #: Without an input bound, X is normalized to I ⪯ X̃ ⪯ COND_LIMIT · I (the state LMIs are homogeneous).
@@ -482,7 +526,7 @@ AUX_BOUND = 1e3
 @with_option_keywords(BUILD_DEFAULTS)
 def build_problem(model, options: DesignOptions | None = None, *, mass_model=None, scale: Scaling | None = None,
                   bound_margin: float = BOUND_MARGIN, aux_bound: float | None = AUX_BOUND,
-                  error_box=None, **changes) -> LMIProblem:
+                  error_box=None, disturbance=None, bound_cap: float | None = None, **changes) -> LMIProblem:
     """Build the LMI problem for a :class:`~ctpdc.embedding.ConvexModel`.
 
     Parameters
@@ -505,6 +549,12 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
         (None: unbounded); makes infeasibility detectable, restricts the search negligibly
     error_box : (lo, hi), each (2n,): the admissible error box of ``roa``
         (:func:`~ctpdc.synthesis.roa.error_box`); required with ``roa``
+    disturbance : with uncertain inertial parameters (``options.uncertain_parameters``): the
+        :class:`~ctpdc.embedding.payload.Disturbance` (d̄, δ, W) of the ultimate-bound LMIs
+        (:func:`_ultimate_bound`); objective 'min_bound' minimizes the bound
+    bound_cap : with a disturbance: Σ_i X_ii ≤ bound_cap over the position rows [rad²] (the objective
+        'min_bound' minimizes that sum; :mod:`.synthesize` caps it in a feasibility solve when the
+        optimum is only reached at reduced accuracy)
 
     With ``rate``: the disk |λ| < speed · rate and the conditioning bound (module docstring);
     with ``roa``: X_ii ≤ b_i².
@@ -519,6 +569,7 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
         changes = dict(changes, inertia=None)  # the builder's default inertia 'ignore' is the torque law's
     opts = DesignOptions.build(options if options is not None else BUILD_DEFAULTS, changes)
     _check_context(model, opts, mass_model, error_box)
+    _check_bound_context(model, opts, disturbance)
     b = _Builder(model, opts, mass_model, scale, bound_margin)
     if b.desc and aux_bound:
         _multiplier_bound(b, aux_bound)
@@ -529,9 +580,16 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
         _conditioning(b)
     if opts.roa:
         _roa_box(b, error_box)
-    if not b.scale_fixed:
+    if opts.uncertain_parameters:  # the bound's Σν fixes the scale of X: no other normalization
+        bound = _ultimate_bound(b, gains, disturbance, error_box, bound_cap)
+    elif not b.scale_fixed:
         _normalization(b)
-    return b.problem(t0)
+    prob = b.problem(t0)
+    if opts.uncertain_parameters:
+        prob.info["ultimate_bound"] = bound
+        prob.c[bound["objective_index"]] = bound["objective_weight"]
+        prob.build_time = time.perf_counter() - t0
+    return prob
 
 
 def _check_context(model, opts: DesignOptions, mass_model, error_box=None):
@@ -623,7 +681,7 @@ class _Builder:
         self.ball_data = _ball_data(self) if self.ball else None
         # the conditioning bound with t = 1 fixes the scale of X (no other normalization then)
         self.scale_fixed = opts.rate is not None and opts.e0 is None and opts.mu is None \
-            and opts.objective != "min_mu"
+            and opts.objective != "min_mu" and not opts.uncertain_parameters
 
     def sA(self, A):
         """Scaled state matrices R T⁻¹ A T (one (2n, 2n) or a batch)."""
@@ -934,6 +992,128 @@ def _normalization(b: _Builder):
     else:
         scale = COND_LIMIT * max(1.0, float(np.dot(b.e0s, b.e0s)))
         b.add("normalization X ⪯ κI", _Aff.constant(scale * np.eye(n2)) - X1)
+
+
+# -- the ultimate bound under uncertain inertial parameters (issue #18) -----------------------
+class BoundScaling(NamedTuple):
+    """The scaled data of the ultimate-bound LMIs (:func:`_ultimate_bound`; module docstring).
+
+    weight_scale c_w: W_n = c_w W with ‖W_n‖₂ = ‖W_n⁻¹‖₂ (the LMIs do not depend on the scale of W);
+    kappa κ: Σν ≤ 2α/κ, so V_∞ = Σν/(2α) ≤ 1/κ (chosen so that X̃ is of order 1: κ = (ω²/max d̄)²);
+    omega ω of the state scaling. Robot units from the scaled variables: ν = ν̃/ω²,
+    ε = ε̃ ω²/c_w², the cube multipliers T_b = C T̃_b C with C = [T, (ω/c_w) 1_n].
+    """
+
+    weight_scale: float
+    kappa: float
+    omega: float
+    nu_sum: float          # the bound 2ακ⁻¹ω² on Σν̃ (scaled)
+
+
+def _bound_scaling(b: _Builder, dist) -> BoundScaling:
+    W = np.asarray(dist.weight, float)
+    cw = math.sqrt(np.linalg.norm(np.linalg.inv(W), 2) / np.linalg.norm(W, 2))
+    omega = b.sc.omega
+    dmax = float(np.max(np.abs(dist.d_bar))) if np.size(dist.d_bar) else 0.0
+    kappa = (omega ** 2 / dmax) ** 2 if dmax > 0 else 1.0
+    return BoundScaling(cw, kappa, omega, 2.0 * b.alpha * omega ** 2 / kappa)
+
+
+def _ultimate_bound(b: _Builder, gains: _Gains, dist, error_box=None, cap: float | None = None) -> dict:
+    """The ultimate-bound LMIs of the true loop under uncertain inertial parameters (module docstring):
+    L(θ) = [[He(Z) + 2αX + ε B W⁻¹W⁻ᵀBᵀ, δ (W S_v Z)ᵀ, B D], [δ W S_v Z, −εI, 0], [D Bᵀ, 0, −diag ν]] ≺ 0,
+    Z = A(θ) X + B K(θ), at every vertex (its own ε_i) or by the matrix cube over δ (one ε, multipliers
+    T_b on the first 3n rows, where L_k is not zero), and Σν ≤ 2α/κ; with ``error_box`` (lo, hi) (2n,)
+    also X_ii ≤ κ b_i² (b_i = min(−lo_i, hi_i)), which keeps the bound's ellipsoid {V ≤ V∞} (V∞ ≤ 1/κ,
+    reach √(V∞ X_ii)) inside the domain's error box, so the premise holds along the way. Returns the
+    build facts (:class:`BoundScaling` fields, the objective's variables and weights)."""
+    n, n2, X1, model = b.n, b.n2, b.X1, b.model
+    bs = _bound_scaling(b, dist)
+    Wn = bs.weight_scale * np.asarray(dist.weight, float)
+    Wi = np.linalg.inv(Wn)
+    Bp = np.eye(n2)[:, n:]                                    # B = [0; I] (unscaled: see the congruence)
+    BWWB = Bp @ Wi @ Wi.T @ Bp.T
+    WS = float(dist.delta) * Wn @ b.Sb                        # δ W S_v (n, 2n)
+    DBt = np.diag(np.asarray(dist.d_bar, float)) @ Bp.T       # D Bᵀ (n, 2n)
+    nu = b.V.add("nu", (n,))
+    ar = np.arange(n)
+    nu_diag = _Aff(1, n, n, np.zeros(n, dtype=np.int64), ar, ar, nu.astype(np.int64), np.ones(n))
+
+    def lmi(Z: _Aff, eps) -> _Aff:
+        N = Z.N
+        top = Z.he() + X1.scale(2 * b.alpha).broadcast(N) + _scalar_mat(eps, BWWB)
+        mid = Z.lmul(WS)
+        return _Aff.block([[top, mid.T, _Aff.constant(DBt.T)],
+                           [mid, -_scalar_mat(eps, np.eye(n)), None],
+                           [_Aff.constant(DBt), None, -nu_diag]])
+
+    d = n2 + 2 * n
+    if gains.vertex is not None:
+        Z = X1.lmul(b.sA(model.vertices())) + gains.vertex.lmul(b.Bs)
+        _strict(b, "ultimate bound (vertex)", lmi(Z, b.V.add("eps_bound", (Z.N,))), d)
+    else:
+        center, radius = model.center_radius()
+        Lc = lmi(X1.lmul(b.sA(model.A(center))) + gains.center.lmul(b.Bs), b.V.add("eps_bound", (1,)))
+        if b.p:
+            p, m = b.p, n2 + n
+            Gs = np.stack([b.sA(radius[k] * model.G[k]) for k in range(p)])
+            Zk = X1.lmul(Gs) + gains.deltas.lmul(b.Bs)
+            mid = Zk.lmul(WS)
+            Lk = _Aff.block([[Zk.he(), mid.T], [mid, _Aff.zeros(p, n, n)]])
+            Tb = _Aff.var(b.V.add("Tb", (p, m, m), symmetric=True))
+            mI = _Aff.constant(b.margin * np.eye(m))
+            b.add("ultimate bound cube multiplier T_k - L_k", Tb - Lk - mI)
+            b.add("ultimate bound cube multiplier T_k + L_k", Tb + Lk - mI)
+            Lc = Lc + _Aff.block([[Tb.sum_batch(), None], [None, _Aff.zeros(1, n, n)]])
+        _strict(b, "ultimate bound (cube center)", Lc, d)
+    total = _Aff(1, 1, 1, np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
+                 nu.astype(np.int64), -np.ones(n), np.full((1, 1, 1), bs.nu_sum))
+    b.add("ultimate bound level 2α/κ − Σν", total)
+    if error_box is not None:
+        lo, hi = (np.asarray(x, float).reshape(-1) for x in error_box)
+        half = np.minimum(-lo, hi)
+        if half.shape != (n2,) or np.any(half <= 0):
+            raise InputError("the ultimate bound's error box must contain ē = 0 strictly (2n half-widths > 0); "
+                             "widen the domain or give a desired range inside it")
+        idx = np.asarray(b.V.blocks["X1"])[np.arange(n2), np.arange(n2)]
+        diag = _Aff(n2, 1, 1, np.arange(n2), np.zeros(n2, dtype=np.int64), np.zeros(n2, dtype=np.int64),
+                    idx.astype(np.int64), np.ones(n2), np.zeros((n2, 1, 1)))
+        room = _Aff.constant((bs.kappa * half ** 2 / b.Tv ** 2).reshape(n2, 1, 1))
+        b.add("ultimate-bound ellipsoid in the error box κ b_i² − X_ii", room - diag)
+    X_diag = np.asarray(b.V.blocks["X1"])[ar, ar]             # X̃_ii = X_ii on the position rows (T_i = 1)
+    if b.opts.objective != "min_bound":                       # X is bounded below by Σν, not above
+        b.add("normalization X ⪯ κI", _Aff.constant(COND_LIMIT * np.eye(n2)) - X1)
+    if cap is not None:
+        b.add("ultimate bound cap Σ X_ii ≤ cap", _Aff(1, 1, 1, np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
+                                                      np.zeros(n, dtype=np.int64), X_diag.astype(np.int64),
+                                                      -np.ones(n), np.full((1, 1, 1), float(cap))))
+    return {**bs._asdict(), "objective_index": X_diag if b.opts.objective == "min_bound" else np.zeros(0, int),
+            "objective_weight": 1.0}
+
+
+def _check_bound_context(model, opts: DesignOptions, disturbance):
+    """The ultimate bound's premises: a disturbance of the model's size, δ < 1, α > 0, law 'acceleration'."""
+    if not opts.uncertain_parameters:
+        if disturbance is not None:
+            raise InputError("build_problem: a disturbance is for uncertain inertial parameters (payload_mass or "
+                             "inertia_error)")
+        return
+    if disturbance is None:
+        raise InputError("build_problem: uncertain inertial parameters need the disturbance's bounds "
+                         "(disturbance=ctpdc.embedding.payload.disturbance_bounds(...))")
+    n = model.n
+    d_bar, W = np.asarray(disturbance.d_bar, float), np.asarray(disturbance.weight, float)
+    if d_bar.shape != (n,) or W.shape != (n, n) or not np.all(np.isfinite(d_bar)) or np.any(d_bar < 0):
+        raise InputError(f"disturbance: d_bar must be {n} finite numbers >= 0 and weight ({n}, {n}); got "
+                         f"shapes {d_bar.shape}, {W.shape}")
+    if not (0 <= float(disturbance.delta) < 1):
+        raise InputError(f"disturbance: delta = {float(disturbance.delta):.4g}; the certificate needs "
+                         "‖W (G − I) W⁻¹‖ ≤ delta < 1 (a smaller parameter set, or a better weight W)")
+    if opts.alpha <= 0:
+        raise OptionError("alpha", "the ultimate bound V∞ = Σν/(2α) needs alpha > 0", example="0.5")
+    if opts.formulation not in ("vertex", "cube"):
+        raise OptionError("formulation", "the ultimate bound is posed for 'vertex' and 'cube'",
+                          hint="use {0}", settings=(("formulation", "cube"),))
 
 
 def _gamma_diag(gidx: int, n: int) -> _Aff:

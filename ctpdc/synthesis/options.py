@@ -254,7 +254,7 @@ FORMULATIONS = ("auto", "paper", "vertex", "cube")
 INERTIAS = ("descriptor", "ignore", "scheduled")
 LAWS = ("torque", "acceleration")
 MASSES = ("auto", "polytope", "ball")
-OBJECTIVES = ("feasibility", "min_mu", "max_alpha")
+OBJECTIVES = ("feasibility", "min_mu", "max_alpha", "min_bound")
 SOLVERS = ("CLARABEL", "SCS")
 DESCRIPTOR_FORMS = ("reduced", "full")
 
@@ -324,7 +324,8 @@ class DesignOptions:
         "relative error rho of every link's inertial parameters (each link scaled by s in [1 - rho, 1 + rho]); "
         "None: the URDF's values are exact"))
     objective: str = option("feasibility", Choice(OBJECTIVES), flag=True, doc=(
-        "'feasibility' (the paper), 'min_mu' (smallest mu at alpha), 'max_alpha' (largest alpha at mu; bisection)"))
+        "'feasibility' (the paper), 'min_mu' (smallest mu at alpha), 'max_alpha' (largest alpha at mu; bisection), "
+        "'min_bound' (with uncertain inertial parameters: the smallest certified ultimate bound on |e|)"))
     solver: str = option("CLARABEL", Choice(SOLVERS, upper=True), flag=True, doc="conic solver")
     descriptor_form: str = option("reduced", Choice(DESCRIPTOR_FORMS), doc=(
         "descriptor LMIs: 'reduced' (size 3n) or 'full' (size 4n, DESIGN.md §7); both certify the same condition"))
@@ -386,6 +387,10 @@ class DesignOptions:
             raise OptionError("payload_mass" if self.payload_mass is not None else "inertia_error",
                               "the certificate for uncertain inertial parameters (DESIGN.md §9, issue #18) is "
                               "posed for the acceleration law", hint="set {0}", settings=(("law", "acceleration"),))
+        if self.objective == "min_bound" and not self.uncertain_parameters:
+            raise OptionError("objective", "'min_bound' minimizes the ultimate bound on |e| that uncertain inertial "
+                              "parameters leave (issue #18); no payload_mass or inertia_error is given",
+                              hint="give {0}, or another objective", settings=(("payload_mass", [0.0, 3.0]),))
         if self.payload_mass is not None and self.payload_mass[0] > self.payload_mass[1]:
             raise OptionError("payload_mass", f"must be [lo, hi] with lo <= hi, got {list(self.payload_mass)}",
                               example="[0.0, 3.0]")

@@ -40,12 +40,23 @@ always positive definite), handled by Petersen's lemma in the LMIs. Which one, a
 Objectives: ``feasibility`` (the paper), ``min_mu`` (μ is a variable; when the
 optimum is reached only at reduced accuracy, a feasibility solve at μ(1 + 1e-3)
 gives the certified design), ``max_alpha`` (bisection on α: α multiplies X, so
-the problem is quasi-convex, not convex). An infeasible request is diagnosed:
+the problem is quasi-convex, not convex), ``min_bound`` (uncertain inertial parameters: the
+smallest ultimate bound, Σ_i X_ii over the position rows; at reduced accuracy likewise a
+feasibility solve with that sum capped at 1 + 1e-3 times the value found). An infeasible request is diagnosed:
 the smallest feasible μ at the requested α (one solve) and the largest feasible
 α at the requested μ (a short bisection) go to ``options["diagnosis"]`` and the
 message says which option to relax. "Infeasible" is the solver's verdict on
 the posed problem (for the descriptor form that includes the entry bound
 ``aux_bound`` on its multipliers, see :func:`~ctpdc.synthesis.lmi.build_problem`).
+
+Uncertain inertial parameters (``payload_mass``, ``inertia_error``; issue #18): the disturbance's
+bounds (:class:`~ctpdc.embedding.payload.Disturbance`: d̄, δ, W over the domain and the parameter set,
+given as ``disturbance=`` or computed by :func:`ctpdc.embedding.payload.disturbance_bounds`) enter the
+ultimate-bound LMIs (:mod:`.lmi`), re-checked in numpy (:func:`~.check.check_ultimate_bound`); the
+design records them, V∞ and the bound per joint as :class:`~ctpdc.synthesis.design.UltimateBound`
+(``Design.ultimate``), and is certified only when, besides the LMIs, its ellipsoid {V ≤ V∞} lies in
+the domain's error box (the region of attraction's level c ≥ V∞; the LMIs X_ii ≤ κ b_i² ask for it),
+so that every trajectory from {V ≤ c} stays where the bounds hold.
 
 Messages: every suggestion of a design's message that is an option is a
 :class:`~ctpdc.errors.Setting` of [design] (with its flag when the command line has one), and
@@ -66,8 +77,8 @@ import numpy as np
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
 from ..errors import Advice, InputError, ModelError, Setting, Spelling
-from .check import check_certificate, check_rate_region
-from .design import Design
+from .check import check_certificate, check_rate_region, check_ultimate_bound
+from .design import Design, UltimateBound
 from .lmi import LMIProblem, build_problem, solve_problem
 from .options import DesignOptions, option_specs, with_option_keywords
 from .roa import error_box as roa_error_box, region_of_attraction
@@ -76,7 +87,7 @@ __all__ = ["design", "AUTO_VERTEX_LIMIT"]
 
 #: ``auto`` picks ``vertex`` while 2^(p + r) ≤ this, else ``cube``.
 AUTO_VERTEX_LIMIT = 1024
-#: relative increase of μ when the min-μ optimum is only reached at reduced accuracy
+#: relative increase of μ (or of Σ X_ii for 'min_bound') when the optimum is only reached at reduced accuracy
 MIN_MU_RELAX = 1e-3
 
 
@@ -160,15 +171,32 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
             out["multipliers"]["S"] = Cb[None, :, None] * get("S") * Cb[None, None, :]
     if "gamma" in blk:
         out["mu"] = float(math.sqrt(max(float(get("gamma").ravel()[0]), 0.0)) * sc.sigma)
+    if "nu" in blk:
+        out["multipliers"].update(_unscale_bound(problem, get, T))
+    return out
+
+
+def _unscale_bound(problem: LMIProblem, get, T: np.ndarray) -> dict:
+    """The ultimate bound's multipliers in robot units (:class:`~ctpdc.synthesis.lmi.BoundScaling`):
+    ν = ν̃/ω², ε = ε̃ ω²/c_w², T_b = C T̃_b C with C = [T, (ω/c_w) 1_n]."""
+    bs = problem.info["ultimate_bound"]
+    w, cw = bs["omega"], bs["weight_scale"]
+    out = {"nu": np.asarray(get("nu"), float).reshape(-1) / w ** 2,
+           "eps_bound": np.asarray(get("eps_bound"), float).reshape(-1) * w ** 2 / cw ** 2}
+    if "Tb" in problem.blocks:
+        n = len(out["nu"])
+        C = np.concatenate([T, np.full(n, w / cw)])
+        out["Tb"] = C[None, :, None] * get("Tb") * C[None, None, :]
     return out
 
 
 class _Attempt:
     """One build + solve + unscale + check with ``options`` (formulation and inertia resolved)."""
 
-    def __init__(self, model, mm, options: DesignOptions, error_box=None):
+    def __init__(self, model, mm, options: DesignOptions, error_box=None, disturbance=None, bound_cap=None):
         self.alpha, self.objective = options.alpha, options.objective
-        self.problem = build_problem(model, options, mass_model=mm, error_box=error_box)
+        self.problem = build_problem(model, options, mass_model=mm, error_box=error_box, disturbance=disturbance,
+                                     bound_cap=bound_cap)
         self.result = solve_problem(self.problem, options.solver)
         self.mu = options.mu
         self.values = None
@@ -191,6 +219,13 @@ class _Attempt:
                                           error_box=error_box if options.roa else None)
                 self.check = dict(self.check, lmis=self.check["lmis"] + extra["lmis"],
                                   passed=bool(self.check["passed"] and extra["passed"]), cond_X=extra["cond_X"])
+            if self.check.get("lmis") and disturbance is not None:
+                ub = check_ultimate_bound(formulation=options.formulation, model=model, X=self.values["X"],
+                                          F=self.values["F"], multipliers=self.values["multipliers"],
+                                          alpha=options.alpha, disturbance=disturbance)
+                self.check = dict(self.check, lmis=self.check["lmis"] + ub["lmis"],
+                                  passed=bool(self.check["passed"] and ub["passed"]),
+                                  ultimate_level=ub["level"], ultimate_bound=ub["bound"])
 
     @property
     def status(self) -> str:
@@ -209,7 +244,8 @@ def _say(quiet, msg):
 
 @with_option_keywords(DesignOptions())
 def design(robot=None, *, options: DesignOptions | None = None, domain: Domain | None = None, bounds=None,
-           model=None, mass_model=None, desired_range=None, quiet: bool = True, **changes) -> Design:
+           model=None, mass_model=None, desired_range=None, disturbance=None, quiet: bool = True,
+           **changes) -> Design:
     """Design a PDC outer loop u = F(θ) ē and certify it.
 
     Parameters
@@ -230,6 +266,11 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
         positive definite is replaced by the ball under mass='auto'
     desired_range : (qd_lower, qd_upper, vd_lower, vd_upper) for the region of attraction (and the
         error box of ``roa``)
+    disturbance : with uncertain inertial parameters (``payload_mass``, ``inertia_error``): a precomputed
+        :class:`~ctpdc.embedding.payload.Disturbance` (default: computed from the robot by
+        :func:`ctpdc.embedding.payload.disturbance_bounds` over the domain and
+        :func:`~ctpdc.embedding.payload.parameter_set`); the design then certifies an ultimate bound
+        on |e| per joint (module docstring)
     quiet : no progress lines on stderr
 
     Returns a :class:`Design`; ``certified`` only when the solver says optimal and the
@@ -257,14 +298,15 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     r = mm.r if isinstance(mm, MassPolytope) else 0
     formulation, rule = _formulation(opts.formulation, model.p + r)
     e0 = opts.e0_array
-    box = roa_error_box(domain, desired_range)[:2] if opts.roa else None
+    box = roa_error_box(domain, desired_range)[:2] if opts.roa or opts.uncertain_parameters else None
     base = dataclasses.replace(opts, formulation=formulation, inertia=inertia)
+    disturbance = _disturbance(robot, domain, opts, disturbance, model.n)
     t_prep = time.perf_counter() - t_start
     attempts = []
 
-    def attempt(a, m, obj):
+    def attempt(a, m, obj, cap=None):
         _say(quiet, f"[synthesis] {formulation}/{inertia}: alpha = {a:.4g}, mu = {m}, objective {obj}")
-        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj), box)
+        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj), box, disturbance, cap)
         attempts.append(at)
         return at
 
@@ -282,6 +324,13 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
             if retry.ok:
                 final = retry
                 bisection.append({"min_mu_inaccurate": attempts[-2].mu, "certified_at_mu": retry.mu})
+        if objective == "min_bound" and not final.ok and final.values is not None:
+            # likewise for the bound: a feasibility solve with Σ X_ii capped just above the inaccurate optimum
+            found = float(np.trace(final.values["X"][:model.n, :model.n]))
+            retry = attempt(alpha, mu, "feasibility", cap=found * (1 + MIN_MU_RELAX))
+            if retry.ok:
+                final = retry
+                bisection.append({"min_bound_inaccurate": found, "certified_with_cap": found * (1 + MIN_MU_RELAX)})
     diagnosis = None
     if not final.ok and opts.diagnose and final.status == "infeasible":
         diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
@@ -298,6 +347,9 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
         X, P, F = _nan_certificate(model, kind)
         mult = {}
     roa = region_of_attraction(P, domain, desired_range, e0) if final.values is not None else _NO_ROA
+    ultimate = _ultimate(final, disturbance, roa)
+    if ultimate is not None:
+        advice = _bound_message(advice, final, ultimate)
     info = final.problem.info
     record = {"objective": objective, "descriptor_form": opts.descriptor_form if inertia == "descriptor" else None,
               "requested_alpha": float(alpha),
@@ -317,13 +369,59 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     if final.ok and opts.rate is not None and record["frozen_modes"]:
         advice = Advice.join([advice, f"; fastest frozen mode found |λ|·T = "
                                       f"{record['frozen_modes']['max_abs_T']:.3g}"])
-    return Design(formulation=formulation, inertia=inertia, status=final.status, certified=final.ok,
+    certified = final.ok and (ultimate is None or ultimate.covered)
+    return Design(formulation=formulation, inertia=inertia, status=final.status, certified=certified,
                   message=advice.render("api"), advice=advice, alpha=float(final.alpha),
                   mu=None if final.mu is None else float(final.mu),
                   e0=e0, X=X, P=P, gain_kind=kind, F=F, model=model, mass_model=mm, domain=domain,
                   robot=_robot_dict(robot), bounds_info=bounds_info, check=final.check, roa=roa, verification=None,
                   solver=final.result.solver, build_time=build_time, solve_time=solve_time, options=record,
-                  multipliers=mult)
+                  multipliers=mult, ultimate=ultimate)
+
+
+def _disturbance(robot, domain, opts: DesignOptions, given, n: int):
+    """The :class:`~ctpdc.embedding.payload.Disturbance` of a design with uncertain inertial parameters
+    (None without them): the given one, or computed over the domain for the options' parameter set."""
+    if not opts.uncertain_parameters:
+        if given is not None:
+            raise InputError("design: disturbance= is for uncertain inertial parameters (payload_mass or "
+                             "inertia_error)")
+        return None
+    if given is not None:
+        return given
+    if robot is None:
+        raise InputError("design: uncertain inertial parameters need a robot (or disturbance=)")
+    from ..embedding import payload  # lazy: another stage
+    if not hasattr(payload, "disturbance_bounds"):
+        raise InputError("design: this ctpdc cannot compute the disturbance bounds yet; pass disturbance=")
+    parameters = payload.parameter_set(opts, robot)
+    kw = {"seed": opts.seed} if opts.samples is None else {"samples": opts.samples, "seed": opts.seed}
+    return payload.disturbance_bounds(robot, domain, parameters, **kw)
+
+
+def _ultimate(final, disturbance, roa) -> UltimateBound | None:
+    """The certified ultimate bound (:class:`UltimateBound`) from the final attempt's re-check, or None."""
+    if disturbance is None or final.values is None or "ultimate_level" not in final.check:
+        return None
+    return UltimateBound(disturbance.parameters, disturbance, float(final.check["ultimate_level"]),
+                         np.asarray(final.check["ultimate_bound"], float), roa.get("level"))
+
+
+def _bound_message(advice: Advice, final, ub: UltimateBound) -> Advice:
+    """The design's message with what the ultimate bound certifies, or why it is not covered."""
+    if not final.ok:
+        return advice
+    if not ub.covered:
+        return Advice.join([f"not certified: the ultimate-bound ellipsoid V ≤ V∞ = {ub.level:.4g} leaves the "
+                            f"domain's error box (its largest level set inside is c = {_num(ub.roa_level)}), so "
+                            "the disturbance bounds do not hold along the way; ",
+                            Advice("a smaller parameter set, a larger alpha (now {0}) or a larger domain",
+                                   (Setting("alpha", final.alpha, "design", flag=True),))])
+    return Advice.join([advice, f"; with the parameters off their nominal values: {ub.text()}"])
+
+
+def _num(x) -> str:
+    return "n/a" if x is None else f"{float(x):.4g}"
 
 
 #: The region of attraction of a design without a certificate.
@@ -426,7 +524,8 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
     """What the design certifies, or why not and which settings would help (module docstring)."""
     st = final.status
     if final.ok:
-        parts = [f"certified: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"]
+        nominal = " for the nominal parameters" if opts.uncertain_parameters else ""  # the bound: _bound_message
+        parts = [f"certified{nominal}: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"]
         if opts.law == "acceleration":
             parts.append(" in continuous time on the true loop (acceleration law) while θ stays in its box")
         if final.mu is not None:

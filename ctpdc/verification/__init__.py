@@ -55,6 +55,9 @@ The stage, module by module:
 - :mod:`.proofs`: worst values and violation counts by Cholesky tests;
 - :mod:`.held`: the held loop at a control rate (Φ, ρ, a batched matrix exponential);
 - :mod:`.adversarial`: the local searches (the claimed λ, the held loop, the model's excursions);
+- :mod:`.ultimate`: a design for uncertain inertial parameters: its ultimate bound V̇ ≤ −2α(V − V∞) and
+  the disturbance's bounds checked on the true plant with sampled parameters as well as states
+  (:class:`BoundCheck`; ``Verification.holds`` then requires it);
 - :mod:`.workspace`: the work arrays kept across batches;
 - this module: :func:`verify`, :func:`evaluate`.
 """
@@ -75,10 +78,12 @@ from ..scheduling import controller_spec
 from .adversarial import EVALUATIONS_PER_DIMENSION, SearchTask, local_search, model_tasks, starts
 from .loop import ClosedLoops
 from .plan import BATCH, CHUNK, KEEP, combine, sample_task, tasks
-from .report import AdversarialSearch, ConditionCheck, HeldCheck, ModelSearch, State, StateValues, Verification
+from .report import (AdversarialSearch, BoundCheck, ConditionCheck, HeldCheck, ModelSearch, State, StateValues,
+                     Verification)
+from .ultimate import BOUND_STATES, PARAMETER_POINTS, check_bound
 
-__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "ModelSearch", "HeldCheck", "State", "StateValues",
-           "verify",
+__all__ = ["Verification", "ConditionCheck", "AdversarialSearch", "ModelSearch", "HeldCheck", "BoundCheck", "State",
+           "StateValues", "verify",
            "evaluate", "held_rate",
            "choose_nodes", "CHUNK", "BATCH", "KEEP", "ADVERSARIAL_STARTS"]
 
@@ -132,7 +137,8 @@ def held_rate(design, rate="design") -> float | None:
 
 def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial: bool = True,
            n_jobs: int | None = None, backend: str | None = None, progress: bool = False,
-           rate="design") -> Verification:
+           rate="design", parameters=None, bound_states: int = BOUND_STATES,
+           parameter_points: int = PARAMETER_POINTS, accelerations=None) -> Verification:
     """Check a design on the true closed loop d/dt ē = D(q)(A + B F) ē (module docstring).
 
     Parameters
@@ -148,6 +154,13 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
     progress : show a progress bar on a terminal
     rate : the control rate [Hz] of the held-loop check (:mod:`.held`): "design" (default) the
         design's own rate (none for a continuous-time design), None no held check, or a number
+    parameters : a design for uncertain inertial parameters (``design.ultimate``): the
+        :class:`~ctpdc.embedding.payload.ParameterSet` its ultimate bound is checked for (:mod:`.ultimate`;
+        default the design's own; a wider set shows what the design does not cover)
+    bound_states, parameter_points : the bound check's states and parameter points (each state with
+        every point)
+    accelerations : (lo, hi) (n,) each [rad/s²]: the desired accelerations of the bound check (default:
+        the domain's desired-acceleration box if it has one, else a_d = 0)
 
     Returns a :class:`Verification`; ``worst_eigenvalue`` and ``violation_fraction``
     refer to the claimed condition V̇ ≤ −2·design.alpha·V on the true loop; ``held`` to the
@@ -200,12 +213,30 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
         if s.mass_top is not None:
             mass_search = _model_search(loops, robot, ref, nodes, "mass", s.mass_top, seed, n_jobs, backend,
                                         progress)
+    bound = _bound(design, loops, robot, parameters, bound_states, parameter_points, seed, nodes, accelerations)
     total = time.perf_counter() - t0
     return Verification(loops.alpha, s.true_decay, s.true_plain, s.model_decay, s.model_plain, s.true_rate,
                         s.model_rate, s.theta_outside, s.theta_excess, s.mass_outside, adv, samples, seed, nodes,
                         node_error, total, t_sampling, samples / t_sampling if t_sampling > 0 else math.inf,
                         n_jobs, backend, spec.inertia, str(getattr(design, "formulation", "")), spec.gain_kind,
-                        held, theta_search, mass_search)
+                        held, theta_search, mass_search, bound)
+
+
+def _bound(design, loops: ClosedLoops, robot, parameters, states, points, seed, nodes, accelerations):
+    """The ultimate bound's check (:mod:`.ultimate`) of a design for uncertain inertial parameters, else None."""
+    ultimate = getattr(design, "ultimate", None)
+    if ultimate is None:
+        if parameters is not None:
+            raise InputError("verify: parameters= is for a design with an ultimate bound (uncertain inertial "
+                             "parameters: payload_mass or inertia_error)")
+        return None
+    for name, x in (("bound_states", states), ("parameter_points", points)):
+        if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
+            raise InputError(f"verify: {name} must be a positive integer, got {x!r}")
+    if accelerations is None and getattr(design.domain, "ad_lower", None) is not None:  # the domain's a_d box
+        accelerations = (design.domain.ad_lower, design.domain.ad_upper)
+    return check_bound(loops, robot, ultimate, parameters=parameters, states=int(states), points=int(points),
+                       seed=seed, nodes=nodes, accelerations=accelerations)
 
 
 def _model_search(loops: ClosedLoops, robot, ref, nodes: int, model: str, top, seed: int, n_jobs, backend,

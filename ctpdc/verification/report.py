@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["State", "ConditionCheck", "AdversarialSearch", "ModelSearch", "HeldCheck", "Verification",
+__all__ = ["State", "ConditionCheck", "AdversarialSearch", "ModelSearch", "HeldCheck", "BoundCheck", "Verification",
            "StateValues"]
 
 @dataclass(frozen=True)
@@ -263,6 +263,98 @@ class HeldCheck:
 
 
 @dataclass(frozen=True)
+class BoundCheck:
+    """The ultimate bound of a design for uncertain inertial parameters, checked on the true loop with
+    sampled parameters as well as states (:mod:`ctpdc.verification.ultimate`).
+
+    alpha [1/s], level V∞: the claim V̇ ≤ −2α(V − V∞) for every state of Ω (θ in the model's box)
+    and every parameter of the set; worst : the largest (V̇ + 2α(V − V∞)) / (2α V∞) found (> 0: a
+    violation), at worst_state, worst_parameters (θ_π (4 + n,): mass, centre of mass, body scales)
+    and worst_acceleration a_d (n,); violations : evaluations with a positive value; not_decreasing :
+    evaluations with V > V∞ and V̇ ≥ 0 (the bound's ellipsoid not attracting there);
+    disturbance_outside : evaluations where the disturbance leaves the design's bounds (|d_i| > d̄_i
+    or ‖W (G − I) W⁻¹‖₂ > δ: the certificate's premise fails), disturbance_excess the largest relative
+    excess (max_i |d_i|/d̄_i − 1, ‖·‖/δ − 1), at disturbance_state, disturbance_parameters; states,
+    points : sampled states and parameter points (each state with every point); theta_outside : states
+    skipped, θ outside the model's box; parameters : the parameter set checked (in words);
+    within_design : whether it lies in the design's set (False: the check tests more than is claimed)
+    """
+
+    alpha: float
+    level: float
+    worst: float
+    worst_state: State
+    worst_parameters: tuple
+    worst_acceleration: tuple
+    violations: int
+    not_decreasing: int
+    disturbance_outside: int
+    disturbance_excess: float
+    disturbance_state: State
+    disturbance_parameters: tuple
+    states: int
+    points: int
+    theta_outside: int
+    parameters: str
+    within_design: bool
+
+    @property
+    def evaluations(self) -> int:
+        """Checked (state, parameter) pairs: (states − theta_outside) × points."""
+        return (self.states - self.theta_outside) * self.points
+
+    @property
+    def premise_holds(self) -> bool:
+        """The disturbance stays within the design's bounds d̄, δ at every checked pair."""
+        return self.disturbance_outside == 0
+
+    @property
+    def holds(self) -> bool:
+        """V̇ ≤ −2α(V − V∞) at every checked pair and the disturbance within the design's bounds."""
+        return self.violations == 0 and self.not_decreasing == 0 and self.premise_holds
+
+    def to_dict(self) -> dict:
+        return {"alpha": self.alpha, "level": self.level, "worst": self.worst,
+                "worst_state": self.worst_state.to_dict(), "worst_parameters": list(self.worst_parameters),
+                "worst_acceleration": list(self.worst_acceleration), "violations": self.violations,
+                "not_decreasing": self.not_decreasing, "disturbance_outside": self.disturbance_outside,
+                "disturbance_excess": self.disturbance_excess, "disturbance_state": self.disturbance_state.to_dict(),
+                "disturbance_parameters": list(self.disturbance_parameters), "states": self.states,
+                "points": self.points, "theta_outside": self.theta_outside, "parameters": self.parameters,
+                "within_design": self.within_design, "holds": self.holds}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BoundCheck":
+        return cls(float(d["alpha"]), float(d["level"]), float(d["worst"]), State.from_dict(d["worst_state"]),
+                   tuple(float(x) for x in d["worst_parameters"]), tuple(float(x) for x in d["worst_acceleration"]),
+                   int(d["violations"]), int(d["not_decreasing"]), int(d["disturbance_outside"]),
+                   float(d["disturbance_excess"]), State.from_dict(d["disturbance_state"]),
+                   tuple(float(x) for x in d["disturbance_parameters"]), int(d["states"]), int(d["points"]),
+                   int(d["theta_outside"]), str(d["parameters"]), bool(d["within_design"]))
+
+    def summary(self) -> str:
+        """A few lines for people."""
+        verdict = "HOLDS" if self.holds else "VIOLATED"
+        scope = "" if self.within_design else " (a WIDER set than the design's)"
+        out = [f"ultimate bound for {self.parameters}{scope}: V̇ ≤ −2α(V − V∞) with α = {self.alpha:g}, "
+               f"V∞ = {self.level:.4g}: {verdict} on the true loop",
+               f"  worst (V̇ + 2α(V − V∞)) / (2αV∞) = {self.worst:+.4g}; {self.violations} / {self.evaluations} "
+               f"(state, parameter) pairs violate it, {self.not_decreasing} with V > V∞ and V̇ ≥ 0"]
+        if self.violations:
+            out.append(f"  worst at {self.worst_state.text(', ')}, parameters {list(self.worst_parameters)}, "
+                       f"a_d = {list(self.worst_acceleration)}")
+        out.append(f"  disturbance outside the design's bounds (|d_i| > d̄_i or ‖W(G − I)W⁻¹‖ > δ) at "
+                   f"{self.disturbance_outside} pairs (largest relative excess {self.disturbance_excess:+.3g}"
+                   + (f", parameters {list(self.disturbance_parameters)})" if self.disturbance_outside else ")"))
+        if self.disturbance_outside and not self.violations:
+            out.append("  the certificate does not cover these parameters (its premise fails); the claimed inequality "
+                       "itself held at the checked pairs, which the certificate does not promise")
+        out.append(f"  {self.states} states ({self.theta_outside} with θ outside the box skipped) × {self.points} "
+                   "parameter points")
+        return "\n".join(out)
+
+
+@dataclass(frozen=True)
 class Verification:
     """Result of :func:`verify`.
 
@@ -289,6 +381,8 @@ class Verification:
     theta_search : the search for θ outside the model's box (:class:`ModelSearch`), None when
         not run (no adversarial search, or no parameters)
     mass_search : the same for M(q) and the mass model (descriptor designs with one), else None
+    bound : a design for uncertain inertial parameters: its ultimate bound checked on the true loop with
+        sampled parameters (:class:`BoundCheck`), else None; :attr:`holds` then requires it
     """
 
     alpha: float
@@ -317,6 +411,7 @@ class Verification:
     held: HeldCheck | None = None
     theta_search: ModelSearch | None = None
     mass_search: ModelSearch | None = None
+    bound: BoundCheck | None = None
 
     @property
     def rate(self) -> float | None:
@@ -361,7 +456,7 @@ class Verification:
     def holds(self) -> bool:
         """:attr:`condition_holds` and :attr:`model_holds`: the claimed condition holds at every
         checked state and the robot stays in the design's model there (the certificate's premise)."""
-        return self.condition_holds and self.model_holds
+        return self.condition_holds and self.model_holds and (self.bound is None or self.bound.holds)
 
     def to_dict(self) -> dict:
         """JSON-ready dict (plain floats, ints, strings, lists)."""
@@ -380,7 +475,8 @@ class Verification:
                 "rate": self.rate, "held": None if self.held is None else self.held.to_dict(),
                 "model_holds": self.model_holds,
                 "theta_search": None if self.theta_search is None else self.theta_search.to_dict(),
-                "mass_search": None if self.mass_search is None else self.mass_search.to_dict()}
+                "mass_search": None if self.mass_search is None else self.mass_search.to_dict(),
+                "bound": None if self.bound is None else self.bound.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Verification":
@@ -401,7 +497,7 @@ class Verification:
                        float(d["time"]), float(d["sampling_time"]), float(d["throughput"]),
                        d["n_jobs"], d["backend"], str(d["inertia"]), str(d["formulation"]),
                        str(d["gain_kind"]), None if d.get("held") is None else HeldCheck.from_dict(d["held"]),
-                       *searches)
+                       *searches, None if d.get("bound") is None else BoundCheck.from_dict(d["bound"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"verification record: missing or malformed field ({exc}); "
                              "re-run `ctpdc verify` to regenerate it") from exc
@@ -418,7 +514,10 @@ class Verification:
         at = "" if self.held is None else f" and at {self.held.rate:g} Hz"
         head = (f"verification ({self.formulation}, inertia={self.inertia}, {self.gain_kind} gains): "
                 f"V̇ ≤ −2αV with α = {self.alpha:g}")
-        if self.holds or not self.condition_holds:
+        if self.bound is not None and not self.bound.holds and self.condition_holds and self.model_holds:
+            out = [f"{head} holds on the nominal loop{at}, but the ULTIMATE BOUND IS VIOLATED on the true loop "
+                   f"with the parameters off their nominal values ({self.bound.parameters})"]
+        elif self.holds or not self.condition_holds:
             out = [f"{head} {'HOLDS' if self.holds else 'VIOLATED'} on the true closed loop{at}"]
         else:
             out = [f"{head} DOES NOT HOLD: the robot leaves the design's model inside Ω (the condition "
@@ -447,6 +546,8 @@ class Verification:
                        f"{a.worst:+.4e} (sampled worst {a.sampled_worst:+.4e})"
                        + ("" if a.theta_inside else ", θ outside the box there"))
         out += [f"model search: {srch.line()}" for srch in (self.theta_search, self.mass_search) if srch is not None]
+        if self.bound is not None:
+            out.append(self.bound.summary())
         if self.held is not None:
             out.append(self.held.summary())
         else:
