@@ -300,6 +300,11 @@ class Design:
         if self.check:
             w = self.check.get("worst")
             lines.append(f"  check: worst eigenvalue {_fmt(w, '.3e')}, passed {self.check.get('passed')}")
+        if self.ultimate is not None:
+            d = self.ultimate.disturbance
+            lines.append(f"  uncertain parameters: {self.ultimate.text()}; disturbance |d| ≤ "
+                         f"[{', '.join(f'{x:.4g}' for x in d.d_bar)}] rad/s², ‖W(G − I)W⁻¹‖ ≤ δ = {d.delta:.4g}"
+                         + ("" if self.ultimate.covered else "; its ellipsoid leaves the domain's error box"))
         if self.roa:
             inside = self.roa.get("e0_inside")
             lines.append(f"  region of attraction: level c = {_fmt(self.roa.get('level'), '.4g')}, "
@@ -348,8 +353,12 @@ class Design:
         rate = "in continuous time" if self.rate is None else f"with every frozen mode |λ|·T < " \
             f"{(self.options or {}).get('speed', float('nan')):g} at {self.rate:g} Hz"
         dom = "tube" if self.domain.is_tube else "box"
+        checked = ((self.verification or {}).get("bound") or {})
+        seen = "" if not checked else (f"; verify, {checked.get('states', 0)} states × {checked.get('points', 0)} "
+                                        f"parameter points on the true loop: "
+                                        + ("holds" if checked.get("holds") else "VIOLATED"))
         return (f"certified ({kind} bounds, {dom} domain): {ub.text()}; on the true loop {rate} with α = "
-                f"{self.alpha:.4g} 1/s, while the state stays in the domain and θ in the model's box")
+                f"{self.alpha:.4g} 1/s, while the state stays in the domain and θ in the model's box{seen}")
 
 
 def _mass_content(mm):
