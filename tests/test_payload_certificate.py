@@ -37,18 +37,18 @@ def sqrtm_spd(M):
 
 
 # -- the RR arm in closed form with a tip payload (an independent plant) ------------------------
-def rr_mass(q, m2):
+def rr_mass(q, m2, m1=cf.M1):
     c2 = np.cos(q[1])
     a1, a2 = cf.A1, cf.A2
-    m11 = (cf.M1 + m2) * a1 ** 2 + m2 * a2 ** 2 + 2 * m2 * a1 * a2 * c2
+    m11 = (m1 + m2) * a1 ** 2 + m2 * a2 ** 2 + 2 * m2 * a1 * a2 * c2
     m12 = m2 * a2 ** 2 + m2 * a1 * a2 * c2
     return np.array([[m11, m12], [m12, m2 * a2 ** 2]])
 
 
-def rr_nle(q, v, m2):
+def rr_nle(q, v, m2, m1=cf.M1):
     s2 = np.sin(q[1])
     a1, a2, g = cf.A1, cf.A2, cf.G
-    n1 = (-m2 * a1 * a2 * (2 * v[0] * v[1] + v[1] ** 2) * s2 + (cf.M1 + m2) * g * a1 * np.cos(q[0])
+    n1 = (-m2 * a1 * a2 * (2 * v[0] * v[1] + v[1] ** 2) * s2 + (m1 + m2) * g * a1 * np.cos(q[0])
           + m2 * g * a2 * np.cos(q[0] + q[1]))
     n2 = m2 * a1 * a2 * v[0] ** 2 * s2 + m2 * g * a2 * np.cos(q[0] + q[1])
     return np.array([n1, n2])
@@ -249,6 +249,13 @@ def test_the_payload_plant_and_the_true_error_acceleration_match_the_closed_form
         np.testing.assert_allclose(Mt[i], rr_mass(q[i], cf.M2 + 0.4), atol=1e-12)
         np.testing.assert_allclose(tau[i], rr_mass(q[i], cf.M2 + 0.4) @ a_d[i] + rr_nle(q[i], v[i], cf.M2 + 0.4),
                                    atol=1e-10)
+    # the links' relative error: body i scaled by s_i is the closed form with m_i s_i (point masses), with the payload
+    model = plant_model(r, ParameterSet(Payload("link2", 0.0, 1.0, TIP), 0.2), [0.3, *TIP, 0.8, 1.2])
+    Ms, taus = _rigid(model, model.createData(), q, v, a_d)
+    for i in range(5):
+        M = rr_mass(q[i], 1.2 * cf.M2 + 0.3, 0.8 * cf.M1)
+        np.testing.assert_allclose(Ms[i], M, atol=1e-12)
+        np.testing.assert_allclose(taus[i], M @ a_d[i] + rr_nle(q[i], v[i], 1.2 * cf.M2 + 0.3, 0.8 * cf.M1), atol=1e-10)
     # the law τ = M0(a_d − F(θ)ē) + N0(q_d, v_d) (the controller's) on the closed-form plant with m2 + 0.4 kg:
     # ë = a_d − q̈ must be the module's M_t⁻¹(M0 z + ΔM a_d + ΔN), z = F(θ)ē − M0⁻¹[N1 N2]ē
     from ctpdc.control import PDCComputedTorque

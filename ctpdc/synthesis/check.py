@@ -17,6 +17,12 @@ solver's accuracy on the multiplier LMIs.
 Every entry of ``lmis`` reports ``max_eigenvalue`` of a matrix that must be
 negative (decay conditions: strictly; input-bound conditions, stated as
 −L ⪯ 0: non-strictly).
+
+Uncertain inertial parameters (issue #18): :func:`check_ultimate_bound` rebuilds the ultimate-bound
+LMI (:func:`ultimate_bound_matrix`, the derivation in :mod:`.lmi`) in robot units from X, the
+gains, ν, ε and the cube multipliers T_b (repaired as above), from the design's
+:class:`~ctpdc.embedding.payload.Disturbance` (d̄, δ, W), and recomputes V∞ = Σν/(2α) and the bound
+√(V∞ (P⁻¹)_ii) per joint from ν and P.
 """
 
 from __future__ import annotations

@@ -8,8 +8,12 @@ in its convex model; for inertia="ignore", the paper's, only with D = I).
 A design file carries its proof: a sha256 digest (:func:`certificate_digest`) over a canonical
 form of the certified content (:func:`certified_content`: formulation, inertia, α, μ, e0, X, P,
 the gains, the convex model, the mass model, the domain, the multipliers, the bounds' kind, and
-the control rate and inner law when the design records them). :func:`load_design` recomputes the numpy re-check of the
-LMIs (:func:`~ctpdc.synthesis.check.check_certificate`, robot units), checks P = X⁻¹ and the
+the control rate and inner law when the design records them; for uncertain inertial parameters the
+:class:`UltimateBound`: the parameter set, the disturbance's d̄, δ, W, V∞ and the bound per joint).
+:func:`load_design` recomputes the numpy re-check of the
+LMIs (:func:`~ctpdc.synthesis.check.check_certificate`, robot units; with an ultimate bound also
+:func:`~ctpdc.synthesis.check.check_ultimate_bound`, the bound from ν and P, and the region of
+attraction from P and the domain, which must contain {V ≤ V∞}), checks P = X⁻¹ and the
 digest; a file whose numbers no longer satisfy them loads with ``certified`` False and the
 one-line reason in ``message`` (and ``integrity``). The digest is integrity, not authenticity:
 it catches content changed without re-deriving the certificate (a narrowed bound, which the

@@ -325,10 +325,11 @@ class BoundCheck:
 
     @classmethod
     def from_dict(cls, d: dict) -> "BoundCheck":
-        return cls(float(d["alpha"]), float(d["level"]), float(d["worst"]), State.from_dict(d["worst_state"]),
+        num = lambda x: -math.inf if x is None else float(x)  # noqa: E731 - −inf (nothing checked) is null in JSON
+        return cls(float(d["alpha"]), float(d["level"]), num(d["worst"]), State.from_dict(d["worst_state"]),
                    tuple(float(x) for x in d["worst_parameters"]), tuple(float(x) for x in d["worst_acceleration"]),
                    int(d["violations"]), int(d["not_decreasing"]), int(d["disturbance_outside"]),
-                   float(d["disturbance_excess"]), State.from_dict(d["disturbance_state"]),
+                   num(d["disturbance_excess"]), State.from_dict(d["disturbance_state"]),
                    tuple(float(x) for x in d["disturbance_parameters"]), int(d["states"]), int(d["points"]),
                    int(d["theta_outside"]), str(d["parameters"]), bool(d["within_design"]))
 

@@ -174,7 +174,7 @@ class _Worst:
 
     def update(self, values, rows, theta, A):
         i = int(np.argmax(values)) if len(values) else 0
-        if len(values) and values[i] > self.value:
+        if len(values) and (values[i] > self.value or self.row is None):  # the first batch's state, even at −inf
             self.value, self.row, self.theta, self.a = float(values[i]), rows[i].copy(), theta, A[i].copy()
 
 
