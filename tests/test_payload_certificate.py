@@ -214,9 +214,13 @@ def test_the_numpy_recheck_catches_a_tampered_certificate(rr_payload_design, rr_
     np.testing.assert_array_equal(back.ultimate.bound, des.ultimate.bound)
     assert back.ultimate.parameters == des.ultimate.parameters and back.ultimate.level == des.ultimate.level
     assert back.headline() == des.headline() and "payload 0–0.25 kg on link2" in back.headline()
-    for what in ("P", "bound"):
+    reach = np.sqrt(des.ultimate.level * np.diag(des.X))          # the bound's ellipsoid reaches ±reach
+    for what in ("P", "bound", "domain"):
         raw = json.loads(path.read_text())
-        if what == "P":
+        if what == "domain":   # a box whose velocity half-width is below the ellipsoid's reach
+            raw["domain"]["v_lower"] = (-0.5 * reach[2:]).tolist()
+            raw["domain"]["v_upper"] = (0.5 * reach[2:]).tolist()
+        elif what == "P":
             raw["X"] = (0.8 * np.asarray(raw["X"])).tolist()
             raw["P"] = (np.asarray(raw["P"]) / 0.8).tolist()
             raw["ultimate"]["bound"] = (np.sqrt(0.8) * np.asarray(raw["ultimate"]["bound"])).tolist()
@@ -227,7 +231,8 @@ def test_the_numpy_recheck_catches_a_tampered_certificate(rr_payload_design, rr_
         raw["digest"] = certificate_digest(plain)                           # ... a forger rewrites it: the
         bad = load_design(_write(tmp_path / f"forged_{what}.json", raw))    # re-check still catches it
         assert not bad.certified and "digest does not match" not in bad.message
-        assert ("ultimate-bound LMIs fails" if what == "P" else "stored ultimate bound is smaller") in bad.message
+        assert {"P": "ultimate-bound LMIs fails", "bound": "stored ultimate bound is smaller",
+                "domain": "leaves the domain's error box"}[what] in bad.message
 
 
 def _write(path, raw):

@@ -995,6 +995,10 @@ def _normalization(b: _Builder):
 
 
 # -- the ultimate bound under uncertain inertial parameters (issue #18) -----------------------
+#: Relative margin of Σν ≤ 2α/κ and X_ii ≤ κ b_i² (solver round-off must not put {V ≤ V∞} outside the box).
+BOUND_RELATIVE_MARGIN = 1e-6
+
+
 class BoundScaling(NamedTuple):
     """The scaled data of the ultimate-bound LMIs (:func:`_ultimate_bound`; module docstring).
 
@@ -1067,7 +1071,7 @@ def _ultimate_bound(b: _Builder, gains: _Gains, dist, error_box=None, cap: float
             Lc = Lc + _Aff.block([[Tb.sum_batch(), None], [None, _Aff.zeros(1, n, n)]])
         _strict(b, "ultimate bound (cube center)", Lc, d)
     total = _Aff(1, 1, 1, np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
-                 nu.astype(np.int64), -np.ones(n), np.full((1, 1, 1), bs.nu_sum))
+                 nu.astype(np.int64), -np.ones(n), np.full((1, 1, 1), (1 - BOUND_RELATIVE_MARGIN) * bs.nu_sum))
     b.add("ultimate bound level 2α/κ − Σν", total)
     if error_box is not None:
         lo, hi = (np.asarray(x, float).reshape(-1) for x in error_box)
@@ -1078,7 +1082,7 @@ def _ultimate_bound(b: _Builder, gains: _Gains, dist, error_box=None, cap: float
         idx = np.asarray(b.V.blocks["X1"])[np.arange(n2), np.arange(n2)]
         diag = _Aff(n2, 1, 1, np.arange(n2), np.zeros(n2, dtype=np.int64), np.zeros(n2, dtype=np.int64),
                     idx.astype(np.int64), np.ones(n2), np.zeros((n2, 1, 1)))
-        room = _Aff.constant((bs.kappa * half ** 2 / b.Tv ** 2).reshape(n2, 1, 1))
+        room = _Aff.constant(((1 - BOUND_RELATIVE_MARGIN) * bs.kappa * half ** 2 / b.Tv ** 2).reshape(n2, 1, 1))
         b.add("ultimate-bound ellipsoid in the error box κ b_i² − X_ii", room - diag)
     X_diag = np.asarray(b.V.blocks["X1"])[ar, ar]             # X̃_ii = X_ii on the position rows (T_i = 1)
     if b.opts.objective != "min_bound":                       # X is bounded below by Σν, not above
