@@ -87,6 +87,8 @@ __all__ = ["design", "AUTO_VERTEX_LIMIT"]
 
 #: ``auto`` picks ``vertex`` while 2^(p + r) ≤ this, else ``cube``.
 AUTO_VERTEX_LIMIT = 1024
+#: The smallest α [1/s] the bisections try for an ultimate bound (V∞ = Σν/(2α) needs α > 0).
+BOUND_ALPHA_FLOOR = 1e-3
 #: relative increase of μ (or of Σ X_ii for 'min_bound') when the optimum is only reached at reduced accuracy
 MIN_MU_RELAX = 1e-3
 
@@ -313,7 +315,8 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     alpha, mu, objective = opts.alpha, opts.mu, opts.objective
     bisection = []
     if objective == "max_alpha":
-        best, last = _max_alpha(attempt, alpha, mu, opts.alpha_tol, opts.alpha_max, bisection, steps=60)
+        best, last = _max_alpha(attempt, alpha, mu, opts.alpha_tol, opts.alpha_max, bisection, steps=60,
+                                floor=BOUND_ALPHA_FLOOR if opts.uncertain_parameters else 0.0)
         final = best if best is not None else last
     else:
         final = attempt(alpha, mu, objective)
@@ -333,7 +336,8 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
                 bisection.append({"min_bound_inaccurate": found, "certified_with_cap": found * (1 + MIN_MU_RELAX)})
     diagnosis = None
     if not final.ok and opts.diagnose and final.status == "infeasible":
-        diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
+        diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol,
+                              BOUND_ALPHA_FLOOR if opts.uncertain_parameters else 0.0)
     advice = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts)
     build_time = sum(a.problem.build_time for a in attempts)
     solve_time = sum(a.result.solve_time for a in attempts)
@@ -466,8 +470,9 @@ def _nan_certificate(model, kind):
     return X, X.copy(), F
 
 
-def _max_alpha(attempt, alpha0, mu, tol, alpha_max, log, steps):
-    """Bisection on α (the LMIs are not jointly convex in α and X). Returns (best ok attempt, last)."""
+def _max_alpha(attempt, alpha0, mu, tol, alpha_max, log, steps, floor: float = 0.0):
+    """Bisection on α (the LMIs are not jointly convex in α and X). Returns (best ok attempt, last).
+    ``floor``: the smallest α tried (an ultimate bound needs α > 0: :data:`BOUND_ALPHA_FLOOR`)."""
     def run(a):
         at = attempt(a, mu, "feasibility")
         log.append({"alpha": float(a), "status": at.status, "certified": at.ok})
@@ -490,10 +495,10 @@ def _max_alpha(attempt, alpha0, mu, tol, alpha_max, log, steps):
         last = best
     else:
         hi, best, last = a0, None, first
-        z = run(0.0)
+        z = run(floor)
         if not z.ok:
             return None, z
-        lo, best = 0.0, z
+        lo, best = floor, z
     while hi is not None and (hi - lo) > tol * max(lo, 1e-3) and len(log) < steps:
         mid = 0.5 * (lo + hi)
         at = run(mid)
@@ -504,7 +509,7 @@ def _max_alpha(attempt, alpha0, mu, tol, alpha_max, log, steps):
     return best, last
 
 
-def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
+def _diagnose(attempt, alpha, mu, e0, objective, tol, floor: float = 0.0) -> dict:
     """What would make an infeasible request feasible: smallest μ at α, largest α at μ."""
     d = {"min_mu_at_alpha": None, "max_alpha_at_mu": None}
     if e0 is not None:
@@ -513,7 +518,7 @@ def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
             d["min_mu_at_alpha"] = at.mu
     if mu is not None or objective != "max_alpha":
         log = []
-        best, _ = _max_alpha(attempt, alpha, mu, max(tol, 0.05), alpha, log, steps=8)
+        best, _ = _max_alpha(attempt, alpha, mu, max(tol, 0.05), alpha, log, steps=8, floor=floor)
         if best is not None:
             d["max_alpha_at_mu"] = float(best.alpha)
         d["alpha_bisection"] = log
@@ -592,6 +597,11 @@ def _relax(final, mu, diagnosis, opts: DesignOptions) -> list:
     if opts.roa:
         fixes.append(Advice("a smaller e0, a larger domain (velocity box or tube widths) or {0}",
                             (_option("roa", False),)))
+    if opts.uncertain_parameters:  # the disturbance grows with the parameter set; its ellipsoid must fit the domain
+        which = _option("payload_mass", list(opts.payload_mass)) if opts.payload_mass is not None else \
+            _option("inertia_error", opts.inertia_error)
+        fixes.append(Advice("a smaller parameter set (now {0}) or a larger domain (the bound's ellipsoid must fit "
+                            "in its error box)", (which,)))
     fixes.append(Advice("or tighten the domain (a smaller joint/velocity box: {0}; or a tube: {1}), which narrows "
                         "the bounds", (SMALLER_BOX, TUBE)))
     return fixes
