@@ -303,3 +303,14 @@ def test_verify_checks_the_bound_and_reports_a_payload_outside_the_certified_ran
     from ctpdc.cli import main
     assert main(["verify", str(path), "--samples", "500", "--no-adversarial", "--no-save", "--quiet",
                  "--payload", "0:0.5"]) == 1
+
+
+def test_an_infeasible_bound_says_what_to_relax(rr_acceleration):
+    r, d, b = rr_acceleration
+    des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, alpha=1.0, formulation="cube",
+                       payload_mass=[0.0, 1.0], objective="min_bound",
+                       disturbance=abstract_disturbance(cf.mass_matrix(np.zeros(2)), [5e3, 8e3], 0.3))
+    assert not des.certified and des.status == "infeasible", des.message
+    # no α bisection (a smaller α is not easier for the bound: V∞ = Σν/(2α)): the advice says what to try
+    assert "another alpha" in des.message and "a smaller parameter set (now payload_mass=[0.0, 1.0])" in des.message
+    assert des.options["diagnosis"] is None

@@ -142,8 +142,8 @@ the position rows (at its optimum Σν = 2α/κ, so the sum of the squared bound
 disk and conditioning LMIs are homogeneous in (X, K) and stay as they are; the nominal decay LMIs
 are implied by L's (1,1) block and stay too. Scaled coordinates (R = I): with Z = T Z̃ T,
 W_n = c_w W (‖W_n‖ = ‖W_n⁻¹‖; W's scale does not matter: it moves into ε) and the congruence
-C = diag(T, (ω/c_w) I, ω⁻¹ I), L = C L̃ C where L̃ is the same matrix in X̃, Z̃, W_n, the plain
-B = [0; I] and ε̃ = ε c_w²/ω², ν̃ = ω² ν (T B = ω B). :mod:`.check` re-checks L in robot units.
+C = diag(T, (ω/c_w) I, (c_d ω)⁻¹ I), L = C L̃ C where L̃ is the same matrix in X̃, Z̃, W_n, c_d D,
+the plain B = [0; I], ε̃ = ε c_w²/ω² and ν̂ = c_d² ω² ν (T B = ω B; c_d balances the w block). :mod:`.check` re-checks L in robot units.
 """
 
 from __future__ import annotations
@@ -1003,15 +1003,18 @@ class BoundScaling(NamedTuple):
     """The scaled data of the ultimate-bound LMIs (:func:`_ultimate_bound`; module docstring).
 
     weight_scale c_w: W_n = c_w W with ‖W_n‖₂ = ‖W_n⁻¹‖₂ (the LMIs do not depend on the scale of W);
-    kappa κ: Σν ≤ 2α/κ, so V_∞ = Σν/(2α) ≤ 1/κ (chosen so that X̃ is of order 1: κ = (ω²/max d̄)²);
-    omega ω of the state scaling. Robot units from the scaled variables: ν = ν̃/ω²,
-    ε = ε̃ ω²/c_w², the cube multipliers T_b = C T̃_b C with C = [T, (ω/c_w) 1_n].
+    kappa κ: Σν ≤ 2α/κ, so V∞ = Σν/(2α) ≤ 1/κ (chosen so that X̃ is of order 1: κ = (ω²/max d̄)²);
+    omega ω of the state scaling; w_scale c_d: the w block scaled by c_d (c_d D in place of D and
+    ν̂ = c_d² ω² ν, with c_d² = nκ/(2αω²) so that each ν̂ is of order 1 whatever α). Robot units from
+    the scaled variables: ν = ν̂/(c_d ω)², ε = ε̃ ω²/c_w², the cube multipliers T_b = C T̃_b C with
+    C = [T, (ω/c_w) 1_n].
     """
 
     weight_scale: float
     kappa: float
     omega: float
-    nu_sum: float          # the bound 2ακ⁻¹ω² on Σν̃ (scaled)
+    w_scale: float
+    nu_sum: float          # the bound on Σν̂ (scaled): c_d² · 2αω²/κ = n
 
 
 def _bound_scaling(b: _Builder, dist) -> BoundScaling:
@@ -1020,7 +1023,9 @@ def _bound_scaling(b: _Builder, dist) -> BoundScaling:
     omega = b.sc.omega
     dmax = float(np.max(np.abs(dist.d_bar))) if np.size(dist.d_bar) else 0.0
     kappa = (omega ** 2 / dmax) ** 2 if dmax > 0 else 1.0
-    return BoundScaling(cw, kappa, omega, 2.0 * b.alpha * omega ** 2 / kappa)
+    cap = 2.0 * b.alpha * omega ** 2 / kappa                 # Σ ω²ν ≤ cap
+    cd = math.sqrt(b.n / cap)
+    return BoundScaling(cw, kappa, omega, cd, cd ** 2 * cap)
 
 
 def _ultimate_bound(b: _Builder, gains: _Gains, dist, error_box=None, cap: float | None = None) -> dict:
@@ -1038,7 +1043,7 @@ def _ultimate_bound(b: _Builder, gains: _Gains, dist, error_box=None, cap: float
     Bp = np.eye(n2)[:, n:]                                    # B = [0; I] (unscaled: see the congruence)
     BWWB = Bp @ Wi @ Wi.T @ Bp.T
     WS = float(dist.delta) * Wn @ b.Sb                        # δ W S_v (n, 2n)
-    DBt = np.diag(np.asarray(dist.d_bar, float)) @ Bp.T       # D Bᵀ (n, 2n)
+    DBt = bs.w_scale * np.diag(np.asarray(dist.d_bar, float)) @ Bp.T   # c_d D Bᵀ (n, 2n)
     nu = b.V.add("nu", (n,))
     ar = np.arange(n)
     nu_diag = _Aff(1, n, n, np.zeros(n, dtype=np.int64), ar, ar, nu.astype(np.int64), np.ones(n))

@@ -180,10 +180,10 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
 
 def _unscale_bound(problem: LMIProblem, get, T: np.ndarray) -> dict:
     """The ultimate bound's multipliers in robot units (:class:`~ctpdc.synthesis.lmi.BoundScaling`):
-    ν = ν̃/ω², ε = ε̃ ω²/c_w², T_b = C T̃_b C with C = [T, (ω/c_w) 1_n]."""
+    ν = ν̂/(c_d ω)², ε = ε̃ ω²/c_w², T_b = C T̃_b C with C = [T, (ω/c_w) 1_n]."""
     bs = problem.info["ultimate_bound"]
     w, cw = bs["omega"], bs["weight_scale"]
-    out = {"nu": np.asarray(get("nu"), float).reshape(-1) / w ** 2,
+    out = {"nu": np.asarray(get("nu"), float).reshape(-1) / (w * bs["w_scale"]) ** 2,
            "eps_bound": np.asarray(get("eps_bound"), float).reshape(-1) * w ** 2 / cw ** 2}
     if "Tb" in problem.blocks:
         n = len(out["nu"])
@@ -335,9 +335,10 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
                 final = retry
                 bisection.append({"min_bound_inaccurate": found, "certified_with_cap": found * (1 + MIN_MU_RELAX)})
     diagnosis = None
-    if not final.ok and opts.diagnose and final.status == "infeasible":
-        diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol,
-                              BOUND_ALPHA_FLOOR if opts.uncertain_parameters else 0.0)
+    # with an ultimate bound a smaller α is not easier (V∞ = Σν/(2α) grows as α shrinks, and its ellipsoid
+    # must fit the domain), so the α bisection's diagnosis does not apply: _relax says what to try
+    if not final.ok and opts.diagnose and final.status == "infeasible" and not opts.uncertain_parameters:
+        diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
     advice = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts)
     build_time = sum(a.problem.build_time for a in attempts)
     solve_time = sum(a.result.solve_time for a in attempts)
@@ -509,7 +510,7 @@ def _max_alpha(attempt, alpha0, mu, tol, alpha_max, log, steps, floor: float = 0
     return best, last
 
 
-def _diagnose(attempt, alpha, mu, e0, objective, tol, floor: float = 0.0) -> dict:
+def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
     """What would make an infeasible request feasible: smallest μ at α, largest α at μ."""
     d = {"min_mu_at_alpha": None, "max_alpha_at_mu": None}
     if e0 is not None:
@@ -518,7 +519,7 @@ def _diagnose(attempt, alpha, mu, e0, objective, tol, floor: float = 0.0) -> dic
             d["min_mu_at_alpha"] = at.mu
     if mu is not None or objective != "max_alpha":
         log = []
-        best, _ = _max_alpha(attempt, alpha, mu, max(tol, 0.05), alpha, log, steps=8, floor=floor)
+        best, _ = _max_alpha(attempt, alpha, mu, max(tol, 0.05), alpha, log, steps=8)
         if best is not None:
             d["max_alpha_at_mu"] = float(best.alpha)
         d["alpha_bisection"] = log
@@ -576,7 +577,10 @@ def _relax(final, mu, diagnosis, opts: DesignOptions) -> list:
                                 (_option("alpha", _rounded(diagnosis["max_alpha_at_mu"], 4, False)),)))
         elif mu is not None and "alpha_bisection" in diagnosis and diagnosis.get("min_mu_at_alpha") is None:
             fixes.append(Advice("no α ≥ 0 is feasible at this μ: increase mu (now {0})", (_option("mu", mu),)))
-    if mu is None and diagnosis and "alpha_bisection" in diagnosis:
+    if opts.uncertain_parameters:
+        fixes.append(Advice("another alpha (now {0}): the ultimate bound's V∞ = Σν/(2α) grows as α shrinks, so a "
+                            "larger α can help as well as a smaller one", (_option("alpha", final.alpha),)))
+    elif mu is None and diagnosis and "alpha_bisection" in diagnosis:
         best = diagnosis.get("max_alpha_at_mu")
         fixes.append(Advice("decrease alpha: {0} (the largest feasible found)",
                             (_option("alpha", _rounded(best, 4, False)),)) if best is not None else
