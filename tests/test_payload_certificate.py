@@ -214,6 +214,7 @@ def test_the_numpy_recheck_catches_a_tampered_certificate(rr_payload_design, rr_
     np.testing.assert_array_equal(back.ultimate.bound, des.ultimate.bound)
     assert back.ultimate.parameters == des.ultimate.parameters and back.ultimate.level == des.ultimate.level
     assert back.headline() == des.headline() and "payload 0–0.25 kg on link2" in back.headline()
+    assert "uncertain parameters: ultimate bound |e_i| ≤" in back.summary() and "δ = " in back.summary()
     reach = np.sqrt(des.ultimate.level * np.diag(des.X))          # the bound's ellipsoid reaches ±reach
     for what in ("P", "bound", "domain"):
         raw = json.loads(path.read_text())
