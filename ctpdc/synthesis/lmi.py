@@ -1002,7 +1002,8 @@ BOUND_RELATIVE_MARGIN = 1e-6
 class BoundScaling(NamedTuple):
     """The scaled data of the ultimate-bound LMIs (:func:`_ultimate_bound`; module docstring).
 
-    weight_scale c_w: W_n = c_w W with ‖W_n‖₂ = ‖W_n⁻¹‖₂ (the LMIs do not depend on the scale of W);
+    weight_scale c_w: W_n = c_w W, ‖W_n‖₂ = ‖W_n⁻¹‖₂ / (δ r) (the LMIs do not depend on the scale of W: it
+    balances ε̃, :func:`_bound_scaling`);
     kappa κ: Σν ≤ 2α/κ, so V∞ = Σν/(2α) ≤ 1/κ (chosen so that X̃ is of order 1: κ = (ω²/max d̄)²);
     omega ω of the state scaling; w_scale c_d: the w block scaled by c_d (c_d D in place of D and
     ν̂ = c_d² ω² ν, with c_d² = nκ/(2αω²) so that each ν̂ is of order 1 whatever α). Robot units from
@@ -1019,8 +1020,12 @@ class BoundScaling(NamedTuple):
 
 def _bound_scaling(b: _Builder, dist) -> BoundScaling:
     W = np.asarray(dist.weight, float)
-    cw = math.sqrt(np.linalg.norm(np.linalg.inv(W), 2) / np.linalg.norm(W, 2))
     omega = b.sc.omega
+    # ‖W_n‖ = ‖W_n⁻¹‖, divided by √(δ r) (r: the disk radius, else ω): Petersen's ε balances ε‖U‖² against
+    # δ²‖V‖²/ε with ‖V‖ ~ r‖W_n‖ ‖X̃‖, so this puts ε̃ near 1
+    speed = b.opts.disk_radius if b.opts.disk_radius is not None else omega
+    cw = math.sqrt(np.linalg.norm(np.linalg.inv(W), 2) / np.linalg.norm(W, 2)) \
+        / math.sqrt(max(float(dist.delta), 1e-3) * speed)
     dmax = float(np.max(np.abs(dist.d_bar))) if np.size(dist.d_bar) else 0.0
     kappa = (omega ** 2 / dmax) ** 2 if dmax > 0 else 1.0
     cap = 2.0 * b.alpha * omega ** 2 / kappa                 # Σ ω²ν ≤ cap
