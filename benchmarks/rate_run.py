@@ -15,6 +15,7 @@ fastest closed-loop mode on the trajectory; and the verification at the rate.
 
     python benchmarks/rate_run.py                     # panda ur5 xarm7 kinova
     python benchmarks/rate_run.py panda --t-final 4
+    python benchmarks/rate_run.py ur5 kinova --objective min_gain   # the gains the noise sees, minimized
 """
 
 from __future__ import annotations
@@ -42,20 +43,28 @@ def domain_for(robot, name: str):
     return rate_designs.domain_for(robot, name)[0]
 
 
-def design_for(name: str, rate: float | None = None, alpha: float = 3.0, quiet: bool = True):
-    """(robot, design): the acceleration-law cube design at ``rate`` (default: the registry's),
-    loaded from the cache when present."""
+#: Version of the designs in the cache (2: the held-loop margin of ctpdc.design with a rate).
+CACHE_VERSION = 2
+
+
+def design_for(name: str, rate: float | None = None, alpha: float = 3.0, quiet: bool = True,
+               objective: str = "feasibility", extra: dict | None = None, paper_noise: bool = False):
+    """(robot, design): the acceleration-law cube design at ``rate`` (default: the registry's) with
+    ``objective`` (and the design options ``extra``), loaded from the cache when present (one file
+    per arm, rate, α, objective and options)."""
     from ctpdc.robot.registry import get_entry
     from ctpdc.synthesis import load_design
 
     robot = ctpdc.load_robot(name)
     rate = float(rate or get_entry(name).rate)
-    path = CACHE / f"{name}_accel_{rate:g}Hz_a{alpha:g}.json"
+    tag = "".join(f"_{k}{v:g}" for k, v in sorted((extra or {}).items())) + ("_paper-noise" if paper_noise else "")
+    extra = dict(extra or {}, **(paper_noise_scales(robot.n) if paper_noise else {}))
+    path = CACHE / f"{name}_accel_{rate:g}Hz_a{alpha:g}_{objective}{tag}_v{CACHE_VERSION}.json"
     if path.is_file():
         return robot, load_design(path)
     t0 = time.perf_counter()
     d = ctpdc.design(robot, domain=domain_for(robot, name), law="acceleration", rate=rate, alpha=alpha,
-                     formulation="cube", quiet=quiet)
+                     formulation="cube", objective=objective, quiet=quiet, **extra)
     print(f"[{name}] design {time.perf_counter() - t0:.1f} s: {d.status}, certified {d.certified}", flush=True)
     CACHE.mkdir(parents=True, exist_ok=True)
     d.save(path)
@@ -70,11 +79,20 @@ def noise_scale(sc) -> float:
     return float(np.ptp(q, axis=0).max() / np.ptp(ref, axis=0).max())
 
 
-def run(name: str, t_final: float, samples: int, adversarial: bool) -> list[dict]:
+def paper_noise_scales(n: int) -> dict:
+    """The paper's eq. 18 as objective min_gain's noise scales (standard deviations; the run's
+    per-arm factor multiplies both and does not change the design): δq = 0.05 r on every joint,
+    δv = sin(6πt) + r on even joints and a tenth of it on odd ones (r uniform in [−1, 1])."""
+    sv = np.sqrt(0.5 + 1.0 / 3.0)
+    return {"gain_noise_q": 0.05 / np.sqrt(3.0), "gain_noise_v": tuple(sv if i % 2 == 0 else 0.1 * sv for i in range(n))}
+
+
+def run(name: str, t_final: float, samples: int, adversarial: bool, objective: str = "feasibility",
+        alpha: float = 3.0, extra: dict | None = None, paper_noise: bool = False) -> list[dict]:
     from ctpdc.scenario import classical_controller, closed_loop_speed, load_scenario
     from ctpdc.simulation import PaperNoise, simulate
 
-    robot, design = design_for(name)
+    robot, design = design_for(name, alpha=alpha, objective=objective, extra=extra, paper_noise=paper_noise)
     rate = float(design.rate)
     t0 = time.perf_counter()
     v = ctpdc.verify(design, robot, samples=samples, adversarial=adversarial)
@@ -128,9 +146,17 @@ def main(argv=None):
     ap.add_argument("--t-final", type=float, default=4.0, help="simulated time [s]")
     ap.add_argument("--samples", type=int, default=20000, help="verify's sampled states")
     ap.add_argument("--adversarial", action="store_true", help="also verify's adversarial search")
+    ap.add_argument("--objective", default="feasibility", help="the design's objective (e.g. min_gain)")
+    ap.add_argument("--alpha", type=float, default=3.0, help="the design's decay rate [1/s]")
+    ap.add_argument("--gain-noise", choices=("default", "paper"), default="default", help=(
+        "objective min_gain: the noise scales, the options' defaults or the paper's eq. 18 per joint "
+        "(velocity noise alternating 1 and 0.1 over the joints, as the run's noise)"))
+    ap.add_argument("--speed", type=float, help="the design's |λ|·T bound (default: the option's)")
     args = ap.parse_args(argv)
     for name in args.robots:
-        run(name, args.t_final, args.samples, args.adversarial)
+        extra = {} if args.speed is None else {"speed": args.speed}
+        run(name, args.t_final, args.samples, args.adversarial, args.objective, args.alpha, extra,
+            paper_noise=args.gain_noise == "paper")
 
 if __name__ == "__main__":
     main()

@@ -14,6 +14,10 @@ Cube multipliers are repaired before use: T_k' = T_k + τ_k I with
 λ_max(L_c + Σ T_k') < 0 is a rigorous proof of the cube condition whatever the
 solver's accuracy on the multiplier LMIs.
 
+:func:`check_rate_region` re-checks what a rate and ``roa`` add (disk, conditioning, error box);
+:func:`check_gain_bound` the LMIs of objective 'min_gain' (X ⪰ νW², [[Z, K], [Kᵀ, X]] ⪰ 0) and,
+independently of them, the noise power trace(R F(θ) W² F(θ)ᵀ) at vertices or sampled θ.
+
 Every entry of ``lmis`` reports ``max_eigenvalue`` of a matrix that must be
 negative (decay conditions: strictly; input-bound conditions, stated as
 −L ⪯ 0: non-strictly).
@@ -25,7 +29,7 @@ import numpy as np
 
 from ..embedding.mass import MassBall
 
-__all__ = ["check_certificate", "check_design", "petersen_matrix", "check_rate_region"]
+__all__ = ["check_certificate", "check_design", "petersen_matrix", "check_rate_region", "check_gain_bound"]
 
 
 def _blk(M):
@@ -321,3 +325,71 @@ def check_rate_region(*, formulation, model, X, F, multipliers, radius=None, con
     passed = bool(disk_ok and all(v <= tol.get(name, 0.0) for name, _, _, v in bounds))
     lmis = [{"name": a, "count": int(b), "size": int(c), "max_eigenvalue": float(v)} for a, b, c, v in out + bounds]
     return {"lmis": lmis, "passed": passed, "cond_X": cond, "fastest": fastest}
+
+
+def check_gain_bound(*, formulation, model, X, F, multipliers, Z, noise_q, noise_v, floor: float = 1.0,
+                     weight=None, samples: int = 2000, seed: int = 0) -> dict:
+    """Re-check objective 'min_gain''s LMIs (:mod:`.lmi`) in robot units: {'lmis', 'passed', 'bound',
+    'gain_checked'}.
+
+    - X ⪰ ν W², W = diag(noise_q, noise_v) [rad, rad/s], ν = ``floor`` (−λ_min(X − ν W²) ≤ 0);
+    - [[Z, K], [Kᵀ, X]] ⪰ 0 with K = F X at every vertex gain (vertex/paper), or for the affine
+      gain the cube with the multipliers ``multipliers['Sg']`` (p, 3n, 3n) repaired as in
+      :func:`check_certificate` (S_k' = S_k + τ_k I ⪰ ±N_k): −λ_min(N_c − Σ S_k') ≤ 0.
+
+    Together they give Z ⪰ F(θ) X F(θ)ᵀ ⪰ ν F(θ) W² F(θ)ᵀ, so ``bound`` = trace(R Z)/ν ≥ E‖R^½ F(θ) n‖²
+    for noise n of covariance W² and R = ``weight`` (n, n) (None: I), at every θ of the box.
+    ``gain_checked`` is that expectation, trace(R F W² Fᵀ),
+    computed directly, max over the vertices (2^p ≤ 4096) or ``samples`` random θ and as many
+    random corners (seeded): an independent value that must not exceed ``bound``."""
+    X = np.asarray(X, float)
+    F = np.asarray(F, float)
+    Z = np.asarray(Z, float)
+    n = model.n
+    w2 = np.concatenate([np.broadcast_to(np.asarray(noise_q, float), (n,)),
+                         np.broadcast_to(np.asarray(noise_v, float), (n,))]) ** 2
+    K = F @ X
+    out = [("noise inside the ellipsoid X ⪰ νW² (−λ_min)", 1, 2 * n, -float(_lmin(X - floor * np.diag(w2))))]
+
+    def block(Zm, Km, Xm):
+        m = Km.shape[:-2]
+        L = np.zeros(m + (3 * n, 3 * n))
+        L[..., :n, :n] = Zm
+        L[..., :n, n:] = Km
+        L[..., n:, :n] = np.swapaxes(Km, -1, -2)
+        L[..., n:, n:] = Xm
+        return L
+    if formulation in ("vertex", "paper"):
+        out.append(("gain bound [[Z, K_j], [K_jᵀ, X]] (vertex gains; −λ_min)", K.shape[0], 3 * n,
+                    -float(_lmin(block(Z, K, X)).min())))
+    else:
+        center, radius = model.center_radius()
+        Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
+        Nc = block(Z, Kh0, X)
+        if model.p:
+            Nk = block(np.zeros((model.p, n, n)), radius[:, None, None] * K[1:], np.zeros((model.p, 2 * n, 2 * n)))
+            S = np.asarray(multipliers["Sg"], float).reshape(model.p, 3 * n, 3 * n)
+            raw = np.minimum(_lmin(S - Nk), _lmin(S + Nk))
+            tau = np.maximum(0.0, -raw)
+            Nc = Nc - (S + tau[:, None, None] * np.eye(3 * n)).sum(axis=0)
+            out.append(("gain bound cube multiplier S_k ⪰ ±N_k (before repair)", 2 * model.p, 3 * n,
+                        float(-raw.min())))
+        out.append(("gain bound (cube, repaired multipliers; −λ_min)", 1, 3 * n, -float(_lmin(Nc))))
+    if formulation in ("vertex", "paper"):
+        Fs = F
+    else:
+        if 2 ** model.p <= 4096:
+            theta = model.vertex_parameters()
+        else:
+            rng = np.random.default_rng([int(seed), 18])
+            lo, hi = model.lower, model.upper
+            theta = np.vstack([rng.uniform(lo, hi, (samples, model.p)),
+                               np.where(rng.random((samples, model.p)) < 0.5, lo, hi)])
+        Fs = F[0] + np.tensordot(theta, F[1:], axes=1)
+    R = np.eye(n) if weight is None else np.asarray(weight, float)
+    gain_checked = float(np.einsum("ij,bjk,bik->b", R, Fs * w2, Fs).max())  # trace(R F W² Fᵀ)
+    bound = float(np.trace(R @ Z)) / floor
+    checks = [o for o in out if "before repair" not in o[0]]
+    passed = bool(all(v <= 0 for _, _, _, v in checks) and gain_checked <= bound * (1 + 1e-9))
+    lmis = [{"name": a, "count": int(b), "size": int(c), "max_eigenvalue": float(v)} for a, b, c, v in out]
+    return {"lmis": lmis, "passed": passed, "bound": bound, "gain_checked": gain_checked}

@@ -96,6 +96,30 @@ ellipsoid {ēᵀ X⁻¹ ē ≤ 1} contains e0; X_ii ≤ b_i² (b_i = min(−lo_i
 :func:`~ctpdc.synthesis.roa.error_box`) keeps it inside that box, since the ellipsoid reaches
 ē_i = ±√X_ii. Scaled: X̃_ii ≤ b_i² / T_i². So e0 lies in a certified level set.
 
+Objective 'min_gain' (:func:`_gain_bound`): what a measurement noise n = [δq; δv] (standard
+deviations W = diag(gain_noise_q, gain_noise_v), covariance W²) does to the law is u = F(θ)(ē + n):
+it injects F(θ) n, so E‖R^½ F(θ) n‖² = trace(R F W² Fᵀ) is the noise power in u (R = I) or, for the
+acceleration law with R the mean of M(q)² over the domain, in the torque M(q) F n (classical CT's
+is M Kd δv + ∂N/∂v δv). The objective keeps every constraint of the design (decay α, disk,
+conditioning, input bound, roa) and minimizes γ = trace(R Z)/ν over
+
+    X ⪰ ν W²,   [[Z, K(θ)], [K(θ)ᵀ, X]] ⪰ 0   (K = F X; ν > 0 a fixed conditioning scale),
+
+which gives Z ⪰ F X Fᵀ ⪰ ν F W² Fᵀ, so γ ≥ E‖R^½ F(θ) n‖² at every θ of the box: a certified
+bound on the noise the gains inject, wherever θ is. The second LMI is affine in K, so it holds for
+the vertex gains (vertex/paper: F(θ) X is a convex combination of the K_j) or, for the affine gain,
+by the matrix cube with block-diagonal multipliers diag(S1_k, S2_k) ([[S1_k, K̂_k], [K̂_kᵀ, S2_k]] ⪰ 0
+gives both signs by the congruence diag(I, −I); [[Z − Σ S1_k, K̂0], [K̂0ᵀ, X − Σ S2_k]] ⪰ 0). The
+problem is homogeneous in (X, K, Z) apart from X ⪰ νW², so ν only conditions it
+(:func:`gain_floor_scale`: the floor's largest scaled entry is 1). Why this measure: with the
+feasibility objective the rate designs chose velocity gains ~10× classical CT's and, with the
+paper's noise (~1 rad/s on v), 6–27× its ∫‖τ‖² (benchmarks/rate_run.py); min μ bounds ‖F ē‖ on the
+ellipsoid through e0, which is narrow in velocity, so it leaves the velocity gains almost free.
+The default scales are the paper's eq. 18 noise on its first joint (σ_q = 0.05/√3 rad,
+σ_v = √(1/2 + 1/3) rad/s); only their ratio per joint shapes the gains. Scaled: the LMI is the
+congruence diag(S_u⁻¹, T⁻¹) of the robot-units one, Z = S_u Z̃ S_u. The optimum makes the decay LMI
+tight at α, which is why a design at a rate then needs the held-loop margin of :mod:`.synthesize`.
+
 Input bound (paper eq. 17): [[1, ē0ᵀ], [ē0, X]] ⪰ 0 and [[X, K_jᵀ], [K_j, μ² I]] ⪰ 0
 for every vertex gain; for the affine gain the second LMI is affine in δ and
 imposed by the matrix cube as well (S_k ⪰ ±N_k, N_c − Σ S_k ⪰ 0). Both get the
@@ -121,9 +145,11 @@ __all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_probl
            "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
 
 FORMULATIONS = ("paper", "vertex", "cube")
-OBJECTIVES = ("feasibility", "min_mu")
+OBJECTIVES = ("feasibility", "min_mu", "min_gain")
 SOLVERS = ("CLARABEL", "SCS")
 
+#: Clarabel's relative and absolute gap tolerances for objective 'min_gain' (default 1e-8).
+GAIN_GAP = 1e-6
 #: Without an input bound, X is normalized to I ⪯ X̃ ⪯ COND_LIMIT · I (the state LMIs are homogeneous).
 COND_LIMIT = 1e4
 
@@ -482,7 +508,7 @@ AUX_BOUND = 1e3
 @with_option_keywords(BUILD_DEFAULTS)
 def build_problem(model, options: DesignOptions | None = None, *, mass_model=None, scale: Scaling | None = None,
                   bound_margin: float = BOUND_MARGIN, aux_bound: float | None = AUX_BOUND,
-                  error_box=None, **changes) -> LMIProblem:
+                  error_box=None, gain_weight=None, **changes) -> LMIProblem:
     """Build the LMI problem for a :class:`~ctpdc.embedding.ConvexModel`.
 
     Parameters
@@ -505,6 +531,9 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
         (None: unbounded); makes infeasibility detectable, restricts the search negligibly
     error_box : (lo, hi), each (2n,): the admissible error box of ``roa``
         (:func:`~ctpdc.synthesis.roa.error_box`); required with ``roa``
+    gain_weight : objective 'min_gain': R (n, n) symmetric positive semidefinite, the bound is on
+        E‖R^½ F(θ) n‖² (default I; :func:`ctpdc.design` passes the mean of M(q)² over the domain
+        for the acceleration law with ``gain_torque``)
 
     With ``rate``: the disk |λ| < speed · rate and the conditioning bound (module docstring);
     with ``roa``: X_ii ≤ b_i².
@@ -518,12 +547,14 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     if options is None and changes.get("law") == "acceleration" and "inertia" not in changes:
         changes = dict(changes, inertia=None)  # the builder's default inertia 'ignore' is the torque law's
     opts = DesignOptions.build(options if options is not None else BUILD_DEFAULTS, changes)
-    _check_context(model, opts, mass_model, error_box)
-    b = _Builder(model, opts, mass_model, scale, bound_margin)
+    _check_context(model, opts, mass_model, error_box, gain_weight)
+    b = _Builder(model, opts, mass_model, scale, bound_margin, gain_weight)
     if b.desc and aux_bound:
         _multiplier_bound(b, aux_bound)
     gains = {"paper": _paper, "vertex": _vertex, "cube": _cube}[opts.formulation](b)
     _input_bound(b, gains)
+    if opts.objective == "min_gain":
+        _gain_bound(b, gains)
     if opts.rate is not None:
         _disk(b, gains)
         _conditioning(b)
@@ -534,7 +565,7 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     return b.problem(t0)
 
 
-def _check_context(model, opts: DesignOptions, mass_model, error_box=None):
+def _check_context(model, opts: DesignOptions, mass_model, error_box=None, gain_weight=None):
     """What the options cannot check alone: the builder's formulations and objectives, the mass
     model, e0's length, the vertex count, the model's θ feed against the law, the error box."""
     feeds = getattr(model, "feeds", "N")
@@ -558,6 +589,13 @@ def _check_context(model, opts: DesignOptions, mass_model, error_box=None):
                           f"{opts.objective!r}", hint="'max_alpha' is a bisection of ctpdc.design")
     if opts.effective_inertia == "descriptor" and mass_model is None:
         raise InputError("inertia='descriptor' needs a mass model (mass_model=...)")
+    for name in ("gain_noise_q", "gain_noise_v"):
+        value = getattr(opts, name)
+        if isinstance(value, tuple) and len(value) != model.n:
+            raise OptionError(name, f"needs one value per joint (n = {model.n}) or a number, got {len(value)}")
+    if gain_weight is not None and (np.shape(gain_weight) != (model.n, model.n)
+                                    or np.linalg.eigvalsh(0.5 * (gain_weight + np.transpose(gain_weight)))[0] < 0):
+        raise InputError(f"gain_weight: needs a symmetric positive semidefinite ({model.n}, {model.n}) matrix")
     if opts.e0 is not None and len(opts.e0) != 2 * model.n:
         raise OptionError("e0", f"needs {2 * model.n} values [e; ė] for n = {model.n}, got {len(opts.e0)}")
     if opts.formulation in ("paper", "vertex") and model.p > 16:
@@ -586,8 +624,11 @@ class _Builder:
     """One build's shared state: the scaled data, the decision variables X1 (and the descriptor
     multipliers X3, X4), the LMIs posed so far; small helpers for the descriptor block."""
 
-    def __init__(self, model, opts: DesignOptions, mass_model, scale: Scaling | None, bound_margin: float):
+    def __init__(self, model, opts: DesignOptions, mass_model, scale: Scaling | None, bound_margin: float,
+                 gain_weight=None):
         self.model, self.opts, self.mass_model = model, opts, mass_model
+        self.weighted = gain_weight is not None
+        self.gain_weight = np.eye(model.n) if gain_weight is None else np.asarray(gain_weight, float)
         n = self.n = model.n
         self.p = model.p
         n2 = self.n2 = 2 * n
@@ -623,7 +664,7 @@ class _Builder:
         self.ball_data = _ball_data(self) if self.ball else None
         # the conditioning bound with t = 1 fixes the scale of X (no other normalization then)
         self.scale_fixed = opts.rate is not None and opts.e0 is None and opts.mu is None \
-            and opts.objective != "min_mu"
+            and opts.objective not in ("min_mu", "min_gain")
 
     def sA(self, A):
         """Scaled state matrices R T⁻¹ A T (one (2n, 2n) or a batch)."""
@@ -649,6 +690,9 @@ class _Builder:
         c = np.zeros(V.nx)
         if opts.objective == "min_mu":
             c[V.blocks["gamma"].ravel()] = 1.0
+        if opts.objective == "min_gain":  # trace(R Z) / σ², Z = S_u Z̃ S_u
+            Su = self.sc.input / self.sc.sigma
+            np.add.at(c, V.blocks["Zg"].ravel(), (self.gain_weight * Su[:, None] * Su[None, :]).ravel())
         bd = self.ball_data
         info = {"descriptor_form": opts.descriptor_form if self.desc else None, "p": self.p, "n": self.n,
                 "r": len(np.asarray(self.mass_model.lower).reshape(-1)) if self.desc and not self.ball else 0,
@@ -657,7 +701,9 @@ class _Builder:
                 "lmis": [{"name": nm, "count": int(N), "size": int(d)} for nm, N, d in self.cones],
                 "variables": int(V.nx), "scaling": self.sc.to_dict(), "law": opts.law,
                 "rate": opts.rate, "disk_radius": opts.disk_radius,
-                "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa}
+                "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
+                "gain_floor_scale": gain_floor_scale(opts, self.sc) if opts.objective == "min_gain" else None,
+                "gain_weighted": bool(self.weighted)}
         prob = LMIProblem(formulation=opts.formulation, inertia=opts.effective_inertia, alpha=float(opts.alpha),
                           mu=opts.mu, objective=opts.objective, nx=V.nx, c=c, cones=self.cones, blocks=V.blocks,
                           scaling=self.sc, info=info, _lmis=self.lmis)
@@ -859,6 +905,53 @@ def _input_bound(b: _Builder, gains: _Gains):
     b.add("input bound (cube center)", Nc - bI)
 
 
+# -- objective 'min_gain': the gains the measurement noise sees ------------------------------
+def _noise_floor(b: _Builder) -> np.ndarray:
+    """ν diag(W̃²) (2n,): the noise variances [σ_q²; σ_v²] in scaled coordinates (W̃ = T⁻¹ W),
+    times ν = :func:`gain_floor_scale` so that the largest entry is 1 (the LMIs are homogeneous
+    in (X, K, Z): ν only conditions the problem; the bound is trace(Z)/ν)."""
+    w2 = (_noise_scales(b.opts, b.n) / b.Tv) ** 2
+    return w2 / float(np.max(w2))
+
+
+def _noise_scales(opts: DesignOptions, n: int) -> np.ndarray:
+    """W's diagonal (2n,) [rad, rad/s]: gain_noise_q, gain_noise_v per joint."""
+    return np.concatenate([np.broadcast_to(np.asarray(opts.gain_noise_q, float), (n,)),
+                           np.broadcast_to(np.asarray(opts.gain_noise_v, float), (n,))])
+
+
+def gain_floor_scale(opts: DesignOptions, scaling: Scaling) -> float:
+    """ν of objective 'min_gain': the LMIs impose X ⪰ ν W² (robot units), ν = 1 / max(W̃²)."""
+    return 1.0 / float(np.max((_noise_scales(opts, scaling.n) / scaling.T) ** 2))
+
+
+def _gain_bound(b: _Builder, gains: _Gains):
+    """Objective 'min_gain' (module docstring): X̃ ⪰ ν W̃² and [[Z̃, K̃(δ)], [K̃(δ)ᵀ, X̃]] ⪰ 0 at each
+    vertex gain, or over δ by the matrix cube with block-diagonal multipliers
+    S_k = diag(S1_k, S2_k): [[S1_k, K̃_k], [K̃_kᵀ, S2_k]] ⪰ 0 (both signs by the congruence
+    diag(I, −I)) and [[Z̃ − Σ S1_k, K̃0], [K̃0ᵀ, X̃ − Σ S2_k]] ⪰ 0; minimize trace(Z)/σ²
+    (ν: :func:`gain_floor_scale`)."""
+    n, n2, X1 = b.n, b.n2, b.X1
+    Z = _Aff.var(b.V.add("Zg", (n, n), symmetric=True))
+    bI = _Aff.constant(b.bound_margin * np.eye(n + n2))
+    b.add("noise inside the ellipsoid X ⪰ νW²", X1 - _Aff.constant(np.diag(_noise_floor(b)))
+          - _Aff.constant(b.bound_margin * np.eye(n2)))
+    if gains.vertex is not None:
+        K = gains.vertex
+        b.add("gain bound [[Z, K_j], [K_jᵀ, X]] (vertex gain)",
+              _Aff.block([[Z.broadcast(K.N), K], [K.T, X1.broadcast(K.N)]]) - bI)
+        return
+    Zc, Xc = Z, X1
+    if b.p:
+        p = b.p
+        S1 = _Aff.var(b.V.add("Sg1", (p, n, n), symmetric=True))
+        S2 = _Aff.var(b.V.add("Sg2", (p, n2, n2), symmetric=True))
+        b.add("gain bound cube multiplier [[S1_k, K_k], [K_kᵀ, S2_k]]",
+              _Aff.block([[S1, gains.deltas], [gains.deltas.T, S2]]) - bI)
+        Zc, Xc = Z - S1.sum_batch(), X1 - S2.sum_batch()
+    b.add("gain bound [[Z, K0], [K0ᵀ, X]] (cube center)", _Aff.block([[Zc, gains.center], [gains.center.T, Xc]]) - bI)
+
+
 # -- the rate region, conditioning and region of attraction (explicit forms) ------------------
 def _disk(b: _Builder, gains: _Gains):
     """[[−rX̃, ÃX̃ + B̃K̃], [*, −rX̃]] ≺ 0, r = speed · rate (module docstring): at each vertex
@@ -927,6 +1020,11 @@ def _normalization(b: _Builder):
     (I ⪯ X̃ ⪯ κI, or X̃ ⪯ κ max(1, |ẽ0|²) I with e0) and so bound its condition number."""
     opts, n2, X1 = b.opts, b.n2, b.X1
     if opts.mu is not None or opts.objective == "min_mu":
+        return
+    if opts.objective == "min_gain":  # X ⪰ νW² (:func:`_gain_bound`) fixes the scale from below
+        w2 = float(np.max(_noise_floor(b)))
+        scale = COND_LIMIT * max(w2, 0.0 if b.e0s is None else float(np.dot(b.e0s, b.e0s)))
+        b.add("normalization X ⪯ κI", _Aff.constant(scale * np.eye(n2)) - X1)
         return
     if b.e0s is None:
         b.add("normalization X ⪰ I", X1 - _Aff.constant(np.eye(n2)))
@@ -1026,6 +1124,10 @@ def _solve_clarabel(problem, A, b, sizes, max_iter, time_limit, t0):
         s.max_iter = int(max_iter)
     if time_limit is not None:
         s.time_limit = float(time_limit)
+    if problem.objective == "min_gain":
+        # the certificate is the numpy check of the returned point; the gap only says how far the bound
+        # is from its optimum (measured: UR5's stalls at a relative gap 1.45e-8, just above the default 1e-8)
+        s.tol_gap_abs = s.tol_gap_rel = GAIN_GAP
     P = sp.csc_matrix((problem.nx, problem.nx))
     cones = [clarabel.PSDTriangleConeT(d) for d in sizes]
     solver = clarabel.DefaultSolver(P, problem.c, A, b, cones, s)

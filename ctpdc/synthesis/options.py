@@ -254,8 +254,13 @@ FORMULATIONS = ("auto", "paper", "vertex", "cube")
 INERTIAS = ("descriptor", "ignore", "scheduled")
 LAWS = ("torque", "acceleration")
 MASSES = ("auto", "polytope", "ball")
-OBJECTIVES = ("feasibility", "min_mu", "max_alpha")
+OBJECTIVES = ("feasibility", "min_mu", "max_alpha", "min_gain")
 SOLVERS = ("CLARABEL", "SCS")
+#: Default noise scales of objective 'min_gain' [rad, rad/s]: the standard deviations of the paper's
+#: eq. 18 on its first joint, δq = 0.05 r and δv = sin(6πt) + r with r uniform in [−1, 1]:
+#: 0.05/√3 and √(1/2 + 1/3).
+GAIN_NOISE_Q = 0.05 / math.sqrt(3.0)
+GAIN_NOISE_V = math.sqrt(0.5 + 1.0 / 3.0)
 DESCRIPTOR_FORMS = ("reduced", "full")
 
 
@@ -275,6 +280,11 @@ class DesignOptions:
     is not for it. A ``rate`` [Hz] adds the disk |λ| < speed · rate for every frozen
     closed-loop eigenvalue and cond(X) ≤ ``condition``; it needs an explicit loop (law
     'acceleration', or inertia 'ignore'), not the descriptor form.
+
+    The objective 'min_gain' (:mod:`.lmi`, :func:`~ctpdc.synthesis.lmi.build_problem`) keeps the
+    decay α (and the rate's disk and conditioning) as constraints and minimizes γ ≥ E‖F(θ) n‖²
+    for every θ of the box, n a measurement noise [δq; δv] of standard deviations
+    ``gain_noise_q``, ``gain_noise_v``: "as fast as asked, with the smallest gains the noise sees".
     """
 
     law: str = option("torque", Choice(LAWS), flag=True, doc=(
@@ -324,7 +334,21 @@ class DesignOptions:
         "relative error rho of every link's inertial parameters (each link scaled by s in [1 - rho, 1 + rho]); "
         "None: the URDF's values are exact"))
     objective: str = option("feasibility", Choice(OBJECTIVES), flag=True, doc=(
-        "'feasibility' (the paper), 'min_mu' (smallest mu at alpha), 'max_alpha' (largest alpha at mu; bisection)"))
+        "'feasibility' (the paper), 'min_mu' (smallest mu at alpha), 'max_alpha' (largest alpha at mu; bisection), "
+        "'min_gain' (smallest bound on E|F(theta) n|^2 for measurement noise n of scales gain_noise_q, "
+        "gain_noise_v, at alpha: the gains the noise sees)"))
+    gain_noise_q: tuple | float = option(GAIN_NOISE_Q, Vector(positive=True, scalar_ok=True, unit="rad or m",
+                                                                 example="0.03"), unit="rad or m", doc=(
+        "objective 'min_gain': standard deviation of the position measurement noise per joint (a number: every "
+        "joint); the default is the paper's eq. 18 (0.05 r, r uniform in [-1, 1]); only its ratio to gain_noise_v "
+        "shapes the gains"))
+    gain_noise_v: tuple | float = option(GAIN_NOISE_V, Vector(positive=True, scalar_ok=True, unit="rad/s or m/s",
+                                                                 example="0.9"), unit="rad/s or m/s", doc=(
+        "objective 'min_gain': standard deviation of the velocity measurement noise per joint (a number: every "
+        "joint); the default is the paper's eq. 18 on its first joint (sin(6 pi t) + r)"))
+    gain_torque: bool = option(True, Flag(), doc=(
+        "objective 'min_gain' with law 'acceleration': weigh F n by M(q) (R = the mean of M(q)^2 over the domain), "
+        "so the bound is on the torque noise E|M(q) F n|^2 [(N m)^2]; false: on the acceleration F n [(rad/s^2)^2]"))
     solver: str = option("CLARABEL", Choice(SOLVERS, upper=True), flag=True, doc="conic solver")
     descriptor_form: str = option("reduced", Choice(DESCRIPTOR_FORMS), doc=(
         "descriptor LMIs: 'reduced' (size 3n) or 'full' (size 4n, DESIGN.md §7); both certify the same condition"))

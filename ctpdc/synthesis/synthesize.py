@@ -37,7 +37,24 @@ always positive definite), handled by Petersen's lemma in the LMIs. Which one, a
 ``options["mass_model"]``. When no model can be built the design is returned uncertified
 (status 'unknown', the reason in its message) instead of raising.
 
-Objectives: ``feasibility`` (the paper), ``min_mu`` (μ is a variable; when the
+Held-loop margin (a ``rate`` with law 'acceleration', every objective but ``max_alpha``): the
+continuous certificate does not bound the loop as it runs, with u held over T = 1/rate. So the
+held map Φ(θ) = E11 + E12 F(θ) of :mod:`ctpdc.verification.held` (A(θ) frozen over the period;
+for this law Φ depends on θ alone) is evaluated at the vertices, or at random θ and corners of
+the box, with the design's P; while its decay α_T = −ln ρ / 2T falls short of α the LMIs are posed
+again at α_c = α_c + 1.5 (α − α_T) + 0.01 α (:func:`_held_margin`, at most 3 times). The design
+claims α (the certificate at α_c implies it) and records ``options["held"]``: α_c, the smallest
+α_T found, where, the tries. What it proves: V̇ ≤ −2αV for the true loop while θ stays in its box,
+and, at every checked θ, V(ē_{k+1}) ≤ e^{−2αT} V(ē_k) for the held loop frozen at θ; it is a
+sampled check of the box (like verify's of Ω), not a proof for every θ, and says nothing of the
+state's motion within a period (verify's caveat). Why not a margin derived from the disk: in
+the P-norm the disk gives ‖A + BF‖_P < r, and the held error is O(T² ‖BF‖_P r), which at
+|λ|T ≈ 0.3 is ~10× the decay per period αT — a bound of that kind asks for α_c ≈ α + 50 1/s.
+
+Objectives: ``min_gain`` (:mod:`.lmi`: the smallest certified bound on the noise power the gains
+inject, E‖R^½ F(θ) n‖² for measurement noise of scales ``gain_noise_q``, ``gain_noise_v``; R the
+mean of M(q)² over the domain for the acceleration law with ``gain_torque``, so that the bound is
+on the torque noise; ``options["gain_bound"]``). ``feasibility`` (the paper), ``min_mu`` (μ is a variable; when the
 optimum is reached only at reduced accuracy, a feasibility solve at μ(1 + 1e-3)
 gives the certified design), ``max_alpha`` (bisection on α: α multiplies X, so
 the problem is quasi-convex, not convex). An infeasible request is diagnosed:
@@ -66,7 +83,7 @@ import numpy as np
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
 from ..errors import Advice, InputError, ModelError, Setting, Spelling
-from .check import check_certificate, check_rate_region
+from .check import check_certificate, check_gain_bound, check_rate_region
 from .design import Design
 from .lmi import LMIProblem, build_problem, solve_problem
 from .options import DesignOptions, option_specs, with_option_keywords
@@ -158,6 +175,14 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
         if "S" in blk:
             Cb = np.concatenate([T, np.full(n, sc.sigma)])
             out["multipliers"]["S"] = Cb[None, :, None] * get("S") * Cb[None, None, :]
+        if "Sg1" in blk:  # gain-bound multipliers diag(S_u S1_k S_u, T S2_k T) (objective 'min_gain')
+            S = np.zeros((model.p, 3 * n, 3 * n))
+            S[:, :n, :n] = Su[None, :, None] * get("Sg1") * Su[None, None, :]
+            S[:, n:, n:] = T[None, :, None] * get("Sg2") * T[None, None, :]
+            out["multipliers"]["Sg"] = S
+    if "Zg" in blk:  # Z = S_u Z̃ S_u ⪰ F(θ) X F(θ)ᵀ (objective 'min_gain')
+        Z = sc.input[:, None] * get("Zg") * sc.input[None, :]
+        out["multipliers"]["Z"] = 0.5 * (Z + Z.T)
     if "gamma" in blk:
         out["mu"] = float(math.sqrt(max(float(get("gamma").ravel()[0]), 0.0)) * sc.sigma)
     return out
@@ -166,9 +191,10 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
 class _Attempt:
     """One build + solve + unscale + check with ``options`` (formulation and inertia resolved)."""
 
-    def __init__(self, model, mm, options: DesignOptions, error_box=None):
+    def __init__(self, model, mm, options: DesignOptions, error_box=None, gain_weight=None):
         self.alpha, self.objective = options.alpha, options.objective
-        self.problem = build_problem(model, options, mass_model=mm, error_box=error_box)
+        self.problem = build_problem(model, options, mass_model=mm, error_box=error_box,
+                                     gain_weight=gain_weight if options.objective == "min_gain" else None)
         self.result = solve_problem(self.problem, options.solver)
         self.mu = options.mu
         self.values = None
@@ -191,6 +217,15 @@ class _Attempt:
                                           error_box=error_box if options.roa else None)
                 self.check = dict(self.check, lmis=self.check["lmis"] + extra["lmis"],
                                   passed=bool(self.check["passed"] and extra["passed"]), cond_X=extra["cond_X"])
+            if self.check.get("lmis") and "Z" in self.values["multipliers"]:
+                gain = check_gain_bound(formulation=options.formulation, model=model, X=self.values["X"],
+                                        F=self.values["F"], multipliers=self.values["multipliers"],
+                                        Z=self.values["multipliers"]["Z"], noise_q=options.gain_noise_q,
+                                        noise_v=options.gain_noise_v, seed=options.seed,
+                                        floor=self.problem.info["gain_floor_scale"], weight=gain_weight)
+                self.check = dict(self.check, lmis=self.check["lmis"] + gain["lmis"],
+                                  passed=bool(self.check["passed"] and gain["passed"]),
+                                  gain_bound=gain["bound"], gain_checked=gain["gain_checked"])
 
     @property
     def status(self) -> str:
@@ -259,12 +294,13 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     e0 = opts.e0_array
     box = roa_error_box(domain, desired_range)[:2] if opts.roa else None
     base = dataclasses.replace(opts, formulation=formulation, inertia=inertia)
+    weight = _gain_weight(robot, domain, opts) if opts.objective == "min_gain" else None
     t_prep = time.perf_counter() - t_start
     attempts = []
 
     def attempt(a, m, obj):
         _say(quiet, f"[synthesis] {formulation}/{inertia}: alpha = {a:.4g}, mu = {m}, objective {obj}")
-        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj), box)
+        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj), box, weight)
         attempts.append(at)
         return at
 
@@ -282,10 +318,13 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
             if retry.ok:
                 final = retry
                 bisection.append({"min_mu_inaccurate": attempts[-2].mu, "certified_at_mu": retry.mu})
+    held = None
+    if final.ok and opts.rate is not None and inertia == "scheduled" and objective != "max_alpha":
+        final, held = _held_margin(attempt, final, model, opts, mu, objective)
     diagnosis = None
     if not final.ok and opts.diagnose and final.status == "infeasible":
         diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
-    advice = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts)
+    advice = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts, held)
     build_time = sum(a.problem.build_time for a in attempts)
     solve_time = sum(a.result.solve_time for a in attempts)
     if final.values is not None:
@@ -311,6 +350,8 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
               "requested": opts.to_dict(), "law": opts.law, "rate": opts.rate,
               "speed": opts.speed if opts.rate is not None else None,
               "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
+              "gain_bound": _gain_record(final, opts, weight) if objective == "min_gain" else None,
+              "held": held,
               "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed)  # the explicit loops' modes
               if final.values is not None and inertia != "descriptor" else None,
               "total_time": time.perf_counter() - t_start}
@@ -318,12 +359,100 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
         advice = Advice.join([advice, f"; fastest frozen mode found |λ|·T = "
                                       f"{record['frozen_modes']['max_abs_T']:.3g}"])
     return Design(formulation=formulation, inertia=inertia, status=final.status, certified=final.ok,
-                  message=advice.render("api"), advice=advice, alpha=float(final.alpha),
+                  message=advice.render("api"), advice=advice,
+                  alpha=float(held["alpha"] if held is not None and final.ok else final.alpha),
                   mu=None if final.mu is None else float(final.mu),
                   e0=e0, X=X, P=P, gain_kind=kind, F=F, model=model, mass_model=mm, domain=domain,
                   robot=_robot_dict(robot), bounds_info=bounds_info, check=final.check, roa=roa, verification=None,
                   solver=final.result.solver, build_time=build_time, solve_time=solve_time, options=record,
                   multipliers=mult)
+
+
+def _gain_record(final, opts: DesignOptions, weight) -> dict:
+    """Objective 'min_gain''s result: the certified bound γ ≥ E‖F(θ) n‖² over the box and the value
+    recomputed at vertices or sampled θ (:func:`~ctpdc.synthesis.check.check_gain_bound`), with the
+    noise scales."""
+    return {"bound": final.check.get("gain_bound"), "checked": final.check.get("gain_checked"),
+            "noise_q": opts.gain_noise_q, "noise_v": opts.gain_noise_v,
+            "weight": None if weight is None else np.asarray(weight, float).tolist(),
+            "units": "(N·m)²" if weight is not None or opts.law == "torque" else "(rad/s²)²"}
+
+
+#: States of Ω over which objective 'min_gain' averages M(q)² (seeded).
+GAIN_WEIGHT_SAMPLES = 256
+
+
+def _gain_weight(robot, domain, opts: DesignOptions):
+    """R (n, n) of objective 'min_gain': the mean of M(q)ᵀM(q) over GAIN_WEIGHT_SAMPLES states of
+    the domain for law 'acceleration' with ``gain_torque`` (so E‖R^½ F n‖² is the torque noise
+    averaged over the domain), else None (R = I: u is already a torque, or the acceleration is asked)."""
+    if opts.law != "acceleration" or not opts.gain_torque or robot is None:
+        return None
+    q = domain.sample(GAIN_WEIGHT_SAMPLES, np.random.default_rng([int(opts.seed), 18]))[0]
+    M = np.stack([robot.mass_matrix(x) for x in q])
+    return np.einsum("bki,bkj->ij", M, M) / len(q)
+
+
+#: Redesigns of the held-loop margin (:func:`_held_margin`) and the step: α_c grows by this times
+#: the shortfall α − α_T plus HELD_FLOOR · α.
+HELD_TRIES = 3
+HELD_GROWTH = 1.5
+HELD_FLOOR = 0.01
+
+
+def _held_decay(model, kind, F, P, rate, seed) -> dict:
+    """The held loop's decay α_T = −ln ρ / (2T) [1/s] (:mod:`ctpdc.verification.held`: u = F(θ) ē held
+    over T = 1/rate, A(θ) frozen) at the states of :func:`_mode_states`; the acceleration law only
+    (B_u = [0; I], so Φ depends on θ alone). {'min', 'states', 'where'}."""
+    from ..scheduling import Scheduler  # lazy: the scheduling core imports the embedding stage
+    from ..verification.held import contraction, held_maps  # lazy: pure maths of the verification stage
+    theta, where = _mode_states(model, seed)
+    n = model.n
+    G = -model.A(theta)[:, n:, :]  # the lower block of A(θ) is −M⁻¹[N1 N2]
+    T = 1.0 / float(rate)
+    rho = contraction(held_maps(G, Scheduler.of(model, kind, F).gains(theta), T), np.linalg.cholesky(P))
+    alpha_T = -np.log(rho) / (2.0 * T)
+    return {"min": float(alpha_T.min()), "states": int(len(theta)), "where": where}
+
+
+def _held_margin(attempt, final, model, opts: DesignOptions, mu, objective):
+    """(final attempt, record): the held loop at the rate must decay at α_T ≥ α at the states of
+    :func:`_mode_states`. While it does not, redesign with the decay LMIs at α_c = α_c + HELD_GROWTH ·
+    (α − α_T) + HELD_FLOOR · α (at most HELD_TRIES times); the continuous certificate at α_c ≥ α
+    implies the one at α, which the design then claims. What this proves (with the disk and
+    cond(X)): V̇ ≤ −2α_c V ≤ −2αV on the true loop while θ stays in its box, and at each checked θ
+    the held map contracts V by e^{−2α_T T} per period with α_T ≥ α; verify checks the same map at
+    the robot's sampled states. The record: {'alpha', 'alpha_design', 'alpha_T', 'holds', 'states',
+    'where', 'tries'}."""
+    target, a_c, tries = float(final.alpha), float(final.alpha), []
+    while True:
+        v = final.values
+        P = np.linalg.inv(v["X"])
+        h = _held_decay(model, v["gain_kind"], v["F"], 0.5 * (P + P.T), opts.rate, opts.seed)
+        tries.append({"alpha_design": a_c, "alpha_T": h["min"]})
+        if h["min"] >= target or len(tries) > HELD_TRIES:
+            break
+        a_next = a_c + HELD_GROWTH * (target - h["min"]) + HELD_FLOOR * target
+        at = attempt(a_next, mu, objective)
+        if not at.ok:
+            tries.append({"alpha_design": a_next, "alpha_T": None, "status": at.status})
+            break
+        final, a_c = at, a_next
+    best = [t for t in tries if t["alpha_T"] is not None][-1]
+    return final, {"alpha": target, "alpha_design": a_c, "alpha_T": best["alpha_T"],
+                   "holds": bool(best["alpha_T"] >= target), "states": h["states"], "where": h["where"],
+                   "tries": tries}
+
+
+def _mode_states(model, seed):
+    """(θ (m, p), where): the vertices when 2^p ≤ AUTO_VERTEX_LIMIT, else FROZEN_SAMPLES uniform θ
+    and as many random corners of the box (seeded)."""
+    if 2 ** model.p <= AUTO_VERTEX_LIMIT:
+        return model.vertex_parameters(), "vertices"
+    rng = np.random.default_rng([int(seed), 15])
+    lo, hi = model.lower, model.upper
+    corners = np.where(rng.random((FROZEN_SAMPLES, model.p)) < 0.5, lo, hi)
+    return np.vstack([rng.uniform(lo, hi, (FROZEN_SAMPLES, model.p)), corners]), "random θ and corners"
 
 
 #: The region of attraction of a design without a certificate.
@@ -422,11 +551,11 @@ def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
     return d
 
 
-def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions) -> Advice:
+def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions, held=None) -> Advice:
     """What the design certifies, or why not and which settings would help (module docstring)."""
     st = final.status
     if final.ok:
-        parts = [f"certified: V̇ ≤ −2αV with α = {final.alpha:.6g} 1/s"]
+        parts = [f"certified: V̇ ≤ −2αV with α = {held['alpha'] if held else final.alpha:.6g} 1/s"]
         if opts.law == "acceleration":
             parts.append(" in continuous time on the true loop (acceleration law) while θ stays in its box")
         if final.mu is not None:
@@ -438,6 +567,14 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
             parts.append(f"; every frozen closed-loop eigenvalue |λ|·T < {opts.speed:g} at {opts.rate:g} Hz "
                          f"(disk |λ| < {opts.disk_radius:g} 1/s), cond(X) ≤ {opts.condition:g}; the held loop at "
                          "the rate is verify's check")
+        if held is not None:
+            parts.append(_held_message(held, opts))
+        if objective == "min_gain" and final.check.get("gain_bound") is not None:
+            torque = opts.law == "torque" or (opts.gain_torque and final.problem.info.get("gain_weighted"))
+            what, unit = ("E‖M(q) F(θ) n‖²", "(N·m)²") if opts.law == "acceleration" and torque else \
+                ("E‖F(θ) n‖²", "(N·m)²" if opts.law == "torque" else "(rad/s²)²")
+            parts.append(f"; {what} ≤ {final.check['gain_bound']:.4g} {unit} for measurement noise n of scales "
+                         "gain_noise_q, gain_noise_v at every θ of the box")
         if opts.roa:
             parts.append("; e0 lies in a certified level set inside the domain's error box")
         return Advice.join(parts)
@@ -457,6 +594,18 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
     head = (f"infeasible: no certificate for α = {final.alpha:.6g} 1/s"
             + (f" with ‖u‖ ≤ μ = {mu:.6g} from e0" if mu is not None else ""))
     return Advice.join([head, ". Relax: ", Advice.join(_relax(final, mu, diagnosis, opts), "; ")])
+
+
+def _held_message(held, opts: DesignOptions) -> Advice:
+    """The held-loop part of a certified design's message (:func:`_held_margin`)."""
+    where = f"at {held['states']} θ of the box ({held['where']})"
+    posed = (f" (decay LMIs posed at α = {held['alpha_design']:.4g} for it)"
+             if held["alpha_design"] > held["alpha"] else "")
+    if held["holds"]:
+        return Advice.plain(f"; held loop at {opts.rate:g} Hz: α_T ≥ {held['alpha_T']:.4g} 1/s {where}{posed}")
+    return Advice(f"; but the held loop at {opts.rate:g} Hz decays only at α_T = {held['alpha_T']:.4g} < α "
+                  f"{where}{posed}, so verify will not hold: lower alpha, or a higher rate (now {{0}})",
+                  (_option("rate", opts.rate),))
 
 
 def _relax(final, mu, diagnosis, opts: DesignOptions) -> list:
@@ -508,13 +657,7 @@ def _frozen_modes(model, kind, F, rate, seed) -> dict:
     {'max_abs' [1/s], 'max_abs_T' (|λ|·T at the rate, or None), 'min_decay' (min −Re λ) [1/s],
     'states', 'where'}."""
     from ..scheduling import Scheduler  # lazy: the scheduling core imports the embedding stage
-    if 2 ** model.p <= AUTO_VERTEX_LIMIT:
-        theta, where = model.vertex_parameters(), "vertices"
-    else:
-        rng = np.random.default_rng([int(seed), 15])
-        lo, hi = model.lower, model.upper
-        corners = np.where(rng.random((FROZEN_SAMPLES, model.p)) < 0.5, lo, hi)
-        theta, where = np.vstack([rng.uniform(lo, hi, (FROZEN_SAMPLES, model.p)), corners]), "random θ and corners"
+    theta, where = _mode_states(model, seed)
     Acl = model.A(theta) + model.B @ Scheduler.of(model, kind, F).gains(theta)
     lam = np.linalg.eigvals(Acl)
     top = float(np.abs(lam).max())
