@@ -43,8 +43,8 @@ def domain_for(robot, name: str):
     return rate_designs.domain_for(robot, name)[0]
 
 
-#: Version of the designs in the cache (2: the held-loop margin of ctpdc.design with a rate).
-CACHE_VERSION = 2
+#: Version of the designs in the cache (3: the held-loop margin of ctpdc.design with a rate, at the domain's states).
+CACHE_VERSION = 3
 
 
 def design_for(name: str, rate: float | None = None, alpha: float = 3.0, quiet: bool = True,

@@ -40,58 +40,87 @@ def monte_carlo_gain(design, theta, std, weight, count=20000, seed=5):
     return max(out)
 
 
+def domain_theta(design, robot, domain, count, seed):
+    """θ (count, p) at fresh sampled states of the domain, from the factorization and M(q)."""
+    q, v, qd, vd = domain.sample(count, np.random.default_rng(seed))
+    f = ctpdc.factorize_batch(robot, q, v, qd, vd)
+    M = np.stack([robot.mass_matrix(x) for x in q])
+    return design.model.parameters(f.N1, f.N2, M)
+
+
 @pytest.fixture(scope="module", params=["vertex", "cube"])
-def rr_pair(request, rr_acceleration):
-    """(feasibility, min_gain) RR designs at 1 kHz, α = 3, the given formulation."""
+def rr_designs(request, rr_acceleration):
+    """{feasibility, mean, worst}: RR designs at 1 kHz, α = 3, the given formulation."""
     r, d, b = rr_acceleration
     common = dict(domain=d, bounds=b, law="acceleration", rate=1000.0, alpha=3.0, formulation=request.param)
-    return (ctpdc.design(r, objective="feasibility", **common),
-            ctpdc.design(r, objective="min_gain", **common, **NOISE))
+    return {"feasibility": ctpdc.design(r, objective="feasibility", **common),
+            "mean": ctpdc.design(r, objective="min_gain", **common, **NOISE),
+            "worst": ctpdc.design(r, objective="min_gain", gain_worst_case=True, **common, **NOISE)}
 
 
-def test_the_gain_bound_bounds_the_noise_the_gains_inject(rr_pair):
-    feas, d = rr_pair
+STD = np.array([0.03, 0.03, 0.9, 0.09])
+
+
+def test_the_worst_case_bound_bounds_the_noise_at_every_theta(rr_designs):
+    d = rr_designs["worst"]
     assert d.certified, d.message
     rec = d.options["gain_bound"]
     assert rec["units"] == "(N·m)²" and np.shape(rec["weight"]) == (2, 2)  # R = mean M(q)² (gain_torque)
-    std = np.array([0.03, 0.03, 0.9, 0.09])
     theta = sampled_theta(d.model, 200, 11)
-    mc = monte_carlo_gain(d, theta, std, rec["weight"])
-    assert mc <= rec["bound"]
-    assert rec["checked"] <= rec["bound"]
-    # the objective did its job: the feasibility design injects more noise at the same θ
-    assert monte_carlo_gain(feas, theta, std, rec["weight"]) > 2 * mc
-    # and the certificate still holds: decay, disk, conditioning (numpy, independent of the solver)
-    lam = np.linalg.eigvals(d.model.A(theta) + d.model.B @ np.stack([d.gain(t) for t in theta]))
+    assert monte_carlo_gain(d, theta, STD, rec["weight"]) <= rec["bound"]
+    assert rec["checked"] <= rec["bound"] and rec["measure"] == "worst case over the θ box"
+    assert f"E‖M(q) F(θ) n‖² ≤ {rec['bound']:.4g} (N·m)² at every θ of the box" in d.message
+
+
+def test_the_mean_bound_bounds_the_noise_over_the_domain(rr_acceleration, rr_designs):
+    """Default measure: the mean over the domain's states; checked on 400 fresh states (another seed)
+    by Monte Carlo over the noise, with R from the record recomputed independently."""
+    r, dom, _ = rr_acceleration
+    d, feas = rr_designs["mean"], rr_designs["feasibility"]
+    assert d.certified, d.message
+    rec = d.options["gain_bound"]
+    assert rec["measure"] == "mean over the sampled states" and rec["checked"] <= rec["bound"]
+    q = dom.sample(2000, np.random.default_rng(9))[0]
+    R = np.mean([r.mass_matrix(x).T @ r.mass_matrix(x) for x in q], axis=0)
+    assert np.asarray(rec["weight"]) == pytest.approx(R, rel=0.1)
+    theta = domain_theta(d, r, dom, 400, 21)
+    noise = np.random.default_rng(5).standard_normal((4000, 4)) * STD
+    mean = np.mean([np.mean(np.einsum("bi,ij,bj->b", noise @ d.gain(t).T, R, noise @ d.gain(t).T)) for t in theta])
+    assert mean <= rec["bound"]
+    fmean = np.mean([np.mean(np.einsum("bi,ij,bj->b", noise @ feas.gain(t).T, R, noise @ feas.gain(t).T))
+                     for t in theta])
+    assert fmean > 3 * mean  # the objective did its job: the feasibility design injects more noise
+    # the certificate still holds: decay, disk, conditioning (numpy, independent of the solver)
+    th = sampled_theta(d.model, 300, 2)
+    lam = np.linalg.eigvals(d.model.A(th) + d.model.B @ np.stack([d.gain(t) for t in th]))
     assert (-lam.real).min() > 0 and np.abs(lam).max() < 0.3 * 1000.0
     w = np.linalg.eigvalsh(d.X)
     assert w[-1] / w[0] <= 1e3 * (1 + 1e-6)
-    assert f"E‖M(q) F(θ) n‖² ≤ {rec['bound']:.4g} (N·m)²" in d.message
+    assert "on average over the sampled states" in d.message
 
 
-def test_the_held_margin_makes_the_held_loop_hold(rr_acceleration, rr_pair):
+def test_the_held_margin_makes_the_held_loop_hold(rr_acceleration, rr_designs):
     """min_gain makes the decay LMI tight at α, so the first held loop falls short; the design
-    redesigns at α_c > α, claims α, and the held loop at the rate decays at ≥ α at every vertex
-    (scipy expm) and in verify."""
-    r, _, _ = rr_acceleration
-    _, d = rr_pair
+    redesigns at α_c > α, claims α, and the held loop at the rate decays at ≥ α at fresh states
+    of the domain (scipy expm) and in verify."""
+    r, dom, _ = rr_acceleration
+    d = rr_designs["mean"]
     held = d.options["held"]
-    assert d.certified and d.alpha == 3.0 and held["holds"]
-    assert len(held["tries"]) >= 2 and held["tries"][0]["alpha_T"] < 3.0 and held["alpha_design"] > 3.0
+    assert d.certified and d.alpha == 3.0 and held["holds"] and held["alpha_T"] >= 3.0
+    # a redesign exactly when the first held loop fell short (measured on the cube: α_T 2.91 at α = 3)
+    assert (len(held["tries"]) >= 2) == (held["tries"][0]["alpha_T"] < 3.0) == (held["alpha_design"] > 3.0)
+    assert d.formulation == "vertex" or len(held["tries"]) >= 2
     assert check_design(d)["passed"]  # the LMIs posed at α_c also prove α
     T, n = 1e-3, 2
-    theta = d.model.vertex_parameters()
     worst = np.inf
-    for th in theta:
-        A = d.model.A(th)
+    for th in domain_theta(d, r, dom, 300, 33):
         Z = np.zeros((6, 6))
-        Z[:4, :4], Z[2:4, 4:] = A, np.eye(n)
+        Z[:4, :4], Z[2:4, 4:] = d.model.A(th), np.eye(n)
         E = sl.expm(T * Z)
         Phi = E[:4, :4] + E[:4, 4:] @ d.gain(th)
         rho = sl.eigh(Phi.T @ d.P @ Phi, d.P, eigvals_only=True)[-1]
         worst = min(worst, -np.log(rho) / (2 * T))
     assert worst >= 3.0
-    assert worst == pytest.approx(held["alpha_T"], rel=1e-6) or d.formulation == "cube"
     v = ctpdc.verify(d, r, samples=2000, seed=0, n_jobs=1)
     assert v.held is not None and v.held.holds and v.held.decay >= 3.0
 
@@ -107,14 +136,13 @@ def test_min_gain_on_a_three_joint_arm():
                      objective="min_gain", gain_torque=False, **noise)
     assert d.certified, d.message
     rec = d.options["gain_bound"]
-    assert rec["weight"] is None and rec["units"] == "(rad/s²)²"
-    theta = sampled_theta(d.model, 150, 4)
+    assert np.array_equal(rec["weight"], np.eye(3)) and rec["units"] == "(rad/s²)²"
     std = np.array([0.01] * 3 + [0.5] * 3)
-    assert monte_carlo_gain(d, theta, std, None) <= rec["bound"]
-    assert d.options["held"]["holds"]
+    assert monte_carlo_gain(d, domain_theta(d, r, dom, 100, 4), std, None, count=4000) <= rec["bound"]
+    assert d.options["held"]["holds"] and d.options["held"]["alpha_T"] >= 3.0
 
 
-def test_gain_options_and_the_problem(rr_acceleration, tmp_path, rr_pair):
+def test_gain_options_and_the_problem(rr_acceleration, tmp_path, rr_designs):
     r, dom, b = rr_acceleration
     with pytest.raises(OptionError, match="gain_noise_v"):
         DesignOptions(objective="min_gain", gain_noise_v=-1.0)
@@ -126,9 +154,14 @@ def test_gain_options_and_the_problem(rr_acceleration, tmp_path, rr_pair):
     assert cfg.design.objective == "min_gain" and cfg.design.gain_noise_v == 0.5
     p = build_problem(b.convex_model(), law="acceleration", objective="min_gain", formulation="cube", rate=1000.0)
     names = [g[0] for g in p.lmi_summary()]
-    assert "gain bound [[Z, K0], [K0ᵀ, X]] (cube center)" in names and p.c.any()
+    assert "gain bound [[Z_j, K_j], [K_jᵀ, X]] (mean over the sampled states)" in names and p.c.any()
+    p = build_problem(b.convex_model(), law="acceleration", objective="min_gain", formulation="cube", rate=1000.0,
+                      gain_worst_case=True)
+    assert "gain bound [[Z, K0], [K0ᵀ, X]] (cube center)" in [g[0] for g in p.lmi_summary()]
     # the design file keeps the gain certificate
-    _, d = rr_pair
+    d = rr_designs["worst"]
     d.save(tmp_path / "d.json")
     back = load_design(tmp_path / "d.json")
     assert np.array_equal(back.multipliers["Z"], d.multipliers["Z"]) and back.options["held"] == d.options["held"]
+    assert ("Sg" in d.multipliers) == (d.formulation == "cube")
+    assert all(np.array_equal(back.multipliers[k], d.multipliers[k]) for k in d.multipliers)

@@ -327,25 +327,32 @@ def check_rate_region(*, formulation, model, X, F, multipliers, radius=None, con
     return {"lmis": lmis, "passed": passed, "cond_X": cond, "fastest": fastest}
 
 
-def check_gain_bound(*, formulation, model, X, F, multipliers, Z, noise_q, noise_v, floor: float = 1.0,
-                     weight=None, samples: int = 2000, seed: int = 0) -> dict:
+def check_gain_bound(*, formulation, model, X, F, multipliers, Z, noise_q, noise_v, states, floor: float = 1.0,
+                     worst_case: bool = False, samples: int = 2000, seed: int = 0) -> dict:
     """Re-check objective 'min_gain''s LMIs (:mod:`.lmi`) in robot units: {'lmis', 'passed', 'bound',
-    'gain_checked'}.
+    'gain_checked', 'gain_weighted'}. R = ``states.weight``, W = diag(noise_q, noise_v) [rad, rad/s],
+    ν = ``floor``, Z = ``Z`` (m, n, n).
 
-    - X ⪰ ν W², W = diag(noise_q, noise_v) [rad, rad/s], ν = ``floor`` (−λ_min(X − ν W²) ≤ 0);
-    - [[Z, K], [Kᵀ, X]] ⪰ 0 with K = F X at every vertex gain (vertex/paper), or for the affine
-      gain the cube with the multipliers ``multipliers['Sg']`` (p, 3n, 3n) repaired as in
-      :func:`check_certificate` (S_k' = S_k + τ_k I ⪰ ±N_k): −λ_min(N_c − Σ S_k') ≤ 0.
+    - X ⪰ ν W² (−λ_min(X − ν W²) ≤ 0);
+    - mean (default): [[Z_j, K_j], [K_jᵀ, X]] ⪰ 0 for the vertex gains (weights w̄_i, the mean over
+      the sampled θ (``states.theta``) of the vertex weights: convexity of ‖·‖²), or the affine gain's
+      mean gain and covariance directions (:func:`~ctpdc.synthesis.lmi.gain_moments`, weights 1);
+      then ``bound`` = Σ_j w_j trace(R Z_j)/ν ≥ the mean over the states of E‖R^½ F(θ_s) n‖²
+      (noise of covariance W²);
+    - ``worst_case``: [[Z, K], [Kᵀ, X]] ⪰ 0 at every vertex gain, or for the affine gain by the
+      cube with the multipliers ``multipliers['Sg']`` (p, 3n, 3n) repaired as in
+      :func:`check_certificate` (S_k' = S_k + τ_k I ⪰ ±N_k); ``bound`` = trace(R Z)/ν ≥ E‖R^½ F(θ) n‖²
+      at every θ of the box.
 
-    Together they give Z ⪰ F(θ) X F(θ)ᵀ ⪰ ν F(θ) W² F(θ)ᵀ, so ``bound`` = trace(R Z)/ν ≥ E‖R^½ F(θ) n‖²
-    for noise n of covariance W² and R = ``weight`` (n, n) (None: I), at every θ of the box.
-    ``gain_checked`` is that expectation, trace(R F W² Fᵀ),
-    computed directly, max over the vertices (2^p ≤ 4096) or ``samples`` random θ and as many
-    random corners (seeded): an independent value that must not exceed ``bound``."""
+    ``gain_checked`` is the bounded quantity computed directly from F: the mean over ``states.theta``
+    of trace(R F W² Fᵀ), or its max over the vertices (2^p ≤ 4096) or ``samples`` random θ and as
+    many random corners (seeded); it must not exceed ``bound``."""
+    from .lmi import gain_moments
     X = np.asarray(X, float)
     F = np.asarray(F, float)
-    Z = np.asarray(Z, float)
+    Z = np.asarray(Z, float).reshape(-1, model.n, model.n)
     n = model.n
+    R = np.asarray(states.weight, float)
     w2 = np.concatenate([np.broadcast_to(np.asarray(noise_q, float), (n,)),
                          np.broadcast_to(np.asarray(noise_v, float), (n,))]) ** 2
     K = F @ X
@@ -359,37 +366,59 @@ def check_gain_bound(*, formulation, model, X, F, multipliers, Z, noise_q, noise
         L[..., n:, :n] = np.swapaxes(Km, -1, -2)
         L[..., n:, n:] = Xm
         return L
-    if formulation in ("vertex", "paper"):
-        out.append(("gain bound [[Z, K_j], [K_jᵀ, X]] (vertex gains; −λ_min)", K.shape[0], 3 * n,
-                    -float(_lmin(block(Z, K, X)).min())))
-    else:
-        center, radius = model.center_radius()
-        Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
-        Nc = block(Z, Kh0, X)
-        if model.p:
-            Nk = block(np.zeros((model.p, n, n)), radius[:, None, None] * K[1:], np.zeros((model.p, 2 * n, 2 * n)))
-            S = np.asarray(multipliers["Sg"], float).reshape(model.p, 3 * n, 3 * n)
-            raw = np.minimum(_lmin(S - Nk), _lmin(S + Nk))
-            tau = np.maximum(0.0, -raw)
-            Nc = Nc - (S + tau[:, None, None] * np.eye(3 * n)).sum(axis=0)
-            out.append(("gain bound cube multiplier S_k ⪰ ±N_k (before repair)", 2 * model.p, 3 * n,
-                        float(-raw.min())))
-        out.append(("gain bound (cube, repaired multipliers; −λ_min)", 1, 3 * n, -float(_lmin(Nc))))
-    if formulation in ("vertex", "paper"):
-        Fs = F
-    else:
-        if 2 ** model.p <= 4096:
-            theta = model.vertex_parameters()
+
+    def gains_at(theta):
+        if formulation in ("vertex", "paper"):
+            return np.tensordot(model.weights(theta), F, axes=1)
+        return F[0] + np.tensordot(theta, F[1:], axes=1)
+
+    def noise_power(Fs):  # trace(R F W² Fᵀ) per gain
+        return np.einsum("ij,bjk,bik->b", R, Fs * w2, Fs)
+    theta = np.asarray(states.theta, float)
+    if not worst_case:
+        if formulation in ("vertex", "paper"):  # Σ_i w̄_i ‖F_i W‖² ≥ the mean (convexity)
+            Kj, wj = K, model.weights(theta).mean(axis=0)
         else:
-            rng = np.random.default_rng([int(seed), 18])
-            lo, hi = model.lower, model.upper
-            theta = np.vstack([rng.uniform(lo, hi, (samples, model.p)),
-                               np.where(rng.random((samples, model.p)) < 0.5, lo, hi)])
-        Fs = F[0] + np.tensordot(theta, F[1:], axes=1)
-    R = np.eye(n) if weight is None else np.asarray(weight, float)
-    gain_checked = float(np.einsum("ij,bjk,bik->b", R, Fs * w2, Fs).max())  # trace(R F W² Fᵀ)
-    bound = float(np.trace(R @ Z)) / floor
+            center, radius = model.center_radius()
+            Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
+            Khk = radius[:, None, None] * K[1:]
+            dbar, D = gain_moments(model, theta)
+            Kj = np.concatenate([(Kh0 + np.tensordot(dbar, Khk, axes=1))[None], np.tensordot(D.T, Khk, axes=1)])
+            wj = np.ones(len(Kj))
+        out.append(("gain bound [[Z_j, K_j], [K_jᵀ, X]] (mean over the sampled states; −λ_min)", len(Kj), 3 * n,
+                    -float(_lmin(block(Z, Kj, X)).min())))
+        bound = float(np.sum(wj * np.einsum("ij,bji->b", R, Z))) / floor
+        gain_checked = float(noise_power(gains_at(theta)).mean())
+    else:
+        if formulation in ("vertex", "paper"):
+            out.append(("gain bound [[Z, K_j], [K_jᵀ, X]] (vertex gains; −λ_min)", K.shape[0], 3 * n,
+                        -float(_lmin(block(Z[0], K, X)).min())))
+            Fs = F
+        else:
+            center, radius = model.center_radius()
+            Nc = block(Z[0], K[0] + np.tensordot(center, K[1:], axes=1), X)
+            if model.p:
+                Nk = block(np.zeros((model.p, n, n)), radius[:, None, None] * K[1:],
+                           np.zeros((model.p, 2 * n, 2 * n)))
+                S = np.asarray(multipliers["Sg"], float).reshape(model.p, 3 * n, 3 * n)
+                raw = np.minimum(_lmin(S - Nk), _lmin(S + Nk))
+                tau = np.maximum(0.0, -raw)
+                Nc = Nc - (S + tau[:, None, None] * np.eye(3 * n)).sum(axis=0)
+                out.append(("gain bound cube multiplier S_k ⪰ ±N_k (before repair)", 2 * model.p, 3 * n,
+                            float(-raw.min())))
+            out.append(("gain bound (cube, repaired multipliers; −λ_min)", 1, 3 * n, -float(_lmin(Nc))))
+            if 2 ** model.p <= 4096:
+                th = model.vertex_parameters()
+            else:
+                rng = np.random.default_rng([int(seed), 18])
+                lo, hi = model.lower, model.upper
+                th = np.vstack([rng.uniform(lo, hi, (samples, model.p)),
+                                np.where(rng.random((samples, model.p)) < 0.5, lo, hi)])
+            Fs = gains_at(th)
+        bound = float(np.trace(R @ Z[0])) / floor
+        gain_checked = float(noise_power(Fs).max())
     checks = [o for o in out if "before repair" not in o[0]]
     passed = bool(all(v <= 0 for _, _, _, v in checks) and gain_checked <= bound * (1 + 1e-9))
     lmis = [{"name": a, "count": int(b), "size": int(c), "max_eigenvalue": float(v)} for a, b, c, v in out]
-    return {"lmis": lmis, "passed": passed, "bound": bound, "gain_checked": gain_checked}
+    return {"lmis": lmis, "passed": passed, "bound": bound, "gain_checked": gain_checked,
+            "gain_weighted": not np.allclose(R, np.eye(n))}

@@ -71,7 +71,7 @@ class Design:
                   'Y3' (n, 2n), 'Y4' (n, n) for the reduced form), 'eps' (Petersen multipliers
                   ε > 0 of the mass ball: one per vertex LMI, or one for the cube),
                   'T' (cube decay multipliers), 'S' (cube input-bound multipliers), 'U' (cube disk
-                  multipliers), 'Z' (n, n) and 'Sg' (cube) of objective 'min_gain' (:mod:`.lmi`)
+                  multipliers), 'Z' (m, n, n) and 'Sg' (cube, worst case) of objective 'min_gain' (:mod:`.lmi`)
     check, roa, verification, bounds_info, options : JSON-ready dicts (bounds_info["kind"]: 'proven' |
                   'searched', how the sector bounds were obtained, :mod:`ctpdc.embedding.bounds`)
     build_time, solve_time : [s]
@@ -421,7 +421,7 @@ def load_design(path) -> Design:
         if k not in ("X3", "X4", "Y3", "Y4", "T", "S", "eps", "U", "Sg", "Z"):
             _fail(path, f"field 'multipliers' has an unknown entry {k!r}")
         a = _array(path, {f"multipliers.{k}": v}, f"multipliers.{k}", None)
-        want = {"X3": (n2, n2), "X4": (n2, n2), "Y3": (n, n2), "Y4": (n, n), "Z": (n, n)}.get(k)
+        want = {"X3": (n2, n2), "X4": (n2, n2), "Y3": (n, n2), "Y4": (n, n)}.get(k)
         if k == "eps":
             if a.ndim != 1 or a.size < 1 or np.any(a <= 0):
                 _fail(path, "field 'multipliers.eps' must be a non-empty list of positive numbers")

@@ -101,24 +101,36 @@ deviations W = diag(gain_noise_q, gain_noise_v), covariance W²) does to the law
 it injects F(θ) n, so E‖R^½ F(θ) n‖² = trace(R F W² Fᵀ) is the noise power in u (R = I) or, for the
 acceleration law with R the mean of M(q)² over the domain, in the torque M(q) F n (classical CT's
 is M Kd δv + ∂N/∂v δv). The objective keeps every constraint of the design (decay α, disk,
-conditioning, input bound, roa) and minimizes γ = trace(R Z)/ν over
+conditioning, input bound, roa) and minimizes a bound γ built from
 
-    X ⪰ ν W²,   [[Z, K(θ)], [K(θ)ᵀ, X]] ⪰ 0   (K = F X; ν > 0 a fixed conditioning scale),
+    X ⪰ ν W²,   [[Z_j, K_j], [K_jᵀ, X]] ⪰ 0   (K_j = F_j X; ν > 0 a fixed conditioning scale),
 
-which gives Z ⪰ F X Fᵀ ⪰ ν F W² Fᵀ, so γ ≥ E‖R^½ F(θ) n‖² at every θ of the box: a certified
-bound on the noise the gains inject, wherever θ is. The second LMI is affine in K, so it holds for
-the vertex gains (vertex/paper: F(θ) X is a convex combination of the K_j) or, for the affine gain,
-by the matrix cube with block-diagonal multipliers diag(S1_k, S2_k) ([[S1_k, K̂_k], [K̂_kᵀ, S2_k]] ⪰ 0
-gives both signs by the congruence diag(I, −I); [[Z − Σ S1_k, K̂0], [K̂0ᵀ, X − Σ S2_k]] ⪰ 0). The
-problem is homogeneous in (X, K, Z) apart from X ⪰ νW², so ν only conditions it
-(:func:`gain_floor_scale`: the floor's largest scaled entry is 1). Why this measure: with the
-feasibility objective the rate designs chose velocity gains ~10× classical CT's and, with the
-paper's noise (~1 rad/s on v), 6–27× its ∫‖τ‖² (benchmarks/rate_run.py); min μ bounds ‖F ē‖ on the
-ellipsoid through e0, which is narrow in velocity, so it leaves the velocity gains almost free.
-The default scales are the paper's eq. 18 noise on its first joint (σ_q = 0.05/√3 rad,
-σ_v = √(1/2 + 1/3) rad/s); only their ratio per joint shapes the gains. Scaled: the LMI is the
-congruence diag(S_u⁻¹, T⁻¹) of the robot-units one, Z = S_u Z̃ S_u. The optimum makes the decay LMI
-tight at α, which is why a design at a rate then needs the held-loop margin of :mod:`.synthesize`.
+which give Z_j ⪰ F_j X F_jᵀ ⪰ ν F_j W² F_jᵀ. What γ bounds (:class:`GainStates`: R and the θ at S
+sampled states of the domain):
+
+- the mean over the sampled states (default, :func:`_gain_mean`): for the affine gain
+  F(δ) = F̂0 + Σ δ_k F̂_k with the samples' mean δ̄ and covariance D Dᵀ (:func:`gain_moments`),
+  mean_s F(δ_s) W² F(δ_s)ᵀ = F̄ W² F̄ᵀ + Σ_j F̃_j W² F̃_jᵀ exactly (F̄ = F(δ̄), F̃_j = Σ_k D_kj F̂_k,
+  both linear in the variables), so γ = (trace(R Z̄) + Σ_j trace(R Z_j))/ν; for vertex gains,
+  mean_s ‖Σ_i w_i(θ_s) F_i W‖² ≤ Σ_i w̄_i ‖F_i W‖² (convexity), γ = Σ_i w̄_i trace(R Z_i)/ν;
+- the worst case over the θ box (``gain_worst_case``): one Z with [[Z, K(θ)], [K(θ)ᵀ, X]] ⪰ 0 for
+  every θ, at the vertex gains or by the matrix cube with block-diagonal multipliers
+  diag(S1_k, S2_k) ([[S1_k, K̂_k], [K̂_kᵀ, S2_k]] ⪰ 0 gives both signs by the congruence
+  diag(I, −I); [[Z − Σ S1_k, K̂0], [K̂0ᵀ, X − Σ S2_k]] ⪰ 0), γ = trace(R Z)/ν.
+
+Why the mean is the default: the box's corners are far outside the states the robot visits and
+the worst case over them charges a gain that cancels θ (what classical CT does exactly) with the
+corners' |θ|, so it picks large robust gains instead (measured on Kinova, cube, α = 3: with the
+paper's noise ∫‖τ‖² 2.3× classical CT's with the worst case). The problem is homogeneous in
+(X, K, Z) apart from X ⪰ νW², so ν only conditions it (:func:`gain_floor_scale`: the floor's
+largest scaled entry is 1). Why this measure at all: with the feasibility objective the rate
+designs chose velocity gains ~10× classical CT's and, with the paper's noise (~1 rad/s on v),
+6–27× its ∫‖τ‖² (benchmarks/rate_run.py); min μ bounds ‖F ē‖ on the ellipsoid through e0, which
+is narrow in velocity, so it leaves the velocity gains almost free. The default scales are the
+paper's eq. 18 noise on its first joint (σ_q = 0.05/√3 rad, σ_v = √(1/2 + 1/3) rad/s); only their
+ratio per joint shapes the gains. Scaled: the LMIs are the congruence diag(S_u⁻¹, T⁻¹) of the
+robot-units ones, Z = S_u Z̃ S_u. The optimum makes the decay LMI tight at α, which is why a
+design at a rate then needs the held-loop margin of :mod:`.synthesize`.
 
 Input bound (paper eq. 17): [[1, ē0ᵀ], [ē0, X]] ⪰ 0 and [[X, K_jᵀ], [K_j, μ² I]] ⪰ 0
 for every vertex gain; for the affine gain the second LMI is affine in δ and
@@ -141,7 +153,7 @@ from ..embedding.mass import MassBall
 from ..parallel import solver_callback
 from .options import DesignOptions, OptionError, with_option_keywords
 
-__all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem",
+__all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem", "GainStates", "gain_floor_scale", "gain_moments",
            "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
 
 FORMULATIONS = ("paper", "vertex", "cube")
@@ -508,7 +520,7 @@ AUX_BOUND = 1e3
 @with_option_keywords(BUILD_DEFAULTS)
 def build_problem(model, options: DesignOptions | None = None, *, mass_model=None, scale: Scaling | None = None,
                   bound_margin: float = BOUND_MARGIN, aux_bound: float | None = AUX_BOUND,
-                  error_box=None, gain_weight=None, **changes) -> LMIProblem:
+                  error_box=None, gain_states: GainStates | None = None, **changes) -> LMIProblem:
     """Build the LMI problem for a :class:`~ctpdc.embedding.ConvexModel`.
 
     Parameters
@@ -531,9 +543,9 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
         (None: unbounded); makes infeasibility detectable, restricts the search negligibly
     error_box : (lo, hi), each (2n,): the admissible error box of ``roa``
         (:func:`~ctpdc.synthesis.roa.error_box`); required with ``roa``
-    gain_weight : objective 'min_gain': R (n, n) symmetric positive semidefinite, the bound is on
-        E‖R^½ F(θ) n‖² (default I; :func:`ctpdc.design` passes the mean of M(q)² over the domain
-        for the acceleration law with ``gain_torque``)
+    gain_states : objective 'min_gain': the :class:`GainStates` (R and the sampled θ) the mean is
+        over (default :meth:`GainStates.uniform`; :func:`ctpdc.design` passes the domain's states and,
+        for the acceleration law with ``gain_torque``, R = the mean of M(q)² over them)
 
     With ``rate``: the disk |λ| < speed · rate and the conditioning bound (module docstring);
     with ``roa``: X_ii ≤ b_i².
@@ -547,8 +559,10 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     if options is None and changes.get("law") == "acceleration" and "inertia" not in changes:
         changes = dict(changes, inertia=None)  # the builder's default inertia 'ignore' is the torque law's
     opts = DesignOptions.build(options if options is not None else BUILD_DEFAULTS, changes)
-    _check_context(model, opts, mass_model, error_box, gain_weight)
-    b = _Builder(model, opts, mass_model, scale, bound_margin, gain_weight)
+    if opts.objective == "min_gain" and gain_states is None:
+        gain_states = GainStates.uniform(model, seed=opts.seed)
+    _check_context(model, opts, mass_model, error_box, gain_states)
+    b = _Builder(model, opts, mass_model, scale, bound_margin, gain_states)
     if b.desc and aux_bound:
         _multiplier_bound(b, aux_bound)
     gains = {"paper": _paper, "vertex": _vertex, "cube": _cube}[opts.formulation](b)
@@ -565,7 +579,7 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     return b.problem(t0)
 
 
-def _check_context(model, opts: DesignOptions, mass_model, error_box=None, gain_weight=None):
+def _check_context(model, opts: DesignOptions, mass_model, error_box=None, gain_states=None):
     """What the options cannot check alone: the builder's formulations and objectives, the mass
     model, e0's length, the vertex count, the model's θ feed against the law, the error box."""
     feeds = getattr(model, "feeds", "N")
@@ -593,14 +607,34 @@ def _check_context(model, opts: DesignOptions, mass_model, error_box=None, gain_
         value = getattr(opts, name)
         if isinstance(value, tuple) and len(value) != model.n:
             raise OptionError(name, f"needs one value per joint (n = {model.n}) or a number, got {len(value)}")
-    if gain_weight is not None and (np.shape(gain_weight) != (model.n, model.n)
-                                    or np.linalg.eigvalsh(0.5 * (gain_weight + np.transpose(gain_weight)))[0] < 0):
-        raise InputError(f"gain_weight: needs a symmetric positive semidefinite ({model.n}, {model.n}) matrix")
+    if gain_states is not None:
+        R, th = np.asarray(gain_states.weight, float), np.asarray(gain_states.theta, float)
+        if R.shape != (model.n, model.n) or np.linalg.eigvalsh(0.5 * (R + R.T))[0] < -1e-12 * max(1.0, abs(R).max()):
+            raise InputError(f"gain_states.weight: needs a symmetric positive semidefinite ({model.n}, {model.n}) matrix")
+        if th.ndim != 2 or th.shape[1] != model.p or th.shape[0] < 1 or not np.all(np.isfinite(th)):
+            raise InputError(f"gain_states.theta: needs finite θ of shape (S, {model.p}), got {th.shape}")
     if opts.e0 is not None and len(opts.e0) != 2 * model.n:
         raise OptionError("e0", f"needs {2 * model.n} values [e; ė] for n = {model.n}, got {len(opts.e0)}")
     if opts.formulation in ("paper", "vertex") and model.p > 16:
         raise OptionError("formulation", f"{opts.formulation!r} with p = {model.p} parameters means 2^{model.p} "
                           "vertices", hint="use {0}", settings=(("formulation", "cube"),))
+
+
+class GainStates(NamedTuple):
+    """What objective 'min_gain' averages over (:func:`build_problem`'s ``gain_states``):
+    ``weight`` R (n, n) symmetric PSD (the bound is on E‖R^½ F(θ) n‖²) and ``theta`` (S, p), the
+    θ at S sampled states of the domain (the mean is over them); ``source`` says where they are from."""
+
+    weight: np.ndarray
+    theta: np.ndarray
+    source: str = "given"
+
+    @classmethod
+    def uniform(cls, model, count: int = 256, seed: int = 0) -> "GainStates":
+        """R = I and ``count`` θ uniform over the model's box (seeded): the default without a robot."""
+        rng = np.random.default_rng([int(seed), 18])
+        return cls(np.eye(model.n), rng.uniform(model.lower, model.upper, (count, model.p)),
+                   f"{count} θ uniform over the box")
 
 
 class _Gains(NamedTuple):
@@ -625,10 +659,10 @@ class _Builder:
     multipliers X3, X4), the LMIs posed so far; small helpers for the descriptor block."""
 
     def __init__(self, model, opts: DesignOptions, mass_model, scale: Scaling | None, bound_margin: float,
-                 gain_weight=None):
+                 gain_states: GainStates | None = None):
         self.model, self.opts, self.mass_model = model, opts, mass_model
-        self.weighted = gain_weight is not None
-        self.gain_weight = np.eye(model.n) if gain_weight is None else np.asarray(gain_weight, float)
+        self.gain_states = gain_states
+        self.gain_cost = []  # objective 'min_gain': (variable name, weight per batch element) of trace(R Z)
         n = self.n = model.n
         self.p = model.p
         n2 = self.n2 = 2 * n
@@ -690,9 +724,12 @@ class _Builder:
         c = np.zeros(V.nx)
         if opts.objective == "min_mu":
             c[V.blocks["gamma"].ravel()] = 1.0
-        if opts.objective == "min_gain":  # trace(R Z) / σ², Z = S_u Z̃ S_u
+        if opts.objective == "min_gain":  # Σ_j w_j trace(R Z_j) / σ², Z_j = S_u Z̃_j S_u
             Su = self.sc.input / self.sc.sigma
-            np.add.at(c, V.blocks["Zg"].ravel(), (self.gain_weight * Su[:, None] * Su[None, :]).ravel())
+            RS = np.asarray(self.gain_states.weight, float) * Su[:, None] * Su[None, :]
+            for name, w in self.gain_cost:
+                idx = V.blocks[name].reshape(-1, self.n, self.n)
+                np.add.at(c, idx.ravel(), (np.asarray(w, float)[:, None, None] * RS[None]).ravel())
         bd = self.ball_data
         info = {"descriptor_form": opts.descriptor_form if self.desc else None, "p": self.p, "n": self.n,
                 "r": len(np.asarray(self.mass_model.lower).reshape(-1)) if self.desc and not self.ball else 0,
@@ -703,7 +740,8 @@ class _Builder:
                 "rate": opts.rate, "disk_radius": opts.disk_radius,
                 "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
                 "gain_floor_scale": gain_floor_scale(opts, self.sc) if opts.objective == "min_gain" else None,
-                "gain_weighted": bool(self.weighted)}
+                "gain_measure": (("worst" if opts.gain_worst_case else "mean") if opts.objective == "min_gain"
+                                 else None)}
         prob = LMIProblem(formulation=opts.formulation, inertia=opts.effective_inertia, alpha=float(opts.alpha),
                           mu=opts.mu, objective=opts.objective, nx=V.nx, c=c, cones=self.cones, blocks=V.blocks,
                           scaling=self.sc, info=info, _lmis=self.lmis)
@@ -932,10 +970,14 @@ def _gain_bound(b: _Builder, gains: _Gains):
     diag(I, −I)) and [[Z̃ − Σ S1_k, K̃0], [K̃0ᵀ, X̃ − Σ S2_k]] ⪰ 0; minimize trace(Z)/σ²
     (ν: :func:`gain_floor_scale`)."""
     n, n2, X1 = b.n, b.n2, b.X1
-    Z = _Aff.var(b.V.add("Zg", (n, n), symmetric=True))
     bI = _Aff.constant(b.bound_margin * np.eye(n + n2))
     b.add("noise inside the ellipsoid X ⪰ νW²", X1 - _Aff.constant(np.diag(_noise_floor(b)))
           - _Aff.constant(b.bound_margin * np.eye(n2)))
+    if not b.opts.gain_worst_case:
+        _gain_mean(b, gains, bI)
+        return
+    Z = _Aff.var(b.V.add("Zg", (1, n, n), symmetric=True))
+    b.gain_cost.append(("Zg", [1.0]))
     if gains.vertex is not None:
         K = gains.vertex
         b.add("gain bound [[Z, K_j], [K_jᵀ, X]] (vertex gain)",
@@ -950,6 +992,41 @@ def _gain_bound(b: _Builder, gains: _Gains):
               _Aff.block([[S1, gains.deltas], [gains.deltas.T, S2]]) - bI)
         Zc, Xc = Z - S1.sum_batch(), X1 - S2.sum_batch()
     b.add("gain bound [[Z, K0], [K0ᵀ, X]] (cube center)", _Aff.block([[Zc, gains.center], [gains.center.T, Xc]]) - bI)
+
+
+def gain_moments(model, theta) -> tuple:
+    """(δ̄ (p,), D (p, m)): the mean and a factor of the covariance (D Dᵀ, eigenvalues above 1e-12 of
+    the largest) of δ = (θ − c)/r over the samples θ (S, p), so that the mean over them of any
+    quadratic Q(F(θ)) of the affine gain F = F̂0 + Σ δ_k F̂_k is Q(F̂0 + Σ δ̄_k F̂_k) + Σ_j Q(Σ_k D_kj F̂_k)."""
+    center, radius = model.center_radius()
+    theta = np.asarray(theta, float)
+    if not model.p:
+        return np.zeros(0), np.zeros((0, 0))
+    delta = (theta - center) / radius
+    lam, V = np.linalg.eigh(np.cov(delta.T, bias=True).reshape(model.p, model.p))
+    keep = lam > 1e-12 * max(float(lam.max()), 1e-300)
+    return delta.mean(axis=0), V[:, keep] * np.sqrt(lam[keep])
+
+
+def _gain_mean(b: _Builder, gains: _Gains, bI: _Aff):
+    """The mean over the sampled θ_s of :class:`GainStates` (module docstring): [[Z_j, K̃_j], [K̃_jᵀ, X̃]] ⪰ 0
+    for the affine gain's mean and covariance directions (:func:`gain_moments`, weights w_j = 1: the
+    mean is exact), or for the vertex gains with the mean vertex weights w̄_i (an upper bound, by
+    the convexity of ‖·‖²: the sampled states' PDC gain is Σ_i w_i F_i); cost Σ_j w_j trace(R Z_j)."""
+    n, n2, X1 = b.n, b.n2, b.X1
+    theta = np.asarray(b.gain_states.theta, float)
+    if gains.vertex is not None:  # Jensen: mean_s ‖Σ_i w_i(θ_s) F_i W‖² ≤ Σ_i w̄_i ‖F_i W‖², w̄ = mean_s w(θ_s)
+        Kj = gains.vertex
+        w = b.model.weights(theta).mean(axis=0)
+    else:  # K(δ) = K̂0 + Σ δ_k K̂_k, δ = (θ − c)/r: mean δ̄ and covariance D Dᵀ of the samples
+        dbar, D = gain_moments(b.model, theta)
+        Kbar = gains.center + gains.deltas.combine(sp.csr_matrix(dbar[None])) if b.p else gains.center
+        Kj = _concat_batch([Kbar] + ([gains.deltas.combine(sp.csr_matrix(D.T))] if D.shape[1] else []))
+        w = np.ones(Kj.N)
+    Z = _Aff.var(b.V.add("Zg", (Kj.N, n, n), symmetric=True))
+    b.gain_cost.append(("Zg", w))
+    b.add("gain bound [[Z_j, K_j], [K_jᵀ, X]] (mean over the sampled states)",
+          _Aff.block([[Z, Kj], [Kj.T, X1.broadcast(Kj.N)]]) - bI)
 
 
 # -- the rate region, conditioning and region of attraction (explicit forms) ------------------

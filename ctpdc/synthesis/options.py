@@ -282,9 +282,11 @@ class DesignOptions:
     'acceleration', or inertia 'ignore'), not the descriptor form.
 
     The objective 'min_gain' (:mod:`.lmi`, :func:`~ctpdc.synthesis.lmi.build_problem`) keeps the
-    decay α (and the rate's disk and conditioning) as constraints and minimizes γ ≥ E‖F(θ) n‖²
-    for every θ of the box, n a measurement noise [δq; δv] of standard deviations
-    ``gain_noise_q``, ``gain_noise_v``: "as fast as asked, with the smallest gains the noise sees".
+    decay α (and the rate's disk and conditioning) as constraints and minimizes a certified bound
+    γ on E‖R^½ F(θ) n‖², n a measurement noise [δq; δv] of standard deviations ``gain_noise_q``,
+    ``gain_noise_v`` (R: M(q)² for the torque noise with ``gain_torque``), averaged over the
+    domain's sampled states (or its worst case over the θ box with ``gain_worst_case``): "as fast
+    as asked, with the smallest gains the noise sees".
     """
 
     law: str = option("torque", Choice(LAWS), flag=True, doc=(
@@ -349,6 +351,10 @@ class DesignOptions:
     gain_torque: bool = option(True, Flag(), doc=(
         "objective 'min_gain' with law 'acceleration': weigh F n by M(q) (R = the mean of M(q)^2 over the domain), "
         "so the bound is on the torque noise E|M(q) F n|^2 [(N m)^2]; false: on the acceleration F n [(rad/s^2)^2]"))
+    gain_worst_case: bool = option(False, Flag(), doc=(
+        "objective 'min_gain': bound the worst case over the whole theta box (false: the mean over the domain's "
+        "sampled states, which the robot visits; the box's corners make the worst case favour large robust gains "
+        "over the cancellation of theta)"))
     solver: str = option("CLARABEL", Choice(SOLVERS, upper=True), flag=True, doc="conic solver")
     descriptor_form: str = option("reduced", Choice(DESCRIPTOR_FORMS), doc=(
         "descriptor LMIs: 'reduced' (size 3n) or 'full' (size 4n, DESIGN.md §7); both certify the same condition"))

@@ -40,13 +40,14 @@ always positive definite), handled by Petersen's lemma in the LMIs. Which one, a
 Held-loop margin (a ``rate`` with law 'acceleration', every objective but ``max_alpha``): the
 continuous certificate does not bound the loop as it runs, with u held over T = 1/rate. So the
 held map Φ(θ) = E11 + E12 F(θ) of :mod:`ctpdc.verification.held` (A(θ) frozen over the period;
-for this law Φ depends on θ alone) is evaluated at the vertices, or at random θ and corners of
-the box, with the design's P; while its decay α_T = −ln ρ / 2T falls short of α the LMIs are posed
+for this law Φ depends on θ alone) is evaluated at the θ of 2,000 sampled states of the domain
+(the states verify samples; without a robot: the vertices, or random θ and corners of the box),
+with the design's P; while its decay α_T = −ln ρ / 2T falls short of α the LMIs are posed
 again at α_c = α_c + 1.5 (α − α_T) + 0.01 α (:func:`_held_margin`, at most 3 times). The design
 claims α (the certificate at α_c implies it) and records ``options["held"]``: α_c, the smallest
 α_T found, where, the tries. What it proves: V̇ ≤ −2αV for the true loop while θ stays in its box,
 and, at every checked θ, V(ē_{k+1}) ≤ e^{−2αT} V(ē_k) for the held loop frozen at θ; it is a
-sampled check of the box (like verify's of Ω), not a proof for every θ, and says nothing of the
+sampled check of Ω (verify's, on fewer states), not a proof for every θ, and says nothing of the
 state's motion within a period (verify's caveat). Why not a margin derived from the disk: in
 the P-norm the disk gives ‖A + BF‖_P < r, and the held error is O(T² ‖BF‖_P r), which at
 |λ|T ≈ 0.3 is ~10× the decay per period αT — a bound of that kind asks for α_c ≈ α + 50 1/s.
@@ -85,7 +86,7 @@ from ..embedding.mass import MassBall, MassPolytope
 from ..errors import Advice, InputError, ModelError, Setting, Spelling
 from .check import check_certificate, check_gain_bound, check_rate_region
 from .design import Design
-from .lmi import LMIProblem, build_problem, solve_problem
+from .lmi import GainStates, LMIProblem, build_problem, solve_problem
 from .options import DesignOptions, option_specs, with_option_keywords
 from .roa import error_box as roa_error_box, region_of_attraction
 
@@ -180,9 +181,9 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
             S[:, :n, :n] = Su[None, :, None] * get("Sg1") * Su[None, None, :]
             S[:, n:, n:] = T[None, :, None] * get("Sg2") * T[None, None, :]
             out["multipliers"]["Sg"] = S
-    if "Zg" in blk:  # Z = S_u Z̃ S_u ⪰ F(θ) X F(θ)ᵀ (objective 'min_gain')
-        Z = sc.input[:, None] * get("Zg") * sc.input[None, :]
-        out["multipliers"]["Z"] = 0.5 * (Z + Z.T)
+    if "Zg" in blk:  # Z_j = S_u Z̃_j S_u ⪰ F_j X F_jᵀ (objective 'min_gain')
+        Z = sc.input[None, :, None] * get("Zg") * sc.input[None, None, :]
+        out["multipliers"]["Z"] = 0.5 * (Z + np.swapaxes(Z, 1, 2))
     if "gamma" in blk:
         out["mu"] = float(math.sqrt(max(float(get("gamma").ravel()[0]), 0.0)) * sc.sigma)
     return out
@@ -191,10 +192,10 @@ def _unscale(problem: LMIProblem, x: np.ndarray, model) -> dict:
 class _Attempt:
     """One build + solve + unscale + check with ``options`` (formulation and inertia resolved)."""
 
-    def __init__(self, model, mm, options: DesignOptions, error_box=None, gain_weight=None):
+    def __init__(self, model, mm, options: DesignOptions, error_box=None, gain_states=None):
         self.alpha, self.objective = options.alpha, options.objective
         self.problem = build_problem(model, options, mass_model=mm, error_box=error_box,
-                                     gain_weight=gain_weight if options.objective == "min_gain" else None)
+                                     gain_states=gain_states if options.objective == "min_gain" else None)
         self.result = solve_problem(self.problem, options.solver)
         self.mu = options.mu
         self.values = None
@@ -222,10 +223,13 @@ class _Attempt:
                                         F=self.values["F"], multipliers=self.values["multipliers"],
                                         Z=self.values["multipliers"]["Z"], noise_q=options.gain_noise_q,
                                         noise_v=options.gain_noise_v, seed=options.seed,
-                                        floor=self.problem.info["gain_floor_scale"], weight=gain_weight)
+                                        floor=self.problem.info["gain_floor_scale"],
+                                        states=gain_states or GainStates.uniform(model, seed=options.seed),
+                                        worst_case=options.gain_worst_case)
                 self.check = dict(self.check, lmis=self.check["lmis"] + gain["lmis"],
                                   passed=bool(self.check["passed"] and gain["passed"]),
-                                  gain_bound=gain["bound"], gain_checked=gain["gain_checked"])
+                                  gain_bound=gain["bound"], gain_checked=gain["gain_checked"],
+                                  gain_weighted=gain["gain_weighted"])
 
     @property
     def status(self) -> str:
@@ -294,13 +298,13 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     e0 = opts.e0_array
     box = roa_error_box(domain, desired_range)[:2] if opts.roa else None
     base = dataclasses.replace(opts, formulation=formulation, inertia=inertia)
-    weight = _gain_weight(robot, domain, opts) if opts.objective == "min_gain" else None
+    states = _gain_states(robot, domain, model, opts) if opts.objective == "min_gain" else None
     t_prep = time.perf_counter() - t_start
     attempts = []
 
     def attempt(a, m, obj):
         _say(quiet, f"[synthesis] {formulation}/{inertia}: alpha = {a:.4g}, mu = {m}, objective {obj}")
-        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj), box, weight)
+        at = _Attempt(model, mm, dataclasses.replace(base, alpha=a, mu=m, objective=obj), box, states)
         attempts.append(at)
         return at
 
@@ -320,7 +324,7 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
                 bisection.append({"min_mu_inaccurate": attempts[-2].mu, "certified_at_mu": retry.mu})
     held = None
     if final.ok and opts.rate is not None and inertia == "scheduled" and objective != "max_alpha":
-        final, held = _held_margin(attempt, final, model, opts, mu, objective)
+        final, held = _held_margin(attempt, final, model, opts, mu, objective, _held_states(robot, domain, model, opts))
     diagnosis = None
     if not final.ok and opts.diagnose and final.status == "infeasible":
         diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
@@ -350,7 +354,7 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
               "requested": opts.to_dict(), "law": opts.law, "rate": opts.rate,
               "speed": opts.speed if opts.rate is not None else None,
               "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
-              "gain_bound": _gain_record(final, opts, weight) if objective == "min_gain" else None,
+              "gain_bound": _gain_record(final, opts, states) if objective == "min_gain" else None,
               "held": held,
               "frozen_modes": _frozen_modes(model, kind, F, opts.rate, opts.seed)  # the explicit loops' modes
               if final.values is not None and inertia != "descriptor" else None,
@@ -368,45 +372,70 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
                   multipliers=mult)
 
 
-def _gain_record(final, opts: DesignOptions, weight) -> dict:
-    """Objective 'min_gain''s result: the certified bound γ ≥ E‖F(θ) n‖² over the box and the value
-    recomputed at vertices or sampled θ (:func:`~ctpdc.synthesis.check.check_gain_bound`), with the
-    noise scales."""
+def _gain_record(final, opts: DesignOptions, states) -> dict:
+    """Objective 'min_gain''s result: the certified bound γ on E‖R^½ F(θ) n‖² (the mean over the
+    sampled states, or the worst case over the box) and the value recomputed from F
+    (:func:`~ctpdc.synthesis.check.check_gain_bound`), with the noise scales, R and the states."""
+    torque = opts.law == "torque" or (opts.gain_torque and states is not None and "M(q)" in states.source)
     return {"bound": final.check.get("gain_bound"), "checked": final.check.get("gain_checked"),
+            "measure": "worst case over the θ box" if opts.gain_worst_case else "mean over the sampled states",
             "noise_q": opts.gain_noise_q, "noise_v": opts.gain_noise_v,
-            "weight": None if weight is None else np.asarray(weight, float).tolist(),
-            "units": "(N·m)²" if weight is not None or opts.law == "torque" else "(rad/s²)²"}
+            "weight": None if states is None else np.asarray(states.weight, float).tolist(),
+            "states": None if states is None else states.source,
+            "units": "(N·m)²" if torque else "(rad/s²)²"}
 
 
 #: States of Ω over which objective 'min_gain' averages M(q)² (seeded).
 GAIN_WEIGHT_SAMPLES = 256
 
 
-def _gain_weight(robot, domain, opts: DesignOptions):
-    """R (n, n) of objective 'min_gain': the mean of M(q)ᵀM(q) over GAIN_WEIGHT_SAMPLES states of
-    the domain for law 'acceleration' with ``gain_torque`` (so E‖R^½ F n‖² is the torque noise
-    averaged over the domain), else None (R = I: u is already a torque, or the acceleration is asked)."""
-    if opts.law != "acceleration" or not opts.gain_torque or robot is None:
-        return None
-    q = domain.sample(GAIN_WEIGHT_SAMPLES, np.random.default_rng([int(opts.seed), 18]))[0]
+def _gain_states(robot, domain, model, opts: DesignOptions) -> GainStates:
+    """The :class:`~ctpdc.synthesis.lmi.GainStates` of objective 'min_gain': θ at GAIN_WEIGHT_SAMPLES
+    states of the domain (seeded; θ from the factorization, clipped to the model's box) and R = the
+    mean of M(q)ᵀM(q) over them for law 'acceleration' with ``gain_torque`` (so E‖R^½ F n‖² is the
+    torque noise), else R = I (u is already a torque, or the acceleration is asked). Without a robot:
+    θ uniform over the box, R = I."""
+    if robot is None:
+        return GainStates.uniform(model, GAIN_WEIGHT_SAMPLES, opts.seed)
+    from ..factorization import factorize_batch  # lazy: an earlier stage, as _convex_model's bounds
+    q, v, qd, vd = domain.sample(GAIN_WEIGHT_SAMPLES, np.random.default_rng([int(opts.seed), 18]))
+    f = factorize_batch(robot, q, v, qd, vd)
     M = np.stack([robot.mass_matrix(x) for x in q])
-    return np.einsum("bki,bkj->ij", M, M) / len(q)
+    theta = model.parameters(f.N1, f.N2, M if getattr(model, "feeds", "N") == "MinvN" else None)
+    theta = np.clip(theta, model.lower, model.upper)
+    torque = opts.law == "acceleration" and opts.gain_torque
+    R = np.einsum("bki,bkj->ij", M, M) / len(q) if torque else np.eye(model.n)
+    return GainStates(R, theta, f"{len(q)} sampled states of the domain" + (", R = mean M(q)²" if torque else ""))
 
 
 #: Redesigns of the held-loop margin (:func:`_held_margin`) and the step: α_c grows by this times
 #: the shortfall α − α_T plus HELD_FLOOR · α.
 HELD_TRIES = 3
+#: States of the domain at which the held-loop margin evaluates the held loop (with a robot).
+HELD_SAMPLES = 2000
 HELD_GROWTH = 1.5
 HELD_FLOOR = 0.01
 
 
-def _held_decay(model, kind, F, P, rate, seed) -> dict:
+def _held_states(robot, domain, model, opts: DesignOptions):
+    """(θ (m, p), where) the held-loop margin checks: θ at HELD_SAMPLES states of the domain (seeded;
+    the states verify samples, through the factorization) with a robot, else :func:`_mode_states`."""
+    if robot is None:
+        return _mode_states(model, opts.seed)
+    from ..factorization import factorize_batch  # lazy: an earlier stage, as _convex_model's bounds
+    q, v, qd, vd = domain.sample(HELD_SAMPLES, np.random.default_rng([int(opts.seed), 19]))
+    f = factorize_batch(robot, q, v, qd, vd)
+    M = np.stack([robot.mass_matrix(x) for x in q]) if getattr(model, "feeds", "N") == "MinvN" else None
+    return model.parameters(f.N1, f.N2, M), f"{HELD_SAMPLES} sampled states of the domain"
+
+
+def _held_decay(model, kind, F, P, rate, states) -> dict:
     """The held loop's decay α_T = −ln ρ / (2T) [1/s] (:mod:`ctpdc.verification.held`: u = F(θ) ē held
-    over T = 1/rate, A(θ) frozen) at the states of :func:`_mode_states`; the acceleration law only
+    over T = 1/rate, A(θ) frozen) at ``states`` = (θ (m, p), where); the acceleration law only
     (B_u = [0; I], so Φ depends on θ alone). {'min', 'states', 'where'}."""
     from ..scheduling import Scheduler  # lazy: the scheduling core imports the embedding stage
     from ..verification.held import contraction, held_maps  # lazy: pure maths of the verification stage
-    theta, where = _mode_states(model, seed)
+    theta, where = states
     n = model.n
     G = -model.A(theta)[:, n:, :]  # the lower block of A(θ) is −M⁻¹[N1 N2]
     T = 1.0 / float(rate)
@@ -415,9 +444,9 @@ def _held_decay(model, kind, F, P, rate, seed) -> dict:
     return {"min": float(alpha_T.min()), "states": int(len(theta)), "where": where}
 
 
-def _held_margin(attempt, final, model, opts: DesignOptions, mu, objective):
-    """(final attempt, record): the held loop at the rate must decay at α_T ≥ α at the states of
-    :func:`_mode_states`. While it does not, redesign with the decay LMIs at α_c = α_c + HELD_GROWTH ·
+def _held_margin(attempt, final, model, opts: DesignOptions, mu, objective, states):
+    """(final attempt, record): the held loop at the rate must decay at α_T ≥ α at ``states``
+    (:func:`_held_states`). While it does not, redesign with the decay LMIs at α_c = α_c + HELD_GROWTH ·
     (α − α_T) + HELD_FLOOR · α (at most HELD_TRIES times); the continuous certificate at α_c ≥ α
     implies the one at α, which the design then claims. What this proves (with the disk and
     cond(X)): V̇ ≤ −2α_c V ≤ −2αV on the true loop while θ stays in its box, and at each checked θ
@@ -428,7 +457,7 @@ def _held_margin(attempt, final, model, opts: DesignOptions, mu, objective):
     while True:
         v = final.values
         P = np.linalg.inv(v["X"])
-        h = _held_decay(model, v["gain_kind"], v["F"], 0.5 * (P + P.T), opts.rate, opts.seed)
+        h = _held_decay(model, v["gain_kind"], v["F"], 0.5 * (P + P.T), opts.rate, states)
         tries.append({"alpha_design": a_c, "alpha_T": h["min"]})
         if h["min"] >= target or len(tries) > HELD_TRIES:
             break
@@ -570,11 +599,13 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
         if held is not None:
             parts.append(_held_message(held, opts))
         if objective == "min_gain" and final.check.get("gain_bound") is not None:
-            torque = opts.law == "torque" or (opts.gain_torque and final.problem.info.get("gain_weighted"))
-            what, unit = ("E‖M(q) F(θ) n‖²", "(N·m)²") if opts.law == "acceleration" and torque else \
+            rec = final.check
+            weighted = opts.law == "acceleration" and opts.gain_torque and rec.get("gain_weighted")
+            what, unit = ("E‖M(q) F(θ) n‖²", "(N·m)²") if weighted else \
                 ("E‖F(θ) n‖²", "(N·m)²" if opts.law == "torque" else "(rad/s²)²")
-            parts.append(f"; {what} ≤ {final.check['gain_bound']:.4g} {unit} for measurement noise n of scales "
-                         "gain_noise_q, gain_noise_v at every θ of the box")
+            where = "at every θ of the box" if opts.gain_worst_case else "on average over the sampled states"
+            parts.append(f"; {what} ≤ {rec['gain_bound']:.4g} {unit} {where} for measurement noise n of scales "
+                         "gain_noise_q, gain_noise_v")
         if opts.roa:
             parts.append("; e0 lies in a certified level set inside the domain's error box")
         return Advice.join(parts)
