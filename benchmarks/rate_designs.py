@@ -10,6 +10,7 @@ row per arm: status, design time (bounds + LMIs + solve), p, the fastest frozen 
     python benchmarks/rate_designs.py                 # rr panda ur5 xarm7 kinova
     python benchmarks/rate_designs.py panda --alpha 3 --json out.json
     python benchmarks/rate_designs.py rr --alpha 0.5 --roa     # e0 (config q0, v0) in the certified set
+    python benchmarks/rate_designs.py ur5 --objective min_gain  # the smallest noise power the gains inject
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def initial_error(robot, name: str):
     return np.concatenate([qd0 - q0, vd0 - v0]), traj.range(cfg.simulate.t_final)
 
 
-def run(name: str, alpha: float, speed: float, formulation: str, roa: bool = False) -> dict:
+def run(name: str, alpha: float, speed: float, formulation: str, roa: bool = False,
+        objective: str = "feasibility") -> dict:
     robot = ctpdc.load_robot(name)
     rate = RATES.get(name, 1000.0)
     domain, what = domain_for(robot, name)
@@ -60,7 +62,7 @@ def run(name: str, alpha: float, speed: float, formulation: str, roa: bool = Fal
         extra = {"e0": e0, "roa": True, "desired_range": rng}
     t0 = time.perf_counter()
     d = ctpdc.design(robot, domain=domain, law="acceleration", rate=rate, alpha=alpha, speed=speed,
-                     formulation=formulation, **extra)
+                     formulation=formulation, objective=objective, **extra)
     wall = time.perf_counter() - t0
     fm = d.options.get("frozen_modes") or {}
     return {"robot": name, "n": robot.n, "rate": rate, "alpha": alpha, "domain": what, "status": d.status,
@@ -68,7 +70,9 @@ def run(name: str, alpha: float, speed: float, formulation: str, roa: bool = Fal
             if isinstance(d.bounds_info.get("timings"), dict) else None,
             "solve_s": d.solve_time, "build_s": d.build_time, "p": d.model.p, "formulation": d.formulation,
             "fastest_lambda_T": fm.get("max_abs_T"), "slowest_decay": fm.get("min_decay"),
-            "cond_X": d.check.get("cond_X"), "e0_inside": d.roa.get("e0_inside"), "message": d.message}
+            "cond_X": d.check.get("cond_X"), "e0_inside": d.roa.get("e0_inside"), "message": d.message,
+            "held_alpha_T": (d.options.get("held") or {}).get("alpha_T"),
+            "gain_bound": (d.options.get("gain_bound") or {}).get("bound")}
 
 
 def main(argv=None):
@@ -78,13 +82,14 @@ def main(argv=None):
     ap.add_argument("--speed", type=float, default=0.3, help="|λ|·T bound")
     ap.add_argument("--formulation", default="cube")
     ap.add_argument("--roa", action="store_true", help="e0 from the config's q0, v0 inside the certified set")
+    ap.add_argument("--objective", default="feasibility", help="the design's objective (e.g. min_gain)")
     ap.add_argument("--json", help="write the rows here")
     args = ap.parse_args(argv)
     rows = []
     print("| robot | rate Hz | alpha | p | status | design s (solve s) | max |λ|T | min decay 1/s | cond X | e0 inside |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.robots:
-        r = run(name, args.alpha, args.speed, args.formulation, args.roa)
+        r = run(name, args.alpha, args.speed, args.formulation, args.roa, args.objective)
         rows.append(r)
         fmt = lambda x, f: "n/a" if x is None else format(x, f)  # noqa: E731
         print(f"| {name} | {r['rate']:g} | {r['alpha']:g} | {r['p']} | {r['status']}"
