@@ -152,10 +152,22 @@ class ParameterSet:
         lo[4:], hi[4:] = 1.0 - rho, 1.0 + rho
         return lo, hi
 
-    def sample(self, n: int, count: int, rng: np.random.Generator) -> np.ndarray:
-        """``count`` points uniform over :meth:`box`: (count, 4 + n)."""
+    def sample(self, n: int, count: int, rng: np.random.Generator, *, corners: bool = False) -> np.ndarray:
+        """``count`` points of :meth:`box`: (count, 4 + n), uniform over it; ``corners`` True: the
+        all-low and the all-high corner first, then random corners and uniform points alternately
+        (verify's bound check: d and G are not affine in θ, so both corners and interior matter)."""
         lo, hi = self.box(n)
-        return lo + rng.random((count, 4 + n)) * (hi - lo)
+        if not corners:
+            return lo + rng.random((count, 4 + n)) * (hi - lo)
+        out = np.empty((count, 4 + n))
+        for k in range(count):
+            if k < 2:
+                out[k] = lo if k == 0 else hi
+            elif k % 2 == 0:
+                out[k] = np.where(rng.random(4 + n) < 0.5, lo, hi)
+            else:
+                out[k] = lo + rng.random(4 + n) * (hi - lo)
+        return out
 
     def contains(self, theta, tol: float = 0.0) -> np.ndarray:
         """True where θ (..., 4 + n) lies in the box (widened by ``tol``)."""

@@ -14,13 +14,14 @@ M_t = M0 + ΔM, N_t = N0 + ΔN, the error's acceleration is exactly (:func:`true
     ë = M_t(q)⁻¹ (M0(q) z + ΔM(q) a_d + ΔN(q, v)),    z = F(θ) ē − M0(q)⁻¹ [N1 N2] ē,
 
 (z the nominal loop's velocity rows, N1, N2 the nominal factorization), so
-V̇ = 2 ēᵀ P [ė; ë]; d = M_t⁻¹(ΔM a_d + ΔN) and G − I = M_t⁻¹ M0 − I. ΔM and ΔN come from a copy of
-the robot's Pinocchio model with the parameter point's inertias (:func:`plant_model`: body i's ten
-parameters scaled by s_i, the payload a point mass in its link's frame; the drives' armature and
-damping are the nominal ones and cancel in the differences).
+V̇ = 2 ēᵀ P [ė; ë]; d = M_t⁻¹(ΔM a_d + ΔN) and G − I = M_t⁻¹ M0 − I. ΔM and ΔN come from the
+plant of the parameter point (:func:`~ctpdc.embedding.payload.true_plant`: body i's ten parameters
+scaled by s_i, the payload a point mass in its link's frame; the drives' armature and damping are the
+nominal ones and cancel in the differences).
 
 Sampling (seeded ``default_rng([seed, 18])``), for each of ``points`` points of the parameter box
-(the all-low and all-high corners, random corners, uniform points): two thirds of ``states``
+(:meth:`~ctpdc.embedding.payload.ParameterSet.sample` with its corners: the all-low and all-high
+corners, random corners, uniform points): two thirds of ``states``
 shared by every point, half uniform over Ω and half on the shell V∞ ≤ V ≤ 2 V∞ around a desired
 state of Ω (ē = √(s V∞) L⁻ᵀ u, u on the unit sphere, P = L Lᵀ), where the claim is tight; and a
 third adversarial: at (q, v) of Ω with the disturbance d that point makes there, ē maximizes the
@@ -34,8 +35,7 @@ Parameter points have the coordinates θ_π = (m, c_x, c_y, c_z, s_1 … s_n) (4
 :mod:`ctpdc.embedding.payload`: the payload's mass [kg], its centre of mass in its link's frame [m]
 and one scale per joint's body.
 
-This module owns :func:`check_bound`, :func:`plant_model`, :func:`parameter_box`,
-:func:`parameter_points`, :func:`true_error_acceleration` and :func:`within`; the result is
+This module owns :func:`check_bound`, :func:`true_error_acceleration` and :func:`within`; the result is
 :class:`~ctpdc.verification.report.BoundCheck`.
 """
 
@@ -44,13 +44,11 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from ..embedding.payload import ParameterSet
-from ..errors import InputError
+from ..embedding.payload import ParameterSet, true_plant
 from .loop import ClosedLoops
 from .report import BoundCheck, State
 
-__all__ = ["check_bound", "plant_model", "parameter_box", "parameter_points", "true_error_acceleration", "within",
-           "BOUND_STATES", "PARAMETER_POINTS", "SHELL"]
+__all__ = ["check_bound", "true_error_acceleration", "within", "BOUND_STATES", "PARAMETER_POINTS", "SHELL"]
 
 #: States of the bound check (half uniform over Ω, half on the shell), each with every parameter point.
 BOUND_STATES = 4000
@@ -60,66 +58,12 @@ PARAMETER_POINTS = 8
 SHELL = (1.0, 2.0)
 
 
-def parameter_box(parameters: ParameterSet, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) of the parameter coordinates θ_π (4 + n,) each (module docstring); a coordinate
-    that does not vary has lower == upper (scales 1 without a relative error, mass 0 without a payload)."""
-    lo, hi = np.zeros(4 + n), np.zeros(4 + n)
-    if parameters.payload is not None:
-        p = parameters.payload
-        lo[0], hi[0] = p.mass_lo, p.mass_hi
-        lo[1:4], hi[1:4] = np.subtract(p.com, p.com_box), np.add(p.com, p.com_box)
-    rho = parameters.relative or 0.0
-    lo[4:], hi[4:] = 1.0 - rho, 1.0 + rho
-    return lo, hi
-
-
-def parameter_points(parameters: ParameterSet, n: int, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` points of the parameter box (count, 4 + n): the all-low and the all-high corner, then
-    random corners and uniform points alternately."""
-    lo, hi = parameter_box(parameters, n)
-    out = np.empty((count, 4 + n))
-    for k in range(count):
-        if k < 2:
-            out[k] = lo if k == 0 else hi
-        elif k % 2 == 0:
-            out[k] = np.where(rng.random(4 + n) < 0.5, lo, hi)
-        else:
-            out[k] = lo + rng.random(4 + n) * (hi - lo)
-    return out
-
-
 def within(inner: ParameterSet, outer: ParameterSet, n: int) -> bool:
     """Whether every parameter of ``inner`` is one of ``outer`` (boxes compared; the same payload link)."""
     if inner.payload is not None and (outer.payload is None or inner.payload.link != outer.payload.link):
         return False
-    (li, hi), (lo, ho) = parameter_box(inner, n), parameter_box(outer, n)
+    (li, hi), (lo, ho) = inner.box(n), outer.box(n)
     return bool(np.all(li >= lo - 1e-12) and np.all(hi <= ho + 1e-12))
-
-
-def plant_model(robot, parameters: ParameterSet, theta) -> pin.Model:
-    """A copy of the robot's Pinocchio model with the inertial parameters of the point θ_π (4 + n,):
-    joint i's body scaled by s_i = θ_π[4 + i] (mass and rotational inertia about its centre of mass,
-    so all ten parameters), and the payload, a point mass θ_π[0] [kg] at θ_π[1:4] [m] in the frame of
-    ``parameters.payload.link``, added to that link's body. Armature and damping are not changed."""
-    theta = np.asarray(theta, float)
-    model = robot.model.copy()
-    for j in range(1, model.njoints):
-        s = float(theta[3 + j])
-        if s != 1.0:
-            inertia = model.inertias[j]
-            model.inertias[j] = pin.Inertia(s * inertia.mass, inertia.lever, s * inertia.inertia)
-    if parameters.payload is not None and theta[0] > 0:
-        link = parameters.payload.link
-        if not model.existFrame(link):
-            names = sorted({f.name for f in model.frames})
-            raise InputError(f"payload link {link!r} is not a frame of robot {robot.name!r}; links: {', '.join(names)}")
-        frame = model.frames[model.getFrameId(link)]
-        if frame.parentJoint == 0:
-            raise InputError(f"payload link {link!r} is fixed to the base: a payload there does not move")
-        com = frame.placement.act(np.asarray(theta[1:4], float))
-        model.inertias[frame.parentJoint] = model.inertias[frame.parentJoint] + \
-            pin.Inertia(float(theta[0]), com, np.zeros((3, 3)))
-    return model
 
 
 def true_error_acceleration(M0, z, dM, dN, a_d) -> np.ndarray:
@@ -190,7 +134,7 @@ def check_bound(loops: ClosedLoops, robot, ultimate, *, parameters: ParameterSet
     rng = np.random.default_rng([int(seed), 18])
     common = _states(loops, ultimate.level, int(states) - int(states) // 3, rng)
     A_common = _accelerations(accelerations, len(common[0]), n, rng)
-    theta = parameter_points(ps, n, int(points), rng)
+    theta = ps.sample(n, int(points), rng, corners=True)
     nominal = robot.model
     data0 = nominal.createData()
     M0r, tau0 = _rigid(nominal, data0, *common[:2], A_common)
@@ -199,7 +143,7 @@ def check_bound(loops: ClosedLoops, robot, ultimate, *, parameters: ParameterSet
     counts = np.zeros(4, dtype=np.int64)      # violations, not decreasing, disturbance outside, θ outside
     total = 0
     for th in theta:
-        model = plant_model(robot, ps, th)
+        model = true_plant(robot, ps, th).model
         data = model.createData()
         Mk, tauk = _rigid(model, data, *common[:2], A_common)
         parts = [(common, A_common, Mk - M0r, tauk - tau0)]
