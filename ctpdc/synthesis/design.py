@@ -43,7 +43,7 @@ from .._io import atomic_write_text
 from ..embedding.convex import ConvexModel
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
-from ..embedding.payload import Disturbance, ParameterSet, Payload
+from ..embedding.payload import Disturbance, ParameterSet
 from ..errors import Advice, DesignFileError, InputError
 from ..scheduling import GainSchedule
 
@@ -73,23 +73,6 @@ def parameters_text(ps: ParameterSet) -> str:
     return " and ".join(parts) or "the nominal parameters"
 
 
-def _parameters_dict(ps: ParameterSet) -> dict:
-    pl = ps.payload
-    return {"payload": None if pl is None else {"link": pl.link, "mass_lo": float(pl.mass_lo),
-                                                "mass_hi": float(pl.mass_hi), "com": [float(x) for x in pl.com],
-                                                "com_box": [float(x) for x in pl.com_box]},
-            "relative": None if ps.relative is None else float(ps.relative)}
-
-
-def _parameters_from(d: dict) -> ParameterSet:
-    pl = d.get("payload")
-    payload = None if pl is None else Payload(str(pl["link"]), float(pl["mass_lo"]), float(pl["mass_hi"]),
-                                              tuple(float(x) for x in pl["com"]),
-                                              tuple(float(x) for x in pl["com_box"]))
-    rel = d.get("relative")
-    return ParameterSet(payload, None if rel is None else float(rel))
-
-
 @dataclass(frozen=True, eq=False)
 class UltimateBound:
     """What a design for uncertain inertial parameters certifies (issue #18): for every parameter in
@@ -98,7 +81,8 @@ class UltimateBound:
     |e_i| ≤ ``bound``_i = √(V∞ (P⁻¹)_ii) [rad | m].
 
     parameters : the :class:`~ctpdc.embedding.payload.ParameterSet` covered
-    disturbance : its :class:`~ctpdc.embedding.payload.Disturbance` over the domain (d̄, δ, W)
+    disturbance : its :class:`~ctpdc.embedding.payload.Disturbance` over the domain (d̄, δ, W), bounded
+        over that same set (``disturbance.parameters == parameters``; the file stores it there only)
     level : V∞ = Σν/(2α) [1]; bound : (n,) the ultimate bound on |e_i|
     roa_level : the largest c with {V ≤ c} inside the domain's error box (the region of attraction),
         None without a certificate; the bound is covered (:attr:`covered`) only when c ≥ V∞: then
@@ -110,6 +94,11 @@ class UltimateBound:
     level: float
     bound: np.ndarray
     roa_level: float | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.disturbance, Disturbance) or self.disturbance.parameters != self.parameters:
+            raise InputError("UltimateBound: the disturbance must be a Disturbance bounded over the parameter set "
+                             "certified (disturbance.parameters == parameters)")
 
     @property
     def covered(self) -> bool:
@@ -124,23 +113,30 @@ class UltimateBound:
                 f"(V̇ ≤ −2α(V − V∞), V∞ = {self.level:.4g}; from every ē with ēᵀPē ≤ c = {c})")
 
     def to_dict(self) -> dict:
-        dist = self.disturbance
-        return {"parameters": _parameters_dict(self.parameters),
-                "disturbance": {"d_bar": _jsonable(np.asarray(dist.d_bar, float)), "delta": float(dist.delta),
-                                "weight": _jsonable(np.asarray(dist.weight, float)), "samples": int(dist.samples),
-                                "margin": float(dist.margin)},
-                "level": float(self.level), "bound": _jsonable(np.asarray(self.bound, float)),
+        """The file's form: the disturbance by its own ``to_dict`` (the parameter set inside it)."""
+        return {"disturbance": self.disturbance.to_dict(), "level": float(self.level), "bound": _jsonable(np.asarray(self.bound, float)),
                 "roa_level": None if self.roa_level is None else float(self.roa_level),
                 "covered": self.covered}
 
     @classmethod
     def from_dict(cls, d: dict) -> "UltimateBound":
-        ps = _parameters_from(d["parameters"])
-        dd = d["disturbance"]
-        dist = Disturbance(np.asarray(dd["d_bar"], float), float(dd["delta"]), np.asarray(dd["weight"], float), ps,
-                           int(dd.get("samples", 0)), float(dd.get("margin", 0.0)))
         roa = d.get("roa_level")
-        return cls(ps, dist, float(d["level"]), np.asarray(d["bound"], float), None if roa is None else float(roa))
+        dist = Disturbance.from_dict(d["disturbance"])
+        return cls(dist.parameters, dist, float(d["level"]), np.asarray(d["bound"], float),
+                   None if roa is None else float(roa))
+
+    def certified_content(self) -> dict:
+        """What the design's digest covers: the parameter set, the disturbance's certified numbers (d̄, δ,
+        W, its samples and margin: not the search's record), V∞, the bound and the region's level."""
+        dist = self.disturbance.to_dict()
+        return {"parameters": self.parameters.to_dict(),
+                "disturbance": {k: dist[k] for k in CERTIFIED_DISTURBANCE},
+                "level": float(self.level), "bound": _jsonable(np.asarray(self.bound, float)),
+                "roa_level": None if self.roa_level is None else float(self.roa_level)}
+
+
+#: The fields of a :class:`~ctpdc.embedding.payload.Disturbance` the digest covers.
+CERTIFIED_DISTURBANCE = ("d_bar", "delta", "weight", "samples", "margin")
 
 
 @dataclass(frozen=True, eq=False)
@@ -389,9 +385,9 @@ def certified_content(design) -> dict:
     law = (design.options or {}).get("law")
     if law:
         d["law"] = str(law)
-    ub = getattr(design, "ultimate", None)
+    ub = design.ultimate
     if ub is not None:               # uncertain inertial parameters (issue 18): the set, d̄, δ, W, the bound
-        d["ultimate"] = _jsonable({k: v for k, v in ub.to_dict().items() if k != "covered"})
+        d["ultimate"] = _jsonable(ub.certified_content())
     return d
 
 

@@ -233,7 +233,7 @@ def _bound(design, loops: ClosedLoops, robot, parameters, states, points, seed, 
     for name, x in (("bound_states", states), ("parameter_points", points)):
         if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
             raise InputError(f"verify: {name} must be a positive integer, got {x!r}")
-    if accelerations is None and getattr(design.domain, "ad_lower", None) is not None:  # the domain's a_d box
+    if accelerations is None and design.domain.has_accelerations:  # the domain's a_d box
         accelerations = (design.domain.ad_lower, design.domain.ad_upper)
     return check_bound(loops, robot, ultimate, parameters=parameters, states=int(states), points=int(points),
                        seed=seed, nodes=nodes, accelerations=accelerations)
