@@ -336,20 +336,9 @@ def _plant_note(sc) -> str | None:
         ("; ".join(diff) or "same options")
 
 
-def _mass_range(text: str) -> tuple:
-    """'0:6' → (0.0, 6.0) [kg] (argparse type of verify's --payload)."""
-    lo, sep, hi = text.partition(":")
-    try:
-        out = (float(lo), float(hi))
-    except ValueError:
-        out = None
-    if not sep or out is None or not 0 <= out[0] <= out[1]:
-        raise argparse.ArgumentTypeError(f"expected LO:HI with 0 <= LO <= HI [kg], got {text!r}")
-    return out
-
-
 def _payload_parameters(design, masses):
-    """The parameter set verify checks with ``--payload LO:HI``: the design's, with that mass range."""
+    """The parameter set verify checks with ``--payload LO:HI`` (``masses`` [lo, hi] or [m] as
+    :func:`_mass_range` parses it, [kg]): the design's, with that mass range."""
     import dataclasses
 
     from .embedding.payload import ParameterSet
@@ -360,6 +349,8 @@ def _payload_parameters(design, masses):
     ub = design.ultimate
     if ub is None or ub.parameters.payload is None:
         raise InputError("--payload: the design has no payload range to check (design it with payload_mass)")
+    if len(masses) != 2:
+        raise InputError(f"--payload: expected LO:HI [kg], got {len(masses)} numbers")
     pl = dataclasses.replace(ub.parameters.payload, mass_lo=masses[0], mass_hi=masses[1])
     return ParameterSet(pl, ub.parameters.relative)
 
