@@ -397,8 +397,6 @@ def _disturbance(robot, domain, opts: DesignOptions, given, n: int):
     if robot is None:
         raise InputError("design: uncertain inertial parameters need a robot (or disturbance=)")
     from ..embedding import payload  # lazy: another stage
-    if not hasattr(payload, "disturbance_bounds"):
-        raise InputError("design: this ctpdc cannot compute the disturbance bounds yet; pass disturbance=")
     parameters = payload.parameter_set(opts, robot)
     kw = {"seed": opts.seed} if opts.samples is None else {"samples": opts.samples, "seed": opts.seed}
     return payload.disturbance_bounds(robot, domain, parameters, **kw)
