@@ -168,8 +168,8 @@ def _materialize(cfg: Config, robot=None) -> Scenario:
     d = cfg.domain
     box = Domain.from_robot(robot, q_lower=d.q_lower, q_upper=d.q_upper, v_lower=d.v_lower, v_upper=d.v_upper)
     if d.kind == "tube":
-        qd, vd, _ = trajectory.evaluate(task_times(cfg))
-        box = box.tube(qd, vd, d.e_max, d.edot_max)
+        qd, vd, ad = trajectory.evaluate(task_times(cfg))
+        box = box.tube(qd, vd, d.e_max, d.edot_max, a=ad)  # a_d's range: what a payload's disturbance needs
     q0 = _vec(cfg.design.q0 if cfg.design.q0 is not None else cfg.simulate.q0, n)
     v0 = _vec(cfg.design.v0 if cfg.design.v0 is not None else cfg.simulate.v0, n)
     if cfg.design.e0 is not None:
