@@ -7,7 +7,17 @@ q(0) = [1, 1], v(0) = [4, 4]) and, in the full run, the paper's Theorem 1 as pri
 computed torque (the paper's gain, poles −6 ± 6i, −3 ± 3i) against the proposed law
 without noise, with the paper's noise (eq. 18, from 4 s), and with the plant's masses
 and inertias scaled by 0.8 and 1.2; plots (paper Figs 3–5, errors and V(ē)); the paper's RR at 1 kHz
-(section 6); and a markdown report whose every number comes from the run that wrote it.
+(section 6); the RR with masses ±20 % (section 7, below); and a markdown report whose every number
+comes from the run that wrote it.
+
+Masses ±20 % (issue #18, report section 7): a design with ``inertia_error = 0.2`` (every link's
+inertial parameters within ±20 %; law 'acceleration', 1 kHz, cube, α = 2 1/s, objective
+'min_bound') on the tube |e_i| ≤ 0.2 rad, |ė_i| ≤ 1 rad/s around the paper's trajectory (the
+paper's box and ē(0) do not certify: the disturbance's bound grows with the domain), which
+certifies an ultimate bound on |e_i|; run from an ē(0) inside its certified set beside classical
+CT (paper gain) with the plant's masses and inertias at 0.8, 1 and 1.2 × the model's. The
+report says whether the design's RMS error from 4 s is no worse than classical CT's and whether
+|e_i| stays inside the bound once ēᵀPē ≤ V∞ (:class:`MismatchResult`).
 
 At 1 kHz (issue #15, report section 6): the design of ``configs/rr_paper_1khz.toml`` (law
 'acceleration', τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d); certified at the rate with the disk
@@ -45,7 +55,7 @@ from .plots import plot_energy, plot_errors, plot_torques, plot_tracking
 from .simulator import simulate
 from .trajectory import paper_trajectory
 
-__all__ = ["DemoResult", "RateResult", "run_demo", "PAPER_TABLE_I", "RATE_CONFIG", "rr_closed_form",
+__all__ = ["DemoResult", "RateResult", "MismatchResult", "MismatchRun", "mismatch_run", "run_mismatch", "mismatch_report", "run_demo", "PAPER_TABLE_I", "RATE_CONFIG", "rr_closed_form",
            "zoh_reference_error", "trajectory_torque", "trajectory_torque_energy", "first_entry"]
 
 #: The paper's Table I: name → (entry in ctpdc's naming, lower, upper).
@@ -200,6 +210,8 @@ class DemoResult:
     wall_time : [s]
     at_rate : the paper's RR at 1 kHz (:class:`RateResult`), None when that section failed (the
         report says why)
+    mismatch : the RR with masses ±20 % (:class:`MismatchResult`, section 7), None when that section
+        failed (the report says why)
     """
 
     out_dir: Path
@@ -213,6 +225,7 @@ class DemoResult:
     zoh: tuple
     wall_time: float
     at_rate: RateResult | None
+    mismatch: "MismatchResult | None"
 
 
 def _at_rate(out: Path, paper_design, *, quick: bool, t_final: float, reuse: dict, reuse_at: tuple,
@@ -270,7 +283,7 @@ def _at_rate(out: Path, paper_design, *, quick: bool, t_final: float, reuse: dic
                                                     tail_start=5.0, band=BAND)
             entry[name][label] = first_entry(lg)
     stays = {}
-    if not quick:  # the hold's error halves at 2 kHz (section 8): does the band then hold?
+    if not quick:  # the hold's error halves at 2 kHz (section 9): does the band then hold?
         for label in (CLASSICAL, AT_RATE):
             _progress(progress, f"simulate {label} at 2 kHz, nominal")
             lg = simulate(robot, ctrls[label], traj, t_final=t_final, dt=5e-4, control_rate=2000.0,
@@ -291,7 +304,7 @@ def _stays_sentence(classical: float, ours: float, rate: float, t_final: float) 
         return f"Both stay in the band on this run's t ≥ 5 s: {tail}."
     who = " and ".join(out)
     return (f"{who[0].upper()}{who[1:]} {'do' if len(out) > 1 else 'does'} not stay in the band at {rate:g} Hz: "
-            f"{tail}; the hold leaves an error first order in the period (section 8), so the enter-and-stay "
+            f"{tail}; the hold leaves an error first order in the period (section 9), so the enter-and-stay "
             "column only says where this run's last excursion ends"
             + ("" if t_final - 5.0 >= 2 * math.pi else " (t ≥ 5 s covers less than one period of the trajectory, 2π s)")
             + ".")
@@ -390,6 +403,188 @@ def _rate_report(add, res: RateResult, paper_design, paper_rate: float) -> None:
         f"nominal, {100 * (res.metrics['noise'][PAPER].torque_energy / res.metrics['noise'][CLASSICAL].torque_energy - 1):+.1f} % "
         f"with noise; its certified set does not contain ē(0) (section 3); section 5 runs it at {paper_rate:g} Hz.\n")
 
+
+#: The ±20 % mass design (report section 7): tube around the paper's trajectory [rad, rad/s], α [1/s].
+MISMATCH_TUBE = (0.2, 1.0)
+MISMATCH_ALPHA = 2.0
+MISMATCH_ERROR = 0.2
+#: The plant's masses and inertias over the nominal model's in section 7's runs.
+MISMATCH_SCALES = (0.8, 1.0, 1.2)
+#: ē(0) of section 7: this direction scaled to ēᵀPē = MISMATCH_E0_FRACTION · c (c: the certified level).
+MISMATCH_E0_DIRECTION = (0.02, -0.02, 0.2, -0.2)
+MISMATCH_E0_FRACTION = 0.9
+#: Labels of section 7's controllers: classical CT with the paper's gain, with poles −a ± ai on every
+#: joint at the design's fastest frozen |λ| (a = |λ|/√2), and the design.
+MISMATCH_CT, MISMATCH_FAST, MISMATCH_PDC = ("classical CT", "classical CT at the design's fastest mode",
+                                            "±20 % design (acceleration law)")
+
+
+@dataclass(frozen=True)
+class MismatchRun:
+    """One run of section 7 (the plant's masses and inertias scaled).
+
+    metrics : its :class:`~ctpdc.simulation.metrics.TrackingMetrics` with noise_start = NOISE_START, so
+        ``rms_error_after`` is the RMS of ‖e‖₂ from 4 s [rad] (section 5's mismatch metric)
+    entry : first control instant with ēᵀPē ≤ V∞ (the design's P; NaN if never) [s]
+    max_after_entry : max over t ≥ entry of |e_i| (n,) [rad] (NaN before any entry)
+    stays : ēᵀPē ≤ V∞ at every control instant from ``entry`` on (the invariance the bound claims)
+    """
+
+    metrics: object
+    entry: float
+    max_after_entry: tuple
+    stays: bool
+
+
+@dataclass(frozen=True)
+class MismatchResult:
+    """The RR with its masses ±20 % (report section 7, issue #18).
+
+    design : the design with ``inertia_error`` = MISMATCH_ERROR (law 'acceleration', 1 kHz, tube
+        MISMATCH_TUBE around the paper's trajectory, α = MISMATCH_ALPHA, objective 'min_bound')
+    e0 : (2n,) the runs' initial error ē(0) = [q_d(0) − q(0); v_d(0) − v(0)]; e0_level : ē(0)ᵀPē(0)
+    speed : {label: fastest frozen closed-loop mode on the trajectory |λ| [1/s]}
+    runs : {plant scale: {label: MismatchRun}}; logs : {plant scale: {label: SimulationLog}}
+    rate [Hz], dt, t_final [s]
+    """
+
+    design: object
+    e0: np.ndarray
+    e0_level: float
+    speed: dict
+    runs: dict
+    logs: dict
+    rate: float
+    dt: float
+    t_final: float
+
+    @property
+    def bound(self) -> np.ndarray:
+        """The certified ultimate bound on |e_i| (n,) [rad]."""
+        return np.asarray(self.design.ultimate.bound, float)
+
+    def no_worse(self, scale: float, against: str = MISMATCH_CT) -> bool:
+        """The design's RMS error from NOISE_START is at most ``against``'s with the plant at ``scale``."""
+        r = self.runs[scale]
+        return r[MISMATCH_PDC].metrics.rms_error_after <= r[against].metrics.rms_error_after
+
+    def inside(self, scale: float) -> bool:
+        """The design's run entered {ēᵀPē ≤ V∞} and its |e_i| stayed within the certified bound after."""
+        run = self.runs[scale][MISMATCH_PDC]
+        return math.isfinite(run.entry) and bool(np.all(np.asarray(run.max_after_entry) <= self.bound))
+
+
+def mismatch_run(log, P, level: float) -> MismatchRun:
+    """:class:`MismatchRun` of ``log`` for the Lyapunov matrix ``P`` (2n, 2n) and level V∞ [1]."""
+    eb = np.c_[log.e, log.edot]
+    V = np.einsum("ki,ij,kj->k", eb, np.asarray(P, float), eb)
+    inside = V <= level
+    if inside.any():
+        k = int(np.argmax(inside))
+        entry, worst, stays = float(log.t[k]), tuple(np.abs(log.e[k:]).max(axis=0).tolist()), bool(inside[k:].all())
+    else:
+        entry, worst, stays = math.nan, (math.nan,) * log.e.shape[1], False
+    return MismatchRun(metrics=tracking_metrics(log, noise_start=NOISE_START, tail_start=5.0, band=BAND),
+                       entry=entry, max_after_entry=worst, stays=stays)
+
+
+def run_mismatch(*, quick: bool = False, t_final: float = 10.0, progress: bool = False) -> MismatchResult:
+    """Section 7: the ±20 % design (see :data:`MISMATCH_TUBE`) and its runs beside classical CT (paper
+    gain) with the plant's masses and inertias at :data:`MISMATCH_SCALES`; quick runs use fewer bound samples."""
+    import ctpdc
+    from ..control import ComputedTorque, PDCComputedTorque
+    from ..embedding import Domain, acceleration_bounds
+    from ..errors import SolverError
+    from ..scenario import closed_loop_speed, load_scenario
+
+    sc = load_scenario(config=RATE_CONFIG)   # the RR at 1 kHz on the paper's trajectory: rate, dt
+    robot, traj = sc.robot, sc.trajectory
+    rate, dt = float(sc.config.design.rate), float(sc.config.simulate.dt)
+    t = np.linspace(0.0, 2 * math.pi, 2001)   # the trajectory's period
+    qd, vd, ad = traj.evaluate(t)
+    box = Domain(-math.pi * np.ones(2), math.pi * np.ones(2), -7.5 * np.ones(2), 7.5 * np.ones(2))
+    domain = box.tube(qd, vd, *MISMATCH_TUBE, a=ad)
+    ns = 20_000 if quick else 100_000
+    _progress(progress, f"design for masses ±{100 * MISMATCH_ERROR:g} % (min_bound, {rate:g} Hz)")
+    bounds = acceleration_bounds(robot, domain, samples=ns, validate=ns, seed=0)
+    design = ctpdc.design(robot, domain=domain, bounds=bounds, law="acceleration", rate=rate, alpha=MISMATCH_ALPHA,
+                          formulation="cube", inertia_error=MISMATCH_ERROR, objective="min_bound")
+    if design.ultimate is None:
+        raise SolverError(f"the ±{100 * MISMATCH_ERROR:g} % design is {design.status}: no bound")
+    P = np.asarray(design.P, float)
+    d = np.asarray(MISMATCH_E0_DIRECTION, float)
+    e0 = d * math.sqrt(MISMATCH_E0_FRACTION * float(design.roa["level"]) / float(d @ P @ d))
+    qd0, vd0, _ = traj.evaluate(0.0)
+    q0, v0 = qd0 - e0[:2], vd0 - e0[2:]
+    fast = closed_loop_speed(sc, design)
+    a = fast / math.sqrt(2.0)
+    ctrls = {MISMATCH_CT: ComputedTorque.paper(robot),
+             MISMATCH_FAST: ComputedTorque.from_poles(robot, [complex(-a, a), complex(-a, -a)] * robot.n),
+             MISMATCH_PDC: PDCComputedTorque(robot, design)}
+    runs, logs = {}, {}
+    for s in MISMATCH_SCALES:
+        plant = robot if s == 1.0 else robot.with_inertia_scale(s)
+        runs[s], logs[s] = {}, {}
+        for label, ctrl in ctrls.items():
+            _progress(progress, f"simulate {label}, masses ×{s:g}")
+            lg = simulate(plant, ctrl, traj, t_final=t_final, dt=dt, control_rate=rate, q0=q0, v0=v0)
+            runs[s][label], logs[s][label] = mismatch_run(lg, P, design.ultimate.level), lg
+    speed = {MISMATCH_CT: 6 * math.sqrt(2), MISMATCH_FAST: fast, MISMATCH_PDC: fast}
+    return MismatchResult(design=design, e0=e0, e0_level=float(e0 @ P @ e0), speed=speed, runs=runs, logs=logs, rate=rate,
+                          dt=dt, t_final=t_final)
+
+
+def mismatch_report(res: MismatchResult) -> str:
+    """Section 7 of the report (markdown): the ±20 % design, its bound, the runs and the issue's target."""
+    lines: list[str] = []
+    add = lines.append
+    d, ub = res.design, res.design.ultimate
+    dom = d.domain
+    add(f"## 7. Masses ±{100 * MISMATCH_ERROR:g} %: a certified ultimate bound (issue #18)\n")
+    add(f"Design: `ctpdc.design(rr, law='acceleration', rate={res.rate:g}, formulation='cube', "
+        f"alpha={d.alpha:g}, inertia_error={MISMATCH_ERROR:g}, objective='min_bound')` on the tube "
+        f"|e_i| ≤ {float(dom.e_max[0]):g} rad, |ė_i| ≤ {float(dom.edot_max[0]):g} rad/s around the paper's "
+        f"trajectory (one period, desired accelerations included), inside |q| ≤ π, |v| ≤ 7.5 rad/s: every link's "
+        f"ten inertial parameters within ±{100 * MISMATCH_ERROR:g} % of the URDF's. Status {d.status}; "
+        f"{ub.text()}. The error box holds the ellipsoid {{V ≤ V∞}}: {ub.covered}. "
+        "Sections 5–6's designs certify decay to zero for the nominal model only.\n")
+    e0 = ", ".join(f"{x:.4g}" for x in res.e0)
+    add(f"Runs: {res.t_final:g} s at {res.rate:g} Hz (ZOH, plant RK4 dt = {res.dt:g} s) from ē(0) = [{e0}] "
+        f"(ē(0)ᵀPē(0) = {res.e0_level:.4g} ≤ c = {float(d.roa['level']):.4g}: inside the certified set), "
+        "the plant's masses and inertias scaled (`Robot.with_inertia_scale`), both controllers on the nominal "
+        f"model. Classical CT: the paper's gain (fastest mode {res.speed[MISMATCH_CT]:.4g} 1/s); the design's "
+        f"fastest frozen mode on the trajectory is {res.speed[MISMATCH_PDC]:.4g} 1/s (its rate disk allows "
+        f"{d.options['speed'] * res.rate:.4g}); '{MISMATCH_FAST}' has poles −a ± ai on both joints at that "
+        "|λ| (a = |λ|/√2), the same bandwidth. Entry (the design's runs): the first instant with ēᵀPē ≤ V∞.\n")
+    b = ", ".join(f"{x:.4g}" for x in res.bound)
+    add(f"| masses × | controller | RMS ‖e‖ from {NOISE_START:g} s [rad] | ∫‖τ‖²dt [N²m²s] | peak \\|τ1\\|, "
+        f"\\|τ2\\| [N·m] | enters ēᵀPē ≤ V∞ at [s] | max \\|e_i\\| after entry [rad] (bound [{b}]) | stays in |")
+    add("|---|---|---|---|---|---|---|---|")
+    for s, per in res.runs.items():
+        for label, run in per.items():
+            m = run.metrics
+            worst = ", ".join(_fmt(x, ".3e") for x in run.max_after_entry)
+            cert = f"{_fmt(run.entry, '.3f')} | {worst} | {run.stays}" if label == MISMATCH_PDC else "— | — | —"
+            add(f"| {s:g} | {label} | {m.rms_error_after:.3e} | {m.torque_energy:.1f} | {m.peak_torque[0]:.2f}, "
+                f"{m.peak_torque[1]:.2f} | {cert} |")
+    add(f"\n### Targets with masses ±{100 * MISMATCH_ERROR:g} % (issue #18)\n")
+    for s, per in res.runs.items():
+        if s == 1.0:
+            continue
+        ap, ac = per[MISMATCH_PDC].metrics.rms_error_after, per[MISMATCH_CT].metrics.rms_error_after
+        af = per[MISMATCH_FAST].metrics.rms_error_after
+        add(f"- **masses ×{s:g}**: RMS ‖e‖ from {NOISE_START:g} s no worse than classical CT — "
+            f"{_yes(res.no_worse(s))} ({ap:.3e} vs {ac:.3e} rad, ratio {ap / ac:.3g}); no worse than classical CT "
+            f"at the design's fastest mode — {_yes(res.no_worse(s, MISMATCH_FAST))} ({af:.3e} rad, ratio {ap / af:.3g}); "
+            "measured |e_i| after entry "
+            f"inside the certified bound — {_yes(res.inside(s))}; ∫‖τ‖²dt "
+            f"{per[MISMATCH_PDC].metrics.torque_energy:.1f} vs {per[MISMATCH_CT].metrics.torque_energy:.1f} and "
+            f"{per[MISMATCH_FAST].metrics.torque_energy:.1f} N²m²s, peak |τ| {max(per[MISMATCH_PDC].metrics.peak_torque):.1f} "
+            f"vs {max(per[MISMATCH_CT].metrics.peak_torque):.1f} and {max(per[MISMATCH_FAST].metrics.peak_torque):.1f} N·m.")
+    add(f"Classical CT at the design's fastest mode puts all {len(res.e0)} modes there; the design "
+        "has that mode only at some states and slower ones elsewhere, so the bandwidth-matched CT rejects the "
+        "mismatch better at the cost of the torque above.\n")
+    return "\n".join(lines)
 
 def _fmt(x, spec=".4g"):
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
@@ -599,7 +794,16 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
     except Exception as exc:  # noqa: BLE001 - the demo reports what failed and carries on
         add(f"## 6. The paper's RR at 1 kHz\n\nNot available: {type(exc).__name__}: {exc}\n")
 
-    # 7. plots ------------------------------------------------------------------
+    # 7. masses ±20 % ----------------------------------------------------------------
+    mismatch = None
+    try:
+        mismatch = run_mismatch(quick=quick, t_final=t_final, progress=progress)
+        add(mismatch_report(mismatch))
+    except Exception as exc:  # noqa: BLE001 - the demo reports what failed and carries on
+        add(f"## 7. Masses ±{100 * MISMATCH_ERROR:g} %: a certified ultimate bound\n\nNot available: "
+            f"{type(exc).__name__}: {exc}\n")
+
+    # 8. plots ------------------------------------------------------------------
     _progress(progress, "plots")
     figs = [
         plot_tracking(logs["noise"], out / "fig3_positions.png", kind="position", noise_start=NOISE_START,
@@ -624,12 +828,12 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
                         title=f"cumulative ∫‖τ‖² at {r:g} Hz (dashed: the trajectory's own torque)"),
             plot_torques(rate_logs["nominal"], out / "rate_torques_1khz.png", title=f"applied torques at {r:g} Hz, no noise"),
         ]
-    add("## 7. Figures\n")
+    add("## 8. Figures\n")
     for f in figs:
         add(f"![{f.stem}]({f.name})")
     add("")
 
-    # 8. zero-order hold ----------------------------------------------------------
+    # 9. zero-order hold ----------------------------------------------------------
     _progress(progress, "zero-order-hold scaling")
     zoh = []
     rates = (500.0, 1000.0, 2000.0, 4000.0) if not quick else (1000.0, 2000.0)
@@ -638,7 +842,7 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
         ours = float(np.abs(lg.e[lg.t >= 5.0]).max())
         ref = zoh_reference_error(r) if (not quick and r <= 2000.0) else math.nan
         zoh.append((r, ours, ref))
-    add("## 8. Error left by the zero-order hold (classical CT, no noise)\n")
+    add("## 9. Error left by the zero-order hold (classical CT, no noise)\n")
     add("max |e| over t ∈ [5, 10] s; the reference column is an independent simulator (closed-form RR "
         "dynamics, scipy DOP853 per hold interval)" + (" (not run in quick mode)" if quick else "") + ".\n")
     add("| control rate [Hz] | ours [rad] | independent [rad] | ours × rate [rad·Hz] |")
@@ -651,4 +855,5 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
     report = atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return DemoResult(out_dir=out, report=report, figures=tuple(figs), design_source=design_source,
                       certified=certified, metrics=metrics, less_energy=less_energy, less_peak=less_peak,
-                      zoh=tuple(zoh), wall_time=wall, at_rate=at_rate)
+                      zoh=tuple(zoh), wall_time=wall, at_rate=at_rate,
+                      mismatch=mismatch)
