@@ -73,3 +73,15 @@ def test_mismatch_run_on_a_made_up_log():
     assert run.entry == 2.0 and run.max_after_entry == (0.6, 0.0) and not run.stays
     never = mismatch_run(log, np.eye(4), 1e-3)
     assert math.isnan(never.entry) and not never.stays
+
+
+def test_plot_joint_errors_writes_a_png_and_checks_the_bound(section, tmp_path):
+    from ctpdc.errors import InputError
+    from ctpdc.simulation.plots import plot_joint_errors
+
+    res, _ = section
+    logs = {MISMATCH_PDC: res.logs[0.8][MISMATCH_PDC]}
+    f = plot_joint_errors(logs, tmp_path / "b.png", res.bound)
+    assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(InputError, match="bound"):
+        plot_joint_errors(logs, tmp_path / "c.png", [0.1])

@@ -51,7 +51,7 @@ import numpy as np
 from .._io import atomic_write_text
 from .metrics import rms, tracking_metrics
 from .noise import PaperNoise
-from .plots import plot_energy, plot_errors, plot_torques, plot_tracking
+from .plots import plot_energy, plot_errors, plot_joint_errors, plot_torques, plot_tracking
 from .simulator import simulate
 from .trajectory import paper_trajectory
 
@@ -828,6 +828,11 @@ def run_demo(out_dir, *, quick: bool = False, progress: bool = False) -> DemoRes
                         title=f"cumulative ∫‖τ‖² at {r:g} Hz (dashed: the trajectory's own torque)"),
             plot_torques(rate_logs["nominal"], out / "rate_torques_1khz.png", title=f"applied torques at {r:g} Hz, no noise"),
         ]
+    if mismatch is not None:
+        mlogs = {f"{label}, masses ×{s:g}": mismatch.logs[s][label] for s in MISMATCH_SCALES if s != 1.0
+                 for label in (MISMATCH_CT, MISMATCH_PDC)}
+        figs.append(plot_joint_errors(mlogs, out / "mismatch_errors.png", mismatch.bound,
+                                      title=f"|e_i| with masses ±{100 * MISMATCH_ERROR:g} % (dashed: the certified bound)"))
     add("## 8. Figures\n")
     for f in figs:
         add(f"![{f.stem}]({f.name})")

@@ -14,7 +14,7 @@ import numpy as np
 from .._io import atomic_write_bytes
 from ..errors import InputError
 
-__all__ = ["plot_tracking", "plot_torques", "plot_errors", "plot_energy"]
+__all__ = ["plot_tracking", "plot_torques", "plot_errors", "plot_energy", "plot_joint_errors"]
 
 _COLORS = ("tab:blue", "black", "tab:red", "tab:green", "tab:purple", "tab:orange")
 
@@ -154,4 +154,27 @@ def plot_energy(panels: dict, path, *, reference=None, noise_start: float | None
     axes[0, 0].set_ylabel("∫‖τ‖² dt [N²·m²·s]")
     axes[0, 0].legend(loc="upper left", fontsize=8)
     fig.suptitle(title or "cumulative torque energy")
+    return _save(fig, path)
+
+
+def plot_joint_errors(logs: dict, path, bound, *, title: str | None = None) -> Path:
+    """|e_i| [rad] per joint (one panel each), log scale, with a dashed line at ``bound`` (n,) [rad]
+    (e.g. a design's certified ultimate bound)."""
+    _check(logs)
+    n = next(iter(logs.values())).q.shape[1]
+    bound = np.asarray(bound, float)
+    if bound.shape != (n,) or not np.all(bound > 0):
+        raise InputError(f"plot_joint_errors: bound must be {n} positive values, got {bound}")
+    plt = _plt()
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True, squeeze=False)
+    tiny = 1e-12
+    for i, ax in enumerate(axes[:, 0]):
+        for c, (label, lg) in zip(_COLORS, logs.items()):
+            ax.semilogy(lg.t, np.maximum(np.abs(lg.e[:, i]), tiny), color=c, lw=1.0, label=label)
+        ax.axhline(bound[i], color="0.4", lw=0.8, ls="--", label=f"bound {bound[i]:.3g} rad")
+        ax.set_ylabel(f"|e{i + 1}| [rad]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="lower right", fontsize=7)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(title or "joint errors and the certified bound")
     return _save(fig, path)
