@@ -1,0 +1,164 @@
+"""The Panda with a payload at the flange against the nominal-model controllers (issue #18, run side).
+
+The design: ``configs/panda.toml``'s (law 'acceleration', cube, α = 3 1/s, 1 kHz, the tube
+|e| ≤ 0.1 rad, |ė| ≤ 0.5 rad/s around its trajectory), the one cached by
+benchmarks/rate_run.py when present (same law, formulation, α, rate and tube; no region-of-
+attraction constraint), else made with ``ctpdc.scenario.run_design`` on the config. Baseline:
+classical CT on the nominal model tuned to the same bandwidth, poles −a ± ai on every joint with
+|λ| = a√2 the design's fastest frozen closed-loop mode on the trajectory
+(:func:`ctpdc.scenario.closed_loop_speed`); and the default classical CT of the bench
+(poles −6 ± 6i, −3 ± 3i alternating). The plant carries 0, 1.5 and 3 kg at the flange
+(``Robot.with_payload``, centre of mass at the flange's origin). Printed per run: RMS ‖e‖₂ over
+t ≥ 2 s [rad], ∫‖τ‖² dt [N²m²s], peak |τ| / effort limit (worst joint).
+
+Then the payload certificate: ``ctpdc.design(..., payload_mass=[0, m], objective='min_bound')``
+on the tube with the trajectory's desired accelerations, the disturbance bounded with
+``weight='fit'``, for m = 3, 1, 0.5, 0.25 kg until one certifies with its bound's ellipsoid
+inside the tube's error box (else the first certified one); that design is then run with the
+plant at 0 and m kg and its max |e_i| after 2 s set beside its certified bound.
+
+    python benchmarks/payload_run.py                   # the config's t_final (10 s)
+    python benchmarks/payload_run.py --t-final 4 --no-certificate
+    python benchmarks/payload_run.py --no-runs --ranges 0.5 0.25
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+import ctpdc
+from ctpdc.control import ComputedTorque, PDCComputedTorque
+
+RATE_CACHE = Path("/tmp/ctpdc_rate_designs/panda_accel_1000Hz_a3.json")
+CACHE = Path("/tmp/ctpdc_payload_run")
+PAYLOADS = (0.0, 1.5, 3.0)
+#: Payload ranges [kg] tried for the certificate, largest first.
+RANGES = (3.0, 1.0, 0.5, 0.25)
+TAIL = 2.0
+
+
+def config_design(sc):
+    """(design, where it came from) for the scenario ``sc`` of configs/panda.toml."""
+    from ctpdc.scenario import run_design
+    from ctpdc.synthesis import load_design
+
+    if RATE_CACHE.is_file():
+        return load_design(RATE_CACHE), f"cached {RATE_CACHE} (benchmarks/rate_run.py)"
+    path = CACHE / "panda_config.json"
+    if path.is_file():
+        return load_design(path), f"cached {path}"
+    t0 = time.perf_counter()
+    _, d = run_design(sc)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    d.save(path)
+    return d, f"run_design(configs/panda.toml), {time.perf_counter() - t0:.0f} s"
+
+
+def bandwidth_ct(robot, speed: float) -> ComputedTorque:
+    """Classical CT with poles −a ± ai on every joint, |λ| = a√2 = ``speed`` [1/s]."""
+    a = speed / math.sqrt(2.0)
+    return ComputedTorque.from_poles(robot, [complex(-a, a), complex(-a, -a)] * robot.n)
+
+
+def run_row(plant, ctrl, sc, rate, t_final, limits):
+    """(RMS ‖e‖₂ on t ≥ TAIL [rad], ∫‖τ‖² [N²m²s], peak |τ|/limit, max_i |e_i| on t ≥ TAIL (n,)) of one run."""
+    from ctpdc.simulation import simulate
+    from ctpdc.simulation.metrics import rms
+
+    log = simulate(plant, ctrl, sc.trajectory, t_final=t_final, dt=float(sc.config.simulate.dt), control_rate=rate,
+                   q0=sc.q0, v0=sc.v0)
+    late = log.t >= TAIL
+    return (rms(log.e[late]), float(np.sum(log.tau[:-1] ** 2) / rate),
+            float((np.abs(log.tau).max(axis=0) / limits).max()), np.abs(log.e[late]).max(axis=0))
+
+
+def certificate(robot, sc, rate: float, samples: int, ranges=RANGES):
+    """Try the payload ranges ``ranges`` [kg] (upper ends), in order; return (rows, design, m): the first whose bound's
+    ellipsoid lies inside the tube's error box (``covered``), else the first certified one, else None."""
+    from ctpdc.embedding import Domain, acceleration_bounds
+    from ctpdc.embedding.payload import disturbance_bounds, parameter_set
+    from ctpdc.synthesis import DesignOptions
+
+    freq = np.asarray(sc.trajectory.frequency, float)
+    t = np.linspace(0.0, 2 * math.pi / float(freq[freq > 0].min()), 2001)
+    q, v, a = sc.trajectory.evaluate(t)
+    dom = Domain.from_robot(robot).tube(q, v, sc.config.domain.e_max, sc.config.domain.edot_max, a=a)
+    t0 = time.perf_counter()
+    bounds = acceleration_bounds(robot, dom, samples=samples, validate=samples, seed=0)
+    print(f"   bounds over the tube with a_d: {time.perf_counter() - t0:.1f} s", flush=True)
+    rows, first = [], (None, None)
+    for m in ranges:
+        opts = DesignOptions(law="acceleration", payload_mass=[0.0, m])
+        t0 = time.perf_counter()
+        dist = disturbance_bounds(robot, dom, parameter_set(opts, robot), weight="fit", samples=samples, seed=0)
+        d = ctpdc.design(robot, domain=dom, bounds=bounds, law="acceleration", rate=rate, alpha=3.0, formulation="cube",
+                         payload_mass=[0.0, m], objective="min_bound", disturbance=dist, quiet=True)
+        ub = d.ultimate
+        rows.append((m, d.status, float(dist.delta), None if ub is None else np.asarray(ub.bound, float),
+                     None if ub is None else ub.covered, time.perf_counter() - t0))
+        b = "—" if ub is None else "[" + ", ".join(f"{x:.3g}" for x in ub.bound) + "] rad"
+        print(f"   payload 0–{m:g} kg: δ = {dist.delta:.3f}, status {d.status}, bound {b}"
+              + ("" if ub is None else f", ellipsoid inside the tube's error box: {ub.covered}")
+              + f" ({rows[-1][-1]:.0f} s)" + ("" if ub is not None else f"; {d.message}"), flush=True)
+        if ub is not None and ub.covered:
+            return rows, d, m
+        if ub is not None and first[0] is None:
+            first = (d, m)
+    return (rows, *first)
+
+
+def main(argv=None):
+    from ctpdc.scenario import classical_controller, closed_loop_speed, load_scenario
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--t-final", type=float, default=None, help="simulated time [s] (default: the config's)")
+    ap.add_argument("--samples", type=int, default=20000, help="bound and disturbance samples")
+    ap.add_argument("--no-certificate", action="store_true", help="skip the payload certificate attempts")
+    ap.add_argument("--ranges", type=float, nargs="+", default=list(RANGES), help="payload ranges 0–m tried [kg]")
+    ap.add_argument("--no-runs", action="store_true", help="skip the runs of the config's design")
+    args = ap.parse_args(argv)
+    sc = load_scenario(config="panda")
+    robot = sc.robot
+    design, source = config_design(sc)
+    rate = float(design.rate)
+    t_final = float(args.t_final or sc.config.simulate.t_final)
+    lam = closed_loop_speed(sc, design)
+    limits = np.asarray(robot.effort_limit, float)
+    print(f"== panda at {rate:g} Hz, payload at {robot.flange}: design {design.status} ({source}), α = {design.alpha:g} 1/s")
+    print(f"   fastest frozen mode of the design on the trajectory |λ| = {lam:.4g} 1/s; bandwidth-matched CT: "
+          f"poles −{lam / math.sqrt(2):.4g} ± {lam / math.sqrt(2):.4g}i on every joint; {t_final:g} s runs, "
+          f"plant dt {sc.config.simulate.dt:g} s")
+    ctrls = {"PDC (config design)": PDCComputedTorque(robot, design), "CT, same bandwidth": bandwidth_ct(robot, lam),
+             "CT, default poles": classical_controller(robot)}
+    if args.no_runs:
+        ctrls = {}
+    print(f"\n| payload [kg] | controller | RMS ‖e‖ t ≥ {TAIL:g} s [rad] | ∫‖τ‖² dt [N²m²s] | peak \\|τ\\|/limit |")
+    print("|---|---|---|---|---|")
+    for m in PAYLOADS:
+        plant = robot.with_payload(m) if m > 0 else robot
+        for label, ctrl in ctrls.items():
+            r, e, p, _ = run_row(plant, ctrl, sc, rate, t_final, limits)
+            print(f"| {m:g} | {label} | {r:.3e} | {e:.5g} | {p:.3g} |", flush=True)
+    if args.no_certificate:
+        return
+    print("\n== payload certificate (min_bound, weight 'fit', α = 3, the tube with a_d)")
+    rows, d, m = certificate(robot, sc, rate, args.samples, tuple(args.ranges))
+    if d is None:
+        print("   no range of", args.ranges, "kg certifies")
+        return
+    ctrl = PDCComputedTorque(robot, d)
+    for mm in (0.0, m):
+        plant = robot.with_payload(mm) if mm > 0 else robot
+        r, e, p, worst = run_row(plant, ctrl, sc, rate, t_final, limits)
+        inside = bool(np.all(worst <= d.ultimate.bound))
+        print(f"   payload design (0–{m:g} kg) with {mm:g} kg: RMS {r:.3e} rad, ∫‖τ‖² {e:.5g}, peak/limit {p:.3g}; "
+              f"max |e_i| t ≥ {TAIL:g} s [{', '.join(f'{x:.3g}' for x in worst)}] inside the bound: {inside}")
+
+
+if __name__ == "__main__":
+    main()
