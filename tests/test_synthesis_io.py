@@ -189,6 +189,11 @@ def test_headline_says_what_is_certified(designs):
     assert "in continuous time" in h and "1000 Hz" in h and "held loop at the rate not yet verified" in h
     held = dataclasses.replace(at_rate, verification={"held": {"rate": 1000.0, "decay": 0.4}})
     assert "held loop at 1000 Hz: decay 0.4 1/s (falls short of α" in held.headline()
+    assert held.headline().startswith("NOT certified at 1000 Hz (verify's held loop decays at 0.4 1/s < α")
+    fine = dataclasses.replace(at_rate, verification={"held": {"rate": 1000.0, "decay": 0.6}})
+    assert fine.headline().startswith("certified (") and "(holds, sampled)" in fine.headline()
+    own = dataclasses.replace(at_rate, options=dict(at_rate.options, held={"holds": False, "alpha_T": -2.2}))
+    assert own.headline().startswith("NOT certified at 1000 Hz (the held loop decays at -2.2 1/s < α")
     from ctpdc.synthesis.design import certificate_digest
     assert certificate_digest(at_rate) != certificate_digest(d)
 

@@ -342,8 +342,28 @@ class Design:
         else:
             e0 = f"e0 OUTSIDE it (e0ᵀPe0 = {_fmt(lev, '.4g')} > c)"
         mu = "" if self.mu is None else f", ‖u‖ ≤ μ = {self.mu:.4g}"
-        return (f"certified ({kind}): V̇ ≤ −2αV with α = {self.alpha:.4g} 1/s {rate}{mu}, on the level set "
+        body = (f"V̇ ≤ −2αV with α = {self.alpha:.4g} 1/s {rate}{mu}, on the level set "
                 f"ēᵀPē ≤ c = {_fmt(c, '.4g')}; {e0}")
+        short = self._held_short()
+        if short:  # the continuous LMIs hold, the loop as it runs does not decay at α: not certified at the rate
+            return (f"NOT certified at {self.rate:g} Hz ({short}; lower alpha or raise the rate); in continuous "
+                    f"time ({kind}): {body}")
+        return f"certified ({kind}): {body}"
+
+    def _held_short(self) -> str:
+        """'' unless the held loop at the design's rate is known to decay slower than α: then what says so
+        (verify's held check, else the design's own held-loop record)."""
+        if self.rate is None:
+            return ""
+        held = (self.verification or {}).get("held") or {}
+        if held.get("decay") is not None and held.get("rate") is not None:
+            if float(held["rate"]) == float(self.rate) and held["decay"] < self.alpha:
+                return f"verify's held loop decays at {held['decay']:.4g} 1/s < α"
+            return ""
+        own = (self.options or {}).get("held") or {}
+        if own.get("holds") is False and own.get("alpha_T") is not None:
+            return f"the held loop decays at {own['alpha_T']:.4g} 1/s < α at the design's sampled states"
+        return ""
 
 
     def _bound_headline(self) -> str:
