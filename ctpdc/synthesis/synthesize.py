@@ -92,6 +92,7 @@ import time
 
 import numpy as np
 
+from ..dynamics import dynamics_of
 from ..embedding.domain import Domain
 from ..embedding.mass import MassBall, MassPolytope
 from ..errors import Advice, InputError, ModelError, Setting, Spelling
@@ -500,15 +501,21 @@ def _gain_states(robot, domain, model, opts: DesignOptions) -> GainStates:
     θ uniform over the box, R = I."""
     if robot is None:
         return GainStates.uniform(model, GAIN_WEIGHT_SAMPLES, opts.seed)
-    from ..factorization import factorize_batch  # lazy: an earlier stage, as _convex_model's bounds
-    q, v, qd, vd = domain.sample(GAIN_WEIGHT_SAMPLES, np.random.default_rng([int(opts.seed), 18]))
-    f = factorize_batch(robot, q, v, qd, vd)
-    M = np.stack([robot.mass_matrix(x) for x in q])
-    theta = model.parameters(f.N1, f.N2, M if getattr(model, "feeds", "N") == "MinvN" else None)
+    theta, M = _domain_theta(robot, domain, model, GAIN_WEIGHT_SAMPLES, opts.seed, 18)
     theta = np.clip(theta, model.lower, model.upper)
     torque = opts.law == "acceleration" and opts.gain_torque
-    R = np.einsum("bki,bkj->ij", M, M) / len(q) if torque else np.eye(model.n)
-    return GainStates(R, theta, f"{len(q)} sampled states of the domain" + (", R = mean M(q)²" if torque else ""))
+    R = np.einsum("bki,bkj->ij", M, M) / len(M) if torque else np.eye(model.n)
+    return GainStates(R, theta, f"{len(M)} sampled states of the domain" + (", R = mean M(q)²" if torque else ""))
+
+
+def _domain_theta(robot, domain, model, count: int, seed: int, stream: int):
+    """(θ (count, p), M (count, n, n)) at ``count`` states of the domain drawn with the seeded stream
+    [seed, stream]: θ from the adaptive factorization (and M(q) for a model fed by M⁻¹N), not clipped."""
+    from ..factorization import factorize_batch  # lazy: an earlier stage, as _convex_model's bounds
+    q, v, qd, vd = domain.sample(count, np.random.default_rng([int(seed), stream]))
+    f = factorize_batch(robot, q, v, qd, vd)
+    M = dynamics_of(robot).mass(np.ascontiguousarray(q, dtype=float))
+    return model.parameters(f.N1, f.N2, M if getattr(model, "feeds", "N") == "MinvN" else None), M
 
 
 #: Redesigns of the held-loop margin (:func:`_held_margin`) and the step: α_c grows by this times
@@ -525,11 +532,8 @@ def _held_states(robot, domain, model, opts: DesignOptions):
     the states verify samples, through the factorization) with a robot, else :func:`_mode_states`."""
     if robot is None:
         return _mode_states(model, opts.seed)
-    from ..factorization import factorize_batch  # lazy: an earlier stage, as _convex_model's bounds
-    q, v, qd, vd = domain.sample(HELD_SAMPLES, np.random.default_rng([int(opts.seed), 19]))
-    f = factorize_batch(robot, q, v, qd, vd)
-    M = np.stack([robot.mass_matrix(x) for x in q]) if getattr(model, "feeds", "N") == "MinvN" else None
-    return model.parameters(f.N1, f.N2, M), f"{HELD_SAMPLES} sampled states of the domain"
+    theta, _ = _domain_theta(robot, domain, model, HELD_SAMPLES, opts.seed, 19)
+    return theta, f"{HELD_SAMPLES} sampled states of the domain"
 
 
 def _held_decay(model, kind, F, P, rate, states) -> dict:

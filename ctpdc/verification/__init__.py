@@ -70,7 +70,7 @@ import time
 
 import numpy as np
 
-from ..dynamics import Factors, choose_nodes
+from ..dynamics import Factors, choose_nodes, dynamics_of
 from ..errors import InputError
 from ..factorization import factorize_batch
 from ..parallel import cpu_count, parallel_map
@@ -114,7 +114,7 @@ def _factors(loops: ClosedLoops, robot, arrs, nodes: int | None) -> Factors:
     if nodes is not None:
         return loops.factors(robot, *(np.ascontiguousarray(a) for a in arrs), int(nodes))
     fb = factorize_batch(robot, *arrs)
-    return Factors(np.stack([fb.N1, fb.N2], axis=1), np.stack([robot.mass_matrix(x) for x in arrs[0]]))
+    return Factors(np.stack([fb.N1, fb.N2], axis=1), dynamics_of(robot).mass(np.ascontiguousarray(arrs[0])))
 
 
 #: Evaluations of the held loop's adversarial search, per dimension of Ω (4n): one start.
