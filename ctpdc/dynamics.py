@@ -472,6 +472,17 @@ class Dynamics:
             out[b] = reg(model, data, Q[b], V[b], A[b])
         return out
 
+    def rigid(self, Q, V, A) -> tuple:
+        """(M (B, n, n), RNEA(q, v, a) (B, n)) at the rows of Q, V, A (B, n) each: the rigid bodies'
+        mass matrix (armature on its diagonal, as :meth:`mass`) and inverse dynamics without the
+        drives' damping [N·m|N]."""
+        M = self.mass(np.ascontiguousarray(Q, dtype=float))
+        model, data, rnea = self.model, self.data, pin.rnea
+        tau = np.empty(Q.shape)
+        for b in range(Q.shape[0]):
+            tau[b] = rnea(model, data, Q[b], V[b], A[b])
+        return M, tau
+
     def derivatives_at(self, q, v) -> np.ndarray:
         """(vec ∂N/∂q, vec ∂N/∂v) at one state (n,) each, rows first, without damping: (2n²,)
         (a fresh array; for local searches, where a batch of one costs more than the call)."""

@@ -21,7 +21,8 @@ from ctpdc.synthesis import load_design
 from ctpdc.synthesis.check import check_ultimate_bound
 from ctpdc.synthesis.design import certificate_digest
 from ctpdc.verification import verify
-from ctpdc.verification.ultimate import _rigid, true_error_acceleration
+from ctpdc.dynamics import dynamics_of
+from ctpdc.verification.ultimate import true_error_acceleration
 
 import rr_closed_form as cf
 
@@ -249,15 +250,14 @@ def test_the_payload_plant_and_the_true_error_acceleration_match_the_closed_form
     rng = np.random.default_rng(0)
     q, v = rng.uniform(-3, 3, (5, 2)), rng.uniform(-7, 7, (5, 2))
     a_d = rng.uniform(-AD, AD, (5, 2))
-    model = true_plant(r, ps, [0.4, *TIP, 1.0, 1.0]).model
-    Mt, tau = _rigid(model, model.createData(), q, v, a_d)
+    Mt, tau = dynamics_of(true_plant(r, ps, [0.4, *TIP, 1.0, 1.0])).rigid(q, v, a_d)
     for i in range(5):
         np.testing.assert_allclose(Mt[i], rr_mass(q[i], cf.M2 + 0.4), atol=1e-12)
         np.testing.assert_allclose(tau[i], rr_mass(q[i], cf.M2 + 0.4) @ a_d[i] + rr_nle(q[i], v[i], cf.M2 + 0.4),
                                    atol=1e-10)
     # the links' relative error: body i scaled by s_i is the closed form with m_i s_i (point masses), with the payload
-    model = true_plant(r, ParameterSet(Payload("link2", 0.0, 1.0, TIP), 0.2), [0.3, *TIP, 0.8, 1.2]).model
-    Ms, taus = _rigid(model, model.createData(), q, v, a_d)
+    plant = true_plant(r, ParameterSet(Payload("link2", 0.0, 1.0, TIP), 0.2), [0.3, *TIP, 0.8, 1.2])
+    Ms, taus = dynamics_of(plant).rigid(q, v, a_d)
     for i in range(5):
         M = rr_mass(q[i], 1.2 * cf.M2 + 0.3, 0.8 * cf.M1)
         np.testing.assert_allclose(Ms[i], M, atol=1e-12)

@@ -42,8 +42,8 @@ This module owns :func:`check_bound`, :func:`true_error_acceleration` and :func:
 from __future__ import annotations
 
 import numpy as np
-import pinocchio as pin
 
+from ..dynamics import Dynamics, dynamics_of
 from ..embedding.payload import ParameterSet, true_plant
 from .loop import ClosedLoops
 from .report import BoundCheck, State
@@ -71,17 +71,6 @@ def true_error_acceleration(M0, z, dM, dN, a_d) -> np.ndarray:
     M0, dM (B, n, n), z, dN, a_d (B, n)."""
     rhs = np.einsum("bij,bj->bi", M0, z) + np.einsum("bij,bj->bi", dM, a_d) + dN
     return np.linalg.solve(M0 + dM, rhs[..., None])[..., 0]
-
-
-def _rigid(model: pin.Model, data, Q, V, A):
-    """(M (B, n, n), RNEA(q, v, a) (B, n)) of the rigid bodies (no damping) at the rows of Q, V, A."""
-    B, n = Q.shape
-    M, tau = np.empty((B, n, n)), np.empty((B, n))
-    for b in range(B):
-        m = pin.crba(model, data, Q[b])
-        M[b] = np.triu(m) + np.triu(m, 1).T
-        tau[b] = pin.rnea(model, data, Q[b], V[b], A[b])
-    return M, tau
 
 
 def _states(loops: ClosedLoops, level: float, count: int, rng: np.random.Generator):
@@ -135,20 +124,18 @@ def check_bound(loops: ClosedLoops, robot, ultimate, *, parameters: ParameterSet
     common = _states(loops, ultimate.level, int(states) - int(states) // 3, rng)
     A_common = _accelerations(accelerations, len(common[0]), n, rng)
     theta = ps.sample(n, int(points), rng, corners=True)
-    nominal = robot.model
-    data0 = nominal.createData()
-    M0r, tau0 = _rigid(nominal, data0, *common[:2], A_common)
+    nominal = dynamics_of(robot)
+    M0r, tau0 = nominal.rigid(*common[:2], A_common)
     ctx = _Context(loops, robot, ultimate, nodes)
     worst, premise = _Worst(), _Worst()
     counts = np.zeros(4, dtype=np.int64)      # violations, not decreasing, disturbance outside, θ outside
     total = 0
     for th in theta:
-        model = true_plant(robot, ps, th).model
-        data = model.createData()
-        Mk, tauk = _rigid(model, data, *common[:2], A_common)
+        plant = dynamics_of(true_plant(robot, ps, th))
+        Mk, tauk = plant.rigid(*common[:2], A_common)
         parts = [(common, A_common, Mk - M0r, tauk - tau0)]
-        hard = _adversarial(loops, ultimate.level, int(states) // 3, accelerations, rng, nominal, data0, model, data,
-                            int(nodes), robot)
+        hard = _adversarial(loops, ultimate.level, int(states) // 3, accelerations, rng, nominal, plant, int(nodes),
+                            robot)
         if hard is not None:
             parts.append(hard)
         for X, A, dM, dN_a in parts:
@@ -185,8 +172,8 @@ def _sphere_maximizer(H: np.ndarray, b: np.ndarray, r: np.ndarray) -> np.ndarray
     return y
 
 
-def _adversarial(loops: ClosedLoops, level: float, count: int, accelerations, rng, nominal, data0, model, data,
-                 nodes: int, robot):
+def _adversarial(loops: ClosedLoops, level: float, count: int, accelerations, rng, nominal: Dynamics,
+                 plant: Dynamics, nodes: int, robot):
     """States where the claim is hardest for one parameter point (module docstring): (q, v) of Ω and a_d
     drawn, d and G at them; ē the maximizer over the ellipsoid ēᵀPē = s V∞ (s log-uniform in [1/4, 4])
     of the frozen claim 2ēᵀP(A_t ē + B d) with A_t = [[0, I], [G X]] the true loop's matrix at
@@ -197,8 +184,8 @@ def _adversarial(loops: ClosedLoops, level: float, count: int, accelerations, rn
     n, dom, P = loops.n, loops.spec.domain, loops.P
     q, v, _, _ = dom.sample(count, rng)
     A = _accelerations(accelerations, count, n, rng)
-    M0r, tau0 = _rigid(nominal, data0, q, v, A)
-    Mk, tauk = _rigid(model, data, q, v, A)
+    M0r, tau0 = nominal.rigid(q, v, A)
+    Mk, tauk = plant.rigid(q, v, A)
     dM, dN_a = Mk - M0r, tauk - tau0
     Mt = M0r + dM                                             # Pinocchio's crba has the armature
     d = np.linalg.solve(Mt, dN_a[..., None])[..., 0]
