@@ -511,7 +511,7 @@ def _gain_states(robot, domain, model, opts: DesignOptions) -> GainStates:
 def _domain_theta(robot, domain, model, count: int, seed: int, stream: int):
     """(θ (count, p), M (count, n, n)) at ``count`` states of the domain drawn with the seeded stream
     [seed, stream]: θ from the adaptive factorization (and M(q) for a model fed by M⁻¹N), not clipped."""
-    from ..factorization import factorize_batch  # lazy: an earlier stage, as _convex_model's bounds
+    from ..factorization import factorize_batch  # lazy: an earlier stage of the pipeline
     q, v, qd, vd = domain.sample(count, np.random.default_rng([int(seed), stream]))
     f = factorize_batch(robot, q, v, qd, vd)
     M = dynamics_of(robot).mass(np.ascontiguousarray(q, dtype=float))
