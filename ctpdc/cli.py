@@ -554,6 +554,8 @@ def _cmd_demo(args) -> int:
     for scenario in res.less_energy:
         console.print(f"  {scenario:>10s}: proposed law used {'LESS' if res.less_energy[scenario] else 'MORE'} "
                       f"torque energy than classical CT, {'lower' if res.less_peak[scenario] else 'higher'} peak torque")
+    for line in (res.at_rate.summary() if res.at_rate is not None else ("section 6 (the design at the rate) failed: the report says why",)):
+        console.print(line)
     console.print(f"report: {res.report}  (figures beside it)")
     return 0 if res.certified else 1
 

@@ -16,6 +16,10 @@ from ctpdc.errors import InputError
 from ctpdc.simulation.demo import (AT_RATE, BAND, CLASSICAL, NOISE_START, PAPER, first_entry,
                                    trajectory_torque_energy)
 
+#: Issue #15's targets for the paper's RR at 1 kHz, written out here: ∫‖τ‖² at least 15 % below
+#: classical CT's with and without noise; the first entry into |e| ≤ 1e-3 within 1.1× classical CT's.
+ENERGY_BELOW, ENTRY_WITHIN = 0.15, 1.1
+
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "rr_paper_1khz.toml"
 
 
@@ -108,9 +112,48 @@ def test_design_at_the_rate_and_its_verification(demo):
     assert r.paper_held is not None and r.paper_held.rate == 1000.0
 
 
+def test_the_issue_targets_are_met_by_the_run(demo):
+    """Issue #15 on the paper's RR at 1 kHz, from this run's figures: certified at the rate with the
+    held loop holding and ē(0) inside, first entry into |e| ≤ 1e-3 within 1.1× classical CT's, and
+    ∫‖τ‖² at least 15 % below classical CT's with and without noise."""
+    r = demo.at_rate
+    assert r.design.certified and r.design.rate == 1000.0 and r.e0_inside
+    held = r.verification.held
+    assert held.rate == 1000.0 and held.holds and held.decay >= r.design.alpha and r.held_holds
+    entry = r.entry["nominal"]
+    assert BAND == 1e-3 and entry[AT_RATE] <= ENTRY_WITHIN * entry[CLASSICAL]
+    assert r.entry_met
+    for s in ("nominal", "noise"):
+        per = r.metrics[s]
+        assert per[AT_RATE].torque_energy <= (1 - ENERGY_BELOW) * per[CLASSICAL].torque_energy, s
+        assert r.energy_met(s)
+
+
+def test_console_prints_the_rate_rows(demo, capsys, monkeypatch, tmp_path):
+    """``ctpdc demo`` prints section 6's certificate and each target with its figure (the run is the
+    fixture's: run_demo is replaced)."""
+    import ctpdc.simulation.demo as demo_module
+    from ctpdc.cli import main
+    monkeypatch.setattr(demo_module, "run_demo", lambda *a, **k: demo)
+    assert main(["demo", "--quick", "--out-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    r = demo.at_rate
+    assert f"1000 Hz design (acceleration law): certified True at 1000 Hz, α = {r.design.alpha:g} 1/s" in out
+    assert f"held decay {r.verification.held.decay:.4g} 1/s (holds), ē(0) inside the certified set" in out
+    assert f"first |e| <= 0.001 rad at {r.entry_ratio:.3f}x classical CT's (YES, target <= 1.1x)" in out
+    for s in ("nominal", "noise"):
+        assert f"{s} {100 * r.energy_change(s):+.1f} % (YES)" in out
+    assert r.summary() == tuple(line for line in out.splitlines() if line in r.summary())
+
+
 def test_rate_rows_claims_follow_from_the_runs(demo):
     r, text = demo.at_rate, demo.report.read_text()
     assert "## 6. The paper's RR at 1000 Hz" in text
+    v = tomllib.loads(CONFIG.read_text())["domain"]["v_upper"]    # the velocity box, per joint
+    box = (f"\\|v\\| ≤ {v[0]:g}" if v[0] == v[1] else f"\\|v1\\| ≤ {v[0]:g}, \\|v2\\| ≤ {v[1]:g}") + " rad/s"
+    assert f"| \\|q\\| ≤ π, \\|v\\| ≤ 5 rad/s | \\|q\\| ≤ π, {box} |" in text
+    held = r.verification.held
+    assert f"which the held loop at 1000 Hz keeps (held decay {held.decay:.4g} 1/s)" in text
     for s, per in r.metrics.items():
         assert set(per) == {CLASSICAL, PAPER, AT_RATE}
         for label, m in per.items():

@@ -21,14 +21,18 @@ report says whether the design's RMS error from 4 s is no worse than classical C
 
 At 1 kHz (issue #15, report section 6): the design of ``configs/rr_paper_1khz.toml`` (law
 'acceleration', τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d); certified at the rate with the disk
-|λ| < 8.485 1/s, classical CT's fastest mode; α = 1.15 1/s; ē(0) inside the certified set over
-the box |q| ≤ π, |v| ≤ 7.5 rad/s), verified with the held loop at 1 kHz, saved as
+|λ| < 8.485 1/s, classical CT's fastest mode; ē(0) inside the certified set over the box |q| ≤ π
+and a velocity box per joint; α and the velocity box trade the transient's torque against the
+first entry, and the config says why its values), verified with the held loop at 1 kHz, saved as
 ``design_1khz.json`` and run at 1 kHz from the paper's initial state beside classical CT (the
 paper's gain, the baseline of section 5) and the paper's own design, without and with the
 paper's noise. Convergence is the first time max_i |e_i| ≤ 1e-3 rad: at 1 kHz neither law
 stays in that band (the hold leaves a first-order error, below), so "enters and stays" is
 reported too but only says where the run's last excursion ends. ∫‖τ‖² is set beside the
-trajectory's own ∫‖τ_d‖² (:func:`trajectory_torque_energy`), the same for every law.
+trajectory's own ∫‖τ_d‖² (:func:`trajectory_torque_energy`), the same for every law. The report
+and :meth:`RateResult.summary` (the console's lines) state issue #15's targets from the run:
+∫‖τ‖² at least :data:`ENERGY_TARGET` below classical CT's with and without noise, the first entry
+within :data:`ENTRY_TARGET` × classical CT's.
 
 Zero-order hold and the control rate: the controller's torque is held for 1/rate s,
 while the reference keeps moving, so the error after the transient does not vanish.
@@ -55,7 +59,7 @@ from .plots import plot_energy, plot_errors, plot_joint_errors, plot_torques, pl
 from .simulator import simulate
 from .trajectory import paper_trajectory
 
-__all__ = ["DemoResult", "RateResult", "MismatchResult", "MismatchRun", "mismatch_run", "run_mismatch", "mismatch_report", "run_demo", "PAPER_TABLE_I", "RATE_CONFIG", "rr_closed_form",
+__all__ = ["DemoResult", "RateResult", "MismatchResult", "MismatchRun", "mismatch_run", "run_mismatch", "mismatch_report", "run_demo", "PAPER_TABLE_I", "RATE_CONFIG", "ENERGY_TARGET", "ENTRY_TARGET", "rr_closed_form",
            "zoh_reference_error", "trajectory_torque", "trajectory_torque_energy", "first_entry"]
 
 #: The paper's Table I: name → (entry in ctpdc's naming, lower, upper).
@@ -72,6 +76,10 @@ NOISE_START = 4.0
 RATE_CONFIG = "rr_paper_1khz"
 #: The error band of the convergence times [rad].
 BAND = 1e-3
+#: Issue #15's targets for the 1 kHz design: ∫‖τ‖² at least this fraction below classical CT's
+#: (both scenarios) and a first entry into |e| ≤ BAND within this multiple of classical CT's.
+ENERGY_TARGET = 0.15
+ENTRY_TARGET = 1.1
 #: Labels of the controllers at 1 kHz.
 CLASSICAL, PAPER, AT_RATE = "classical CT", "paper's design (torque law)", "1 kHz design (acceleration law)"
 _M1 = _M2 = 2.0
@@ -197,6 +205,34 @@ class RateResult:
         """ē(0) lies in the design's certified level set inside the domain's error box."""
         return bool((self.design.roa or {}).get("e0_inside"))
 
+    def energy_met(self, scenario: str) -> bool:
+        """∫‖τ‖² at least ENERGY_TARGET below classical CT's in ``scenario``."""
+        return self.energy_change(scenario) <= -ENERGY_TARGET
+
+    @property
+    def entry_met(self) -> bool:
+        """The first entry into |e| ≤ BAND (nominal) within ENTRY_TARGET × classical CT's."""
+        return self.entry_ratio <= ENTRY_TARGET
+
+    @property
+    def held_holds(self) -> bool:
+        """The held loop at the rate (``verify``) holds with a decay ≥ the design's α."""
+        held = self.verification.held
+        return held is not None and bool(held.holds) and held.decay >= self.design.alpha
+
+    def summary(self) -> tuple:
+        """Console lines (str) of section 6: the certificate, then each target with its figure."""
+        d, held = self.design, self.verification.held
+        cert = (f"certified {d.certified} at {self.rate:g} Hz, α = {d.alpha:g} 1/s, held decay "
+                + ("not checked" if held is None else f"{held.decay:.4g} 1/s ({'holds' if self.held_holds else 'FAILS'})")
+                + f", ē(0) {'inside' if self.e0_inside else 'OUTSIDE'} the certified set")
+        energy = ", ".join(f"{s} {100 * self.energy_change(s):+.1f} % ({_yes(self.energy_met(s))})"
+                           for s in self.metrics)
+        return (f"{self.rate:g} Hz design ({d.options['law']} law): {cert}",
+                f"  first |e| <= {BAND:g} rad at {_fmt(self.entry_ratio, '.3f')}x classical CT's "
+                f"({_yes(self.entry_met)}, target <= {ENTRY_TARGET:g}x); ∫|τ|² vs classical CT: {energy} "
+                f"(target <= {-100 * ENERGY_TARGET:+.0f} %)")
+
 
 @dataclass(frozen=True)
 class DemoResult:
@@ -314,6 +350,16 @@ def _yes(ok) -> str:
     return "YES" if ok else "NO"
 
 
+def _velocity_box(domain) -> str:
+    """The box's velocity ranges in words: '\\|v\\| ≤ 5 rad/s', or per joint when they differ (markdown)."""
+    lo, hi = np.asarray(domain.v_lower, float), np.asarray(domain.v_upper, float)
+    if np.array_equal(lo, -hi):
+        if np.all(hi == hi[0]):
+            return f"\\|v\\| ≤ {hi[0]:g} rad/s"
+        return ", ".join(f"\\|v{i + 1}\\| ≤ {x:g}" for i, x in enumerate(hi)) + " rad/s"
+    return ", ".join(f"v{i + 1} ∈ [{a:g}, {b:g}]" for i, (a, b) in enumerate(zip(lo, hi))) + " rad/s"
+
+
 def _rate_report(add, res: RateResult, paper_design, paper_rate: float) -> None:
     """Section 6 of the report: the two designs side by side, the runs at the rate, the targets."""
     d, r = res.design, res.rate
@@ -326,18 +372,22 @@ def _rate_report(add, res: RateResult, paper_design, paper_rate: float) -> None:
         "τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d), θ from M(q)⁻¹N1, M(q)⁻¹N2; the rate is in the design: "
         f"every frozen closed-loop eigenvalue in the disk |λ| < {d.options['speed'] * r:.4g} 1/s, the fastest "
         "mode of classical CT (poles −6 ± 6i), so the certified loop is no faster than the baseline; "
-        f"ē(0) inside the certified set (`roa`). The velocity box is ±{dom_r.v_upper[0]:g} rad/s: with the "
-        f"paper's ±{dom_p.v_upper[0]:g} rad/s, ē(0)'s velocity error {abs(float(d.e0[2])):.3g} rad/s leaves no "
-        "certified set through ē(0) (DESIGN.md §9). "
+        f"ē(0) inside the certified set (`roa`). The velocity box is {_velocity_box(dom_r)}: with the "
+        f"paper's {_velocity_box(dom_p)}, ē(0)'s velocity error "
+        f"({', '.join(f'{abs(float(x)):.3g}' for x in d.e0[len(d.e0) // 2:])} rad/s) leaves no certified set "
+        "through ē(0) (DESIGN.md §9); the config's comments say why each joint's range and α (the trade: a "
+        "larger α or a wider velocity box buys larger gains, whose torque is spent in the transient). "
         + (f"The largest α with ē(0) inside is {res.alpha_max:.4g} 1/s (objective max_alpha); "
            if math.isfinite(res.alpha_max) else "")
         + f"{'the' if math.isfinite(res.alpha_max) else 'The'} design asks α = {d.alpha:g} 1/s (objective "
-        f"{d.options['objective']}), which the held loop at {r:g} Hz keeps.\n")
+        f"{d.options['objective']}), which the held loop at {r:g} Hz "
+        + ("is not checked for" if held is None else
+           f"{'keeps' if res.held_holds else 'does not keep'} (held decay {held.decay:.4g} 1/s)") + ".\n")
     add(f"| | paper's setting (`configs/rr_paper.toml`) | {r:g} Hz design (`configs/{res.config}.toml`) |")
     add("|---|---|---|")
     add(f"| law, formulation, inertia | {(paper_design.options or {}).get('law') or 'torque'}, "
         f"{paper_design.formulation}, {paper_design.inertia} | {d.options['law']}, {d.formulation}, {d.inertia} |")
-    add(f"| domain | \\|q\\| ≤ π, \\|v\\| ≤ {dom_p.v_upper[0]:g} rad/s | \\|q\\| ≤ π, \\|v\\| ≤ {dom_r.v_upper[0]:g} rad/s |")
+    add(f"| domain | \\|q\\| ≤ π, {_velocity_box(dom_p)} | \\|q\\| ≤ π, {_velocity_box(dom_r)} |")
     add(f"| rate in the certificate | none (continuous time) | {r:g} Hz: \\|λ\\|·T < {d.options['speed']:.4g}, "
         f"cond(X) ≤ {d.options['condition']:g} |")
     add(f"| certified | {paper_design.certified}, α = {paper_design.alpha:g} 1/s | {d.certified}, "
@@ -375,7 +425,7 @@ def _rate_report(add, res: RateResult, paper_design, paper_rate: float) -> None:
     add(f"\n### Targets at {r:g} Hz (issue #15)\n")
     add(f"- **Convergence**: the {r:g} Hz design first enters |e| ≤ {BAND:g} rad at {_fmt(ep_n, '.3f')} s, classical "
         f"CT at {_fmt(ec_n, '.3f')} s: ratio {_fmt(res.entry_ratio, '.3f')} — "
-        f"{_yes(res.entry_ratio <= 1.1)}, within 1.1×. With noise (from {NOISE_START:g} s"
+        f"{_yes(res.entry_met)}, within {ENTRY_TARGET:g}×. With noise (from {NOISE_START:g} s"
         f"{', after both entries' if max(ep_n, ec_n) < NOISE_START else ''}): "
         f"{_fmt(res.entry['noise'][AT_RATE], '.3f')} s and {_fmt(res.entry['noise'][CLASSICAL], '.3f')} s. "
         + _stays_sentence(ct.max_error_tail, ours.max_error_tail, r, res.t_final)
@@ -388,14 +438,15 @@ def _rate_report(add, res: RateResult, paper_design, paper_rate: float) -> None:
         ch, ex = res.energy_change(s), res.excess_change(s)
         per = res.metrics[s]
         add(f"- **Torque, {s}**: ∫‖τ‖²dt {per[AT_RATE].torque_energy:.1f} vs {per[CLASSICAL].torque_energy:.1f} "
-            f"N²m²s over {res.t_final:g} s, {100 * ch:+.1f} % — {_yes(ch <= -0.15)}, at least 15 % below. "
+            f"N²m²s over {res.t_final:g} s, {100 * ch:+.1f} % — {_yes(res.energy_met(s))}, at least "
+            f"{100 * ENERGY_TARGET:.0f} % below. "
             f"Above the trajectory's own ∫‖τ_d‖²dt = {res.trajectory_energy:.1f} (what the transient"
             f"{' and the noise' if s == 'noise' else ''} cost): {per[AT_RATE].torque_energy - res.trajectory_energy:.1f} vs "
             f"{per[CLASSICAL].torque_energy - res.trajectory_energy:.1f}, {100 * ex:+.1f} %"
-            + ("" if ch <= -0.15 else
+            + ("" if res.energy_met(s) else
                f"; the trajectory's own torque is {100 * res.trajectory_energy / per[CLASSICAL].torque_energy:.0f} % "
-               f"of classical CT's, so 15 % below needs the rest cut by "
-               f"{100 * 0.15 * per[CLASSICAL].torque_energy / (per[CLASSICAL].torque_energy - res.trajectory_energy):.0f} %")
+               f"of classical CT's, so {100 * ENERGY_TARGET:.0f} % below needs the rest cut by "
+               f"{100 * ENERGY_TARGET * per[CLASSICAL].torque_energy / (per[CLASSICAL].torque_energy - res.trajectory_energy):.0f} %")
             + ".")
     pp = nom[PAPER]
     add(f"- The paper's design at {r:g} Hz (for comparison): first entry {_fmt(res.entry['nominal'][PAPER], '.3f')} s "
