@@ -9,8 +9,9 @@
  * theta_box gathers θ and its excursion beyond the box, and positive_definite,
  * schur_definite and spd_solve do its small-matrix tests and solves, where numpy's
  * per-matrix LAPACK calls cost more in overhead than in arithmetic; a controller step uses
- * unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F) and segment_size
- * (the size that picks its node count).
+ * unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F), segment_size
+ * (the size that picks its node count), exact_theta (its θ corrected to an exact factorization) and
+ * inner_torque (its inner law with the damping).
  * Arithmetic only:
  * nothing here calls Python (the loops of Pinocchio calls are ctpdc.dynamics').
  */
@@ -751,6 +752,201 @@ done:
     return res;
 }
 
+/* exact_theta(R, raw, I, F, e, Nd, N, M) -> min_i min(raw_i, 1 - raw_i) over raw and R[p:]
+ *
+ * A controller step's correction of its quadrature parameters to an exact factorization
+ * (ctpdc.control.pdc, whose docstring has the maths). r = R[:p] are the normalized parameters,
+ * e = ē (2n,), n = len(Nd). The model's acceleration (or torque) rows are ŷ(r) = C0 e + J r with
+ * J's nonzeros J[prow[u], k] = a_u = sum_{t in [tptr[u], tptr[u+1])} val[t] e[cols[t]] for the
+ * pairs u in [kptr[k], kptr[k+1]) of parameter k (one pair per (k, row)); the target is
+ * y = -(Nd - N + d * e[n:]) (M empty: the torque law) or y = -M^-1 (Nd - N + d * e[n:]) (M (n, n)
+ * symmetric positive definite). Then r += J^T λ with (J J^T) λ = y - ŷ(r), by Cholesky; a pivot
+ * at most 1e-13 of its diagonal (or a zero diagonal) drops its equation (λ_i = 0). The corrected
+ * r goes to raw (p,), and R[:p] = r clipped into [0, 1] (the gain's memberships). Returns how far
+ * raw and R[p:] lie inside (0, 1), or NaN (R, raw unchanged) if M is not definite or a value is NaN.
+ * I: int64 [p, U, nnz, kptr (p + 1), prow (U), tptr (U + 1), cols (nnz)];
+ * F: float64 [val (nnz), C0 (n, 2n) row-major, d (n)]; C order. */
+static PyObject *exact_theta(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "exact_theta(R, raw, I, F, e, Nd, N, M)");
+        return NULL;
+    }
+    Py_buffer bufs[8];
+    int held = 0;
+    PyObject *res = NULL;
+    double *work = NULL;
+    if ((held = acquire(args, bufs, 8, 0x4u, 0x3u, "exact_theta")) < 8)
+        goto done;
+    const Py_ssize_t rl = bufs[0].len / 8, il = bufs[2].len / 8, n = bufs[5].len / 8, mlen = bufs[7].len / 8;
+    const long long *I = bufs[2].buf;
+    const Py_ssize_t p = il >= 3 ? (Py_ssize_t)I[0] : -1, U = il >= 3 ? (Py_ssize_t)I[1] : -1;
+    const Py_ssize_t nnz = il >= 3 ? (Py_ssize_t)I[2] : -1;
+    if (p < 0 || U < 0 || nnz < 0 || il != 3 + (p + 1) + U + (U + 1) + nnz || p > rl || bufs[1].len != p * 8 ||
+        bufs[3].len != (nnz + 2 * n * n + n) * 8 || bufs[4].len != 2 * n * 8 || bufs[6].len != n * 8 ||
+        (mlen != 0 && mlen != n * n)) {
+        PyErr_SetString(PyExc_ValueError, "exact_theta: R (>= p), raw (p,), I and F as documented, e (2n,), "
+                                          "Nd, N (n,), M (n, n) or empty");
+        goto done;
+    }
+    const long long *kptr = I + 3, *prow = kptr + p + 1, *tptr = prow + U, *cols = tptr + U + 1;
+    int bad = kptr[0] != 0 || kptr[p] != U || tptr[0] != 0 || tptr[U] != nnz;
+    for (Py_ssize_t k = 0; k < p; k++)
+        bad |= kptr[k + 1] < kptr[k];
+    for (Py_ssize_t u = 0; u < U; u++)
+        bad |= tptr[u + 1] < tptr[u] || prow[u] < 0 || prow[u] >= n;
+    for (Py_ssize_t t = 0; t < nnz; t++)
+        bad |= cols[t] < 0 || cols[t] >= 2 * n;
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "exact_theta: I's pointers must be non-decreasing from 0 to U and nnz, "
+                                          "its rows in [0, n) and columns in [0, 2n)");
+        goto done;
+    }
+    work = PyMem_Malloc((size_t)(U + 2 * n * n + 3 * n + 1) * sizeof(double));
+    if (work == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *R = bufs[0].buf, *raw = bufs[1].buf;
+    double *a = work, *K = a + U, *L = K + n * n, *y = L + n * n, *z = y + n, *lam = z + n;
+    const double *val = bufs[3].buf, *C0 = val + nnz, *d = C0 + 2 * n * n, *e = bufs[4].buf;
+    const double *Nd = bufs[5].buf, *N = bufs[6].buf, *M = bufs[7].buf;
+    res = PyFloat_FromDouble(NAN);
+    if (res == NULL)
+        goto done;
+    for (Py_ssize_t i = 0; i < n; i++)
+        y[i] = -(Nd[i] - N[i] + d[i] * e[n + i]);
+    if (mlen) { /* y = M^-1 y by Cholesky (L holds the inverse diagonal, as cholesky() writes it) */
+        if (!cholesky(M, L, n))
+            goto done;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double s = y[i];
+            for (Py_ssize_t k = 0; k < i; k++)
+                s -= L[i * n + k] * y[k];
+            y[i] = s * L[i * n + i];
+        }
+        for (Py_ssize_t i = n - 1; i >= 0; i--) {
+            double s = y[i];
+            for (Py_ssize_t k = i + 1; k < n; k++)
+                s -= L[k * n + i] * y[k];
+            y[i] = s * L[i * n + i];
+        }
+    }
+    for (Py_ssize_t i = 0; i < n; i++) { /* the residual y - C0 e - J r, and K = J J^T */
+        double s = y[i];
+        for (Py_ssize_t j = 0; j < 2 * n; j++)
+            s -= C0[i * 2 * n + j] * e[j];
+        y[i] = s;
+    }
+    memset(K, 0, (size_t)(n * n) * sizeof(double));
+    for (Py_ssize_t k = 0; k < p; k++)
+        for (long long u = kptr[k]; u < kptr[k + 1]; u++) {
+            double s = 0.0;
+            for (long long t = tptr[u]; t < tptr[u + 1]; t++)
+                s += val[t] * e[cols[t]];
+            a[u] = s;
+            y[prow[u]] -= s * R[k];
+            for (long long w = kptr[k]; w <= u; w++) /* one triangle per pair; mirrored below */
+                K[prow[u] * n + prow[w]] += s * a[w];
+        }
+    int nan = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        nan |= y[i] != y[i];
+        for (Py_ssize_t j = 0; j < i; j++) {
+            const double s = K[i * n + j] + K[j * n + i];
+            K[i * n + j] = K[j * n + i] = s;
+        }
+    }
+    if (nan)
+        goto done;
+    for (Py_ssize_t j = 0; j < n; j++) { /* Cholesky that drops a (numerically) dependent equation */
+        double s = K[j * n + j];
+        for (Py_ssize_t k = 0; k < j; k++)
+            s -= L[j * n + k] * L[j * n + k];
+        const double r = s > 1e-13 * K[j * n + j] ? 1.0 / sqrt(s) : 0.0;
+        L[j * n + j] = r;
+        for (Py_ssize_t i = j + 1; i < n; i++) {
+            double t = K[i * n + j];
+            for (Py_ssize_t k = 0; k < j; k++)
+                t -= L[i * n + k] * L[j * n + k];
+            L[i * n + j] = t * r;
+        }
+    }
+    for (Py_ssize_t i = 0; i < n; i++) { /* L z = ρ, L^T λ = z (a dropped row: r = 0, so z_i = λ_i = 0) */
+        double s = y[i];
+        for (Py_ssize_t k = 0; k < i; k++)
+            s -= L[i * n + k] * z[k];
+        z[i] = s * L[i * n + i];
+    }
+    for (Py_ssize_t i = n - 1; i >= 0; i--) {
+        double s = z[i];
+        for (Py_ssize_t k = i + 1; k < n; k++)
+            s -= L[k * n + i] * lam[k];
+        lam[i] = s * L[i * n + i];
+    }
+    double low = INFINITY;
+    for (Py_ssize_t k = 0; k < p; k++) {
+        double s = R[k];
+        for (long long u = kptr[k]; u < kptr[k + 1]; u++)
+            s += a[u] * lam[prow[u]];
+        raw[k] = s;
+        nan |= s != s;
+        const double in = s < 1.0 - s ? s : 1.0 - s;
+        low = in < low ? in : low;
+        R[k] = s < 0.0 ? 0.0 : (s > 1.0 ? 1.0 : s);
+    }
+    for (Py_ssize_t i = p; i < rl; i++) {
+        const double v = R[i], in = v < 1.0 - v ? v : 1.0 - v;
+        nan |= v != v;
+        low = in < low ? in : low;
+    }
+    Py_DECREF(res);
+    res = PyFloat_FromDouble(nan ? NAN : low);
+done:
+    PyMem_Free(work);
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
+/* inner_torque(M, X, u, Nd, d, out, law): a controller step's inner law with the drives' damping,
+ * law 1 (acceleration): out = M (a_d - u) + Nd + d * v_d; law 0 (torque): out = M a_d - u + Nd + d * v_d
+ * (ctpdc.control.law). M (n, n), X = [q, v, q_d, v_d, a_d] (5n,), u, Nd, d, out (n,): float64, C order. */
+static PyObject *inner_torque(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "inner_torque(M, X, u, Nd, d, out, law)");
+        return NULL;
+    }
+    const long law = PyLong_AsLong(args[6]);
+    if (law == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer bufs[6];
+    int held = 0;
+    PyObject *res = NULL;
+    if ((held = acquire(args, bufs, 6, 0x0u, 0x20u, "inner_torque")) < 6)
+        goto done;
+    const Py_ssize_t n = bufs[5].len / 8;
+    if (bufs[0].len != n * n * 8 || bufs[1].len != 5 * n * 8 || bufs[2].len != n * 8 || bufs[3].len != n * 8 ||
+        bufs[4].len != n * 8 || (law != 0 && law != 1)) {
+        PyErr_SetString(PyExc_ValueError, "inner_torque: M (n, n), X (5n,), u, Nd, d, out (n,), law 0 or 1");
+        goto done;
+    }
+    const double *M = bufs[0].buf, *X = bufs[1].buf, *u = bufs[2].buf, *Nd = bufs[3].buf, *d = bufs[4].buf;
+    const double *vd = X + 3 * n, *ad = X + 4 * n;
+    double *out = bufs[5].buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double s = 0.0;
+        for (Py_ssize_t j = 0; j < n; j++)
+            s += M[i * n + j] * (law ? ad[j] - u[j] : ad[j]);
+        out[i] = s + Nd[i] + d[i] * vd[i] - (law ? 0.0 : u[i]);
+    }
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
@@ -768,6 +964,10 @@ static PyMethodDef methods[] = {
      "affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, C_k by their nonzeros"},
     {"segment_size", (PyCFunction)(void (*)(void))segment_size, METH_FASTCALL,
      "segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| inv_scale[j]"},
+    {"exact_theta", (PyCFunction)(void (*)(void))exact_theta, METH_FASTCALL,
+     "exact_theta(R, raw, I, F, e, Nd, N, M) -> low: raw = r + J^T (J J^T)^-1 (y - C0 e - J r), R[:p] = clip(raw)"},
+    {"inner_torque", (PyCFunction)(void (*)(void))inner_torque, METH_FASTCALL,
+     "inner_torque(M, X, u, Nd, d, out, law): out = M (a_d - u) + Nd + d v_d (law 1) or M a_d - u + Nd + d v_d (law 0)"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,
      "residual(b, dx, tau_d, tau, dN): ||dN - N1 dq - N2 dv||, dN = tau_d - tau written"},
     {NULL, NULL, 0, NULL}};

@@ -819,11 +819,14 @@ def pilot_states(domain, count: int, rng: np.random.Generator, extremes: bool = 
     return tuple(np.ascontiguousarray(np.vstack(p)) for p in ((q, q2), (v, v2), (qd, qd2), (vd, vd2)))
 
 
-def _pilot_error(a: np.ndarray, b: np.ndarray, T: np.ndarray | None) -> float:
+def _pilot_error(a: np.ndarray, b: np.ndarray, T: np.ndarray | None, euclidean: bool = False) -> float:
     """The error of rule rows ``a`` against the finer rule's ``b`` (B, 2n²) as :func:`choose_nodes`
-    measures it: relative to max |entry| + 1 per state (``T`` None) or max |T (a − b)|."""
+    measures it: relative to max |entry| + 1 per state (``T`` None), max |T (a − b)|, or with
+    ``euclidean`` the largest ‖T (a − b)‖₂ over the states."""
     if T is None:
         return float((np.abs(a - b).max(axis=1) / (np.abs(b).max(axis=1) + 1.0)).max(initial=0.0))
+    if euclidean:
+        return float(np.sqrt(np.square((a - b) @ T.T).sum(axis=1)).max(initial=0.0))
     return float(np.abs((a - b) @ T.T).max(initial=0.0))
 
 
@@ -832,7 +835,8 @@ def _measure_rows(dyn: Dynamics, measure) -> np.ndarray | None:
 
 
 def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed: int = 0,
-                 measure: np.ndarray | None = None, extremes: bool = True, what: str = "verify") -> NodeChoice:
+                 measure: np.ndarray | None = None, extremes: bool = True, what: str = "verify",
+                 euclidean: bool = False) -> NodeChoice:
     """The smallest node count m of :data:`NODE_LADDER` whose rule agrees with the 2m-node rule
     to ``tol`` on :func:`pilot_states` (``pilot`` random states of ``domain`` and, with
     ``extremes``, its longest segments, from ``default_rng([seed, 7919])``).
@@ -841,8 +845,9 @@ def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed:
     to (max |entry of rule(2m)| + 1) (``measure`` None), or, for a controller that needs
     some linear functions of N1, N2 to an absolute accuracy, max |measure @ (r(m) − r(2m))|
     with ``measure`` (k, 2n²) acting on the rows r = (vec N1, vec N2) (e.g. θ's map divided
-    by each parameter's span). Returns a :class:`NodeChoice` (m, largest error over the
-    pilot states); raises InputError naming ``what`` if no rule of the ladder reaches ``tol``."""
+    by each parameter's span), or with ``euclidean`` ‖measure @ (r(m) − r(2m))‖₂. Returns a
+    :class:`NodeChoice` (m, largest error over the pilot states); raises InputError naming
+    ``what`` if no rule of the ladder reaches ``tol``."""
     rng = np.random.default_rng([int(seed), 7919])
     Q, V, Qd, Vd = pilot_states(domain, pilot, rng, extremes)
     dyn = dynamics_of(robot)
@@ -858,7 +863,7 @@ def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed:
     for m in NODE_LADDER:
         a = prev if prev_m == m else rule(m)
         b = rule(2 * m)
-        est = _pilot_error(a, b, T)
+        est = _pilot_error(a, b, T, euclidean)
         if est <= tol:
             return NodeChoice(m, est)
         prev_m, prev = 2 * m, b
@@ -895,11 +900,11 @@ def inverse_scale(scale: np.ndarray) -> np.ndarray:
 class StepNodes(NamedTuple):
     """A controller step's node count by the size h of its segment (:func:`choose_step_nodes`).
 
-    counts : (m_1 < … < m_D)     the counts; m_D the domain's (:func:`choose_nodes`)
+    counts : (m_1 < … < m_D)     the counts; m_D serves the longest segments (and those beyond Ω)
     sizes : (h_1, …, h_{D−1}, ∞) m_i serves the segments with h ≤ h_i (the first i that does)
     scale : (2n,)                h = max_j |x_d − x|_j / scale_j (:func:`segment_scale`; a
                                  coordinate of scale 0 does not count, :func:`inverse_scale`)
-    error : float                the pilot error of m_D (:class:`NodeChoice`)
+    error : float                the pilot error of m_D over Ω (h ≤ 1)
     """
 
     counts: tuple
@@ -908,7 +913,7 @@ class StepNodes(NamedTuple):
     error: float
 
     def count(self, size: float) -> int:
-        """The node count for a segment of size ``size`` (NaN: the domain's)."""
+        """The node count for a segment of size ``size`` (NaN: the last count's)."""
         for h, m in zip(self.sizes, self.counts):
             if size <= h:
                 return m
@@ -916,20 +921,23 @@ class StepNodes(NamedTuple):
 
 
 def choose_step_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed: int = 0,
-                      measure: np.ndarray | None = None, counts=STEP_COUNTS,
-                      what: str = "controller") -> StepNodes:
-    """The node counts of a controller step: the domain's count m_D (:func:`choose_nodes` without
-    the extreme segments) and, for each m of ``counts`` below it, the largest segment size h_m
-    at which the m-node rule still meets ``tol`` in the same error measure (m against 2m nodes).
+                      measure: np.ndarray | None = None, counts=STEP_COUNTS, what: str = "controller",
+                      euclidean: bool = False) -> StepNodes:
+    """The node counts of a controller step by the size h of its segment (:class:`StepNodes`).
 
-    The m-node Gauss rule's error on a segment of size h is O(h^(2m)) (its integrand is smooth in
-    s), so short segments — small tracking errors — need few nodes. h_m is found on ``pilot``
-    random states of ``domain`` (``default_rng([seed, 7919, 1])``) whose segments x → x_d are
-    rescaled, keeping x_d and the direction, to size h: the largest h on a geometric grid (ratio
-    2^(1/4), from the O(h^(2m)) estimate down) where their error is ≤ :data:`STEP_MARGIN` · ``tol``.
-    A count whose h_m is no larger than the previous count's is dropped. ``tol``, ``measure``,
-    ``what`` as in :func:`choose_nodes`."""
-    full = choose_nodes(robot, domain, tol=tol, pilot=pilot, seed=seed, measure=measure, extremes=False, what=what)
+    For each m of ``counts`` in increasing order: the largest size h_m at which the m-node rule
+    meets :data:`STEP_MARGIN` · ``tol`` in the error measure of :func:`choose_nodes` (m against 2m
+    nodes; ``measure`` and ``euclidean`` as there). The m-node Gauss rule's error on a segment of
+    size h is O(h^(2m)) (its integrand is smooth in s), so short segments — small tracking errors
+    — need few nodes. h_m is found on ``pilot`` random states of ``domain``
+    (``default_rng([seed, 7919, 1])``) whose segments x → x_d are rescaled, keeping x_d and the
+    direction, to size h: the largest h on a geometric grid (ratio 2^(1/4), from the O(h^(2m))
+    estimate down) where their error meets the goal. A count whose h_m is no larger than the
+    previous count's is dropped. The first count that meets the goal at h = 1 (the whole of Ω)
+    ends the ladder: it serves every longer segment too (those leave Ω, where no certificate
+    holds and θ is clipped). If no count of ``counts`` does, the domain's count m_D of
+    :func:`choose_nodes` at ``tol`` (without the extreme segments) ends it. Raises InputError
+    naming ``what`` if even that misses ``tol``."""
     scale = segment_scale(domain)
     rng = np.random.default_rng([int(seed), 7919, 1])
     Q, V, Qd, Vd = pilot_states(domain, pilot, rng, extremes=False)
@@ -950,25 +958,31 @@ def choose_step_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, 
                 np.ascontiguousarray(Xd[:, :n]), np.ascontiguousarray(Xd[:, n:]))
         dyn._sums(*args, m, a)
         dyn._sums(*args, 2 * m, b)
-        return _pilot_error(a, b, T)
+        return _pilot_error(a, b, T, euclidean)
 
     out_m, out_h = [], []
     step = 2.0 ** -0.25
+    last = None
     for m in sorted(set(int(c) for c in counts)):
-        if not 1 <= m < full.nodes:
+        if m < 1:
             continue
         e1 = error(m, 1.0)
-        if e1 <= goal:
-            h = 1.0
-        else:  # from the O(h^(2m)) estimate, down the grid until the pilots meet the goal
-            h = 2.0 ** (math.floor(4 * math.log2((goal / e1) ** (1.0 / (2 * m)))) / 4)
-            while h > 1e-9 and error(m, h) > goal:
-                h *= step
-            if h <= 1e-9:
-                continue
-        if out_h and h <= out_h[-1]:
+        if e1 <= goal:                 # the whole domain: this count ends the ladder
+            last = NodeChoice(m, e1)
+            break
+        # from the O(h^(2m)) estimate, down the grid until the pilots meet the goal
+        h = 2.0 ** (math.floor(4 * math.log2((goal / e1) ** (1.0 / (2 * m)))) / 4)
+        while h > 1e-9 and error(m, h) > goal:
+            h *= step
+        if h <= 1e-9 or (out_h and h <= out_h[-1]):
             continue
         out_m.append(m)
         out_h.append(h)
+    if last is None:
+        last = choose_nodes(robot, domain, tol=tol, pilot=pilot, seed=seed, measure=measure, extremes=False,
+                            what=what, euclidean=euclidean)
+        while out_m and out_m[-1] >= last.nodes:
+            out_m.pop()
+            out_h.pop()
     scale.setflags(write=False)
-    return StepNodes(tuple(out_m) + (full.nodes,), tuple(out_h) + (math.inf,), scale, full.error)
+    return StepNodes(tuple(out_m) + (last.nodes,), tuple(out_h) + (math.inf,), scale, last.error)

@@ -95,7 +95,7 @@ def test_proposed_law_error_identity(robots, standins, rng, name):
     """τ = M a_d − u + N(x_d) ⇒ M(q) ë = u − (N(q_d, v_d) − N(q, v)), with q̈ from ABA."""
     robot = robots[name.split("-")[0]]
     design = standins[name]
-    ctrl = PDCComputedTorque(robot, design)
+    ctrl = PDCComputedTorque(robot, design, node_tol=1e-9)   # θ checked against factorize's
     q, v, qd, vd, ad = _states(robot, rng, 4, scale=0.3)
     for k in range(4):
         tau = ctrl.torque(q[k], v[k], qd[k], vd[k], ad[k]).copy()
@@ -248,6 +248,7 @@ def test_reduced_model_parameters_and_affine_gain(robots, standins, rng):
     F = rng.standard_normal((p + 1, robot.n, 2 * robot.n))
     d = type(standins["ur5"])("affine", F, model, np.eye(2 * robot.n), standins["ur5"].domain, None)
     ctrl = PDCComputedTorque(robot, d)
+    assert not ctrl.exact                      # a random model does not represent the dynamics: θ is the rule's
     for qq, vv, qd, vd, _ in zip(*_states(robot, rng, 4, scale=0.3)):
         Fg = ctrl.gain(qq, vv, qd, vd)
         fac = ctpdc.factorize(robot, qq, vv, qd, vd)
@@ -281,7 +282,7 @@ def _expected_torque(robot, design, q, v, qd, vd, ad, *, clip=True):
 @pytest.mark.parametrize("kind", ["vertex", "affine"])
 def test_torque_equals_the_formula_with_the_designs_gain(robots, rr_designs, kind):
     robot, design = robots["rr"], rr_designs[kind]
-    ctrl = PDCComputedTorque(robot, design)
+    ctrl = PDCComputedTorque(robot, design, node_tol=1e-9)   # θ checked against factorize's
     rng = np.random.default_rng(21)
     q, v, qd, vd = design.domain.sample(30, rng)
     ad = rng.uniform(-2, 2, (30, 2))
@@ -320,7 +321,7 @@ def test_acceleration_design_runs_the_acceleration_law(robots, rr_accel_design):
     M(q)⁻¹[N1 N2] (factorize, robot.mass_matrix) and F from Design.gain; ë = u − M⁻¹(N(x_d) − N(x))
     by ABA."""
     robot, design = robots["rr"], rr_accel_design
-    ctrl = PDCComputedTorque(robot, design)
+    ctrl = PDCComputedTorque(robot, design, node_tol=1e-9)   # θ checked against factorize's
     assert design.law == "acceleration" and ctrl.law.name == "acceleration" and ctrl.rate == 1000.0
     rng = np.random.default_rng(4)
     q, v, qd, vd = design.domain.sample(10, rng)
@@ -353,7 +354,7 @@ def test_acceleration_law_with_joint_damping(robots):
     dom = Domain.from_robot(r, v_lower=-v, v_upper=v)
     b = acceleration_bounds(r, dom, samples=1024, validate=0, seed=0)
     des = ctpdc.design(r, domain=dom, bounds=b, law="acceleration", alpha=0.5, formulation="cube")
-    ctrl = PDCComputedTorque(r, des)
+    ctrl = PDCComputedTorque(r, des, node_tol=1e-9)   # θ checked against factorize's
     rng = np.random.default_rng(3)
     for q, vv, qd, vd in zip(*dom.sample(5, rng)):
         ctrl.torque(q, vv, qd, vd, np.zeros(2))

@@ -1,13 +1,16 @@
-"""The controller step's node counts by segment size, and its C kernels, against independent references.
+"""The controller step's exact factorization, its node counts by segment size, and its C kernels,
+against independent references.
 
-The claim under test (ctpdc.dynamics.choose_step_nodes, PDCComputedTorque): on a segment of size
-h = max_j |x_d − x|_j / scale_j, the step's node count (fewer than the domain's for short segments)
-keeps θ within ``node_tol`` × span of the exact factorization's θ — the tolerance the controller's
-fixed count always had, and the order of verify's own (its N1, N2 to 1e-10 relative) — checked on
-fresh seeded states against a 96-node Gauss–Legendre reference, on Panda, UR5 and RR.
+The claim under test (ctpdc.control.pdc's docstring): the θ the step schedules its gains on
+makes the model's rows the error dynamics exactly, to rounding — checked with RNEA and CRBA
+called here (robot.nonlinear_effects, robot.mass_matrix) and the model's own A(θ) — and, inside
+the domain, it lies within STEP_TOL × span of the path integral's θ (a 96-node reference), with
+the proof's inequality ‖r − r_p‖₂ ≤ ‖r̃ − r_p‖₂ (r̃ the uncorrected rule's) checked state by state;
+on Panda (torque law and acceleration law), UR5 and RR, seeded.
 """
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,10 +18,10 @@ import pytest
 import ctpdc
 from ctpdc import dynamics
 from ctpdc.control import ComputedTorque, PDCComputedTorque, cancelling_design
+from ctpdc.control.pdc import EXACT_FLOOR, STEP_TOL, ExactTheta
 from ctpdc.embedding import Domain
 
-#: the controller's default θ tolerance (× span)
-TOL = 1e-9
+NAMES = ["panda", "panda-accel", "ur5", "rr-accel"]
 
 
 def _tube(robot, half_width=0.3, e_max=0.1, edot_max=0.5):
@@ -33,100 +36,165 @@ def _tube(robot, half_width=0.3, e_max=0.1, edot_max=0.5):
 
 @pytest.fixture(scope="module")
 def step_designs(robots):
-    """Stand-in (torque-law) designs for Panda and UR5 on tubes, and an acceleration-law design for RR."""
+    """(design, its margin as a fraction of the box's span): stand-in (torque-law) designs for Panda
+    and UR5 on tubes, an acceleration-law stand-in for Panda on its tube (acceleration bounds, a
+    classical gain), and an acceleration-law design for RR."""
     from ctpdc.embedding.acceleration import acceleration_bounds
 
     out = {}
     for name in ("panda", "ur5"):
         r = robots[name]
         F = ComputedTorque.from_poles(r, [c for i in range(r.n) for c in (-3 - 0.4 * i + 3j, -3 - 0.4 * i - 3j)]).F
-        out[name] = cancelling_design(r, _tube(r), F, kind="affine", samples=1500, seed=1)
+        out[name] = (cancelling_design(r, _tube(r), F, kind="affine", samples=1500, seed=1), 0.1 / 1.2)
+    r = robots["panda"]
+    tube = _tube(r)
+    b = acceleration_bounds(r, tube, samples=1024, validate=0, refine=False, seed=0)
+    model = b.convex_model()
+    F = np.zeros((model.p + 1, r.n, 2 * r.n))
+    F[0] = ComputedTorque.from_poles(r, [c for i in range(r.n) for c in (-4 + 4j, -4 - 4j)]).F
+    d = SimpleNamespace(gain_kind="affine", F=F, model=model, P=np.eye(2 * r.n), domain=tube, inertia="scheduled",
+                        law="acceleration")   # a design's contract (no certificate: the step is tested)
+    out["panda-accel"] = (d, b.margin / (1 + 2 * b.margin))
     r = robots["rr"]
     v = 7.5 * np.ones(2)
     dom = Domain.from_robot(r, v_lower=-v, v_upper=v)
     b = acceleration_bounds(r, dom, samples=4096, validate=0, seed=0)
-    out["rr-accel"] = ctpdc.design(r, domain=dom, bounds=b, law="acceleration", rate=1000.0, alpha=0.5,
-                                   formulation="cube")
+    d = ctpdc.design(r, domain=dom, bounds=b, law="acceleration", rate=1000.0, alpha=0.5, formulation="cube")
+    out["rr-accel"] = (d, b.margin / (1 + 2 * b.margin))
     return out
 
 
-def _reference_theta(robot, design, q, v, qd, vd, nodes=96):
-    """θ from a 96-node Gauss–Legendre factorization (N2 with damping; M(q) for the acceleration law)."""
-    f = dynamics.dynamics_of(robot).factors(*(np.ascontiguousarray(a[None]) for a in (q, v, qd, vd)), nodes,
-                                             mass=True)
+def _segments(design, sn, count, sizes, rng):
+    """``count`` fresh states of the design's domain with their segments rescaled (x_d and the
+    direction kept) to the given sizes (count,): (X (count, 2n), Xd (count, 2n))."""
+    q, v, qd, vd = design.domain.sample(count, rng)
+    X, Xd = np.hstack([q, v]), np.hstack([qd, vd])
+    size = (np.abs(Xd - X) / sn.scale).max(axis=1)
+    return Xd - (sizes / size)[:, None] * (Xd - X), Xd
+
+
+def _theta(robot, design, X, Xd, nodes):
+    """θ of the ``nodes``-point rule's factorization (N2 with damping; M(q) for the acceleration law)."""
+    n = robot.n
+    f = dynamics.dynamics_of(robot).factors(*(np.ascontiguousarray(a[None]) for a in (X[:n], X[n:], Xd[:n], Xd[n:])),
+                                             nodes, mass=True)
     if design.model.feeds == "MinvN":
         return design.model.parameters(f.N1[0], f.N2[0], f.M[0])
     return design.model.parameters(f.N1[0], f.N2[0])
 
 
-@pytest.mark.parametrize("name", ["panda", "ur5", "rr-accel"])
-def test_fewer_nodes_keep_theta_within_the_tolerance(robots, step_designs, name):
-    """Fresh seeded states at segment sizes from 1e-5 to 1 (log-uniform) of the domain: the step's θ
-    (last_theta, the count it picked) is the 96-node θ to TOL × span, for every count it used, and
-    it used fewer nodes than the domain's on the short segments."""
-    robot, design = robots[name.split("-")[0]], step_designs[name]
+@pytest.mark.parametrize("name", NAMES)
+def test_the_steps_factorization_is_exact_to_rounding(robots, step_designs, name):
+    """At fresh seeded states with segment sizes 1e-10 to 3 (log-uniform; beyond 1 the state leaves
+    the domain), the step's θ (last_theta, unclipped) makes the model's rows the error dynamics:
+    [A(θ) ē]_low = −M(q)⁻¹ΔN (acceleration law) or −ΔN (torque law), ΔN = N(q_d, v_d) − N(q, v)
+    with damping from robot.nonlinear_effects, in torque units to 1e-13 (‖N(x_d)‖ + ‖N(x)‖)."""
+    robot, (design, _) = robots[name.split("-")[0]], step_designs[name]
+    ctrl = PDCComputedTorque(robot, design)
+    assert ctrl.exact
+    rng = np.random.default_rng([len(name), 15])
+    sizes = 10.0 ** rng.uniform(-10, math.log10(3.0), 60)
+    X, Xd = _segments(design, ctrl.step_nodes, 60, sizes, rng)
+    n = robot.n
+    worst, used = 0.0, set()
+    for k in range(60):
+        q, v, qd, vd = X[k, :n], X[k, n:], Xd[k, :n], Xd[k, n:]
+        ctrl.torque(q, v, qd, vd, np.zeros(n))
+        used.add(ctrl.last_nodes)
+        rows = (design.model.A(ctrl.last_theta) @ (Xd[k] - X[k]))[n:]
+        Nd, N = robot.nonlinear_effects(qd, vd), robot.nonlinear_effects(q, v)
+        got = robot.mass_matrix(q) @ rows if design.model.feeds == "MinvN" else rows
+        worst = max(worst, float(np.abs(got + (Nd - N)).max() / (np.abs(Nd).max() + np.abs(N).max())))
+    assert worst <= 1e-13, worst
+    assert len(used) >= 2, used
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_the_steps_theta_is_within_the_tolerance_of_the_path_integral(robots, step_designs, name):
+    """Inside the domain (sizes 1e-5 to 1, log-uniform): |θ − θ_path| ≤ STEP_TOL × span, θ_path from
+    96 nodes, for every count the step used (at most 2 nodes on the tubes; RR's domain is its whole
+    joint box, whose segments are longer); the correction never moves
+    θ farther from θ_path than the uncorrected rule of the same count (‖r − r_p‖₂ ≤ ‖r̃ − r_p‖₂, the
+    proof's inequality); and STEP_TOL is at most 0.11 of the design's margin (its box's span)."""
+    robot, (design, margin) = robots[name.split("-")[0]], step_designs[name]
     ctrl = PDCComputedTorque(robot, design)
     sn = ctrl.step_nodes
-    assert sn.counts[-1] == ctrl.nodes and len(sn.counts) > 1 and sn.sizes[-1] == math.inf
-    assert all(a < b for a, b in zip(sn.counts, sn.counts[1:])) and all(a < b for a, b in zip(sn.sizes, sn.sizes[1:]))
+    assert sn.sizes[-1] == math.inf and all(a < b for a, b in zip(sn.counts, sn.counts[1:]))
+    assert max(sn.counts) <= 2 or not design.domain.is_tube, sn
+    assert STEP_TOL <= 0.11 * margin
     rng = np.random.default_rng([len(name), 2026])
-    q, v, qd, vd = design.domain.sample(80, rng)
-    X, Xd = np.hstack([q, v]), np.hstack([qd, vd])
-    size = (np.abs(Xd - X) / sn.scale).max(axis=1)
-    h = 10.0 ** rng.uniform(-5, 0, 80)
-    Xh = Xd - (h / size)[:, None] * (Xd - X)             # keep x_d and the direction, size h
+    sizes = 10.0 ** rng.uniform(-5, 0, 80)
+    X, Xd = _segments(design, sn, 80, sizes, rng)
     n = robot.n
     span = design.model.upper - design.model.lower
     worst: dict = {}
     for k in range(80):
-        qk, vk = Xh[k, :n], Xh[k, n:]
-        ctrl.torque(qk, vk, qd[k], vd[k], np.zeros(n))
-        assert ctrl.last_nodes == sn.count(h[k] * (1 + 1e-12)) or ctrl.last_nodes == sn.count(h[k] * (1 - 1e-12))
-        err = np.max(np.abs(ctrl.last_theta - _reference_theta(robot, design, qk, vk, qd[k], vd[k])) / span)
-        worst[ctrl.last_nodes] = max(worst.get(ctrl.last_nodes, 0.0), float(err))
-    assert min(worst) < ctrl.nodes and len(worst) >= 2, worst
-    assert max(worst.values()) <= TOL, worst
+        ctrl.torque(X[k, :n], X[k, n:], Xd[k, :n], Xd[k, n:], np.zeros(n))
+        m = ctrl.last_nodes
+        assert m == sn.count(sizes[k] * (1 + 1e-12)) or m == sn.count(sizes[k] * (1 - 1e-12))
+        ref = _theta(robot, design, X[k], Xd[k], 96)
+        dist = (ctrl.last_theta - ref) / span
+        plain = (_theta(robot, design, X[k], Xd[k], m) - ref) / span
+        if sizes[k] > EXACT_FLOOR:
+            assert np.linalg.norm(dist) <= np.linalg.norm(plain) * (1 + 1e-6) + 1e-9, (k, m)
+        worst[m] = max(worst.get(m, 0.0), float(np.abs(dist).max()))
+    assert len(worst) >= 2, worst
+    assert max(worst.values()) <= STEP_TOL, worst
 
 
-def test_the_size_limits_are_where_the_next_smaller_rule_fails(robots, step_designs):
-    """Each limit h_m is tight: at 4 h_m (2 grid decades of h^(2m) growth, 4^(2m) ≥ 16) the m-node
-    rule misses the tolerance on some pilot-like state, so fewer nodes are not used where they fail."""
-    robot, design = robots["panda"], step_designs["panda"]
-    ctrl = PDCComputedTorque(robot, design)
-    sn = ctrl.step_nodes
+def test_the_size_limits_are_where_the_smaller_rule_fails(robots, step_designs):
+    """Each limit h_m is tight: at 4 h_m (the m-node error grows as h^(2m), 4^(2m) ≥ 16) the
+    uncorrected m-node rule's θ error (2-norm over the spans) exceeds STEP_TOL on some fresh state,
+    so fewer nodes are not used where they would move θ farther than the claim."""
+    robot, (design, _) = robots["panda"], step_designs["panda"]
+    sn = PDCComputedTorque(robot, design).step_nodes
+    assert len(sn.counts) >= 2
     rng = np.random.default_rng(11)
-    q, v, qd, vd = design.domain.sample(60, rng)
-    X, Xd = np.hstack([q, v]), np.hstack([qd, vd])
-    U = (Xd - X) / (np.abs(Xd - X) / sn.scale).max(axis=1)[:, None]
     span = design.model.upper - design.model.lower
-    n = robot.n
     for m, h in zip(sn.counts[:-1], sn.sizes[:-1]):
         if 4 * h >= 1.0:
             continue
-        fixed = PDCComputedTorque(robot, design, nodes=m)
-        errs = []
-        for k in range(60):
-            Xk = Xd[k] - 4 * h * U[k]
-            fixed.torque(Xk[:n], Xk[n:], qd[k], vd[k], np.zeros(n))
-            errs.append(np.max(np.abs(fixed.last_theta - _reference_theta(robot, design, Xk[:n], Xk[n:], qd[k],
-                                                                           vd[k])) / span))
-        assert max(errs) > TOL, (m, h, max(errs))
+        X, Xd = _segments(design, sn, 60, np.full(60, 4 * h), rng)
+        errs = [np.linalg.norm((_theta(robot, design, X[k], Xd[k], m) - _theta(robot, design, X[k], Xd[k], 96)) / span)
+                for k in range(60)]
+        assert max(errs) > STEP_TOL, (m, h, max(errs))
 
 
 def test_step_nodes_count_and_the_fixed_count(robots, step_designs):
     sn = dynamics.StepNodes((1, 2, 4), (1e-4, 0.05, math.inf), np.ones(4), 0.0)
     assert [sn.count(h) for h in (0.0, 1e-4, 2e-4, 0.05, 0.3, 7.0, math.nan)] == [1, 1, 2, 2, 4, 4, 4]
-    robot, design = robots["ur5"], step_designs["ur5"]
+    robot, (design, _) = robots["ur5"], step_designs["ur5"]
     ctrl = PDCComputedTorque(robot, design, nodes=5)      # a given count: always that one
     assert ctrl.step_nodes.counts == (5,) and ctrl.nodes == 5 and math.isnan(ctrl.node_error)
     q, v, qd, vd = design.domain.sample(3, np.random.default_rng(0))
     for s in zip(q, v, qd, vd):
         ctrl.torque(*s, np.zeros(robot.n))
         assert ctrl.last_nodes == 5
-    # the domain's count is the controller's choose_nodes (the count it had before)
-    from ctpdc.control import choose_nodes
+    # the last count meets the goal over the whole domain (h = 1), the one before it does not
     auto = PDCComputedTorque(robot, design)
-    assert auto.nodes == choose_nodes(robot, design.model, design.domain).nodes
+    assert auto.node_error <= dynamics.STEP_MARGIN * STEP_TOL
+    assert len(auto.step_nodes.counts) == 1 or auto.step_nodes.sizes[-2] < 1.0
+
+
+def test_a_model_that_does_not_represent_the_dynamics_is_not_corrected(robots, step_designs):
+    """A hand-made model (random G) misses the dynamics at the path integral's θ: the step keeps the
+    rule's θ (exact False), chosen for 1e-9 × span as before the correction."""
+    from ctpdc.embedding import ConvexModel
+
+    robot, (d, _) = robots["ur5"], step_designs["ur5"]
+    rng = np.random.default_rng(5)
+    G = rng.standard_normal(d.model.G.shape)
+    G[:, :robot.n] = 0.0
+    model = ConvexModel(n=robot.n, A_const=d.model.A_const.copy(), G=G, lower=d.model.lower.copy(),
+                        upper=d.model.upper.copy(), names=d.model.names, entries=d.model.entries.copy(),
+                        L=d.model.L.copy(), c=d.model.c.copy())
+    ctrl = PDCComputedTorque(robot, type(d)("affine", d.F, model, d.P, d.domain, None))
+    assert not ctrl.exact and PDCComputedTorque(robot, d).exact
+    span = model.upper - model.lower
+    for q, v, qd, vd in zip(*d.domain.sample(4, rng)):
+        ctrl.torque(q, v, qd, vd, np.zeros(robot.n))
+        ref = _theta(robot, d, np.r_[q, v], np.r_[qd, vd], 96)
+        assert np.abs(ctrl.last_theta - ref).max() <= 1e-9 * span.max()
 
 
 def test_segment_scale_is_the_domains_error_extent(robots):
@@ -166,6 +234,88 @@ def test_fixed_rule_sums_are_the_weighted_records(robots, name, monkeypatch):
 
 # ----------------------------------------------------------------- the kernels against numpy
 kern = pytest.importorskip("ctpdc._kernels", reason="ctpdc was built without a C compiler")
+
+
+def _random_model(rng, n, p, dense, zero_row=None):
+    """A ConvexModel with random lower blocks: one entry per G_k (plain) or dense G_k; row
+    ``zero_row`` of every G_k zero (an equation the correction must drop)."""
+    from ctpdc.embedding import ConvexModel
+
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n:] = rng.standard_normal((n, 2 * n))
+    G = np.zeros((p, 2 * n, 2 * n))
+    for k in range(p):
+        if dense:
+            G[k, n:] = rng.standard_normal((n, 2 * n)) * (rng.random((n, 2 * n)) < 0.5)
+        else:
+            G[k, n + k % n, rng.integers(2 * n)] = rng.standard_normal()
+    if zero_row is not None:
+        G[:, n + zero_row] = 0.0
+    lo = -rng.uniform(0.5, 2.0, p)
+    return ConvexModel(n=n, A_const=A, G=G, lower=lo, upper=lo + rng.uniform(1.0, 3.0, p),
+                       names=tuple(f"t{k}" for k in range(p)), entries=np.zeros((0, 3), int), L=np.zeros((p, 0)),
+                       c=np.zeros(p))
+
+
+@pytest.mark.parametrize("dense", [False, True])
+def test_exact_theta_meets_the_identity_and_matches_numpy(dense, monkeypatch):
+    """exact_theta (C) and its numpy path agree, and the corrected r meets C0 ē + J r = y
+    (y = −Y(N_d − N + D ė), Y = M⁻¹ or I) in numpy, with J and C0 formed here from A(θ); a row no
+    parameter reads is dropped (its residual stays); raw is r, R[:p] is r clipped; low as locate's."""
+    import ctpdc.control.pdc as pdc_mod
+
+    rng = np.random.default_rng(7 + dense)
+    n, p, k_e = 3, 9, 4
+    for trial in range(6):
+        zero = 1 if trial % 3 == 2 else None
+        model = _random_model(rng, n, p, dense, zero)
+        damping = rng.uniform(0, 0.5, n)
+        ex = ExactTheta(model, damping)
+        e = rng.standard_normal(2 * n)
+        Nd, N = rng.standard_normal(n), rng.standard_normal(n)
+        B = rng.standard_normal((n, n))
+        M = B @ B.T + n * np.eye(n) if trial % 2 else None
+        R0 = np.r_[rng.uniform(-0.2, 1.2, p), rng.uniform(0.1, 0.9, k_e)]
+        outs = []
+        for use_c in (True, False):
+            R, raw = R0.copy(), np.empty(p)
+            with monkeypatch.context() as mp:
+                if not use_c:
+                    mp.setattr(pdc_mod, "_kernels", None)
+                low = ex.apply(R, raw, e, Nd, N, M)
+            outs.append((R, raw, low))
+        (R, raw, low), (R2, raw2, low2) = outs
+        np.testing.assert_allclose(raw, raw2, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(R, R2, rtol=0, atol=1e-10)
+        assert low == pytest.approx(low2, abs=1e-10)
+        np.testing.assert_array_equal(R[:p], np.clip(raw, 0, 1))
+        np.testing.assert_array_equal(R[p:], R0[p:])
+        assert low == pytest.approx(min(raw.min(), 1 - raw.max(), R0[p:].min(), 1 - R0[p:].max()), abs=1e-15)
+        # the identity, from A(θ) directly
+        span = model.upper - model.lower
+        Ae = (model.A(model.lower + span * raw) @ e)[n:]
+        y = -(Nd - N + damping * e[n:])
+        y = np.linalg.solve(M, y) if M is not None else y
+        keep = np.ones(n, bool) if zero is None else np.arange(n) != zero
+        np.testing.assert_allclose(Ae[keep], y[keep], rtol=0, atol=1e-10 * (1 + np.abs(y).max()))
+        if zero is not None:   # untouched: that row's value is C0 ē whatever r is
+            np.testing.assert_allclose(Ae[zero], (model.A(model.lower) @ e)[n + zero], rtol=1e-12, atol=1e-12)
+
+
+def test_exact_theta_checks_its_arguments():
+    rng = np.random.default_rng(0)
+    model = _random_model(rng, 2, 4, False)
+    ex = ExactTheta(model, np.zeros(2))
+    R, raw, e, z = np.full(5, 0.5), np.empty(4), np.ones(4), np.zeros(2)
+    with pytest.raises(ValueError, match="exact_theta"):
+        kern.exact_theta(R, np.empty(3), ex._I, ex._F, e, z, z, np.zeros(0))
+    bad = ex._I.copy()
+    bad[-1] = 9                                         # a column outside ē
+    with pytest.raises(ValueError, match="columns"):
+        kern.exact_theta(R, raw, bad, ex._F, e, z, z, np.zeros(0))
+    assert math.isnan(kern.exact_theta(R, raw, ex._I, ex._F, e, z, z, -np.eye(2).ravel()))   # M not definite
+    np.testing.assert_array_equal(R, 0.5)
 
 
 def test_unit_rows_is_the_product_and_its_margin():

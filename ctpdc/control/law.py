@@ -9,7 +9,9 @@ the units of u = F(θ) ē (ē = [q_d − q; v_d − v], DESIGN.md §3, §9):
 - ``"acceleration"`` (:class:`AccelerationLaw`): τ = M(q)(a_d − u) + N_d, u in rad/s²|m/s²;
   the error system is ë = u − M(q)⁻¹(N(q_d, v_d) − N(q, v)).
 
-This module owns that one formula per law, and :func:`inner_law` (the name → law lookup).
+This module owns that one formula per law (:meth:`InnerLaw.torque`, and :meth:`InnerLaw.step_torque`,
+the same with the model's damping added to N_d, in C with :mod:`ctpdc._kernels`: a controller
+step's last piece), and :func:`inner_law` (the name → law lookup).
 A design's certificate holds for the law it was made for (``Design.law``), and
 :class:`~ctpdc.control.PDCComputedTorque` runs that law and refuses another. A new law is a
 new class here with one method.
@@ -21,6 +23,11 @@ import numpy as np
 
 from ..errors import InputError
 
+try:  # the step's inner law in one C call (arithmetic only)
+    from .. import _kernels
+except ImportError:  # pragma: no cover - built without a C compiler: numpy
+    _kernels = None
+
 __all__ = ["InnerLaw", "TorqueLaw", "AccelerationLaw", "LAWS", "inner_law"]
 
 
@@ -28,16 +35,29 @@ class InnerLaw:
     """How u enters τ: :meth:`torque` writes τ (n,) from M (n, n), a_d, u, N_d (n,) into ``out``."""
 
     name = "law"
+    #: the law's number in :func:`ctpdc._kernels.inner_torque`
+    code = -1
 
     def torque(self, M: np.ndarray, a_d: np.ndarray, u: np.ndarray, N_d: np.ndarray,
                out: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def step_torque(self, M: np.ndarray, X: np.ndarray, u: np.ndarray, N_d: np.ndarray, damping: np.ndarray,
+                    out: np.ndarray) -> np.ndarray:
+        """:meth:`torque` with N_d + D v_d for N_d = N(q_d, v_d) without damping (left unchanged), from
+        a step's rows X = [q, v, q_d, v_d, a_d] (5n,), damping D (n,), M (n, n) C-contiguous; into ``out``."""
+        if _kernels is not None:
+            _kernels.inner_torque(M, X, u, N_d, damping, out, self.code)
+            return out
+        n = len(u)
+        return self.torque(M, X[4 * n:], u, N_d + damping * X[3 * n:4 * n], out)
 
 
 class TorqueLaw(InnerLaw):
     """The paper's law: τ = M(q) a_d − u + N(q_d, v_d); u a torque [N·m|N]."""
 
     name = "torque"
+    code = 0
 
     def torque(self, M, a_d, u, N_d, out):
         np.dot(M, a_d, out=out)
@@ -50,6 +70,7 @@ class AccelerationLaw(InnerLaw):
     """τ = M(q)(a_d − u) + N(q_d, v_d); u an acceleration [rad/s²|m/s²] (DESIGN.md §9)."""
 
     name = "acceleration"
+    code = 1
 
     def torque(self, M, a_d, u, N_d, out):
         np.dot(M, np.subtract(a_d, u), out=out)

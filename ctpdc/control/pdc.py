@@ -11,27 +11,72 @@ z the scheduled entries of −N1, −N2 (torque law, the model's ``feeds`` 'N') 
 −M(q)⁻¹N2 (acceleration law, ``feeds`` 'MinvN'); F(θ) for vertex and affine gains as in
 :mod:`ctpdc.scheduling`.
 
-This module owns the controller's step: which pieces it calls and the layout of its work
-vector. The pieces are the cores':
+This module owns the controller's step: which pieces it calls, the layout of its work vector,
+and the correction of its θ to an exact factorization (below). The pieces are the cores':
 
 - the design is validated once by :func:`ctpdc.scheduling.controller_spec`;
-- N1, N2 by a Gauss–Legendre rule of the dynamics core (:meth:`ctpdc.dynamics.FixedRule.sums`)
-  whose node count depends on the segment's size h = max_j |x_d − x|_j / scale_j: the counts
-  and their size limits are chosen once at construction by :func:`ctpdc.dynamics.choose_step_nodes`
-  (:func:`step_nodes`: m against 2m nodes on random states of the domain and on shorter
-  segments) so that θ is accurate to ``node_tol`` relative to each parameter's span, the
-  domain's count (:func:`choose_nodes`) on long segments and fewer on short ones (small
-  tracking errors: the m-node error is O(h^(2m)); tests/test_step.py checks the claim against
-  a 96-node reference on Panda, UR5 and RR);
-- for feeds 'MinvN', −M(q)⁻¹[N1, N2 + D] by one Cholesky solve of the n×n mass matrix with 2n
+- Ñ1, Ñ2 by an m-node Gauss–Legendre rule of the dynamics core
+  (:meth:`ctpdc.dynamics.FixedRule.sums`) on the segment x(s) = x + s (x_d − x), m by the
+  segment's size h = max_j |x_d − x|_j / scale_j (:func:`ctpdc.dynamics.choose_step_nodes`,
+  :func:`step_nodes`; chosen once at construction);
+- for feeds 'MinvN', −M(q)⁻¹[Ñ1, Ñ2 + D] by one Cholesky solve of the n×n mass matrix with 2n
   right-hand sides (:func:`ctpdc._kernels.spd_solve`, into the work vector); the same M(q) then
   serves the law;
 - θ, the memberships, their clipping and F(θ), by the scheduling core's
   :class:`~ctpdc.scheduling.StepSchedule`, laid out on the controller's work vector
   (:class:`~ctpdc.scheduling.StepInputs`) so that one matrix product gives the normalized
   parameters and the domain's normalized coordinates (:meth:`ctpdc.Domain.unit_coordinates`);
+- the correction of θ (:class:`ExactTheta`, :func:`ctpdc._kernels.exact_theta`);
 - τ from u by the inner law (:class:`~ctpdc.control.law.TorqueLaw` or
   :class:`~ctpdc.control.law.AccelerationLaw`).
+
+**The correction: an exact factorization at the step.** The certificate does not need θ to
+be the straight-path integral's; it needs (i) the error dynamics to be exactly the model's,
+ë = [A(θ) ē]_low + u (acceleration law) or M(q) ë = [A(θ) ē]_low + u (torque law), where
+[·]_low are the last n rows, at the θ the gains are scheduled on, and (ii) that θ in the box.
+With r = (θ − lower)/span (p,) the model's rows are affine in r,
+
+    [A(θ) ē]_low = C0 ē + J(ē) r,   C0 = [A_c + Σ_k lower_k G_k]_low (n, 2n),
+                                    J(ē)[:, k] = span_k [G_k]_low ē (n, p),
+
+[1/s²·rad] (acceleration law: the rows of ë) or [N·m] (torque law), and the dynamics ask for
+
+    y = −Y (N(q_d, v_d) − N(q, v) + D ė),   Y = M(q)⁻¹ (feeds 'MinvN') or I (feeds 'N'),
+
+from two RNEA calls (N without the damping D; N(q_d, v_d) is the law's own). From the
+quadrature's r̃ the step takes the smallest change in r that meets (i):
+
+    ρ = y − C0 ē − J r̃ (n,),   r = r̃ + Jᵀ λ,   (J Jᵀ) λ = ρ,
+
+so C0 ē + J r = y: the factorization the gains are scheduled on is exact to rounding (an
+equation whose row of J vanishes, e.g. ē = 0 on every column a row's parameters read, is
+dropped: its ρ is then rounding too). On a plain model (each G_k one entry of the lower block,
+every model of :mod:`ctpdc.embedding`'s bounds) J Jᵀ is diagonal and this is the rank-one
+correction [N1 N2] = [Ñ1 Ñ2] + ρ (Wē)ᵀW/(ēᵀW²ē) of each row restricted to its scheduled entries,
+with W = the entries' spans; the constant entries are not touched, so the model still
+represents the result.
+
+What it proves. Let r_p be the path integral's parameters and ε = r̃ − r_p the rule's error
+(span-relative). If the model represents the path integral (A(θ_p) ē = y, true of the bounds'
+models up to their constant tolerance), ρ = −J ε and r − r_p = (I − P) ε, P the orthogonal
+projector onto the row space of J: so ‖r − r_p‖∞ ≤ ‖r − r_p‖₂ ≤ ‖ε‖₂. The node counts are chosen
+so that ‖ε‖₂ ≤ ``node_tol`` on the domain's pilot segments (:func:`step_nodes`, the Euclidean
+measure), hence the corrected θ is within ``node_tol`` × span of the path integral's; the
+default :data:`STEP_TOL` = 1e-3 is a tenth of the smallest safety margin the bounds searches
+add (0.01 of the refined span each side, :data:`ctpdc.embedding.search.DEFAULT_MARGIN`;
+acceleration bounds 0.05), so the corrected θ lies in the design's box whenever the path
+integral's θ lies inside it by that much: the rest of the margin is what it had for the
+search's misses. Short segments need few nodes (the m-node error is O(h^(2m))): on Panda's
+1 kHz tube, 1 node up to h ≈ 0.1 and 2 nodes beyond (tests/test_step.py checks the identity
+with RNEA and the distance against a 96-node reference on Panda, UR5 and RR). Segments shorter
+than :data:`EXACT_FLOOR` are not corrected: there the 1-node rule's residual is below rounding
+and the correction (∝ rounding / |ē|) would only amplify it. Verification and the bounds use
+the exact adaptive factorization (the path integral) and are not changed by this.
+
+A model that does not represent the dynamics at the path integral (a hand-made ConvexModel:
+its defect, checked at construction on seeded domain states, above :data:`MODEL_TOL`) is not
+corrected (``exact`` False): its θ is the rule's, with ``node_tol`` 1e-9 × span by default (the
+fixed-count tolerance the step had before the correction).
 
 Outside the domain θ is clipped into the box, for vertex and for affine gains (the
 memberships in [0, 1], so a vertex gain stays in the convex hull of the F_j and an affine
@@ -67,7 +112,22 @@ def _segment_size(X: np.ndarray, inv_scale: np.ndarray) -> float:
     return float((np.abs(X[k:] - X[:k]) * inv_scale).max())
 
 
-__all__ = ["PDCComputedTorque", "design_law", "choose_nodes", "step_nodes", "NODE_CANDIDATES", "StandInDesign", "cancelling_design"]
+__all__ = ["PDCComputedTorque", "ExactTheta", "design_law", "choose_nodes", "step_nodes", "NODE_CANDIDATES",
+           "STEP_TOL", "EXACT_FLOOR", "MODEL_TOL", "StandInDesign", "cancelling_design"]
+
+#: Default ``node_tol`` of a corrected step: its θ within this × span of the path integral's
+#: (a tenth of the smallest margin of the bounds searches, module docstring).
+STEP_TOL = 1e-3
+#: Default ``node_tol`` of an uncorrected step (a model that does not represent the dynamics).
+PLAIN_TOL = 1e-9
+#: Segments shorter than this (the size of :func:`ctpdc.dynamics.segment_scale`) are not corrected:
+#: the 1-node rule's residual there is O(h³) relative, below rounding.
+EXACT_FLOOR = 1e-8
+#: A model is corrected when its rows reproduce the dynamics at the path integral's θ to this
+#: (relative to max |y|) on the construction's check states.
+MODEL_TOL = 1e-6
+#: Domain states of that check, and the rule's nodes there (the path integral to ~1e-12 on the domains here).
+_CHECK_STATES, _CHECK_NODES = 16, 32
 
 #: What θ is computed from here: N1, N2 (torque law) or M(q)⁻¹N1, M(q)⁻¹N2 (acceleration law).
 FEEDS = ("N", "MinvN")
@@ -103,13 +163,101 @@ def choose_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
                                  what="PDCComputedTorque")
 
 
-def step_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200,
-               seed: int = 0) -> dynamics.StepNodes:
+def step_nodes(robot, model, domain, *, tol: float = 1e-9, samples: int = 200, seed: int = 0,
+               euclidean: bool = False) -> dynamics.StepNodes:
     """The node counts of a step by its segment's size (:func:`ctpdc.dynamics.choose_step_nodes`)
-    in the θ measure of :func:`choose_nodes`: the domain's count (that of :func:`choose_nodes`)
-    and fewer nodes for short segments, each where it keeps θ within ``tol`` × span."""
+    in the θ measure of :func:`choose_nodes`: for each count, the segments on which it keeps the
+    θ error (over each parameter's span) within ``tol``, its largest entry or, with ``euclidean``,
+    its 2-norm (what bounds a corrected step's distance to the path integral, module docstring)."""
     return dynamics.choose_step_nodes(robot, domain, tol=tol, pilot=samples, seed=seed,
-                                      measure=_theta_measure(robot, model, domain), what="PDCComputedTorque")
+                                      measure=_theta_measure(robot, model, domain), what="PDCComputedTorque",
+                                      euclidean=euclidean)
+
+
+class ExactTheta:
+    """The correction of a step's normalized parameters to an exact factorization (module docstring).
+
+    Built from a ConvexModel (n joints, p parameters) and the robot's damping D (n,): C0 =
+    [A_c + Σ lower_k G_k]_low (n, 2n) and the nonzeros of H_k = span_k [G_k]_low (n, 2n), grouped by
+    parameter and row (:func:`ctpdc._kernels.exact_theta`'s packed arrays). :meth:`apply` corrects
+    r: C0 ē + J(ē) r = y = −Y (N_d − N + D ė) afterwards. :meth:`defect` measures how well the
+    model represents given factorizations (the controller's ``exact`` test)."""
+
+    def __init__(self, model, damping):
+        n = self.n = model.n
+        self.p = p = model.p
+        self.damping = np.asarray(damping, float)
+        lo = np.asarray(model.lower, float)
+        self.span = np.asarray(model.upper, float) - lo
+        G = np.asarray(model.G, float)[:, n:, :]
+        self.C0 = np.ascontiguousarray(np.asarray(model.A_const, float)[n:] + np.tensordot(lo, G, axes=1))
+        self.H = G * self.span[:, None, None]              # (p, n, 2n): J(ē)[:, k] = H[k] ē
+        k, i, j = np.nonzero(self.H)                        # C order: by parameter, then row
+        first = np.r_[True, (k[1:] != k[:-1]) | (i[1:] != i[:-1])] if len(k) else np.zeros(0, bool)
+        starts = np.flatnonzero(first)
+        kptr = np.searchsorted(k[starts], np.arange(p + 1))
+        self._I = np.concatenate([[p, len(starts), len(k)], kptr, i[starts], np.r_[starts, len(k)], j]).astype(np.int64)
+        self._F = np.concatenate([self.H[k, i, j], self.C0.ravel(), self.damping])
+        self._none = np.zeros(0)
+
+    def apply(self, R, raw, e, N_d, N, M=None) -> float:
+        """Correct r = R[:p] at ē = ``e`` (2n,), N(q_d, v_d) = ``N_d`` and N(q, v) = ``N`` (n,) without
+        damping, M(q) (n, n) for feeds 'MinvN' (None: the torque law): the corrected r into ``raw``
+        (p,), and R[:p] = raw clipped into [0, 1]. Returns min(raw, 1 − raw, R[p:], 1 − R[p:]) as
+        :meth:`ctpdc.scheduling.StepSchedule.locate` (> 0: θ strictly in the box and the state in
+        the domain; NaN if some value is NaN)."""
+        if _kernels is not None and (M is None or M.flags.c_contiguous):
+            low = _kernels.exact_theta(R, raw, self._I, self._F, e, N_d, N, self._none if M is None else M)
+            if low == low:
+                return low
+        return self._apply_numpy(R, raw, e, N_d, N, M)
+
+    def jacobian(self, e) -> np.ndarray:
+        """J(ē) (n, p): the derivative of the model's rows in r at ē (2n,)."""
+        return np.einsum("kij,j->ik", self.H, e)
+
+    def _apply_numpy(self, R, raw, e, N_d, N, M) -> float:
+        """:meth:`apply` in numpy (without ctpdc._kernels, or where M(q) is not numerically definite)."""
+        n, p = self.n, self.p
+        y = -(N_d - N + self.damping * e[n:])
+        if M is not None:
+            y = np.linalg.solve(M, y)
+        J = self.jacobian(e)
+        rho = y - self.C0 @ e - J @ R[:p]
+        K = J @ J.T
+        d = np.sqrt(np.diag(K))
+        w = np.divide(1.0, d, out=np.zeros(n), where=d > 0)
+        mu = np.linalg.lstsq(w[:, None] * K * w, w * rho, rcond=1e-13)[0]   # rows scaled, as C's pivots
+        raw[:] = R[:p] + J.T @ (w * mu)
+        np.clip(raw, 0.0, 1.0, out=R[:p])
+        return min(float(raw.min(initial=np.inf)), 1.0 - float(raw.max(initial=-np.inf)),
+                   float(R[p:].min(initial=np.inf)), 1.0 - float(R[p:].max(initial=-np.inf)))
+
+    def defect(self, E, Y, Rp) -> float:
+        """max over rows b of ‖C0 ē_b + J(ē_b) r_b − y_b‖∞ / max(‖y_b‖∞, tiny) for ē (B, 2n), y (B, n),
+        r (B, p): 0 when the model reproduces the dynamics y at those r."""
+        got = E @ self.C0.T + np.einsum("kij,bj,bk->bi", self.H, E, Rp)
+        scale = np.maximum(np.abs(Y).max(axis=1), 1e-300)
+        return float((np.abs(got - Y).max(axis=1) / scale).max(initial=0.0))
+
+
+def _represents(robot, model, domain, exact: ExactTheta, seed: int) -> bool:
+    """Whether the model's rows reproduce the dynamics at the path integral's θ (defect ≤
+    :data:`MODEL_TOL`) on :data:`_CHECK_STATES` seeded states of ``domain``: y = −Y(N1 e + N2 ė)
+    from the :data:`_CHECK_NODES`-node rule (N2 with damping, Y = M(q)⁻¹ for feeds 'MinvN')."""
+    rng = np.random.default_rng([int(seed), 7919, 2])
+    Q, V, Qd, Vd = (np.ascontiguousarray(a) for a in domain.sample(_CHECK_STATES, rng))
+    f = dynamics.dynamics_of(robot).factors(Q, V, Qd, Vd, _CHECK_NODES, mass=True)
+    E = np.hstack([Qd - Q, Vd - V])
+    n = robot.n
+    Y = -(np.einsum("bij,bj->bi", f.N1, E[:, :n]) + np.einsum("bij,bj->bi", f.N2, E[:, n:]))
+    if model.feeds == "MinvN":
+        Y = np.linalg.solve(f.M, Y[..., None])[..., 0]
+        theta = model.parameters(f.N1, f.N2, f.M)
+    else:
+        theta = model.parameters(f.N1, f.N2)
+    Rp = (theta - np.asarray(model.lower, float)) / exact.span
+    return exact.defect(E, Y, Rp) <= MODEL_TOL
 
 
 def design_law(design) -> str:
@@ -134,17 +282,22 @@ class PDCComputedTorque(Controller):
         validated by :func:`ctpdc.scheduling.controller_spec`
     nodes : fixed quadrature node count; None chooses the counts by segment size with
         :func:`step_nodes`
-    node_tol, node_samples, seed : options of :func:`step_nodes` (and :func:`choose_nodes`)
+    node_tol : the θ accuracy the counts are chosen for, × each parameter's span: for a corrected
+        step (``exact``) the distance to the path integral's θ (bounded by the rule's error in
+        2-norm, module docstring), default :data:`STEP_TOL`; otherwise the rule's largest error,
+        default 1e-9
+    node_samples, seed : options of :func:`step_nodes` (and :func:`choose_nodes`)
     law : None (the design's law, :func:`design_law`), or "torque" / "acceleration", which must
         be the design's: an InputError otherwise. A certificate holds only for its law, and the
         gains' units are the law's (N·m per rad for the torque law, 1/s² for the acceleration
         law: M(q) between them, a factor up to 10³ on a light wrist), so running a design under
         the other law is not a weaker guarantee but a wrong controller; it is refused, not warned.
 
-    Attributes after construction: ``nodes`` (the domain's count, used on long segments),
+    Attributes after construction: ``exact`` (True when θ is corrected to an exact factorization,
+    module docstring), ``nodes`` (the count used on the longest segments),
     ``step_nodes`` (:class:`~ctpdc.dynamics.StepNodes`: the counts by segment size; one count
-    if ``nodes`` was given), ``node_error`` (worst relative θ error measured, NaN if ``nodes``
-    was given), ``law``, ``spec`` (the ControllerSpec), ``rate`` (the design's control rate
+    if ``nodes`` was given), ``node_error`` (the pilot θ error of ``nodes`` over the domain, in
+    ``node_tol``'s measure; NaN if ``nodes`` was given), ``law``, ``spec`` (the ControllerSpec), ``rate`` (the design's control rate
     [Hz] or None). After each :meth:`torque` call: ``last_nodes`` (the count used), ``last_u`` (n,),
     ``last_theta`` (p,) (unclipped), ``last_schedule`` (p,) r = (θ − lower)/span (unclipped),
     ``last_weights`` (2^p,) for vertex designs (None for affine), ``out_of_domain`` (θ outside
@@ -153,7 +306,7 @@ class PDCComputedTorque(Controller):
 
     name = "proposed PDC-CT"
 
-    def __init__(self, robot, design, *, nodes: int | None = None, node_tol: float = 1e-9,
+    def __init__(self, robot, design, *, nodes: int | None = None, node_tol: float | None = None,
                  node_samples: int = 200, seed: int = 0, law=None):
         super().__init__(robot)
         spec = self.spec = controller_spec(design, robot, caller="PDCComputedTorque", certificate=False,
@@ -175,8 +328,15 @@ class PDCComputedTorque(Controller):
         self.n_theta = spec.p
         self.n_weights = 2 ** spec.p if spec.gain_kind == "vertex" else 0
         self._minv = spec.model.feeds == "MinvN"
+        exact = ExactTheta(spec.model, self._damping)
+        self.exact = _represents(robot, spec.model, spec.domain, exact, seed)
+        self._exact = exact if self.exact else None
+        self._data_x = robot.model.createData()   # N(q, v) for the correction (self.data holds N(q_d, v_d))
+        if node_tol is None:
+            node_tol = STEP_TOL if self.exact else PLAIN_TOL
         if nodes is None:
-            counts = step_nodes(robot, spec.model, spec.domain, tol=node_tol, samples=node_samples, seed=seed)
+            counts = step_nodes(robot, spec.model, spec.domain, tol=node_tol, samples=node_samples, seed=seed,
+                                euclidean=self.exact)
         else:
             if int(nodes) != nodes or not 1 <= nodes <= 512:
                 raise InputError(f"PDCComputedTorque: nodes must be an integer in [1, 512], got {nodes}")
@@ -198,6 +358,7 @@ class PDCComputedTorque(Controller):
         self._sym = not np.allclose(np.tril(M, -1), np.triu(M, 1).T)
         if not (self._sym or M.flags.c_contiguous):  # pragma: no cover - another binding layout
             self._solve = None
+        self._law_in_c = _kernels is not None and (self._sym or M.flags.c_contiguous)
 
     def _layout(self):
         """The work vector and the schedule on it.
@@ -277,21 +438,30 @@ class PDCComputedTorque(Controller):
 
     # -- a step ---------------------------------------------------------------
     def _schedule(self) -> bool:
-        """The clipped memberships at the buffered state; returns True if outside the domain."""
+        """The clipped memberships at the buffered state, and N(q_d, v_d) (``_Nd``, without damping,
+        Pinocchio's buffer); returns True if outside the domain."""
         rule = self._rule
+        h = self._size(self._X4flat, self._inv_scale) if self._by_size or self._exact is not None else 0.0
         if self._by_size:  # the fewest nodes that keep θ to the tolerance on a segment this short
-            h = self._size(self._X4flat, self._inv_scale)
             for size, rule in self._ladder:
                 if h <= size:
                     break
             self._ebar = rule.delta
             self.last_nodes = rule.nodes
         rule.sums(self._X4, self._NN)
+        M = None
         if self._minv:  # G = −M(q)⁻¹[N1, N2 + D], by Cholesky in C; keeps M(q) for the law
             M = self._M = pin.crba(self.model, self.data, self._rows[0]) if not self._sym else self._mass(self._rows[0])
             if self._solve is None or not self._solve(M, self._K, self._G, self._N1, self._N2):
                 self._solve_numpy(M)
         low = self._step.locate(self._x, self._R)
+        rows = self._rows
+        N_d = self._Nd = pin.nonLinearEffects(self.model, self.data, rows[2], rows[3])
+        if self._exact is not None and h > EXACT_FLOOR:  # θ of an exact factorization (module docstring)
+            N = pin.nonLinearEffects(self.model, self._data_x, rows[0], rows[1])
+            low = self._exact.apply(self._R, self._r_raw, self._ebar, N_d, N, M)   # clips R[:p] too
+            self._last_r = self._r_raw
+            return bool(low < 0.0)
         if low > 0.0:                                # strictly inside: no clipping
             self._last_r = self._r
             return False
@@ -323,7 +493,9 @@ class PDCComputedTorque(Controller):
         self.out_of_domain = self._schedule()
         u = self._step.apply(self._mem, self._ebar, self.last_u)
         M = self._M if self._minv else self._mass(q)
-        N_d = pin.nonLinearEffects(self.model, self.data, q_d, v_d)  # N(q_d, v_d) without damping
+        if self._law_in_c:                           # the schedule's N(q_d, v_d); the law adds D v_d
+            return self.law.step_torque(M, self._Xflat, u, self._Nd, self._damping, self._tau)
+        N_d = self._Nd
         if self._has_damping:
             N_d += np.multiply(self._damping, v_d, out=self._Dv)
         return self.law.torque(M, a_d, u, N_d, self._tau)
