@@ -3,9 +3,9 @@
 Machine load inflates Python overhead more than the C++ calls: run on a quiet machine.
 
 Per step, the proposed controller (PDCComputedTorque) makes m calls of
-computeRNEADerivatives (m by the segment's size: the domain's count on long segments, fewer on
-short ones), one crba and one nonLinearEffects; the classical one (ComputedTorque) makes one
-rnea. The "raw" loops below make those calls, at the domain's count, on the same states and
+computeRNEADerivatives (m by the segment's size), one crba and two nonLinearEffects (N(q_d, v_d)
+for the law, N(q, v) for the correction of θ to an exact factorization, ctpdc.control.pdc); the
+classical one (ComputedTorque) makes one rnea. The "raw" loops below make those calls, at the domain's count, on the same states and
 nothing else. Best of ``--repeat`` interleaved
 runs, in the same process. Simulator speed: simulated seconds per wall second,
 controller at 1 kHz with zero-order hold, plant RK4 with dt = 1 ms.
@@ -84,6 +84,8 @@ def step_times(robot, pdc, ct, repeat, count=200):
                 drnea(model, data, a, b, z)
             crba(model, data, a)
             rnea(model, data, c, d, z)
+            if pdc.exact:   # N(q, v) of the correction
+                rnea(model, data, a, b, z)
 
     def run_ct():
         for s in states:
@@ -165,7 +167,8 @@ def rate_design_steps(count: int = 4000, extra_nodes=()):
         pdc = PDCComputedTorque(robot, design, nodes=nodes)
         label = ("by segment size " + "/".join(map(str, pdc.step_nodes.counts)) if nodes is None
                  else f"{pdc.nodes} nodes (given)")
-        print(f"  nodes: {label}; θ error of the domain's count {pdc.node_error:.1e} x span")
+        print(f"  nodes: {label}; θ {'corrected to an exact factorization' if pdc.exact else 'of the rule'}, "
+              f"pilot error of the last count {pdc.node_error:.1e} x span")
         for name, states in sets.items():
             count = len(states)
             tp, tc, used = np.empty(count), np.empty(count), np.empty(count, int)
@@ -211,8 +214,8 @@ def main():
         if hasattr(design, "certified"):
             label += f", status {design.status}, certified {design.certified}"
         print(f"\n== {name} (n = {robot.n}): {label} design, p = {design.model.p}, {pdc.nodes} nodes "
-              f"(θ error {pdc.node_error:.1e} × span), design {t_design:.1f} s")
-        print(f"  proposed step {st['pdc']:8.2f} us   raw calls ({pdc.nodes} x drnea + crba + rnea) "
+              f"(pilot θ error {pdc.node_error:.1e} × span), design {t_design:.1f} s")
+        print(f"  proposed step {st['pdc']:8.2f} us   raw calls ({pdc.nodes} x drnea + crba + {1 + pdc.exact} x rnea) "
               f"{st['raw_pdc']:8.2f} us   ratio {st['pdc'] / st['raw_pdc']:.2f} (best/best), "
               f"{st['median_ratio']:.2f} (median of interleaved pairs)")
         print(f"  classical step {st['ct']:7.2f} us   raw calls (1 x rnea) {st['raw_ct']:22.2f} us   "

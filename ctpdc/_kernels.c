@@ -752,83 +752,62 @@ done:
     return res;
 }
 
-/* exact_theta(R, raw, I, F, e, Nd, N, M) -> min_i min(raw_i, 1 - raw_i) over raw and R[p:]
- *
- * A controller step's correction of its quadrature parameters to an exact factorization
- * (ctpdc.control.pdc, whose docstring has the maths). r = R[:p] are the normalized parameters,
- * e = ē (2n,), n = len(Nd). The model's acceleration (or torque) rows are ŷ(r) = C0 e + J r with
- * J's nonzeros J[prow[u], k] = a_u = sum_{t in [tptr[u], tptr[u+1])} val[t] e[cols[t]] for the
- * pairs u in [kptr[k], kptr[k+1]) of parameter k (one pair per (k, row)); the target is
- * y = -(Nd - N + d * e[n:]) (M empty: the torque law) or y = -M^-1 (Nd - N + d * e[n:]) (M (n, n)
- * symmetric positive definite). Then r += J^T λ with (J J^T) λ = y - ŷ(r), by Cholesky; a pivot
- * at most 1e-13 of its diagonal (or a zero diagonal) drops its equation (λ_i = 0). The corrected
- * r goes to raw (p,), and R[:p] = r clipped into [0, 1] (the gain's memberships). Returns how far
- * raw and R[p:] lie inside (0, 1), or NaN (R, raw unchanged) if M is not definite or a value is NaN.
- * I: int64 [p, U, nnz, kptr (p + 1), prow (U), tptr (U + 1), cols (nnz)];
- * F: float64 [val (nnz), C0 (n, 2n) row-major, d (n)]; C order. */
-static PyObject *exact_theta(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 8) {
-        PyErr_SetString(PyExc_TypeError, "exact_theta(R, raw, I, F, e, Nd, N, M)");
-        return NULL;
-    }
-    Py_buffer bufs[8];
-    int held = 0;
-    PyObject *res = NULL;
-    double *work = NULL;
-    if ((held = acquire(args, bufs, 8, 0x4u, 0x3u, "exact_theta")) < 8)
-        goto done;
-    const Py_ssize_t rl = bufs[0].len / 8, il = bufs[2].len / 8, n = bufs[5].len / 8, mlen = bufs[7].len / 8;
-    const long long *I = bufs[2].buf;
-    const Py_ssize_t p = il >= 3 ? (Py_ssize_t)I[0] : -1, U = il >= 3 ? (Py_ssize_t)I[1] : -1;
-    const Py_ssize_t nnz = il >= 3 ? (Py_ssize_t)I[2] : -1;
-    if (p < 0 || U < 0 || nnz < 0 || il != 3 + (p + 1) + U + (U + 1) + nnz || p > rl || bufs[1].len != p * 8 ||
-        bufs[3].len != (nnz + 2 * n * n + n) * 8 || bufs[4].len != 2 * n * 8 || bufs[6].len != n * 8 ||
-        (mlen != 0 && mlen != n * n)) {
-        PyErr_SetString(PyExc_ValueError, "exact_theta: R (>= p), raw (p,), I and F as documented, e (2n,), "
-                                          "Nd, N (n,), M (n, n) or empty");
-        goto done;
-    }
-    const long long *kptr = I + 3, *prow = kptr + p + 1, *tptr = prow + U, *cols = tptr + U + 1;
-    int bad = kptr[0] != 0 || kptr[p] != U || tptr[0] != 0 || tptr[U] != nnz;
+/* The correction of exact_theta and exact_step (ctpdc.control.pdc's docstring has the maths).
+ * r = R[:p], e = ē (2n,); the model's rows ŷ(r) = C0 e + J r with J's nonzeros J[prow[u], k] = a_u =
+ * sum_{t in [tptr[u], tptr[u+1])} val[t] e[cols[t]] for the pairs u in [kptr[k], kptr[k+1]) of
+ * parameter k (one pair per (k, row)); the target y = -(Nd - N + d * e[n:]), times M^-1 when L (the
+ * Cholesky factor of M as cholesky() writes it) is given. r += J^T λ with (J J^T) λ = y - ŷ(r), by
+ * Cholesky; a pivot at most 1e-13 of its diagonal (or a zero diagonal) drops its equation (λ_i = 0).
+ * The corrected r goes to raw (p,) and R[:p] = r clipped into [0, 1]. Returns how far raw and
+ * R[p:rl] lie inside (0, 1) (NaN if a value is NaN). work: U + n n + 3 n doubles, K2: n n. */
+typedef struct {
+    Py_ssize_t p, U, nnz;
+    const long long *kptr, *prow, *tptr, *cols;
+    const double *val, *C0, *d;
+} Correction;
+
+static int correction_layout(Correction *c, const long long *I, Py_ssize_t il, const double *F, Py_ssize_t fl,
+                             Py_ssize_t n, Py_ssize_t *used_i, Py_ssize_t *used_f) {
+    if (il < 3)
+        return 0;
+    c->p = (Py_ssize_t)I[0], c->U = (Py_ssize_t)I[1], c->nnz = (Py_ssize_t)I[2];
+    const Py_ssize_t p = c->p, U = c->U, nnz = c->nnz;
+    if (p < 0 || U < 0 || nnz < 0 || il < 3 + (p + 1) + U + (U + 1) + nnz || fl < nnz + 2 * n * n + n)
+        return 0;
+    c->kptr = I + 3, c->prow = c->kptr + p + 1, c->tptr = c->prow + U, c->cols = c->tptr + U + 1;
+    c->val = F, c->C0 = F + nnz, c->d = c->C0 + 2 * n * n;
+    int bad = c->kptr[0] != 0 || c->kptr[p] != U || c->tptr[0] != 0 || c->tptr[U] != nnz;
     for (Py_ssize_t k = 0; k < p; k++)
-        bad |= kptr[k + 1] < kptr[k];
+        bad |= c->kptr[k + 1] < c->kptr[k];
     for (Py_ssize_t u = 0; u < U; u++)
-        bad |= tptr[u + 1] < tptr[u] || prow[u] < 0 || prow[u] >= n;
+        bad |= c->tptr[u + 1] < c->tptr[u] || c->prow[u] < 0 || c->prow[u] >= n;
     for (Py_ssize_t t = 0; t < nnz; t++)
-        bad |= cols[t] < 0 || cols[t] >= 2 * n;
-    if (bad) {
-        PyErr_SetString(PyExc_ValueError, "exact_theta: I's pointers must be non-decreasing from 0 to U and nnz, "
-                                          "its rows in [0, n) and columns in [0, 2n)");
-        goto done;
-    }
-    work = PyMem_Malloc((size_t)(U + 2 * n * n + 3 * n + 1) * sizeof(double));
-    if (work == NULL) {
-        PyErr_NoMemory();
-        goto done;
-    }
-    double *R = bufs[0].buf, *raw = bufs[1].buf;
-    double *a = work, *K = a + U, *L = K + n * n, *y = L + n * n, *z = y + n, *lam = z + n;
-    const double *val = bufs[3].buf, *C0 = val + nnz, *d = C0 + 2 * n * n, *e = bufs[4].buf;
-    const double *Nd = bufs[5].buf, *N = bufs[6].buf, *M = bufs[7].buf;
-    res = PyFloat_FromDouble(NAN);
-    if (res == NULL)
-        goto done;
+        bad |= c->cols[t] < 0 || c->cols[t] >= 2 * n;
+    *used_i = 3 + (p + 1) + U + (U + 1) + nnz;
+    *used_f = nnz + 2 * n * n + n;
+    return !bad;
+}
+
+static double correct(const Correction *c, double *R, double *raw, Py_ssize_t rl, const double *e, const double *Nd,
+                      const double *N, const double *Lm, Py_ssize_t n, double *work) {
+    const Py_ssize_t p = c->p;
+    const long long *kptr = c->kptr, *prow = c->prow, *tptr = c->tptr, *cols = c->cols;
+    const double *val = c->val, *C0 = c->C0, *d = c->d;
+    double *a = work, *K = a + c->U, *y = K + n * n, *z = y + n, *lam = z + n, *L = K; /* L overwrites K */
     for (Py_ssize_t i = 0; i < n; i++)
         y[i] = -(Nd[i] - N[i] + d[i] * e[n + i]);
-    if (mlen) { /* y = M^-1 y by Cholesky (L holds the inverse diagonal, as cholesky() writes it) */
-        if (!cholesky(M, L, n))
-            goto done;
+    if (Lm) { /* y = M^-1 y */
         for (Py_ssize_t i = 0; i < n; i++) {
             double s = y[i];
             for (Py_ssize_t k = 0; k < i; k++)
-                s -= L[i * n + k] * y[k];
-            y[i] = s * L[i * n + i];
+                s -= Lm[i * n + k] * y[k];
+            y[i] = s * Lm[i * n + i];
         }
         for (Py_ssize_t i = n - 1; i >= 0; i--) {
             double s = y[i];
             for (Py_ssize_t k = i + 1; k < n; k++)
-                s -= L[k * n + i] * y[k];
-            y[i] = s * L[i * n + i];
+                s -= Lm[k * n + i] * y[k];
+            y[i] = s * Lm[i * n + i];
         }
     }
     for (Py_ssize_t i = 0; i < n; i++) { /* the residual y - C0 e - J r, and K = J J^T */
@@ -857,15 +836,18 @@ static PyObject *exact_theta(PyObject *Py_UNUSED(self), PyObject *const *args, P
         }
     }
     if (nan)
-        goto done;
-    for (Py_ssize_t j = 0; j < n; j++) { /* Cholesky that drops a (numerically) dependent equation */
+        return NAN;
+    /* Cholesky in place (lower triangle: L; K's upper triangle keeps the input) that drops a
+     * (numerically) dependent equation; the diagonal's input is read before it is overwritten */
+    for (Py_ssize_t j = 0; j < n; j++) {
         double s = K[j * n + j];
+        const double diag = s;
         for (Py_ssize_t k = 0; k < j; k++)
             s -= L[j * n + k] * L[j * n + k];
-        const double r = s > 1e-13 * K[j * n + j] ? 1.0 / sqrt(s) : 0.0;
+        const double r = s > 1e-13 * diag ? 1.0 / sqrt(s) : 0.0;
         L[j * n + j] = r;
         for (Py_ssize_t i = j + 1; i < n; i++) {
-            double t = K[i * n + j];
+            double t = K[j * n + i]; /* = K[i, j], from the untouched upper triangle */
             for (Py_ssize_t k = 0; k < j; k++)
                 t -= L[i * n + k] * L[j * n + k];
             L[i * n + j] = t * r;
@@ -899,8 +881,146 @@ static PyObject *exact_theta(PyObject *Py_UNUSED(self), PyObject *const *args, P
         nan |= v != v;
         low = in < low ? in : low;
     }
-    Py_DECREF(res);
-    res = PyFloat_FromDouble(nan ? NAN : low);
+    return nan ? NAN : low;
+}
+
+/* exact_theta(R, raw, I, F, e, Nd, N, M) -> min(raw, 1 - raw, R[p:], 1 - R[p:])
+ *
+ * The correction above (function correct) of R[:p], the raw result into raw (p,), R[:p] clipped.
+ * I: int64 [p, U, nnz, kptr (p + 1), prow (U), tptr (U + 1), cols (nnz)]; F: float64 [val (nnz),
+ * C0 (n, 2n) row-major, d (n)]; e (2n,), Nd, N (n,); M (n, n) symmetric positive definite, or empty
+ * for the torque law (y not multiplied by M^-1). NaN (R, raw unchanged) if M is not definite. */
+static PyObject *exact_theta(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "exact_theta(R, raw, I, F, e, Nd, N, M)");
+        return NULL;
+    }
+    Py_buffer bufs[8];
+    int held = 0;
+    PyObject *res = NULL;
+    double *work = NULL;
+    if ((held = acquire(args, bufs, 8, 0x4u, 0x3u, "exact_theta")) < 8)
+        goto done;
+    const Py_ssize_t rl = bufs[0].len / 8, n = bufs[5].len / 8, mlen = bufs[7].len / 8;
+    Correction c;
+    Py_ssize_t ui, uf;
+    if (!correction_layout(&c, bufs[2].buf, bufs[2].len / 8, bufs[3].buf, bufs[3].len / 8, n, &ui, &uf) ||
+        ui != bufs[2].len / 8 || uf != bufs[3].len / 8 || c.p > rl || bufs[1].len != c.p * 8 ||
+        bufs[4].len != 2 * n * 8 || bufs[6].len != n * 8 || (mlen != 0 && mlen != n * n)) {
+        PyErr_SetString(PyExc_ValueError, "exact_theta: R (>= p), raw (p,), I and F as documented (rows in [0, n), "
+                                          "columns in [0, 2n)), e (2n,), Nd, N (n,), M (n, n) or empty");
+        goto done;
+    }
+    work = PyMem_Malloc((size_t)(c.U + 2 * n * n + 3 * n + 1) * sizeof(double));
+    if (work == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *Lm = work + c.U + n * n + 3 * n;
+    if (mlen && !cholesky(bufs[7].buf, Lm, n)) {
+        res = PyFloat_FromDouble(NAN);
+        goto done;
+    }
+    res = PyFloat_FromDouble(correct(&c, bufs[0].buf, bufs[1].buf, rl, bufs[4].buf, bufs[5].buf, bufs[6].buf,
+                                     mlen ? Lm : NULL, n, work));
+done:
+    PyMem_Free(work);
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
+/* exact_step(buf, R, raw, I, F, e, Nd, N, M) -> as exact_theta, from the rule's sums
+ *
+ * A controller step after its Pinocchio calls, in one call: with M (n, n) given (feeds 'MinvN'),
+ * G = -M^-1 [N1, N2 + D] (n, 2n) row-major into buf[x0 : x0 + 2 n n] from NN = buf[:2 n n] = (vec N1,
+ * vec N2) row-major; then R = S x (x = buf[x0:], S in compressed rows: the schedule's product, as
+ * unit_rows), then the correction of exact_theta. I = exact_theta's I followed by [x0, rows, indptr
+ * (rows + 1), indices (nnzS)]; F = exact_theta's F followed by S's values (nnzS). len(R) = rows.
+ * NaN (raw unchanged; buf's G and R may be written) if M is not definite or a value is NaN. */
+static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "exact_step(buf, R, raw, I, F, e, Nd, N, M)");
+        return NULL;
+    }
+    Py_buffer bufs[9];
+    int held = 0;
+    PyObject *res = NULL;
+    double *work = NULL;
+    if ((held = acquire(args, bufs, 9, 0x8u, 0x7u, "exact_step")) < 9)
+        goto done;
+    const Py_ssize_t bl = bufs[0].len / 8, rl = bufs[1].len / 8, n = bufs[6].len / 8, mlen = bufs[8].len / 8;
+    const Py_ssize_t il = bufs[3].len / 8, fl = bufs[4].len / 8;
+    const long long *I = bufs[3].buf;
+    const double *F = bufs[4].buf;
+    Correction c;
+    Py_ssize_t ui = 0, uf = 0;
+    int ok = correction_layout(&c, I, il, F, fl, n, &ui, &uf) && il >= ui + 2;
+    const Py_ssize_t x0 = ok ? (Py_ssize_t)I[ui] : -1, rows = ok ? (Py_ssize_t)I[ui + 1] : -1;
+    ok = ok && x0 >= 0 && x0 <= bl && rows == rl && c.p <= rl && il >= ui + 2 + rows + 1;
+    const long long *indptr = ok ? I + ui + 2 : NULL, *indices = ok ? indptr + rows + 1 : NULL;
+    const Py_ssize_t nnzS = ok ? (Py_ssize_t)indptr[rows] : -1;
+    ok = ok && indptr[0] == 0 && nnzS >= 0 && il == ui + 2 + rows + 1 + nnzS && fl == uf + nnzS &&
+         bufs[2].len == c.p * 8 && bufs[5].len == 2 * n * 8 && bufs[7].len == n * 8 &&
+         (mlen == 0 || (mlen == n * n && x0 >= 2 * n * n && bl >= x0 + 2 * n * n));
+    for (Py_ssize_t i = 0; ok && i < rows; i++)
+        ok = indptr[i + 1] >= indptr[i];
+    for (Py_ssize_t j = 0; ok && j < nnzS; j++)
+        ok = indices[j] >= 0 && indices[j] < bl - x0;
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "exact_step: buf, R (rows,), raw (p,), I and F as documented, e (2n,), "
+                                          "Nd, N (n,), M (n, n) or empty");
+        goto done;
+    }
+    work = PyMem_Malloc((size_t)(c.U + 2 * n * n + 3 * n + 1) * sizeof(double));
+    if (work == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *B = bufs[0].buf, *Lm = work + c.U + n * n + 3 * n;
+    if (mlen) { /* G = M^-1 (K - [N1 N2]), K = [0 | -D]: rows of L y = k, then L^T G = y */
+        if (!cholesky(bufs[8].buf, Lm, n)) {
+            res = PyFloat_FromDouble(NAN);
+            goto done;
+        }
+        const Py_ssize_t m2 = 2 * n;
+        double *G = B + x0;
+        const double *N1 = B, *N2 = B + n * n;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double *gi = G + i * m2;
+            for (Py_ssize_t j = 0; j < n; j++) {
+                gi[j] = -N1[i * n + j];
+                gi[n + j] = -N2[i * n + j] - (i == j ? c.d[i] : 0.0);
+            }
+            for (Py_ssize_t q = 0; q < i; q++) {
+                const double l = Lm[i * n + q], *gq = G + q * m2;
+                for (Py_ssize_t j = 0; j < m2; j++)
+                    gi[j] -= l * gq[j];
+            }
+            for (Py_ssize_t j = 0; j < m2; j++)
+                gi[j] *= Lm[i * n + i];
+        }
+        for (Py_ssize_t i = n - 1; i >= 0; i--) {
+            double *gi = G + i * m2;
+            for (Py_ssize_t q = i + 1; q < n; q++) {
+                const double l = Lm[q * n + i], *gq = G + q * m2;
+                for (Py_ssize_t j = 0; j < m2; j++)
+                    gi[j] -= l * gq[j];
+            }
+            for (Py_ssize_t j = 0; j < m2; j++)
+                gi[j] *= Lm[i * n + i];
+        }
+    }
+    double *R = bufs[1].buf;
+    const double *x = B + x0, *Sv = F + uf;
+    for (Py_ssize_t i = 0; i < rows; i++) { /* R = S x */
+        double s = 0.0;
+        for (long long j = indptr[i]; j < indptr[i + 1]; j++)
+            s += Sv[j] * x[indices[j]];
+        R[i] = s;
+    }
+    res = PyFloat_FromDouble(correct(&c, R, bufs[2].buf, rl, bufs[5].buf, bufs[6].buf, bufs[7].buf,
+                                     mlen ? Lm : NULL, n, work));
 done:
     PyMem_Free(work);
     for (int h = 0; h < held; h++)
@@ -966,6 +1086,8 @@ static PyMethodDef methods[] = {
      "segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| inv_scale[j]"},
     {"exact_theta", (PyCFunction)(void (*)(void))exact_theta, METH_FASTCALL,
      "exact_theta(R, raw, I, F, e, Nd, N, M) -> low: raw = r + J^T (J J^T)^-1 (y - C0 e - J r), R[:p] = clip(raw)"},
+    {"exact_step", (PyCFunction)(void (*)(void))exact_step, METH_FASTCALL,
+     "exact_step(buf, R, raw, I, F, e, Nd, N, M) -> low: G = -M^-1 [N1, N2 + D], R = S x, then exact_theta"},
     {"inner_torque", (PyCFunction)(void (*)(void))inner_torque, METH_FASTCALL,
      "inner_torque(M, X, u, Nd, d, out, law): out = M (a_d - u) + Nd + d v_d (law 1) or M a_d - u + Nd + d v_d (law 0)"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,

@@ -13,9 +13,10 @@ URDF's viscous damping D (∂(D v)/∂v = D). It holds:
 - the rules: :func:`gauss_legendre` (nodes and weights on [0, 1]), the adaptive rule's
   node counts (:func:`initial_nodes`, :func:`next_nodes`) and the one chooser of a fixed
   count for a domain, :func:`choose_nodes` (compares m and 2m nodes on pilot states), with
-  its controller form :func:`choose_step_nodes` (→ :class:`StepNodes`: the domain's count and
-  fewer nodes for short segments, by the same comparison on pilot segments of a given size,
-  :func:`segment_scale`);
+  its controller form :func:`choose_step_nodes` (→ :class:`StepNodes`: node counts by the size
+  of the segment, by the same comparison on pilot segments of a given size,
+  :func:`segment_scale`; the controller's step corrects its rule to an exact factorization,
+  :mod:`ctpdc.control.pdc`);
 - :class:`Dynamics`, one per robot object (:func:`dynamics_of`), which owns the Data
   objects and work buffers: the adaptive single-state factorization behind
   :func:`ctpdc.factorize` (:meth:`Dynamics.factorize`), the fixed-rule batch
@@ -873,7 +874,7 @@ def choose_nodes(robot, domain, *, tol: float = NODE_TOL, pilot: int = 96, seed:
 
 
 # ---------------------------------------------------------------- node counts by segment size
-#: Counts below the domain's that a controller step may use on short segments (:func:`choose_step_nodes`).
+#: Counts a controller step may use by segment size (:func:`choose_step_nodes`).
 STEP_COUNTS = (1, 2, 3, 4, 6, 8)
 #: A count's size limit is where the pilot states meet this fraction of the tolerance (the margin
 #: for states the pilots miss; the m-node error grows as size^(2m), so it costs 2^(-1/2m) in size).

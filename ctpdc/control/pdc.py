@@ -212,6 +212,14 @@ class ExactTheta:
                 return low
         return self._apply_numpy(R, raw, e, N_d, N, M)
 
+    def fused(self, S: np.ndarray, x0: int):
+        """(I, F) of :func:`ctpdc._kernels.exact_step` for a schedule whose product is S (rows, k) on
+        x = buf[x0:] (the schedule's R on the controller's work vector, StepInputs)."""
+        rows, cols = np.nonzero(S)
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(S)))])
+        I = np.concatenate([self._I, [x0, len(S)], indptr, cols]).astype(np.int64)
+        return I, np.concatenate([self._F, S[rows, cols]])
+
     def jacobian(self, e) -> np.ndarray:
         """J(ē) (n, p): the derivative of the model's rows in r at ē (2n,)."""
         return np.einsum("kij,j->ik", self.H, e)
@@ -359,6 +367,13 @@ class PDCComputedTorque(Controller):
         if not (self._sym or M.flags.c_contiguous):  # pragma: no cover - another binding layout
             self._solve = None
         self._law_in_c = _kernels is not None and (self._sym or M.flags.c_contiguous)
+        # prebound calls of the hot path
+        self._crba, self._nle = pin.crba, pin.nonLinearEffects
+        self._locate, self._apply, self._law_torque = self._step.locate, self._step.apply, self.law.step_torque
+        self._fused, self._none = None, np.zeros(0)
+        if self._exact is not None and self._law_in_c and not self._rule.transposed:
+            self._exact_step = _kernels.exact_step
+            self._fused = self._exact.fused(self._step.R, 2 * self.n * self.n if self._minv else 0)
 
     def _layout(self):
         """The work vector and the schedule on it.
@@ -439,9 +454,10 @@ class PDCComputedTorque(Controller):
     # -- a step ---------------------------------------------------------------
     def _schedule(self) -> bool:
         """The clipped memberships at the buffered state, and N(q_d, v_d) (``_Nd``, without damping,
-        Pinocchio's buffer); returns True if outside the domain."""
-        rule = self._rule
-        h = self._size(self._X4flat, self._inv_scale) if self._by_size or self._exact is not None else 0.0
+        Pinocchio's buffer); returns True if outside the domain. (Locals and prebound calls: this is
+        the step's hot path.)"""
+        rule, exact = self._rule, self._exact
+        h = self._size(self._X4flat, self._inv_scale) if self._by_size or exact is not None else 0.0
         if self._by_size:  # the fewest nodes that keep θ to the tolerance on a segment this short
             for size, rule in self._ladder:
                 if h <= size:
@@ -449,26 +465,35 @@ class PDCComputedTorque(Controller):
             self._ebar = rule.delta
             self.last_nodes = rule.nodes
         rule.sums(self._X4, self._NN)
-        M = None
-        if self._minv:  # G = −M(q)⁻¹[N1, N2 + D], by Cholesky in C; keeps M(q) for the law
-            M = self._M = pin.crba(self.model, self.data, self._rows[0]) if not self._sym else self._mass(self._rows[0])
-            if self._solve is None or not self._solve(M, self._K, self._G, self._N1, self._N2):
-                self._solve_numpy(M)
-        low = self._step.locate(self._x, self._R)
-        rows = self._rows
-        N_d = self._Nd = pin.nonLinearEffects(self.model, self.data, rows[2], rows[3])
-        if self._exact is not None and h > EXACT_FLOOR:  # θ of an exact factorization (module docstring)
-            N = pin.nonLinearEffects(self.model, self._data_x, rows[0], rows[1])
-            low = self._exact.apply(self._R, self._r_raw, self._ebar, N_d, N, M)   # clips R[:p] too
-            self._last_r = self._r_raw
-            return bool(low < 0.0)
+        M, rows, R = None, self._rows, self._R
+        if self._minv:  # M(q) for the solve, the correction and the law
+            M = self._M = self._crba(self.model, self.data, rows[0]) if not self._sym else self._mass(rows[0])
+        N_d = self._Nd = self._nle(self.model, self.data, rows[2], rows[3])
+        if exact is not None and h > EXACT_FLOOR:  # θ of an exact factorization (module docstring)
+            N = self._nle(self.model, self._data_x, rows[0], rows[1])
+            raw = self._last_r = self._r_raw
+            if self._fused is not None:  # the solve, the schedule's product and the correction in one C call
+                low = self._exact_step(self._buf, R, raw, *self._fused, rule.delta, N_d, N,
+                                       self._none if M is None else M)
+                if low == low:
+                    return low < 0.0                   # R[:p] clipped
+            self._solve_G(M)
+            self._locate(self._x, R)
+            return exact.apply(R, raw, rule.delta, N_d, N, M) < 0.0
+        self._solve_G(M)
+        low = self._locate(self._x, R)
         if low > 0.0:                                # strictly inside: no clipping
             self._last_r = self._r
             return False
         self._r_raw[:] = self._r
         self._last_r = self._r_raw
-        self._step.clip(self._R)
+        self._step.clip(R)
         return bool(low < 0.0)
+
+    def _solve_G(self, M) -> None:
+        """For feeds 'MinvN': G = −M(q)⁻¹[N1, N2 + D] into the work vector, by Cholesky in C."""
+        if M is not None and (self._solve is None or not self._solve(M, self._K, self._G, self._N1, self._N2)):
+            self._solve_numpy(M)
 
     def _mass(self, q) -> np.ndarray:
         """M(q) (n, n), symmetric."""
@@ -491,10 +516,10 @@ class PDCComputedTorque(Controller):
         τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law)."""
         q, v, q_d, v_d, a_d = self._load(q, v, q_d, v_d, a_d)
         self.out_of_domain = self._schedule()
-        u = self._step.apply(self._mem, self._ebar, self.last_u)
+        u = self._apply(self._mem, self._ebar, self.last_u)
         M = self._M if self._minv else self._mass(q)
         if self._law_in_c:                           # the schedule's N(q_d, v_d); the law adds D v_d
-            return self.law.step_torque(M, self._Xflat, u, self._Nd, self._damping, self._tau)
+            return self._law_torque(M, self._Xflat, u, self._Nd, self._damping, self._tau)
         N_d = self._Nd
         if self._has_damping:
             N_d += np.multiply(self._damping, v_d, out=self._Dv)
