@@ -10,7 +10,7 @@
  * schur_definite and spd_solve do its small-matrix tests and solves, where numpy's
  * per-matrix LAPACK calls cost more in overhead than in arithmetic; a controller step uses
  * unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F), segment_size
- * (the size that picks its node count), exact_theta (its θ corrected to an exact factorization) and
+ * (the size that picks its node count), exact_step (its θ corrected to an exact factorization) and
  * inner_torque (its inner law with the damping).
  * Arithmetic only:
  * nothing here calls Python (the loops of Pinocchio calls are ctpdc.dynamics').
@@ -403,6 +403,33 @@ static int strided_square(PyObject *obj, Py_buffer *view, Py_ssize_t B, Py_ssize
     return 0;
 }
 
+/* x (n, c) row-major := M^-1 x in place, M = L L^T with L from cholesky() (its diagonal holds 1 / L_ii):
+ * L y = x row by row, then L^T x = y. */
+static void cholesky_solve(const double *L, double *x, Py_ssize_t n, Py_ssize_t c) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double *xi = x + i * c;
+        for (Py_ssize_t q = 0; q < i; q++) {
+            const double l = L[i * n + q], *xq = x + q * c;
+            for (Py_ssize_t j = 0; j < c; j++)
+                xi[j] -= l * xq[j];
+        }
+        const double r = L[i * n + i];
+        for (Py_ssize_t j = 0; j < c; j++)
+            xi[j] *= r;
+    }
+    for (Py_ssize_t i = n - 1; i >= 0; i--) {
+        double *xi = x + i * c;
+        for (Py_ssize_t q = i + 1; q < n; q++) {
+            const double l = L[q * n + i], *xq = x + q * c;
+            for (Py_ssize_t j = 0; j < c; j++)
+                xi[j] -= l * xq[j];
+        }
+        const double r = L[i * n + i];
+        for (Py_ssize_t j = 0; j < c; j++)
+            xi[j] *= r;
+    }
+}
+
 /* spd_solve(M, K, out[, N1, N2]) -> bool: out_i = M_i^-1 K_i for symmetric positive definite
  * M_i, or with N1, N2 given out_i = M_i^-1 (K_i - [N1_i N2_i]) (verify's loop blocks
  * M^-1 (B F - [N1 N2])), by Cholesky and row-wise substitutions; False where some M_i is not
@@ -461,7 +488,7 @@ static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
         }
         const double *k = K + b * n * c;
         double *x = out + b * n * c;
-        for (Py_ssize_t i = 0; i < n; i++) { /* L y = k, row by row */
+        for (Py_ssize_t i = 0; i < n; i++) { /* the right-hand sides k (- [N1 N2]) */
             double *xi = x + i * c;
             const double *ki = k + i * c;
             if (held == 4) {
@@ -474,26 +501,8 @@ static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
             } else {
                 memcpy(xi, ki, (size_t)c * sizeof(double));
             }
-            for (Py_ssize_t q = 0; q < i; q++) {
-                const double l = L[i * n + q], *xq = x + q * c;
-                for (Py_ssize_t j = 0; j < c; j++)
-                    xi[j] -= l * xq[j];
-            }
-            const double r = L[i * n + i];
-            for (Py_ssize_t j = 0; j < c; j++)
-                xi[j] *= r;
         }
-        for (Py_ssize_t i = n - 1; i >= 0; i--) { /* L^T x = y */
-            double *xi = x + i * c;
-            for (Py_ssize_t q = i + 1; q < n; q++) {
-                const double l = L[q * n + i], *xq = x + q * c;
-                for (Py_ssize_t j = 0; j < c; j++)
-                    xi[j] -= l * xq[j];
-            }
-            const double r = L[i * n + i];
-            for (Py_ssize_t j = 0; j < c; j++)
-                xi[j] *= r;
-        }
+        cholesky_solve(L, x, n, c);
     }
     res = PyBool_FromLong(all);
 done:
@@ -752,7 +761,7 @@ done:
     return res;
 }
 
-/* The correction of exact_theta and exact_step (ctpdc.control.pdc's docstring has the maths).
+/* The correction of exact_step (ctpdc.control.pdc's docstring has the maths).
  * r = R[:p], e = ē (2n,); the model's rows ŷ(r) = C0 e + J r with J's nonzeros J[prow[u], k] = a_u =
  * sum_{t in [tptr[u], tptr[u+1])} val[t] e[cols[t]] for the pairs u in [kptr[k], kptr[k+1]) of
  * parameter k (one pair per (k, row)); the target y = -(Nd - N + d * e[n:]), times M^-1 when L (the
@@ -796,20 +805,8 @@ static double correct(const Correction *c, double *R, double *raw, Py_ssize_t rl
     double *a = work, *K = a + c->U, *y = K + n * n, *z = y + n, *lam = z + n, *L = K; /* L overwrites K */
     for (Py_ssize_t i = 0; i < n; i++)
         y[i] = -(Nd[i] - N[i] + d[i] * e[n + i]);
-    if (Lm) { /* y = M^-1 y */
-        for (Py_ssize_t i = 0; i < n; i++) {
-            double s = y[i];
-            for (Py_ssize_t k = 0; k < i; k++)
-                s -= Lm[i * n + k] * y[k];
-            y[i] = s * Lm[i * n + i];
-        }
-        for (Py_ssize_t i = n - 1; i >= 0; i--) {
-            double s = y[i];
-            for (Py_ssize_t k = i + 1; k < n; k++)
-                s -= Lm[k * n + i] * y[k];
-            y[i] = s * Lm[i * n + i];
-        }
-    }
+    if (Lm)
+        cholesky_solve(Lm, y, n, 1);
     for (Py_ssize_t i = 0; i < n; i++) { /* the residual y - C0 e - J r, and K = J J^T */
         double s = y[i];
         for (Py_ssize_t j = 0; j < 2 * n; j++)
@@ -884,59 +881,16 @@ static double correct(const Correction *c, double *R, double *raw, Py_ssize_t rl
     return nan ? NAN : low;
 }
 
-/* exact_theta(R, raw, I, F, e, Nd, N, M) -> min(raw, 1 - raw, R[p:], 1 - R[p:])
- *
- * The correction above (function correct) of R[:p], the raw result into raw (p,), R[:p] clipped.
- * I: int64 [p, U, nnz, kptr (p + 1), prow (U), tptr (U + 1), cols (nnz)]; F: float64 [val (nnz),
- * C0 (n, 2n) row-major, d (n)]; e (2n,), Nd, N (n,); M (n, n) symmetric positive definite, or empty
- * for the torque law (y not multiplied by M^-1). NaN (R, raw unchanged) if M is not definite. */
-static PyObject *exact_theta(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 8) {
-        PyErr_SetString(PyExc_TypeError, "exact_theta(R, raw, I, F, e, Nd, N, M)");
-        return NULL;
-    }
-    Py_buffer bufs[8];
-    int held = 0;
-    PyObject *res = NULL;
-    double *work = NULL;
-    if ((held = acquire(args, bufs, 8, 0x4u, 0x3u, "exact_theta")) < 8)
-        goto done;
-    const Py_ssize_t rl = bufs[0].len / 8, n = bufs[5].len / 8, mlen = bufs[7].len / 8;
-    Correction c;
-    Py_ssize_t ui, uf;
-    if (!correction_layout(&c, bufs[2].buf, bufs[2].len / 8, bufs[3].buf, bufs[3].len / 8, n, &ui, &uf) ||
-        ui != bufs[2].len / 8 || uf != bufs[3].len / 8 || c.p > rl || bufs[1].len != c.p * 8 ||
-        bufs[4].len != 2 * n * 8 || bufs[6].len != n * 8 || (mlen != 0 && mlen != n * n)) {
-        PyErr_SetString(PyExc_ValueError, "exact_theta: R (>= p), raw (p,), I and F as documented (rows in [0, n), "
-                                          "columns in [0, 2n)), e (2n,), Nd, N (n,), M (n, n) or empty");
-        goto done;
-    }
-    work = PyMem_Malloc((size_t)(c.U + 2 * n * n + 3 * n + 1) * sizeof(double));
-    if (work == NULL) {
-        PyErr_NoMemory();
-        goto done;
-    }
-    double *Lm = work + c.U + n * n + 3 * n;
-    if (mlen && !cholesky(bufs[7].buf, Lm, n)) {
-        res = PyFloat_FromDouble(NAN);
-        goto done;
-    }
-    res = PyFloat_FromDouble(correct(&c, bufs[0].buf, bufs[1].buf, rl, bufs[4].buf, bufs[5].buf, bufs[6].buf,
-                                     mlen ? Lm : NULL, n, work));
-done:
-    PyMem_Free(work);
-    for (int h = 0; h < held; h++)
-        PyBuffer_Release(&bufs[h]);
-    return res;
-}
-
-/* exact_step(buf, R, raw, I, F, e, Nd, N, M) -> as exact_theta, from the rule's sums
+/* exact_step(buf, R, raw, I, F, e, Nd, N, M) -> how far θ and the state lie inside their boxes
  *
  * A controller step after its Pinocchio calls, in one call: with M (n, n) given (feeds 'MinvN'),
  * G = -M^-1 [N1, N2 + D] (n, 2n) row-major into buf[x0 : x0 + 2 n n] from NN = buf[:2 n n] = (vec N1,
  * vec N2) row-major; then R = S x (x = buf[x0:], S in compressed rows: the schedule's product, as
- * unit_rows), then the correction of exact_theta. I = exact_theta's I followed by [x0, rows, indptr
- * (rows + 1), indices (nnzS)]; F = exact_theta's F followed by S's values (nnzS). len(R) = rows.
+ * unit_rows), then the correction (function correct): raw = the corrected r, R[:p] = raw clipped.
+ * I: int64 [p, U, nnz, kptr (p + 1), prow (U), tptr (U + 1), cols (nnz), x0, rows, indptr (rows + 1),
+ * indices (nnzS)]; F: float64 [val (nnz), C0 (n, 2n) row-major, d (n), S's values (nnzS)];
+ * len(R) = rows; e (2n,), Nd, N (n,); M (n, n) symmetric positive definite, or empty for the torque
+ * law (no solve; y not multiplied by M^-1). Returns min(raw, 1 - raw, R[p:], 1 - R[p:]).
  * NaN (raw unchanged; buf's G and R may be written) if M is not definite or a value is NaN. */
 static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 9) {
@@ -983,33 +937,14 @@ static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py
             res = PyFloat_FromDouble(NAN);
             goto done;
         }
-        const Py_ssize_t m2 = 2 * n;
         double *G = B + x0;
         const double *N1 = B, *N2 = B + n * n;
-        for (Py_ssize_t i = 0; i < n; i++) {
-            double *gi = G + i * m2;
+        for (Py_ssize_t i = 0; i < n; i++)
             for (Py_ssize_t j = 0; j < n; j++) {
-                gi[j] = -N1[i * n + j];
-                gi[n + j] = -N2[i * n + j] - (i == j ? c.d[i] : 0.0);
+                G[i * 2 * n + j] = -N1[i * n + j];
+                G[i * 2 * n + n + j] = -N2[i * n + j] - (i == j ? c.d[i] : 0.0);
             }
-            for (Py_ssize_t q = 0; q < i; q++) {
-                const double l = Lm[i * n + q], *gq = G + q * m2;
-                for (Py_ssize_t j = 0; j < m2; j++)
-                    gi[j] -= l * gq[j];
-            }
-            for (Py_ssize_t j = 0; j < m2; j++)
-                gi[j] *= Lm[i * n + i];
-        }
-        for (Py_ssize_t i = n - 1; i >= 0; i--) {
-            double *gi = G + i * m2;
-            for (Py_ssize_t q = i + 1; q < n; q++) {
-                const double l = Lm[q * n + i], *gq = G + q * m2;
-                for (Py_ssize_t j = 0; j < m2; j++)
-                    gi[j] -= l * gq[j];
-            }
-            for (Py_ssize_t j = 0; j < m2; j++)
-                gi[j] *= Lm[i * n + i];
-        }
+        cholesky_solve(Lm, G, n, 2 * n);
     }
     double *R = bufs[1].buf;
     const double *x = B + x0, *Sv = F + uf;
@@ -1084,10 +1019,8 @@ static PyMethodDef methods[] = {
      "affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, C_k by their nonzeros"},
     {"segment_size", (PyCFunction)(void (*)(void))segment_size, METH_FASTCALL,
      "segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| inv_scale[j]"},
-    {"exact_theta", (PyCFunction)(void (*)(void))exact_theta, METH_FASTCALL,
-     "exact_theta(R, raw, I, F, e, Nd, N, M) -> low: raw = r + J^T (J J^T)^-1 (y - C0 e - J r), R[:p] = clip(raw)"},
     {"exact_step", (PyCFunction)(void (*)(void))exact_step, METH_FASTCALL,
-     "exact_step(buf, R, raw, I, F, e, Nd, N, M) -> low: G = -M^-1 [N1, N2 + D], R = S x, then exact_theta"},
+     "exact_step(buf, R, raw, I, F, e, Nd, N, M) -> low: G = -M^-1 [N1, N2 + D], R = S x, r corrected"},
     {"inner_torque", (PyCFunction)(void (*)(void))inner_torque, METH_FASTCALL,
      "inner_torque(M, X, u, Nd, d, out, law): out = M (a_d - u) + Nd + d v_d (law 1) or M a_d - u + Nd + d v_d (law 0)"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,

@@ -259,14 +259,16 @@ def _random_model(rng, n, p, dense, zero_row=None):
 
 
 @pytest.mark.parametrize("dense", [False, True])
-def test_exact_theta_meets_the_identity_and_matches_numpy(dense, monkeypatch):
-    """exact_theta (C) and its numpy path agree, and the corrected r meets C0 ē + J r = y
-    (y = −Y(N_d − N + D ė), Y = M⁻¹ or I) in numpy, with J and C0 formed here from A(θ); a row no
-    parameter reads is dropped (its residual stays); raw is r, R[:p] is r clipped; low as locate's."""
+def test_the_correction_meets_the_identity_in_c_and_numpy(dense, monkeypatch):
+    """exact_step's correction (C, its schedule product S = [0 I] reading r̃ and the extra rows from
+    the work vector) and ExactTheta.apply (numpy) agree, and the corrected r meets C0 ē + J r = y
+    (y = −Y(N_d − N + D ė), Y = M⁻¹ or I), checked from A(θ) directly; a row no parameter reads is
+    dropped (that row keeps C0 ē); raw is r, R[:p] is r clipped; low as locate's."""
     import ctpdc.control.pdc as pdc_mod
 
     rng = np.random.default_rng(7 + dense)
     n, p, k_e = 3, 9, 4
+    nn = n * n
     for trial in range(6):
         zero = 1 if trial % 3 == 2 else None
         model = _random_model(rng, n, p, dense, zero)
@@ -277,15 +279,15 @@ def test_exact_theta_meets_the_identity_and_matches_numpy(dense, monkeypatch):
         B = rng.standard_normal((n, n))
         M = B @ B.T + n * np.eye(n) if trial % 2 else None
         R0 = np.r_[rng.uniform(-0.2, 1.2, p), rng.uniform(0.1, 0.9, k_e)]
-        outs = []
-        for use_c in (True, False):
-            R, raw = R0.copy(), np.empty(p)
-            with monkeypatch.context() as mp:
-                if not use_c:
-                    mp.setattr(pdc_mod, "_kernels", None)
-                low = ex.apply(R, raw, e, Nd, N, M)
-            outs.append((R, raw, low))
-        (R, raw, low), (R2, raw2, low2) = outs
+        x0 = 2 * nn if M is not None else 0
+        buf = np.r_[rng.standard_normal(2 * nn), np.zeros(2 * nn if M is not None else 0), R0]
+        S = np.hstack([np.zeros((p + k_e, len(buf) - x0 - len(R0))), np.eye(p + k_e)])
+        R, raw = np.empty(p + k_e), np.empty(p)
+        low = kern.exact_step(buf, R, raw, *ex.fused(S, x0), e, Nd, N, np.zeros(0) if M is None else M)
+        R2, raw2 = R0.copy(), np.empty(p)
+        with monkeypatch.context() as mp:
+            mp.setattr(pdc_mod, "_kernels", None)
+            low2 = ex.apply(R2, raw2, e, Nd, N, M)
         np.testing.assert_allclose(raw, raw2, rtol=0, atol=1e-10)
         np.testing.assert_allclose(R, R2, rtol=0, atol=1e-10)
         assert low == pytest.approx(low2, abs=1e-10)
@@ -303,19 +305,47 @@ def test_exact_theta_meets_the_identity_and_matches_numpy(dense, monkeypatch):
             np.testing.assert_allclose(Ae[zero], (model.A(model.lower) @ e)[n + zero], rtol=1e-12, atol=1e-12)
 
 
-def test_exact_theta_checks_its_arguments():
-    rng = np.random.default_rng(0)
-    model = _random_model(rng, 2, 4, False)
-    ex = ExactTheta(model, np.zeros(2))
-    R, raw, e, z = np.full(5, 0.5), np.empty(4), np.ones(4), np.zeros(2)
-    with pytest.raises(ValueError, match="exact_theta"):
-        kern.exact_theta(R, np.empty(3), ex._I, ex._F, e, z, z, np.zeros(0))
-    bad = ex._I.copy()
-    bad[-1] = 9                                         # a column outside ē
-    with pytest.raises(ValueError, match="columns"):
-        kern.exact_theta(R, raw, bad, ex._F, e, z, z, np.zeros(0))
-    assert math.isnan(kern.exact_theta(R, raw, ex._I, ex._F, e, z, z, -np.eye(2).ravel()))   # M not definite
-    np.testing.assert_array_equal(R, 0.5)
+def test_exact_step_is_the_solve_the_product_and_the_correction(monkeypatch):
+    """exact_step (G = −M⁻¹[N1, N2 + D] into the work vector, R = S x, then the correction) equals
+    numpy's solve, product and ExactTheta's numpy path; it checks its arguments."""
+    import ctpdc.control.pdc as pdc_mod
+
+    rng = np.random.default_rng(3)
+    n, p, k_e = 3, 8, 2
+    model = _random_model(rng, n, p, False)
+    damping = rng.uniform(0, 0.5, n)
+    ex = ExactTheta(model, damping)
+    nn = n * n
+    for minv in (True, False):
+        buf = np.r_[rng.standard_normal(2 * nn), np.zeros(2 * nn if minv else 0), rng.standard_normal(5), 1.0]
+        x0 = 2 * nn if minv else 0
+        S = rng.standard_normal((p + k_e, len(buf) - x0)) * (rng.random((p + k_e, len(buf) - x0)) < 0.3)
+        I, F = ex.fused(S, x0)
+        e, Nd, N = rng.standard_normal(2 * n), rng.standard_normal(n), rng.standard_normal(n)
+        B = rng.standard_normal((n, n))
+        M = B @ B.T + n * np.eye(n) if minv else None
+        R, raw = np.empty(p + k_e), np.empty(p)
+        low = kern.exact_step(buf, R, raw, I, F, e, Nd, N, M if minv else np.zeros(0))
+        ref = buf.copy()
+        if minv:
+            N1, N2 = buf[:nn].reshape(n, n), buf[nn:2 * nn].reshape(n, n)
+            ref[x0:x0 + 2 * nn] = -np.linalg.solve(M, np.hstack([N1, N2 + np.diag(damping)])).ravel()
+        np.testing.assert_allclose(buf, ref, rtol=0, atol=1e-12 * (1 + np.abs(ref).max()))
+        R2, raw2 = S @ ref[x0:], np.empty(p)
+        with monkeypatch.context() as mp:
+            mp.setattr(pdc_mod, "_kernels", None)
+            low2 = ex.apply(R2, raw2, e, Nd, N, M)
+        np.testing.assert_allclose(raw, raw2, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(R, R2, rtol=0, atol=1e-10)
+        assert low == pytest.approx(low2, abs=1e-10)
+    with pytest.raises(ValueError, match="exact_step"):
+        kern.exact_step(buf, np.empty(p), raw, I, F, e, Nd, N, np.zeros(0))          # R shorter than S's rows
+    bad = I.copy()
+    bad[3 + (p + 1) + 2 * int(I[1]) + 1] = 2 * n                                    # a column outside ē
+    with pytest.raises(ValueError, match="exact_step"):
+        kern.exact_step(buf, R, raw, bad, F, e, Nd, N, np.zeros(0))
+    assert math.isnan(kern.exact_step(np.r_[buf[:2 * nn], np.zeros(2 * nn), buf[2 * nn:]], R, raw, *ex.fused(
+        np.ones((p + k_e, 2 * nn + 6)), 2 * nn), e, Nd, N, -np.eye(n).ravel()))      # M not definite
 
 
 def test_unit_rows_is_the_product_and_its_margin():

@@ -26,7 +26,8 @@ and the correction of its θ to an exact factorization (below). The pieces are t
   :class:`~ctpdc.scheduling.StepSchedule`, laid out on the controller's work vector
   (:class:`~ctpdc.scheduling.StepInputs`) so that one matrix product gives the normalized
   parameters and the domain's normalized coordinates (:meth:`ctpdc.Domain.unit_coordinates`);
-- the correction of θ (:class:`ExactTheta`, :func:`ctpdc._kernels.exact_theta`);
+- the correction of θ (:class:`ExactTheta`; with :mod:`ctpdc._kernels`, the solve above, the
+  schedule's product and the correction are one C call, :func:`ctpdc._kernels.exact_step`);
 - τ from u by the inner law (:class:`~ctpdc.control.law.TorqueLaw` or
   :class:`~ctpdc.control.law.AccelerationLaw`).
 
@@ -179,9 +180,10 @@ class ExactTheta:
 
     Built from a ConvexModel (n joints, p parameters) and the robot's damping D (n,): C0 =
     [A_c + Σ lower_k G_k]_low (n, 2n) and the nonzeros of H_k = span_k [G_k]_low (n, 2n), grouped by
-    parameter and row (:func:`ctpdc._kernels.exact_theta`'s packed arrays). :meth:`apply` corrects
-    r: C0 ē + J(ē) r = y = −Y (N_d − N + D ė) afterwards. :meth:`defect` measures how well the
-    model represents given factorizations (the controller's ``exact`` test)."""
+    parameter and row. :meth:`apply` corrects r in numpy: C0 ē + J(ē) r = y = −Y (N_d − N + D ė)
+    afterwards; :meth:`fused` packs the same for :func:`ctpdc._kernels.exact_step` (the step's C
+    path). :meth:`defect` measures how well the model represents given factorizations (the
+    controller's ``exact`` test)."""
 
     def __init__(self, model, damping):
         n = self.n = model.n
@@ -198,34 +200,15 @@ class ExactTheta:
         kptr = np.searchsorted(k[starts], np.arange(p + 1))
         self._I = np.concatenate([[p, len(starts), len(k)], kptr, i[starts], np.r_[starts, len(k)], j]).astype(np.int64)
         self._F = np.concatenate([self.H[k, i, j], self.C0.ravel(), self.damping])
-        self._none = np.zeros(0)
 
     def apply(self, R, raw, e, N_d, N, M=None) -> float:
         """Correct r = R[:p] at ē = ``e`` (2n,), N(q_d, v_d) = ``N_d`` and N(q, v) = ``N`` (n,) without
         damping, M(q) (n, n) for feeds 'MinvN' (None: the torque law): the corrected r into ``raw``
         (p,), and R[:p] = raw clipped into [0, 1]. Returns min(raw, 1 − raw, R[p:], 1 − R[p:]) as
         :meth:`ctpdc.scheduling.StepSchedule.locate` (> 0: θ strictly in the box and the state in
-        the domain; NaN if some value is NaN)."""
-        if _kernels is not None and (M is None or M.flags.c_contiguous):
-            low = _kernels.exact_theta(R, raw, self._I, self._F, e, N_d, N, self._none if M is None else M)
-            if low == low:
-                return low
-        return self._apply_numpy(R, raw, e, N_d, N, M)
-
-    def fused(self, S: np.ndarray, x0: int):
-        """(I, F) of :func:`ctpdc._kernels.exact_step` for a schedule whose product is S (rows, k) on
-        x = buf[x0:] (the schedule's R on the controller's work vector, StepInputs)."""
-        rows, cols = np.nonzero(S)
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(S)))])
-        I = np.concatenate([self._I, [x0, len(S)], indptr, cols]).astype(np.int64)
-        return I, np.concatenate([self._F, S[rows, cols]])
-
-    def jacobian(self, e) -> np.ndarray:
-        """J(ē) (n, p): the derivative of the model's rows in r at ē (2n,)."""
-        return np.einsum("kij,j->ik", self.H, e)
-
-    def _apply_numpy(self, R, raw, e, N_d, N, M) -> float:
-        """:meth:`apply` in numpy (without ctpdc._kernels, or where M(q) is not numerically definite)."""
+        the domain; NaN if some value is NaN). The equations are scaled by J Jᵀ's diagonal and
+        solved by least squares (relative cut 1e-13: a row no parameter reads is dropped, as the C
+        path's pivots do)."""
         n, p = self.n, self.p
         y = -(N_d - N + self.damping * e[n:])
         if M is not None:
@@ -240,6 +223,18 @@ class ExactTheta:
         np.clip(raw, 0.0, 1.0, out=R[:p])
         return min(float(raw.min(initial=np.inf)), 1.0 - float(raw.max(initial=-np.inf)),
                    float(R[p:].min(initial=np.inf)), 1.0 - float(R[p:].max(initial=-np.inf)))
+
+    def fused(self, S: np.ndarray, x0: int):
+        """(I, F) of :func:`ctpdc._kernels.exact_step` for a schedule whose product is S (rows, k) on
+        x = buf[x0:] (the schedule's R on the controller's work vector, StepInputs)."""
+        rows, cols = np.nonzero(S)
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(S)))])
+        I = np.concatenate([self._I, [x0, len(S)], indptr, cols]).astype(np.int64)
+        return I, np.concatenate([self._F, S[rows, cols]])
+
+    def jacobian(self, e) -> np.ndarray:
+        """J(ē) (n, p): the derivative of the model's rows in r at ē (2n,)."""
+        return np.einsum("kij,j->ik", self.H, e)
 
     def defect(self, E, Y, Rp) -> float:
         """max over rows b of ‖C0 ē_b + J(ē_b) r_b − y_b‖∞ / max(‖y_b‖∞, tiny) for ē (B, 2n), y (B, n),
