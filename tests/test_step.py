@@ -258,14 +258,26 @@ def _random_model(rng, n, p, dense, zero_row=None):
                        c=np.zeros(p))
 
 
+def _same_as_numpy(monkeypatch, ex, got, R0, e, Nd, N, M):
+    """exact_step's (R, raw, low) equal ExactTheta.apply's (numpy, ctpdc._kernels hidden) from r̃ = R0."""
+    import ctpdc.control.pdc as pdc_mod
+
+    R, raw, low = got
+    R2, raw2 = R0.copy(), np.empty(len(raw))
+    with monkeypatch.context() as mp:
+        mp.setattr(pdc_mod, "_kernels", None)
+        low2 = ex.apply(R2, raw2, e, Nd, N, M)
+    np.testing.assert_allclose(raw, raw2, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(R, R2, rtol=0, atol=1e-10)
+    assert low == pytest.approx(low2, abs=1e-10)
+
+
 @pytest.mark.parametrize("dense", [False, True])
 def test_the_correction_meets_the_identity_in_c_and_numpy(dense, monkeypatch):
     """exact_step's correction (C, its schedule product S = [0 I] reading r̃ and the extra rows from
     the work vector) and ExactTheta.apply (numpy) agree, and the corrected r meets C0 ē + J r = y
     (y = −Y(N_d − N + D ė), Y = M⁻¹ or I), checked from A(θ) directly; a row no parameter reads is
     dropped (that row keeps C0 ē); raw is r, R[:p] is r clipped; low as locate's."""
-    import ctpdc.control.pdc as pdc_mod
-
     rng = np.random.default_rng(7 + dense)
     n, p, k_e = 3, 9, 4
     nn = n * n
@@ -284,13 +296,7 @@ def test_the_correction_meets_the_identity_in_c_and_numpy(dense, monkeypatch):
         S = np.hstack([np.zeros((p + k_e, len(buf) - x0 - len(R0))), np.eye(p + k_e)])
         R, raw = np.empty(p + k_e), np.empty(p)
         low = kern.exact_step(buf, R, raw, *ex.fused(S, x0), e, Nd, N, np.zeros(0) if M is None else M)
-        R2, raw2 = R0.copy(), np.empty(p)
-        with monkeypatch.context() as mp:
-            mp.setattr(pdc_mod, "_kernels", None)
-            low2 = ex.apply(R2, raw2, e, Nd, N, M)
-        np.testing.assert_allclose(raw, raw2, rtol=0, atol=1e-10)
-        np.testing.assert_allclose(R, R2, rtol=0, atol=1e-10)
-        assert low == pytest.approx(low2, abs=1e-10)
+        _same_as_numpy(monkeypatch, ex, (R, raw, low), R0, e, Nd, N, M)
         np.testing.assert_array_equal(R[:p], np.clip(raw, 0, 1))
         np.testing.assert_array_equal(R[p:], R0[p:])
         assert low == pytest.approx(min(raw.min(), 1 - raw.max(), R0[p:].min(), 1 - R0[p:].max()), abs=1e-15)
@@ -308,8 +314,6 @@ def test_the_correction_meets_the_identity_in_c_and_numpy(dense, monkeypatch):
 def test_exact_step_is_the_solve_the_product_and_the_correction(monkeypatch):
     """exact_step (G = −M⁻¹[N1, N2 + D] into the work vector, R = S x, then the correction) equals
     numpy's solve, product and ExactTheta's numpy path; it checks its arguments."""
-    import ctpdc.control.pdc as pdc_mod
-
     rng = np.random.default_rng(3)
     n, p, k_e = 3, 8, 2
     model = _random_model(rng, n, p, False)
@@ -331,13 +335,7 @@ def test_exact_step_is_the_solve_the_product_and_the_correction(monkeypatch):
             N1, N2 = buf[:nn].reshape(n, n), buf[nn:2 * nn].reshape(n, n)
             ref[x0:x0 + 2 * nn] = -np.linalg.solve(M, np.hstack([N1, N2 + np.diag(damping)])).ravel()
         np.testing.assert_allclose(buf, ref, rtol=0, atol=1e-12 * (1 + np.abs(ref).max()))
-        R2, raw2 = S @ ref[x0:], np.empty(p)
-        with monkeypatch.context() as mp:
-            mp.setattr(pdc_mod, "_kernels", None)
-            low2 = ex.apply(R2, raw2, e, Nd, N, M)
-        np.testing.assert_allclose(raw, raw2, rtol=0, atol=1e-10)
-        np.testing.assert_allclose(R, R2, rtol=0, atol=1e-10)
-        assert low == pytest.approx(low2, abs=1e-10)
+        _same_as_numpy(monkeypatch, ex, (R, raw, low), S @ ref[x0:], e, Nd, N, M)
     with pytest.raises(ValueError, match="exact_step"):
         kern.exact_step(buf, np.empty(p), raw, I, F, e, Nd, N, np.zeros(0))          # R shorter than S's rows
     bad = I.copy()
