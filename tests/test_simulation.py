@@ -145,7 +145,8 @@ def rr_design(robots):
 @pytest.mark.parametrize("which", ["classical", "proposed"])
 def test_both_controllers_track_the_paper_trajectory_at_2khz(robots, rr_design, which):
     robot = robots["rr"]
-    ctrl = ComputedTorque.paper(robot) if which == "classical" else PDCComputedTorque(robot, rr_design)
+    ctrl = (ComputedTorque.paper(robot) if which == "classical" else
+            PDCComputedTorque(robot, rr_design, node_tol=1e-9))   # θ checked against factorize's below
     log = simulate(robot, ctrl, paper_trajectory(), t_final=10.0, dt=5e-4, control_rate=2000.0, q0=Q0, v0=V0)
     tail = log.t >= 5.0
     assert np.abs(log.e[tail]).max() < 1e-3

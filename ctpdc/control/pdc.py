@@ -40,7 +40,7 @@ With r = (θ − lower)/span (p,) the model's rows are affine in r,
     [A(θ) ē]_low = C0 ē + J(ē) r,   C0 = [A_c + Σ_k lower_k G_k]_low (n, 2n),
                                     J(ē)[:, k] = span_k [G_k]_low ē (n, p),
 
-[1/s²·rad] (acceleration law: the rows of ë) or [N·m] (torque law), and the dynamics ask for
+[rad/s²] (acceleration law: the rows of ë) or [N·m] (torque law), and the dynamics ask for
 
     y = −Y (N(q_d, v_d) − N(q, v) + D ė),   Y = M(q)⁻¹ (feeds 'MinvN') or I (feeds 'N'),
 
@@ -49,7 +49,8 @@ quadrature's r̃ the step takes the smallest change in r that meets (i):
 
     ρ = y − C0 ē − J r̃ (n,),   r = r̃ + Jᵀ λ,   (J Jᵀ) λ = ρ,
 
-so C0 ē + J r = y: the factorization the gains are scheduled on is exact to rounding (an
+so C0 ē + J r = y: the factorization the gains are scheduled on is exact to rounding (tested: in
+torque units to 1e-13 of ‖N(x_d)‖ + ‖N(x)‖; an
 equation whose row of J vanishes, e.g. ē = 0 on every column a row's parameters read, is
 dropped: its ρ is then rounding too). On a plain model (each G_k one entry of the lower block,
 every model of :mod:`ctpdc.embedding`'s bounds) J Jᵀ is diagonal and this is the rank-one
@@ -62,13 +63,16 @@ What it proves. Let r_p be the path integral's parameters and ε = r̃ − r_p t
 models up to their constant tolerance), ρ = −J ε and r − r_p = (I − P) ε, P the orthogonal
 projector onto the row space of J: so ‖r − r_p‖∞ ≤ ‖r − r_p‖₂ ≤ ‖ε‖₂. The node counts are chosen
 so that ‖ε‖₂ ≤ ``node_tol`` on the domain's pilot segments (:func:`step_nodes`, the Euclidean
-measure), hence the corrected θ is within ``node_tol`` × span of the path integral's; the
-default :data:`STEP_TOL` = 1e-3 is a tenth of the smallest safety margin the bounds searches
-add (0.01 of the refined span each side, :data:`ctpdc.embedding.search.DEFAULT_MARGIN`;
-acceleration bounds 0.05), so the corrected θ lies in the design's box whenever the path
-integral's θ lies inside it by that much: the rest of the margin is what it had for the
-search's misses. Short segments need few nodes (the m-node error is O(h^(2m))): on Panda's
-1 kHz tube, 1 node up to h ≈ 0.1 and 2 nodes beyond (tests/test_step.py checks the identity
+measure), hence the corrected θ is within ``node_tol`` × span of the path integral's (a
+sampled claim, like the node counts before: the pilots are not a proof over Ω). The default
+:data:`STEP_TOL` = 1e-3 of the box's span is 0.10 of the smallest safety margin the bounds
+searches add (0.01 of the refined span each side, :data:`ctpdc.embedding.search.DEFAULT_MARGIN`,
+0.0098 of the box's span) and 0.022 of the acceleration bounds' (0.05, 0.045 of the box's span),
+so the corrected θ lies in the design's box whenever the path integral's θ lies inside it by
+that much: the rest of the margin is what it had for the search's misses, and the
+continuous-time certificate covers every θ of the box. (Verify's sampled checks evaluate the
+gains at the path integral's θ; the step's differ from them by at most that distance.) Short segments need few nodes (the m-node error is O(h^(2m))): on Panda's
+1 kHz tube, 1 node up to h ≈ 0.09 and 2 nodes beyond (tests/test_step.py checks the identity
 with RNEA and the distance against a 96-node reference on Panda, UR5 and RR). Segments shorter
 than :data:`EXACT_FLOOR` are not corrected: there the 1-node rule's residual is below rounding
 and the correction (∝ rounding / |ē|) would only amplify it. Verification and the bounds use
@@ -100,7 +104,7 @@ from .computed_torque import Controller
 from .law import inner_law
 from .standin import StandInDesign, cancelling_design  # noqa: F401  (their home before; still importable here)
 
-try:  # the step's Cholesky solve and segment size in C (arithmetic only)
+try:  # the step's Cholesky solve, segment size and correction in C (arithmetic only)
     from .. import _kernels
 except ImportError:  # pragma: no cover - built without a C compiler: numpy
     _kernels = None
