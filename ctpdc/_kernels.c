@@ -684,6 +684,38 @@ done:
     return res;
 }
 
+/* rule_nodes(S, X, out): out[i, :] = S[i, 0] X[:k] + S[i, 1] X[k:] for S (r, 2), X = [x; x_d] (2k,),
+ * out (r, k): a fixed rule's node states (1 - s_i) x + s_i x_d (and x_d - x for the row [-1, 1]). */
+static PyObject *rule_nodes(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "rule_nodes(S, X, out)");
+        return NULL;
+    }
+    Py_buffer bufs[3];
+    int held = 0;
+    PyObject *res = NULL;
+    if ((held = acquire(args, bufs, 3, 0x0u, 0x4u, "rule_nodes")) < 3)
+        goto done;
+    const Py_ssize_t r = bufs[0].len / 16, k = bufs[1].len / 16;
+    if (bufs[0].len != 2 * r * 8 || bufs[1].len != 2 * k * 8 || bufs[2].len != r * k * 8) {
+        PyErr_SetString(PyExc_ValueError, "rule_nodes: S (r, 2), X (2k,), out (r, k)");
+        goto done;
+    }
+    const double *S = bufs[0].buf, *x = bufs[1].buf, *xd = x + k;
+    double *out = bufs[2].buf;
+    for (Py_ssize_t i = 0; i < r; i++) {
+        const double a = S[2 * i], b = S[2 * i + 1];
+        for (Py_ssize_t j = 0; j < k; j++)
+            out[i * k + j] = a * x[j] + b * xd[j];
+    }
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
 /* segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| * inv_scale[j]
  *
  * X: (2k,) float64 = [x; x_d], inv_scale: (k,) float64 (>= 0): the size of the segment from x to
@@ -926,7 +958,9 @@ static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py
                                           "Nd, N (n,), M (n, n) or empty");
         goto done;
     }
-    work = PyMem_Malloc((size_t)(c.U + 2 * n * n + 3 * n + 1) * sizeof(double));
+    const size_t need = (size_t)(c.U + 2 * n * n + 3 * n + 1);
+    double stack[1024];
+    work = need <= 1024 ? stack : PyMem_Malloc(need * sizeof(double));  /* the heap only for large models */
     if (work == NULL) {
         PyErr_NoMemory();
         goto done;
@@ -957,7 +991,8 @@ static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py
     res = PyFloat_FromDouble(correct(&c, R, bufs[2].buf, rl, bufs[5].buf, bufs[6].buf, bufs[7].buf,
                                      mlen ? Lm : NULL, n, work));
 done:
-    PyMem_Free(work);
+    if (work != stack)
+        PyMem_Free(work);
     for (int h = 0; h < held; h++)
         PyBuffer_Release(&bufs[h]);
     return res;
@@ -1017,6 +1052,8 @@ static PyMethodDef methods[] = {
      "unit_rows(indptr, indices, data, x, out) -> min(out, 1 - out): out = R x, R in compressed-row form"},
     {"affine_apply", (PyCFunction)(void (*)(void))affine_apply, METH_FASTCALL,
      "affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, C_k by their nonzeros"},
+    {"rule_nodes", (PyCFunction)(void (*)(void))rule_nodes, METH_FASTCALL,
+     "rule_nodes(S, X, out): out = S [x; x_d], the node states of a fixed rule"},
     {"segment_size", (PyCFunction)(void (*)(void))segment_size, METH_FASTCALL,
      "segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| inv_scale[j]"},
     {"exact_step", (PyCFunction)(void (*)(void))exact_step, METH_FASTCALL,

@@ -554,7 +554,10 @@ class FixedRule:
         (transposed when :attr:`transposed`), on the segment X4 (2, 2n) into ``out`` (2n²,)
         (C-contiguous float64); :attr:`delta` holds x_d − x afterwards. With :mod:`ctpdc._kernels`
         the weights are applied in C straight from the Data's memory (no gathered records)."""
-        np.dot(self._S, X4, out=self._QVflat)   # _calls, inlined: this is a controller step's hot path
+        if _kernels is not None:                # _calls, inlined: this is a controller step's hot path
+            _kernels.rule_nodes(self._S, X4, self._QVflat)
+        else:
+            np.dot(self._S, X4, out=self._QVflat)
         model, rnea_d, zero = self._model, pin.computeRNEADerivatives, self._zero
         for data, qk, vk in self._jobs:
             rnea_d(model, data, qk, vk, zero)

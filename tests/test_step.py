@@ -381,6 +381,15 @@ def test_affine_apply_is_the_gain_times_the_error():
         kern.affine_apply(C[0].copy(), r[:1], e, np.array([[3, 0, 0]], np.int64), np.ones(1), out)
 
 
+def test_rule_nodes_is_the_node_states_product():
+    rng = np.random.default_rng(6)
+    S, X, out = rng.standard_normal((4, 2)), rng.standard_normal(10), np.empty((4, 5))
+    kern.rule_nodes(S, X, out)
+    np.testing.assert_allclose(out, S @ X.reshape(2, 5), rtol=1e-15, atol=1e-15)
+    with pytest.raises(ValueError, match="rule_nodes"):
+        kern.rule_nodes(S, X, np.empty((4, 4)))
+
+
 def test_segment_size_is_the_scaled_max_difference():
     rng = np.random.default_rng(2)
     X, w = rng.standard_normal(10), rng.uniform(0, 3, 5)
