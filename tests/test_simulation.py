@@ -169,7 +169,7 @@ def test_pdc_gain_matches_the_designs_own_gain(robots, rr_design):
     if not hasattr(rr_design, "gain"):
         pytest.skip("stand-in design has no gain(θ)")      # pragma: no cover
     robot = robots["rr"]
-    ctrl = PDCComputedTorque(robot, rr_design)
+    ctrl = PDCComputedTorque(robot, rr_design, node_tol=1e-9)   # θ checked against factorize's
     q, v, qd, vd = rr_design.domain.sample(20, np.random.default_rng(5))
     for k in range(20):
         F = ctrl.gain(q[k], v[k], qd[k], vd[k])
