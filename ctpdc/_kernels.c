@@ -9,8 +9,9 @@
  * theta_box gathers θ and its excursion beyond the box, and positive_definite,
  * schur_definite and spd_solve do its small-matrix tests and solves, where numpy's
  * per-matrix LAPACK calls cost more in overhead than in arithmetic; a controller step uses
- * unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F) and segment_size
- * (the size that picks its node count).
+ * unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F), segment_size
+ * (the size that picks its node count), exact_step (its θ corrected to an exact factorization) and
+ * inner_torque (its inner law with the damping).
  * Arithmetic only:
  * nothing here calls Python (the loops of Pinocchio calls are ctpdc.dynamics').
  */
@@ -402,6 +403,33 @@ static int strided_square(PyObject *obj, Py_buffer *view, Py_ssize_t B, Py_ssize
     return 0;
 }
 
+/* x (n, c) row-major := M^-1 x in place, M = L L^T with L from cholesky() (its diagonal holds 1 / L_ii):
+ * L y = x row by row, then L^T x = y. */
+static void cholesky_solve(const double *L, double *x, Py_ssize_t n, Py_ssize_t c) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double *xi = x + i * c;
+        for (Py_ssize_t q = 0; q < i; q++) {
+            const double l = L[i * n + q], *xq = x + q * c;
+            for (Py_ssize_t j = 0; j < c; j++)
+                xi[j] -= l * xq[j];
+        }
+        const double r = L[i * n + i];
+        for (Py_ssize_t j = 0; j < c; j++)
+            xi[j] *= r;
+    }
+    for (Py_ssize_t i = n - 1; i >= 0; i--) {
+        double *xi = x + i * c;
+        for (Py_ssize_t q = i + 1; q < n; q++) {
+            const double l = L[q * n + i], *xq = x + q * c;
+            for (Py_ssize_t j = 0; j < c; j++)
+                xi[j] -= l * xq[j];
+        }
+        const double r = L[i * n + i];
+        for (Py_ssize_t j = 0; j < c; j++)
+            xi[j] *= r;
+    }
+}
+
 /* spd_solve(M, K, out[, N1, N2]) -> bool: out_i = M_i^-1 K_i for symmetric positive definite
  * M_i, or with N1, N2 given out_i = M_i^-1 (K_i - [N1_i N2_i]) (verify's loop blocks
  * M^-1 (B F - [N1 N2])), by Cholesky and row-wise substitutions; False where some M_i is not
@@ -460,7 +488,7 @@ static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
         }
         const double *k = K + b * n * c;
         double *x = out + b * n * c;
-        for (Py_ssize_t i = 0; i < n; i++) { /* L y = k, row by row */
+        for (Py_ssize_t i = 0; i < n; i++) { /* the right-hand sides k (- [N1 N2]) */
             double *xi = x + i * c;
             const double *ki = k + i * c;
             if (held == 4) {
@@ -473,26 +501,8 @@ static PyObject *spd_solve(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
             } else {
                 memcpy(xi, ki, (size_t)c * sizeof(double));
             }
-            for (Py_ssize_t q = 0; q < i; q++) {
-                const double l = L[i * n + q], *xq = x + q * c;
-                for (Py_ssize_t j = 0; j < c; j++)
-                    xi[j] -= l * xq[j];
-            }
-            const double r = L[i * n + i];
-            for (Py_ssize_t j = 0; j < c; j++)
-                xi[j] *= r;
         }
-        for (Py_ssize_t i = n - 1; i >= 0; i--) { /* L^T x = y */
-            double *xi = x + i * c;
-            for (Py_ssize_t q = i + 1; q < n; q++) {
-                const double l = L[q * n + i], *xq = x + q * c;
-                for (Py_ssize_t j = 0; j < c; j++)
-                    xi[j] -= l * xq[j];
-            }
-            const double r = L[i * n + i];
-            for (Py_ssize_t j = 0; j < c; j++)
-                xi[j] *= r;
-        }
+        cholesky_solve(L, x, n, c);
     }
     res = PyBool_FromLong(all);
 done:
@@ -674,6 +684,38 @@ done:
     return res;
 }
 
+/* rule_nodes(S, X, out): out[i, :] = S[i, 0] X[:k] + S[i, 1] X[k:] for S (r, 2), X = [x; x_d] (2k,),
+ * out (r, k): a fixed rule's node states (1 - s_i) x + s_i x_d (and x_d - x for the row [-1, 1]). */
+static PyObject *rule_nodes(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "rule_nodes(S, X, out)");
+        return NULL;
+    }
+    Py_buffer bufs[3];
+    int held = 0;
+    PyObject *res = NULL;
+    if ((held = acquire(args, bufs, 3, 0x0u, 0x4u, "rule_nodes")) < 3)
+        goto done;
+    const Py_ssize_t r = bufs[0].len / 16, k = bufs[1].len / 16;
+    if (bufs[0].len != 2 * r * 8 || bufs[1].len != 2 * k * 8 || bufs[2].len != r * k * 8) {
+        PyErr_SetString(PyExc_ValueError, "rule_nodes: S (r, 2), X (2k,), out (r, k)");
+        goto done;
+    }
+    const double *S = bufs[0].buf, *x = bufs[1].buf, *xd = x + k;
+    double *out = bufs[2].buf;
+    for (Py_ssize_t i = 0; i < r; i++) {
+        const double a = S[2 * i], b = S[2 * i + 1];
+        for (Py_ssize_t j = 0; j < k; j++)
+            out[i * k + j] = a * x[j] + b * xd[j];
+    }
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
 /* segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| * inv_scale[j]
  *
  * X: (2k,) float64 = [x; x_d], inv_scale: (k,) float64 (>= 0): the size of the segment from x to
@@ -751,6 +793,250 @@ done:
     return res;
 }
 
+/* The correction of exact_step (ctpdc.control.pdc's docstring has the maths).
+ * r = R[:p], e = ē (2n,); the model's rows ŷ(r) = C0 e + J r with J's nonzeros J[prow[u], k] = a_u =
+ * sum_{t in [tptr[u], tptr[u+1])} val[t] e[cols[t]] for the pairs u in [kptr[k], kptr[k+1]) of
+ * parameter k (one pair per (k, row)); the target y = -(Nd - N + d * e[n:]), times M^-1 when L (the
+ * Cholesky factor of M as cholesky() writes it) is given. r += J^T λ with (J J^T) λ = y - ŷ(r), by
+ * Cholesky; a pivot at most 1e-13 of its diagonal (or a zero diagonal) drops its equation (λ_i = 0).
+ * The corrected r goes to raw (p,) and R[:p] = r clipped into [0, 1]. Returns how far raw and
+ * R[p:rl] lie inside (0, 1) (NaN if a value is NaN). work: U + n n + 3 n doubles, K2: n n. */
+typedef struct {
+    Py_ssize_t p, U, nnz;
+    const long long *kptr, *prow, *tptr, *cols;
+    const double *val, *C0, *d;
+} Correction;
+
+static int correction_layout(Correction *c, const long long *I, Py_ssize_t il, const double *F, Py_ssize_t fl,
+                             Py_ssize_t n, Py_ssize_t *used_i, Py_ssize_t *used_f) {
+    if (il < 3)
+        return 0;
+    c->p = (Py_ssize_t)I[0], c->U = (Py_ssize_t)I[1], c->nnz = (Py_ssize_t)I[2];
+    const Py_ssize_t p = c->p, U = c->U, nnz = c->nnz;
+    if (p < 0 || U < 0 || nnz < 0 || il < 3 + (p + 1) + U + (U + 1) + nnz || fl < nnz + 2 * n * n + n)
+        return 0;
+    c->kptr = I + 3, c->prow = c->kptr + p + 1, c->tptr = c->prow + U, c->cols = c->tptr + U + 1;
+    c->val = F, c->C0 = F + nnz, c->d = c->C0 + 2 * n * n;
+    int bad = c->kptr[0] != 0 || c->kptr[p] != U || c->tptr[0] != 0 || c->tptr[U] != nnz;
+    for (Py_ssize_t k = 0; k < p; k++)
+        bad |= c->kptr[k + 1] < c->kptr[k];
+    for (Py_ssize_t u = 0; u < U; u++)
+        bad |= c->tptr[u + 1] < c->tptr[u] || c->prow[u] < 0 || c->prow[u] >= n;
+    for (Py_ssize_t t = 0; t < nnz; t++)
+        bad |= c->cols[t] < 0 || c->cols[t] >= 2 * n;
+    *used_i = 3 + (p + 1) + U + (U + 1) + nnz;
+    *used_f = nnz + 2 * n * n + n;
+    return !bad;
+}
+
+static double correct(const Correction *c, double *R, double *raw, Py_ssize_t rl, const double *e, const double *Nd,
+                      const double *N, const double *Lm, Py_ssize_t n, double *work) {
+    const Py_ssize_t p = c->p;
+    const long long *kptr = c->kptr, *prow = c->prow, *tptr = c->tptr, *cols = c->cols;
+    const double *val = c->val, *C0 = c->C0, *d = c->d;
+    double *a = work, *K = a + c->U, *y = K + n * n, *z = y + n, *lam = z + n, *L = K; /* L overwrites K */
+    for (Py_ssize_t i = 0; i < n; i++)
+        y[i] = -(Nd[i] - N[i] + d[i] * e[n + i]);
+    if (Lm)
+        cholesky_solve(Lm, y, n, 1);
+    for (Py_ssize_t i = 0; i < n; i++) { /* the residual y - C0 e - J r, and K = J J^T */
+        double s = y[i];
+        for (Py_ssize_t j = 0; j < 2 * n; j++)
+            s -= C0[i * 2 * n + j] * e[j];
+        y[i] = s;
+    }
+    memset(K, 0, (size_t)(n * n) * sizeof(double));
+    for (Py_ssize_t k = 0; k < p; k++)
+        for (long long u = kptr[k]; u < kptr[k + 1]; u++) {
+            double s = 0.0;
+            for (long long t = tptr[u]; t < tptr[u + 1]; t++)
+                s += val[t] * e[cols[t]];
+            a[u] = s;
+            y[prow[u]] -= s * R[k];
+            for (long long w = kptr[k]; w <= u; w++) /* one triangle per pair; mirrored below */
+                K[prow[u] * n + prow[w]] += s * a[w];
+        }
+    int nan = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        nan |= y[i] != y[i];
+        for (Py_ssize_t j = 0; j < i; j++) {
+            const double s = K[i * n + j] + K[j * n + i];
+            K[i * n + j] = K[j * n + i] = s;
+        }
+    }
+    if (nan)
+        return NAN;
+    /* Cholesky in place (lower triangle: L; K's upper triangle keeps the input) that drops a
+     * (numerically) dependent equation; the diagonal's input is read before it is overwritten */
+    for (Py_ssize_t j = 0; j < n; j++) {
+        double s = K[j * n + j];
+        const double diag = s;
+        for (Py_ssize_t k = 0; k < j; k++)
+            s -= L[j * n + k] * L[j * n + k];
+        const double r = s > 1e-13 * diag ? 1.0 / sqrt(s) : 0.0;
+        L[j * n + j] = r;
+        for (Py_ssize_t i = j + 1; i < n; i++) {
+            double t = K[j * n + i]; /* = K[i, j], from the untouched upper triangle */
+            for (Py_ssize_t k = 0; k < j; k++)
+                t -= L[i * n + k] * L[j * n + k];
+            L[i * n + j] = t * r;
+        }
+    }
+    for (Py_ssize_t i = 0; i < n; i++) { /* L z = ρ, L^T λ = z (a dropped row: r = 0, so z_i = λ_i = 0) */
+        double s = y[i];
+        for (Py_ssize_t k = 0; k < i; k++)
+            s -= L[i * n + k] * z[k];
+        z[i] = s * L[i * n + i];
+    }
+    for (Py_ssize_t i = n - 1; i >= 0; i--) {
+        double s = z[i];
+        for (Py_ssize_t k = i + 1; k < n; k++)
+            s -= L[k * n + i] * lam[k];
+        lam[i] = s * L[i * n + i];
+    }
+    double low = INFINITY;
+    for (Py_ssize_t k = 0; k < p; k++) {
+        double s = R[k];
+        for (long long u = kptr[k]; u < kptr[k + 1]; u++)
+            s += a[u] * lam[prow[u]];
+        raw[k] = s;
+        nan |= s != s;
+        const double in = s < 1.0 - s ? s : 1.0 - s;
+        low = in < low ? in : low;
+        R[k] = s < 0.0 ? 0.0 : (s > 1.0 ? 1.0 : s);
+    }
+    for (Py_ssize_t i = p; i < rl; i++) {
+        const double v = R[i], in = v < 1.0 - v ? v : 1.0 - v;
+        nan |= v != v;
+        low = in < low ? in : low;
+    }
+    return nan ? NAN : low;
+}
+
+/* exact_step(buf, R, raw, I, F, e, Nd, N, M) -> how far θ and the state lie inside their boxes
+ *
+ * A controller step after its Pinocchio calls, in one call: with M (n, n) given (feeds 'MinvN'),
+ * G = -M^-1 [N1, N2 + D] (n, 2n) row-major into buf[x0 : x0 + 2 n n] from NN = buf[:2 n n] = (vec N1,
+ * vec N2) row-major; then R = S x (x = buf[x0:], S in compressed rows: the schedule's product, as
+ * unit_rows), then the correction (function correct): raw = the corrected r, R[:p] = raw clipped.
+ * I: int64 [p, U, nnz, kptr (p + 1), prow (U), tptr (U + 1), cols (nnz), x0, rows, indptr (rows + 1),
+ * indices (nnzS)]; F: float64 [val (nnz), C0 (n, 2n) row-major, d (n), S's values (nnzS)];
+ * len(R) = rows; e (2n,), Nd, N (n,); M (n, n) symmetric positive definite, or empty for the torque
+ * law (no solve; y not multiplied by M^-1). Returns min(raw, 1 - raw, R[p:], 1 - R[p:]).
+ * NaN (raw unchanged; buf's G and R may be written) if M is not definite or a value is NaN. */
+static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "exact_step(buf, R, raw, I, F, e, Nd, N, M)");
+        return NULL;
+    }
+    Py_buffer bufs[9];
+    int held = 0;
+    PyObject *res = NULL;
+    double *work = NULL;
+    if ((held = acquire(args, bufs, 9, 0x8u, 0x7u, "exact_step")) < 9)
+        goto done;
+    const Py_ssize_t bl = bufs[0].len / 8, rl = bufs[1].len / 8, n = bufs[6].len / 8, mlen = bufs[8].len / 8;
+    const Py_ssize_t il = bufs[3].len / 8, fl = bufs[4].len / 8;
+    const long long *I = bufs[3].buf;
+    const double *F = bufs[4].buf;
+    Correction c;
+    Py_ssize_t ui = 0, uf = 0;
+    int ok = correction_layout(&c, I, il, F, fl, n, &ui, &uf) && il >= ui + 2;
+    const Py_ssize_t x0 = ok ? (Py_ssize_t)I[ui] : -1, rows = ok ? (Py_ssize_t)I[ui + 1] : -1;
+    ok = ok && x0 >= 0 && x0 <= bl && rows == rl && c.p <= rl && il >= ui + 2 + rows + 1;
+    const long long *indptr = ok ? I + ui + 2 : NULL, *indices = ok ? indptr + rows + 1 : NULL;
+    const Py_ssize_t nnzS = ok ? (Py_ssize_t)indptr[rows] : -1;
+    ok = ok && indptr[0] == 0 && nnzS >= 0 && il == ui + 2 + rows + 1 + nnzS && fl == uf + nnzS &&
+         bufs[2].len == c.p * 8 && bufs[5].len == 2 * n * 8 && bufs[7].len == n * 8 &&
+         (mlen == 0 || (mlen == n * n && x0 >= 2 * n * n && bl >= x0 + 2 * n * n));
+    for (Py_ssize_t i = 0; ok && i < rows; i++)
+        ok = indptr[i + 1] >= indptr[i];
+    for (Py_ssize_t j = 0; ok && j < nnzS; j++)
+        ok = indices[j] >= 0 && indices[j] < bl - x0;
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "exact_step: buf, R (rows,), raw (p,), I and F as documented, e (2n,), "
+                                          "Nd, N (n,), M (n, n) or empty");
+        goto done;
+    }
+    const size_t need = (size_t)(c.U + 2 * n * n + 3 * n + 1);
+    double stack[1024];
+    work = need <= 1024 ? stack : PyMem_Malloc(need * sizeof(double));  /* the heap only for large models */
+    if (work == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *B = bufs[0].buf, *Lm = work + c.U + n * n + 3 * n;
+    if (mlen) { /* G = M^-1 (K - [N1 N2]), K = [0 | -D]: rows of L y = k, then L^T G = y */
+        if (!cholesky(bufs[8].buf, Lm, n)) {
+            res = PyFloat_FromDouble(NAN);
+            goto done;
+        }
+        double *G = B + x0;
+        const double *N1 = B, *N2 = B + n * n;
+        for (Py_ssize_t i = 0; i < n; i++)
+            for (Py_ssize_t j = 0; j < n; j++) {
+                G[i * 2 * n + j] = -N1[i * n + j];
+                G[i * 2 * n + n + j] = -N2[i * n + j] - (i == j ? c.d[i] : 0.0);
+            }
+        cholesky_solve(Lm, G, n, 2 * n);
+    }
+    double *R = bufs[1].buf;
+    const double *x = B + x0, *Sv = F + uf;
+    for (Py_ssize_t i = 0; i < rows; i++) { /* R = S x */
+        double s = 0.0;
+        for (long long j = indptr[i]; j < indptr[i + 1]; j++)
+            s += Sv[j] * x[indices[j]];
+        R[i] = s;
+    }
+    res = PyFloat_FromDouble(correct(&c, R, bufs[2].buf, rl, bufs[5].buf, bufs[6].buf, bufs[7].buf,
+                                     mlen ? Lm : NULL, n, work));
+done:
+    if (work != stack)
+        PyMem_Free(work);
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
+/* inner_torque(M, X, u, Nd, d, out, law): a controller step's inner law with the drives' damping,
+ * law 1 (acceleration): out = M (a_d - u) + Nd + d * v_d; law 0 (torque): out = M a_d - u + Nd + d * v_d
+ * (ctpdc.control.law). M (n, n), X = [q, v, q_d, v_d, a_d] (5n,), u, Nd, d, out (n,): float64, C order. */
+static PyObject *inner_torque(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "inner_torque(M, X, u, Nd, d, out, law)");
+        return NULL;
+    }
+    const long law = PyLong_AsLong(args[6]);
+    if (law == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer bufs[6];
+    int held = 0;
+    PyObject *res = NULL;
+    if ((held = acquire(args, bufs, 6, 0x0u, 0x20u, "inner_torque")) < 6)
+        goto done;
+    const Py_ssize_t n = bufs[5].len / 8;
+    if (bufs[0].len != n * n * 8 || bufs[1].len != 5 * n * 8 || bufs[2].len != n * 8 || bufs[3].len != n * 8 ||
+        bufs[4].len != n * 8 || (law != 0 && law != 1)) {
+        PyErr_SetString(PyExc_ValueError, "inner_torque: M (n, n), X (5n,), u, Nd, d, out (n,), law 0 or 1");
+        goto done;
+    }
+    const double *M = bufs[0].buf, *X = bufs[1].buf, *u = bufs[2].buf, *Nd = bufs[3].buf, *d = bufs[4].buf;
+    const double *vd = X + 3 * n, *ad = X + 4 * n;
+    double *out = bufs[5].buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double s = 0.0;
+        for (Py_ssize_t j = 0; j < n; j++)
+            s += M[i * n + j] * (law ? ad[j] - u[j] : ad[j]);
+        out[i] = s + Nd[i] + d[i] * vd[i] - (law ? 0.0 : u[i]);
+    }
+    res = Py_None;
+    Py_INCREF(res);
+done:
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"rule_sums", (PyCFunction)(void (*)(void))rule_sums, METH_FASTCALL,
      "rule_sums(views, W, out, L): quadrature sums of node records; returns the rows' max |.|"},
@@ -766,8 +1052,14 @@ static PyMethodDef methods[] = {
      "unit_rows(indptr, indices, data, x, out) -> min(out, 1 - out): out = R x, R in compressed-row form"},
     {"affine_apply", (PyCFunction)(void (*)(void))affine_apply, METH_FASTCALL,
      "affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, C_k by their nonzeros"},
+    {"rule_nodes", (PyCFunction)(void (*)(void))rule_nodes, METH_FASTCALL,
+     "rule_nodes(S, X, out): out = S [x; x_d], the node states of a fixed rule"},
     {"segment_size", (PyCFunction)(void (*)(void))segment_size, METH_FASTCALL,
      "segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| inv_scale[j]"},
+    {"exact_step", (PyCFunction)(void (*)(void))exact_step, METH_FASTCALL,
+     "exact_step(buf, R, raw, I, F, e, Nd, N, M) -> low: G = -M^-1 [N1, N2 + D], R = S x, r corrected"},
+    {"inner_torque", (PyCFunction)(void (*)(void))inner_torque, METH_FASTCALL,
+     "inner_torque(M, X, u, Nd, d, out, law): out = M (a_d - u) + Nd + d v_d (law 1) or M a_d - u + Nd + d v_d (law 0)"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,
      "residual(b, dx, tau_d, tau, dN): ||dN - N1 dq - N2 dv||, dN = tau_d - tau written"},
     {NULL, NULL, 0, NULL}};

@@ -145,7 +145,8 @@ def rr_design(robots):
 @pytest.mark.parametrize("which", ["classical", "proposed"])
 def test_both_controllers_track_the_paper_trajectory_at_2khz(robots, rr_design, which):
     robot = robots["rr"]
-    ctrl = ComputedTorque.paper(robot) if which == "classical" else PDCComputedTorque(robot, rr_design)
+    ctrl = (ComputedTorque.paper(robot) if which == "classical" else
+            PDCComputedTorque(robot, rr_design, node_tol=1e-9))   # θ checked against factorize's below
     log = simulate(robot, ctrl, paper_trajectory(), t_final=10.0, dt=5e-4, control_rate=2000.0, q0=Q0, v0=V0)
     tail = log.t >= 5.0
     assert np.abs(log.e[tail]).max() < 1e-3
@@ -168,7 +169,7 @@ def test_pdc_gain_matches_the_designs_own_gain(robots, rr_design):
     if not hasattr(rr_design, "gain"):
         pytest.skip("stand-in design has no gain(θ)")      # pragma: no cover
     robot = robots["rr"]
-    ctrl = PDCComputedTorque(robot, rr_design)
+    ctrl = PDCComputedTorque(robot, rr_design, node_tol=1e-9)   # θ checked against factorize's
     q, v, qd, vd = rr_design.domain.sample(20, np.random.default_rng(5))
     for k in range(20):
         F = ctrl.gain(q[k], v[k], qd[k], vd[k])
