@@ -167,6 +167,11 @@ def test_the_bound_holds_on_the_frozen_linear_system_of_a_three_joint_arm(finger
     gap, final = frozen_claim(des, dist, seed=4, trials=8)
     assert gap <= 1e-9 and final <= 1.0 + 1e-3
     assert "ultimate bound |e_i| ≤" in des.headline() and "payload 0–1 kg on tip" in des.headline()
+    # a held loop at the rate slower than α (here as verify would report it) makes it not certified at the rate
+    import dataclasses
+    slow = dataclasses.replace(des, verification={"held": {"rate": 1000.0, "decay": 0.5 * des.alpha}})
+    assert slow.headline().startswith("NOT certified at 1000 Hz (verify's held loop decays at")
+    assert "ultimate bound |e_i| ≤" in slow.headline()
 
 
 def test_the_objective_minimizes_the_bound_and_a_larger_disturbance_needs_a_larger_one(rr_acceleration):

@@ -194,6 +194,11 @@ def test_headline_says_what_is_certified(designs):
     assert fine.headline().startswith("certified (") and "(holds, sampled)" in fine.headline()
     own = dataclasses.replace(at_rate, options=dict(at_rate.options, held={"holds": False, "alpha_T": -2.2}))
     assert own.headline().startswith("NOT certified at 1000 Hz (the held loop decays at -2.2 1/s < α")
+    # the summary says the same: the continuous LMIs only, not the rate
+    assert "certified in continuous time only, NOT at 1000 Hz (the held loop decays at -2.2" in own.summary()
+    assert "certified True" in fine.summary() and "NOT at" not in fine.summary()
+    # the headline names the domain the design used
+    assert ("box domain" in h) != d.domain.is_tube and ("tube domain" in h) == d.domain.is_tube
     from ctpdc.synthesis.design import certificate_digest
     assert certificate_digest(at_rate) != certificate_digest(d)
 

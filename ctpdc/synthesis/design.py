@@ -281,8 +281,10 @@ class Design:
 
     def summary(self, style: str = "api") -> str:
         """A few lines for people; the message's settings as written in ``style`` (:meth:`message_in`)."""
-        lines = [f"design: formulation {self.formulation}, inertia {self.inertia}, status {self.status}, "
-                 f"certified {self.certified}",
+        short = self._held_short() if self.certified else ""
+        cert = (f"certified in continuous time only, NOT at {self.rate:g} Hz ({short})" if short
+                else f"certified {self.certified}")
+        lines = [f"design: formulation {self.formulation}, inertia {self.inertia}, status {self.status}, {cert}",
                  f"  alpha = {self.alpha:.6g} 1/s, mu = {self.mu if self.mu is None else f'{self.mu:.6g}'}, "
                  f"{self.F.shape[0]} {self.gain_kind} gain matrices, p = {self.model.p}",
                  f"  {self.message_in(style)}"]
@@ -344,6 +346,7 @@ class Design:
         mu = "" if self.mu is None else f", ‖u‖ ≤ μ = {self.mu:.4g}"
         body = (f"V̇ ≤ −2αV with α = {self.alpha:.4g} 1/s {rate}{mu}, on the level set "
                 f"ēᵀPē ≤ c = {_fmt(c, '.4g')}; {e0}")
+        kind += f", {'tube' if self.domain.is_tube else 'box'} domain"
         short = self._held_short()
         if short:  # the continuous LMIs hold, the loop as it runs does not decay at α: not certified at the rate
             return (f"NOT certified at {self.rate:g} Hz ({short}; lower alpha or raise the rate); in continuous "
@@ -378,8 +381,13 @@ class Design:
         seen = "" if not checked else (f"; verify, {checked.get('states', 0)} states × {checked.get('points', 0)} "
                                         f"parameter points on the true loop: "
                                         + ("holds" if checked.get("holds") else "VIOLATED"))
-        return (f"certified ({kind} bounds, {dom} domain): {ub.text()}; on the true loop {rate} with α = "
-                f"{self.alpha:.4g} 1/s, while the state stays in the domain and θ in the model's box{seen}")
+        body = (f"{ub.text()}; on the true loop {rate} with α = {self.alpha:.4g} 1/s, while the state stays in "
+                f"the domain and θ in the model's box{seen}")
+        short = self._held_short()
+        if short:
+            return (f"NOT certified at {self.rate:g} Hz ({short}; lower alpha or raise the rate); in continuous "
+                    f"time ({kind} bounds, {dom} domain): {body}")
+        return f"certified ({kind} bounds, {dom} domain): {body}"
 
 
 def _mass_content(mm):
