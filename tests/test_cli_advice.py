@@ -10,6 +10,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+import ctpdc
 from ctpdc.cli import main
 from ctpdc.config import parse_config
 from ctpdc.scenario import WEAK_FRACTION, classical_decay, design_advice, load_scenario, run_design
@@ -112,3 +113,17 @@ def test_config_tube_is_named_in_the_design_output(capsys, tmp_path):
     out = capsys.readouterr().out
     assert rc == 0 and "domain: tube around the trajectory: |e| <= 0.2 rad or m, |ė| <= 1 rad/s or m/s" in out
     assert '[domain] kind = "tube"' not in out.split("weak:", 1)[1]  # it has a tube already
+
+
+def test_infeasible_design_on_a_tube_suggests_a_narrower_tube_not_a_tube(robots):
+    """A design whose domain is a tube already is told to narrow it (the box advice would be 'a tube')."""
+    from ctpdc.embedding import Domain
+    rr = robots["rr"]
+    t = np.linspace(0.0, 2 * np.pi, 200)
+    qd = np.stack([0.5 * np.sin(t), 0.5 * np.cos(t)], 1)
+    dom = Domain.from_robot(rr).tube(qd, np.gradient(qd, t, axis=0), 0.1, 0.5, a=np.zeros_like(qd))
+    d = ctpdc.design(rr, domain=dom, law="acceleration", rate=10.0, alpha=3.0, samples=2000, quiet=True)
+    assert not d.certified and d.status == "infeasible"
+    relax = {style: d.message_in(style).split("Relax: ", 1)[1] for style in ("api", "cli")}
+    assert "a narrower tube (smaller e_max, edot_max in Domain.tube)" in relax["api"] and ".tube(q_d" not in relax["api"]
+    assert "[domain] e_max, edot_max smaller" in relax["cli"] and 'kind = "tube"' not in relax["cli"]

@@ -119,6 +119,7 @@ SMALLER_BOX = Spelling("domain=Domain.from_robot(robot, q_lower=..., q_upper=...
                        "[domain] q_lower, q_upper, v_lower, v_upper")
 TUBE = Spelling("domain=Domain.from_robot(robot).tube(q_d, v_d, e_max, edot_max)",
                 '[domain] kind = "tube" with e_max, edot_max')
+NARROWER_TUBE = Spelling("a narrower tube (smaller e_max, edot_max in Domain.tube)", "[domain] e_max, edot_max smaller")
 
 
 def _option(name: str, value) -> Setting:
@@ -385,7 +386,7 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
     # must fit the domain), so the α bisection's diagnosis does not apply: _relax says what to try
     if not final.ok and opts.diagnose and final.status == "infeasible" and not opts.uncertain_parameters:
         diagnosis = _diagnose(attempt, final.alpha, mu, e0, objective, opts.alpha_tol)
-    advice = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts, held)
+    advice = _message(final, mu, e0, diagnosis, objective, opts.alpha_max, opts, held, domain.is_tube)
     build_time = sum(a.problem.build_time for a in attempts)
     solve_time = sum(a.result.solve_time for a in attempts)
     if final.values is not None:
@@ -688,7 +689,8 @@ def _diagnose(attempt, alpha, mu, e0, objective, tol) -> dict:
     return d
 
 
-def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions, held=None) -> Advice:
+def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions, held=None,
+             tube: bool = False) -> Advice:
     """What the design certifies, or why not and which settings would help (module docstring)."""
     st = final.status
     if final.ok:
@@ -733,7 +735,7 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
         return Advice.join([f"no verdict: {final.result.message}; ", Advice("try {0}", (other,)), " or ", rescale])
     head = (f"infeasible: no certificate for α = {final.alpha:.6g} 1/s"
             + (f" with ‖u‖ ≤ μ = {mu:.6g} from e0" if mu is not None else ""))
-    return Advice.join([head, ". Relax: ", Advice.join(_relax(final, mu, diagnosis, opts), "; ")])
+    return Advice.join([head, ". Relax: ", Advice.join(_relax(final, mu, diagnosis, opts, tube), "; ")])
 
 
 def _held_message(held, opts: DesignOptions) -> Advice:
@@ -748,9 +750,10 @@ def _held_message(held, opts: DesignOptions) -> Advice:
                   (_option("rate", opts.rate),))
 
 
-def _relax(final, mu, diagnosis, opts: DesignOptions) -> list:
+def _relax(final, mu, diagnosis, opts: DesignOptions, tube: bool = False) -> list:
     """The fixes of an infeasible design, each an :class:`~ctpdc.errors.Advice`: the diagnosed μ
-    and α (rounded to the feasible side), else the options to move, then the rate, roa and the domain."""
+    and α (rounded to the feasible side), else the options to move, then the rate, roa and the domain
+    (``tube``: the design's domain is a tube, so narrower widths, not a tube, are suggested)."""
     fixes = []
     if diagnosis:
         if diagnosis.get("min_mu_at_alpha") is not None:
@@ -790,8 +793,11 @@ def _relax(final, mu, diagnosis, opts: DesignOptions) -> list:
             _option("inertia_error", opts.inertia_error)
         fixes.append(Advice("a smaller parameter set (now {0}) or a larger domain (the bound's ellipsoid must fit "
                             "in its error box)", (which,)))
-    fixes.append(Advice("or tighten the domain (a smaller joint/velocity box: {0}; or a tube: {1}), which narrows "
-                        "the bounds", (SMALLER_BOX, TUBE)))
+    if tube:  # a tube already: narrowing it is what tightens the bounds
+        fixes.append(Advice("or tighten the domain ({0}), which narrows the bounds", (NARROWER_TUBE,)))
+    else:
+        fixes.append(Advice("or tighten the domain (a smaller joint/velocity box: {0}; or a tube: {1}), which "
+                            "narrows the bounds", (SMALLER_BOX, TUBE)))
     return fixes
 
 
