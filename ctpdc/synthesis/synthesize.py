@@ -436,7 +436,9 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
 
 def _disturbance(robot, domain, opts: DesignOptions, given, n: int):
     """The :class:`~ctpdc.embedding.payload.Disturbance` of a design with uncertain inertial parameters
-    (None without them): the given one, or computed over the domain for the options' parameter set."""
+    (None without them): the given one, or computed over the domain for the options' parameter set in the
+    fitted weight (:func:`~ctpdc.embedding.payload.fit_weight`, which keeps M0(q_c)^½ when it does no better:
+    on Panda's tube, 0–3 kg at the flange, δ = 4.2 with M0(q_c)^½, above the certificate's δ < 1)."""
     if not opts.uncertain_parameters:
         if given is not None:
             raise InputError("design: disturbance= is for uncertain inertial parameters (payload_mass or "
@@ -449,7 +451,7 @@ def _disturbance(robot, domain, opts: DesignOptions, given, n: int):
     from ..embedding import payload  # lazy: another stage
     parameters = payload.parameter_set(opts, robot)
     kw = {"seed": opts.seed} if opts.samples is None else {"samples": opts.samples, "seed": opts.seed}
-    return payload.disturbance_bounds(robot, domain, parameters, **kw)
+    return payload.disturbance_bounds(robot, domain, parameters, weight="fit", **kw)
 
 
 def _ultimate(final, disturbance, roa) -> UltimateBound | None:
