@@ -13,13 +13,15 @@ t ≥ 2 s [rad], ∫‖τ‖² dt [N²m²s], peak |τ| / effort limit (worst joi
 
 Then the payload certificate: ``ctpdc.design(..., payload_mass=[0, m], objective='min_bound')``
 on the tube with the trajectory's desired accelerations, the disturbance bounded with
-``weight='fit'``, for m = 3, 1, 0.5, 0.25 kg until one certifies with its bound's ellipsoid
-inside the tube's error box (else the first certified one); that design is then run with the
-plant at 0 and m kg and its max |e_i| after 2 s set beside its certified bound.
+``weight='fit'``, at |λ|·T < 0.6 and cond(X) ≤ 1e4 (:data:`SPEED`, :data:`CONDITION`), for
+m = 3, 1.5, 1, 0.5 kg until one certifies with its bound's ellipsoid inside the tube's error
+box (``Design.certified``; else the first with a bound, said to be uncertified); that design and
+classical CT tuned to its bandwidth are then run with the plant at 0, m/2 and m kg, and the max
+|e_i| after 2 s is set beside the certified bound.
 
     python benchmarks/payload_run.py                   # the config's t_final (10 s)
     python benchmarks/payload_run.py --t-final 4 --no-certificate
-    python benchmarks/payload_run.py --no-runs --ranges 0.5 0.25
+    python benchmarks/payload_run.py --no-runs --ranges 1 0.5
 """
 
 from __future__ import annotations
@@ -38,8 +40,12 @@ RATE_CACHE = Path("/tmp/ctpdc_rate_designs/panda_accel_1000Hz_a3.json")
 CACHE = Path("/tmp/ctpdc_payload_run")
 PAYLOADS = (0.0, 1.5, 3.0)
 #: Payload ranges [kg] tried for the certificate, largest first.
-RANGES = (3.0, 1.0, 0.5, 0.25)
+RANGES = (3.0, 1.5, 1.0, 0.5)
 TAIL = 2.0
+#: The payload design's disk |λ|·T < SPEED and cond(X) ≤ CONDITION. The defaults (0.3, 1e3) leave 0–0.5 kg
+#: infeasible: the disturbance's ellipsoid must fit the tube (|ė| ≤ 0.5 rad/s), which takes faster modes and a
+#: more elongated ellipsoid; the held-loop margin then checks the loop at 1 kHz.
+SPEED, CONDITION = 0.6, 1e4
 
 
 def config_design(sc):
@@ -77,9 +83,10 @@ def run_row(plant, ctrl, sc, rate, t_final, limits):
             float((np.abs(log.tau).max(axis=0) / limits).max()), np.abs(log.e[late]).max(axis=0))
 
 
-def certificate(robot, sc, rate: float, samples: int, ranges=RANGES):
-    """Try the payload ranges ``ranges`` [kg] (upper ends), in order; return (rows, design, m): the first whose bound's
-    ellipsoid lies inside the tube's error box (``covered``), else the first certified one, else None."""
+def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED, condition=CONDITION,
+                objective="min_bound"):
+    """Try the payload ranges ``ranges`` [kg] (upper ends), in order; return (rows, design, m): the first certified
+    one (LMIs re-checked, the bound's ellipsoid inside the tube's error box), else the first with a bound, else None."""
     from ctpdc.embedding import Domain, acceleration_bounds
     from ctpdc.embedding.payload import disturbance_bounds, parameter_set
     from ctpdc.synthesis import DesignOptions
@@ -97,15 +104,16 @@ def certificate(robot, sc, rate: float, samples: int, ranges=RANGES):
         t0 = time.perf_counter()
         dist = disturbance_bounds(robot, dom, parameter_set(opts, robot), weight="fit", samples=samples, seed=0)
         d = ctpdc.design(robot, domain=dom, bounds=bounds, law="acceleration", rate=rate, alpha=3.0, formulation="cube",
-                         payload_mass=[0.0, m], objective="min_bound", disturbance=dist, quiet=True)
+                         payload_mass=[0.0, m], objective=objective, disturbance=dist, quiet=True, speed=speed,
+                         condition=condition)
         ub = d.ultimate
         rows.append((m, d.status, float(dist.delta), None if ub is None else np.asarray(ub.bound, float),
                      None if ub is None else ub.covered, time.perf_counter() - t0))
         b = "—" if ub is None else "[" + ", ".join(f"{x:.3g}" for x in ub.bound) + "] rad"
-        print(f"   payload 0–{m:g} kg: δ = {dist.delta:.3f}, status {d.status}, bound {b}"
+        print(f"   payload 0–{m:g} kg: δ = {dist.delta:.3f}, status {d.status}, certified {d.certified}, bound {b}"
               + ("" if ub is None else f", ellipsoid inside the tube's error box: {ub.covered}")
-              + f" ({rows[-1][-1]:.0f} s)" + ("" if ub is not None else f"; {d.message}"), flush=True)
-        if ub is not None and ub.covered:
+              + f" ({rows[-1][-1]:.0f} s)" + ("" if d.certified else f"; {d.message}"), flush=True)
+        if d.certified:  # certified: the LMIs re-checked and the bound's ellipsoid inside the error box
             return rows, d, m
         if ub is not None and first[0] is None:
             first = (d, m)
@@ -121,6 +129,9 @@ def main(argv=None):
     ap.add_argument("--no-certificate", action="store_true", help="skip the payload certificate attempts")
     ap.add_argument("--ranges", type=float, nargs="+", default=list(RANGES), help="payload ranges 0–m tried [kg]")
     ap.add_argument("--no-runs", action="store_true", help="skip the runs of the config's design")
+    ap.add_argument("--speed", type=float, default=SPEED, help="the payload design's disk |λ|·T")
+    ap.add_argument("--condition", type=float, default=CONDITION, help="the payload design's cond(X) bound")
+    ap.add_argument("--objective", default="min_bound", help="the payload design's objective")
     args = ap.parse_args(argv)
     sc = load_scenario(config="panda")
     robot = sc.robot
@@ -146,18 +157,29 @@ def main(argv=None):
             print(f"| {m:g} | {label} | {r:.3e} | {e:.5g} | {p:.3g} |", flush=True)
     if args.no_certificate:
         return
-    print("\n== payload certificate (min_bound, weight 'fit', α = 3, the tube with a_d)")
-    rows, d, m = certificate(robot, sc, rate, args.samples, tuple(args.ranges))
-    if d is None:
-        print("   no range of", args.ranges, "kg certifies")
-        return
-    ctrl = PDCComputedTorque(robot, d)
-    for mm in (0.0, m):
+    print(f"\n== payload certificate ({args.objective}, weight 'fit', α = 3, |λ|·T < {args.speed:g}, cond(X) ≤ "
+          f"{args.condition:g}, the tube with a_d)")
+    rows, d, m = certificate(robot, sc, rate, args.samples, tuple(args.ranges), args.speed, args.condition,
+                             args.objective)
+    if d is None or not d.certified:
+        print("   no range of", args.ranges, "kg certifies" + ("" if d is None else
+              f"; the runs below are of the uncertified 0–{m:g} kg design ({d.status}), its bound not certified"))
+        if d is None:
+            return
+    lam_p = closed_loop_speed(sc, d)
+    print(f"\n   the 0–{m:g} kg design: fastest frozen mode on the trajectory |λ| = {lam_p:.4g} 1/s, held loop "
+          f"{(d.options.get('held') or {}).get('alpha_T', float('nan')):.4g} 1/s; certified bound "
+          f"[{', '.join(f'{x:.3g}' for x in d.ultimate.bound)}] rad")
+    print(f"\n| payload [kg] | controller | RMS ‖e‖ t ≥ {TAIL:g} s [rad] | ∫‖τ‖² dt [N²m²s] | peak \\|τ\\|/limit "
+          "| max \\|e_i\\| t ≥ 2 s [rad] | inside the bound |")
+    print("|---|---|---|---|---|---|---|")
+    pair = {f"PDC (0–{m:g} kg design)": PDCComputedTorque(robot, d), "CT, same bandwidth": bandwidth_ct(robot, lam_p)}
+    for mm in (0.0, 0.5 * m, m):
         plant = robot.with_payload(mm) if mm > 0 else robot
-        r, e, p, worst = run_row(plant, ctrl, sc, rate, t_final, limits)
-        inside = bool(np.all(worst <= d.ultimate.bound))
-        print(f"   payload design (0–{m:g} kg) with {mm:g} kg: RMS {r:.3e} rad, ∫‖τ‖² {e:.5g}, peak/limit {p:.3g}; "
-              f"max |e_i| t ≥ {TAIL:g} s [{', '.join(f'{x:.3g}' for x in worst)}] inside the bound: {inside}")
+        for label, ctrl in pair.items():
+            r, e, p, worst = run_row(plant, ctrl, sc, rate, t_final, limits)
+            inside = bool(np.all(worst <= d.ultimate.bound))
+            print(f"| {mm:g} | {label} | {r:.3e} | {e:.5g} | {p:.3g} | {np.max(worst):.3g} | {inside} |", flush=True)
 
 
 if __name__ == "__main__":
