@@ -16,6 +16,8 @@ fastest closed-loop mode on the trajectory; and the verification at the rate.
     python benchmarks/rate_run.py                     # panda ur5 xarm7 kinova
     python benchmarks/rate_run.py panda --t-final 4
     python benchmarks/rate_run.py ur5 kinova --objective min_gain   # the gains the noise sees, minimized
+    python benchmarks/rate_run.py kinova --config   # the design `ctpdc design kinova` makes
+    python benchmarks/rate_run.py panda --design design.json   # a design file (ctpdc design panda --out ...)
 """
 
 from __future__ import annotations
@@ -87,12 +89,48 @@ def paper_noise_scales(n: int) -> dict:
     return {"gain_noise_q": 0.05 / np.sqrt(3.0), "gain_noise_v": tuple(sv if i % 2 == 0 else 0.1 * sv for i in range(n))}
 
 
+def design_for_config(name: str, overrides: dict | None = None, paper_noise: bool = False):
+    """(robot, design) as ``ctpdc design NAME`` makes it (configs/<name>.toml: its bounds, domain, rate,
+    roa and e0) with the [design] ``overrides`` {"design.key": value} (and the paper's noise scales for
+    objective min_gain), cached like :func:`design_for`; prints the design's time (bounds + LMIs + held
+    margin; not verify)."""
+    from ctpdc.scenario import load_scenario, run_design
+    from ctpdc.synthesis import load_design
+
+    ov = dict(overrides or {})
+    if paper_noise:
+        ov.update({f"design.{k}": v for k, v in paper_noise_scales(ctpdc.load_robot(name).n).items()})
+    tag = "".join(f"_{k.split('.', 1)[1]}{v if isinstance(v, str) else format(np.ravel(v)[0], 'g')}"
+                  for k, v in sorted(ov.items()))
+    path = CACHE / f"{name}_config{tag}_v{CACHE_VERSION}.json"
+    sc = load_scenario(name, overrides={k: list(v) if isinstance(v, tuple) else v for k, v in ov.items()})
+    if path.is_file():
+        return sc.robot, load_design(path)
+    t0 = time.perf_counter()
+    _, d = run_design(sc)
+    print(f"[{name}] config design {time.perf_counter() - t0:.1f} s: {d.status}, certified {d.certified}; "
+          f"{d.message}", flush=True)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    d.save(path)
+    return sc.robot, d
+
+
 def run(name: str, t_final: float, samples: int, adversarial: bool, objective: str = "feasibility",
-        alpha: float = 3.0, extra: dict | None = None, paper_noise: bool = False) -> list[dict]:
+        alpha: float = 3.0, extra: dict | None = None, paper_noise: bool = False,
+        config: dict | None = None, design_file: str | None = None) -> list[dict]:
+    """Verify and simulate one arm's design: :func:`design_for` (this script's domain, no roa), or with
+    ``config`` (the [design] overrides, {} for none) :func:`design_for_config`, or the design file
+    ``design_file`` (e.g. written by ``ctpdc design ARM --out FILE``)."""
     from ctpdc.scenario import classical_controller, closed_loop_speed, load_scenario
     from ctpdc.simulation import PaperNoise, simulate
 
-    robot, design = design_for(name, alpha=alpha, objective=objective, extra=extra, paper_noise=paper_noise)
+    if design_file is not None:
+        from ctpdc.synthesis import load_design
+        robot, design = ctpdc.load_robot(name), load_design(design_file)
+    elif config is None:
+        robot, design = design_for(name, alpha=alpha, objective=objective, extra=extra, paper_noise=paper_noise)
+    else:
+        robot, design = design_for_config(name, config, paper_noise=paper_noise)
     rate = float(design.rate)
     t0 = time.perf_counter()
     v = ctpdc.verify(design, robot, samples=samples, adversarial=adversarial)
@@ -152,11 +190,24 @@ def main(argv=None):
         "objective min_gain: the noise scales, the options' defaults or the paper's eq. 18 per joint "
         "(velocity noise alternating 1 and 0.1 over the joints, as the run's noise)"))
     ap.add_argument("--speed", type=float, help="the design's |λ|·T bound (default: the option's)")
+    ap.add_argument("--config", action="store_true", help=(
+        "design as `ctpdc design ARM` does (the config's bounds, domain, roa, e0), with --objective, "
+        "--gain-noise and --set overriding its [design]"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=(
+        "with --config: a [design] key (TOML value), e.g. --set roa=false --set gain_cap=1.0"))
+    ap.add_argument("--design", help="a design file to run (one robot), e.g. from `ctpdc design ARM --out FILE`")
     args = ap.parse_args(argv)
     for name in args.robots:
         extra = {} if args.speed is None else {"speed": args.speed}
+        config = None
+        if args.config:
+            import tomllib
+            config = {"design.objective": args.objective} if args.objective != "feasibility" else {}
+            for item in args.set:
+                key, value = item.split("=", 1)
+                config[f"design.{key}"] = tomllib.loads(f"v = {value}")["v"]
         run(name, args.t_final, args.samples, args.adversarial, args.objective, args.alpha, extra,
-            paper_noise=args.gain_noise == "paper")
+            paper_noise=args.gain_noise == "paper", config=config, design_file=args.design)
 
 if __name__ == "__main__":
     main()

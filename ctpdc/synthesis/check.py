@@ -419,7 +419,8 @@ def check_ultimate_bound(*, formulation, model, X, F, multipliers, alpha, distur
 
 
 def check_gain_bound(*, formulation, model, X, F, multipliers, Z, noise_q, noise_v, states, floor: float = 1.0,
-                     worst_case: bool = False, samples: int = 2000, seed: int = 0) -> dict:
+                     worst_case: bool = False, samples: int = 2000, seed: int = 0,
+                     directions: int | None = None) -> dict:
     """Re-check objective 'min_gain''s LMIs (:mod:`.lmi`) in robot units: {'lmis', 'passed', 'bound',
     'gain_checked', 'gain_weighted'}. R = ``states.weight``, W = diag(noise_q, noise_v) [rad, rad/s],
     ν = ``floor``, Z = ``Z`` (m, n, n).
@@ -427,7 +428,8 @@ def check_gain_bound(*, formulation, model, X, F, multipliers, Z, noise_q, noise
     - X ⪰ ν W² (−λ_min(X − ν W²) ≤ 0);
     - mean (default): [[Z_j, K_j], [K_jᵀ, X]] ⪰ 0 for the vertex gains (weights w̄_i, the mean over
       the sampled θ (``states.theta``) of the vertex weights: convexity of ‖·‖²), or the affine gain's
-      mean gain and covariance directions (:func:`~ctpdc.synthesis.lmi.gain_moments`, weights 1);
+      mean gain and ``directions`` covariance directions (weights 1) and each K̂_k (weight c_k, the
+      diagonal bound on the rest; :func:`~ctpdc.synthesis.lmi.gain_moments`, recomputed here);
       then ``bound`` = Σ_j w_j trace(R Z_j)/ν ≥ the mean over the states of E‖R^½ F(θ_s) n‖²
       (noise of covariance W²);
     - ``worst_case``: [[Z, K], [Kᵀ, X]] ⪰ 0 at every vertex gain, or for the affine gain by the
@@ -473,9 +475,11 @@ def check_gain_bound(*, formulation, model, X, F, multipliers, Z, noise_q, noise
             center, radius = model.center_radius()
             Kh0 = K[0] + np.tensordot(center, K[1:], axes=1)
             Khk = radius[:, None, None] * K[1:]
-            dbar, D = gain_moments(model, theta)
-            Kj = np.concatenate([(Kh0 + np.tensordot(dbar, Khk, axes=1))[None], np.tensordot(D.T, Khk, axes=1)])
-            wj = np.ones(len(Kj))
+            mom = gain_moments(model, theta, directions)
+            rest = np.flatnonzero(mom.residual > 0)
+            Kj = np.concatenate([(Kh0 + np.tensordot(mom.mean, Khk, axes=1))[None],
+                                 np.tensordot(mom.directions.T, Khk, axes=1), Khk[rest]])
+            wj = np.concatenate([np.ones(1 + mom.directions.shape[1]), mom.residual[rest]])
         out.append(("gain bound [[Z_j, K_j], [K_jᵀ, X]] (mean over the sampled states; −λ_min)", len(Kj), 3 * n,
                     -float(_lmin(block(Z, Kj, X)).min())))
         bound = float(np.sum(wj * np.einsum("ij,bji->b", R, Z))) / floor

@@ -198,14 +198,18 @@ from ..parallel import solver_callback
 from .options import DesignOptions, OptionError, with_option_keywords
 
 __all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem", "BoundScaling", "GainStates",
-           "gain_floor_scale", "gain_moments", "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
+           "gain_floor_scale", "gain_moments", "GainMoments", "GAIN_DIRECTIONS", "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
 
 FORMULATIONS = ("paper", "vertex", "cube")
 OBJECTIVES = ("feasibility", "min_mu", "min_bound", "min_gain")
 SOLVERS = ("CLARABEL", "SCS")
 
-#: Clarabel's relative and absolute gap tolerances for objective 'min_gain' (default 1e-8).
-GAIN_GAP = 1e-6
+#: Clarabel's relative and absolute gap tolerances for objective 'min_gain' (default 1e-8). The
+#: certificate is the numpy check of the returned point, not the solver's word, and the gap only says how
+#: far the bound is from its optimum: at 1e-6 Kinova's solve took 64 interior-point iterations, at 1e-3 42
+#: (the bound 18 % above the optimum's, the noise ∫‖τ‖² in simulation the same to 7 %). The feasibility
+#: tolerance stays at 1e-8: at 1e-7 Panda's cube multipliers failed the re-check by 1.5e-4.
+GAIN_GAP = 1e-3
 #: Without an input bound, X is normalized to I ⪯ X̃ ⪯ COND_LIMIT · I (the state LMIs are homogeneous).
 COND_LIMIT = 1e4
 
@@ -620,7 +624,7 @@ def build_problem(model, options: DesignOptions | None = None, *, mass_model=Non
     gains = {"paper": _paper, "vertex": _vertex, "cube": _cube}[opts.formulation](b)
     _input_bound(b, gains)
     if opts.objective == "min_gain":
-        _gain_bound(b, gains)
+        _gain_bound(b, gains, error_box if opts.roa else None)
     if opts.rate is not None:
         _disk(b, gains)
         _conditioning(b)
@@ -722,6 +726,7 @@ class _Builder:
         self.model, self.opts, self.mass_model = model, opts, mass_model
         self.gain_states = gain_states
         self.gain_cost = []  # objective 'min_gain': (variable name, weight per batch element) of trace(R Z)
+        self.gain_floor = None  # objective 'min_gain': ν of X ⪰ νW² (:func:`gain_floor_scale`)
         n = self.n = model.n
         self.p = model.p
         n2 = self.n2 = 2 * n
@@ -798,9 +803,10 @@ class _Builder:
                 "variables": int(V.nx), "scaling": self.sc.to_dict(), "law": opts.law,
                 "rate": opts.rate, "disk_radius": opts.disk_radius,
                 "condition": opts.condition if opts.rate is not None else None, "roa": opts.roa,
-                "gain_floor_scale": gain_floor_scale(opts, self.sc) if opts.objective == "min_gain" else None,
+                "gain_floor_scale": self.gain_floor,
                 "gain_measure": (("worst" if opts.gain_worst_case else "mean") if opts.objective == "min_gain"
-                                 else None)}
+                                 else None),
+                "gain_directions": GAIN_DIRECTIONS if opts.objective == "min_gain" else None}
         prob = LMIProblem(formulation=opts.formulation, inertia=opts.effective_inertia, alpha=float(opts.alpha),
                           mu=opts.mu, objective=opts.objective, nx=V.nx, c=c, cones=self.cones, blocks=V.blocks,
                           scaling=self.sc, info=info, _lmis=self.lmis)
@@ -1004,11 +1010,9 @@ def _input_bound(b: _Builder, gains: _Gains):
 
 # -- objective 'min_gain': the gains the measurement noise sees ------------------------------
 def _noise_floor(b: _Builder) -> np.ndarray:
-    """ν diag(W̃²) (2n,): the noise variances [σ_q²; σ_v²] in scaled coordinates (W̃ = T⁻¹ W),
-    times ν = :func:`gain_floor_scale` so that the largest entry is 1 (the LMIs are homogeneous
-    in (X, K, Z): ν only conditions the problem; the bound is trace(Z)/ν)."""
-    w2 = (_noise_scales(b.opts, b.n) / b.Tv) ** 2
-    return w2 / float(np.max(w2))
+    """ν diag(W̃²) (2n,): the noise variances [σ_q²; σ_v²] in scaled coordinates (W̃ = T⁻¹ W) times
+    ν = b.gain_floor (:func:`gain_floor_scale`; the bound is trace(Z)/ν)."""
+    return b.gain_floor * (_noise_scales(b.opts, b.n) / b.Tv) ** 2
 
 
 def _noise_scales(opts: DesignOptions, n: int) -> np.ndarray:
@@ -1017,18 +1021,33 @@ def _noise_scales(opts: DesignOptions, n: int) -> np.ndarray:
                            np.broadcast_to(np.asarray(opts.gain_noise_v, float), (n,))])
 
 
-def gain_floor_scale(opts: DesignOptions, scaling: Scaling) -> float:
-    """ν of objective 'min_gain': the LMIs impose X ⪰ ν W² (robot units), ν = 1 / max(W̃²)."""
-    return 1.0 / float(np.max((_noise_scales(opts, scaling.n) / scaling.T) ** 2))
+#: Objective 'min_gain' with ``roa``: ν ≤ this fraction of min_i b_i² / W_i², so that νW² leaves room in
+#: the error box for the ellipsoid through e0.
+GAIN_ROA_ROOM = 0.5
 
 
-def _gain_bound(b: _Builder, gains: _Gains):
+def gain_floor_scale(opts: DesignOptions, scaling: Scaling, error_box=None) -> float:
+    """ν of objective 'min_gain': the LMIs impose X ⪰ ν W² (robot units). Without ``error_box`` the
+    LMIs are homogeneous in (X, K, Z) and ν = 1 / max(W̃²) only conditions them (the floor's largest
+    scaled entry is 1). With ``roa``'s error box (lo, hi) (2n,), X_ii ≤ b_i² fixes the scale of X, so
+    ν is at most GAIN_ROA_ROOM · min_i b_i² / W_i² (else X ⪰ νW² leaves no room for the box:
+    infeasible); Z ⪰ F X Fᵀ ⪰ ν F W² Fᵀ holds for every ν > 0, the largest is the tightest."""
+    w = _noise_scales(opts, scaling.n)
+    nu = 1.0 / float(np.max((w / scaling.T) ** 2))
+    if error_box is not None:
+        lo, hi = (np.asarray(x, float).reshape(-1) for x in error_box)
+        nu = min(nu, GAIN_ROA_ROOM * float(np.min(np.minimum(-lo, hi) ** 2 / w ** 2)))
+    return nu
+
+
+def _gain_bound(b: _Builder, gains: _Gains, error_box=None):
     """Objective 'min_gain' (module docstring): X̃ ⪰ ν W̃² and [[Z̃, K̃(δ)], [K̃(δ)ᵀ, X̃]] ⪰ 0 at each
     vertex gain, or over δ by the matrix cube with block-diagonal multipliers
     S_k = diag(S1_k, S2_k): [[S1_k, K̃_k], [K̃_kᵀ, S2_k]] ⪰ 0 (both signs by the congruence
     diag(I, −I)) and [[Z̃ − Σ S1_k, K̃0], [K̃0ᵀ, X̃ − Σ S2_k]] ⪰ 0; minimize trace(Z)/σ²
     (ν: :func:`gain_floor_scale`)."""
     n, n2, X1 = b.n, b.n2, b.X1
+    b.gain_floor = gain_floor_scale(b.opts, b.sc, error_box)
     bI = _Aff.constant(b.bound_margin * np.eye(n + n2))
     b.add("noise inside the ellipsoid X ⪰ νW²", X1 - _Aff.constant(np.diag(_noise_floor(b)))
           - _Aff.constant(b.bound_margin * np.eye(n2)))
@@ -1053,35 +1072,75 @@ def _gain_bound(b: _Builder, gains: _Gains):
     b.add("gain bound [[Z, K0], [K0ᵀ, X]] (cube center)", _Aff.block([[Zc, gains.center], [gains.center.T, Xc]]) - bI)
 
 
-def gain_moments(model, theta) -> tuple:
-    """(δ̄ (p,), D (p, m)): the mean and a factor of the covariance (D Dᵀ, eigenvalues above 1e-12 of
-    the largest) of δ = (θ − c)/r over the samples θ (S, p), so that the mean over them of any
-    quadratic Q(F(θ)) of the affine gain F = F̂0 + Σ δ_k F̂_k is Q(F̂0 + Σ δ̄_k F̂_k) + Σ_j Q(Σ_k D_kj F̂_k)."""
+class GainMoments(NamedTuple):
+    """The moments of δ = (θ − c)/r over the sampled states that objective 'min_gain' uses
+    (:func:`gain_moments`): ``mean`` δ̄ (p,), ``directions`` D (p, m) and ``residual`` c (p,) ≥ 0
+    with Cov(δ) ⪯ D Dᵀ + diag(c) (equality when c = 0: all the covariance's directions kept)."""
+
+    mean: np.ndarray
+    directions: np.ndarray
+    residual: np.ndarray
+
+
+#: Objective 'min_gain' (mean): covariance directions kept exactly; the rest is bounded by a diagonal
+#: (:func:`gain_moments`). Each kept direction is one LMI in every affine gain variable, which makes
+#: the solver's KKT system dense: 67 such LMIs on Kinova (p = 66) took 46 s per interior-point
+#: iteration against 1.3 s for the same problem without them (benchmarks/rate_run.py, 2 cores).
+GAIN_DIRECTIONS = 0
+
+
+def gain_moments(model, theta, directions: int | None = None) -> GainMoments:
+    """:class:`GainMoments` of δ = (θ − c)/r over the samples θ (S, p): the mean δ̄, the covariance's
+    ``directions`` leading eigenvectors scaled by √λ (None: every eigenvalue above 1e-12 of the
+    largest, and c = 0) and a diagonal c ⪰ the rest E = Cov − D Dᵀ (the smallest trace of λ_max(E) I,
+    Gershgorin's c_k = Σ_l |E_kl| and Cauchy–Schwarz's c_k = √E_kk Σ_l √E_ll). Then, for the affine
+    gain F = F̂0 + Σ δ_k F̂_k and any W, the mean over the samples of F W² Fᵀ is
+    F(δ̄) W² F(δ̄)ᵀ + Σ_j F̃_j W² F̃_jᵀ + Σ_kl E_kl F̂_k W² F̂_lᵀ ⪯ ... + Σ_k c_k F̂_k W² F̂_kᵀ
+    (F̃_j = Σ_k D_kj F̂_k; E ⪯ diag(c) gives E ⊗ I ⪯ diag(c) ⊗ I)."""
     center, radius = model.center_radius()
     theta = np.asarray(theta, float)
     if not model.p:
-        return np.zeros(0), np.zeros((0, 0))
+        return GainMoments(np.zeros(0), np.zeros((0, 0)), np.zeros(0))
     delta = (theta - center) / radius
-    lam, V = np.linalg.eigh(np.cov(delta.T, bias=True).reshape(model.p, model.p))
+    C = np.cov(delta.T, bias=True).reshape(model.p, model.p)
+    lam, V = np.linalg.eigh(C)
+    lam, V = lam[::-1], V[:, ::-1]
     keep = lam > 1e-12 * max(float(lam.max()), 1e-300)
-    return delta.mean(axis=0), V[:, keep] * np.sqrt(lam[keep])
+    if directions is not None:
+        keep &= np.arange(model.p) < int(directions)
+    D = V[:, keep] * np.sqrt(lam[keep])
+    if directions is None:
+        return GainMoments(delta.mean(axis=0), D, np.zeros(model.p))
+    E = C - D @ D.T
+    E = 0.5 * (E + E.T)
+    top = max(float(np.linalg.eigvalsh(E)[-1]), 0.0)
+    d = np.sqrt(np.maximum(np.diag(E), 0.0))
+    majorants = [np.full(model.p, top), np.abs(E).sum(axis=1), d * d.sum()]
+    c = min(majorants, key=lambda x: float(x.sum()))
+    return GainMoments(delta.mean(axis=0), D, c)
 
 
 def _gain_mean(b: _Builder, gains: _Gains, bI: _Aff):
     """The mean over the sampled θ_s of :class:`GainStates` (module docstring): [[Z_j, K̃_j], [K̃_jᵀ, X̃]] ⪰ 0
-    for the affine gain's mean and covariance directions (:func:`gain_moments`, weights w_j = 1: the
-    mean is exact), or for the vertex gains with the mean vertex weights w̄_i (an upper bound, by
-    the convexity of ‖·‖²: the sampled states' PDC gain is Σ_i w_i F_i); cost Σ_j w_j trace(R Z_j)."""
+    for the affine gain's mean, its kept covariance directions (weights 1) and each K̂_k (weight c_k, the
+    diagonal bound on the rest; :func:`gain_moments` with GAIN_DIRECTIONS), or for the vertex gains with
+    the mean vertex weights w̄_i (an upper bound, by the convexity of ‖·‖²: the sampled states' PDC gain
+    is Σ_i w_i F_i); cost Σ_j w_j trace(R Z_j)."""
     n, n2, X1 = b.n, b.n2, b.X1
     theta = np.asarray(b.gain_states.theta, float)
     if gains.vertex is not None:  # Jensen: mean_s ‖Σ_i w_i(θ_s) F_i W‖² ≤ Σ_i w̄_i ‖F_i W‖², w̄ = mean_s w(θ_s)
         Kj = gains.vertex
         w = b.model.weights(theta).mean(axis=0)
-    else:  # K(δ) = K̂0 + Σ δ_k K̂_k, δ = (θ − c)/r: mean δ̄ and covariance D Dᵀ of the samples
-        dbar, D = gain_moments(b.model, theta)
-        Kbar = gains.center + gains.deltas.combine(sp.csr_matrix(dbar[None])) if b.p else gains.center
-        Kj = _concat_batch([Kbar] + ([gains.deltas.combine(sp.csr_matrix(D.T))] if D.shape[1] else []))
-        w = np.ones(Kj.N)
+    else:  # K(δ) = K̂0 + Σ δ_k K̂_k, δ = (θ − c)/r: mean δ̄, kept directions D, residual diagonal c
+        mom = gain_moments(b.model, theta, GAIN_DIRECTIONS)
+        D = mom.directions
+        Kbar = gains.center + gains.deltas.combine(sp.csr_matrix(mom.mean[None])) if b.p else gains.center
+        parts = [Kbar] + ([gains.deltas.combine(sp.csr_matrix(D.T))] if D.shape[1] else [])
+        rest = np.flatnonzero(mom.residual > 0)
+        if rest.size:
+            parts.append(gains.deltas.take(rest))
+        Kj = _concat_batch(parts)
+        w = np.concatenate([np.ones(1 + D.shape[1]), mom.residual[rest]])
     Z = _Aff.var(b.V.add("Zg", (Kj.N, n, n), symmetric=True))
     b.gain_cost.append(("Zg", w))
     b.add("gain bound [[Z_j, K_j], [K_jᵀ, X]] (mean over the sampled states)",

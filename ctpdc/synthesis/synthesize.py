@@ -264,7 +264,8 @@ class _Attempt:
                                         noise_v=options.gain_noise_v, seed=options.seed,
                                         floor=self.problem.info["gain_floor_scale"],
                                         states=gain_states or GainStates.uniform(model, seed=options.seed),
-                                        worst_case=options.gain_worst_case)
+                                        worst_case=options.gain_worst_case,
+                                        directions=self.problem.info["gain_directions"])
                 self.check = dict(self.check, lmis=self.check["lmis"] + gain["lmis"],
                                   passed=bool(self.check["passed"] and gain["passed"]),
                                   gain_bound=gain["bound"], gain_checked=gain["gain_checked"],
@@ -362,7 +363,10 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
                                 floor=BOUND_ALPHA_FLOOR if opts.uncertain_parameters else 0.0)
         final = best if best is not None else last
     else:
-        final = attempt(alpha, mu, objective)
+        # min_gain's optimum makes the decay LMIs tight at α, so the held loop would fall just short of α
+        # and the held margin would solve again: pose them at α (1 + GAIN_HELD_MARGIN) at once
+        held_first = objective == "min_gain" and opts.rate is not None and inertia == "scheduled"
+        final = attempt(alpha * (1 + GAIN_HELD_MARGIN) if held_first else alpha, mu, objective)
         if objective == "min_mu" and not final.ok and final.values is not None and final.mu:
             # the optimum sits on the boundary of the input-bound LMIs; when the solver only reaches
             # reduced accuracy there, certify a design at a slightly larger μ (feasibility solve)
@@ -491,6 +495,9 @@ def _gain_record(final, opts: DesignOptions, states) -> dict:
 
 #: States of Ω over which objective 'min_gain' averages M(q)² (seeded).
 GAIN_WEIGHT_SAMPLES = 256
+#: Objective 'min_gain' at a rate: the decay LMIs are posed at α (1 + this) from the first solve (the held
+#: loop of the optimum at α fell 0.5-2.5 % short of α on Panda and Kinova, and each redesign is a solve).
+GAIN_HELD_MARGIN = 0.05
 
 
 def _gain_states(robot, domain, model, opts: DesignOptions) -> GainStates:
@@ -560,7 +567,7 @@ def _held_margin(attempt, final, model, opts: DesignOptions, mu, objective, stat
     the held map contracts V by e^{−2α_T T} per period with α_T ≥ α; verify checks the same map at
     the robot's sampled states. The record: {'alpha', 'alpha_design', 'alpha_T', 'holds', 'states',
     'where', 'tries'}."""
-    target, a_c, tries = float(final.alpha), float(final.alpha), []
+    target, a_c, tries = float(opts.alpha), float(final.alpha), []
     while True:
         v = final.values
         P = np.linalg.inv(v["X"])
