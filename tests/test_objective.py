@@ -18,6 +18,8 @@ from ctpdc.embedding import Domain
 from ctpdc.embedding.acceleration import acceleration_bounds
 from ctpdc.synthesis import DesignOptions, OptionError, build_problem, load_design
 from ctpdc.synthesis.check import check_design
+from ctpdc.synthesis.lmi import GAIN_ROA_ROOM, gain_moments
+from ctpdc.synthesis.synthesize import GAIN_HELD_MARGIN
 
 NOISE = {"gain_noise_q": 0.03, "gain_noise_v": (0.9, 0.09)}
 
@@ -107,9 +109,10 @@ def test_the_held_margin_makes_the_held_loop_hold(rr_acceleration, rr_designs):
     d = rr_designs["mean"]
     held = d.options["held"]
     assert d.certified and d.alpha == 3.0 and held["holds"] and held["alpha_T"] >= 3.0
-    # a redesign exactly when the first held loop fell short (measured on the cube: α_T 2.91 at α = 3)
-    assert (len(held["tries"]) >= 2) == (held["tries"][0]["alpha_T"] < 3.0) == (held["alpha_design"] > 3.0)
-    assert d.formulation == "vertex" or len(held["tries"]) >= 2
+    # posed at α (1 + GAIN_HELD_MARGIN) from the first solve (at α the cube's held loop fell short: α_T 2.91),
+    # and a redesign exactly when that first held loop still fell short
+    assert held["tries"][0]["alpha_design"] == pytest.approx(3.0 * (1 + GAIN_HELD_MARGIN))
+    assert (len(held["tries"]) >= 2) == (held["tries"][0]["alpha_T"] < 3.0)
     assert check_design(d)["passed"]  # the LMIs posed at α_c also prove α
     T, n = 1e-3, 2
     worst = np.inf
@@ -165,3 +168,58 @@ def test_gain_options_and_the_problem(rr_acceleration, tmp_path, rr_designs):
     assert np.array_equal(back.multipliers["Z"], d.multipliers["Z"]) and back.options["held"] == d.options["held"]
     assert ("Sg" in d.multipliers) == (d.formulation == "cube")
     assert all(np.array_equal(back.multipliers[k], d.multipliers[k]) for k in d.multipliers)
+
+
+@pytest.mark.parametrize("directions", [0, 1, 3, None])
+def test_gain_moments_bound_the_mean_over_the_samples(rr_acceleration, directions):
+    """For any affine gain F(δ) = F̂0 + Σ δ_k F̂_k, the mean over the samples of F W² Fᵀ, computed
+    sample by sample, is ⪯ F(δ̄) W² F(δ̄)ᵀ + Σ_j F̃_j W² F̃_jᵀ + Σ_k c_k F̂_k W² F̂_kᵀ (equal with every
+    direction kept); the samples are strongly correlated (θ from two latent variables), as on the arms."""
+    model = rr_acceleration[2].convex_model()
+    p, n = model.p, model.n
+    rng = np.random.default_rng(7)
+    latent = rng.uniform(-1, 1, (300, 2))
+    mix = rng.standard_normal((2, p))
+    center, radius = model.center_radius()
+    delta = np.clip(np.tanh(latent @ mix + 0.1 * rng.standard_normal((300, p))), -1, 1)
+    theta = center + radius * delta
+    mom = gain_moments(model, theta, directions)
+    cov = np.cov(delta.T, bias=True)
+    rest = cov - mom.directions @ mom.directions.T
+    assert np.linalg.eigvalsh(np.diag(mom.residual) - rest)[0] >= -1e-12  # E ⪯ diag(c)
+    assert (directions is None) == (not mom.residual.any())
+    W2 = np.diag(rng.uniform(0.1, 1.0, 2 * n))
+    for trial in range(5):
+        F0, Fk = rng.standard_normal((n, 2 * n)), rng.standard_normal((p, n, 2 * n))
+        Fs = F0 + np.tensordot(delta, Fk, axes=1)
+        exact = np.mean(Fs @ W2 @ np.swapaxes(Fs, 1, 2), axis=0)
+        Fbar = F0 + np.tensordot(mom.mean, Fk, axes=1)
+        Ft = np.tensordot(mom.directions.T, Fk, axes=1)
+        bound = Fbar @ W2 @ Fbar.T + np.sum(Ft @ W2 @ np.swapaxes(Ft, 1, 2), axis=0) \
+            + np.tensordot(mom.residual, Fk @ W2 @ np.swapaxes(Fk, 1, 2), axes=1)
+        gap = np.linalg.eigvalsh(bound - exact)
+        assert gap[0] >= -1e-9 * np.abs(exact).max()
+        if directions is None:
+            assert np.abs(gap).max() <= 1e-9 * np.abs(exact).max()
+
+
+def test_min_gain_with_roa_bounds_the_noise_and_keeps_e0_inside(rr_acceleration):
+    """With roa the error box fixes X's scale: ν is at most GAIN_ROA_ROOM · min_i b_i²/W_i² (so X ⪰ νW²
+    leaves room in the box), the design certifies, e0 is inside, and the bound still holds by Monte Carlo."""
+    r, dom, b = rr_acceleration
+    e0 = np.array([0.05, -0.05, 0.2, 0.1])
+    d = ctpdc.design(r, domain=dom, bounds=b, law="acceleration", rate=1000.0, alpha=3.0, formulation="cube",
+                     objective="min_gain", roa=True, e0=e0, **NOISE)
+    assert d.certified, d.message
+    assert d.roa["e0_inside"]
+    lo, hi = np.asarray(d.roa["box_lower"]), np.asarray(d.roa["box_upper"])
+    half = np.minimum(-lo, hi)
+    rec = d.options["gain_bound"]
+    theta = domain_theta(d, r, dom, 400, 21)  # fresh states; the mean over them by Monte Carlo over the noise
+    noise = np.random.default_rng(5).standard_normal((4000, 4)) * STD
+    R = np.asarray(rec["weight"])
+    mean = np.mean([np.mean(np.einsum("bi,ij,bj->b", noise @ d.gain(t).T, R, noise @ d.gain(t).T)) for t in theta])
+    assert rec["checked"] <= rec["bound"] and mean <= rec["bound"]
+    p = build_problem(b.convex_model(), law="acceleration", objective="min_gain", formulation="cube", rate=1000.0,
+                      roa=True, e0=e0, error_box=(lo, hi), **NOISE)
+    assert p.info["gain_floor_scale"] <= GAIN_ROA_ROOM * np.min(half ** 2 / STD ** 2) * (1 + 1e-12)

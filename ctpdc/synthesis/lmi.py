@@ -210,6 +210,9 @@ SOLVERS = ("CLARABEL", "SCS")
 #: (the bound 18 % above the optimum's, the noise ∫‖τ‖² in simulation the same to 7 %). The feasibility
 #: tolerance stays at 1e-8: at 1e-7 Panda's cube multipliers failed the re-check by 1.5e-4.
 GAIN_GAP = 1e-3
+#: The same for the worst case over the θ box (``gain_worst_case``): at 1e-3 RR's cube multipliers of the
+#: gain bound failed the re-check (by 6e-3 on a scale of 2e4), at 1e-6 they pass.
+GAIN_GAP_WORST = 1e-6
 #: Without an input bound, X is normalized to I ⪯ X̃ ⪯ COND_LIMIT · I (the state LMIs are homogeneous).
 COND_LIMIT = 1e4
 
@@ -1083,10 +1086,13 @@ class GainMoments(NamedTuple):
 
 
 #: Objective 'min_gain' (mean): covariance directions kept exactly; the rest is bounded by a diagonal
-#: (:func:`gain_moments`). Each kept direction is one LMI in every affine gain variable, which makes
-#: the solver's KKT system dense: 67 such LMIs on Kinova (p = 66) took 46 s per interior-point
-#: iteration against 1.3 s for the same problem without them (benchmarks/rate_run.py, 2 cores).
-GAIN_DIRECTIONS = 0
+#: (:func:`gain_moments`). Each kept direction (and the mean gain) is one LMI in every affine gain variable,
+#: which makes the solver's KKT system dense: all 66 directions on Kinova (p = 66) took 46 s per
+#: interior-point iteration against 1.3 s without them. Measured on Panda (p = 91, 1 kHz, the paper's
+#: noise; 2 loaded cores): 0 directions 3.0 s per iteration and noise ∫‖τ‖² 1.23× classical CT's, 1: 2.6 s
+#: and 1.14×, 4: 6 s and 0.95× (the 3-minute design target rules it out). The diagonal bound is loose (on
+#: Panda its trace is ~10× the residual's: the θ entries are strongly correlated).
+GAIN_DIRECTIONS = 1
 
 
 def gain_moments(model, theta, directions: int | None = None) -> GainMoments:
@@ -1458,7 +1464,7 @@ def _solve_clarabel(problem, A, b, sizes, max_iter, time_limit, t0):
     if problem.objective == "min_gain":
         # the certificate is the numpy check of the returned point; the gap only says how far the bound
         # is from its optimum (measured: UR5's stalls at a relative gap 1.45e-8, just above the default 1e-8)
-        s.tol_gap_abs = s.tol_gap_rel = GAIN_GAP
+        s.tol_gap_abs = s.tol_gap_rel = GAIN_GAP if problem.info.get("gain_measure") == "mean" else GAIN_GAP_WORST
     P = sp.csc_matrix((problem.nx, problem.nx))
     cones = [clarabel.PSDTriangleConeT(d) for d in sizes]
     solver = clarabel.DefaultSolver(P, problem.c, A, b, cones, s)
