@@ -68,7 +68,7 @@ RATE_ARMS = {"panda": 1000.0, "ur5": 500.0, "xarm7": 1000.0, "kinova": 1000.0}
 
 @pytest.mark.parametrize("name", sorted(RATE_ARMS))
 def test_rate_arm_config_designs_for_its_rate_over_the_trajectorys_tube(name):
-    """Acceleration law, cube, roa, the registry's rate (not written in the file), the tube
+    """Acceleration law, cube, roa (or min_gain), the registry's rate (not written in the file), the tube
     |e| <= 0.1, |ė| <= 0.5 around the sines' whole range, and an initial error inside the tube."""
     from ctpdc.scenario import design_options, load_scenario
 
@@ -76,7 +76,9 @@ def test_rate_arm_config_designs_for_its_rate_over_the_trajectorys_tube(name):
     c = sc.config
     assert c.design.rate is None and c.simulate.control_rate == RATE_ARMS[name]
     opts = design_options(sc)
-    assert (opts.law, opts.formulation, opts.roa, opts.rate) == ("acceleration", "cube", True, RATE_ARMS[name])
+    assert (opts.law, opts.formulation, opts.rate) == ("acceleration", "cube", RATE_ARMS[name])
+    # roa, except for objective min_gain with the paper's noise (the config says why: roa makes its bound loose)
+    assert opts.roa or (opts.objective == "min_gain" and opts.gain_noise_v[0] == pytest.approx(np.sqrt(5 / 6), rel=1e-5))
     assert opts.alpha == c.bench.alpha and opts.alpha >= 2.0
     d = sc.domain
     assert d.is_tube and np.all(d.e_max == 0.1) and np.all(d.edot_max == 0.5)

@@ -109,9 +109,12 @@ which give Z_j ⪰ F_j X F_jᵀ ⪰ ν F_j W² F_jᵀ. What γ bounds (:class:`G
 sampled states of the domain):
 
 - the mean over the sampled states (default, :func:`_gain_mean`): for the affine gain
-  F(δ) = F̂0 + Σ δ_k F̂_k with the samples' mean δ̄ and covariance D Dᵀ (:func:`gain_moments`),
-  mean_s F(δ_s) W² F(δ_s)ᵀ = F̄ W² F̄ᵀ + Σ_j F̃_j W² F̃_jᵀ exactly (F̄ = F(δ̄), F̃_j = Σ_k D_kj F̂_k,
-  both linear in the variables), so γ = (trace(R Z̄) + Σ_j trace(R Z_j))/ν; for vertex gains,
+  F(δ) = F̂0 + Σ δ_k F̂_k with the samples' mean δ̄ and covariance ⪯ D Dᵀ + diag(c) (:func:`gain_moments`:
+  GAIN_DIRECTIONS leading directions D, a diagonal c over the rest),
+  mean_s F(δ_s) W² F(δ_s)ᵀ ⪯ F̄ W² F̄ᵀ + Σ_j F̃_j W² F̃_jᵀ + Σ_k c_k F̂_k W² F̂_kᵀ (F̄ = F(δ̄), F̃_j = Σ_k D_kj F̂_k,
+  linear in the variables; equality with every direction kept), so γ = (trace(R Z̄) + Σ_j trace(R Z_j)
+  + Σ_k c_k trace(R Z_k))/ν; each F̃_j involves every F̂_k and makes the solver's KKT system dense, the
+  F̂_k alone do not (GAIN_DIRECTIONS); for vertex gains,
   mean_s ‖Σ_i w_i(θ_s) F_i W‖² ≤ Σ_i w̄_i ‖F_i W‖² (convexity), γ = Σ_i w̄_i trace(R Z_i)/ν;
 - the worst case over the θ box (``gain_worst_case``): one Z with [[Z, K(θ)], [K(θ)ᵀ, X]] ⪰ 0 for
   every θ, at the vertex gains or by the matrix cube with block-diagonal multipliers
@@ -123,7 +126,9 @@ the worst case over them charges a gain that cancels θ (what classical CT does 
 corners' |θ|, so it picks large robust gains instead (measured on Kinova, cube, α = 3: with the
 paper's noise ∫‖τ‖² 2.3× classical CT's with the worst case). The problem is homogeneous in
 (X, K, Z) apart from X ⪰ νW², so ν only conditions it (:func:`gain_floor_scale`: the floor's
-largest scaled entry is 1). Why this measure at all: with the feasibility objective the rate
+largest scaled entry is 1), except with ``roa``: X_ii ≤ b_i² then fixes X's scale and ν ≤ GAIN_ROA_ROOM ·
+min_i b_i²/W_i² (the bound holds for every ν > 0; with roa it is loose, X being pinned by the ellipsoid
+through e0). Why this measure at all: with the feasibility objective the rate
 designs chose velocity gains ~10× classical CT's and, with the paper's noise (~1 rad/s on v),
 6–27× its ∫‖τ‖² (benchmarks/rate_run.py); min μ bounds ‖F ē‖ on the ellipsoid through e0, which
 is narrow in velocity, so it leaves the velocity gains almost free. The default scales are the
