@@ -194,7 +194,7 @@ def main(argv=None):
         "design as `ctpdc design ARM` does (the config's bounds, domain, roa, e0), with --objective, "
         "--gain-noise and --set overriding its [design]"))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=(
-        "with --config: a [design] key (TOML value), e.g. --set roa=false --set gain_cap=1.0"))
+        "with --config: a [design] key (TOML value), e.g. --set roa=true --set alpha=2.5"))
     ap.add_argument("--design", help="a design file to run (one robot), e.g. from `ctpdc design ARM --out FILE`")
     args = ap.parse_args(argv)
     for name in args.robots:
