@@ -441,8 +441,8 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
 def _disturbance(robot, domain, opts: DesignOptions, given, n: int):
     """The :class:`~ctpdc.embedding.payload.Disturbance` of a design with uncertain inertial parameters
     (None without them): the given one, or computed over the domain for the options' parameter set in the
-    fitted weight (:func:`~ctpdc.embedding.payload.fit_weight`, which keeps M0(q_c)^½ when it does no better:
-    on Panda's tube, 0–3 kg at the flange, δ = 4.2 with M0(q_c)^½, above the certificate's δ < 1)."""
+    fitted weight (:func:`~ctpdc.embedding.payload.fit_weight`, which keeps M0(q_c)^½ when it does no better;
+    on a wide domain M0(q_c)^½ alone can leave δ ≥ 1, where no certificate exists)."""
     if not opts.uncertain_parameters:
         if given is not None:
             raise InputError("design: disturbance= is for uncertain inertial parameters (payload_mass or "
@@ -499,7 +499,7 @@ def _gain_record(final, opts: DesignOptions, states) -> dict:
 #: States of Ω over which objective 'min_gain' averages M(q)² (seeded).
 GAIN_WEIGHT_SAMPLES = 256
 #: Objective 'min_gain' at a rate: the decay LMIs are posed at α (1 + this) from the first solve (the held
-#: loop of the optimum at α fell 0.5-2.5 % short of α on Panda and Kinova, and each redesign is a solve).
+#: loop of the optimum at α falls just short of α, and each redesign is another solve).
 GAIN_HELD_MARGIN = 0.05
 
 
