@@ -223,3 +223,25 @@ def test_min_gain_with_roa_bounds_the_noise_and_keeps_e0_inside(rr_acceleration)
     p = build_problem(b.convex_model(), law="acceleration", objective="min_gain", formulation="cube", rate=1000.0,
                       roa=True, e0=e0, error_box=(lo, hi), **NOISE)
     assert p.info["gain_floor_scale"] <= GAIN_ROA_ROOM * np.min(half ** 2 / STD ** 2) * (1 + 1e-12)
+
+
+def test_more_kept_directions_give_a_bound_no_larger_and_still_above_the_noise(rr_acceleration):
+    """gain_directions: with every covariance direction kept the mean is exact, with none the rest is a
+    diagonal bound ⪰ the covariance, so for the same gains the first bound is below the second and the
+    optimum is too (up to the solver's gap); both stay above a Monte Carlo of the noise on fresh states."""
+    r, dom, b = rr_acceleration
+    common = dict(domain=dom, bounds=b, law="acceleration", rate=1000.0, alpha=3.0, formulation="cube",
+                  objective="min_gain", **NOISE)
+    none = ctpdc.design(r, gain_directions=0, **common)
+    every = ctpdc.design(r, gain_directions=b.convex_model().p, **common)
+    assert none.certified and every.certified, (none.message, every.message)
+    lo, hi = every.options["gain_bound"]["bound"], none.options["gain_bound"]["bound"]
+    assert lo <= hi * (1 + 2e-3)
+    R = np.asarray(every.options["gain_bound"]["weight"])
+    noise = np.random.default_rng(5).standard_normal((4000, 4)) * STD
+    for d, bound in ((every, lo), (none, hi)):
+        theta = domain_theta(d, r, dom, 300, 23)
+        mean = np.mean([np.mean(np.einsum("bi,ij,bj->b", noise @ d.gain(t).T, R, noise @ d.gain(t).T)) for t in theta])
+        assert mean <= bound
+    with pytest.raises(OptionError, match="gain_directions"):
+        DesignOptions(gain_directions=-1)

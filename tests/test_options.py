@@ -24,7 +24,7 @@ DOCUMENTED = {"formulation": "auto", "inertia": None, "mass": "auto", "alpha": 0
 DOCUMENTED.update({"law": "acceleration", "rate": None, "speed": 0.3, "condition": 1e3, "roa": False})
 #: The options of objective 'min_gain' (issue #15): the paper's eq. 18 noise on its first joint.
 DOCUMENTED.update({"gain_noise_q": 0.05 / 3 ** 0.5, "gain_noise_v": (0.5 + 1 / 3) ** 0.5, "gain_torque": True,
-                   "gain_worst_case": False})
+                   "gain_worst_case": False, "gain_directions": 1})
 #: The options issue #18 added (uncertain inertial parameters: a payload, the links' relative error).
 DOCUMENTED.update({"payload_mass": None, "payload_link": None, "payload_com": None, "payload_com_box": None,
                    "inertia_error": None})

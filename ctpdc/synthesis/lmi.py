@@ -110,11 +110,11 @@ sampled states of the domain):
 
 - the mean over the sampled states (default, :func:`_gain_mean`): for the affine gain
   F(δ) = F̂0 + Σ δ_k F̂_k with the samples' mean δ̄ and covariance ⪯ D Dᵀ + diag(c) (:func:`gain_moments`:
-  GAIN_DIRECTIONS leading directions D, a diagonal c over the rest),
+  ``gain_directions`` leading directions D, a diagonal c over the rest),
   mean_s F(δ_s) W² F(δ_s)ᵀ ⪯ F̄ W² F̄ᵀ + Σ_j F̃_j W² F̃_jᵀ + Σ_k c_k F̂_k W² F̂_kᵀ (F̄ = F(δ̄), F̃_j = Σ_k D_kj F̂_k,
   linear in the variables; equality with every direction kept), so γ = (trace(R Z̄) + Σ_j trace(R Z_j)
   + Σ_k c_k trace(R Z_k))/ν; each F̃_j involves every F̂_k and makes the solver's KKT system dense, the
-  F̂_k alone do not (GAIN_DIRECTIONS); for vertex gains,
+  F̂_k alone do not (the option ``gain_directions``); for vertex gains,
   mean_s ‖Σ_i w_i(θ_s) F_i W‖² ≤ Σ_i w̄_i ‖F_i W‖² (convexity), γ = Σ_i w̄_i trace(R Z_i)/ν;
 - the worst case over the θ box (``gain_worst_case``): one Z with [[Z, K(θ)], [K(θ)ᵀ, X]] ⪰ 0 for
   every θ, at the vertex gains or by the matrix cube with block-diagonal multipliers
@@ -203,7 +203,7 @@ from ..parallel import solver_callback
 from .options import DesignOptions, OptionError, with_option_keywords
 
 __all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem", "BoundScaling", "GainStates",
-           "gain_floor_scale", "gain_moments", "GainMoments", "GAIN_DIRECTIONS", "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
+           "gain_floor_scale", "gain_moments", "GainMoments", "FORMULATIONS", "OBJECTIVES", "SOLVERS"]
 
 FORMULATIONS = ("paper", "vertex", "cube")
 OBJECTIVES = ("feasibility", "min_mu", "min_bound", "min_gain")
@@ -814,7 +814,7 @@ class _Builder:
                 "gain_floor_scale": self.gain_floor,
                 "gain_measure": (("worst" if opts.gain_worst_case else "mean") if opts.objective == "min_gain"
                                  else None),
-                "gain_directions": GAIN_DIRECTIONS if opts.objective == "min_gain" else None}
+                "gain_directions": opts.gain_directions if opts.objective == "min_gain" else None}
         prob = LMIProblem(formulation=opts.formulation, inertia=opts.effective_inertia, alpha=float(opts.alpha),
                           mu=opts.mu, objective=opts.objective, nx=V.nx, c=c, cones=self.cones, blocks=V.blocks,
                           scaling=self.sc, info=info, _lmis=self.lmis)
@@ -1090,16 +1090,6 @@ class GainMoments(NamedTuple):
     residual: np.ndarray
 
 
-#: Objective 'min_gain' (mean): covariance directions kept exactly; the rest is bounded by a diagonal
-#: (:func:`gain_moments`). Each kept direction (and the mean gain) is one LMI in every affine gain variable,
-#: which makes the solver's KKT system dense: all 66 directions on Kinova (p = 66) took 46 s per
-#: interior-point iteration against 1.3 s without them. Measured on Panda (p = 91, 1 kHz, the paper's
-#: noise; 2 loaded cores): 0 directions 3.0 s per iteration and noise ∫‖τ‖² 1.23× classical CT's, 1: 2.6 s
-#: and 1.14×, 4: 6 s and 0.95× (the 3-minute design target rules it out). The diagonal bound is loose (on
-#: Panda its trace is ~10× the residual's: the θ entries are strongly correlated).
-GAIN_DIRECTIONS = 1
-
-
 def gain_moments(model, theta, directions: int | None = None) -> GainMoments:
     """:class:`GainMoments` of δ = (θ − c)/r over the samples θ (S, p): the mean δ̄, the covariance's
     ``directions`` leading eigenvectors scaled by √λ (None: every eigenvalue above 1e-12 of the
@@ -1134,7 +1124,7 @@ def gain_moments(model, theta, directions: int | None = None) -> GainMoments:
 def _gain_mean(b: _Builder, gains: _Gains, bI: _Aff):
     """The mean over the sampled θ_s of :class:`GainStates` (module docstring): [[Z_j, K̃_j], [K̃_jᵀ, X̃]] ⪰ 0
     for the affine gain's mean, its kept covariance directions (weights 1) and each K̂_k (weight c_k, the
-    diagonal bound on the rest; :func:`gain_moments` with GAIN_DIRECTIONS), or for the vertex gains with
+    diagonal bound on the rest; :func:`gain_moments` with ``gain_directions``), or for the vertex gains with
     the mean vertex weights w̄_i (an upper bound, by the convexity of ‖·‖²: the sampled states' PDC gain
     is Σ_i w_i F_i); cost Σ_j w_j trace(R Z_j)."""
     n, n2, X1 = b.n, b.n2, b.X1
@@ -1143,7 +1133,7 @@ def _gain_mean(b: _Builder, gains: _Gains, bI: _Aff):
         Kj = gains.vertex
         w = b.model.weights(theta).mean(axis=0)
     else:  # K(δ) = K̂0 + Σ δ_k K̂_k, δ = (θ − c)/r: mean δ̄, kept directions D, residual diagonal c
-        mom = gain_moments(b.model, theta, GAIN_DIRECTIONS)
+        mom = gain_moments(b.model, theta, b.opts.gain_directions)
         D = mom.directions
         Kbar = gains.center + gains.deltas.combine(sp.csr_matrix(mom.mean[None])) if b.p else gains.center
         parts = [Kbar] + ([gains.deltas.combine(sp.csr_matrix(D.T))] if D.shape[1] else [])

@@ -359,6 +359,10 @@ class DesignOptions:
         "objective 'min_gain': bound the worst case over the whole theta box (false: the mean over the domain's "
         "sampled states, which the robot visits; the box's corners make the worst case favour large robust gains "
         "over the cancellation of theta)"))
+    gain_directions: int = option(1, Integer(0, "4"), doc=(
+        "objective 'min_gain' (the mean): covariance directions of the sampled theta kept exactly; the rest is "
+        "bounded by a diagonal (looser). Each kept direction mixes every gain variable and makes the solver's "
+        "system denser: more directions, a tighter bound and a slower design"))
     solver: str = option("CLARABEL", Choice(SOLVERS, upper=True), flag=True, doc="conic solver")
     descriptor_form: str = option("reduced", Choice(DESCRIPTOR_FORMS), doc=(
         "descriptor LMIs: 'reduced' (size 3n) or 'full' (size 4n, DESIGN.md §7); both certify the same condition"))
