@@ -346,9 +346,14 @@ class Design:
         mu = "" if self.mu is None else f", ‖u‖ ≤ μ = {self.mu:.4g}"
         body = (f"V̇ ≤ −2αV with α = {self.alpha:.4g} 1/s {rate}{mu}, on the level set "
                 f"ēᵀPē ≤ c = {_fmt(c, '.4g')}; {e0}")
-        kind += f", {'tube' if self.domain.is_tube else 'box'} domain"
+        return self._certified_line(kind, body)
+
+    def _certified_line(self, kind: str, body: str) -> str:
+        """'certified (kind, domain): body', or NOT certified at the rate when the held loop is known to decay
+        slower than α (:meth:`_held_short`): the continuous LMIs hold, the loop as it runs does not."""
+        kind = f"{kind}, {'tube' if self.domain.is_tube else 'box'} domain"
         short = self._held_short()
-        if short:  # the continuous LMIs hold, the loop as it runs does not decay at α: not certified at the rate
+        if short:
             return (f"NOT certified at {self.rate:g} Hz ({short}; lower alpha or raise the rate); in continuous "
                     f"time ({kind}): {body}")
         return f"certified ({kind}): {body}"
@@ -368,7 +373,6 @@ class Design:
             return f"the held loop decays at {own['alpha_T']:.4g} 1/s < α at the design's sampled states"
         return ""
 
-
     def _bound_headline(self) -> str:
         """The headline of a design for uncertain inertial parameters: the ultimate bound, for the rate,
         domain, model and parameter set it was made for."""
@@ -376,18 +380,13 @@ class Design:
         kind = (self.bounds_info or {}).get("kind") or (self.bounds_info or {}).get("source", "unknown")
         rate = "in continuous time" if self.rate is None else f"with every frozen mode |λ|·T < " \
             f"{(self.options or {}).get('speed', float('nan')):g} at {self.rate:g} Hz"
-        dom = "tube" if self.domain.is_tube else "box"
         checked = ((self.verification or {}).get("bound") or {})
         seen = "" if not checked else (f"; verify, {checked.get('states', 0)} states × {checked.get('points', 0)} "
                                         f"parameter points on the true loop: "
                                         + ("holds" if checked.get("holds") else "VIOLATED"))
         body = (f"{ub.text()}; on the true loop {rate} with α = {self.alpha:.4g} 1/s, while the state stays in "
                 f"the domain and θ in the model's box{seen}")
-        short = self._held_short()
-        if short:
-            return (f"NOT certified at {self.rate:g} Hz ({short}; lower alpha or raise the rate); in continuous "
-                    f"time ({kind} bounds, {dom} domain): {body}")
-        return f"certified ({kind} bounds, {dom} domain): {body}"
+        return self._certified_line(f"{kind} bounds", body)
 
 
 def _mass_content(mm):
