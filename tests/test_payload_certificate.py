@@ -320,3 +320,25 @@ def test_an_infeasible_bound_says_what_to_relax(rr_acceleration):
     # no α bisection (a smaller α is not easier for the bound: V∞ = Σν/(2α)): the advice says what to try
     assert "another alpha" in des.message and "a smaller parameter set (now payload_mass=[0.0, 1.0])" in des.message
     assert des.options["diagnosis"] is None
+
+
+def test_no_verdict_at_a_rate_suggests_speed_condition_and_a_smaller_set(rr_setup, monkeypatch):
+    """A solve with no verdict (status 'unknown') of a payload design at a rate names, besides the other
+    solver, the settings that most often give the solver room: the disk's speed, the conditioning and
+    the parameter set, in each syntax."""
+    import ctpdc.synthesis.synthesize as syn
+    from ctpdc.synthesis.lmi import SolveResult
+
+    def stalled(problem, solver="CLARABEL", **kw):
+        return SolveResult("unknown", "Clarabel: NumericalError after 3 iterations", None, 0.0, 3, solver)
+
+    monkeypatch.setattr(syn, "solve_problem", stalled)
+    r, d, b, dist = rr_setup
+    des = ctpdc.design(r, domain=d, bounds=b, law="acceleration", rate=1000.0, alpha=1.0, formulation="cube",
+                       payload_mass=[0.0, 0.25], payload_com=list(TIP), objective="feasibility", disturbance=dist,
+                       speed=0.3, condition=1000.0)
+    assert des.status == "unknown" and not des.certified
+    cli, toml = des.message_in("cli"), des.message_in("toml")
+    assert "NumericalError" in cli and "--solver SCS" in cli
+    assert "--speed 0.3" in cli and "--condition 1000.0" in cli and "--payload" in cli
+    assert "[design] speed = 0.3" in toml and "[design] condition = 1000.0" in toml

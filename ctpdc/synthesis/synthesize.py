@@ -741,7 +741,17 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
                             Advice("try the other solver, {0}", (other,))])
     if st == "unknown":
         rescale = Advice("{0}", (_option("scaling", True),)) if not opts.scaling else Advice("rescale the problem")
-        return Advice.join([f"no verdict: {final.result.message}; ", Advice("try {0}", (other,)), " or ", rescale])
+        parts = [f"no verdict: {final.result.message}; ", Advice("try {0}", (other,)), " or ", rescale]
+        if opts.rate is not None:
+            # a stalled or diverging solve is often a problem at the edge of feasibility: the disk and the
+            # conditioning bound are what a rate design can most often give up
+            parts += ["; or give the solver room: ", Advice("a larger speed or condition (now {0}, {1})", (
+                _option("speed", opts.speed), _option("condition", opts.condition)))]
+        if opts.uncertain_parameters:
+            which = _option("payload_mass", list(opts.payload_mass)) if opts.payload_mass is not None else \
+                _option("inertia_error", opts.inertia_error)
+            parts.append(Advice(", or a smaller parameter set (now {0})", (which,)))
+        return Advice.join(parts)
     head = (f"infeasible: no certificate for α = {final.alpha:.6g} 1/s"
             + (f" with ‖u‖ ≤ μ = {mu:.6g} from e0" if mu is not None else ""))
     return Advice.join([head, ". Relax: ", Advice.join(_relax(final, mu, diagnosis, opts, tube), "; ")])
