@@ -421,9 +421,11 @@ def _roa_words(sc, design) -> str:
     e0 = np.concatenate([qd0 - sc.q0, vd0 - sc.v0])
     v0 = float(e0 @ design.P @ e0)
     where = "inside" if v0 <= level else "outside"
+    advice = design_advice(sc, design, e0) if where == "outside" else None
     text = (f"region of attraction: the certified level set V(ē) = ēᵀ P ē <= c = {level:.4g}; the simulation's "
-            f"initial error ē0 = [q_d(0) - q(0); v_d(0) - v(0)] has V(ē0) = {v0:.4g}: e0 {where} the certified "
-            f"level set")
+            f"initial error ē0 = [q_d(0) - q(0); v_d(0) - v(0)] has V(ē0) = {v0:.4g}")
+    if advice is None:  # the advice says where e0 is itself
+        text += f": e0 {where} the certified level set"
     dom = design.domain
     if dom.is_tube:
         width = np.concatenate([dom.e_max, dom.edot_max])
@@ -433,7 +435,6 @@ def _roa_words(sc, design) -> str:
             what = "e" if i < sc.robot.n else "ė"
             text += (f"; ē0 is outside the design's tube ({what}0 of joint {i % sc.robot.n + 1} is "
                      f"{abs(e0[i]):.4g} > {width[i]:g})")
-    advice = design_advice(sc, design, e0) if where == "outside" else None
     return text + ("" if advice is None else f". {advice.render('cli')}")
 
 

@@ -127,3 +127,15 @@ def test_infeasible_design_on_a_tube_suggests_a_narrower_tube_not_a_tube(robots)
     relax = {style: d.message_in(style).split("Relax: ", 1)[1] for style in ("api", "cli")}
     assert "a narrower tube (smaller e_max, edot_max in Domain.tube)" in relax["api"] and ".tube(q_d" not in relax["api"]
     assert "[domain] e_max, edot_max smaller" in relax["cli"] and 'kind = "tube"' not in relax["cli"]
+
+
+def test_cli_simulate_says_once_that_e0_is_outside_and_what_would_cover_it(capsys, tmp_path):
+    _, path = _scenario(tmp_path, alpha=3.0, rate=1000.0)
+    out_file = tmp_path / "d.json"
+    assert main(["design", "--config", str(path), "--no-verify", "--quiet", "--out", str(out_file)]) == 0
+    capsys.readouterr()
+    rc = main(["simulate", str(out_file), "--config", str(path), "--quiet", "--t-final", "0.05",
+               "--initial-error", "0.3", "--out-dir", str(tmp_path / "sim")])
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("region of attraction"))
+    assert rc == 0
+    assert line.count("outside the certified level set") == 1 and "[design] roa = true" in line
