@@ -9,8 +9,9 @@
  * theta_box gathers θ and its excursion beyond the box, and positive_definite,
  * schur_definite and spd_solve do its small-matrix tests and solves, where numpy's
  * per-matrix LAPACK calls cost more in overhead than in arithmetic; a controller step uses
- * unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F), segment_size
- * (the size that picks its node count), exact_step (its θ corrected to an exact factorization) and
+ * step_rows (its inputs into its work rows, with the size that picks its node count; segment_size
+ * the size alone), unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F),
+ * exact_step (its θ corrected to an exact factorization, on exact_plan's validated layout) and
  * inner_torque (its inner law with the damping).
  * Arithmetic only:
  * nothing here calls Python (the loops of Pinocchio calls are ctpdc.dynamics').
@@ -747,6 +748,70 @@ static PyObject *segment_size(PyObject *Py_UNUSED(self), PyObject *const *args, 
     return PyFloat_FromDouble(nan ? NAN : m);
 }
 
+/* step_rows(X, q, v, q_d, v_d, a_d, inv_scale) -> segment size, NaN, or None
+ *
+ * A controller step's inputs into its work rows, with the size that picks its node count: copies the
+ * five vectors into X (5n,) = [q, v, q_d, v_d, a_d] and returns max_j |x_d - x|_j inv_scale[j] for
+ * x = [q, v], x_d = [q_d, v_d] (as segment_size on X[:4n]); inv_scale (2n,). NaN if a copied value is
+ * not finite. None, without an exception and with X untouched, if some vector is not a 1-d C-contiguous
+ * float64 buffer of n values (the caller's general path then converts it or says what is wrong). */
+static PyObject *step_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "step_rows(X, q, v, q_d, v_d, a_d, inv_scale)");
+        return NULL;
+    }
+    Py_buffer xb, wb, in[5];
+    double *X = (double *)doubles(args[0], &xb, -1, 1, "X");
+    if (X == NULL)
+        return NULL;
+    const double *w = doubles(args[6], &wb, -1, 0, "inv_scale");
+    if (w == NULL) {
+        PyBuffer_Release(&xb);
+        return NULL;
+    }
+    const Py_ssize_t n = wb.len / 16;
+    PyObject *res = NULL;
+    int held = 0;
+    if (wb.len != 16 * n || xb.len != 40 * n) {
+        PyErr_SetString(PyExc_ValueError, "step_rows: X (5n,) and inv_scale (2n,) float64");
+        goto done;
+    }
+    for (; held < 5; held++) {
+        if (PyObject_GetBuffer(args[1 + held], &in[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+            PyErr_Clear();
+            break;
+        }
+        const Py_buffer *b = &in[held];
+        if (b->ndim != 1 || b->shape[0] != n || b->itemsize != 8 || b->format == NULL || strcmp(b->format, "d") != 0) {
+            PyBuffer_Release(&in[held]);
+            break;
+        }
+    }
+    if (held < 5) {
+        res = Py_None;
+        Py_INCREF(res);
+        goto done;
+    }
+    int bad = 0;
+    for (int k = 0; k < 5; k++) {
+        memmove(X + k * n, in[k].buf, (size_t)n * sizeof(double));
+        for (Py_ssize_t j = 0; j < n; j++)
+            bad |= !isfinite(X[k * n + j]);
+    }
+    double m = 0.0;
+    for (Py_ssize_t j = 0; j < 2 * n; j++) {
+        const double d = fabs(X[2 * n + j] - X[j]) * w[j];
+        m = d > m ? d : m;
+    }
+    res = PyFloat_FromDouble(bad ? NAN : m);
+done:
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&in[h]);
+    PyBuffer_Release(&wb);
+    PyBuffer_Release(&xb);
+    return res;
+}
+
 /* affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, the affine gain F(r) applied to e
  * without forming F, with C_1..C_p given by their nonzeros: C_k[i, j] = val[t] for idx[t] = (k - 1, i, j)
  * (the controller step's u = F(θ) ē for affine gains, whose C_k have a few nonzeros each).
@@ -913,61 +978,123 @@ static double correct(const Correction *c, double *R, double *raw, Py_ssize_t rl
     return nan ? NAN : low;
 }
 
-/* exact_step(buf, R, raw, I, F, e, Nd, N, M) -> how far θ and the state lie inside their boxes
+/* exact_plan(I, F, n) -> plan: exact_step's layout, validated once and copied (a capsule)
  *
- * A controller step after its Pinocchio calls, in one call: with M (n, n) given (feeds 'MinvN'),
- * G = -M^-1 [N1, N2 + D] (n, 2n) row-major into buf[x0 : x0 + 2 n n] from NN = buf[:2 n n] = (vec N1,
- * vec N2) row-major; then R = S x (x = buf[x0:], S in compressed rows: the schedule's product, as
- * unit_rows), then the correction (function correct): raw = the corrected r, R[:p] = raw clipped.
  * I: int64 [p, U, nnz, kptr (p + 1), prow (U), tptr (U + 1), cols (nnz), x0, rows, indptr (rows + 1),
- * indices (nnzS)]; F: float64 [val (nnz), C0 (n, 2n) row-major, d (n), S's values (nnzS)];
- * len(R) = rows; e (2n,), Nd, N (n,); M (n, n) symmetric positive definite, or empty for the torque
- * law (no solve; y not multiplied by M^-1). Returns min(raw, 1 - raw, R[p:], 1 - R[p:]).
- * NaN (raw unchanged; buf's G and R may be written) if M is not definite or a value is NaN. */
-static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 9) {
-        PyErr_SetString(PyExc_TypeError, "exact_step(buf, R, raw, I, F, e, Nd, N, M)");
+ * indices (nnzS)]; F: float64 [val (nnz), C0 (n, 2n) row-major, d (n), S's values (nnzS)]: the
+ * correction (function correct) and the schedule's product S in compressed rows, reading x = buf[x0:]
+ * (as unit_rows); n joints. A ValueError if the layout is inconsistent. */
+typedef struct {
+    Correction c;
+    Py_ssize_t n, x0, rows, reach; /* reach: 1 + the largest index of x that S reads (0: none) */
+    const long long *indptr, *indices;
+    const double *Sv;
+} ExactPlan;
+
+static const char PLAN[] = "ctpdc._kernels.exact_plan";
+
+static void plan_free(PyObject *capsule) { PyMem_Free(PyCapsule_GetPointer(capsule, PLAN)); }
+
+static PyObject *exact_plan(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "exact_plan(I, F, n)");
         return NULL;
     }
-    Py_buffer bufs[9];
+    const Py_ssize_t n = PyLong_AsSsize_t(args[2]);
+    if (n == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer bufs[2];
+    int held = 0;
+    PyObject *res = NULL;
+    ExactPlan *plan = NULL;
+    if ((held = acquire(args, bufs, 2, 0x1u, 0x0u, "exact_plan")) < 2)
+        goto done;
+    const Py_ssize_t il = bufs[0].len / 8, fl = bufs[1].len / 8;
+    plan = PyMem_Malloc(sizeof(ExactPlan) + (size_t)(il + fl) * 8); /* the struct, then the copies of I, F */
+    if (plan == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    long long *I = (long long *)(plan + 1);
+    double *F = (double *)(I + il);
+    memcpy(I, bufs[0].buf, (size_t)il * 8);
+    memcpy(F, bufs[1].buf, (size_t)fl * 8);
+    Py_ssize_t ui = 0, uf = 0;
+    int ok = n >= 1 && correction_layout(&plan->c, I, il, F, fl, n, &ui, &uf) && il >= ui + 2;
+    const Py_ssize_t x0 = ok ? (Py_ssize_t)I[ui] : -1, rows = ok ? (Py_ssize_t)I[ui + 1] : -1;
+    ok = ok && x0 >= 0 && rows >= plan->c.p && il >= ui + 2 + rows + 1;
+    const long long *indptr = ok ? I + ui + 2 : NULL, *indices = ok ? indptr + rows + 1 : NULL;
+    const Py_ssize_t nnzS = ok ? (Py_ssize_t)indptr[rows] : -1;
+    ok = ok && indptr[0] == 0 && nnzS >= 0 && il == ui + 2 + rows + 1 + nnzS && fl == uf + nnzS;
+    for (Py_ssize_t i = 0; ok && i < rows; i++)
+        ok = indptr[i + 1] >= indptr[i];
+    Py_ssize_t reach = 0;
+    for (Py_ssize_t j = 0; ok && j < nnzS; j++) {
+        ok = indices[j] >= 0;
+        reach = indices[j] + 1 > reach ? (Py_ssize_t)indices[j] + 1 : reach;
+    }
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "exact_plan: I and F as documented for n >= 1 joints");
+        goto done;
+    }
+    plan->n = n, plan->x0 = x0, plan->rows = rows, plan->reach = reach;
+    plan->indptr = indptr, plan->indices = indices, plan->Sv = F + uf;
+    res = PyCapsule_New(plan, PLAN, plan_free);
+    if (res != NULL)
+        plan = NULL; /* the capsule owns it */
+done:
+    PyMem_Free(plan);
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&bufs[h]);
+    return res;
+}
+
+/* exact_step(buf, R, raw, plan, e, Nd, N, M) -> how far θ and the state lie inside their boxes
+ *
+ * A controller step after its Pinocchio calls, in one call, on the layout of ``plan`` (exact_plan):
+ * with M (n, n) given (feeds 'MinvN'), G = -M^-1 [N1, N2 + D] (n, 2n) row-major into
+ * buf[x0 : x0 + 2 n n] from NN = buf[:2 n n] = (vec N1, vec N2) row-major; then R = S x (x = buf[x0:]),
+ * then the correction (function correct): raw = the corrected r, R[:p] = raw clipped. len(R) = rows;
+ * e (2n,), Nd, N (n,); M (n, n) symmetric positive definite, or empty for the torque law (no solve;
+ * y not multiplied by M^-1). Returns min(raw, 1 - raw, R[p:], 1 - R[p:]).
+ * NaN (raw unchanged; buf's G and R may be written) if M is not definite or a value is NaN. */
+static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "exact_step(buf, R, raw, plan, e, Nd, N, M)");
+        return NULL;
+    }
+    const ExactPlan *plan = PyCapsule_IsValid(args[3], PLAN) ? PyCapsule_GetPointer(args[3], PLAN) : NULL;
+    if (plan == NULL) {
+        PyErr_SetString(PyExc_TypeError, "exact_step: plan must be exact_plan's");
+        return NULL;
+    }
+    PyObject *const arrays[7] = {args[0], args[1], args[2], args[4], args[5], args[6], args[7]};
+    Py_buffer bufs[7];
     int held = 0;
     PyObject *res = NULL;
     double *work = NULL;
-    if ((held = acquire(args, bufs, 9, 0x8u, 0x7u, "exact_step")) < 9)
+    if ((held = acquire(arrays, bufs, 7, 0x0u, 0x7u, "exact_step")) < 7)
         goto done;
-    const Py_ssize_t bl = bufs[0].len / 8, rl = bufs[1].len / 8, n = bufs[6].len / 8, mlen = bufs[8].len / 8;
-    const Py_ssize_t il = bufs[3].len / 8, fl = bufs[4].len / 8;
-    const long long *I = bufs[3].buf;
-    const double *F = bufs[4].buf;
-    Correction c;
-    Py_ssize_t ui = 0, uf = 0;
-    int ok = correction_layout(&c, I, il, F, fl, n, &ui, &uf) && il >= ui + 2;
-    const Py_ssize_t x0 = ok ? (Py_ssize_t)I[ui] : -1, rows = ok ? (Py_ssize_t)I[ui + 1] : -1;
-    ok = ok && x0 >= 0 && x0 <= bl && rows == rl && c.p <= rl && il >= ui + 2 + rows + 1;
-    const long long *indptr = ok ? I + ui + 2 : NULL, *indices = ok ? indptr + rows + 1 : NULL;
-    const Py_ssize_t nnzS = ok ? (Py_ssize_t)indptr[rows] : -1;
-    ok = ok && indptr[0] == 0 && nnzS >= 0 && il == ui + 2 + rows + 1 + nnzS && fl == uf + nnzS &&
-         bufs[2].len == c.p * 8 && bufs[5].len == 2 * n * 8 && bufs[7].len == n * 8 &&
-         (mlen == 0 || (mlen == n * n && x0 >= 2 * n * n && bl >= x0 + 2 * n * n));
-    for (Py_ssize_t i = 0; ok && i < rows; i++)
-        ok = indptr[i + 1] >= indptr[i];
-    for (Py_ssize_t j = 0; ok && j < nnzS; j++)
-        ok = indices[j] >= 0 && indices[j] < bl - x0;
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "exact_step: buf, R (rows,), raw (p,), I and F as documented, e (2n,), "
+    const Correction *c = &plan->c;
+    const Py_ssize_t n = plan->n, x0 = plan->x0, rows = plan->rows;
+    const Py_ssize_t bl = bufs[0].len / 8, mlen = bufs[6].len / 8;
+    if (!(x0 <= bl && plan->reach <= bl - x0 && bufs[1].len == rows * 8 && bufs[2].len == c->p * 8 &&
+          bufs[3].len == 2 * n * 8 && bufs[4].len == n * 8 && bufs[5].len == n * 8 &&
+          (mlen == 0 || (mlen == n * n && x0 >= 2 * n * n && bl >= x0 + 2 * n * n)))) {
+        PyErr_SetString(PyExc_ValueError, "exact_step: buf, R (rows,), raw (p,) for the plan, e (2n,), "
                                           "Nd, N (n,), M (n, n) or empty");
         goto done;
     }
-    const size_t need = (size_t)(c.U + 2 * n * n + 3 * n + 1);
+    const size_t need = (size_t)(c->U + 2 * n * n + 3 * n + 1);
     double stack[1024];
     work = need <= 1024 ? stack : PyMem_Malloc(need * sizeof(double));  /* the heap only for large models */
     if (work == NULL) {
         PyErr_NoMemory();
         goto done;
     }
-    double *B = bufs[0].buf, *Lm = work + c.U + n * n + 3 * n;
+    double *B = bufs[0].buf, *Lm = work + c->U + n * n + 3 * n;
     if (mlen) { /* G = M^-1 (K - [N1 N2]), K = [0 | -D]: rows of L y = k, then L^T G = y */
-        if (!cholesky(bufs[8].buf, Lm, n)) {
+        if (!cholesky(bufs[6].buf, Lm, n)) {
             res = PyFloat_FromDouble(NAN);
             goto done;
         }
@@ -976,19 +1103,20 @@ static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py
         for (Py_ssize_t i = 0; i < n; i++)
             for (Py_ssize_t j = 0; j < n; j++) {
                 G[i * 2 * n + j] = -N1[i * n + j];
-                G[i * 2 * n + n + j] = -N2[i * n + j] - (i == j ? c.d[i] : 0.0);
+                G[i * 2 * n + n + j] = -N2[i * n + j] - (i == j ? c->d[i] : 0.0);
             }
         cholesky_solve(Lm, G, n, 2 * n);
     }
     double *R = bufs[1].buf;
-    const double *x = B + x0, *Sv = F + uf;
+    const double *x = B + x0, *Sv = plan->Sv;
+    const long long *indptr = plan->indptr, *indices = plan->indices;
     for (Py_ssize_t i = 0; i < rows; i++) { /* R = S x */
         double s = 0.0;
         for (long long j = indptr[i]; j < indptr[i + 1]; j++)
             s += Sv[j] * x[indices[j]];
         R[i] = s;
     }
-    res = PyFloat_FromDouble(correct(&c, R, bufs[2].buf, rl, bufs[5].buf, bufs[6].buf, bufs[7].buf,
+    res = PyFloat_FromDouble(correct(c, R, bufs[2].buf, rows, bufs[3].buf, bufs[4].buf, bufs[5].buf,
                                      mlen ? Lm : NULL, n, work));
 done:
     if (work != stack)
@@ -1056,8 +1184,12 @@ static PyMethodDef methods[] = {
      "rule_nodes(S, X, out): out = S [x; x_d], the node states of a fixed rule"},
     {"segment_size", (PyCFunction)(void (*)(void))segment_size, METH_FASTCALL,
      "segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| inv_scale[j]"},
+    {"step_rows", (PyCFunction)(void (*)(void))step_rows, METH_FASTCALL,
+     "step_rows(X, q, v, q_d, v_d, a_d, inv_scale) -> h, NaN (a value not finite) or None (not float64 (n,) vectors)"},
+    {"exact_plan", (PyCFunction)(void (*)(void))exact_plan, METH_FASTCALL,
+     "exact_plan(I, F, n) -> plan: exact_step's layout, validated once"},
     {"exact_step", (PyCFunction)(void (*)(void))exact_step, METH_FASTCALL,
-     "exact_step(buf, R, raw, I, F, e, Nd, N, M) -> low: G = -M^-1 [N1, N2 + D], R = S x, r corrected"},
+     "exact_step(buf, R, raw, plan, e, Nd, N, M) -> low: G = -M^-1 [N1, N2 + D], R = S x, r corrected"},
     {"inner_torque", (PyCFunction)(void (*)(void))inner_torque, METH_FASTCALL,
      "inner_torque(M, X, u, Nd, d, out, law): out = M (a_d - u) + Nd + d v_d (law 1) or M a_d - u + Nd + d v_d (law 0)"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,

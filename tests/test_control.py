@@ -199,12 +199,15 @@ def test_non_finite_or_misshaped_input_raises(robots, standins, kind):
         ctrl.torque(np.zeros(3), ok, ok, ok, ok)
     with pytest.raises(InputError, match="shape"):
         ctrl.torque(0.0, ok, ok, ok, ok)
+    with pytest.raises(InputError, match="shape"):
+        ctrl.torque(ok[:, None], ok, ok, ok, ok)                 # (n, 1): n values, but not a vector
     tau = ctrl.torque([0.1, 0.2], ok, ok, ok, ok)      # lists are accepted
     assert tau.shape == (2,) and np.all(np.isfinite(tau))
     tau = tau.copy()
     np.testing.assert_array_equal(ctrl.torque(np.array([0.1, 0.2]), ok, ok, ok, ok), tau)
     np.testing.assert_array_equal(ctrl.torque(np.array([1, 2]), ok, ok, ok, ok),      # integers too
                                   ctrl.torque(np.array([1.0, 2.0]), ok, ok, ok, ok))
+    np.testing.assert_array_equal(ctrl.torque(np.array([0.1, 9.0, 0.2])[::2], ok, ok, ok, ok), tau)   # a strided view
     with pytest.raises(InputError, match="real vector"):
         ctrl.torque(np.array([1j, 0]), ok, ok, ok, ok)
 

@@ -295,7 +295,8 @@ def test_the_correction_meets_the_identity_in_c_and_numpy(dense, monkeypatch):
         buf = np.r_[rng.standard_normal(2 * nn), np.zeros(2 * nn if M is not None else 0), R0]
         S = np.hstack([np.zeros((p + k_e, len(buf) - x0 - len(R0))), np.eye(p + k_e)])
         R, raw = np.empty(p + k_e), np.empty(p)
-        low = kern.exact_step(buf, R, raw, *ex.fused(S, x0), e, Nd, N, np.zeros(0) if M is None else M)
+        low = kern.exact_step(buf, R, raw, kern.exact_plan(*ex.fused(S, x0), n), e, Nd, N,
+                              np.zeros(0) if M is None else M)
         _same_as_numpy(monkeypatch, ex, (R, raw, low), R0, e, Nd, N, M)
         np.testing.assert_array_equal(R[:p], np.clip(raw, 0, 1))
         np.testing.assert_array_equal(R[p:], R0[p:])
@@ -325,11 +326,12 @@ def test_exact_step_is_the_solve_the_product_and_the_correction(monkeypatch):
         x0 = 2 * nn if minv else 0
         S = rng.standard_normal((p + k_e, len(buf) - x0)) * (rng.random((p + k_e, len(buf) - x0)) < 0.3)
         I, F = ex.fused(S, x0)
+        plan = kern.exact_plan(I, F, n)
         e, Nd, N = rng.standard_normal(2 * n), rng.standard_normal(n), rng.standard_normal(n)
         B = rng.standard_normal((n, n))
         M = B @ B.T + n * np.eye(n) if minv else None
         R, raw = np.empty(p + k_e), np.empty(p)
-        low = kern.exact_step(buf, R, raw, I, F, e, Nd, N, M if minv else np.zeros(0))
+        low = kern.exact_step(buf, R, raw, plan, e, Nd, N, M if minv else np.zeros(0))
         ref = buf.copy()
         if minv:
             N1, N2 = buf[:nn].reshape(n, n), buf[nn:2 * nn].reshape(n, n)
@@ -337,13 +339,21 @@ def test_exact_step_is_the_solve_the_product_and_the_correction(monkeypatch):
         np.testing.assert_allclose(buf, ref, rtol=0, atol=1e-12 * (1 + np.abs(ref).max()))
         _same_as_numpy(monkeypatch, ex, (R, raw, low), S @ ref[x0:], e, Nd, N, M)
     with pytest.raises(ValueError, match="exact_step"):
-        kern.exact_step(buf, np.empty(p), raw, I, F, e, Nd, N, np.zeros(0))          # R shorter than S's rows
+        kern.exact_step(buf, np.empty(p), raw, plan, e, Nd, N, np.zeros(0))          # R shorter than S's rows
+    with pytest.raises(ValueError, match="exact_step"):
+        kern.exact_step(np.zeros(1), R, raw, plan, e, Nd, N, np.zeros(0))            # S reads beyond buf
+    with pytest.raises(ValueError, match="exact_step"):
+        kern.exact_step(buf, R, raw, plan, e, Nd[:-1], N, np.zeros(0))               # another n than the plan's
+    with pytest.raises(TypeError, match="exact_step"):
+        kern.exact_step(buf, R, raw, (I, F), e, Nd, N, np.zeros(0))                  # not a plan
     bad = I.copy()
     bad[3 + (p + 1) + 2 * int(I[1]) + 1] = 2 * n                                    # a column outside ē
-    with pytest.raises(ValueError, match="exact_step"):
-        kern.exact_step(buf, R, raw, bad, F, e, Nd, N, np.zeros(0))
-    assert math.isnan(kern.exact_step(np.r_[buf[:2 * nn], np.zeros(2 * nn), buf[2 * nn:]], R, raw, *ex.fused(
-        np.ones((p + k_e, 2 * nn + 6)), 2 * nn), e, Nd, N, -np.eye(n).ravel()))      # M not definite
+    with pytest.raises(ValueError, match="exact_plan"):
+        kern.exact_plan(bad, F, n)
+    with pytest.raises(ValueError, match="exact_plan"):
+        kern.exact_plan(I, F[:-1], n)                                                # F shorter than I says
+    assert math.isnan(kern.exact_step(np.r_[buf[:2 * nn], np.zeros(2 * nn), buf[2 * nn:]], R, raw, kern.exact_plan(
+        *ex.fused(np.ones((p + k_e, 2 * nn + 6)), 2 * nn), n), e, Nd, N, -np.eye(n).ravel()))   # M not definite
 
 
 def test_unit_rows_is_the_product_and_its_margin():
@@ -396,6 +406,32 @@ def test_segment_size_is_the_scaled_max_difference():
     assert kern.segment_size(X, w) == pytest.approx(float((np.abs(X[5:] - X[:5]) * w).max()), rel=1e-15)
     X[7] = np.nan
     assert math.isnan(kern.segment_size(X, w))
+
+
+def test_step_rows_copies_the_inputs_and_sizes_the_segment():
+    """step_rows: the five vectors into X = [q, v, q_d, v_d, a_d] and the size of segment_size on
+    X[:4n]; NaN if a value is not finite; None, X untouched, for anything but C-contiguous float64 (n,) vectors."""
+    rng = np.random.default_rng(4)
+    n = 3
+    w = rng.uniform(0, 3, 2 * n)
+    xs = [rng.standard_normal(n) for _ in range(5)]
+    X = np.empty(5 * n)
+    h = kern.step_rows(X, *xs, w)
+    np.testing.assert_array_equal(X, np.concatenate(xs))
+    assert h == kern.segment_size(X[:4 * n], w) == float((np.abs(X[2 * n:4 * n] - X[:2 * n]) * w).max())
+    for bad in (np.inf, -np.inf, np.nan):
+        ys = [x.copy() for x in xs]
+        ys[4][1] = bad                                                      # a_d too, though h does not read it
+        assert math.isnan(kern.step_rows(X, *ys, w))
+    X[:] = 7.0
+    strided = np.zeros((n, 2))
+    strided[:, 0] = xs[2]
+    for other in (xs[2].astype(np.float32), xs[2].astype(np.int64), xs[2][:n - 1], xs[2][:, None],
+                  list(xs[2]), 0.5, strided[:, 0]):
+        assert kern.step_rows(X, xs[0], xs[1], other, xs[3], xs[4], w) is None
+        assert np.all(X == 7.0)
+    with pytest.raises(ValueError, match="step_rows"):
+        kern.step_rows(np.empty(5 * n + 1), *xs, w)
 
 
 def test_the_step_applies_the_gain_on_its_nonzeros():

@@ -15,6 +15,9 @@ This module owns the controller's step: which pieces it calls, the layout of its
 and the correction of its θ to an exact factorization (below). The pieces are the cores':
 
 - the design is validated once by :func:`ctpdc.scheduling.controller_spec`;
+- the inputs are copied into the work vector with the segment size h below in one C call
+  (:func:`ctpdc._kernels.step_rows`; inputs other than C-contiguous float64 (n,) vectors take the
+  controller's general load, which converts them or raises InputError);
 - Ñ1, Ñ2 by an m-node Gauss–Legendre rule of the dynamics core
   (:meth:`ctpdc.dynamics.FixedRule.sums`) on the segment x(s) = x + s (x_d − x), m by the
   segment's size h = max_j |x_d − x|_j / scale_j (:func:`ctpdc.dynamics.choose_step_nodes`,
@@ -27,7 +30,8 @@ and the correction of its θ to an exact factorization (below). The pieces are t
   (:class:`~ctpdc.scheduling.StepInputs`) so that one matrix product gives the normalized
   parameters and the domain's normalized coordinates (:meth:`ctpdc.Domain.unit_coordinates`);
 - the correction of θ (:class:`ExactTheta`; with :mod:`ctpdc._kernels`, the solve above, the
-  schedule's product and the correction are one C call, :func:`ctpdc._kernels.exact_step`);
+  schedule's product and the correction are one C call, :func:`ctpdc._kernels.exact_step`, on a
+  layout validated once at construction, :func:`ctpdc._kernels.exact_plan`);
 - τ from u by the inner law (:class:`~ctpdc.control.law.TorqueLaw` or
   :class:`~ctpdc.control.law.AccelerationLaw`).
 
@@ -185,9 +189,9 @@ class ExactTheta:
     Built from a ConvexModel (n joints, p parameters) and the robot's damping D (n,): C0 =
     [A_c + Σ lower_k G_k]_low (n, 2n) and the nonzeros of H_k = span_k [G_k]_low (n, 2n), grouped by
     parameter and row. :meth:`apply` corrects r in numpy: C0 ē + J(ē) r = y = −Y (N_d − N + D ė)
-    afterwards; :meth:`fused` packs the same for :func:`ctpdc._kernels.exact_step` (the step's C
-    path). :meth:`defect` measures how well the model represents given factorizations (the
-    controller's ``exact`` test)."""
+    afterwards; :meth:`fused` packs the same for :func:`ctpdc._kernels.exact_plan` (the layout of
+    :func:`ctpdc._kernels.exact_step`, the step's C path). :meth:`defect` measures how well the
+    model represents given factorizations (the controller's ``exact`` test)."""
 
     def __init__(self, model, damping):
         n = self.n = model.n
@@ -229,7 +233,7 @@ class ExactTheta:
                    float(R[p:].min(initial=np.inf)), 1.0 - float(R[p:].max(initial=-np.inf)))
 
     def fused(self, S: np.ndarray, x0: int):
-        """(I, F) of :func:`ctpdc._kernels.exact_step` for a schedule whose product is S (rows, k) on
+        """(I, F) of :func:`ctpdc._kernels.exact_plan` for a schedule whose product is S (rows, k) on
         x = buf[x0:] (the schedule's R on the controller's work vector, StepInputs)."""
         rows, cols = np.nonzero(S)
         indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(S)))])
@@ -358,6 +362,7 @@ class PDCComputedTorque(Controller):
         self._by_size = len(self._ladder) > 1
         self._inv_scale = dynamics.inverse_scale(counts.scale)
         self._size = _kernels.segment_size if _kernels is not None else _segment_size
+        self._rows_in = _kernels.step_rows if _kernels is not None else None
         self._solve = _kernels.spd_solve if _kernels is not None else None
         self._layout()
         # crba in this Pinocchio fills the full matrix; symmetrize only if it does not
@@ -369,10 +374,11 @@ class PDCComputedTorque(Controller):
         # prebound calls of the hot path
         self._crba, self._nle = pin.crba, pin.nonLinearEffects
         self._locate, self._apply, self._law_torque = self._step.locate, self._step.apply, self.law.step_torque
-        self._fused, self._none = None, np.zeros(0)
+        self._plan, self._none = None, np.zeros(0)
         if self._exact is not None and self._law_in_c and not self._rule.transposed:
             self._exact_step = _kernels.exact_step
-            self._fused = self._exact.fused(self._step.R, 2 * self.n * self.n if self._minv else 0)
+            x0 = 2 * self.n * self.n if self._minv else 0
+            self._plan = _kernels.exact_plan(*self._exact.fused(self._step.R, x0), self.n)
 
     def _layout(self):
         """The work vector and the schedule on it.
@@ -451,12 +457,22 @@ class PDCComputedTorque(Controller):
         return self._step.lower, self._step.span
 
     # -- a step ---------------------------------------------------------------
-    def _schedule(self) -> bool:
-        """The clipped memberships at the buffered state, and N(q_d, v_d) (``_Nd``, without damping,
-        Pinocchio's buffer); returns True if outside the domain. (Locals and prebound calls: this is
-        the step's hot path.)"""
+    def _load_segment(self, q, v, q_d, v_d, a_d) -> float:
+        """The inputs into the work rows (as :meth:`Controller._load`: InputError on a bad shape or a
+        non-finite value) and the size h of the segment [[q, v], [q_d, v_d]] by which the step picks its
+        nodes; C-contiguous float64 (n,) vectors in one C call (:func:`ctpdc._kernels.step_rows`)."""
+        if self._rows_in is not None:
+            h = self._rows_in(self._Xflat, q, v, q_d, v_d, a_d, self._inv_scale)
+            if h is not None and h == h:
+                return h
+        self._load(q, v, q_d, v_d, a_d)              # converts, or raises InputError
+        return self._size(self._X4flat, self._inv_scale)
+
+    def _schedule(self, h: float) -> bool:
+        """The clipped memberships at the buffered state with segment size ``h``, and N(q_d, v_d)
+        (``_Nd``, without damping, Pinocchio's buffer); returns True if outside the domain. (Locals
+        and prebound calls: this is the step's hot path.)"""
         rule, exact = self._rule, self._exact
-        h = self._size(self._X4flat, self._inv_scale) if self._by_size or exact is not None else 0.0
         if self._by_size:  # the fewest nodes that keep θ to the tolerance on a segment this short
             for size, rule in self._ladder:
                 if h <= size:
@@ -471,8 +487,8 @@ class PDCComputedTorque(Controller):
         if exact is not None and h > EXACT_FLOOR:  # θ of an exact factorization (module docstring)
             N = self._nle(self.model, self._data_x, rows[0], rows[1])
             raw = self._last_r = self._r_raw
-            if self._fused is not None:  # the solve, the schedule's product and the correction in one C call
-                low = self._exact_step(self._buf, R, raw, *self._fused, rule.delta, N_d, N,
+            if self._plan is not None:  # the solve, the schedule's product and the correction in one C call
+                low = self._exact_step(self._buf, R, raw, self._plan, rule.delta, N_d, N,
                                        self._none if M is None else M)
                 if low == low:
                     return low < 0.0                   # R[:p] clipped
@@ -506,20 +522,18 @@ class PDCComputedTorque(Controller):
 
     def gain(self, q, v, q_d, v_d) -> np.ndarray:
         """F(θ(q, v, q_d, v_d)), shape (n, 2n): u = F ē. Returns a copy."""
-        self._load(q, v, q_d, v_d, self._zero)
-        self._schedule()
+        self._schedule(self._load_segment(q, v, q_d, v_d, self._zero))
         return self._step.gain(self._mem, out=self._Fout).copy()
 
     def torque(self, q, v, q_d, v_d, a_d) -> np.ndarray:
         """τ (n,) [N·m|N] by the design's law: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law) or
         τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law)."""
-        q, v, q_d, v_d, a_d = self._load(q, v, q_d, v_d, a_d)
-        self.out_of_domain = self._schedule()
+        self.out_of_domain = self._schedule(self._load_segment(q, v, q_d, v_d, a_d))
         u = self._apply(self._mem, self._ebar, self.last_u)
-        M = self._M if self._minv else self._mass(q)
+        M = self._M if self._minv else self._mass(self._rows[0])
         if self._law_in_c:                           # the schedule's N(q_d, v_d); the law adds D v_d
             return self._law_torque(M, self._Xflat, u, self._Nd, self._damping, self._tau)
         N_d = self._Nd
         if self._has_damping:
-            N_d += np.multiply(self._damping, v_d, out=self._Dv)
-        return self.law.torque(M, a_d, u, N_d, self._tau)
+            N_d += np.multiply(self._damping, self._rows[3], out=self._Dv)
+        return self.law.torque(M, self._rows[4], u, N_d, self._tau)
