@@ -21,6 +21,11 @@ import pinocchio as pin
 
 from ..errors import InputError
 
+try:  # the step's inputs into the work rows in one C call (arithmetic only)
+    from .. import _kernels
+except ImportError:  # pragma: no cover - built without a C compiler: numpy
+    _kernels = None
+
 __all__ = ["Controller", "ComputedTorque", "check_gain", "error_system", "pole_mismatch", "PAPER_CLASSICAL_K", "paper_classical_gain"]
 
 #: The classical outer-loop gain printed in the paper (Section IV). It stabilizes with
@@ -92,6 +97,8 @@ class Controller:
         self._ones = np.ones(5 * n)
         self._shape = (n,)
         self._rows = tuple(self._X[i] for i in range(5))
+        self._rows_in = _kernels.step_rows if _kernels is not None else None
+        self._no_scale = np.zeros(2 * n)    # step_rows' segment size, unused here
         self._zero = np.zeros(n)
         self._damping = np.array(robot.damping, dtype=float)
         self._has_damping = bool(np.any(self._damping != 0.0))
@@ -100,7 +107,13 @@ class Controller:
         self._tau = np.zeros(n)
 
     def _load(self, q, v, q_d, v_d, a_d):
-        """Copy the inputs into the work buffer; raise InputError on bad shape or non-finite values."""
+        """Copy the inputs into the work buffer; raise InputError on bad shape or non-finite values.
+        C-contiguous float64 (n,) vectors in one C call (:func:`ctpdc._kernels.step_rows`), every
+        controller alike; anything else is converted here, or named in the error."""
+        if self._rows_in is not None:
+            h = self._rows_in(self._Xflat, q, v, q_d, v_d, a_d, self._no_scale)
+            if h is not None and h == h:
+                return self._rows
         xs = (q, v, q_d, v_d, a_d)
         try:
             fast = q.shape == v.shape == q_d.shape == v_d.shape == a_d.shape == self._shape

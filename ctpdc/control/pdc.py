@@ -362,7 +362,6 @@ class PDCComputedTorque(Controller):
         self._by_size = len(self._ladder) > 1
         self._inv_scale = dynamics.inverse_scale(counts.scale)
         self._size = _kernels.segment_size if _kernels is not None else _segment_size
-        self._rows_in = _kernels.step_rows if _kernels is not None else None
         self._solve = _kernels.spd_solve if _kernels is not None else None
         self._layout()
         # crba in this Pinocchio fills the full matrix; symmetrize only if it does not
