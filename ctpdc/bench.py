@@ -18,6 +18,13 @@ trajectory at the run's rate, and for both controllers the RMS error (whole run,
 t ≥ 2 s: :data:`ctpdc.scenario.TAIL_START`), ∫‖τ‖² and the worst joint's peak |τ| over its
 effort limit. The figure (bench.png): stage times, and the PDC law's ∫‖τ‖² and RMS error after
 2 s relative to classical CT's, per robot.
+
+With a mismatched plant (``mismatch``: every link's mass and inertia scaled; ``payload``: a point
+mass [kg] at the design's payload link and centre of mass, the flange by default; ``ctpdc bench
+--mismatch X --payload KG``, issue #18) both controllers keep the nominal model and only the
+simulated plant changes; the ``plant`` column says which. Design and verification are the nominal
+ones: a design's certificate covers a mismatch only when it was designed for it (payload_mass,
+inertia_error).
 """
 
 from __future__ import annotations
@@ -33,13 +40,13 @@ from pathlib import Path
 import numpy as np
 
 from ._io import atomic_write_bytes, atomic_write_text
-from .errors import CtpdcError
+from .errors import CtpdcError, InputError
 
-__all__ = ["BenchRow", "BenchResult", "bench_robot", "run_bench", "COLUMNS"]
+__all__ = ["BenchRow", "BenchResult", "bench_robot", "run_bench", "plant_words", "COLUMNS"]
 
 COLUMNS = ["robot", "dof", "p", "formulation", "inertia", "law", "domain", "lmi_count", "lmi_max_size", "bounds_s",
            "design_s", "verify_s", "simulate_s", "certified", "verified", "worst_eigenvalue", "violation_fraction",
-           "certified_decay", "held_decay", "fastest_mode", "lambda_T", "rate_hz", "sim_time",
+           "certified_decay", "held_decay", "fastest_mode", "lambda_T", "rate_hz", "sim_time", "plant",
            "rms_classical", "rms_proposed", "rms_tail_classical", "rms_tail_proposed", "energy_classical",
            "energy_proposed", "peak_ratio_classical", "peak_ratio_proposed", "stage", "reason"]
 
@@ -75,6 +82,7 @@ class BenchRow:
     lambda_T: float = math.nan
     rate_hz: float = math.nan
     sim_time: float = math.nan
+    plant: str = "nominal"                 # the simulated plant (:func:`plant_words`)
     rms_classical: float = math.nan
     rms_proposed: float = math.nan
     rms_tail_classical: float = math.nan   # RMS ‖e‖ over t >= TAIL_START (2 s) [rad or m]
@@ -98,13 +106,13 @@ class BenchResult:
 
     @property
     def markdown(self) -> str:
-        head = ("| robot | dof | p | rate Hz (sim s) | law | domain | formulation | LMIs (max size) | bounds s | "
+        head = ("| robot | dof | p | rate Hz (sim s) | plant | law | domain | formulation | LMIs (max size) | bounds s | "
                 "design s | verify s | certified | verified | worst λ | decay 1/s (held) | |λ|·T | RMS e CT "
                 "(t ≥ 2 s) | RMS e PDC (t ≥ 2 s) | ∫τ² CT | ∫τ² PDC | peak/limit CT, PDC | stage: reason |")
-        lines = [head, "|" + "---|" * 22]
+        lines = [head, "|" + "---|" * 23]
         for r in self.rows:
             lines.append(
-                f"| {r.robot} | {r.dof} | {r.p} | {_f(r.rate_hz, '.0f')} ({_f(r.sim_time, '.2g')}) | {r.law} | "
+                f"| {r.robot} | {r.dof} | {r.p} | {_f(r.rate_hz, '.0f')} ({_f(r.sim_time, '.2g')}) | {r.plant} | {r.law} | "
                 f"{r.domain} | {r.formulation} {r.inertia} | {r.lmi_count} ({r.lmi_max_size}) | "
                 f"{_f(r.bounds_s, '.1f')} | {_f(r.design_s, '.1f')} | {_f(r.verify_s, '.1f')} | "
                 f"{'yes' if r.certified else 'no'} | {'-' if r.verified is None else ('yes' if r.verified else 'NO')} | "
@@ -132,12 +140,36 @@ def _f(x, fmt):
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
 
 
-def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_jobs=None, backend=None) -> BenchRow:
-    """Run one robot's standard scenario; never raises for a stage failure (it is recorded)."""
+def plant_words(mismatch: float = 1.0, payload: float = 0.0) -> str:
+    """The simulated plant in a few words: 'nominal', 'masses ×1.2', 'payload 1.5 kg' or both."""
+    parts = ([f"masses ×{mismatch:g}"] if mismatch != 1.0 else []) + ([f"payload {payload:g} kg"] if payload else [])
+    return ", ".join(parts) or "nominal"
+
+
+def _check_plant(mismatch, payload) -> tuple:
+    """(mismatch, payload) as floats; InputError naming the argument otherwise."""
+    out = []
+    for name, x, lo_ok in (("mismatch", mismatch, False), ("payload", payload, True)):
+        try:
+            v = float(x)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not math.isfinite(v) or v < 0 or (v == 0 and not lo_ok):
+            raise InputError(f"bench: {name} must be a finite number {'>= 0 [kg]' if lo_ok else '> 0'}, got {x!r}; "
+                             f"e.g. {name}={'1.5' if lo_ok else '1.2'}")
+        out.append(v)
+    return tuple(out)
+
+
+def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_jobs=None, backend=None,
+                mismatch: float = 1.0, payload: float = 0.0) -> BenchRow:
+    """Run one robot's standard scenario; never raises for a stage failure (it is recorded).
+    ``mismatch``, ``payload``: the simulated plant (module docstring)."""
     from .scenario import (default_config_name, design_advice, load_scenario, peak_ratio, registry_rate, run_comparison,
                            run_design, run_verify)
 
-    row = BenchRow(robot=name)
+    mismatch, payload = _check_plant(mismatch, payload)
+    row = BenchRow(robot=name, plant=plant_words(mismatch, payload))
     stage = "config"
     try:
         settings = dict(QUICK if quick else STANDARD)
@@ -179,7 +211,8 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         stage = "simulate"
         t0 = time.perf_counter()
         rate, source = registry_rate(sc)  # the arm's own rate, for both controllers
-        cmp = run_comparison(sc, design, progress=progress, rate=rate, rate_source=source)
+        cmp = run_comparison(sc, design, progress=progress, rate=rate, rate_source=source, mismatch=mismatch,
+                             payload=payload)
         row.simulate_s = time.perf_counter() - t0
         row.fastest_mode, row.rate_hz, row.sim_time = cmp.fastest_mode, cmp.control_rate, cmp.t_final
         row.lambda_T = cmp.hold_ratio
@@ -206,10 +239,13 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
 
 
 def run_bench(out_dir, *, robots=None, quick: bool = False, progress: bool = False, n_jobs=None,
-              backend=None) -> BenchResult:
+              backend=None, mismatch: float = 1.0, payload: float = 0.0) -> BenchResult:
     """Run :func:`bench_robot` for ``robots`` (default: every built-in); write bench.md,
-    bench.csv and bench.png into ``out_dir`` (atomically, after each robot)."""
+    bench.csv and bench.png into ``out_dir`` (atomically, after each robot). ``mismatch``,
+    ``payload``: the simulated plant of every robot (module docstring)."""
     from .robot import builtin_robots
+
+    mismatch, payload = _check_plant(mismatch, payload)
 
     names = list(robots) if robots else list(builtin_robots())
     unknown = [r for r in names if r not in builtin_robots()]
@@ -218,12 +254,13 @@ def run_bench(out_dir, *, robots=None, quick: bool = False, progress: bool = Fal
         raise UnknownRobotError(unknown[0], list(builtin_robots()))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    res = BenchResult(settings=dict(QUICK if quick else STANDARD))
+    res = BenchResult(settings={**(QUICK if quick else STANDARD), "plant": plant_words(mismatch, payload)})
     t0 = time.perf_counter()
     for i, name in enumerate(names):
         if progress:
             print(f"[{i + 1}/{len(names)}] {name} ...", flush=True)
-        res.rows.append(bench_robot(name, quick=quick, progress=progress, n_jobs=n_jobs, backend=backend))
+        res.rows.append(bench_robot(name, quick=quick, progress=progress, n_jobs=n_jobs, backend=backend,
+                                    mismatch=mismatch, payload=payload))
         res.wall_time = time.perf_counter() - t0
         atomic_write_text(out / "bench.md", res.markdown + "\n")
         atomic_write_text(out / "bench.csv", res.csv())
@@ -258,7 +295,8 @@ def plot_bench(res: BenchResult, path) -> Path:
     axes[1].axhline(1.0, color="k", lw=0.8)
     axes[1].set_xticks(x, names, rotation=45, ha="right")
     axes[1].set_yscale("log")
-    axes[1].set_title("proposed law relative to classical computed torque")
+    axes[1].set_title("proposed law relative to classical computed torque"
+                      + (f" (plant: {res.settings['plant']})" if res.settings.get("plant", "nominal") != "nominal" else ""))
     axes[1].legend()
     for ax, r in ((axes[1], rows),):
         for xi, row in zip(x, r):

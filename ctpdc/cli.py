@@ -25,6 +25,7 @@ flags or [robot] keys of a given ``--config`` change the plant only (see
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -208,6 +209,26 @@ def _mass_range(text: str) -> list:
     """--payload: 'lo:hi' (or 'lo,hi') [kg] → [lo, hi]; one mass 'm' → [m, m]."""
     values = _vector(text)
     return values * 2 if len(values) == 1 else values
+
+
+def _number(text: str, positive: bool) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not math.isfinite(x) or x < 0 or (positive and x == 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number {'> 0' if positive else '>= 0'}, got {text!r}")
+    return x
+
+
+def _positive(text: str) -> float:
+    """A finite number > 0 (argparse type)."""
+    return _number(text, True)
+
+
+def _non_negative(text: str) -> float:
+    """A finite number >= 0 (argparse type)."""
+    return _number(text, False)
 
 
 #: Design options with a shorter flag besides --<option>, and the argparse type of that option.
@@ -565,7 +586,7 @@ def _cmd_bench(args) -> int:
     from .bench import run_bench
 
     res = run_bench(args.out_dir, robots=args.robots or None, quick=args.quick, progress=_progress(args),
-                    n_jobs=args.jobs, backend=_backend(args))
+                    n_jobs=args.jobs, backend=_backend(args), mismatch=args.mismatch, payload=args.payload)
     print(res.markdown)
     print(f"results in {args.out_dir}/ (bench.md, bench.csv, bench.png)")
     return 0
@@ -674,6 +695,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--robots", nargs="*", help="subset of built-in robots")
     b.add_argument("--out-dir", default="out/bench")
     b.add_argument("--quick", action="store_true", help="fewer samples and shorter runs")
+    b.add_argument("--mismatch", type=_positive, default=1.0, metavar="X",
+                   help="simulated plant's link masses and inertias × X (both controllers keep the nominal model)")
+    b.add_argument("--payload", type=_non_negative, default=0.0, metavar="KG",
+                   help="point mass the simulated plant carries at the design's payload link (the flange)")
     b.set_defaults(func=_cmd_bench)
     return p
 

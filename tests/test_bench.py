@@ -55,3 +55,35 @@ def test_quick_bench_runs_rr_at_the_registrys_rate_and_writes_table_csv_figure(t
     for name in ("bench.md", "bench.csv", "bench.png"):
         assert (tmp_path / name).stat().st_size > 0
     assert "| rr | 2 |" in (tmp_path / "bench.md").read_text()
+
+
+def test_bench_with_a_mismatched_plant_simulates_it_with_the_nominal_controllers(tmp_path):
+    """--mismatch / --payload change only the simulated plant: the design and its verification are the
+    nominal ones, and the error no longer decays to the nominal run's (a disturbance that does not vanish
+    at ē = 0, DESIGN.md §9)."""
+    nominal = run_bench(tmp_path / "a", robots=["rr"], quick=True, n_jobs=1).rows[0]
+    res = run_bench(tmp_path / "b", robots=["rr"], quick=True, n_jobs=1, mismatch=1.2)
+    (row,) = res.rows
+    assert row.stage == "done", row.reason
+    assert nominal.plant == "nominal" and row.plant == "masses ×1.2" and res.settings["plant"] == "masses ×1.2"
+    assert row.certified_decay == nominal.certified_decay and row.p == nominal.p   # the same design and check
+    for ctrl in ("classical", "proposed"):
+        assert getattr(row, f"rms_tail_{ctrl}") > 5 * getattr(nominal, f"rms_tail_{ctrl}"), ctrl
+    assert "| masses ×1.2 |" in (tmp_path / "b" / "bench.md").read_text()
+    assert list(csv.DictReader(io.StringIO(res.csv())))[0]["plant"] == "masses ×1.2"
+
+
+@pytest.mark.parametrize("kw, what", [({"mismatch": 0.0}, "mismatch"), ({"payload": -1.0}, "payload"),
+                                      ({"mismatch": float("nan")}, "mismatch")])
+def test_bench_rejects_a_bad_plant_naming_the_argument(tmp_path, kw, what):
+    from ctpdc.errors import InputError
+    with pytest.raises(InputError, match=f"bench: {what} must be"):
+        run_bench(tmp_path, robots=["rr"], quick=True, **kw)
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_cli_bench_flags_reject_bad_values_without_a_traceback(capsys):
+    from ctpdc.cli import main
+    rc = main(["bench", "--robots", "rr", "--payload", "-2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--payload: expected a finite number >= 0" in err and "Traceback" not in err
