@@ -114,6 +114,10 @@ class Controller:
             h = self._rows_in(self._Xflat, q, v, q_d, v_d, a_d, self._no_scale)
             if h is not None and h == h:
                 return self._rows
+        return self._load_general(q, v, q_d, v_d, a_d)
+
+    def _load_general(self, q, v, q_d, v_d, a_d):
+        """:meth:`_load` for any input: converts it, or raises InputError naming what is wrong."""
         xs = (q, v, q_d, v_d, a_d)
         try:
             fast = q.shape == v.shape == q_d.shape == v_d.shape == a_d.shape == self._shape

@@ -464,7 +464,7 @@ class PDCComputedTorque(Controller):
             h = self._rows_in(self._Xflat, q, v, q_d, v_d, a_d, self._inv_scale)
             if h is not None and h == h:
                 return h
-        self._load(q, v, q_d, v_d, a_d)              # converts, or raises InputError
+        self._load_general(q, v, q_d, v_d, a_d)      # converts, or raises InputError
         return self._size(self._X4flat, self._inv_scale)
 
     def _schedule(self, h: float) -> bool:
