@@ -187,6 +187,37 @@ def rate_design_steps(count: int = 4000, extra_nodes=()):
                   f"{np.percentile(tp, 99):6.1f} | classical CT median {np.median(tc):5.1f}  p99 "
                   f"{np.percentile(tc, 99):5.1f} | median ratio {np.median(tp) / np.median(tc):.2f} (target <= 3), "
                   f"p99 {np.percentile(tp, 99) / 1e3:.3f} ms (target <= 0.3)")
+            rp, rc = raw_calls(robot, states, used, pdc.exact)
+            print(f"      of which the Pinocchio calls: PDC {np.median(rp):5.1f}, CT {np.median(rc):4.1f} (ratio "
+                  f"{np.median(rp) / np.median(rc):.2f}); the rest (Python, arithmetic): PDC "
+                  f"{np.median(tp) - np.median(rp):4.1f}, CT {np.median(tc) - np.median(rc):4.1f}")
+
+
+def raw_calls(robot, states, nodes, exact: bool):
+    """Per-state times [us] of the Pinocchio calls alone, interleaved: the PDC step's (``nodes[k]``
+    computeRNEADerivatives, crba, nonLinearEffects at (q_d, v_d) and, with ``exact``, at (q, v)) and
+    classical CT's (one rnea)."""
+    model, data = robot.model, robot.model.createData()
+    drnea, crba, nle, rnea = pin.computeRNEADerivatives, pin.crba, pin.nonLinearEffects, pin.rnea
+    z = np.zeros(robot.n)
+    count = len(states)
+    rp, rc = np.empty(count), np.empty(count)
+    clock = time.perf_counter
+    for k, (q, v, qd, vd, ad) in enumerate(states * 2):   # the first pass warms up
+        m = int(nodes[k % count])
+        t0 = clock()
+        for _ in range(m):
+            drnea(model, data, q, v, z)
+        crba(model, data, q)
+        nle(model, data, qd, vd)
+        if exact:
+            nle(model, data, q, v)
+        t1 = clock()
+        rnea(model, data, q, v, ad)
+        t2 = clock()
+        if k >= count:
+            rp[k - count], rc[k - count] = t1 - t0, t2 - t1
+    return 1e6 * rp, 1e6 * rc
 
 
 def main():
