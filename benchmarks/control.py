@@ -23,7 +23,8 @@ rate=1000.0, alpha=3.0, formulation="cube")``, cached by benchmarks/rate_run.py 
 per-call step times of the PDC law and of classical CT measured in the same run (interleaved),
 median and 99th percentile, with the controller's node counts by segment size
 (:func:`ctpdc.control.pdc.step_nodes`) and at ``--nodes`` fixed counts, on uniform states of
-the design's tube and on the states of closed-loop runs at 1 kHz (nominal, with noise).
+the design's tube and on the states of closed-loop runs at 1 kHz (nominal, with noise), with the
+Pinocchio calls alone of each step (:func:`raw_calls`) and the rest beside them.
 
     python benchmarks/control.py --rate-design --nodes 2 3
 """
