@@ -1,0 +1,158 @@
+"""What limits a payload certificate: a sampled necessary condition (issue #18).
+
+The certificate of a payload design (README, "With uncertain inertial parameters") is one quadratic
+V = ēᵀX⁻¹ē for the true loop of the acceleration law with the nominal model,
+
+    d/dt ē = [ė; G (A_v(θ) + F) ē] + [0; d],   G = M_t(q)⁻¹ M0(q),   d = M_t⁻¹(ΔM a_d + ΔN),
+
+with V̇ ≤ −2α(V − V∞), V∞ ≤ 1, the ellipsoid {V ≤ 1} inside the domain's error box, every frozen
+mode of the nominal loop in the disk |λ| < speed · rate and cond(X) ≤ condition. ctpdc poses it over
+the θ box with G − I in a norm ball ‖W(G − I)W⁻¹‖ ≤ δ (``ctpdc.embedding.payload``).
+
+This probe poses the same conditions only at S sampled states of the tube around the config's
+trajectory (a quarter of them at corners of the unit cube of domain_states), with payload masses
+{0, m/2, m} at the flange, and with everything *exact* at those states: θ (a 3-node rule), G and d
+(d̄: the largest |d_i| over the samples and the a_d box, exact in a_d). It has fewer constraints
+than any certificate over the box, so **infeasible here means no such certificate exists** with
+these settings (for the ``--gain free`` variant: whatever the gain schedule, one gain per sampled
+state shared by its masses). Feasible here is only a necessary condition. ``--g-box`` replaces the
+exact G by random corners of the box over its entries (what a polytope on G's entries would have
+to cover).
+
+    python benchmarks/payload_probe.py 0.5                 # feasible
+    python benchmarks/payload_probe.py 3                   # infeasible: the ellipsoid cannot fit |ė| ≤ 0.5
+    python benchmarks/payload_probe.py 3 --edot-max 2      # feasible
+    python benchmarks/payload_probe.py 3 --gain free       # infeasible (any schedule)
+    python benchmarks/payload_probe.py 3 --edot-max 2 --g-box   # infeasible
+
+LMIs in cvxpy with Clarabel (``--solver SCS``: SCS), in the scaled state ẽ = T⁻¹ē, T = diag(I, ωI) (X = T X̃ T); the
+solver's verdict is printed as Clarabel gives it (an 'infeasible' of reduced accuracy says so).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import cvxpy as cp
+import numpy as np
+import pinocchio as pin
+
+from ctpdc.dynamics import dynamics_of
+from ctpdc.embedding import Domain
+from ctpdc.embedding.acceleration import acceleration_matrices, domain_states
+from ctpdc.scenario import load_scenario
+
+OMEGA = 10.0     # state scaling ė ~ ω e
+MARGIN = 1e-7    # strictness of the LMIs (scaled units)
+
+
+def sampled_loops(args):
+    """(A (S, 2n, 2n) nominal loops, G (S, P, n, n), d̄ (n,), n) at the sampled states and masses."""
+    sc = load_scenario(config=args.config)
+    robot = sc.robot
+    n = robot.n
+    freq = np.asarray(sc.trajectory.frequency, float)
+    t = np.linspace(0.0, 2 * math.pi / float(freq[freq > 0].min()), 2001)
+    q, v, a = sc.trajectory.evaluate(t)
+    dom = Domain.from_robot(robot).tube(q, v, args.e_max, args.edot_max, a=a)
+    rng = np.random.default_rng(args.seed)
+    U = rng.random((args.states, 4 * n))
+    U[: args.states // 4] = np.round(U[: args.states // 4])
+    Q, V, Qd, Vd = domain_states(dom, U)
+    th = acceleration_matrices(robot, Q, V, Qd, Vd, 3)              # M0⁻¹N1, M0⁻¹N2 (S, 2, n, n)
+    A = np.zeros((args.states, 2 * n, 2 * n))
+    A[:, :n, n:] = np.eye(n)
+    A[:, n:, :n], A[:, n:, n:] = -th[:, 0], -th[:, 1]
+    heavy = robot.with_payload(args.mass, (0.0, 0.0, 0.0), None)
+    M0, Mh = dynamics_of(robot).mass(Q), dynamics_of(heavy).mass(Q)
+    amax = np.maximum(np.abs(dom.ad_lower), np.abs(dom.ad_upper))
+    fractions = np.linspace(0.0, 1.0, 3)
+    G = np.empty((args.states, len(fractions), n, n))
+    dbar = np.zeros(n)
+    z = np.zeros(n)
+    for s in range(args.states):
+        dN = pin.rnea(heavy.model, heavy.data, Q[s], V[s], z) - pin.rnea(robot.model, robot.data, Q[s], V[s], z)
+        for j, f in enumerate(fractions):       # M_t and ΔN are affine in the mass
+            Mt = M0[s] + f * (Mh[s] - M0[s])
+            G[s, j] = np.linalg.solve(Mt, M0[s])
+            dbar = np.maximum(dbar, np.abs(np.linalg.solve(Mt, f * dN))
+                              + np.abs(np.linalg.solve(Mt, f * (Mh[s] - M0[s]))) @ amax)
+    if args.g_box:
+        lo, hi = G.min(axis=(0, 1)), G.max(axis=(0, 1))
+        print(f"G entry box: largest off-diagonal span {np.max((hi - lo) - np.diag(np.diag(hi - lo))):.3g}")
+        pick = np.random.default_rng(args.seed + 1).random(G.shape) < 0.5
+        G = np.where(pick, lo, hi)
+    return A, G, dbar, n
+
+
+def probe(args):
+    A, G, dbar, n = sampled_loops(args)
+    S, P = G.shape[:2]
+    n2 = 2 * n
+    T = np.r_[np.ones(n), np.full(n, OMEGA)]
+
+    def scaled(M):                                 # T⁻¹ M T
+        return M * T[None, :] / T[:, None]
+
+    X = cp.Variable((n2, n2), symmetric=True)
+    Ks = [cp.Variable((n, n2)) for _ in range(S if args.gain == "free" else 1)]
+    nu = cp.Variable(n)
+    tc = cp.Variable()
+    r, alpha = args.speed * args.rate, args.alpha
+    Bs = np.vstack([np.zeros((n, n)), np.eye(n) / OMEGA])      # T⁻¹ B
+    D = Bs @ np.diag(dbar)
+    cons = []
+    for s in range(S):
+        K = Ks[s if args.gain == "free" else 0]
+        Z = scaled(A[s]) @ X + Bs @ K
+        cons.append(cp.bmat([[-r * X, Z], [Z.T, -r * X]]) << -MARGIN * np.eye(2 * n2))     # the disk, nominal
+        for j in range(P):
+            At = A[s].copy()
+            At[n:] = G[s, j] @ A[s][n:]
+            Zt = scaled(At) @ X + (Bs @ G[s, j]) @ K
+            L = cp.bmat([[Zt + Zt.T + 2 * alpha * X, D], [D.T, -cp.diag(nu)]])
+            cons.append(L << -MARGIN * np.eye(n2 + n))                                       # V̇ ≤ −2α(V − V∞)
+    b = np.r_[np.full(n, args.e_max), np.full(n, args.edot_max)]
+    cons += [cp.sum(nu) <= 2 * alpha, nu >= 0,                                               # V∞ ≤ 1
+             cp.diag(X) <= b ** 2 / T ** 2,                                                  # {V ≤ 1} in the box
+             X >> (tc / args.condition) * np.diag(T ** -2.0), X << tc * np.diag(T ** -2.0)]
+    prob = cp.Problem(cp.Minimize(cp.sum(cp.multiply(cp.diag(X)[:n], 1.0 / b[:n] ** 2))), cons)
+    t0 = time.perf_counter()
+    try:
+        prob.solve(solver=args.solver)
+        status = prob.status
+    except cp.error.SolverError as exc:
+        status = f"solver error ({exc})"
+    print(f"{args.mass:g} kg, |e| <= {args.e_max:g}, |ė| <= {args.edot_max:g}, gain {args.gain}"
+          f"{', G entry box' if args.g_box else ''}, α = {alpha:g}, disk {r:g} 1/s, cond <= {args.condition:g}, "
+          f"{S} states x {P} masses: d̄ = {np.round(dbar, 2)} rad/s²")
+    print(f"  {args.solver}: {status} ({time.perf_counter() - t0:.1f} s, {prob.solver_stats.num_iters if prob.solver_stats else '?'} "
+          "iterations)")
+    if status in ("optimal", "optimal_inaccurate"):
+        Xr = T[:, None] * X.value * T[None, :]
+        bound = np.sqrt(float(np.sum(nu.value)) / (2 * alpha) * np.diag(Xr))
+        print(f"  bound |e| <= {np.round(bound[:n], 4)} rad, |ė| <= {np.round(bound[n:], 3)} rad/s")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("mass", type=float, help="payload range 0..mass [kg] at the flange")
+    ap.add_argument("--config", default="panda")
+    ap.add_argument("--states", type=int, default=30)
+    ap.add_argument("--e-max", type=float, default=0.1)
+    ap.add_argument("--edot-max", type=float, default=0.5)
+    ap.add_argument("--alpha", type=float, default=3.0)
+    ap.add_argument("--speed", type=float, default=0.6)
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--condition", type=float, default=1e4)
+    ap.add_argument("--gain", choices=["constant", "free"], default="constant")
+    ap.add_argument("--g-box", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--solver", choices=["CLARABEL", "SCS"], default="CLARABEL")
+    probe(ap.parse_args())
+
+
+if __name__ == "__main__":
+    main()
