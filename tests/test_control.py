@@ -467,3 +467,34 @@ def test_step_inputs_read_the_rows_through_a_layout(standins):
         sched.step(inputs=StepInputs(W[1:], 0))
     with pytest.raises(InputError, match="extra"):
         sched.step(inputs=StepInputs(W, 0, E[:, 1:]))
+
+
+def test_a_joint_the_trajectory_holds_still_is_inside_the_tube_and_leaving_it_is_not(robots):
+    """A tube whose desired range is a single point in a joint (q_d, v_d constant there): its unit
+    coordinates are finite, a state on the trajectory is inside (not flagged, no clipping), and a
+    desired position off that point is outside (Domain.contains agrees on both)."""
+    import warnings
+    from ctpdc.control import PDCComputedTorque, cancelling_design
+    from ctpdc.embedding import Domain
+
+    r = robots["rr"]
+    t = np.linspace(0.0, 2 * np.pi, 400)
+    qd = np.stack([0.5 * np.sin(t), np.full_like(t, 0.3)], 1)
+    vd = np.stack([0.5 * np.cos(t), np.zeros_like(t)], 1)
+    dom = Domain.from_robot(r).tube(qd, vd, 0.1, 0.5, a=np.zeros_like(qd))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                       # no division by zero
+        uc = dom.unit_coordinates()
+    assert np.all(np.isfinite(uc.A)) and np.all(np.isfinite(uc.b))
+    c = PDCComputedTorque(r, cancelling_design(r, dom, np.hstack([-36 * np.eye(2), -12 * np.eye(2)])))
+    k = 10
+    on = (qd[k] + np.array([0.02, -0.01]), vd[k] + 0.1, qd[k], vd[k])
+    x = np.concatenate(on)
+    assert np.all((uc.A @ x + uc.b > 0) & (uc.A @ x + uc.b < 1))
+    c.torque(*on, np.zeros(2))
+    assert not c.out_of_domain and np.all((c.last_schedule > 0) & (c.last_schedule < 1))
+    off = (on[0], on[1], qd[k] + np.array([0.0, 1e-6]), vd[k])
+    c.torque(*off, np.zeros(2))
+    assert c.out_of_domain
+    assert bool(dom.contains(*(np.atleast_2d(a) for a in on))[0])
+    assert not bool(dom.contains(*(np.atleast_2d(a) for a in off))[0])

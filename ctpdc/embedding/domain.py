@@ -28,7 +28,11 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Domain", "UnitCoordinates"]
+__all__ = ["Domain", "UnitCoordinates", "POINT_WIDTH"]
+
+#: Width, relative to max(1, |value|), given to a coordinate whose range is a single point (a joint a
+#: tube's trajectory holds still) in :meth:`Domain.unit_coordinates`.
+POINT_WIDTH = 1e-9
 
 
 class UnitCoordinates(NamedTuple):
@@ -190,7 +194,9 @@ class Domain:
         for x = [q; v; q_d; v_d] over the box that holds them (q, v over :meth:`state_box`; for a
         tube q_d, v_d over the desired box, then (ē_i + max_i)/(2 max_i) for ē = [q_d − q; v_d − v]
         over the error box). Used where membership is tested by one matrix product (a controller step).
-        A tube whose desired range is a single point in some joint has no finite coordinate there."""
+        A range that is a single point (a joint that a tube's trajectory holds still: q_d or v_d
+        constant) is widened about it to :data:`POINT_WIDTH` × max(1, |value|), so its coordinate is 1/2
+        on the point and leaves [0, 1] half that width away; every coordinate is finite."""
         n = self.n
         if self.is_tube:
             ql, qh, vl, vh = self.state_box()
@@ -200,6 +206,10 @@ class Domain:
             lo = np.concatenate([self.q_lower, self.v_lower, self.q_lower, self.v_lower])
             hi = np.concatenate([self.q_upper, self.v_upper, self.q_upper, self.v_upper])
         width = hi - lo
+        point = width <= POINT_WIDTH * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
+        if np.any(point):  # a single point: centre a tiny range on it (0 · ∞ would make the coordinate NaN)
+            mid, w = 0.5 * (lo + hi), POINT_WIDTH * np.maximum(1.0, np.abs(0.5 * (lo + hi)))
+            lo, width = np.where(point, mid - 0.5 * w, lo), np.where(point, w, width)
         A, b = np.diag(1.0 / width), -lo / width
         if self.is_tube:
             half = 1.0 / (2 * np.concatenate([self.e_max, self.edot_max]))
