@@ -11,7 +11,8 @@ the θ box with G − I in a norm ball ‖W(G − I)W⁻¹‖ ≤ δ (``ctpdc.em
 
 This probe poses the same conditions only at S sampled states of the tube around the config's
 trajectory (a quarter of them at corners of the unit cube of domain_states), with payload masses
-{0, m/2, m} at the flange, and with everything *exact* at those states: θ (a 3-node rule), G and d
+{0, m/2, m} at the flange (``--heaviest``: m alone, the condition a V that may depend on m must meet
+at m), and with everything *exact* at those states: θ (a 3-node rule), G and d
 (d̄: the largest |d_i| over the samples and the a_d box, exact in a_d). It has fewer constraints
 than any certificate over the box, so **infeasible here means no such certificate exists** with
 these settings (for the ``--gain free`` variant: whatever the gain schedule, one gain per sampled
@@ -22,8 +23,10 @@ to cover).
     python benchmarks/payload_probe.py 0.5                 # feasible
     python benchmarks/payload_probe.py 3                   # infeasible: the ellipsoid cannot fit |ė| ≤ 0.5
     python benchmarks/payload_probe.py 3 --edot-max 2      # feasible
+    python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6   # feasible (neither alone is)
     python benchmarks/payload_probe.py 3 --gain free       # infeasible (any schedule)
     python benchmarks/payload_probe.py 3 --edot-max 2 --g-box   # infeasible
+    python benchmarks/payload_probe.py 3 --heaviest        # 3 kg alone (no range)
 
 LMIs in cvxpy with Clarabel (``--solver SCS``: SCS), in the scaled state ẽ = T⁻¹ē, T = diag(I, ωI) (X = T X̃ T); the
 solver's verdict is printed as Clarabel gives it (an 'infeasible' of reduced accuracy says so).
@@ -68,7 +71,7 @@ def sampled_loops(args):
     heavy = robot.with_payload(args.mass, (0.0, 0.0, 0.0), None)
     M0, Mh = dynamics_of(robot).mass(Q), dynamics_of(heavy).mass(Q)
     amax = np.maximum(np.abs(dom.ad_lower), np.abs(dom.ad_upper))
-    fractions = np.linspace(0.0, 1.0, 3)
+    fractions = np.linspace(0.0, 1.0, 3) if not args.heaviest else np.ones(1)
     G = np.empty((args.states, len(fractions), n, n))
     dbar = np.zeros(n)
     z = np.zeros(n)
@@ -149,6 +152,8 @@ def main():
     ap.add_argument("--condition", type=float, default=1e4)
     ap.add_argument("--gain", choices=["constant", "free"], default="constant")
     ap.add_argument("--g-box", action="store_true")
+    ap.add_argument("--heaviest", action="store_true",
+                    help="the mass m alone (no range): what a Lyapunov function depending on m would face at m")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--solver", choices=["CLARABEL", "SCS"], default="CLARABEL")
     probe(ap.parse_args())
