@@ -46,6 +46,8 @@ TAIL = 2.0
 #: infeasible: the disturbance's ellipsoid must fit the tube (|ė| ≤ 0.5 rad/s), which takes faster modes and a
 #: more elongated ellipsoid; the held-loop margin then checks the loop at 1 kHz.
 SPEED, CONDITION = 0.6, 1e4
+#: The payload design's decay rate [1/s] (--alpha).
+ALPHA = 3.0
 
 
 def config_design(sc):
@@ -84,7 +86,7 @@ def run_row(plant, ctrl, sc, rate, t_final, limits):
 
 
 def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED, condition=CONDITION,
-                objective="min_bound"):
+                objective="min_bound", alpha=ALPHA):
     """Try the payload ranges ``ranges`` [kg] (upper ends), in order; return (rows, design, m): the first certified
     one (LMIs re-checked, the bound's ellipsoid inside the tube's error box), else the first with a bound, else None."""
     from ctpdc.embedding import Domain, acceleration_bounds
@@ -103,7 +105,7 @@ def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED
         opts = DesignOptions(law="acceleration", payload_mass=[0.0, m])
         t0 = time.perf_counter()
         dist = disturbance_bounds(robot, dom, parameter_set(opts, robot), weight="fit", samples=samples, seed=0)
-        d = ctpdc.design(robot, domain=dom, bounds=bounds, law="acceleration", rate=rate, alpha=3.0, formulation="cube",
+        d = ctpdc.design(robot, domain=dom, bounds=bounds, law="acceleration", rate=rate, alpha=alpha, formulation="cube",
                          payload_mass=[0.0, m], objective=objective, disturbance=dist, quiet=True, speed=speed,
                          condition=condition)
         ub = d.ultimate
@@ -132,6 +134,7 @@ def main(argv=None):
     ap.add_argument("--speed", type=float, default=SPEED, help="the payload design's disk |λ|·T")
     ap.add_argument("--condition", type=float, default=CONDITION, help="the payload design's cond(X) bound")
     ap.add_argument("--objective", default="min_bound", help="the payload design's objective")
+    ap.add_argument("--alpha", type=float, default=ALPHA, help="the payload design's decay rate α [1/s] (V̇ ≤ −2α(V − V∞))")
     args = ap.parse_args(argv)
     sc = load_scenario(config="panda")
     robot = sc.robot
@@ -157,10 +160,10 @@ def main(argv=None):
             print(f"| {m:g} | {label} | {r:.3e} | {e:.5g} | {p:.3g} |", flush=True)
     if args.no_certificate:
         return
-    print(f"\n== payload certificate ({args.objective}, weight 'fit', α = 3, |λ|·T < {args.speed:g}, cond(X) ≤ "
+    print(f"\n== payload certificate ({args.objective}, weight 'fit', α = {args.alpha:g}, |λ|·T < {args.speed:g}, cond(X) ≤ "
           f"{args.condition:g}, the tube with a_d)")
     rows, d, m = certificate(robot, sc, rate, args.samples, tuple(args.ranges), args.speed, args.condition,
-                             args.objective)
+                             args.objective, args.alpha)
     if d is None or not d.certified:
         print("   no range of", args.ranges, "kg certifies" + ("" if d is None else
               f"; the runs below are of the uncertified 0–{m:g} kg design ({d.status}), its bound not certified"))
