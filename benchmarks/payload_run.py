@@ -11,9 +11,10 @@ classical CT on the nominal model tuned to the same bandwidth, poles −a ± ai 
 (``Robot.with_payload``, centre of mass at the flange's origin). Printed per run: RMS ‖e‖₂ over
 t ≥ 2 s [rad], ∫‖τ‖² dt [N²m²s], peak |τ| / effort limit (worst joint).
 
-Then the payload certificate: ``ctpdc.design(..., payload_mass=[0, m], objective='min_bound')``
+Then the payload certificate: ``ctpdc.design(..., payload_mass=[0, m], objective='feasibility')``
 on the tube with the trajectory's desired accelerations, the disturbance bounded with
-``weight='fit'``, at |λ|·T < 0.6 and cond(X) ≤ 1e4 (:data:`SPEED`, :data:`CONDITION`), for
+``weight='fit'``, at |λ|·T < 0.6, cond(X) ≤ 1e6 and α = 30 1/s (:data:`SPEED`, :data:`CONDITION`,
+:data:`ALPHA`; flags ``--speed``, ``--condition``, ``--alpha``, ``--objective``), for
 m = 3, 1.5, 1, 0.5 kg until one certifies with its bound's ellipsoid inside the tube's error
 box (``Design.certified``; else the first with a bound, said to be uncertified); that design and
 classical CT tuned to its bandwidth are then run with the plant at 0, m/2 and m kg, and the max
@@ -42,12 +43,12 @@ PAYLOADS = (0.0, 1.5, 3.0)
 #: Payload ranges [kg] tried for the certificate, largest first.
 RANGES = (3.0, 1.5, 1.0, 0.5)
 TAIL = 2.0
-#: The payload design's disk |λ|·T < SPEED and cond(X) ≤ CONDITION. The defaults (0.3, 1e3) leave 0–0.5 kg
-#: infeasible: the disturbance's ellipsoid must fit the tube (|ė| ≤ 0.5 rad/s), which takes faster modes and a
-#: more elongated ellipsoid; the held-loop margin then checks the loop at 1 kHz.
-SPEED, CONDITION = 0.6, 1e4
-#: The payload design's decay rate [1/s] (--alpha).
-ALPHA = 3.0
+#: The payload design's disk |λ|·T < SPEED, cond(X) ≤ CONDITION and decay rate ALPHA [1/s]. The disturbance's
+#: ellipsoid must fit the tube (|ė| ≤ 0.5 rad/s): the design defaults (0.3, 1e3, 3) leave 0–0.5 kg without a
+#: verdict, (0.6, 1e4, 3) certify 0–0.5 kg and no more, and benchmarks/payload_probe.py shows that at α = 3,
+#: cond 1e4 no certificate of this kind reaches 1.5 kg while α = 30 with cond 1e6 lets the ellipsoid fit;
+#: (0.6, 1e6, 30) certify 0–1 kg. The held-loop check then verifies α at 1 kHz.
+SPEED, CONDITION, ALPHA = 0.6, 1e6, 30.0
 
 
 def config_design(sc):
@@ -86,7 +87,7 @@ def run_row(plant, ctrl, sc, rate, t_final, limits):
 
 
 def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED, condition=CONDITION,
-                objective="min_bound", alpha=ALPHA):
+                objective="feasibility", alpha=ALPHA):
     """Try the payload ranges ``ranges`` [kg] (upper ends), in order; return (rows, design, m): the first certified
     one (LMIs re-checked, the bound's ellipsoid inside the tube's error box), else the first with a bound, else None."""
     from ctpdc.embedding import Domain, acceleration_bounds
@@ -133,7 +134,8 @@ def main(argv=None):
     ap.add_argument("--no-runs", action="store_true", help="skip the runs of the config's design")
     ap.add_argument("--speed", type=float, default=SPEED, help="the payload design's disk |λ|·T")
     ap.add_argument("--condition", type=float, default=CONDITION, help="the payload design's cond(X) bound")
-    ap.add_argument("--objective", default="min_bound", help="the payload design's objective")
+    ap.add_argument("--objective", default="feasibility",
+                    help="the payload design's objective (min_bound reached only reduced accuracy on Panda)")
     ap.add_argument("--alpha", type=float, default=ALPHA, help="the payload design's decay rate α [1/s] (V̇ ≤ −2α(V − V∞))")
     args = ap.parse_args(argv)
     sc = load_scenario(config="panda")
