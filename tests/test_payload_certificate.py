@@ -324,8 +324,8 @@ def test_an_infeasible_bound_says_what_to_relax(rr_acceleration):
 
 def test_no_verdict_at_a_rate_suggests_speed_condition_and_a_smaller_set(rr_setup, monkeypatch):
     """A solve with no verdict (status 'unknown') of a payload design at a rate names, besides the other
-    solver, the settings that most often give the solver room: the disk's speed, the conditioning and
-    the parameter set, in each syntax."""
+    solver, the settings that most often give the solver room: the disk's speed, the conditioning, α
+    (Panda 0–1 kg certifies at α = 30, cond 1e6, not at 3, 1e4) and the parameter set, in each syntax."""
     import ctpdc.synthesis.synthesize as syn
     from ctpdc.synthesis.lmi import SolveResult
 
@@ -340,5 +340,5 @@ def test_no_verdict_at_a_rate_suggests_speed_condition_and_a_smaller_set(rr_setu
     assert des.status == "unknown" and not des.certified
     cli, toml = des.message_in("cli"), des.message_in("toml")
     assert "NumericalError" in cli and "--solver SCS" in cli
-    assert "--speed 0.3" in cli and "--condition 1000.0" in cli and "--payload" in cli
+    assert "--speed 0.3" in cli and "--condition 1000.0" in cli and "--payload" in cli and "--alpha 1.0" in cli
     assert "[design] speed = 0.3" in toml and "[design] condition = 1000.0" in toml

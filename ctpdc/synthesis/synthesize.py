@@ -750,7 +750,9 @@ def _message(final, mu, e0, diagnosis, objective, alpha_max, opts: DesignOptions
         if opts.uncertain_parameters:
             which = _option("payload_mass", list(opts.payload_mass)) if opts.payload_mass is not None else \
                 _option("inertia_error", opts.inertia_error)
-            parts.append(Advice(", or a smaller parameter set (now {0})", (which,)))
+            parts.append(Advice(", a larger alpha (now {0}: the bound's ellipsoid V ≤ V∞ = Σν/(2α) must fit the "
+                                "domain's error box) or a smaller parameter set (now {1})",
+                                (_option("alpha", opts.alpha), which)))
         return Advice.join(parts)
     head = (f"infeasible: no certificate for α = {final.alpha:.6g} 1/s"
             + (f" with ‖u‖ ≤ μ = {mu:.6g} from e0" if mu is not None else ""))
