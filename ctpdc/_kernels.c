@@ -717,6 +717,19 @@ done:
     return res;
 }
 
+/* max_j |x[k + j] - x[j]| w[j] for j < k (x = [x; x_d], 2k values): a step's segment size; NaN if a
+ * term is NaN. segment_size's and step_rows' one loop. */
+ALWAYS_INLINE double scaled_gap(const double *x, const double *w, Py_ssize_t k) {
+    double m = 0.0;
+    int nan = 0;
+    for (Py_ssize_t j = 0; j < k; j++) {
+        const double d = fabs(x[k + j] - x[j]) * w[j];
+        nan |= d != d;
+        m = d > m ? d : m;
+    }
+    return nan ? NAN : m;
+}
+
 /* segment_size(X, inv_scale) -> max_j |X[k + j] - X[j]| * inv_scale[j]
  *
  * X: (2k,) float64 = [x; x_d], inv_scale: (k,) float64 (>= 0): the size of the segment from x to
@@ -736,16 +749,10 @@ static PyObject *segment_size(PyObject *Py_UNUSED(self), PyObject *const *args, 
         PyBuffer_Release(&sb);
         return NULL;
     }
-    double m = 0.0;
-    int nan = 0;
-    for (Py_ssize_t j = 0; j < k; j++) {
-        const double d = fabs(x[k + j] - x[j]) * w[j];
-        nan |= d != d;
-        m = d > m ? d : m;
-    }
+    const double m = scaled_gap(x, w, k);
     PyBuffer_Release(&xb);
     PyBuffer_Release(&sb);
-    return PyFloat_FromDouble(nan ? NAN : m);
+    return PyFloat_FromDouble(m);
 }
 
 /* step_rows(X, q, v, q_d, v_d, a_d, inv_scale) -> segment size, NaN, or None
@@ -798,12 +805,7 @@ static PyObject *step_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
         for (Py_ssize_t j = 0; j < n; j++)
             bad |= !isfinite(X[k * n + j]);
     }
-    double m = 0.0;
-    for (Py_ssize_t j = 0; j < 2 * n; j++) {
-        const double d = fabs(X[2 * n + j] - X[j]) * w[j];
-        m = d > m ? d : m;
-    }
-    res = PyFloat_FromDouble(bad ? NAN : m);
+    res = PyFloat_FromDouble(bad ? NAN : scaled_gap(X, w, 2 * n));
 done:
     for (int h = 0; h < held; h++)
         PyBuffer_Release(&in[h]);
