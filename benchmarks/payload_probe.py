@@ -18,7 +18,12 @@ than any certificate over the box, so **infeasible here means no such certificat
 these settings (for the ``--gain free`` variant: whatever the gain schedule, one gain per sampled
 state shared by its masses). Feasible here is only a necessary condition. ``--g-box`` replaces the
 exact G by random corners of the box over its entries (what a polytope on G's entries would have
-to cover).
+to cover). ``--ball`` replaces it by the design's own representation, the norm ball
+‖W(G − I)W⁻¹‖ ≤ δ (W fitted as ``ctpdc.embedding.payload.disturbance_bounds(weight="fit")`` fits it
+on the tube; δ the largest over the samples, or ``--delta``), posed by the design's Petersen LMI
+at each sampled state (ẋ = C A_cl x + B L Δ R S_v A_cl x + B d with G − I = Γ_c + L Δ R, here
+Γ_c = 0, C = I): infeasible there means no payload design of ctpdc's kind exists with these
+settings and that δ, however its θ box or its solver behaves.
 
     python benchmarks/payload_probe.py 0.5                 # feasible
     python benchmarks/payload_probe.py 3                   # infeasible: the ellipsoid cannot fit |ė| ≤ 0.5
@@ -27,6 +32,9 @@ to cover).
     python benchmarks/payload_probe.py 3 --gain free       # infeasible (any schedule)
     python benchmarks/payload_probe.py 3 --edot-max 2 --g-box   # infeasible
     python benchmarks/payload_probe.py 3 --heaviest        # 3 kg alone (no range)
+    python benchmarks/payload_probe.py 1.5 --alpha 30 --condition 1e6 --ball --delta 0.612   # feasible
+    python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball   # infeasible (exact G: feasible)
+    python benchmarks/payload_probe.py 2 --alpha 30 --condition 1e6 --ball --gain free --solver SCS   # infeasible
 
 LMIs in cvxpy with Clarabel (``--solver SCS``: SCS), in the scaled state ẽ = T⁻¹ē, T = diag(I, ωI) (X = T X̃ T); the
 solver's verdict is printed as Clarabel gives it (an 'infeasible' of reduced accuracy says so).
@@ -82,16 +90,33 @@ def sampled_loops(args):
             G[s, j] = np.linalg.solve(Mt, M0[s])
             dbar = np.maximum(dbar, np.abs(np.linalg.solve(Mt, f * dN))
                               + np.abs(np.linalg.solve(Mt, f * (Mh[s] - M0[s]))) @ amax)
+    if args.ball:
+        return A, G, dbar, n, _ball(robot, dom, args, G)
     if args.g_box:
         lo, hi = G.min(axis=(0, 1)), G.max(axis=(0, 1))
         print(f"G entry box: largest off-diagonal span {np.max((hi - lo) - np.diag(np.diag(hi - lo))):.3g}")
         pick = np.random.default_rng(args.seed + 1).random(G.shape) < 0.5
         G = np.where(pick, lo, hi)
-    return A, G, dbar, n
+    return A, G, dbar, n, None
+
+
+def _ball(robot, dom, args, G):
+    """(Γ_c, L, R) of the design's ball ‖W(G − I)W⁻¹‖ ≤ δ written as G − I = Γ_c + L Δ R, ‖Δ‖ ≤ 1 (Γ_c = 0,
+    L = δ W⁻¹, R = W), W fitted as the design fits it (``fit_weight`` on the tube's state box, payload 0..m
+    at the flange); δ the largest over the probe's samples, or ``--delta`` (e.g. a design's, with its margin)."""
+    from ctpdc.embedding.payload import ParameterSet, Payload, fit_weight
+
+    W = fit_weight(robot, dom, ParameterSet(Payload(robot.flange, 0.0, args.mass)), seed=args.seed)[0]
+    Wi = np.linalg.inv(W)
+    n = G.shape[-1]
+    sampled = float(np.linalg.norm(W @ (G - np.eye(n)) @ Wi, 2, axis=(-2, -1)).max())
+    delta = sampled if args.delta is None else args.delta
+    print(f"ball: δ = {delta:.4f} (largest over the probe's samples {sampled:.4f})")
+    return np.zeros((n, n)), delta * Wi, W
 
 
 def probe(args):
-    A, G, dbar, n = sampled_loops(args)
+    A, G, dbar, n, ball = sampled_loops(args)
     S, P = G.shape[:2]
     n2 = 2 * n
     T = np.r_[np.ones(n), np.full(n, OMEGA)]
@@ -107,10 +132,25 @@ def probe(args):
     Bs = np.vstack([np.zeros((n, n)), np.eye(n) / OMEGA])      # T⁻¹ B
     D = Bs @ np.diag(dbar)
     cons = []
+    if ball is not None:   # Γ = Γ_c + L Δ R: ẋ = C A_cl x + B L Δ R S_v A_cl x + B d, C = I + B Γ_c S_v
+        Gc, Lb, Rb = ball
+        eps = cp.Variable(S)
+        Cm = np.eye(n2)
+        Cm[n:, n:] += Gc
+        BWWB = Bs @ Lb @ Lb.T @ Bs.T
+        WS = OMEGA * Rb @ np.hstack([np.zeros((n, n)), np.eye(n)])                 # R S_v T (scaled)
     for s in range(S):
         K = Ks[s if args.gain == "free" else 0]
         Z = scaled(A[s]) @ X + Bs @ K
         cons.append(cp.bmat([[-r * X, Z], [Z.T, -r * X]]) << -MARGIN * np.eye(2 * n2))     # the disk, nominal
+        if ball is not None:                       # the design's LMI at this state, every mass in the ball
+            CZ = Cm @ Z
+            mid = WS @ Z
+            L = cp.bmat([[CZ + CZ.T + 2 * alpha * X + eps[s] * BWWB, mid.T, D],
+                         [mid, -eps[s] * np.eye(n), np.zeros((n, n))],
+                         [D.T, np.zeros((n, n)), -cp.diag(nu)]])
+            cons.append(L << -MARGIN * np.eye(n2 + 2 * n))
+            continue
         for j in range(P):
             At = A[s].copy()
             At[n:] = G[s, j] @ A[s][n:]
@@ -129,7 +169,7 @@ def probe(args):
     except cp.error.SolverError as exc:
         status = f"solver error ({exc})"
     print(f"{args.mass:g} kg, |e| <= {args.e_max:g}, |ė| <= {args.edot_max:g}, gain {args.gain}"
-          f"{', G entry box' if args.g_box else ''}, α = {alpha:g}, disk {r:g} 1/s, cond <= {args.condition:g}, "
+          f"{', G entry box' if args.g_box else ''}{', the ball' if ball is not None else ''}, α = {alpha:g}, disk {r:g} 1/s, cond <= {args.condition:g}, "
           f"{S} states x {P} masses: d̄ = {np.round(dbar, 2)} rad/s²")
     print(f"  {args.solver}: {status} ({time.perf_counter() - t0:.1f} s, {prob.solver_stats.num_iters if prob.solver_stats else '?'} "
           "iterations)")
@@ -154,6 +194,8 @@ def main():
     ap.add_argument("--g-box", action="store_true")
     ap.add_argument("--heaviest", action="store_true",
                     help="the mass m alone (no range): what a Lyapunov function depending on m would face at m")
+    ap.add_argument("--ball", action="store_true", help="G in the design's norm ball (module docstring)")
+    ap.add_argument("--delta", type=float, default=None, help="the ball's radius (default: the samples' largest)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--solver", choices=["CLARABEL", "SCS"], default="CLARABEL")
     probe(ap.parse_args())
