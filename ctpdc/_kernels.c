@@ -61,6 +61,12 @@ static int acquire(PyObject *const *args, Py_buffer *bufs, int count, unsigned i
     return count;
 }
 
+/* o[j] += w a[j], j < L: one node's record into a rule's sum (rule_sums' and step_finish's loop). */
+ALWAYS_INLINE void add_scaled(double *o, double w, const double *a, Py_ssize_t L) {
+    for (Py_ssize_t j = 0; j < L; j++)
+        o[j] += w * a[j];
+}
+
 /* rule_sums(views, W, out, L) -> tuple of max |out[i, :]|
  *
  * views: list of 2T memoryviews of L doubles, node k's records a_k = views[2k], b_k = views[2k + 1]
@@ -111,11 +117,8 @@ static PyObject *rule_sums(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
         }
         const double *a = (const double *)v->buf;
         Py_ssize_t off = (k % 2) * L, node = k / 2;
-        for (Py_ssize_t i = 0; i < r; i++) {
-            double w = W[i * T + node], *o = out + i * 2 * L + off;
-            for (Py_ssize_t j = 0; j < L; j++)
-                o[j] += w * a[j];
-        }
+        for (Py_ssize_t i = 0; i < r; i++)
+            add_scaled(out + i * 2 * L + off, W[i * T + node], a, L);
     }
     res = PyTuple_New(r);
     if (res == NULL)
@@ -685,6 +688,16 @@ done:
     return res;
 }
 
+/* out[i, j] = S[i, 0] x[j] + S[i, 1] x[k + j] for S (r, 2), x (2k,), out (r, k): rule_nodes' and step_load's loop. */
+ALWAYS_INLINE void node_states(const double *S, const double *x, double *out, Py_ssize_t r, Py_ssize_t k) {
+    const double *xd = x + k;
+    for (Py_ssize_t i = 0; i < r; i++) {
+        const double a = S[2 * i], b = S[2 * i + 1];
+        for (Py_ssize_t j = 0; j < k; j++)
+            out[i * k + j] = a * x[j] + b * xd[j];
+    }
+}
+
 /* rule_nodes(S, X, out): out[i, :] = S[i, 0] X[:k] + S[i, 1] X[k:] for S (r, 2), X = [x; x_d] (2k,),
  * out (r, k): a fixed rule's node states (1 - s_i) x + s_i x_d (and x_d - x for the row [-1, 1]). */
 static PyObject *rule_nodes(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
@@ -702,13 +715,7 @@ static PyObject *rule_nodes(PyObject *Py_UNUSED(self), PyObject *const *args, Py
         PyErr_SetString(PyExc_ValueError, "rule_nodes: S (r, 2), X (2k,), out (r, k)");
         goto done;
     }
-    const double *S = bufs[0].buf, *x = bufs[1].buf, *xd = x + k;
-    double *out = bufs[2].buf;
-    for (Py_ssize_t i = 0; i < r; i++) {
-        const double a = S[2 * i], b = S[2 * i + 1];
-        for (Py_ssize_t j = 0; j < k; j++)
-            out[i * k + j] = a * x[j] + b * xd[j];
-    }
+    node_states(bufs[0].buf, bufs[1].buf, bufs[2].buf, r, k);
     res = Py_None;
     Py_INCREF(res);
 done:
@@ -755,6 +762,34 @@ static PyObject *segment_size(PyObject *Py_UNUSED(self), PyObject *const *args, 
     return PyFloat_FromDouble(m);
 }
 
+/* A step's five input vectors in[0..5) into X (5n,) = [q, v, q_d, v_d, a_d] (step_rows' and step_load's
+ * loading): 1 if copied and every value is finite, 0 if copied with a value not finite, -1 without an
+ * exception and with X untouched if some vector is not a 1-d C-contiguous float64 buffer of n values. */
+static int load_rows(PyObject *const *in, double *X, Py_ssize_t n) {
+    Py_buffer b[5];
+    int held = 0;
+    for (; held < 5; held++) {
+        if (PyObject_GetBuffer(in[held], &b[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+            PyErr_Clear();
+            break;
+        }
+        if (b[held].ndim != 1 || b[held].shape[0] != n || b[held].itemsize != 8 || b[held].format == NULL ||
+            strcmp(b[held].format, "d") != 0) {
+            PyBuffer_Release(&b[held]);
+            break;
+        }
+    }
+    int ok = held == 5;
+    for (int k = 0; ok && k < 5; k++) {
+        memmove(X + k * n, b[k].buf, (size_t)n * sizeof(double));
+        for (Py_ssize_t j = 0; j < n; j++)
+            ok &= isfinite(X[k * n + j]) != 0;
+    }
+    for (int h = 0; h < held; h++)
+        PyBuffer_Release(&b[h]);
+    return held < 5 ? -1 : ok;
+}
+
 /* step_rows(X, q, v, q_d, v_d, a_d, inv_scale) -> segment size, NaN, or None
  *
  * A controller step's inputs into its work rows, with the size that picks its node count: copies the
@@ -767,7 +802,7 @@ static PyObject *step_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
         PyErr_SetString(PyExc_TypeError, "step_rows(X, q, v, q_d, v_d, a_d, inv_scale)");
         return NULL;
     }
-    Py_buffer xb, wb, in[5];
+    Py_buffer xb, wb;
     double *X = (double *)doubles(args[0], &xb, -1, 1, "X");
     if (X == NULL)
         return NULL;
@@ -778,40 +813,44 @@ static PyObject *step_rows(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
     }
     const Py_ssize_t n = wb.len / 16;
     PyObject *res = NULL;
-    int held = 0;
     if (wb.len != 16 * n || xb.len != 40 * n) {
         PyErr_SetString(PyExc_ValueError, "step_rows: X (5n,) and inv_scale (2n,) float64");
         goto done;
     }
-    for (; held < 5; held++) {
-        if (PyObject_GetBuffer(args[1 + held], &in[held], PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
-            PyErr_Clear();
-            break;
-        }
-        const Py_buffer *b = &in[held];
-        if (b->ndim != 1 || b->shape[0] != n || b->itemsize != 8 || b->format == NULL || strcmp(b->format, "d") != 0) {
-            PyBuffer_Release(&in[held]);
-            break;
-        }
-    }
-    if (held < 5) {
+    const int loaded = load_rows(args + 1, X, n);
+    if (loaded < 0) {
         res = Py_None;
         Py_INCREF(res);
-        goto done;
+    } else {
+        res = PyFloat_FromDouble(loaded ? scaled_gap(X, w, 2 * n) : NAN);
     }
-    int bad = 0;
-    for (int k = 0; k < 5; k++) {
-        memmove(X + k * n, in[k].buf, (size_t)n * sizeof(double));
-        for (Py_ssize_t j = 0; j < n; j++)
-            bad |= !isfinite(X[k * n + j]);
-    }
-    res = PyFloat_FromDouble(bad ? NAN : scaled_gap(X, w, 2 * n));
 done:
-    for (int h = 0; h < held; h++)
-        PyBuffer_Release(&in[h]);
     PyBuffer_Release(&wb);
     PyBuffer_Release(&xb);
     return res;
+}
+
+/* out = (C0 + sum_k r_k C_k) e for C0 (n, c) and C_k's nnz nonzeros (idx[t] = (k - 1, i, j), val[t]), as
+ * affine_apply and step_finish compute it. */
+ALWAYS_INLINE void affine_gain(const double *C0, const double *r, const double *e, const long long *idx,
+                               const double *val, Py_ssize_t nnz, double *out, Py_ssize_t n, Py_ssize_t c) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double acc = 0.0;
+        for (Py_ssize_t j = 0; j < c; j++)
+            acc += C0[i * c + j] * e[j];
+        out[i] = acc;
+    }
+    for (Py_ssize_t t = 0; t < nnz; t++)
+        out[idx[3 * t + 1]] += val[t] * r[idx[3 * t]] * e[idx[3 * t + 2]];
+}
+
+/* 1 if idx (nnz, 3) indexes C_k[i, j] with 0 <= k < p, 0 <= i < n, 0 <= j < c. */
+static int gain_indices(const long long *idx, Py_ssize_t nnz, Py_ssize_t p, Py_ssize_t n, Py_ssize_t c) {
+    for (Py_ssize_t t = 0; t < nnz; t++)
+        if (idx[3 * t] < 0 || idx[3 * t] >= p || idx[3 * t + 1] < 0 || idx[3 * t + 1] >= n || idx[3 * t + 2] < 0 ||
+            idx[3 * t + 2] >= c)
+            return 0;
+    return 1;
 }
 
 /* affine_apply(C0, r, e, idx, val, out): out = (C0 + sum_k r_k C_k) e, the affine gain F(r) applied to e
@@ -835,23 +874,11 @@ static PyObject *affine_apply(PyObject *Py_UNUSED(self), PyObject *const *args, 
         PyErr_SetString(PyExc_ValueError, "affine_apply: C0 (n, c) for out (n,), e (c,); idx (nnz, 3) for val (nnz,)");
         goto done;
     }
-    const long long *idx = bufs[3].buf;
-    for (Py_ssize_t t = 0; t < nnz; t++)
-        if (idx[3 * t] < 0 || idx[3 * t] >= p || idx[3 * t + 1] < 0 || idx[3 * t + 1] >= n || idx[3 * t + 2] < 0 ||
-            idx[3 * t + 2] >= c) {
-            PyErr_SetString(PyExc_ValueError, "affine_apply: idx out of range");
-            goto done;
-        }
-    const double *C0 = bufs[0].buf, *r = bufs[1].buf, *e = bufs[2].buf, *val = bufs[4].buf;
-    double *out = bufs[5].buf;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        double acc = 0.0;
-        for (Py_ssize_t j = 0; j < c; j++)
-            acc += C0[i * c + j] * e[j];
-        out[i] = acc;
+    if (!gain_indices(bufs[3].buf, nnz, p, n, c)) {
+        PyErr_SetString(PyExc_ValueError, "affine_apply: idx out of range");
+        goto done;
     }
-    for (Py_ssize_t t = 0; t < nnz; t++)
-        out[idx[3 * t + 1]] += val[t] * r[idx[3 * t]] * e[idx[3 * t + 2]];
+    affine_gain(bufs[0].buf, bufs[1].buf, bufs[2].buf, bufs[3].buf, bufs[4].buf, nnz, bufs[5].buf, n, c);
     res = Py_None;
     Py_INCREF(res);
 done:
@@ -1051,6 +1078,48 @@ done:
     return res;
 }
 
+/* 1 if buffers of these lengths [doubles] fit the plan: the work vector (bl), R (rl), raw (pl), e (el),
+ * Nd, N (ndl, nl), M (mlen: n n, or 0 for the torque law). */
+static int exact_fits(const ExactPlan *plan, Py_ssize_t bl, Py_ssize_t rl, Py_ssize_t pl, Py_ssize_t el,
+                      Py_ssize_t ndl, Py_ssize_t nl, Py_ssize_t mlen) {
+    const Py_ssize_t n = plan->n, x0 = plan->x0;
+    return x0 <= bl && plan->reach <= bl - x0 && rl == plan->rows && pl == plan->c.p && el == 2 * n && ndl == n &&
+           nl == n && (mlen == 0 || (mlen == n * n && x0 >= 2 * n * n && bl >= x0 + 2 * n * n));
+}
+
+/* The work space exact_core needs [doubles]. */
+static size_t exact_work(const ExactPlan *plan) { return (size_t)(plan->c.U + 2 * plan->n * plan->n + 3 * plan->n + 1); }
+
+/* exact_step's arithmetic on checked buffers (B the work vector, R (rows,), raw (p,), e (2n,), Nd, N (n,),
+ * M (n, n) or NULL for the torque law; work: exact_work(plan) doubles): returns low, or NaN. */
+static double exact_core(const ExactPlan *plan, double *B, double *R, double *raw, const double *e, const double *Nd,
+                         const double *N, const double *M, double *work) {
+    const Correction *c = &plan->c;
+    const Py_ssize_t n = plan->n, x0 = plan->x0, rows = plan->rows;
+    double *Lm = work + c->U + n * n + 3 * n;
+    if (M) { /* G = M^-1 (K - [N1 N2]), K = [0 | -D]: rows of L y = k, then L^T G = y */
+        if (!cholesky(M, Lm, n))
+            return NAN;
+        double *G = B + x0;
+        const double *N1 = B, *N2 = B + n * n;
+        for (Py_ssize_t i = 0; i < n; i++)
+            for (Py_ssize_t j = 0; j < n; j++) {
+                G[i * 2 * n + j] = -N1[i * n + j];
+                G[i * 2 * n + n + j] = -N2[i * n + j] - (i == j ? c->d[i] : 0.0);
+            }
+        cholesky_solve(Lm, G, n, 2 * n);
+    }
+    const double *x = B + x0, *Sv = plan->Sv;
+    const long long *indptr = plan->indptr, *indices = plan->indices;
+    for (Py_ssize_t i = 0; i < rows; i++) { /* R = S x */
+        double s = 0.0;
+        for (long long j = indptr[i]; j < indptr[i + 1]; j++)
+            s += Sv[j] * x[indices[j]];
+        R[i] = s;
+    }
+    return correct(c, R, raw, rows, e, Nd, N, M ? Lm : NULL, n, work);
+}
+
 /* exact_step(buf, R, raw, plan, e, Nd, N, M) -> how far θ and the state lie inside their boxes
  *
  * A controller step after its Pinocchio calls, in one call, on the layout of ``plan`` (exact_plan):
@@ -1077,55 +1146,40 @@ static PyObject *exact_step(PyObject *Py_UNUSED(self), PyObject *const *args, Py
     double *work = NULL;
     if ((held = acquire(arrays, bufs, 7, 0x0u, 0x7u, "exact_step")) < 7)
         goto done;
-    const Correction *c = &plan->c;
-    const Py_ssize_t n = plan->n, x0 = plan->x0, rows = plan->rows;
-    const Py_ssize_t bl = bufs[0].len / 8, mlen = bufs[6].len / 8;
-    if (!(x0 <= bl && plan->reach <= bl - x0 && bufs[1].len == rows * 8 && bufs[2].len == c->p * 8 &&
-          bufs[3].len == 2 * n * 8 && bufs[4].len == n * 8 && bufs[5].len == n * 8 &&
-          (mlen == 0 || (mlen == n * n && x0 >= 2 * n * n && bl >= x0 + 2 * n * n)))) {
+    const Py_ssize_t mlen = bufs[6].len / 8;
+    if (!exact_fits(plan, bufs[0].len / 8, bufs[1].len / 8, bufs[2].len / 8, bufs[3].len / 8, bufs[4].len / 8,
+                    bufs[5].len / 8, mlen)) {
         PyErr_SetString(PyExc_ValueError, "exact_step: buf, R (rows,), raw (p,) for the plan, e (2n,), "
                                           "Nd, N (n,), M (n, n) or empty");
         goto done;
     }
-    const size_t need = (size_t)(c->U + 2 * n * n + 3 * n + 1);
     double stack[1024];
-    work = need <= 1024 ? stack : PyMem_Malloc(need * sizeof(double));  /* the heap only for large models */
+    work = exact_work(plan) <= 1024 ? stack : PyMem_Malloc(exact_work(plan) * sizeof(double)); /* the heap only for large models */
     if (work == NULL) {
         PyErr_NoMemory();
         goto done;
     }
-    double *B = bufs[0].buf, *Lm = work + c->U + n * n + 3 * n;
-    if (mlen) { /* G = M^-1 (K - [N1 N2]), K = [0 | -D]: rows of L y = k, then L^T G = y */
-        if (!cholesky(bufs[6].buf, Lm, n)) {
-            res = PyFloat_FromDouble(NAN);
-            goto done;
-        }
-        double *G = B + x0;
-        const double *N1 = B, *N2 = B + n * n;
-        for (Py_ssize_t i = 0; i < n; i++)
-            for (Py_ssize_t j = 0; j < n; j++) {
-                G[i * 2 * n + j] = -N1[i * n + j];
-                G[i * 2 * n + n + j] = -N2[i * n + j] - (i == j ? c->d[i] : 0.0);
-            }
-        cholesky_solve(Lm, G, n, 2 * n);
-    }
-    double *R = bufs[1].buf;
-    const double *x = B + x0, *Sv = plan->Sv;
-    const long long *indptr = plan->indptr, *indices = plan->indices;
-    for (Py_ssize_t i = 0; i < rows; i++) { /* R = S x */
-        double s = 0.0;
-        for (long long j = indptr[i]; j < indptr[i + 1]; j++)
-            s += Sv[j] * x[indices[j]];
-        R[i] = s;
-    }
-    res = PyFloat_FromDouble(correct(c, R, bufs[2].buf, rows, bufs[3].buf, bufs[4].buf, bufs[5].buf,
-                                     mlen ? Lm : NULL, n, work));
+    res = PyFloat_FromDouble(exact_core(plan, bufs[0].buf, bufs[1].buf, bufs[2].buf, bufs[3].buf, bufs[4].buf,
+                                        bufs[5].buf, mlen ? bufs[6].buf : NULL, work));
 done:
     if (work != stack)
         PyMem_Free(work);
     for (int h = 0; h < held; h++)
         PyBuffer_Release(&bufs[h]);
     return res;
+}
+
+/* out = M (a_d - u) + Nd + d v_d (law 1) or M a_d - u + Nd + d v_d (law 0), X = [q, v, q_d, v_d, a_d]:
+ * inner_torque's and step_finish's law. */
+ALWAYS_INLINE void law_torque(const double *M, const double *X, const double *u, const double *Nd, const double *d,
+                              double *out, Py_ssize_t n, long law) {
+    const double *vd = X + 3 * n, *ad = X + 4 * n;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double s = 0.0;
+        for (Py_ssize_t j = 0; j < n; j++)
+            s += M[i * n + j] * (law ? ad[j] - u[j] : ad[j]);
+        out[i] = s + Nd[i] + d[i] * vd[i] - (law ? 0.0 : u[i]);
+    }
 }
 
 /* inner_torque(M, X, u, Nd, d, out, law): a controller step's inner law with the drives' damping,
@@ -1150,21 +1204,251 @@ static PyObject *inner_torque(PyObject *Py_UNUSED(self), PyObject *const *args, 
         PyErr_SetString(PyExc_ValueError, "inner_torque: M (n, n), X (5n,), u, Nd, d, out (n,), law 0 or 1");
         goto done;
     }
-    const double *M = bufs[0].buf, *X = bufs[1].buf, *u = bufs[2].buf, *Nd = bufs[3].buf, *d = bufs[4].buf;
-    const double *vd = X + 3 * n, *ad = X + 4 * n;
-    double *out = bufs[5].buf;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        double s = 0.0;
-        for (Py_ssize_t j = 0; j < n; j++)
-            s += M[i * n + j] * (law ? ad[j] - u[j] : ad[j]);
-        out[i] = s + Nd[i] + d[i] * vd[i] - (law ? 0.0 : u[i]);
-    }
+    law_torque(bufs[0].buf, bufs[1].buf, bufs[2].buf, bufs[3].buf, bufs[4].buf, bufs[5].buf, n, law);
     res = Py_None;
     Py_INCREF(res);
 done:
     for (int h = 0; h < held; h++)
         PyBuffer_Release(&bufs[h]);
     return res;
+}
+
+/* ---------------------------------------------------------------- a controller step on one plan
+ * step_plan(exact, arrays, ladder, xoff, law, minv, floor, keep) -> plan (a capsule)
+ *
+ * The buffers of a PDC step (ctpdc.control.pdc), acquired once here and held until the capsule is freed:
+ * acquiring each argument's buffer on every call was most of the step's cost beside Pinocchio's. Then a
+ * step is step_load (the inputs, the segment size, the rung, its node states), the rung's Pinocchio calls
+ * (the caller's), and step_finish (everything else), with no buffer acquisition.
+ *
+ *  exact  : exact_plan's capsule (the correction and the schedule's product S), held;
+ *  arrays : (buf, R, raw, M, Nd, N, u, tau, inv_scale, damping, C0, idx, val), float64 (idx int64), C order:
+ *      buf  writable, the work vector of exact_step: NN = buf[:2 n n] (the rule's sums, written here), G, and
+ *           the rows X = buf[xoff : xoff + 5n] = [q, v, q_d, v_d, a_d];
+ *      R (rows,), raw (p,): writable, exact_step's;
+ *      M (n n): the memory where Pinocchio's crba leaves M(q) (symmetric: either storage order);
+ *      Nd, N (n,): where nonLinearEffects leaves N(q_d, v_d) and N(q, v) (two Data objects);
+ *      u, tau (n,): writable, the outer-loop signal u = F(θ) ē and the torque;
+ *      inv_scale (2n,): the segment size's weights (step_rows'); damping (n,): the law's D;
+ *      C0 (n, 2n), idx (nnz, 3), val (nnz,): the affine gain on its nonzeros (affine_apply's);
+ *  ladder : tuple of rungs (size, S, QV, W, records); a segment of size h takes the first rung with h <= size
+ *      (the last if none): S (m + 1, 2) the coefficients of the node states (rule_nodes'), QV (m + 1, 2n)
+ *      writable the node states the rung's derivative calls read (row m: ē = x_d - x), W (m,) the weights,
+ *      records: 2m buffers of n n, node k's dtau_dq and dtau_dv (records[2k], records[2k + 1]; rule_sums');
+ *  xoff : where X starts in buf; law : inner_torque's code (0 torque, 1 acceleration); minv : 1 if θ reads
+ *      M^-1 N (M enters the solve and the correction, exact_step's M), 0 for the torque law's θ (N);
+ *  floor : segments of size <= floor are left to the caller's general path (not corrected);
+ *  keep : any object, kept alive with the plan (the owners of memory that the views do not keep alive:
+ *      Pinocchio's Data objects behind M, Nd, N and the records).
+ * A ValueError if a length does not fit the exact plan's n, p and rows. */
+typedef struct {
+    double size;
+    Py_ssize_t m;
+    const double *S, *W, **records;
+    double *QV;
+} Rung;
+
+enum { A_BUF, A_R, A_RAW, A_M, A_ND, A_N, A_U, A_TAU, A_SCALE, A_DAMP, A_C0, A_IDX, A_VAL, ARRAYS };
+
+typedef struct {
+    PyObject *exact, *keep;
+    const ExactPlan *ep;
+    Py_ssize_t n, xoff, nnz, rungs, held;
+    long law;
+    int minv;
+    double floor;
+    void *a[ARRAYS];   /* the arrays' memory, in the order above */
+    Py_buffer *views;  /* held: the arrays', then each rung's S, QV, W and records */
+    Rung *rung;
+    double *work;      /* exact_core's */
+} StepPlan;
+
+static const char STEP_PLAN[] = "ctpdc._kernels.step_plan";
+
+static void step_plan_clear(StepPlan *P) {
+    if (P == NULL)
+        return;
+    for (Py_ssize_t h = 0; h < P->held; h++)
+        PyBuffer_Release(&P->views[h]);
+    for (Py_ssize_t k = 0; P->rung && k < P->rungs; k++)
+        PyMem_Free(P->rung[k].records);
+    PyMem_Free(P->rung);
+    PyMem_Free(P->views);
+    PyMem_Free(P->work);
+    Py_XDECREF(P->exact);
+    Py_XDECREF(P->keep);
+    PyMem_Free(P);
+}
+
+static void step_plan_free(PyObject *capsule) { step_plan_clear(PyCapsule_GetPointer(capsule, STEP_PLAN)); }
+
+/* The next held view: obj's buffer, C-contiguous float64 of len doubles (any if len < 0); NULL with an exception. */
+static double *step_view(StepPlan *P, PyObject *obj, Py_ssize_t len, int writable) {
+    Py_buffer *v = &P->views[P->held];
+    const double *x = doubles(obj, v, len, writable, "step_plan's arrays");
+    if (x != NULL)
+        P->held++;
+    return (double *)x;
+}
+
+static PyObject *step_plan(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8 || !PyTuple_Check(args[1]) || PyTuple_GET_SIZE(args[1]) != ARRAYS || !PyTuple_Check(args[2]) ||
+        PyTuple_GET_SIZE(args[2]) < 1) {
+        PyErr_SetString(PyExc_TypeError, "step_plan(exact, arrays: 13-tuple, ladder: non-empty tuple, xoff, law, "
+                                         "minv, floor, keep)");
+        return NULL;
+    }
+    const ExactPlan *ep = PyCapsule_IsValid(args[0], PLAN) ? PyCapsule_GetPointer(args[0], PLAN) : NULL;
+    if (ep == NULL) {
+        PyErr_SetString(PyExc_TypeError, "step_plan: exact must be exact_plan's");
+        return NULL;
+    }
+    const Py_ssize_t xoff = PyLong_AsSsize_t(args[3]);
+    const long law = PyLong_AsLong(args[4]), minv = PyLong_AsLong(args[5]);
+    const double floor = PyFloat_AsDouble(args[6]);
+    if (PyErr_Occurred())
+        return NULL;
+    PyObject *ladder = args[2];
+    const Py_ssize_t rungs = PyTuple_GET_SIZE(ladder), n = ep->n, nn = n * n;
+    Py_ssize_t count = ARRAYS;
+    for (Py_ssize_t k = 0; k < rungs; k++) {
+        PyObject *r = PyTuple_GET_ITEM(ladder, k);
+        if (!PyTuple_Check(r) || PyTuple_GET_SIZE(r) != 5 || !PyTuple_Check(PyTuple_GET_ITEM(r, 4))) {
+            PyErr_SetString(PyExc_TypeError, "step_plan: a rung is (size, S, QV, W, records: tuple)");
+            return NULL;
+        }
+        count += 3 + PyTuple_GET_SIZE(PyTuple_GET_ITEM(r, 4));
+    }
+    StepPlan *P = PyMem_Calloc(1, sizeof(StepPlan));
+    if (P == NULL || (P->views = PyMem_Calloc((size_t)count, sizeof(Py_buffer))) == NULL ||
+        (P->rung = PyMem_Calloc((size_t)rungs, sizeof(Rung))) == NULL ||
+        (P->work = PyMem_Malloc(exact_work(ep) * sizeof(double))) == NULL) {
+        step_plan_clear(P);
+        return PyErr_NoMemory();
+    }
+    P->exact = Py_NewRef(args[0]), P->keep = Py_NewRef(args[7]), P->ep = ep;
+    P->n = n, P->xoff = xoff, P->law = law, P->minv = minv != 0, P->floor = floor, P->rungs = rungs;
+    const Py_ssize_t lens[ARRAYS] = {-1, ep->rows, ep->c.p, nn, n, n, n, n, 2 * n, n, 2 * nn, -1, -1};
+    const unsigned writable = 1u << A_BUF | 1u << A_R | 1u << A_RAW | 1u << A_U | 1u << A_TAU;
+    for (int j = 0; j < ARRAYS; j++) {
+        if (j == A_IDX)
+            continue;  /* int64: below */
+        if ((P->a[j] = step_view(P, PyTuple_GET_ITEM(args[1], j), lens[j], (writable >> j) & 1)) == NULL)
+            goto fail;
+    }
+    PyObject *idx = PyTuple_GET_ITEM(args[1], A_IDX);
+    P->held += acquire(&idx, &P->views[P->held], 1, 0x1u, 0x0u, "step_plan"); /* held even if not int64 */
+    if (PyErr_Occurred())
+        goto fail;
+    P->a[A_IDX] = P->views[P->held - 1].buf;
+    const Py_ssize_t bl = P->views[A_BUF].len / 8;
+    P->nnz = P->views[P->held - 2].len / 8; /* val's, acquired before idx */
+    if (!exact_fits(ep, bl, ep->rows, ep->c.p, 2 * n, n, n, P->minv ? nn : 0) || xoff < 0 || xoff + 5 * n > bl ||
+        bl < 2 * nn || P->views[P->held - 1].len != 3 * P->nnz * 8 ||
+        !gain_indices(P->a[A_IDX], P->nnz, ep->c.p, n, 2 * n) || (law != 0 && law != 1)) {
+        PyErr_SetString(PyExc_ValueError, "step_plan: the arrays as documented for the exact plan's n, p and rows, "
+                                          "X inside buf, law 0 or 1");
+        goto fail;
+    }
+    for (Py_ssize_t k = 0; k < rungs; k++) {
+        PyObject *r = PyTuple_GET_ITEM(ladder, k), *records = PyTuple_GET_ITEM(r, 4);
+        Rung *g = &P->rung[k];
+        g->size = PyFloat_AsDouble(PyTuple_GET_ITEM(r, 0));
+        if (PyErr_Occurred() || (g->W = step_view(P, PyTuple_GET_ITEM(r, 3), -1, 0)) == NULL)
+            goto fail;
+        const Py_ssize_t m = g->m = P->views[P->held - 1].len / 8;
+        if (m < 1 || PyTuple_GET_SIZE(records) != 2 * m) {
+            PyErr_SetString(PyExc_ValueError, "step_plan: a rung has m >= 1 weights and 2m records");
+            goto fail;
+        }
+        if ((g->S = step_view(P, PyTuple_GET_ITEM(r, 1), 2 * (m + 1), 0)) == NULL ||
+            (g->QV = step_view(P, PyTuple_GET_ITEM(r, 2), (m + 1) * 2 * n, 1)) == NULL ||
+            (g->records = PyMem_Malloc((size_t)(2 * m) * sizeof(double *))) == NULL)
+            goto fail;
+        for (Py_ssize_t t = 0; t < 2 * m; t++)
+            if ((g->records[t] = step_view(P, PyTuple_GET_ITEM(records, t), nn, 0)) == NULL)
+                goto fail;
+    }
+    PyObject *res = PyCapsule_New(P, STEP_PLAN, step_plan_free);
+    if (res != NULL)
+        return res;
+fail:
+    if (!PyErr_Occurred())
+        PyErr_NoMemory();
+    step_plan_clear(P);
+    return NULL;
+}
+
+static StepPlan *step_plan_of(PyObject *obj, const char *what) {
+    StepPlan *P = PyCapsule_IsValid(obj, STEP_PLAN) ? PyCapsule_GetPointer(obj, STEP_PLAN) : NULL;
+    if (P == NULL)
+        PyErr_Format(PyExc_TypeError, "%s: plan must be step_plan's", what);
+    return P;
+}
+
+/* step_load(plan, q, v, q_d, v_d, a_d) -> rung k >= 0, or -1
+ *
+ * A step's first phase: the inputs into X (as step_rows), the segment size h (step_rows'), the rung for h
+ * and its node states QV = S [x; x_d] (rule_nodes'). -1 (no exception) where the caller's general path
+ * must take the step: an input not a C-contiguous float64 (n,) vector (X untouched), a value not finite,
+ * or h <= floor. */
+static PyObject *step_load(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "step_load(plan, q, v, q_d, v_d, a_d)");
+        return NULL;
+    }
+    const StepPlan *P = step_plan_of(args[0], "step_load");
+    if (P == NULL)
+        return NULL;
+    const Py_ssize_t n = P->n;
+    double *X = (double *)P->a[A_BUF] + P->xoff;
+    if (load_rows(args + 1, X, n) < 1)
+        return PyLong_FromLong(-1);
+    const double h = scaled_gap(X, P->a[A_SCALE], 2 * n);
+    if (!(h > P->floor))
+        return PyLong_FromLong(-1);
+    Py_ssize_t k = 0;
+    while (k < P->rungs - 1 && !(h <= P->rung[k].size))
+        k++;
+    node_states(P->rung[k].S, X, P->rung[k].QV, P->rung[k].m + 1, 2 * n);
+    return PyLong_FromSsize_t(k);
+}
+
+/* step_finish(plan, k) -> low
+ *
+ * A step's last phase, after rung k's derivative calls, crba and the two nonLinearEffects: the rule's sums
+ * NN = sum_k w_k [dtau_dq_k, dtau_dv_k] (rule_sums'), exact_step (G, R = S x, θ corrected, R[:p] clipped;
+ * M^-1 with minv), u = F(θ) ē (affine_apply's) and tau by the law (inner_torque's). Returns exact_step's low
+ * (< 0: outside the box or the domain); NaN if exact_step declines (M not definite, a NaN: u and tau not
+ * written; NN is). */
+static PyObject *step_finish(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "step_finish(plan, k)");
+        return NULL;
+    }
+    const StepPlan *P = step_plan_of(args[0], "step_finish");
+    if (P == NULL)
+        return NULL;
+    const Py_ssize_t k = PyLong_AsSsize_t(args[1]);
+    if (k == -1 && PyErr_Occurred())
+        return NULL;
+    if (k < 0 || k >= P->rungs) {
+        PyErr_SetString(PyExc_ValueError, "step_finish: k must be a rung of the plan");
+        return NULL;
+    }
+    const Rung *g = &P->rung[k];
+    const Py_ssize_t n = P->n, nn = n * n;
+    double *B = P->a[A_BUF];
+    memset(B, 0, (size_t)(2 * nn) * sizeof(double));
+    for (Py_ssize_t t = 0; t < 2 * g->m; t++)
+        add_scaled(B + (t % 2) * nn, g->W[t / 2], g->records[t], nn);
+    const double *e = g->QV + g->m * 2 * n, *M = P->a[A_M], *Nd = P->a[A_ND];
+    const double low = exact_core(P->ep, B, P->a[A_R], P->a[A_RAW], e, Nd, P->a[A_N], P->minv ? M : NULL, P->work);
+    if (low == low) {
+        affine_gain(P->a[A_C0], P->a[A_R], e, P->a[A_IDX], P->a[A_VAL], P->nnz, P->a[A_U], n, 2 * n);
+        law_torque(M, B + P->xoff, P->a[A_U], Nd, P->a[A_DAMP], P->a[A_TAU], n, P->law);
+    }
+    return PyFloat_FromDouble(low);
 }
 
 static PyMethodDef methods[] = {
@@ -1192,6 +1476,12 @@ static PyMethodDef methods[] = {
      "exact_plan(I, F, n) -> plan: exact_step's layout, validated once"},
     {"exact_step", (PyCFunction)(void (*)(void))exact_step, METH_FASTCALL,
      "exact_step(buf, R, raw, plan, e, Nd, N, M) -> low: G = -M^-1 [N1, N2 + D], R = S x, r corrected"},
+    {"step_plan", (PyCFunction)(void (*)(void))step_plan, METH_FASTCALL,
+     "step_plan(exact, arrays, ladder, xoff, law, minv, floor, keep) -> plan: a PDC step's buffers, held"},
+    {"step_load", (PyCFunction)(void (*)(void))step_load, METH_FASTCALL,
+     "step_load(plan, q, v, q_d, v_d, a_d) -> rung k, or -1 (the general path): inputs, size, node states"},
+    {"step_finish", (PyCFunction)(void (*)(void))step_finish, METH_FASTCALL,
+     "step_finish(plan, k) -> low: rule sums, exact_step, u = F(theta) e and tau; NaN if exact_step declines"},
     {"inner_torque", (PyCFunction)(void (*)(void))inner_torque, METH_FASTCALL,
      "inner_torque(M, X, u, Nd, d, out, law): out = M (a_d - u) + Nd + d v_d (law 1) or M a_d - u + Nd + d v_d (law 0)"},
     {"residual", (PyCFunction)(void (*)(void))residual, METH_FASTCALL,

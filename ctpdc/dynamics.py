@@ -58,8 +58,8 @@ try:  # the adaptive rule's sums, estimate and residual in C (built by pip insta
 except ImportError:  # pragma: no cover - built without a C compiler: the numpy path
     _kernels = None
 
-__all__ = ["Dynamics", "Factorization", "Factors", "FixedRule", "NodeChoice", "choose_nodes", "dynamics_of", "pilot_states",
-           "StepNodes", "choose_step_nodes", "segment_scale", "inverse_scale", "STEP_COUNTS", "STEP_MARGIN",
+__all__ = ["Dynamics", "Factorization", "Factors", "FixedRule", "RuleLayout", "NodeChoice", "choose_nodes",
+           "dynamics_of", "pilot_states", "StepNodes", "choose_step_nodes", "segment_scale", "inverse_scale", "STEP_COUNTS", "STEP_MARGIN",
            "gauss_legendre", "initial_nodes", "next_nodes", "DEFAULT_TOL", "MAX_NODES", "NODE_TOL",
            "NODE_LADDER"]
 
@@ -503,6 +503,27 @@ class Dynamics:
         return FixedRule(self, nodes)
 
 
+class RuleLayout(NamedTuple):
+    """A :class:`FixedRule`'s buffers, for a caller that forms its node states and sums in C
+    (:func:`ctpdc._kernels.step_plan`): node states = S [x; x_d] (rule_nodes'); the derivative calls
+    read ``states``; the sums are Σ_k weights[k] (records[2k], records[2k + 1]) (rule_sums').
+
+    S : (m + 1, 2)          the node states' coefficients, row m: [−1, 1] (x_d − x = :attr:`FixedRule.delta`)
+    states : (m + 1, 2n)    the node states (q_k, v_k) the calls read, row m: x_d − x (writable)
+    weights : (m,)          the rule's weights on [0, 1]
+    records : tuple         2m flat memoryviews of n² float64: node k's ∂N/∂q, ∂N/∂v (Pinocchio's Data,
+                            its storage order: transposed when :attr:`FixedRule.transposed`)
+    calls : tuple           (Data, q_k, v_k) per node: computeRNEADerivatives(model, Data, q_k, v_k, 0)
+                            writes node k's records
+    """
+
+    S: np.ndarray
+    states: np.ndarray
+    weights: np.ndarray
+    records: tuple
+    calls: tuple
+
+
 class FixedRule:
     """The fixed m-node rule at one state at a time: a controller step's Pinocchio part.
 
@@ -512,7 +533,8 @@ class FixedRule:
     records into ``out`` with one ``bytes.join``: 2m blocks of n² float64, ∂N/∂q at nodes
     0…m−1 then ∂N/∂v at nodes 0…m−1, each in Pinocchio's storage order (transposed when
     :attr:`transposed`); the caller applies the weights :attr:`w` (no damping).
-    :meth:`sums` makes the same calls and writes the weighted sums (vec N1, vec N2) instead.
+    :meth:`sums` makes the same calls and writes the weighted sums (vec N1, vec N2) instead;
+    :attr:`layout` (:class:`RuleLayout`) exposes the buffers for a step that does both in C.
     Raises RuntimeError at construction if Pinocchio's buffers are not viewable.
     """
 
@@ -536,6 +558,7 @@ class FixedRule:
         self._W2 = np.kron(np.eye(2), self._W)                      # (2, 2m): the numpy path's sums
         self._nn = n * n
         self.size = 2 * m * n * n  # float64 values written by run
+        self.layout = RuleLayout(self._S, self._QVflat, self._W[0], tuple(self._pairs), tuple(self._jobs))
 
     def _calls(self, X4: np.ndarray) -> None:
         np.dot(self._S, X4, out=self._QVflat)

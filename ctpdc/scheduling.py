@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,8 +51,8 @@ try:  # θ and its excursion in one pass in C (arithmetic only)
 except ImportError:  # pragma: no cover - built without a C compiler: numpy
     _kernels = None
 
-__all__ = ["GAIN_KINDS", "gain_count", "GainSchedule", "Scheduler", "StepSchedule", "StepInputs", "ControllerSpec",
-           "controller_spec"]
+__all__ = ["GAIN_KINDS", "gain_count", "GainSchedule", "Scheduler", "StepSchedule", "StepInputs", "SparseGain",
+           "ControllerSpec", "controller_spec"]
 
 #: The gain laws F(θ) a design may carry.
 GAIN_KINDS = ("vertex", "affine")
@@ -256,6 +257,15 @@ def _gain_support(Ck: np.ndarray) -> np.ndarray:
     return keep
 
 
+class SparseGain(NamedTuple):
+    """An affine gain on its nonzeros, u = (C0 + Σ_k r_k C_k) e (r = (θ − lower)/span, :func:`ctpdc._kernels.affine_apply`'s
+    layout): C0 (n, 2n); idx (nnz, 3) int64 rows (k, i, j) with C_{k+1}[i, j] = val[t]; val (nnz,). C order."""
+
+    C0: np.ndarray
+    idx: np.ndarray
+    val: np.ndarray
+
+
 @dataclass(frozen=True, eq=False)
 class StepInputs:
     """How a caller's work vector x (k,) holds what :class:`StepSchedule` reads, so that a step
@@ -352,8 +362,15 @@ class StepSchedule:
             if keep.sum() <= SPARSE_GAIN * keep.size:
                 nz = np.nonzero(keep)
                 self._apply = _kernels.affine_apply
-                self._sparse = (np.ascontiguousarray(C[0]), np.ascontiguousarray(np.stack(nz, 1), dtype=np.int64),
-                                np.ascontiguousarray(C[1:][nz]))
+                self._sparse = SparseGain(np.ascontiguousarray(C[0]),
+                                          np.ascontiguousarray(np.stack(nz, 1), dtype=np.int64),
+                                          np.ascontiguousarray(C[1:][nz]))
+
+    @property
+    def sparse_gain(self) -> SparseGain | None:
+        """The affine gain on its nonzeros as :meth:`apply` uses it in C, or None where :meth:`apply`
+        forms F (vertex gains, dense affine gains, no :mod:`ctpdc._kernels`). Read only."""
+        return self._sparse if self._apply is not None else None
 
     def memberships(self, x, out: np.ndarray | None = None) -> np.ndarray:
         """[r; 1 − r] (2p,) at the rows NN (2n²,), unclipped (R · NN + r0); with

@@ -252,6 +252,24 @@ class ExactTheta:
         return float((np.abs(got - Y).max(axis=1) / scale).max(initial=0.0))
 
 
+def _pinocchio_memory(model, data, data_x, n: int):
+    """Flat views (M (n²,), N_d (n,), N (n,)) of where crba leaves M(q) in ``data`` and nonLinearEffects
+    leaves N(q_d, v_d) in ``data`` and N(q, v) in ``data_x`` (the fused step reads them there), or None
+    unless, after the step's sequence of calls at two seeded states, they hold exactly what the calls
+    return (M read in row order: so M is exactly symmetric, as this crba writes it)."""
+    views = tuple(np.asarray(x).reshape(-1, order="A") for x in (data.M, data.nle, data_x.nle))
+    if not all(np.shares_memory(v, x) for v, x in zip(views, (data.M, data.nle, data_x.nle))):
+        return None  # pragma: no cover - another binding layout: copies
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        q, v, q_d, v_d = rng.uniform(-1.0, 1.0, (4, n))
+        got = (pin.crba(model, data, q), pin.nonLinearEffects(model, data, q_d, v_d),
+               pin.nonLinearEffects(model, data_x, q, v))
+        if not all(np.array_equal(view, np.asarray(g).reshape(-1)) for view, g in zip(views, got)):
+            return None  # pragma: no cover - not aliased, or M not exactly symmetric
+    return views
+
+
 def _represents(robot, model, domain, exact: ExactTheta, seed: int) -> bool:
     """Whether the model's rows reproduce the dynamics at the path integral's θ (defect ≤
     :data:`MODEL_TOL`) on :data:`_CHECK_STATES` seeded states of ``domain``: y = −Y(N1 e + N2 ė)
@@ -378,6 +396,30 @@ class PDCComputedTorque(Controller):
             self._exact_step = _kernels.exact_step
             x0 = 2 * self.n * self.n if self._minv else 0
             self._plan = _kernels.exact_plan(*self._exact.fused(self._step.R, x0), self.n)
+        self._fused = self._fuse()
+
+    def _fuse(self):
+        """The fused step's plan (:func:`ctpdc._kernels.step_plan`, module docstring), or None where the
+        step keeps its unfused path: no exact plan (θ not corrected, no C, storage transposed), a
+        vertex or dense affine gain, a crba that fills one triangle, or Pinocchio's results not
+        readable in place (:func:`_pinocchio_memory`)."""
+        sparse = self._step.sparse_gain
+        memory = None if self._plan is None or self._sym or sparse is None else \
+            _pinocchio_memory(self.model, self.data, self._data_x, self.n)
+        if memory is None:
+            return None
+        n = self.n
+        ladder = tuple((float(size), rule.layout.S, rule.layout.states, rule.layout.weights, rule.layout.records)
+                       for size, rule in self._ladder)
+        arrays = (self._buf, self._R, self._r_raw, *memory, self.last_u, self._tau, self._inv_scale,
+                  self._damping, *sparse)
+        xoff = 2 * n * n * (2 if self._minv else 1)     # X's place in the work vector (_layout)
+        keep = (self.data, self._data_x, tuple(rule for _, rule in self._ladder))
+        plan = _kernels.step_plan(self._plan, arrays, ladder, xoff, self.law.code, int(self._minv), EXACT_FLOOR, keep)
+        self._rungs = tuple((rule.layout.calls, rule.nodes) for _, rule in self._ladder)
+        self._step_load, self._step_finish, self._rnea_d = _kernels.step_load, _kernels.step_finish, \
+            pin.computeRNEADerivatives
+        return plan
 
     def _layout(self):
         """The work vector and the schedule on it.
@@ -491,9 +533,7 @@ class PDCComputedTorque(Controller):
                                        self._none if M is None else M)
                 if low == low:
                     return low < 0.0                   # R[:p] clipped
-            self._solve_G(M)
-            self._locate(self._x, R)
-            return exact.apply(R, raw, rule.delta, N_d, N, M) < 0.0
+            return self._correct(rule, M, N_d, N)
         self._solve_G(M)
         low = self._locate(self._x, R)
         if low > 0.0:                                # strictly inside: no clipping
@@ -503,6 +543,13 @@ class PDCComputedTorque(Controller):
         self._last_r = self._r_raw
         self._step.clip(R)
         return bool(low < 0.0)
+
+    def _correct(self, rule, M, N_d, N) -> bool:
+        """θ corrected to an exact factorization in numpy (the C path declined: M(q) not numerically
+        definite, a NaN, or no C) from the rule's sums in the work vector; True if outside the domain."""
+        self._solve_G(M)
+        self._locate(self._x, self._R)
+        return self._exact.apply(self._R, self._r_raw, rule.delta, N_d, N, M) < 0.0
 
     def _solve_G(self, M) -> None:
         """For feeds 'MinvN': G = −M(q)⁻¹[N1, N2 + D] into the work vector, by Cholesky in C."""
@@ -527,7 +574,38 @@ class PDCComputedTorque(Controller):
     def torque(self, q, v, q_d, v_d, a_d) -> np.ndarray:
         """τ (n,) [N·m|N] by the design's law: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law) or
         τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law)."""
+        plan = self._fused
+        if plan is not None:  # the fused step (module docstring): C, the rung's Pinocchio calls, C
+            k = self._step_load(plan, q, v, q_d, v_d, a_d)
+            if k >= 0:
+                calls, self.last_nodes = self._rungs[k]
+                model, data, rnea_d, zero, rows = self.model, self.data, self._rnea_d, self._zero, self._rows
+                for data_k, q_k, v_k in calls:
+                    rnea_d(model, data_k, q_k, v_k, zero)
+                M = self._crba(model, data, rows[0])
+                N_d = self._nle(model, data, rows[2], rows[3])
+                N = self._nle(model, self._data_x, rows[0], rows[1])
+                low = self._step_finish(plan, k)
+                self._last_r = self._r_raw
+                if low == low:
+                    self.out_of_domain = low < 0.0
+                    return self._tau
+                return self._declined(k, M, N_d, N)
         self.out_of_domain = self._schedule(self._load_segment(q, v, q_d, v_d, a_d))
+        return self._law_step()
+
+    def _declined(self, k: int, M, N_d, N) -> np.ndarray:
+        """The rest of a fused step whose last C call declined (M(q) not numerically definite, a NaN),
+        from the rule's sums it wrote, as the unfused step does."""
+        rule = self._ladder[k][1]
+        self._ebar, self._Nd = rule.delta, N_d
+        if self._minv:
+            self._M = M
+        self.out_of_domain = self._correct(rule, M if self._minv else None, N_d, N)
+        return self._law_step()
+
+    def _law_step(self) -> np.ndarray:
+        """τ from the step's clipped r: u = F(θ) ē, then the inner law."""
         u = self._apply(self._mem, self._ebar, self.last_u)
         M = self._M if self._minv else self._mass(self._rows[0])
         if self._law_in_c:                           # the schedule's N(q_d, v_d); the law adds D v_d
