@@ -464,3 +464,217 @@ def test_the_step_applies_the_gain_on_its_nonzeros():
             u = step.apply(r, e, np.empty(n))
             bound = sch.GAIN_DROP * np.abs(step.coefficients[1:]).max() * np.abs(e).max() + 1e-13 * np.abs(want).max()
             assert np.abs(u - want).max() <= bound
+
+
+def _step_states(design, count, rng):
+    """``count`` seeded states of the design's domain (q, v, q_d, v_d, a_d): segments shrunk log-uniformly
+    by 1 to 1e-4 (both rungs of the node ladder), a tenth with velocities tripled (outside the domain),
+    and a few with q = q_d, v = v_d (the uncorrected path below EXACT_FLOOR)."""
+    q, v, qd, vd = (np.ascontiguousarray(a) for a in design.domain.sample(count, rng))
+    shrink = 10.0 ** rng.uniform(-4, 0, (count, 1))
+    q, v = qd - shrink * (qd - q), vd - shrink * (vd - v)
+    v[: count // 10] *= 3.0
+    q[-3:], v[-3:] = qd[-3:], vd[-3:]
+    return [tuple(np.ascontiguousarray(x) for x in s) for s in zip(q, v, qd, vd, rng.uniform(-1, 1, q.shape))]
+
+
+def _observed(ctrl, state):
+    """What a step shows: τ and the controller's public attributes after it (copies)."""
+    tau = ctrl.torque(*state).copy()
+    return (tau, ctrl.last_u.copy(), ctrl.last_schedule.copy(), ctrl.last_theta.copy(), ctrl.last_nodes,
+            ctrl.out_of_domain)
+
+
+def _unfused(robot, design):
+    """A controller that takes the unfused step (the path before the fused plan; C calls per piece)."""
+    ref = PDCComputedTorque(robot, design)
+    ref._fused = None
+    return ref
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_the_fused_step_is_the_unfused_step_bitwise(robots, step_designs, name):
+    """The fused step (step_load, the rung's Pinocchio calls, step_finish on the plan) gives the unfused
+    step's τ, u, r, θ, node count and out_of_domain bit for bit, on 400 seeded states (Panda's tube
+    designs, torque and acceleration law; 200 on UR5 and RR): both rungs, states outside the domain,
+    segments below EXACT_FLOOR, and inputs that are not float64 vectors (lists, float32, strided)."""
+    robot, (design, _) = robots[name.split("-")[0]], step_designs[name]
+    fused, ref = PDCComputedTorque(robot, design), _unfused(robot, design)
+    assert fused._fused is not None
+    rng = np.random.default_rng([len(name), 9])
+    states = _step_states(design, 400 if name.startswith("panda") else 200, rng)
+    strided = np.zeros((robot.n, 2))
+    strided[:, 0] = states[0][2]
+    states += [(list(states[1][0]),) + states[1][1:], (states[2][0].astype(np.float32),) + states[2][1:],
+               states[3][:2] + (strided[:, 0],) + states[3][3:]]
+    counts, outside = set(), set()
+    for s in states:
+        got, want = _observed(fused, s), _observed(ref, s)
+        for a, b in zip(got[:4], want[:4]):
+            np.testing.assert_array_equal(a, b)
+        assert got[4:] == want[4:]
+        counts.add(got[4])
+        outside.add(got[5])
+    assert len(counts) >= 2 and outside == {True, False}, (counts, outside)
+
+
+def test_the_fused_step_refuses_what_the_unfused_step_refuses(robots, step_designs):
+    """Non-finite or misshapen inputs: the same InputError; the next step is unaffected."""
+    robot, (design, _) = robots["panda"], step_designs["panda-accel"]
+    fused, ref = PDCComputedTorque(robot, design), _unfused(robot, design)
+    s = _step_states(design, 4, np.random.default_rng(5))[0]
+    for k, bad in ((0, np.nan), (3, np.inf), (4, -np.inf)):
+        t = [x.copy() for x in s]
+        t[k][1] = bad
+        for ctrl in (fused, ref):
+            with pytest.raises(ctpdc.InputError, match="finite"):
+                ctrl.torque(*t)
+    for ctrl in (fused, ref):
+        with pytest.raises(ctpdc.InputError):
+            ctrl.torque(s[0][:-1], *s[1:])
+    np.testing.assert_array_equal(_observed(fused, s)[0], _observed(ref, s)[0])
+
+
+def test_a_declined_fused_step_takes_the_numpy_correction(robots, step_designs, monkeypatch):
+    """Where step_finish declines (NaN: M(q) not numerically definite, a NaN) the step finishes as the
+    unfused step does when exact_step declines (ExactTheta.apply in numpy): the same torques to rounding."""
+    robot, (design, _) = robots["panda"], step_designs["panda-accel"]
+    fused, ref = PDCComputedTorque(robot, design), _unfused(robot, design)
+    finish = fused._step_finish
+    monkeypatch.setattr(fused, "_step_finish", lambda plan, k: (finish(plan, k), math.nan)[1])
+    monkeypatch.setattr(ref, "_exact_step", lambda *args: math.nan)
+    for s in _step_states(design, 40, np.random.default_rng(6)):
+        got, want = _observed(fused, s), _observed(ref, s)
+        for a, b in zip(got[:4], want[:4]):
+            np.testing.assert_array_equal(a, b)
+        assert got[4:] == want[4:]
+
+
+def _plan_parts(rng, n=3, p=7, k_e=3, minv=True):
+    """A small step plan's pieces from random data: (exact plan, arrays, ladder, xoff, the model's
+    ExactTheta) with rungs of 1 and 2 nodes whose records are random n × n arrays."""
+    model = _random_model(rng, n, p, False)
+    damping = rng.uniform(0, 0.5, n)
+    ex = ExactTheta(model, damping)
+    nn = 2 * n * n
+    xoff = 2 * nn if minv else nn
+    buf = np.zeros(xoff + 5 * n + 1)
+    buf[-1] = 1.0
+    x0 = nn if minv else 0
+    S = rng.standard_normal((p + k_e, len(buf) - x0)) * (rng.random((p + k_e, len(buf) - x0)) < 0.3)
+    exact = kern.exact_plan(*ex.fused(S, x0), n)
+    B = rng.standard_normal((n, n))
+    M = (B @ B.T + n * np.eye(n)).ravel()
+    C = rng.standard_normal((p + 1, n, 2 * n)) * (rng.random((p + 1, n, 2 * n)) < 0.4)
+    nz = np.nonzero(C[1:])
+    arrays = (buf, np.zeros(p + k_e), np.zeros(p), M, rng.standard_normal(n), rng.standard_normal(n), np.zeros(n),
+              np.zeros(n), rng.uniform(0.5, 2.0, 2 * n), damping, C[0].copy(), np.stack(nz, 1).astype(np.int64),
+              C[1:][nz].copy())
+    ladder = []
+    for m, size in ((1, 0.3), (2, math.inf)):
+        s, w = dynamics.gauss_legendre(m)
+        S_m = np.concatenate([np.stack([1.0 - s, s], axis=1), [[-1.0, 1.0]]])
+        records = tuple(memoryview(rng.standard_normal(n * n)) for _ in range(2 * m))
+        ladder.append((size, S_m, np.zeros((m + 1, 2 * n)), np.ascontiguousarray(w), records))
+    return exact, arrays, tuple(ladder), xoff, ex
+
+
+@pytest.mark.parametrize("minv", [True, False])
+def test_step_load_and_finish_are_the_pieces_they_fuse(minv):
+    """step_load: the inputs into X (step_rows'), the rung by the segment size (the first whose size
+    bounds h) and its node states S [x; x_d] (rule_nodes'); -1 for non-finite or non-float64 inputs and
+    for h <= floor. step_finish: rule_sums' sums into NN, exact_step, affine_apply's u and inner_torque's
+    τ, bit for bit; the plan holds its buffers (the caller's references may go)."""
+    rng = np.random.default_rng(11 + minv)
+    exact, arrays, ladder, xoff, ex = _plan_parts(rng, minv=minv)
+    n, p = 3, 7
+    buf, R, raw, M, Nd, N, u, tau, w, d, C0, idx, val = arrays
+    keep = object()
+    plan = kern.step_plan(exact, arrays, ladder, xoff, 1 if minv else 0, int(minv), 1e-8, keep)
+    ref_buf = buf.copy()
+    seen = set()
+    for trial in range(40):
+        xs = [rng.standard_normal(n) for _ in range(5)]
+        scale = 10.0 ** rng.uniform(-3, 0)
+        xs[2], xs[3] = xs[0] + scale * (xs[2] - xs[0]), xs[1] + scale * (xs[3] - xs[1])
+        k = kern.step_load(plan, *xs)
+        X = ref_buf[xoff:xoff + 5 * n]
+        h = kern.step_rows(X, *xs, w)
+        assert k == (0 if h <= 0.3 else 1)
+        seen.add(k)
+        np.testing.assert_array_equal(buf[xoff:xoff + 5 * n], X)
+        size, S_m, QV, W, records = ladder[k]
+        want_QV = np.empty_like(QV)
+        kern.rule_nodes(S_m, X[:4 * n], want_QV)
+        np.testing.assert_array_equal(QV, want_QV)
+        low = kern.step_finish(plan, k)
+        kern.rule_sums(list(records), W[None, :], ref_buf[:2 * n * n], n * n)
+        R2, raw2, u2, tau2 = np.empty_like(R), np.empty_like(raw), np.empty(n), np.empty(n)
+        low2 = kern.exact_step(ref_buf, R2, raw2, exact, QV[-1], Nd, N, M.reshape(n, n) if minv else np.zeros(0))
+        kern.affine_apply(C0, R2, QV[-1], idx, val, u2)
+        kern.inner_torque(M.reshape(n, n), X, u2, Nd, d, tau2, 1 if minv else 0)
+        assert low == low2
+        for a, b in ((buf, ref_buf), (R, R2), (raw, raw2), (u, u2), (tau, tau2)):
+            np.testing.assert_array_equal(a, b)
+    assert seen == {0, 1}
+    xs = [rng.standard_normal(n) for _ in range(5)]
+    assert kern.step_load(plan, xs[0], xs[1], xs[0], xs[1], xs[4]) == -1          # h = 0 <= floor
+    for bad in (np.nan, np.inf):
+        ys = [x.copy() for x in xs]
+        ys[4][0] = bad
+        assert kern.step_load(plan, *ys) == -1
+    for other in (xs[2].astype(np.float32), list(xs[2]), xs[2][:-1], np.zeros((n, 2))[:, 0]):
+        before = buf.copy()
+        assert kern.step_load(plan, xs[0], xs[1], other, xs[3], xs[4]) == -1
+        np.testing.assert_array_equal(buf, before)                                 # X untouched
+    # the plan holds every buffer: with the caller's references gone, it still writes τ
+    tau_ref = tau
+    del arrays, buf, R, raw, M, Nd, N, u, ladder
+    import gc
+    gc.collect()
+    k = kern.step_load(plan, *[rng.standard_normal(n) for _ in range(5)])
+    assert math.isfinite(kern.step_finish(plan, k)) and np.all(np.isfinite(tau_ref))
+
+
+def test_step_plan_checks_its_layout():
+    """step_plan: TypeError for a wrong exact plan or tuple shapes; ValueError for lengths that do not
+    fit the exact plan, gain indices out of range, a rung's records or weights, and the law's code;
+    step_load / step_finish refuse another object and a rung that is not the plan's."""
+    rng = np.random.default_rng(13)
+    exact, arrays, ladder, xoff, ex = _plan_parts(rng)
+    ok = (exact, arrays, ladder, xoff, 1, 1, 1e-8, None)
+    plan = kern.step_plan(*ok)
+
+    def swap(pos, value, at=None):
+        args = list(ok)
+        if at is None:
+            args[pos] = value
+        else:
+            t = list(args[pos])
+            t[at] = value
+            args[pos] = tuple(t)
+        return args
+
+    for args in (swap(0, (1, 2)), swap(1, arrays[:-1]), swap(2, ()), swap(2, (ladder[0][:4],))):
+        with pytest.raises(TypeError, match="step_plan"):
+            kern.step_plan(*args)
+    bad_idx = arrays[11].copy()
+    bad_idx[0, 2] = 6                                                   # a column beyond 2n
+    short_rung = ladder[1][:4] + (ladder[1][4][:3],)                    # 2 weights, 3 records
+    for args in (swap(1, np.zeros(6), at=1),                          # R not the plan's rows
+                 swap(1, np.zeros(8), at=3),                          # M not n × n
+                 swap(1, np.zeros(2), at=7),                          # tau not (n,)
+                 swap(1, bad_idx, at=11),
+                 swap(1, arrays[11].astype(np.float64), at=11),       # idx not int64
+                 swap(2, (ladder[0], short_rung)),
+                 swap(2, ((0.3, ladder[0][1], ladder[0][2], np.zeros(0), ()),)),
+                 swap(3, len(arrays[0]) - 5 * 3 + 1),                 # X beyond the work vector
+                 swap(4, 2)):
+        with pytest.raises(ValueError, match="step_plan"):
+            kern.step_plan(*args)
+    with pytest.raises(TypeError, match="step_load"):
+        kern.step_load(exact, *arrays[4:9])
+    with pytest.raises(TypeError, match="step_finish"):
+        kern.step_finish(exact, 0)
+    with pytest.raises(ValueError, match="step_finish"):
+        kern.step_finish(plan, 2)
