@@ -540,8 +540,8 @@ def test_a_declined_fused_step_takes_the_numpy_correction(robots, step_designs, 
     unfused step does when exact_step declines (ExactTheta.apply in numpy): the same torques to rounding."""
     robot, (design, _) = robots["panda"], step_designs["panda-accel"]
     fused, ref = PDCComputedTorque(robot, design), _unfused(robot, design)
-    finish = fused._step_finish
-    monkeypatch.setattr(fused, "_step_finish", lambda plan, k: (finish(plan, k), math.nan)[1])
+    finish = fused._fused.finish
+    monkeypatch.setattr(fused, "_fused", fused._fused._replace(finish=lambda plan, k: (finish(plan, k), math.nan)[1]))
     monkeypatch.setattr(ref, "_exact_step", lambda *args: math.nan)
     for s in _step_states(design, 40, np.random.default_rng(6)):
         got, want = _observed(fused, s), _observed(ref, s)

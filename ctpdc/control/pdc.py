@@ -97,6 +97,7 @@ gain is certified either way, and clipping keeps the controller's gain bounded.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -299,6 +300,29 @@ def design_law(design) -> str:
     return "acceleration" if getattr(model, "feeds", "N") == "MinvN" else "torque"
 
 
+class _Fused(NamedTuple):
+    """The fused step's plan (:func:`ctpdc._kernels.step_plan`) and what its hot path calls, prebound:
+    one tuple unpacked into locals (a controller's many attributes make each attribute load cost)."""
+
+    plan: object
+    load: object                   # ctpdc._kernels.step_load
+    finish: object                 # ctpdc._kernels.step_finish
+    rungs: tuple                   # per rung: (its derivative calls (Data, q_k, v_k), its node count)
+    model: object
+    data: object                   # crba and N(q_d, v_d)
+    data_x: object                 # N(q, v)
+    q: np.ndarray                  # the work rows q, v, q_d, v_d (n,)
+    v: np.ndarray
+    q_d: np.ndarray
+    v_d: np.ndarray
+    zero: np.ndarray
+    rnea_d: object                 # pinocchio.computeRNEADerivatives
+    crba: object
+    nle: object                    # pinocchio.nonLinearEffects
+    raw: np.ndarray                # the corrected r (p,): last_schedule
+    tau: np.ndarray                # τ (n,), written by finish
+
+
 class PDCComputedTorque(Controller):
     """The scheduled law for a design: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law) or
     τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law), the design's law.
@@ -416,10 +440,11 @@ class PDCComputedTorque(Controller):
         xoff = 2 * n * n * (2 if self._minv else 1)     # X's place in the work vector (_layout)
         keep = (self.data, self._data_x, tuple(rule for _, rule in self._ladder))
         plan = _kernels.step_plan(self._plan, arrays, ladder, xoff, self.law.code, int(self._minv), EXACT_FLOOR, keep)
-        self._rungs = tuple((rule.layout.calls, rule.nodes) for _, rule in self._ladder)
-        self._step_load, self._step_finish, self._rnea_d = _kernels.step_load, _kernels.step_finish, \
-            pin.computeRNEADerivatives
-        return plan
+        rows = self._rows
+        return _Fused(plan, _kernels.step_load, _kernels.step_finish,
+                      tuple((rule.layout.calls, rule.nodes) for _, rule in self._ladder), self.model, self.data,
+                      self._data_x, rows[0], rows[1], rows[2], rows[3], self._zero, pin.computeRNEADerivatives,
+                      pin.crba, pin.nonLinearEffects, self._r_raw, self._tau)
 
     def _layout(self):
         """The work vector and the schedule on it.
@@ -574,22 +599,22 @@ class PDCComputedTorque(Controller):
     def torque(self, q, v, q_d, v_d, a_d) -> np.ndarray:
         """τ (n,) [N·m|N] by the design's law: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law) or
         τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law)."""
-        plan = self._fused
-        if plan is not None:  # the fused step (module docstring): C, the rung's Pinocchio calls, C
-            k = self._step_load(plan, q, v, q_d, v_d, a_d)
+        fused = self._fused
+        if fused is not None:  # the fused step (module docstring): C, the rung's Pinocchio calls, C
+            plan, load, finish, rungs, model, data, data_x, xq, xv, xq_d, xv_d, zero, rnea_d, crba, nle, raw, tau = fused
+            k = load(plan, q, v, q_d, v_d, a_d)
             if k >= 0:
-                calls, self.last_nodes = self._rungs[k]
-                model, data, rnea_d, zero, rows = self.model, self.data, self._rnea_d, self._zero, self._rows
+                calls, self.last_nodes = rungs[k]
                 for data_k, q_k, v_k in calls:
                     rnea_d(model, data_k, q_k, v_k, zero)
-                M = self._crba(model, data, rows[0])
-                N_d = self._nle(model, data, rows[2], rows[3])
-                N = self._nle(model, self._data_x, rows[0], rows[1])
-                low = self._step_finish(plan, k)
-                self._last_r = self._r_raw
+                M = crba(model, data, xq)
+                N_d = nle(model, data, xq_d, xv_d)
+                N = nle(model, data_x, xq, xv)
+                low = finish(plan, k)
+                self._last_r = raw
                 if low == low:
                     self.out_of_domain = low < 0.0
-                    return self._tau
+                    return tau
                 return self._declined(k, M, N_d, N)
         self.out_of_domain = self._schedule(self._load_segment(q, v, q_d, v_d, a_d))
         return self._law_step()
