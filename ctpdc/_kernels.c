@@ -894,15 +894,23 @@ done:
  * Cholesky factor of M as cholesky() writes it) is given. r += J^T λ with (J J^T) λ = y - ŷ(r), by
  * Cholesky; a pivot at most 1e-13 of its diagonal (or a zero diagonal) drops its equation (λ_i = 0).
  * The corrected r goes to raw (p,) and R[:p] = r clipped into [0, 1]. Returns how far raw and
- * R[p:rl] lie inside (0, 1) (NaN if a value is NaN). work: U + n n + 3 n doubles, K2: n n. */
+ * R[p:rl] lie inside (0, 1) (NaN if a value is NaN). work: U + n n + 3 n doubles, K2: n n.
+ * The pairs by row (rptr (n + 1), rpair (U): row i's pairs in ascending k; pk (U): a pair's parameter) let
+ * the sums over k run row by row, each in ascending k as by parameter: the same sums, the same rounding. */
 typedef struct {
     Py_ssize_t p, U, nnz;
-    const long long *kptr, *prow, *tptr, *cols;
+    const long long *kptr, *prow, *tptr, *cols, *rptr, *rpair, *pk;
     const double *val, *C0, *d;
 } Correction;
 
+/* The doubles' worth of space correction_layout needs for the pairs by row, from I's head (0 if it cannot say). */
+static Py_ssize_t correction_extra(const long long *I, Py_ssize_t il, Py_ssize_t n) {
+    return il >= 3 && I[1] >= 0 && I[1] <= il && n >= 1 && n <= il ? n + 1 + 2 * (Py_ssize_t)I[1] : 0;
+}
+
+/* c from I, F (exact_plan's layout; order: correction_extra's space for the pairs by row); 1 if consistent. */
 static int correction_layout(Correction *c, const long long *I, Py_ssize_t il, const double *F, Py_ssize_t fl,
-                             Py_ssize_t n, Py_ssize_t *used_i, Py_ssize_t *used_f) {
+                             Py_ssize_t n, long long *order, Py_ssize_t *used_i, Py_ssize_t *used_f) {
     if (il < 3)
         return 0;
     c->p = (Py_ssize_t)I[0], c->U = (Py_ssize_t)I[1], c->nnz = (Py_ssize_t)I[2];
@@ -916,17 +924,40 @@ static int correction_layout(Correction *c, const long long *I, Py_ssize_t il, c
         bad |= c->kptr[k + 1] < c->kptr[k];
     for (Py_ssize_t u = 0; u < U; u++)
         bad |= c->tptr[u + 1] < c->tptr[u] || c->prow[u] < 0 || c->prow[u] >= n;
+    for (Py_ssize_t k = 0; !bad && k < p; k++) /* one pair per (k, row): rows ascending within k */
+        for (long long u = c->kptr[k] + 1; u < c->kptr[k + 1]; u++)
+            bad |= c->prow[u] <= c->prow[u - 1];
     for (Py_ssize_t t = 0; t < nnz; t++)
         bad |= c->cols[t] < 0 || c->cols[t] >= 2 * n;
+    if (bad || order == NULL || correction_extra(I, il, n) != n + 1 + 2 * U)
+        return 0;
+    long long *rptr = order, *rpair = rptr + n + 1, *pk = rpair + U;
+    memset(rptr, 0, (size_t)(n + 1) * sizeof(long long));
+    for (Py_ssize_t k = 0; k < p; k++)
+        for (long long u = c->kptr[k]; u < c->kptr[k + 1]; u++) {
+            pk[u] = k;
+            rptr[c->prow[u] + 1]++;
+        }
+    for (Py_ssize_t i = 0; i < n; i++)
+        rptr[i + 1] += rptr[i];
+    for (Py_ssize_t i = 0; i < n; i++) /* rptr[i] is row i's next slot while filling, its start afterwards */
+        for (Py_ssize_t u = 0; u < U; u++)
+            if (c->prow[u] == i)
+                rpair[rptr[i]++] = u;
+    for (Py_ssize_t i = n; i > 0; i--)
+        rptr[i] = rptr[i - 1];
+    rptr[0] = 0;
+    c->rptr = rptr, c->rpair = rpair, c->pk = pk;
     *used_i = 3 + (p + 1) + U + (U + 1) + nnz;
     *used_f = nnz + 2 * n * n + n;
-    return !bad;
+    return 1;
 }
 
 static double correct(const Correction *c, double *R, double *raw, Py_ssize_t rl, const double *e, const double *Nd,
                       const double *N, const double *Lm, Py_ssize_t n, double *work) {
     const Py_ssize_t p = c->p;
-    const long long *kptr = c->kptr, *prow = c->prow, *tptr = c->tptr, *cols = c->cols;
+    const long long *kptr = c->kptr, *prow = c->prow, *tptr = c->tptr, *cols = c->cols, *rptr = c->rptr,
+                    *rpair = c->rpair, *pk = c->pk;
     const double *val = c->val, *C0 = c->C0, *d = c->d;
     double *a = work, *K = a + c->U, *y = K + n * n, *z = y + n, *lam = z + n, *L = K; /* L overwrites K */
     for (Py_ssize_t i = 0; i < n; i++)
@@ -939,17 +970,26 @@ static double correct(const Correction *c, double *R, double *raw, Py_ssize_t rl
             s -= C0[i * 2 * n + j] * e[j];
         y[i] = s;
     }
+    for (Py_ssize_t u = 0; u < c->U; u++) { /* J's nonzeros */
+        double s = 0.0;
+        for (long long t = tptr[u]; t < tptr[u + 1]; t++)
+            s += val[t] * e[cols[t]];
+        a[u] = s;
+    }
     memset(K, 0, (size_t)(n * n) * sizeof(double));
-    for (Py_ssize_t k = 0; k < p; k++)
-        for (long long u = kptr[k]; u < kptr[k + 1]; u++) {
-            double s = 0.0;
-            for (long long t = tptr[u]; t < tptr[u + 1]; t++)
-                s += val[t] * e[cols[t]];
-            a[u] = s;
-            y[prow[u]] -= s * R[k];
-            for (long long w = kptr[k]; w <= u; w++) /* one triangle per pair; mirrored below */
-                K[prow[u] * n + prow[w]] += s * a[w];
+    for (Py_ssize_t i = 0; i < n; i++) { /* y -= J r and K = J J^T (one triangle; mirrored below), row by row */
+        double yi = y[i], kii = 0.0;  /* K[i, i] only from the pair itself: rows are distinct within k */
+        for (long long v = rptr[i]; v < rptr[i + 1]; v++) {
+            const long long u = rpair[v], k = pk[u];
+            const double s = a[u];
+            yi -= s * R[k];
+            for (long long w = kptr[k]; w < u; w++)
+                K[i * n + prow[w]] += s * a[w];
+            kii += s * s;
         }
+        y[i] = yi;
+        K[i * n + i] = kii;
+    }
     int nan = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
         nan |= y[i] != y[i];
@@ -1038,8 +1078,9 @@ static PyObject *exact_plan(PyObject *Py_UNUSED(self), PyObject *const *args, Py
     ExactPlan *plan = NULL;
     if ((held = acquire(args, bufs, 2, 0x1u, 0x0u, "exact_plan")) < 2)
         goto done;
-    const Py_ssize_t il = bufs[0].len / 8, fl = bufs[1].len / 8;
-    plan = PyMem_Malloc(sizeof(ExactPlan) + (size_t)(il + fl) * 8); /* the struct, then the copies of I, F */
+    const Py_ssize_t il = bufs[0].len / 8, fl = bufs[1].len / 8, extra = correction_extra(bufs[0].buf, il, n);
+    /* the struct, then the copies of I, F, then the pairs by row */
+    plan = PyMem_Malloc(sizeof(ExactPlan) + (size_t)(il + fl + extra) * 8);
     if (plan == NULL) {
         PyErr_NoMemory();
         goto done;
@@ -1049,7 +1090,8 @@ static PyObject *exact_plan(PyObject *Py_UNUSED(self), PyObject *const *args, Py
     memcpy(I, bufs[0].buf, (size_t)il * 8);
     memcpy(F, bufs[1].buf, (size_t)fl * 8);
     Py_ssize_t ui = 0, uf = 0;
-    int ok = n >= 1 && correction_layout(&plan->c, I, il, F, fl, n, &ui, &uf) && il >= ui + 2;
+    int ok = n >= 1 && correction_layout(&plan->c, I, il, F, fl, n, extra ? (long long *)(F + fl) : NULL, &ui, &uf) &&
+             il >= ui + 2;
     const Py_ssize_t x0 = ok ? (Py_ssize_t)I[ui] : -1, rows = ok ? (Py_ssize_t)I[ui + 1] : -1;
     ok = ok && x0 >= 0 && rows >= plan->c.p && il >= ui + 2 + rows + 1;
     const long long *indptr = ok ? I + ui + 2 : NULL, *indices = ok ? indptr + rows + 1 : NULL;

@@ -678,3 +678,20 @@ def test_step_plan_checks_its_layout():
         kern.step_finish(exact, 0)
     with pytest.raises(ValueError, match="step_finish"):
         kern.step_finish(plan, 2)
+
+
+def test_exact_plan_wants_one_pair_per_parameter_and_row():
+    """exact_plan refuses pairs whose rows are not ascending within a parameter (the correction sums J Jᵀ
+    row by row and counts on one pair per (parameter, row))."""
+    rng = np.random.default_rng(17)
+    n, p = 3, 6
+    ex = ExactTheta(_random_model(rng, n, p, True), rng.uniform(0, 0.5, n))
+    I, F = ex.fused(np.eye(p), 0)
+    kptr = I[3:3 + p + 1]
+    k = int(np.flatnonzero(np.diff(kptr) >= 2)[0])
+    u = 3 + p + 1 + int(kptr[k])                                        # prow of k's first pair in I
+    kern.exact_plan(I, F, n)
+    bad = I.copy()
+    bad[u], bad[u + 1] = I[u + 1], I[u]
+    with pytest.raises(ValueError, match="exact_plan"):
+        kern.exact_plan(bad, F, n)
