@@ -12,7 +12,8 @@
  * step_rows (its inputs into its work rows, with the size that picks its node count; segment_size
  * the size alone), unit_rows (its θ and domain rows), affine_apply (u = F(θ) ē without F),
  * exact_step (its θ corrected to an exact factorization, on exact_plan's validated layout) and
- * inner_torque (its inner law with the damping).
+ * inner_torque (its inner law with the damping); step_plan, step_load and step_finish are the same
+ * arithmetic fused around the step's Pinocchio calls, on buffers acquired once (the plan).
  * Arithmetic only:
  * nothing here calls Python (the loops of Pinocchio calls are ctpdc.dynamics').
  */

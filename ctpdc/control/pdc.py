@@ -35,6 +35,33 @@ and the correction of its θ to an exact factorization (below). The pieces are t
 - τ from u by the inner law (:class:`~ctpdc.control.law.TorqueLaw` or
   :class:`~ctpdc.control.law.AccelerationLaw`).
 
+**The fused step.** Those pieces' C calls acquired the buffer of every argument on every call (7
+for exact_step, 6 each for affine_apply and inner_torque, 3 for rule_nodes) and had Python between
+them: on Panda at 1 kHz that was 6 us of the step beside Pinocchio's 10. So where it can, the step
+is two C calls around the Pinocchio calls, on a plan built once at construction
+(:func:`ctpdc._kernels.step_plan`, a capsule). The plan holds, acquired once and released with it,
+every buffer the step reads or writes: the work vector (the rows q, v, q_d, v_d, a_d; the rule's
+sums; G), R and the corrected r, u (``last_u``) and τ; each rung of the node ladder (its size, node
+states, weights and the node records, which are Pinocchio's dtau_dq, dtau_dv in each node's Data:
+:attr:`ctpdc.dynamics.FixedRule.layout`); where crba leaves M(q) and nonLinearEffects N(q_d, v_d)
+and N(q, v) in their Data (checked at construction to hold exactly what the calls return,
+:func:`_pinocchio_memory`); the affine gain's nonzeros
+(:attr:`ctpdc.scheduling.StepSchedule.sparse_gain`), the exact plan, the law's code and the
+damping; and it keeps alive the Data objects whose memory it reads. A step is then
+
+  1. :func:`ctpdc._kernels.step_load`: the inputs into the rows (as step_rows), h, the rung for h and
+     its node states; −1 sends the step down the unfused path (inputs not C-contiguous float64 (n,)
+     vectors, a value not finite, h ≤ :data:`EXACT_FLOOR`);
+  2. the rung's computeRNEADerivatives calls, crba, nonLinearEffects(q_d, v_d) and (q, v) (Python,
+     prebound: :class:`_Fused`);
+  3. :func:`ctpdc._kernels.step_finish`: the rule's sums, exact_step (solve, product, correction,
+     clipping), u = F(θ) ē and τ, with no buffer acquisition; NaN (M(q) not numerically definite, a
+     NaN) finishes in numpy as the unfused step does (:meth:`PDCComputedTorque._declined`).
+
+The arithmetic is the unfused pieces', in the same order: the same τ bit for bit (tests/test_step.py).
+Vertex gains, dense affine gains, uncorrected models and a build without :mod:`ctpdc._kernels` keep
+the unfused step.
+
 **The correction: an exact factorization at the step.** The certificate does not need θ to
 be the straight-path integral's; it needs (i) the error dynamics to be exactly the model's,
 ë = [A(θ) ē]_low + u (acceleration law) or M(q) ë = [A(θ) ē]_low + u (torque law), where
