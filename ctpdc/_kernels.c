@@ -1422,10 +1422,12 @@ fail:
     return NULL;
 }
 
-static StepPlan *step_plan_of(PyObject *obj, const char *what) {
-    StepPlan *P = PyCapsule_IsValid(obj, STEP_PLAN) ? PyCapsule_GetPointer(obj, STEP_PLAN) : NULL;
+/* The plan of a step phase's call (args[0]) with ``want`` arguments, or NULL with a TypeError naming ``usage``. */
+static const StepPlan *step_args(PyObject *const *args, Py_ssize_t nargs, Py_ssize_t want, const char *usage) {
+    const StepPlan *P = nargs == want && PyCapsule_IsValid(args[0], STEP_PLAN) ? PyCapsule_GetPointer(args[0], STEP_PLAN)
+                                                                              : NULL;
     if (P == NULL)
-        PyErr_Format(PyExc_TypeError, "%s: plan must be step_plan's", what);
+        PyErr_Format(PyExc_TypeError, "%s: plan must be step_plan's", usage);
     return P;
 }
 
@@ -1436,11 +1438,7 @@ static StepPlan *step_plan_of(PyObject *obj, const char *what) {
  * must take the step: an input not a C-contiguous float64 (n,) vector (X untouched), a value not finite,
  * or h <= floor. */
 static PyObject *step_load(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "step_load(plan, q, v, q_d, v_d, a_d)");
-        return NULL;
-    }
-    const StepPlan *P = step_plan_of(args[0], "step_load");
+    const StepPlan *P = step_args(args, nargs, 6, "step_load(plan, q, v, q_d, v_d, a_d)");
     if (P == NULL)
         return NULL;
     const Py_ssize_t n = P->n;
@@ -1465,11 +1463,7 @@ static PyObject *step_load(PyObject *Py_UNUSED(self), PyObject *const *args, Py_
  * (< 0: outside the box or the domain); NaN if exact_step declines (M not definite, a NaN: u and tau not
  * written; NN is). */
 static PyObject *step_finish(PyObject *Py_UNUSED(self), PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "step_finish(plan, k)");
-        return NULL;
-    }
-    const StepPlan *P = step_plan_of(args[0], "step_finish");
+    const StepPlan *P = step_args(args, nargs, 2, "step_finish(plan, k)");
     if (P == NULL)
         return NULL;
     const Py_ssize_t k = PyLong_AsSsize_t(args[1]);
