@@ -24,7 +24,9 @@ per-call step times of the PDC law and of classical CT measured in the same run 
 median and 99th percentile, with the controller's node counts by segment size
 (:func:`ctpdc.control.pdc.step_nodes`) and at ``--nodes`` fixed counts, on uniform states of
 the design's tube and on the states of closed-loop runs at 1 kHz (nominal, with noise), with the
-Pinocchio calls alone of each step (:func:`raw_calls`) and the rest beside them.
+Pinocchio calls alone of each step (:func:`raw_calls`) and the rest beside them (the step there is
+the fused one: two C calls around the Pinocchio calls on a plan built at construction,
+ctpdc.control.pdc's docstring).
 
     python benchmarks/control.py --rate-design --nodes 2 3
 """
