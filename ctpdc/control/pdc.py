@@ -35,6 +35,33 @@ and the correction of its θ to an exact factorization (below). The pieces are t
 - τ from u by the inner law (:class:`~ctpdc.control.law.TorqueLaw` or
   :class:`~ctpdc.control.law.AccelerationLaw`).
 
+**The fused step.** Those pieces' C calls acquired the buffer of every argument on every call (7
+for exact_step, 6 each for affine_apply and inner_torque, 3 for rule_nodes) and had Python between
+them: on Panda at 1 kHz that was 6 us of the step beside Pinocchio's 10. So where it can, the step
+is two C calls around the Pinocchio calls, on a plan built once at construction
+(:func:`ctpdc._kernels.step_plan`, a capsule). The plan holds, acquired once and released with it,
+every buffer the step reads or writes: the work vector (the rows q, v, q_d, v_d, a_d; the rule's
+sums; G), R and the corrected r, u (``last_u``) and τ; each rung of the node ladder (its size, node
+states, weights and the node records, which are Pinocchio's dtau_dq, dtau_dv in each node's Data:
+:attr:`ctpdc.dynamics.FixedRule.layout`); where crba leaves M(q) and nonLinearEffects N(q_d, v_d)
+and N(q, v) in their Data (checked at construction to hold exactly what the calls return,
+:func:`_pinocchio_memory`); the affine gain's nonzeros
+(:attr:`ctpdc.scheduling.StepSchedule.sparse_gain`), the exact plan, the law's code and the
+damping; and it keeps alive the Data objects whose memory it reads. A step is then
+
+  1. :func:`ctpdc._kernels.step_load`: the inputs into the rows (as step_rows), h, the rung for h and
+     its node states; −1 sends the step down the unfused path (inputs not C-contiguous float64 (n,)
+     vectors, a value not finite, h ≤ :data:`EXACT_FLOOR`);
+  2. the rung's computeRNEADerivatives calls, crba, nonLinearEffects(q_d, v_d) and (q, v) (Python,
+     prebound: :class:`_Fused`);
+  3. :func:`ctpdc._kernels.step_finish`: the rule's sums, exact_step (solve, product, correction,
+     clipping), u = F(θ) ē and τ, with no buffer acquisition; NaN (M(q) not numerically definite, a
+     NaN) finishes in numpy as the unfused step does (:meth:`PDCComputedTorque._declined`).
+
+The arithmetic is the unfused pieces', in the same order: the same τ bit for bit (tests/test_step.py).
+Vertex gains, dense affine gains, uncorrected models and a build without :mod:`ctpdc._kernels` keep
+the unfused step.
+
 **The correction: an exact factorization at the step.** The certificate does not need θ to
 be the straight-path integral's; it needs (i) the error dynamics to be exactly the model's,
 ë = [A(θ) ē]_low + u (acceleration law) or M(q) ë = [A(θ) ē]_low + u (torque law), where
@@ -97,6 +124,7 @@ gain is certified either way, and clipping keeps the controller's gain bounded.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -252,6 +280,24 @@ class ExactTheta:
         return float((np.abs(got - Y).max(axis=1) / scale).max(initial=0.0))
 
 
+def _pinocchio_memory(model, data, data_x, n: int):
+    """Flat views (M (n²,), N_d (n,), N (n,)) of where crba leaves M(q) in ``data`` and nonLinearEffects
+    leaves N(q_d, v_d) in ``data`` and N(q, v) in ``data_x`` (the fused step reads them there), or None
+    unless, after the step's sequence of calls at two seeded states, they hold exactly what the calls
+    return (M read in row order: so M is exactly symmetric, as this crba writes it)."""
+    views = tuple(np.asarray(x).reshape(-1, order="A") for x in (data.M, data.nle, data_x.nle))
+    if not all(np.shares_memory(v, x) for v, x in zip(views, (data.M, data.nle, data_x.nle))):
+        return None  # pragma: no cover - another binding layout: copies
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        q, v, q_d, v_d = rng.uniform(-1.0, 1.0, (4, n))
+        got = (pin.crba(model, data, q), pin.nonLinearEffects(model, data, q_d, v_d),
+               pin.nonLinearEffects(model, data_x, q, v))
+        if not all(np.array_equal(view, np.asarray(g).reshape(-1)) for view, g in zip(views, got)):
+            return None  # pragma: no cover - not aliased, or M not exactly symmetric
+    return views
+
+
 def _represents(robot, model, domain, exact: ExactTheta, seed: int) -> bool:
     """Whether the model's rows reproduce the dynamics at the path integral's θ (defect ≤
     :data:`MODEL_TOL`) on :data:`_CHECK_STATES` seeded states of ``domain``: y = −Y(N1 e + N2 ė)
@@ -279,6 +325,29 @@ def design_law(design) -> str:
         return law
     model = getattr(design, "model", None)
     return "acceleration" if getattr(model, "feeds", "N") == "MinvN" else "torque"
+
+
+class _Fused(NamedTuple):
+    """The fused step's plan (:func:`ctpdc._kernels.step_plan`) and what its hot path calls, prebound:
+    one tuple unpacked into locals (a controller's many attributes make each attribute load cost)."""
+
+    plan: object
+    load: object                   # ctpdc._kernels.step_load
+    finish: object                 # ctpdc._kernels.step_finish
+    rungs: tuple                   # per rung: (its derivative calls (Data, q_k, v_k), its node count)
+    model: object
+    data: object                   # crba and N(q_d, v_d)
+    data_x: object                 # N(q, v)
+    q: np.ndarray                  # the work rows q, v, q_d, v_d (n,)
+    v: np.ndarray
+    q_d: np.ndarray
+    v_d: np.ndarray
+    zero: np.ndarray
+    rnea_d: object                 # pinocchio.computeRNEADerivatives
+    crba: object
+    nle: object                    # pinocchio.nonLinearEffects
+    raw: np.ndarray                # the corrected r (p,): last_schedule
+    tau: np.ndarray                # τ (n,), written by finish
 
 
 class PDCComputedTorque(Controller):
@@ -378,6 +447,31 @@ class PDCComputedTorque(Controller):
             self._exact_step = _kernels.exact_step
             x0 = 2 * self.n * self.n if self._minv else 0
             self._plan = _kernels.exact_plan(*self._exact.fused(self._step.R, x0), self.n)
+        self._fused = self._fuse()
+
+    def _fuse(self):
+        """The fused step's plan (:func:`ctpdc._kernels.step_plan`, module docstring), or None where the
+        step keeps its unfused path: no exact plan (θ not corrected, no C, storage transposed), a
+        vertex or dense affine gain, a crba that fills one triangle, or Pinocchio's results not
+        readable in place (:func:`_pinocchio_memory`)."""
+        sparse = self._step.sparse_gain
+        memory = None if self._plan is None or self._sym or sparse is None else \
+            _pinocchio_memory(self.model, self.data, self._data_x, self.n)
+        if memory is None:
+            return None
+        n = self.n
+        ladder = tuple((float(size), rule.layout.S, rule.layout.states, rule.layout.weights, rule.layout.records)
+                       for size, rule in self._ladder)
+        arrays = (self._buf, self._R, self._r_raw, *memory, self.last_u, self._tau, self._inv_scale,
+                  self._damping, *sparse)
+        xoff = 2 * n * n * (2 if self._minv else 1)     # X's place in the work vector (_layout)
+        keep = (self.data, self._data_x, tuple(rule for _, rule in self._ladder))
+        plan = _kernels.step_plan(self._plan, arrays, ladder, xoff, self.law.code, int(self._minv), EXACT_FLOOR, keep)
+        rows = self._rows
+        return _Fused(plan, _kernels.step_load, _kernels.step_finish,
+                      tuple((rule.layout.calls, rule.nodes) for _, rule in self._ladder), self.model, self.data,
+                      self._data_x, rows[0], rows[1], rows[2], rows[3], self._zero, pin.computeRNEADerivatives,
+                      pin.crba, pin.nonLinearEffects, self._r_raw, self._tau)
 
     def _layout(self):
         """The work vector and the schedule on it.
@@ -491,9 +585,7 @@ class PDCComputedTorque(Controller):
                                        self._none if M is None else M)
                 if low == low:
                     return low < 0.0                   # R[:p] clipped
-            self._solve_G(M)
-            self._locate(self._x, R)
-            return exact.apply(R, raw, rule.delta, N_d, N, M) < 0.0
+            return self._correct(rule, M, N_d, N)
         self._solve_G(M)
         low = self._locate(self._x, R)
         if low > 0.0:                                # strictly inside: no clipping
@@ -503,6 +595,13 @@ class PDCComputedTorque(Controller):
         self._last_r = self._r_raw
         self._step.clip(R)
         return bool(low < 0.0)
+
+    def _correct(self, rule, M, N_d, N) -> bool:
+        """θ corrected to an exact factorization in numpy (the C path declined: M(q) not numerically
+        definite, a NaN, or no C) from the rule's sums in the work vector; True if outside the domain."""
+        self._solve_G(M)
+        self._locate(self._x, self._R)
+        return self._exact.apply(self._R, self._r_raw, rule.delta, N_d, N, M) < 0.0
 
     def _solve_G(self, M) -> None:
         """For feeds 'MinvN': G = −M(q)⁻¹[N1, N2 + D] into the work vector, by Cholesky in C."""
@@ -527,7 +626,38 @@ class PDCComputedTorque(Controller):
     def torque(self, q, v, q_d, v_d, a_d) -> np.ndarray:
         """τ (n,) [N·m|N] by the design's law: τ = M(q) a_d − F(θ) ē + N(q_d, v_d) (torque law) or
         τ = M(q)(a_d − F(θ) ē) + N(q_d, v_d) (acceleration law)."""
+        fused = self._fused
+        if fused is not None:  # the fused step (module docstring): C, the rung's Pinocchio calls, C
+            plan, load, finish, rungs, model, data, data_x, xq, xv, xq_d, xv_d, zero, rnea_d, crba, nle, raw, tau = fused
+            k = load(plan, q, v, q_d, v_d, a_d)
+            if k >= 0:
+                calls, self.last_nodes = rungs[k]
+                for data_k, q_k, v_k in calls:
+                    rnea_d(model, data_k, q_k, v_k, zero)
+                M = crba(model, data, xq)
+                N_d = nle(model, data, xq_d, xv_d)
+                N = nle(model, data_x, xq, xv)
+                low = finish(plan, k)
+                self._last_r = raw
+                if low == low:
+                    self.out_of_domain = low < 0.0
+                    return tau
+                return self._declined(k, M, N_d, N)
         self.out_of_domain = self._schedule(self._load_segment(q, v, q_d, v_d, a_d))
+        return self._law_step()
+
+    def _declined(self, k: int, M, N_d, N) -> np.ndarray:
+        """The rest of a fused step whose last C call declined (M(q) not numerically definite, a NaN),
+        from the rule's sums it wrote, as the unfused step does."""
+        rule = self._ladder[k][1]
+        self._ebar, self._Nd = rule.delta, N_d
+        if self._minv:
+            self._M = M
+        self.out_of_domain = self._correct(rule, M if self._minv else None, N_d, N)
+        return self._law_step()
+
+    def _law_step(self) -> np.ndarray:
+        """τ from the step's clipped r: u = F(θ) ē, then the inner law."""
         u = self._apply(self._mem, self._ebar, self.last_u)
         M = self._M if self._minv else self._mass(self._rows[0])
         if self._law_in_c:                           # the schedule's N(q_d, v_d); the law adds D v_d
