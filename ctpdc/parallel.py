@@ -38,6 +38,7 @@ from typing import Callable, Sequence
 from .errors import InputError
 
 __all__ = ["parallel_map", "cpu_count", "worker_robot", "ProgressLog", "current_log", "solver_callback",
+           "clarabel_settings",
            "HEARTBEAT", "LONG_STAGE"]
 
 #: Longest silence of a stage off a terminal [s] (env CTPDC_PROGRESS_INTERVAL overrides).
@@ -293,6 +294,21 @@ def current_log() -> ProgressLog | None:
     """The :class:`ProgressLog` whose stage runs in this thread, or None."""
     log = getattr(_ACTIVE, "log", None)
     return log if log is not None and log.mode != "off" else None
+
+
+def clarabel_settings():
+    """Clarabel's default settings, quiet and on one thread (every Clarabel solve of ctpdc takes them).
+
+    One thread because Clarabel's worker threads cost more than they gave here: Panda's 1 kHz design
+    LMI (40,475 variables, 376 PSD cones up to 28 × 28) took 167 s with the default (all cores, 32 s
+    of it system time) and 114 s on one thread, with the same 47 iterations, on a 2-core machine;
+    one thread also makes a solve's result the same on every run."""
+    import clarabel
+
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.max_threads = 1
+    return s
 
 
 def solver_callback(solver: str):

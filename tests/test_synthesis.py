@@ -185,6 +185,19 @@ def test_conic_assembly_agrees_with_cvxpy():
     assert float(prob.c @ scs.x) == pytest.approx(float(prob.c @ direct.x), rel=1e-3)
 
 
+def test_a_solve_gives_the_same_point_every_time():
+    """Clarabel on one thread (ctpdc.parallel.clarabel_settings): the same problem twice, the same
+    returned point bit for bit (a cube problem of the RR arm with many cones)."""
+    from ctpdc.parallel import clarabel_settings
+
+    s = clarabel_settings()
+    assert s.max_threads == 1 and not s.verbose
+    prob = build_problem(rr_model(), formulation="cube", alpha=0.5, e0=rr_e0(), objective="min_mu")
+    first, second = solve_problem(prob), solve_problem(prob)
+    assert first.status == "optimal"
+    np.testing.assert_array_equal(first.x, second.x)
+
+
 def test_infeasible_request_explains_what_to_relax():
     d = paper_design("vertex", mu=1.0)
     assert d.status == "infeasible" and not d.certified

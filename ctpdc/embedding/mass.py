@@ -29,6 +29,7 @@ import numpy as np
 
 from ..dynamics import dynamics_of
 from ..errors import InputError
+from ..parallel import clarabel_settings
 from .proof import DEFAULT_MAX_CELLS, DEFAULT_PROOF_TOL, Expansion, enclose, expansion
 from .search import (DEFAULT_ADVERSARIAL_STARTS, DEFAULT_CONST_TOL, DEFAULT_MARGIN, DEFAULT_MARGIN_FACTOR,
                      DEFAULT_RANDOM_STARTS, adversarial_pass, check_search_options, held_out, margin_from_excess,
@@ -539,8 +540,7 @@ def _min_kappa_center(Ms: np.ndarray, kappa_hi: float, tol: float = BALL_KAPPA_T
     rows = (np.arange(S)[:, None] * ntri + tri[None, :]).ravel()
     cols = np.tile(np.arange(nv), S)
     vals = np.tile(w, S)
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
+    settings = clarabel_settings()
     cones = [clarabel.PSDTriangleConeT(n)] * (2 * S)
     P = sp.csc_matrix((nv, nv))
     c = np.zeros(nv)

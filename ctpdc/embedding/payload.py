@@ -60,6 +60,7 @@ import numpy as np
 
 from ..dynamics import dynamics_of
 from ..errors import InputError
+from ..parallel import clarabel_settings
 from ..robot.model import UnknownLinkError
 from .domain import Domain
 from .search import (DEFAULT_ADVERSARIAL_STARTS, DEFAULT_MARGIN, DEFAULT_MARGIN_FACTOR, DEFAULT_RANDOM_STARTS,
@@ -515,8 +516,7 @@ def _contraction_weight(X: np.ndarray, gamma_hi: float):
     XEX = np.einsum("kai,lab,kbj->klij", X, E, X)      # (S, t, n, n): X_kᵀ E_l X_k
     K = (XEX[:, :, iu, ju] * w).transpose(0, 2, 1)     # (S, t, t): svec(X_kᵀ P X_k) = K_k svec(P)
     eye = np.eye(t)
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
+    settings = clarabel_settings()
     cones = [clarabel.PSDTriangleConeT(n)] * (S + 1)
     c = np.where(iu == ju, 1.0, 0.0)                   # min tr P: keeps P bounded
     b = np.concatenate([np.zeros(S * t), -np.where(iu == ju, 1.0, 0.0)])  # P − I ⪰ 0

@@ -199,7 +199,7 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..embedding.mass import MassBall
-from ..parallel import solver_callback
+from ..parallel import clarabel_settings, solver_callback
 from .options import DesignOptions, OptionError, with_option_keywords
 
 __all__ = ["Scaling", "LMIProblem", "SolveResult", "build_problem", "solve_problem", "BoundScaling", "GainStates",
@@ -1450,8 +1450,7 @@ def solve_problem(problem: LMIProblem, solver: str = "CLARABEL", *, max_iter: in
 
 def _solve_clarabel(problem, A, b, sizes, max_iter, time_limit, t0):
     import clarabel
-    s = clarabel.DefaultSettings()
-    s.verbose = False
+    s = clarabel_settings()
     if max_iter is not None:
         s.max_iter = int(max_iter)
     if time_limit is not None:
