@@ -299,10 +299,9 @@ def current_log() -> ProgressLog | None:
 def clarabel_settings():
     """Clarabel's default settings, quiet and on one thread (every Clarabel solve of ctpdc takes them).
 
-    One thread because Clarabel's worker threads cost more than they gave here: Panda's 1 kHz design
-    LMI (40,475 variables, 376 PSD cones up to 28 × 28) took 167 s with the default (all cores, 32 s
-    of it system time) and 114 s on one thread, with the same 47 iterations, on a 2-core machine;
-    one thread also makes a solve's result the same on every run."""
+    One thread because Clarabel's worker threads cost more wall time than they saved on ctpdc's design
+    LMIs, mostly as system time (same iterations; measured on Panda's, see the commit that made this
+    change), and because one thread gives a solve the same result on every run."""
     import clarabel
 
     s = clarabel.DefaultSettings()
