@@ -365,6 +365,8 @@ class StepSchedule:
                 self._sparse = SparseGain(np.ascontiguousarray(C[0]),
                                           np.ascontiguousarray(np.stack(nz, 1), dtype=np.int64),
                                           np.ascontiguousarray(C[1:][nz]))
+                for a in self._sparse:
+                    a.setflags(write=False)   # sparse_gain hands them out (the fused step's plan holds them)
 
     @property
     def sparse_gain(self) -> SparseGain | None:
