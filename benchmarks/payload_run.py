@@ -23,6 +23,12 @@ classical CT tuned to its bandwidth are then run with the plant at 0, m/2 and m 
     python benchmarks/payload_run.py                   # the config's t_final (10 s)
     python benchmarks/payload_run.py --t-final 4 --no-certificate
     python benchmarks/payload_run.py --no-runs --ranges 1 0.5
+    python benchmarks/payload_run.py --no-runs --ranges 3 --payload-model 1   # the law's model carries 1 kg
+    python benchmarks/payload_run.py --no-runs --design FILE   # a payload design file (ctpdc design ... --out FILE)
+
+With ``--payload-model KG`` (or a design file made with it) the law's model, and the bandwidth-matched
+CT's, is the robot carrying KG kg at the flange (``ctpdc.embedding.payload.model_robot``); the plant
+carries the run's mass and nothing else.
 """
 
 from __future__ import annotations
@@ -87,11 +93,11 @@ def run_row(plant, ctrl, sc, rate, t_final, limits):
 
 
 def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED, condition=CONDITION,
-                objective="feasibility", alpha=ALPHA):
+                objective="feasibility", alpha=ALPHA, payload_model=None):
     """Try the payload ranges ``ranges`` [kg] (upper ends), in order; return (rows, design, m): the first certified
     one (LMIs re-checked, the bound's ellipsoid inside the tube's error box), else the first with a bound, else None."""
     from ctpdc.embedding import Domain, acceleration_bounds
-    from ctpdc.embedding.payload import disturbance_bounds, parameter_set
+    from ctpdc.embedding.payload import disturbance_bounds, model_robot, parameter_set
     from ctpdc.synthesis import DesignOptions
 
     freq = np.asarray(sc.trajectory.frequency, float)
@@ -99,16 +105,18 @@ def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED
     q, v, a = sc.trajectory.evaluate(t)
     dom = Domain.from_robot(robot).tube(q, v, sc.config.domain.e_max, sc.config.domain.edot_max, a=a)
     t0 = time.perf_counter()
+    robot = model_robot(robot, DesignOptions(law="acceleration", payload_mass=[0.0, max(ranges)],
+                                             payload_model=payload_model))
     bounds = acceleration_bounds(robot, dom, samples=samples, validate=samples, seed=0)
     print(f"   bounds over the tube with a_d: {time.perf_counter() - t0:.1f} s", flush=True)
     rows, first = [], (None, None)
     for m in ranges:
-        opts = DesignOptions(law="acceleration", payload_mass=[0.0, m])
+        opts = DesignOptions(law="acceleration", payload_mass=[0.0, m], payload_model=payload_model)
         t0 = time.perf_counter()
         dist = disturbance_bounds(robot, dom, parameter_set(opts, robot), weight="fit", samples=samples, seed=0)
         d = ctpdc.design(robot, domain=dom, bounds=bounds, law="acceleration", rate=rate, alpha=alpha, formulation="cube",
                          payload_mass=[0.0, m], objective=objective, disturbance=dist, quiet=True, speed=speed,
-                         condition=condition)
+                         condition=condition, payload_model=payload_model)
         ub = d.ultimate
         rows.append((m, d.status, float(dist.delta), None if ub is None else np.asarray(ub.bound, float),
                      None if ub is None else ub.covered, time.perf_counter() - t0))
@@ -137,6 +145,8 @@ def main(argv=None):
     ap.add_argument("--objective", default="feasibility",
                     help="the payload design's objective (min_bound reached only reduced accuracy on Panda)")
     ap.add_argument("--alpha", type=float, default=ALPHA, help="the payload design's decay rate α [1/s] (V̇ ≤ −2α(V − V∞))")
+    ap.add_argument("--payload-model", type=float, default=None, help="the mass [kg] the law's model carries")
+    ap.add_argument("--design", default=None, help="a payload design file: run it instead of the certificate attempts")
     args = ap.parse_args(argv)
     sc = load_scenario(config="panda")
     robot = sc.robot
@@ -160,25 +170,46 @@ def main(argv=None):
         for label, ctrl in ctrls.items():
             r, e, p, _ = run_row(plant, ctrl, sc, rate, t_final, limits)
             print(f"| {m:g} | {label} | {r:.3e} | {e:.5g} | {p:.3g} |", flush=True)
+    if args.design:
+        from ctpdc.synthesis import load_design
+
+        d = load_design(args.design)
+        m = float(d.options["requested"]["payload_mass"][1])
+        print(f"\n== payload design {args.design}: status {d.status}, certified {d.certified}")
+        return _runs(sc, robot, d, m, rate, t_final, limits)
     if args.no_certificate:
         return
     print(f"\n== payload certificate ({args.objective}, weight 'fit', α = {args.alpha:g}, |λ|·T < {args.speed:g}, cond(X) ≤ "
           f"{args.condition:g}, the tube with a_d)")
     rows, d, m = certificate(robot, sc, rate, args.samples, tuple(args.ranges), args.speed, args.condition,
-                             args.objective, args.alpha)
+                             args.objective, args.alpha, args.payload_model)
     if d is None or not d.certified:
         print("   no range of", args.ranges, "kg certifies" + ("" if d is None else
               f"; the runs below are of the uncertified 0–{m:g} kg design ({d.status}), its bound not certified"))
         if d is None:
             return
-    lam_p = closed_loop_speed(sc, d)
+    _runs(sc, robot, d, m, rate, t_final, limits)
+
+
+def _runs(sc, robot, d, m, rate, t_final, limits):
+    """The payload design ``d`` (range 0–m kg) and classical CT tuned to its bandwidth, both on the design's model
+    (the robot carrying its payload_model), with the plant carrying 0, m/2 and m kg: the table's rows."""
+    from ctpdc.embedding.payload import model_robot
+    from ctpdc.scenario import closed_loop_speed
+
+    import dataclasses
+
+    model = model_robot(robot, d.options["requested"])
+    lam_p = closed_loop_speed(dataclasses.replace(sc, robot=model), d)
     print(f"\n   the 0–{m:g} kg design: fastest frozen mode on the trajectory |λ| = {lam_p:.4g} 1/s, held loop "
           f"{(d.options.get('held') or {}).get('alpha_T', float('nan')):.4g} 1/s; certified bound "
           f"[{', '.join(f'{x:.3g}' for x in d.ultimate.bound)}] rad")
     print(f"\n| payload [kg] | controller | RMS ‖e‖ t ≥ {TAIL:g} s [rad] | ∫‖τ‖² dt [N²m²s] | peak \\|τ\\|/limit "
           "| max \\|e_i\\| t ≥ 2 s [rad] | inside the bound |")
     print("|---|---|---|---|---|---|---|")
-    pair = {f"PDC (0–{m:g} kg design)": PDCComputedTorque(robot, d), "CT, same bandwidth": bandwidth_ct(robot, lam_p)}
+    pair = {f"PDC (0–{m:g} kg design)": PDCComputedTorque(model, d), "CT, same bandwidth": bandwidth_ct(model, lam_p)}
+    if model is not robot:
+        print(f"   both on the law's model: the robot carrying {model.payload.mass:g} kg at {model.payload.link}")
     for mm in (0.0, 0.5 * m, m):
         plant = robot.with_payload(mm) if mm > 0 else robot
         for label, ctrl in pair.items():

@@ -243,19 +243,22 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
     from .parallel import ProgressLog
     from .synthesis import design
 
+    from .embedding.payload import model_robot
+
     log = log or ProgressLog("off")
     c = sc.config
     options = design_options(sc)
+    robot = model_robot(sc.robot, options)       # the law's model: with payload_model, carrying it
     with log.stage("bounds"):
         if options.law == "acceleration":  # θ from M(q)⁻¹N1, M(q)⁻¹N2, searched over Ω (4n dimensions)
             from .embedding.acceleration import DEFAULT_MARGIN, acceleration_bounds
             margin = max(c.bounds.margin, DEFAULT_MARGIN)
-            bounds = acceleration_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
+            bounds = acceleration_bounds(robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
                                          margin=margin, validate=c.bounds.validate)
             what = "entries of M(q)^-1 N1, M(q)^-1 N2"
         else:
             margin = c.bounds.margin
-            bounds = sector_bounds(sc.robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
+            bounds = sector_bounds(robot, sc.domain, samples=c.bounds.samples, seed=c.bounds.seed,
                                    margin=margin, validate=c.bounds.validate, n_jobs=n_jobs,
                                    backend=backend, progress=progress)
             what = "entries of N1, N2"
@@ -266,10 +269,10 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
     if options.effective_inertia == "descriptor" and options.mass != "ball":  # here: n_jobs/backend reach it
         from .embedding import mass_model
         with log.stage("mass model"):
-            mm = mass_model(sc.robot, sc.domain, n_jobs=n_jobs, backend=backend, progress=progress)
+            mm = mass_model(robot, sc.domain, n_jobs=n_jobs, backend=backend, progress=progress)
             log.done(f"polytope of M(q), {mm.r} parameter(s)")
     with log.stage(f"solve ({options.solver})"):
-        d = design(sc.robot, options=options, domain=sc.domain, bounds=bounds, mass_model=mm,
+        d = design(robot, options=options, domain=sc.domain, bounds=bounds, mass_model=mm,
                    desired_range=_desired_range(sc), quiet=not progress)
         log.done(f"{d.formulation}/{d.inertia}: status {d.status}, certified {d.certified}, "
                  f"{(d.options or {}).get('solves', 1)} solve(s), {(d.options or {}).get('iterations')} iterations")

@@ -27,7 +27,7 @@ DOCUMENTED.update({"gain_noise_q": 0.05 / 3 ** 0.5, "gain_noise_v": (0.5 + 1 / 3
                    "gain_worst_case": False, "gain_directions": 1})
 #: The options issue #18 added (uncertain inertial parameters: a payload, the links' relative error).
 DOCUMENTED.update({"payload_mass": None, "payload_link": None, "payload_com": None, "payload_com_box": None,
-                   "inertia_error": None})
+                   "payload_model": None, "inertia_error": None})
 
 #: One bad value per option, and a fragment of the message it must give.
 BAD = [("formulation", "vertices", "must be one of 'auto'"), ("inertia", "rigid", "must be one of 'descriptor'"),
@@ -44,7 +44,7 @@ BAD = [("formulation", "vertices", "must be one of 'auto'"), ("inertia", "rigid"
        ("roa", "yes", "must be true or false"), ("payload_mass", [0.0], "a list of 2 non-negative"),
        ("payload_mass", [0.0, -1.0], "entry 2 is -1.0"), ("payload_link", "", "must be a non-empty string"),
        ("payload_com", [0.0, 0.0], "a list of 3"), ("payload_com_box", [0.0, 0.0, -0.1], "entry 3 is -0.1"),
-       ("inertia_error", 1.0, "in [0, 1)")]
+       ("payload_model", -0.5, "must be a finite number >= 0, got -0.5"), ("inertia_error", 1.0, "in [0, 1)")]
 
 
 def test_defaults_are_the_documented_ones_and_design_shows_them():

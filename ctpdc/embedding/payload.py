@@ -19,6 +19,11 @@ config's sines (e 0.1 rad, ė 0.5 rad/s), δ = 4.2 with W = M0(q_c)^½ (the spec
 G − I is 0.53 there); the plain 2-norm (W = I) of M_t⁻¹ΔM exceeds 1 as well. :func:`fit_weight`
 finds a constant W that contracts every sampled G − I (δ = 0.91 on that tube).
 
+The law's model may itself carry part of the payload (``Payload.model_mass``, the design option
+payload_model; :func:`model_robot` builds that robot): then ΔM = (m − model_mass) J_cᵀJ_c and G − I has
+either sign, and since ‖W(G − I)W⁻¹‖ grows with |m − model_mass| a model inside the range shrinks δ
+(measured on that tube: 0.80 with the bare model, 0.54 with a 1 kg one).
+
 This module owns the parameter set (:class:`ParameterSet`: :class:`Payload` and the relative
 box on every link; :func:`parameter_set` from the design options), its coordinates θ, the
 evaluation of d and G at states and parameters (:func:`disturbance_terms`) and the bounds of
@@ -70,7 +75,7 @@ from .search import (DEFAULT_ADVERSARIAL_STARTS, DEFAULT_MARGIN, DEFAULT_MARGIN_
 __all__ = ["Payload", "ParameterSet", "Disturbance", "ParameterModel", "DisturbanceTerms", "DisturbanceFeatures",
            "parameter_set", "parameter_model", "parameter_vertices", "fit_weight", "point_mass_parameters",
            "disturbance_terms",
-           "disturbance_bounds", "true_plant", "payload_plant", "THETA_LAYOUT", "VERTEX_CAP"]
+           "disturbance_bounds", "true_plant", "payload_plant", "model_robot", "THETA_LAYOUT", "VERTEX_CAP"]
 
 #: The layout of a parameter point θ (4 + n,): payload mass [kg], its centre of mass in the link frame [m],
 #: then one scale [1] per joint's body.
@@ -96,13 +101,18 @@ def _finite(x, what, length=None, nonneg=False) -> tuple:
 class Payload:
     """A point mass on a link: mass in [mass_lo, mass_hi] [kg] at a centre of mass in the box
     com ± com_box [m], in the frame of ``link`` (a link name of the robot's URDF; the flange
-    when the caller gives none). A point mass: no rotational inertia about its own centre."""
+    when the caller gives none). A point mass: no rotational inertia about its own centre.
+
+    ``model_mass`` [kg]: the point mass the nominal model (the law's) already carries at ``com``
+    (:func:`model_robot`); the parameter error is then the true payload less that one, so
+    ΔM = (m − model_mass) J_cᵀJ_c has either sign (J_c: the point's translational Jacobian)."""
 
     link: str
     mass_lo: float
     mass_hi: float
     com: tuple = (0.0, 0.0, 0.0)
     com_box: tuple = (0.0, 0.0, 0.0)
+    model_mass: float = 0.0
 
     def __post_init__(self):
         lo, hi = _finite((self.mass_lo, self.mass_hi), "Payload: mass_lo, mass_hi [kg]", 2, nonneg=True)
@@ -114,6 +124,7 @@ class Payload:
         object.__setattr__(self, "mass_hi", hi)
         object.__setattr__(self, "com", _finite(self.com, "Payload: com [m]", 3))
         object.__setattr__(self, "com_box", _finite(self.com_box, "Payload: com_box [m]", 3, nonneg=True))
+        object.__setattr__(self, "model_mass", _finite(self.model_mass, "Payload: model_mass [kg]", 1, nonneg=True)[0])
 
 
 @dataclass(frozen=True)
@@ -179,7 +190,8 @@ class ParameterSet:
     def to_dict(self) -> dict:
         p = self.payload
         return {"payload": None if p is None else {"link": p.link, "mass_lo": p.mass_lo, "mass_hi": p.mass_hi,
-                                                   "com": list(p.com), "com_box": list(p.com_box)},
+                                                   "com": list(p.com), "com_box": list(p.com_box),
+                                                   "model_mass": p.model_mass},
                 "relative": self.relative}
 
     @classmethod
@@ -262,8 +274,21 @@ def parameter_set(options, robot) -> ParameterSet:
             raise OptionError("payload_link", str(exc).partition(": ")[2], example=repr(robot.flange)) from None
         lo, hi = options.payload_mass
         payload = Payload(at.link, lo, hi, options.payload_com or (0.0, 0.0, 0.0),
-                          options.payload_com_box or (0.0, 0.0, 0.0))
+                          options.payload_com_box or (0.0, 0.0, 0.0), options.payload_model or 0.0)
     return ParameterSet(payload, options.inertia_error or None)
+
+
+def model_robot(robot, options):
+    """The robot the law models under ``options`` (DesignOptions or a design file's dict):
+    ``robot`` carrying the payload_model's point mass [kg] at payload_com in payload_link when it
+    is given (in place of any payload ``robot`` had), else ``robot``. Every stage of such a design
+    (bounds, the law, verification) takes this robot; its load options, stored in the design file,
+    rebuild it."""
+    o = options if isinstance(options, dict) else options.to_dict()
+    if not o.get("payload_model"):
+        return robot
+    return robot.with_payload(float(o["payload_model"]), o.get("payload_com") or (0.0, 0.0, 0.0),
+                              o.get("payload_link"))
 
 
 def true_plant(robot, parameters: ParameterSet, theta) -> object:
@@ -273,8 +298,8 @@ def true_plant(robot, parameters: ParameterSet, theta) -> object:
     if theta.shape != (4 + robot.n,):
         raise InputError(f"true_plant: theta must have {4 + robot.n} values (mass, com (3), one scale per body)")
     out = robot.with_link_scales(theta[4:]) if np.any(theta[4:] != 1.0) else robot
-    if parameters.payload is not None and theta[0] > 0:
-        out = out.with_payload(float(theta[0]), theta[1:4], parameters.payload.link)
+    if parameters.payload is not None and (theta[0] > 0 or parameters.payload.model_mass > 0):
+        out = out.with_payload(float(theta[0]), theta[1:4], parameters.payload.link)   # replaces the model's
     return out
 
 
@@ -282,9 +307,11 @@ def payload_plant(robot, mass: float, design_options) -> object:
     """``robot`` carrying a point mass ``mass`` [kg] where a design puts its payload: at its
     payload_com (None: the origin) in its payload_link (None: the flange); ``design_options`` a
     :class:`~ctpdc.synthesis.options.DesignOptions` or the dict a design file stores. ``mass`` 0:
-    ``robot`` itself. The simulator's mismatched plant (``[simulate] payload``)."""
+    ``robot`` itself, or, when ``robot`` carries a payload (a design's payload_model), ``robot``
+    without it: the plant carries ``mass`` and nothing else. The simulator's mismatched plant
+    (``[simulate] payload``)."""
     o = design_options if isinstance(design_options, dict) else design_options.to_dict()
-    if not mass:
+    if not mass and not robot.payload.mass:
         return robot
     return robot.with_payload(float(mass), o.get("payload_com") or (0.0, 0.0, 0.0), o.get("payload_link"))
 
@@ -303,7 +330,8 @@ def point_mass_parameters(mass, com) -> np.ndarray:
 @dataclass(frozen=True, eq=False)
 class ParameterModel:
     """A :class:`ParameterSet` on a robot: Δπ = Σ_i φ_i π0_i (i < n) + Σ_l φ_{n+l} e_{body, l}, with
-    φ(θ) = (s − 1 (n,), the payload's ten parameters in its joint's frame (10,)) (:meth:`phi`).
+    φ(θ) = (s − 1 (n,), the payload's ten parameters in its joint's frame (10,), less those of the model's
+    payload (``model_mass`` at ``com``)) (:meth:`phi`).
 
     n : int; nominal (n, 10) the bodies' parameters π0; joint the payload's body (0-based, −1 none);
     rotation (3, 3), translation (3,) the payload link's frame in that joint's frame."""
@@ -329,6 +357,10 @@ class ParameterModel:
         if self.joint >= 0:
             c = flat[:, 1:4] @ self.rotation.T + self.translation
             out[:, self.n:] = point_mass_parameters(flat[:, 0], c)
+            p = self.parameters.payload
+            if p.model_mass:
+                c0 = np.asarray(p.com, float) @ self.rotation.T + self.translation
+                out[:, self.n:] -= point_mass_parameters([p.model_mass], c0[None])
         return out.reshape(theta.shape[:-1] + (self.k,))
 
     def delta_pi(self, theta) -> np.ndarray:

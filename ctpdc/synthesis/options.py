@@ -334,6 +334,10 @@ class DesignOptions:
                                                               example="[0.02, 0.02, 0.02]")), unit="m", flag=True,
                                            doc=(
         "half-widths of the box around payload_com the centre of mass may be anywhere in; None: zero"))
+    payload_model: float | None = option(None, Maybe(Real(0, example="1.0")), unit="kg", flag=True, doc=(
+        "payload mass the law's model carries (at payload_link, payload_com); the certificate covers the true "
+        "mass anywhere in payload_mass, with the error m - payload_model. A model inside the range shrinks "
+        "the error's norm (the middle of G's spread: about a third of the range for Panda's flange); None: 0"))
     inertia_error: float | None = option(None, Maybe(Real(0, 1, strict_hi=True, example="0.2")), unit="1",
                                          flag=True, doc=(
         "relative error rho of every link's inertial parameters (each link scaled by s in [1 - rho, 1 + rho]); "
@@ -432,9 +436,14 @@ class DesignOptions:
         if self.payload_mass is not None and self.payload_mass[0] > self.payload_mass[1]:
             raise OptionError("payload_mass", f"must be [lo, hi] with lo <= hi, got {list(self.payload_mass)}",
                               example="[0.0, 3.0]")
-        if self.payload_mass is None and (self.payload_link, self.payload_com, self.payload_com_box) != (None,) * 3:
-            raise OptionError("payload_mass", "payload_link, payload_com and payload_com_box describe a payload "
-                              "whose mass range is not given", example="[0.0, 3.0]")
+        if self.payload_mass is None and (self.payload_link, self.payload_com, self.payload_com_box,
+                                          self.payload_model) != (None,) * 4:
+            raise OptionError("payload_mass", "payload_link, payload_com, payload_com_box and payload_model describe "
+                              "a payload whose mass range is not given", example="[0.0, 3.0]")
+        if self.payload_model and self.inertia_error:
+            # the model's payload is merged into its link's inertia, so a link scale would scale it too
+            raise OptionError("payload_model", "is not combined with inertia_error (the link scales would scale "
+                              "the modelled payload as well)", hint="give one of the two")
         if self.rate is not None and self.effective_inertia == "descriptor":
             raise OptionError("rate", "the rate's LMI region is posed for the explicit loops d/dt e = (A + B F) e "
                               "(law 'acceleration', or inertia 'ignore'), not the descriptor form",

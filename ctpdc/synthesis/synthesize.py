@@ -318,12 +318,19 @@ def design(robot=None, *, options: DesignOptions | None = None, domain: Domain |
         on |e| per joint (module docstring)
     quiet : no progress lines on stderr
 
+    With ``payload_model`` the design's robot is ``robot`` carrying that payload
+    (:func:`ctpdc.embedding.payload.model_robot`): the law's model. Precomputed ``bounds``, ``model`` and
+    ``disturbance`` must then be those of that robot.
+
     Returns a :class:`Design`; ``certified`` only when the solver says optimal and the
     numpy re-check of every LMI passes. Solver failures give status 'unknown'.
     """
     opts = DesignOptions.build(options, changes)
     inertia = opts.effective_inertia
     t_start = time.perf_counter()
+    if robot is not None and opts.payload_model:
+        from ..embedding.payload import model_robot  # lazy: another stage
+        robot = model_robot(robot, opts)
     if domain is None:
         if robot is None:
             raise InputError("design: give a robot or a domain")
