@@ -323,18 +323,21 @@ def _desired_range(sc: Scenario):
 
 def run_verify(sc: Scenario, design, *, progress: bool = False, n_jobs=None, backend=None, samples=None,
                log=None, rate="design", parameters=None):
-    """Verify ``design`` on the scenario's true robot (:attr:`Scenario.true_robot`); returns the
+    """Verify ``design`` on the scenario's true robot (:attr:`Scenario.true_robot`; carrying the design's
+    payload_model, when it has one, as the law's model does); returns the
     Verification. ``log``: a :class:`~ctpdc.parallel.ProgressLog` for the stage line; ``rate``:
     the held loop's control rate [Hz] ("design": the design's own, :func:`ctpdc.verify`);
     ``parameters``: the parameter set a payload design's ultimate bound is checked for (None: its own)."""
+    from .embedding.payload import model_robot
     from .parallel import ProgressLog
     from .verification import verify
 
     log = log or ProgressLog("off")
     c = sc.config.verify
     n = int(samples or c.samples)
+    robot = model_robot(sc.true_robot, (design.options or {}).get("requested") or {})   # with its payload_model
     with log.stage("verify"):
-        v = verify(design, sc.true_robot, samples=n, seed=c.seed, adversarial=c.adversarial,
+        v = verify(design, robot, samples=n, seed=c.seed, adversarial=c.adversarial,
                    n_jobs=n_jobs, backend=backend, progress=progress, rate=rate, parameters=parameters)
         at = "" if v.held is None else f", held loop at {v.held.rate:g} Hz: decay {v.held.decay:.4g} 1/s"
         log.done(f"{n} states{' + adversarial search' if c.adversarial else ''}{at}: holds {v.holds}")

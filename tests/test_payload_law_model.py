@@ -199,3 +199,27 @@ def test_the_controller_of_such_a_design_gives_the_true_loop_on_the_closed_form_
             dN = rr_nle(q[i], v[i], cf.M2 + m) - rr_nle(q[i], v[i], cf.M2 + MODEL)
             got = true_error_acceleration(Mc[None], z[None], (Mt - Mc)[None], dN[None], a_d[i][None])[0]
             np.testing.assert_allclose(got, edd, rtol=1e-7, atol=1e-7)
+
+
+def test_the_design_commands_verification_runs_on_the_laws_model(model_design, monkeypatch):
+    """run_verify (ctpdc design's own verification, whose scenario holds the bare robot) hands verify the
+    robot carrying the payload_model: the law's model, relative to which the parameter points are taken."""
+    import ctpdc.verification as V
+    from ctpdc.scenario import load_scenario, run_verify
+
+    r, d, des, _ = model_design
+    seen = []
+    class Stop(Exception):
+        pass
+
+    def fake(design, robot, **kw):
+        seen.append(robot)
+        raise Stop
+
+    monkeypatch.setattr(V, "verify", fake)
+    sc = load_scenario(config="rr_paper_1khz")
+    assert sc.true_robot.payload.mass == 0.0
+    with pytest.raises(Stop):
+        run_verify(sc, des, samples=10)
+    q = np.array([0.4, -1.1])
+    np.testing.assert_allclose(seen[0].mass_matrix(q), rr_mass(q, cf.M2 + MODEL), atol=1e-12)
