@@ -147,6 +147,8 @@ def main(argv=None):
     ap.add_argument("--alpha", type=float, default=ALPHA, help="the payload design's decay rate α [1/s] (V̇ ≤ −2α(V − V∞))")
     ap.add_argument("--payload-model", type=float, default=None, help="the mass [kg] the law's model carries")
     ap.add_argument("--design", default=None, help="a payload design file: run it instead of the certificate attempts")
+    ap.add_argument("--masses", type=float, nargs="+", default=None,
+                    help="plant payloads [kg] of the payload design's runs (default 0, m/2, m of its range 0–m)")
     args = ap.parse_args(argv)
     sc = load_scenario(config="panda")
     robot = sc.robot
@@ -176,7 +178,7 @@ def main(argv=None):
         d = load_design(args.design)
         m = float(d.options["requested"]["payload_mass"][1])
         print(f"\n== payload design {args.design}: status {d.status}, certified {d.certified}")
-        return _runs(sc, robot, d, m, rate, t_final, limits)
+        return _runs(sc, robot, d, m, rate, t_final, limits, args.masses)
     if args.no_certificate:
         return
     print(f"\n== payload certificate ({args.objective}, weight 'fit', α = {args.alpha:g}, |λ|·T < {args.speed:g}, cond(X) ≤ "
@@ -188,12 +190,13 @@ def main(argv=None):
               f"; the runs below are of the uncertified 0–{m:g} kg design ({d.status}), its bound not certified"))
         if d is None:
             return
-    _runs(sc, robot, d, m, rate, t_final, limits)
+    _runs(sc, robot, d, m, rate, t_final, limits, args.masses)
 
 
-def _runs(sc, robot, d, m, rate, t_final, limits):
+def _runs(sc, robot, d, m, rate, t_final, limits, masses=None):
     """The payload design ``d`` (range 0–m kg) and classical CT tuned to its bandwidth, both on the design's model
-    (the robot carrying its payload_model), with the plant carrying 0, m/2 and m kg: the table's rows."""
+    (the robot carrying its payload_model), with the plant carrying ``masses`` [kg] (default 0, m/2 and m): the
+    table's rows; a mass outside the certified range says so (its bound is not claimed there)."""
     from ctpdc.embedding.payload import model_robot
     from ctpdc.scenario import closed_loop_speed
 
@@ -210,12 +213,15 @@ def _runs(sc, robot, d, m, rate, t_final, limits):
     pair = {f"PDC (0–{m:g} kg design)": PDCComputedTorque(model, d), "CT, same bandwidth": bandwidth_ct(model, lam_p)}
     if model is not robot:
         print(f"   both on the law's model: the robot carrying {model.payload.mass:g} kg at {model.payload.link}")
-    for mm in (0.0, 0.5 * m, m):
+    lo = float(d.options["requested"]["payload_mass"][0])
+    for mm in (masses if masses is not None else (0.0, 0.5 * m, m)):
         plant = robot.with_payload(mm) if mm > 0 else robot
+        claimed = lo <= mm <= m
         for label, ctrl in pair.items():
             r, e, p, worst = run_row(plant, ctrl, sc, rate, t_final, limits)
             inside = bool(np.all(worst <= d.ultimate.bound))
-            print(f"| {mm:g} | {label} | {r:.3e} | {e:.5g} | {p:.3g} | {np.max(worst):.3g} | {inside} |", flush=True)
+            print(f"| {mm:g}{'' if claimed else ' (outside the certified range)'} | {label} | {r:.3e} | {e:.5g} | "
+                  f"{p:.3g} | {np.max(worst):.3g} | {inside} |", flush=True)
 
 
 if __name__ == "__main__":

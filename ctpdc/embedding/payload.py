@@ -22,7 +22,7 @@ finds a constant W that contracts every sampled G − I (δ = 0.91 on that tube)
 The law's model may itself carry part of the payload (``Payload.model_mass``, the design option
 payload_model; :func:`model_robot` builds that robot): then ΔM = (m − model_mass) J_cᵀJ_c and G − I has
 either sign, and since ‖W(G − I)W⁻¹‖ grows with |m − model_mass| a model inside the range shrinks δ
-(measured on that tube: 0.80 with the bare model, 0.54 with a 1 kg one).
+(the searched δ on that tube, 0–2 kg: 0.73 with the bare model, 0.47 with a 0.7 kg one).
 
 This module owns the parameter set (:class:`ParameterSet`: :class:`Payload` and the relative
 box on every link; :func:`parameter_set` from the design options), its coordinates θ, the
