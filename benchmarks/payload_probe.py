@@ -35,6 +35,17 @@ settings and that δ, however its θ box or its solver behaves.
     python benchmarks/payload_probe.py 1.5 --alpha 30 --condition 1e6 --ball --delta 0.612   # feasible
     python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball   # infeasible (exact G: feasible)
     python benchmarks/payload_probe.py 2 --alpha 30 --condition 1e6 --ball --gain free --solver SCS   # infeasible
+    python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --force   # feasible, |e| <= ~1 mrad
+
+``--force`` poses the payload as what it is, a force at its point: with J (3, n) the point's translational
+Jacobian (world frame), ΔM = m JᵀJ and ΔM a_d + ΔN = m Jᵀ c, c = J a_d + J̇ v − g, so the true loop is
+ë = z − M0⁻¹Jᵀ F with F = m ŷ, ŷ = J ë − c: a scalar m ∈ [0, m̄] on a 3-vector channel, and the disturbance
+c (|c_i| ≤ c̄_i over the samples and the a_d box) inside that channel. Solving the loop (ŷ = J z − Λ0⁻¹F − c,
+Λ0⁻¹ = J M0⁻¹Jᵀ) and the S-procedure Fᵀ Λ (m̄ ŷ − F) ≥ 0 (any Λ ⪰ 0; Y = Λ⁻¹) give at each state the LMI
+[[He(Z) + 2αX, −B M0⁻¹Jᵀ Y + (m̄/2) Zᵀ S_vᵀ Jᵀ, 0], [*, −Y − (m̄/2) He(Λ0⁻¹ Y), −(m̄/2) C̄], [*, *, −diag ν]] ⪯ 0,
+exact in q at the samples. It is not a design: J(q), M0⁻¹Jᵀ and Λ0⁻¹ vary over the tube by more than their
+size (‖J − J_c‖ up to 2.2 ‖J_c‖), and their box's corners make it infeasible (at a quarter of the config's
+amplitude too), so a certificate over the domain needs another cover of them.
 
 LMIs in cvxpy with Clarabel (``--solver SCS``: SCS), in the scaled state ẽ = T⁻¹ē, T = diag(I, ωI) (X = T X̃ T); the
 solver's verdict is printed as Clarabel gives it (an 'infeasible' of reduced accuracy says so).
@@ -90,6 +101,8 @@ def sampled_loops(args):
             G[s, j] = np.linalg.solve(Mt, M0[s])
             dbar = np.maximum(dbar, np.abs(np.linalg.solve(Mt, f * dN))
                               + np.abs(np.linalg.solve(Mt, f * (Mh[s] - M0[s]))) @ amax)
+    if args.force:
+        return A, G, dbar, n, _force(robot, dom, args, Q, V, M0)
     if args.ball:
         return A, G, dbar, n, _ball(robot, dom, args, G)
     if args.g_box:
@@ -115,6 +128,23 @@ def _ball(robot, dom, args, G):
     return np.zeros((n, n)), delta * Wi, W
 
 
+def _force(robot, dom, args, Q, V, M0):
+    """("force", J (S, 3, n), M0⁻¹Jᵀ (S, n, 3), Λ0⁻¹ (S, 3, 3), c̄ (3,)) at the sampled states (module docstring)."""
+    model, data = robot.model, robot.data
+    fid = model.getFrameId(robot.flange)
+    g = model.gravity.linear.copy()
+    amax = np.maximum(np.abs(dom.ad_lower), np.abs(dom.ad_upper))
+    J = np.array([pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:3] for q in Q])
+    cbar = np.zeros(3)
+    for q, v, Js in zip(Q, V, J):
+        pin.forwardKinematics(model, data, q, v, np.zeros(robot.n))
+        drift = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED).linear - g
+        cbar = np.maximum(cbar, np.abs(drift) + np.abs(Js) @ amax)
+    Bf = np.linalg.solve(M0, np.swapaxes(J, 1, 2))
+    print(f"force: c̄ = {np.round(cbar, 2)} m/s²")
+    return "force", J, Bf, J @ Bf, cbar
+
+
 def probe(args):
     A, G, dbar, n, ball = sampled_loops(args)
     S, P = G.shape[:2]
@@ -132,6 +162,15 @@ def probe(args):
     Bs = np.vstack([np.zeros((n, n)), np.eye(n) / OMEGA])      # T⁻¹ B
     D = Bs @ np.diag(dbar)
     cons = []
+    force = ball is not None and ball[0] == "force"
+    if force:
+        _, Jf, Bff, Lif, cbar = ball
+        ball = None
+        Y = cp.Variable((3, 3), symmetric=True)
+        nu = cp.Variable(3)
+        SvT = OMEGA * np.hstack([np.zeros((n, n)), np.eye(n)])                     # S_v T (scaled)
+        Cb = np.diag(cbar)
+        cons.append(Y >> 0)
     if ball is not None:   # Γ = Γ_c + L Δ R: ẋ = C A_cl x + B L Δ R S_v A_cl x + B d, C = I + B Γ_c S_v
         Gc, Lb, Rb = ball
         eps = cp.Variable(S)
@@ -143,6 +182,13 @@ def probe(args):
         K = Ks[s if args.gain == "free" else 0]
         Z = scaled(A[s]) @ X + Bs @ K
         cons.append(cp.bmat([[-r * X, Z], [Z.T, -r * X]]) << -MARGIN * np.eye(2 * n2))     # the disk, nominal
+        if force:                                  # every m in [0, m̄] at once, through the force channel
+            xf = -Bs @ Bff[s] @ Y + (args.mass / 2) * Z.T @ SvT.T @ Jf[s].T
+            ff = -Y - (args.mass / 2) * (Lif[s] @ Y + Y @ Lif[s])
+            L = cp.bmat([[Z + Z.T + 2 * alpha * X, xf, np.zeros((n2, 3))], [xf.T, ff, -(args.mass / 2) * Cb],
+                         [np.zeros((3, n2)), -(args.mass / 2) * Cb, -cp.diag(nu)]])
+            cons.append(L << -MARGIN * np.eye(n2 + 6))
+            continue
         if ball is not None:                       # the design's LMI at this state, every mass in the ball
             CZ = Cm @ Z
             mid = WS @ Z
@@ -169,8 +215,8 @@ def probe(args):
     except cp.error.SolverError as exc:
         status = f"solver error ({exc})"
     print(f"{args.mass:g} kg, |e| <= {args.e_max:g}, |ė| <= {args.edot_max:g}, gain {args.gain}"
-          f"{', G entry box' if args.g_box else ''}{', the ball' if ball is not None else ''}, α = {alpha:g}, disk {r:g} 1/s, cond <= {args.condition:g}, "
-          f"{S} states x {P} masses: d̄ = {np.round(dbar, 2)} rad/s²")
+          f"{', G entry box' if args.g_box else ''}{', the ball' if args.ball else ''}{', force' if force else ''}, α = {alpha:g}, disk {r:g} 1/s, cond <= {args.condition:g}, "
+          + (f"{S} states, every mass in [0, {args.mass:g}] kg" if force else f"{S} states x {P} masses: d̄ = {np.round(dbar, 2)} rad/s²"))
     print(f"  {args.solver}: {status} ({time.perf_counter() - t0:.1f} s, {prob.solver_stats.num_iters if prob.solver_stats else '?'} "
           "iterations)")
     if status in ("optimal", "optimal_inaccurate"):
@@ -196,6 +242,7 @@ def main():
                     help="the mass m alone (no range): what a Lyapunov function depending on m would face at m")
     ap.add_argument("--ball", action="store_true", help="G in the design's norm ball (module docstring)")
     ap.add_argument("--delta", type=float, default=None, help="the ball's radius (default: the samples' largest)")
+    ap.add_argument("--force", action="store_true", help="the payload as a force at its point (module docstring)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--solver", choices=["CLARABEL", "SCS"], default="CLARABEL")
     probe(ap.parse_args())

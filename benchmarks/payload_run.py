@@ -80,13 +80,15 @@ def bandwidth_ct(robot, speed: float) -> ComputedTorque:
     return ComputedTorque.from_poles(robot, [complex(-a, a), complex(-a, -a)] * robot.n)
 
 
-def run_row(plant, ctrl, sc, rate, t_final, limits):
-    """(RMS ‖e‖₂ on t ≥ TAIL [rad], ∫‖τ‖² [N²m²s], peak |τ|/limit, max_i |e_i| on t ≥ TAIL (n,)) of one run."""
+def run_row(plant, ctrl, sc, rate, t_final, limits, on_trajectory=False):
+    """(RMS ‖e‖₂ on t ≥ TAIL [rad], ∫‖τ‖² [N²m²s], peak |τ|/limit, max_i |e_i| on t ≥ TAIL (n,)) of one run, from
+    the config's initial state or (``on_trajectory``) from q_d(0), v_d(0)."""
     from ctpdc.simulation import simulate
     from ctpdc.simulation.metrics import rms
 
+    q0, v0 = (sc.trajectory.evaluate(0.0)[:2]) if on_trajectory else (sc.q0, sc.v0)
     log = simulate(plant, ctrl, sc.trajectory, t_final=t_final, dt=float(sc.config.simulate.dt), control_rate=rate,
-                   q0=sc.q0, v0=sc.v0)
+                   q0=q0, v0=v0)
     late = log.t >= TAIL
     return (rms(log.e[late]), float(np.sum(log.tau[:-1] ** 2) / rate),
             float((np.abs(log.tau).max(axis=0) / limits).max()), np.abs(log.e[late]).max(axis=0))
@@ -149,6 +151,8 @@ def main(argv=None):
     ap.add_argument("--design", default=None, help="a payload design file: run it instead of the certificate attempts")
     ap.add_argument("--masses", type=float, nargs="+", default=None,
                     help="plant payloads [kg] of the payload design's runs (default 0, m/2, m of its range 0–m)")
+    ap.add_argument("--on-trajectory", action="store_true",
+                    help="the payload design's runs start on the trajectory (e0 = 0), not at the config's e0")
     args = ap.parse_args(argv)
     sc = load_scenario(config="panda")
     robot = sc.robot
@@ -178,7 +182,7 @@ def main(argv=None):
         d = load_design(args.design)
         m = float(d.options["requested"]["payload_mass"][1])
         print(f"\n== payload design {args.design}: status {d.status}, certified {d.certified}")
-        return _runs(sc, robot, d, m, rate, t_final, limits, args.masses)
+        return _runs(sc, robot, d, m, rate, t_final, limits, args.masses, args.on_trajectory)
     if args.no_certificate:
         return
     print(f"\n== payload certificate ({args.objective}, weight 'fit', α = {args.alpha:g}, |λ|·T < {args.speed:g}, cond(X) ≤ "
@@ -190,10 +194,10 @@ def main(argv=None):
               f"; the runs below are of the uncertified 0–{m:g} kg design ({d.status}), its bound not certified"))
         if d is None:
             return
-    _runs(sc, robot, d, m, rate, t_final, limits, args.masses)
+    _runs(sc, robot, d, m, rate, t_final, limits, args.masses, args.on_trajectory)
 
 
-def _runs(sc, robot, d, m, rate, t_final, limits, masses=None):
+def _runs(sc, robot, d, m, rate, t_final, limits, masses=None, on_trajectory=False):
     """The payload design ``d`` (range 0–m kg) and classical CT tuned to its bandwidth, both on the design's model
     (the robot carrying its payload_model), with the plant carrying ``masses`` [kg] (default 0, m/2 and m): the
     table's rows; a mass outside the certified range says so (its bound is not claimed there)."""
@@ -211,6 +215,7 @@ def _runs(sc, robot, d, m, rate, t_final, limits, masses=None):
           "| max \\|e_i\\| t ≥ 2 s [rad] | inside the bound |")
     print("|---|---|---|---|---|---|---|")
     pair = {f"PDC (0–{m:g} kg design)": PDCComputedTorque(model, d), "CT, same bandwidth": bandwidth_ct(model, lam_p)}
+    print(f"   runs from {'the trajectory (e0 = 0)' if on_trajectory else 'the config initial state'}")
     if model is not robot:
         print(f"   both on the law's model: the robot carrying {model.payload.mass:g} kg at {model.payload.link}")
     lo = float(d.options["requested"]["payload_mass"][0])
@@ -218,7 +223,7 @@ def _runs(sc, robot, d, m, rate, t_final, limits, masses=None):
         plant = robot.with_payload(mm) if mm > 0 else robot
         claimed = lo <= mm <= m
         for label, ctrl in pair.items():
-            r, e, p, worst = run_row(plant, ctrl, sc, rate, t_final, limits)
+            r, e, p, worst = run_row(plant, ctrl, sc, rate, t_final, limits, on_trajectory)
             inside = bool(np.all(worst <= d.ultimate.bound))
             print(f"| {mm:g}{'' if claimed else ' (outside the certified range)'} | {label} | {r:.3e} | {e:.5g} | "
                   f"{p:.3g} | {np.max(worst):.3g} | {inside} |", flush=True)
