@@ -36,6 +36,12 @@ settings and that δ, however its θ box or its solver behaves.
     python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball   # infeasible (exact G: feasible)
     python benchmarks/payload_probe.py 2 --alpha 30 --condition 1e6 --ball --gain free --solver SCS   # infeasible
     python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --force   # feasible, |e| <= ~1 mrad
+    python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball --model 1   # feasible (samples' δ, d̄)
+    python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball --model 1 --delta 0.5851 \
+        --dbar 9.39 6.24 12.64 13.81 35.24 31.64 30.2   # infeasible: the 0–3 kg design's own δ and d̄
+
+``--model KG``: the law's model carries KG kg at the flange (the design option payload_model), so G = M_t⁻¹M_c
+and d = M_t⁻¹((M_t − M_c) a_d + N_t − N_c), the error m − KG of either sign.
 
 ``--force`` poses the payload as what it is, a force at its point: with J (3, n) the point's translational
 Jacobian (world frame), ΔM = m JᵀJ and ΔM a_d + ΔN = m Jᵀ c, c = J a_d + J̇ v − g, so the true loop is
@@ -83,7 +89,8 @@ def sampled_loops(args):
     U = rng.random((args.states, 4 * n))
     U[: args.states // 4] = np.round(U[: args.states // 4])
     Q, V, Qd, Vd = domain_states(dom, U)
-    th = acceleration_matrices(robot, Q, V, Qd, Vd, 3)              # M0⁻¹N1, M0⁻¹N2 (S, 2, n, n)
+    law = robot.with_payload(args.model, (0.0, 0.0, 0.0), None) if args.model else robot   # the law's model
+    th = acceleration_matrices(law, Q, V, Qd, Vd, 3)                # M_c⁻¹N1, M_c⁻¹N2 (S, 2, n, n)
     A = np.zeros((args.states, 2 * n, 2 * n))
     A[:, :n, n:] = np.eye(n)
     A[:, n:, :n], A[:, n:, n:] = -th[:, 0], -th[:, 1]
@@ -94,17 +101,23 @@ def sampled_loops(args):
     G = np.empty((args.states, len(fractions), n, n))
     dbar = np.zeros(n)
     z = np.zeros(n)
+    fc = (args.model or 0.0) / args.mass                # the law's model: M_c = M0 + fc (Mh − M0)
     for s in range(args.states):
         dN = pin.rnea(heavy.model, heavy.data, Q[s], V[s], z) - pin.rnea(robot.model, robot.data, Q[s], V[s], z)
+        Mc = M0[s] + fc * (Mh[s] - M0[s])
         for j, f in enumerate(fractions):       # M_t and ΔN are affine in the mass
             Mt = M0[s] + f * (Mh[s] - M0[s])
-            G[s, j] = np.linalg.solve(Mt, M0[s])
-            dbar = np.maximum(dbar, np.abs(np.linalg.solve(Mt, f * dN))
-                              + np.abs(np.linalg.solve(Mt, f * (Mh[s] - M0[s]))) @ amax)
+            G[s, j] = np.linalg.solve(Mt, Mc)
+            dbar = np.maximum(dbar, np.abs(np.linalg.solve(Mt, (f - fc) * dN))
+                              + np.abs(np.linalg.solve(Mt, (f - fc) * (Mh[s] - M0[s]))) @ amax)
+    if args.dbar is not None:
+        if len(args.dbar) != n:
+            raise SystemExit(f"--dbar: give {n} values, got {len(args.dbar)}")
+        dbar = np.asarray(args.dbar, float)
     if args.force:
         return A, G, dbar, n, _force(robot, dom, args, Q, V, M0)
     if args.ball:
-        return A, G, dbar, n, _ball(robot, dom, args, G)
+        return A, G, dbar, n, _ball(law, dom, args, G)
     if args.g_box:
         lo, hi = G.min(axis=(0, 1)), G.max(axis=(0, 1))
         print(f"G entry box: largest off-diagonal span {np.max((hi - lo) - np.diag(np.diag(hi - lo))):.3g}")
@@ -119,7 +132,8 @@ def _ball(robot, dom, args, G):
     at the flange); δ the largest over the probe's samples, or ``--delta`` (e.g. a design's, with its margin)."""
     from ctpdc.embedding.payload import ParameterSet, Payload, fit_weight
 
-    W = fit_weight(robot, dom, ParameterSet(Payload(robot.flange, 0.0, args.mass)), seed=args.seed)[0]
+    W = fit_weight(robot, dom, ParameterSet(Payload(robot.flange, 0.0, args.mass, model_mass=args.model or 0.0)),
+                   seed=args.seed)[0]
     Wi = np.linalg.inv(W)
     n = G.shape[-1]
     sampled = float(np.linalg.norm(W @ (G - np.eye(n)) @ Wi, 2, axis=(-2, -1)).max())
@@ -162,7 +176,7 @@ def probe(args):
     Bs = np.vstack([np.zeros((n, n)), np.eye(n) / OMEGA])      # T⁻¹ B
     D = Bs @ np.diag(dbar)
     cons = []
-    force = ball is not None and ball[0] == "force"
+    force = ball is not None and isinstance(ball[0], str)
     if force:
         _, Jf, Bff, Lif, cbar = ball
         ball = None
@@ -243,9 +257,15 @@ def main():
     ap.add_argument("--ball", action="store_true", help="G in the design's norm ball (module docstring)")
     ap.add_argument("--delta", type=float, default=None, help="the ball's radius (default: the samples' largest)")
     ap.add_argument("--force", action="store_true", help="the payload as a force at its point (module docstring)")
+    ap.add_argument("--model", type=float, default=None,
+                    help="the law's model carries this payload [kg] (a design's payload_model); G = M_t⁻¹M_c")
+    ap.add_argument("--dbar", type=float, nargs="+", default=None, help="d̄ (n values, e.g. a design's) [rad/s²]")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--solver", choices=["CLARABEL", "SCS"], default="CLARABEL")
-    probe(ap.parse_args())
+    args = ap.parse_args()
+    if args.force and args.model:
+        raise SystemExit("--force poses the bare model's payload (m in [0, m̄]); drop --model")
+    probe(args)
 
 
 if __name__ == "__main__":
