@@ -240,10 +240,9 @@ def run_design(sc: Scenario, *, progress: bool = False, n_jobs=None, backend=Non
     model, solve) with its elapsed time, and the solver's iterations.
     """
     from .embedding import sector_bounds
+    from .embedding.payload import model_robot
     from .parallel import ProgressLog
     from .synthesis import design
-
-    from .embedding.payload import model_robot
 
     log = log or ProgressLog("off")
     c = sc.config
