@@ -107,8 +107,7 @@ def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED
     q, v, a = sc.trajectory.evaluate(t)
     dom = Domain.from_robot(robot).tube(q, v, sc.config.domain.e_max, sc.config.domain.edot_max, a=a)
     t0 = time.perf_counter()
-    robot = model_robot(robot, DesignOptions(law="acceleration", payload_mass=[0.0, max(ranges)],
-                                             payload_model=payload_model))
+    robot = model_robot(robot, {"payload_model": payload_model})
     bounds = acceleration_bounds(robot, dom, samples=samples, validate=samples, seed=0)
     print(f"   bounds over the tube with a_d: {time.perf_counter() - t0:.1f} s", flush=True)
     rows, first = [], (None, None)
@@ -201,10 +200,10 @@ def _runs(sc, robot, d, m, rate, t_final, limits, masses=None, on_trajectory=Fal
     """The payload design ``d`` (range 0–m kg) and classical CT tuned to its bandwidth, both on the design's model
     (the robot carrying its payload_model), with the plant carrying ``masses`` [kg] (default 0, m/2 and m): the
     table's rows; a mass outside the certified range says so (its bound is not claimed there)."""
+    import dataclasses
+
     from ctpdc.embedding.payload import model_robot
     from ctpdc.scenario import closed_loop_speed
-
-    import dataclasses
 
     model = model_robot(robot, d.options["requested"])
     lam_p = closed_loop_speed(dataclasses.replace(sc, robot=model), d)

@@ -55,22 +55,29 @@ def rr_nle(q, v, m2, m1=cf.M1):
     return np.array([n1, n2])
 
 
-def rr_disturbance(domain, payload_hi, count=6000, seed=3):
-    """|d_i| and ‖W(G − I)W⁻¹‖ for a 0–payload_hi kg tip payload, sampled from the closed form over the
-    domain's (q, v) box and |a_d| ≤ AD at the payload's ends, with a margin (a test's bound, not a search):
-    d = M_t⁻¹(ΔM a_d + ΔN), G = M_t⁻¹ M0 (M_t, N_t: m2 + m)."""
+def rr_extremes(domain, payload_hi, count=6000, seed=3, model=0.0, masses=5):
+    """(max |d_i| (2,), max ‖W(G − I)W⁻¹‖, W) for a 0–payload_hi kg tip payload (``masses`` evenly spaced)
+    with the law's model carrying ``model`` kg there, sampled from the closed form over the domain's (q, v)
+    box and |a_d| ≤ AD at its corners: d = M_t⁻¹((M_t − M_c) a_d + N_t − N_c), G = M_t⁻¹ M_c (M_t, N_t: m2 + m;
+    M_c, N_c: m2 + model), W = M_c(0)^½."""
     rng = np.random.default_rng(seed)
     q, v, _, _ = domain.sample(count, rng)
     a = rng.choice([-AD, AD], (count, 2))
-    W = sqrtm_spd(cf.mass_matrix(np.zeros(2)))
+    W = sqrtm_spd(rr_mass(np.zeros(2), cf.M2 + model))
     Wi = np.linalg.inv(W)
     dmax, gmax = np.zeros(2), 0.0
-    for m in np.linspace(0.0, payload_hi, 5)[1:]:
+    for m in np.linspace(0.0, payload_hi, masses):
         for qi, vi, ai in zip(q, v, a):
-            M0, Mt = rr_mass(qi, cf.M2), rr_mass(qi, cf.M2 + m)
-            d = np.linalg.solve(Mt, (Mt - M0) @ ai + rr_nle(qi, vi, cf.M2 + m) - rr_nle(qi, vi, cf.M2))
+            Mc, Mt = rr_mass(qi, cf.M2 + model), rr_mass(qi, cf.M2 + m)
+            d = np.linalg.solve(Mt, (Mt - Mc) @ ai + rr_nle(qi, vi, cf.M2 + m) - rr_nle(qi, vi, cf.M2 + model))
             dmax = np.maximum(dmax, np.abs(d))
-            gmax = max(gmax, np.linalg.norm(W @ (np.linalg.solve(Mt, M0) - np.eye(2)) @ Wi, 2))
+            gmax = max(gmax, np.linalg.norm(W @ (np.linalg.solve(Mt, Mc) - np.eye(2)) @ Wi, 2))
+    return dmax, gmax, W
+
+
+def rr_disturbance(domain, payload_hi, count=6000, seed=3):
+    """The bare model's :func:`rr_extremes` with a margin (a test's bound, not a search)."""
+    dmax, gmax, W = rr_extremes(domain, payload_hi, count, seed)
     ps = ParameterSet(Payload("link2", 0.0, payload_hi, TIP))
     return Disturbance(1.5 * dmax, min(0.95, 1.1 * gmax), W, ps, samples=count)
 

@@ -21,7 +21,7 @@ from ctpdc.verification import verify
 from ctpdc.verification.ultimate import true_error_acceleration
 
 import rr_closed_form as cf
-from test_payload_certificate import AD, TIP, rr_mass, rr_nle, sqrtm_spd
+from test_payload_certificate import AD, TIP, rr_extremes, rr_mass, rr_nle, sqrtm_spd
 
 
 def _options(robot, lo, hi, model, link, com=(0.0, 0.0, 0.0)):
@@ -112,24 +112,6 @@ MODEL = 0.2
 RANGE = (0.0, 0.5)
 
 
-def _closed_form_disturbance(domain, count=4000, seed=3):
-    """|d_i| and ‖W(G − I)W⁻¹‖ over the domain's (q, v) box, |a_d| ≤ AD and masses across the range, from
-    the closed form with the law's model m2 + MODEL (a test's bound with a margin, not a search)."""
-    rng = np.random.default_rng(seed)
-    q, v, _, _ = domain.sample(count, rng)
-    a = rng.choice([-AD, AD], (count, 2))
-    W = sqrtm_spd(rr_mass(np.zeros(2), cf.M2 + MODEL))
-    Wi = np.linalg.inv(W)
-    dmax, gmax = np.zeros(2), 0.0
-    for m in np.linspace(*RANGE, 6):
-        for qi, vi, ai in zip(q, v, a):
-            Mc, Mt = rr_mass(qi, cf.M2 + MODEL), rr_mass(qi, cf.M2 + m)
-            d = np.linalg.solve(Mt, (Mt - Mc) @ ai + rr_nle(qi, vi, cf.M2 + m) - rr_nle(qi, vi, cf.M2 + MODEL))
-            dmax = np.maximum(dmax, np.abs(d))
-            gmax = max(gmax, np.linalg.norm(W @ (np.linalg.solve(Mt, Mc) - np.eye(2)) @ Wi, 2))
-    return dmax, gmax, W
-
-
 @pytest.fixture(scope="module")
 def model_design():
     r = ctpdc.load_robot("rr")
@@ -139,7 +121,7 @@ def model_design():
              payload_com=list(TIP), payload_link="link2", payload_model=MODEL, objective="min_bound")
     rm = model_robot(r, DesignOptions(**o))
     b = acceleration_bounds(rm, d, samples=4096, validate=4096, seed=0)
-    dmax, gmax, W = _closed_form_disturbance(d)
+    dmax, gmax, W = rr_extremes(d, RANGE[1], count=4000, model=MODEL, masses=6)
     dist = Disturbance(1.5 * dmax, min(0.95, 1.1 * gmax), W, parameter_set(DesignOptions(**o), rm), samples=4000)
     return r, d, ctpdc.design(r, domain=d, bounds=b, disturbance=dist, **o), gmax
 

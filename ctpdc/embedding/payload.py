@@ -285,10 +285,7 @@ def model_robot(robot, options):
     (bounds, the law, verification) takes this robot; its load options, stored in the design file,
     rebuild it."""
     o = options if isinstance(options, dict) else options.to_dict()
-    if not o.get("payload_model"):
-        return robot
-    return robot.with_payload(float(o["payload_model"]), o.get("payload_com") or (0.0, 0.0, 0.0),
-                              o.get("payload_link"))
+    return payload_plant(robot, o["payload_model"], o) if o.get("payload_model") else robot
 
 
 def true_plant(robot, parameters: ParameterSet, theta) -> object:
