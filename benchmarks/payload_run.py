@@ -25,6 +25,12 @@ classical CT tuned to its bandwidth are then run with the plant at 0, m/2 and m 
     python benchmarks/payload_run.py --no-runs --ranges 1 0.5
     python benchmarks/payload_run.py --no-runs --ranges 3 --payload-model 1   # the law's model carries 1 kg
     python benchmarks/payload_run.py --no-runs --design FILE   # a payload design file (ctpdc design ... --out FILE)
+    python benchmarks/payload_run.py --no-runs --design FILE --on-trajectory   # from e0 = 0: inside {V ≤ V∞}
+
+A design's runs print max |e_i| over t ≥ 2 s and over the whole run beside its certified bound; from the
+trajectory (``--on-trajectory``) the error starts inside the bound's ellipsoid and the whole run is the claim.
+The certificate attempts (without ``--design``) are on the tube; configs/panda_payload.toml's path design
+(``ctpdc design panda --config configs/panda_payload.toml --out FILE``) is run with ``--design FILE``.
 
 With ``--payload-model KG`` (or a design file made with it) the law's model, and the bandwidth-matched
 CT's, is the robot carrying KG kg at the flange (``ctpdc.embedding.payload.model_robot``); the plant
@@ -81,8 +87,8 @@ def bandwidth_ct(robot, speed: float) -> ComputedTorque:
 
 
 def run_row(plant, ctrl, sc, rate, t_final, limits, on_trajectory=False):
-    """(RMS ‖e‖₂ on t ≥ TAIL [rad], ∫‖τ‖² [N²m²s], peak |τ|/limit, max_i |e_i| on t ≥ TAIL (n,)) of one run, from
-    the config's initial state or (``on_trajectory``) from q_d(0), v_d(0)."""
+    """(RMS ‖e‖₂ on t ≥ TAIL [rad], ∫‖τ‖² [N²m²s], peak |τ|/limit, max |e_i| on t ≥ TAIL (n,), max |e_i| over the
+    whole run (n,)) of one run, from the config's initial state or (``on_trajectory``) from q_d(0), v_d(0)."""
     from ctpdc.simulation import simulate
     from ctpdc.simulation.metrics import rms
 
@@ -91,7 +97,8 @@ def run_row(plant, ctrl, sc, rate, t_final, limits, on_trajectory=False):
                    q0=q0, v0=v0)
     late = log.t >= TAIL
     return (rms(log.e[late]), float(np.sum(log.tau[:-1] ** 2) / rate),
-            float((np.abs(log.tau).max(axis=0) / limits).max()), np.abs(log.e[late]).max(axis=0))
+            float((np.abs(log.tau).max(axis=0) / limits).max()), np.abs(log.e[late]).max(axis=0),
+            np.abs(log.e).max(axis=0))
 
 
 def certificate(robot, sc, rate: float, samples: int, ranges=RANGES, speed=SPEED, condition=CONDITION,
@@ -173,7 +180,7 @@ def main(argv=None):
     for m in PAYLOADS:
         plant = robot.with_payload(m) if m > 0 else robot
         for label, ctrl in ctrls.items():
-            r, e, p, _ = run_row(plant, ctrl, sc, rate, t_final, limits)
+            r, e, p, _, _ = run_row(plant, ctrl, sc, rate, t_final, limits)
             print(f"| {m:g} | {label} | {r:.3e} | {e:.5g} | {p:.3g} |", flush=True)
     if args.design:
         from ctpdc.synthesis import load_design
@@ -211,8 +218,8 @@ def _runs(sc, robot, d, m, rate, t_final, limits, masses=None, on_trajectory=Fal
           f"{(d.options.get('held') or {}).get('alpha_T', float('nan')):.4g} 1/s; certified bound "
           f"[{', '.join(f'{x:.3g}' for x in d.ultimate.bound)}] rad")
     print(f"\n| payload [kg] | controller | RMS ‖e‖ t ≥ {TAIL:g} s [rad] | ∫‖τ‖² dt [N²m²s] | peak \\|τ\\|/limit "
-          "| max \\|e_i\\| t ≥ 2 s [rad] | inside the bound |")
-    print("|---|---|---|---|---|---|---|")
+          f"| max \\|e_i\\| t ≥ {TAIL:g} s [rad] | inside the bound | max \\|e_i\\| whole run [rad] | inside the bound |")
+    print("|---|---|---|---|---|---|---|---|---|")
     pair = {f"PDC (0–{m:g} kg design)": PDCComputedTorque(model, d), "CT, same bandwidth": bandwidth_ct(model, lam_p)}
     print(f"   runs from {'the trajectory (e0 = 0)' if on_trajectory else 'the config initial state'}")
     if model is not robot:
@@ -222,10 +229,11 @@ def _runs(sc, robot, d, m, rate, t_final, limits, masses=None, on_trajectory=Fal
         plant = robot.with_payload(mm) if mm > 0 else robot
         claimed = lo <= mm <= m
         for label, ctrl in pair.items():
-            r, e, p, worst = run_row(plant, ctrl, sc, rate, t_final, limits, on_trajectory)
+            r, e, p, worst, whole = run_row(plant, ctrl, sc, rate, t_final, limits, on_trajectory)
             inside = bool(np.all(worst <= d.ultimate.bound))
             print(f"| {mm:g}{'' if claimed else ' (outside the certified range)'} | {label} | {r:.3e} | {e:.5g} | "
-                  f"{p:.3g} | {np.max(worst):.3g} | {inside} |", flush=True)
+                  f"{p:.3g} | {np.max(worst):.3g} | {inside} | {np.max(whole):.3g} | "
+                  f"{bool(np.all(whole <= d.ultimate.bound))} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -187,7 +187,7 @@ def bench_robot(name: str, *, quick: bool = False, progress: bool = False, n_job
         row.design_s = float(design.options.get("total_time", design.build_time + design.solve_time))
         row.bounds_s = time.perf_counter() - t0 - row.design_s
         row.p, row.formulation, row.inertia = design.model.p, design.formulation, design.inertia
-        row.law, row.domain = design.law, "tube" if design.domain.is_tube else "box"
+        row.law, row.domain = design.law, design.domain.kind
         lmis = design.options.get("lmis", [])
         row.lmi_count = int(sum(x.get("count", 0) for x in lmis))
         row.lmi_max_size = int(max((x.get("size", 0) for x in lmis), default=0))

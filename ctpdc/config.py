@@ -17,10 +17,11 @@ Sections (all optional except [robot]; units: rad or m, rad/s or m/s, s, Hz):
   ``allow`` (URDF-gate overrides), ``continuous_range`` ([lower, upper]),
   ``armature``, ``damping``, ``coulomb_friction`` (drive dynamics: one number or
   one per joint; :class:`ctpdc.robot.LoadOptions`)
-- [domain]: ``kind`` ("box" | "tube"), ``q_lower``, ``q_upper``, ``v_lower``,
+- [domain]: ``kind`` ("box" | "tube" | "path"), ``q_lower``, ``q_upper``, ``v_lower``,
   ``v_upper`` (overrides of the robot's limits), ``e_max``, ``edot_max`` (tube: |e| ≤ e_max,
   |ė| ≤ edot_max around the range of [simulate.trajectory] over t_final, or over one period of
-  its slowest sine when longer; :func:`ctpdc.scenario.task_times`)
+  its slowest sine when longer; :func:`ctpdc.scenario.task_times`; path: the same tube with the
+  desired signals on that trajectory itself, :class:`ctpdc.embedding.Domain`)
 - [bounds]: ``samples``, ``seed``, ``margin``, ``validate``
 - [design]: the fields of :class:`~ctpdc.synthesis.DesignOptions` (their meaning, default,
   unit and check are written there once): ``formulation`` ("auto" | "paper" | "vertex" |
@@ -132,7 +133,7 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class DomainConfig:
-    """The domain Ω: the robot's limits box (with overrides) or a tube."""
+    """The domain Ω: the robot's limits box (with overrides), a tube, or a path tube."""
 
     kind: str = "box"
     q_lower: Vec | None = None
@@ -661,8 +662,9 @@ _SCHEMA = {
            for k in ("armature", "damping", "coulomb_friction")},
     },
     "domain": {
-        "kind": _K(_choice("box", "tube"), "domain Ω: 'box' (the limits, with the overrides below) or 'tube' "
-                   "(|e| <= e_max, |ė| <= edot_max around the trajectory)"),
+        "kind": _K(_choice("box", "tube", "path"), "domain Ω: 'box' (the limits, with the overrides below), 'tube' "
+                   "(|e| <= e_max, |ė| <= edot_max around the trajectory's range) or 'path' (the same around the "
+                   "trajectory itself: the desired signals on it; a payload design's disturbance bound needs that)"),
         "q_lower": _K(_vector(example="[-3.14, -3.14]", **_VEC_Q), "lower position bound of the box per joint"),
         "q_upper": _K(_vector(example="[3.14, 3.14]", **_VEC_Q), "upper position bound of the box per joint"),
         "v_lower": _K(_vector(example="[-5.0, -5.0]", **_VEC_V), "lower velocity bound of the box per joint"),
@@ -849,8 +851,8 @@ def _build(raw: dict, source: str) -> Config:
     robot = RobotConfig(**r)
     d = raw.get("domain", {})
     domain = DomainConfig(**d)
-    if domain.kind == "tube" and (domain.e_max is None or domain.edot_max is None):
-        fail("domain", "e_max" if domain.e_max is None else "edot_max", "a tube domain needs e_max and edot_max",
+    if domain.kind in ("tube", "path") and (domain.e_max is None or domain.edot_max is None):
+        fail("domain", "e_max" if domain.e_max is None else "edot_max", f"a {domain.kind} domain needs e_max and edot_max",
              "e.g. e_max = 0.5, edot_max = 2.0")
     if domain.kind == "box":
         for k in ("e_max", "edot_max"):

@@ -167,9 +167,9 @@ def _materialize(cfg: Config, robot=None) -> Scenario:
     trajectory = _trajectory(cfg, robot)
     d = cfg.domain
     box = Domain.from_robot(robot, q_lower=d.q_lower, q_upper=d.q_upper, v_lower=d.v_lower, v_upper=d.v_upper)
-    if d.kind == "tube":
+    if d.kind in ("tube", "path"):
         qd, vd, ad = trajectory.evaluate(task_times(cfg))
-        box = box.tube(qd, vd, d.e_max, d.edot_max, a=ad)  # a_d's range: what a payload's disturbance needs
+        box = box.tube(qd, vd, d.e_max, d.edot_max, a=ad, path=d.kind == "path")  # a_d: a payload's disturbance
     q0 = _vec(cfg.design.q0 if cfg.design.q0 is not None else cfg.simulate.q0, n)
     v0 = _vec(cfg.design.v0 if cfg.design.v0 is not None else cfg.simulate.v0, n)
     if cfg.design.e0 is not None:
@@ -365,8 +365,10 @@ def domain_words(domain) -> str:
         return f"{x[0]:g}" if np.all(x == x[0]) else "[" + ", ".join(f"{v:g}" for v in x) + "]"
 
     if domain.is_tube:
-        return (f"tube around the trajectory: |e| <= {vec(domain.e_max)} rad or m, |ė| <= "
-                f"{vec(domain.edot_max)} rad/s or m/s around q_d, v_d's range (within the limits)")
+        around = ("the trajectory itself (q_d, v_d, a_d on it, within " + f"{float(domain.path_gap.max()):.2g}"
+                  + ")") if domain.is_path else "q_d, v_d's range"
+        return (f"{domain.kind} around the trajectory: |e| <= {vec(domain.e_max)} rad or m, |ė| <= "
+                f"{vec(domain.edot_max)} rad/s or m/s around {around} (within the limits)")
     return "box: q, q_d and v, v_d anywhere in the limits (or the [domain] overrides)"
 
 
@@ -509,6 +511,22 @@ def comparison_rate(sc: Scenario, design, rate=None) -> tuple[float, str]:
     return float(sc.config.simulate.control_rate), "[simulate] control_rate (the design has no rate)"
 
 
+def path_warning(domain, trajectory, t_final: float, samples: int = 2001) -> str:
+    """'' unless ``domain`` is a path tube whose path the ``trajectory``'s desired signals leave on
+    [0, t_final] [s] (``samples`` times): then a sentence saying so, with the first time; a path
+    design's certificate is for its own trajectory."""
+    if not getattr(domain, "is_path", False):
+        return ""
+    t = np.linspace(0.0, float(t_final), int(samples))
+    qd, vd, _ = trajectory.evaluate(t)
+    on = domain.on_path(qd, vd)
+    if on.all():
+        return ""
+    return (f"this run's desired trajectory leaves the design's path domain at t = {t[np.argmin(on)]:.4g} s: "
+            "a path design is certified around its own trajectory only, so its ultimate bound is not claimed "
+            "for this run (design on this trajectory, or with [domain] kind = \"tube\")")
+
+
 def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None = None,
                    progress: bool = False, t_final: float | None = None, rate=None,
                    rate_source: str | None = None, payload: float | None = None) -> Comparison:
@@ -546,7 +564,8 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
     dt = Tc / max(1, math.ceil(Tc / float(s.dt) - 1e-9))  # a whole fraction of the period, <= the config's
     fastest = closed_loop_speed(sc, design)
     design_rate = getattr(design, "rate", None)
-    notes = [w for w in (rate_warning(design_rate, control_rate, "the PDC design"),) if w]
+    notes = [w for w in (rate_warning(design_rate, control_rate, "the PDC design"),
+                         path_warning(design.domain, sc.trajectory, tf)) if w]
     sat = s.saturation
     if sat == "effort_limits":
         sat = "effort"

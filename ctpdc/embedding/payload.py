@@ -39,7 +39,11 @@ damping are the drives': not in Y, never changed.
 
 The bounds (:func:`disturbance_bounds`) use the search of :mod:`.search` over the box of
 x = (q, v, θ_searched): (q, v) over the domain's state box (the projection of Ω: d and G
-depend on the state, not on q_d, v_d), θ_searched the parameter coordinates that vary.
+depend on the state, not on q_d, v_d), θ_searched the parameter coordinates that vary. On a
+path tube (:attr:`~.domain.Domain.is_path`) d depends on q, v and a_d jointly along the
+trajectory, so x = (s, e, ė, θ_searched) instead: the path's time coordinate s, and the state
+q = q_d(s) − e, v = v_d(s) − ė with a_d = a_d(s) (:class:`DisturbanceFeatures`), and the
+combinations of extremes the trajectory never reaches are left out.
 The features at x are, with a_d over the domain's desired-acceleration box,
 
     f_i(x) = max_{θ' ∈ V ∪ {θ}} max_{a_d} |d_i|  (exact in a_d: d is affine in it),
@@ -475,7 +479,11 @@ def disturbance_terms(robot, parameters, Q, V, theta) -> DisturbanceTerms:
 class DisturbanceFeatures:
     """The features of :func:`disturbance_bounds` for the search of :mod:`.search` (its feature-object
     protocol): at x = (q (n), v (n), θ[searched]) the n + 1 values max |d_i| and max ‖W (G − I) W⁻¹‖₂
-    over the vertices and θ and, for d, exactly over the desired-acceleration box a_mid ± a_half."""
+    over the vertices and θ and, for d, exactly over the desired-acceleration box a_mid ± a_half.
+    On a path tube (``path``: the :class:`~.domain.Domain`), x = (s, e (n), ė (n), θ[searched]):
+    (q_d, v_d, a_d) = the path's polyline at s, q = q_d − e, v = v_d − ė clipped into the state box
+    (|e| up to e_max + path_gap: q_d itself is within path_gap of the polyline), and a_d in
+    a_d(s) ± path_gap."""
 
     model: ParameterModel
     a_mid: np.ndarray
@@ -484,16 +492,40 @@ class DisturbanceFeatures:
     weight_inv: np.ndarray
     vertices: np.ndarray      # (V, 4 + n)
     theta: np.ndarray         # (4 + n,) values of the coordinates not searched
-    searched: np.ndarray      # (t,) indices of θ in x[2n:]
+    searched: np.ndarray      # (t,) indices of θ in x[2n:] (x[2n + 1:] on a path)
+    path: Domain | None = None
 
     def count(self, robot) -> int:
         return self.model.n + 1
 
     def theta_of(self, X) -> np.ndarray:
-        """θ (B, 4 + n) of search points X (B, 2n + t)."""
+        """θ (B, 4 + n) of search points X (B, 2n + t), (B, 2n + 1 + t) on a path."""
         th = np.tile(self.theta, (len(X), 1))
-        th[:, self.searched] = X[:, 2 * self.model.n:]
+        th[:, self.searched] = X[:, 2 * self.model.n + (self.path is not None):]
         return th
+
+    def states(self, X):
+        """(Q, V, a_mid, a_half) (B, n) each (a_mid, a_half (n,) off a path) of search points X."""
+        n = self.model.n
+        if self.path is None:
+            return np.ascontiguousarray(X[:, :n]), np.ascontiguousarray(X[:, n:2 * n]), self.a_mid, self.a_half
+        dom = self.path
+        p = dom.path_point(X[:, 0])
+        ql, qh, vl, vh = dom.state_box()
+        Q = np.clip(p[:, :n] - X[:, 1:n + 1], ql, qh)
+        V = np.clip(p[:, n:2 * n] - X[:, n + 1:2 * n + 1], vl, vh)
+        return Q, V, p[:, 2 * n:], np.broadcast_to(dom.path_gap[2 * n:], (len(X), n))
+
+    @classmethod
+    def search_box(cls, domain: Domain):
+        """(lo, hi) of the state part of x over ``domain`` (module docstring of the class)."""
+        n = domain.n
+        if not domain.is_path:
+            ql, qh, vl, vh = domain.state_box()
+            return np.concatenate([ql, vl]), np.concatenate([qh, vh])
+        g = domain.path_gap
+        w = np.concatenate([domain.e_max + g[:n], domain.edot_max + g[n:2 * n]])
+        return np.concatenate([[0.0], -w]), np.concatenate([[len(domain.path) - 1.0], w])
 
     def batch(self, robot, X) -> np.ndarray:
         X = np.asarray(X, float)
@@ -505,9 +537,10 @@ class DisturbanceFeatures:
             B = len(Xb)
             own = self.model.phi(self.theta_of(Xb))[:, None]
             Phi = np.concatenate([np.broadcast_to(phv, (B,) + phv.shape), own], 1)
-            t = _terms(*_regressor_terms(robot, self.model, np.ascontiguousarray(Xb[:, :n]),
-                                         np.ascontiguousarray(Xb[:, n:2 * n])), Phi)
-            dmax = np.abs(t.offset + t.gain @ self.a_mid) + np.abs(t.gain) @ self.a_half   # (B, P, n)
+            Q, V, a_mid, a_half = self.states(Xb)
+            t = _terms(*_regressor_terms(robot, self.model, Q, V), Phi)
+            am, ah = (np.broadcast_to(a, (B, n))[:, None, :, None] for a in (a_mid, a_half))
+            dmax = np.abs(t.offset + (t.gain @ am)[..., 0]) + (np.abs(t.gain) @ ah)[..., 0]   # (B, P, n)
             out[b0:b0 + B, :n] = dmax.max(1)
             out[b0:b0 + B, n] = np.linalg.norm(self.weight @ t.gain @ self.weight_inv, 2, axis=(-2, -1)).max(1)
         return out
@@ -593,7 +626,10 @@ def fit_weight(robot, domain: Domain, parameters: ParameterSet, *, seed: int = 0
     n = robot.n
     ql, qh, vl, vh = domain.state_box()
     W0, W0i = _sqrtm(dynamics_of(robot).mass_at(0.5 * (ql + qh)))
-    Q = sobol_points(ql, qh, seed_stream(seed, 12), 0, FIT_CHECK)
+    if domain.is_path:  # G depends on q alone: the path tube's q
+        Q = np.ascontiguousarray(domain.sample(FIT_CHECK, np.random.default_rng(seed_stream(seed, 12)))[0])
+    else:
+        Q = sobol_points(ql, qh, seed_stream(seed, 12), 0, FIT_CHECK)
     verts = parameter_vertices(parameters, n, seed=seed)
     X = -disturbance_terms(robot, parameters, Q, np.zeros_like(Q), verts).gain.reshape(-1, n, n)
     best, best_g, how = (W0, W0i), float(_weighted_norms(W0, W0i, X).max()), "center"
@@ -669,9 +705,11 @@ def disturbance_bounds(robot, domain: Domain, parameters: ParameterSet, *, weigh
     searched = np.flatnonzero(phi_ > plo)
     verts = parameter_vertices(parameters, n, seed=seed)
     feats = DisturbanceFeatures(model, 0.5 * (domain.ad_lower + domain.ad_upper),
-                                0.5 * (domain.ad_upper - domain.ad_lower), W, Wi, verts, 0.5 * (plo + phi_), searched)
-    lo = np.concatenate([ql, vl, plo[searched]])
-    hi = np.concatenate([qh, vh, phi_[searched]])
+                                0.5 * (domain.ad_upper - domain.ad_lower), W, Wi, verts, 0.5 * (plo + phi_), searched,
+                                domain if domain.is_path else None)
+    slo, shi = DisturbanceFeatures.search_box(domain)
+    lo = np.concatenate([slo, plo[searched]])
+    hi = np.concatenate([shi, phi_[searched]])
     progress = bool(progress)
     what = "payload bounds"
     F = np.arange(n + 1)

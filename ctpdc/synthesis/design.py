@@ -351,7 +351,7 @@ class Design:
     def _certified_line(self, kind: str, body: str) -> str:
         """'certified (kind, domain): body', or NOT certified at the rate when the held loop is known to decay
         slower than α (:meth:`_held_short`): the continuous LMIs hold, the loop as it runs does not."""
-        kind = f"{kind}, {'tube' if self.domain.is_tube else 'box'} domain"
+        kind = f"{kind}, {self.domain.kind} domain"
         short = self._held_short()
         if short:
             return (f"NOT certified at {self.rate:g} Hz ({short}; lower alpha or raise the rate); in continuous "

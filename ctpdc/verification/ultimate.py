@@ -27,7 +27,9 @@ state of Ω (ē = √(s V∞) L⁻ᵀ u, u on the unit sphere, P = L Lᵀ), wher
 third adversarial: at (q, v) of Ω with the disturbance d that point makes there, ē maximizes the
 frozen claim 2ēᵀP(A_t ē + B d) over an ellipsoid ēᵀPē = s V∞ (the trust-region subproblem, solved
 exactly), and q_d = q + e, v_d = v + ė; states outside Ω are dropped. a_d lies in the
-domain's desired-acceleration box (at its corners half the time: d is affine in a_d). States
+domain's desired-acceleration box (at its corners half the time: d is affine in a_d). On a path
+tube (:attr:`~ctpdc.embedding.Domain.is_path`) the desired signals, a_d with them, are drawn on the
+path, and the adversarial state moves to q = q_d − e, v = v_d − ė instead. States
 whose θ leaves the model's box are not the certificate's (the main verification counts them) and
 are skipped here.
 
@@ -73,19 +75,24 @@ def true_error_acceleration(M0, z, dM, dN, a_d) -> np.ndarray:
     return np.linalg.solve(M0 + dM, rhs[..., None])[..., 0]
 
 
-def _states(loops: ClosedLoops, level: float, count: int, rng: np.random.Generator):
-    """(Q, V, Qd, Vd) (B, n) each: half uniform over Ω, half on the shell (module docstring)."""
+def _states(loops: ClosedLoops, level: float, count: int, rng: np.random.Generator, accelerations):
+    """((Q, V, Qd, Vd) (B, n) each, a_d (B, n)): half uniform over Ω, half on the shell (module
+    docstring); a_d by :func:`_accelerations`, or on a path tube the path's at each state's time."""
     dom, n = loops.spec.domain, loops.n
     half = count // 2
-    uniform = dom.sample(count - half, rng)
-    q, v, qd, vd = dom.sample(half, rng)
+    path = dom.is_path
+    uniform = dom.sample(count - half, rng, accelerations=path)
+    q, v, qd, vd, *ad = dom.sample(half, rng, accelerations=path)
     u = rng.standard_normal((half, 2 * n))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     s = rng.uniform(*SHELL, (half, 1))
     eb = np.sqrt(s * level) * np.linalg.solve(loops.L.T, u.T).T   # ēᵀPē = s V∞
     q, v = qd - eb[:, :n], vd - eb[:, n:]
     keep = dom.contains(q, v, qd, vd)
-    return tuple(np.ascontiguousarray(np.concatenate([a, b[keep]])) for a, b in zip(uniform, (q, v, qd, vd)))
+    out = tuple(np.ascontiguousarray(np.concatenate([a, b[keep]])) for a, b in zip(uniform, (q, v, qd, vd, *ad)))
+    if path:
+        return out[:4], out[4]
+    return out, _accelerations(accelerations, len(out[0]), n, rng)
 
 
 def _accelerations(bounds, B: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -121,8 +128,7 @@ def check_bound(loops: ClosedLoops, robot, ultimate, *, parameters: ParameterSet
     n = loops.n
     ps = ultimate.parameters if parameters is None else parameters
     rng = np.random.default_rng([int(seed), 18])
-    common = _states(loops, ultimate.level, int(states) - int(states) // 3, rng)
-    A_common = _accelerations(accelerations, len(common[0]), n, rng)
+    common, A_common = _states(loops, ultimate.level, int(states) - int(states) // 3, rng, accelerations)
     theta = ps.sample(n, int(points), rng, corners=True)
     nominal = dynamics_of(robot)
     M0r, tau0 = nominal.rigid(*common[:2], A_common)
@@ -178,12 +184,17 @@ def _adversarial(loops: ClosedLoops, level: float, count: int, accelerations, rn
     drawn, d and G at them; ē the maximizer over the ellipsoid ēᵀPē = s V∞ (s log-uniform in [1/4, 4])
     of the frozen claim 2ēᵀP(A_t ē + B d) with A_t = [[0, I], [G X]] the true loop's matrix at
     (q, v, q, v) (:func:`_sphere_maximizer`); then q_d = q + e, v_d = v + ė, so that d is exact at the
-    state. Kept where the state lies in Ω. Returns ((Q, V, Qd, Vd), A, ΔM, ΔM a_d + ΔN) or None."""
+    state. On a path tube (q_d, v_d, a_d) are drawn on the path instead and kept, and the state moves:
+    q = q_d − e, v = v_d − ė, with ΔM, ΔN recomputed there. Kept where the state lies in Ω.
+    Returns ((Q, V, Qd, Vd), A, ΔM, ΔM a_d + ΔN) or None."""
     if count < 1:
         return None
     n, dom, P = loops.n, loops.spec.domain, loops.P
-    q, v, _, _ = dom.sample(count, rng)
-    A = _accelerations(accelerations, count, n, rng)
+    if dom.is_path:
+        q, v, qd, vd, A = dom.sample(count, rng, accelerations=True)
+    else:
+        q, v, _, _ = dom.sample(count, rng)
+        A = _accelerations(accelerations, count, n, rng)
     M0r, tau0 = nominal.rigid(q, v, A)
     Mk, tauk = plant.rigid(q, v, A)
     dM, dN_a = Mk - M0r, tauk - tau0
@@ -200,7 +211,14 @@ def _adversarial(loops: ClosedLoops, level: float, count: int, accelerations, rn
     bvec = (Li @ P[:, n:] @ d[..., None])[..., 0]
     r = np.sqrt(level * np.exp(rng.uniform(np.log(0.25), np.log(4.0), count)))
     E = np.linalg.solve(L.T, _sphere_maximizer(H, bvec, r).T).T
-    qd, vd = q + E[:, :n], v + E[:, n:]
+    if dom.is_path:
+        ql, qh, vl, vh = dom.state_box()
+        q, v = np.clip(qd - E[:, :n], ql, qh), np.clip(vd - E[:, n:], vl, vh)
+        M0r, tau0 = nominal.rigid(q, v, A)
+        Mk, tauk = plant.rigid(q, v, A)
+        dM, dN_a = Mk - M0r, tauk - tau0
+    else:
+        qd, vd = q + E[:, :n], v + E[:, n:]
     keep = dom.contains(q, v, qd, vd)
     if not keep.any():
         return None
