@@ -471,9 +471,9 @@ def _payload_words(sc, design) -> str:
 def _cmd_simulate(args) -> int:
     from rich.table import Table
 
-    from .scenario import (TAIL_START, comparison_rate, domain_words, load_design_scenario, load_scenario, peak_ratio,
-                           run_comparison, run_design)
-    from .simulation.plots import plot_errors, plot_torques, plot_tracking
+    from .scenario import (TAIL_START, bound_words, comparison_rate, domain_words, load_design_scenario, load_scenario,
+                           peak_ratio, run_comparison, run_design)
+    from .simulation.plots import plot_errors, plot_joint_errors, plot_torques, plot_tracking
     from .simulation.simulator import rate_warning
     from .synthesis import load_design
 
@@ -525,6 +525,9 @@ def _cmd_simulate(args) -> int:
         plot_torques(cmp.logs, out / "torques.png", noise_start=noise_start, title=f"applied torques: {what}")
         plot_errors(cmp.logs, out / "errors.png", noise_start=noise_start,
                     title=f"tracking error and V(ē): {what}")
+        if design.ultimate is not None:
+            plot_joint_errors(cmp.logs, out / "joint_errors.png", design.ultimate.bound,
+                              title=f"|e_i| and the design's ultimate bound: {what}{_payload_words(sc, design)}")
     table = Table(title=f"{sc.robot.name}: classical CT vs proposed PDC ({_noise_words(sc)}, "
                         f"plant masses x{cmp.mismatch:g}, {cmp.control_rate:g} Hz)")
     tail = min(TAIL_START, 0.5 * cmp.t_final)
@@ -541,6 +544,8 @@ def _cmd_simulate(args) -> int:
     console.print(table)
     for name, err in cmp.errors.items():
         console.print(f"{name}: stopped: {err}")
+    if design.ultimate is not None and cmp.metrics:
+        console.print(bound_words(design, cmp, sc.config.simulate.payload))
     for w in cmp.warnings:
         console.print(f"warning: {w}")
     console.print(f"plots in {out}/")

@@ -511,6 +511,30 @@ def comparison_rate(sc: Scenario, design, rate=None) -> tuple[float, str]:
     return float(sc.config.simulate.control_rate), "[simulate] control_rate (the design has no rate)"
 
 
+def bound_words(design, cmp: "Comparison", payload: float) -> str:
+    """One sentence setting a design's certified ultimate bound (``design.ultimate``) beside each run
+    of ``cmp``: max |e_i| over t ≥ the metrics' tail [rad | m] per joint, how many joints are inside
+    the bound, and whether the plant (carrying ``payload`` [kg], masses × ``cmp.mismatch``) is in the
+    design's parameter set: outside it the bound is not claimed."""
+    from .synthesis.design import parameters_text
+
+    ub = design.ultimate
+    ps, m = ub.parameters, float(payload or 0.0)
+    in_set = (ps.payload is None and m == 0.0) or (ps.payload is not None and ps.payload.mass_lo <= m <= ps.payload.mass_hi)
+    in_set = in_set and abs(cmp.mismatch - 1.0) <= (ps.relative or 0.0)
+    tail = min(TAIL_START, 0.5 * cmp.t_final)
+    parts = []
+    for name, log in cmp.logs.items():
+        worst = np.abs(log.e[log.t >= tail]).max(axis=0)
+        parts.append(f"{name} max |e_i| = [{', '.join(f'{x:.3g}' for x in worst)}] "
+                     f"({int(np.sum(worst <= ub.bound))} of {len(worst)} joints inside)")
+    plant = f"payload {m:g} kg, masses x{cmp.mismatch:g}"
+    return (f"ultimate bound |e_i| <= [{', '.join(f'{x:.3g}' for x in ub.bound)}] rad or m, certified for "
+            f"{parameters_text(ps)}; this plant ({plant}) is "
+            + ("in that set" if in_set else "OUTSIDE it (the bound is not claimed for this run)")
+            + f"; after {tail:g} s: " + "; ".join(parts))
+
+
 def path_warning(domain, trajectory, t_final: float, samples: int = 2001) -> str:
     """'' unless ``domain`` is a path tube whose path the ``trajectory``'s desired signals leave on
     [0, t_final] [s] (``samples`` times): then a sentence saying so, with the first time; a path

@@ -205,3 +205,22 @@ def test_the_design_commands_verification_runs_on_the_laws_model(model_design, m
         run_verify(sc, des, samples=10)
     q = np.array([0.4, -1.1])
     np.testing.assert_allclose(seen[0].mass_matrix(q), rr_mass(q, cf.M2 + MODEL), atol=1e-12)
+
+
+def test_simulate_sets_the_runs_beside_the_certified_bound_and_says_when_the_plant_is_outside(model_design, capsys,
+                                                                                              tmp_path):
+    """`ctpdc simulate` of a payload design: a joint_errors.png with the bound, and one line per run with
+    max |e_i| against it, saying whether the plant's payload is in the certified range."""
+    from ctpdc.cli import main
+
+    r, d, des, _ = model_design
+    path = des.save(tmp_path / "model.json")
+    fast = ["--config", "rr_paper_1khz", "--t-final", "1", "--dt", "0.001", "--jobs", "1", "--quiet"]
+    for mass, verdict in ((0.4, "is in that set"), (2.0, "is OUTSIDE it")):
+        rc = main(["simulate", str(path), "--payload", str(mass), "--out-dir", str(tmp_path / f"s{mass}"), *fast])
+        out = " ".join(capsys.readouterr().out.split())
+        assert rc == 0, out
+        assert "certified for payload 0–0.5 kg on link2" in out and verdict in out, out
+        assert f"payload {mass:g} kg" in out and "proposed max |e_i| = [" in out, out
+        png = tmp_path / f"s{mass}" / "joint_errors.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
