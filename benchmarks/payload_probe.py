@@ -39,6 +39,11 @@ settings and that δ, however its θ box or its solver behaves.
     python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball --model 1   # feasible (samples' δ, d̄)
     python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball --model 1 --delta 0.5851 \
         --dbar 9.39 6.24 12.64 13.81 35.24 31.64 30.2   # infeasible: the 0–3 kg design's own δ and d̄
+    python benchmarks/payload_probe.py 3 --alpha 30 --condition 1e6 --ball --model 1 --delta 0.4708 \
+        --dbar 2.155 2.386 3.229 10.17 28.68 15.09 25.49   # feasible: the path design's (configs/panda_payload.toml)
+
+The probe's states are the tube's (its box included); the path design's δ and d̄ are bounded on the path
+(README, "On the trajectory itself"), which is why that design certifies where the tube's does not.
 
 ``--model KG``: the law's model carries KG kg at the flange (the design option payload_model), so G = M_t⁻¹M_c
 and d = M_t⁻¹((M_t − M_c) a_d + N_t − N_c), the error m − KG of either sign.

@@ -160,7 +160,8 @@ def verify(design, robot, *, samples: int = 100_000, seed: int = 0, adversarial:
     bound_states, parameter_points : the bound check's states and parameter points (each state with
         every point)
     accelerations : (lo, hi) (n,) each [rad/s²]: the desired accelerations of the bound check (default:
-        the domain's desired-acceleration box if it has one, else a_d = 0)
+        the domain's desired-acceleration box if it has one, else a_d = 0; on a path tube the path's
+        a_d at each state, and this is not used)
 
     Returns a :class:`Verification`; ``worst_eigenvalue`` and ``violation_fraction``
     refer to the claimed condition V̇ ≤ −2·design.alpha·V on the true loop; ``held`` to the

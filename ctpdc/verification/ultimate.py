@@ -124,7 +124,7 @@ def check_bound(loops: ClosedLoops, robot, ultimate, *, parameters: ParameterSet
     """Check a design's ultimate bound (``ultimate``, :class:`~ctpdc.synthesis.design.UltimateBound`) on the
     true loop (module docstring) for ``parameters`` (default the design's own set; a wider set tests
     what the design does not claim). ``accelerations``: (lo, hi) (n,) each, the desired accelerations'
-    box [rad/s²] (None: a_d = 0). ``nodes``: the Gauss–Legendre rule of N1, N2."""
+    box [rad/s²] (None: a_d = 0); not used on a path tube, whose a_d is the path's. ``nodes``: the Gauss–Legendre rule of N1, N2."""
     n = loops.n
     ps = ultimate.parameters if parameters is None else parameters
     rng = np.random.default_rng([int(seed), 18])
