@@ -852,8 +852,8 @@ def _build(raw: dict, source: str) -> Config:
     d = raw.get("domain", {})
     domain = DomainConfig(**d)
     if domain.kind in ("tube", "path") and (domain.e_max is None or domain.edot_max is None):
-        fail("domain", "e_max" if domain.e_max is None else "edot_max", f"a {domain.kind} domain needs e_max and edot_max",
-             "e.g. e_max = 0.5, edot_max = 2.0")
+        fail("domain", "e_max" if domain.e_max is None else "edot_max",
+             f"a {domain.kind} domain needs e_max and edot_max", "e.g. e_max = 0.5, edot_max = 2.0")
     if domain.kind == "box":
         for k in ("e_max", "edot_max"):
             if getattr(domain, k) is not None:

@@ -520,7 +520,8 @@ def bound_words(design, cmp: "Comparison", payload: float) -> str:
 
     ub = design.ultimate
     ps, m = ub.parameters, float(payload or 0.0)
-    in_set = (ps.payload is None and m == 0.0) or (ps.payload is not None and ps.payload.mass_lo <= m <= ps.payload.mass_hi)
+    pl = ps.payload
+    in_set = (pl is None and m == 0.0) or (pl is not None and pl.mass_lo <= m <= pl.mass_hi)
     in_set = in_set and abs(cmp.mismatch - 1.0) <= (ps.relative or 0.0)
     tail = min(TAIL_START, 0.5 * cmp.t_final)
     parts = []
