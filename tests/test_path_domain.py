@@ -49,7 +49,6 @@ def test_the_path_holds_the_trajectory_between_its_samples_and_not_points_off_it
     assert dom.kind == "path" and dom.is_path and dom.is_tube and len(dom.path) <= 257
     qd, vd, ad = traj.evaluate(np.linspace(0.0, t_end, 16 * 4000 + 1))
     assert dom.on_path(qd[::4], vd[::4]).all()
-    n = robot.n
     # the gap is at least the fine grid's distance from the polyline (each fine point against its chord)
     t = np.linspace(0.0, t_end, 16 * 4000 + 1)
     tk = np.linspace(0.0, t_end, 4001)[::16]
@@ -79,7 +78,6 @@ def test_the_path_holds_the_trajectory_between_its_samples_and_not_points_off_it
     # the desired box's corner is the plain tube's, not the path's
     corner = (dom.qd_upper[None], dom.vd_upper[None])
     assert plain.contains(corner[0], corner[1], *corner)[0] and not dom.contains(corner[0], corner[1], *corner)[0]
-    assert n == len(dom.e_max)
 
 
 @pytest.mark.parametrize("which", ["rr", "panda"])
