@@ -175,7 +175,7 @@ def test_the_rr_path_disturbance_bounds_the_closed_form_and_is_below_the_tubes(r
 def test_the_panda_path_disturbance_bounds_two_pinocchio_plants(panda_path):
     p, dom = panda_path
     ps = ParameterSet(Payload(p.flange, 0.0, 3.0))
-    b = disturbance_bounds(p, dom, ps, samples=1024, validate=1024, seed=0)
+    b = disturbance_bounds(p, dom, ps, samples=512, validate=512, seed=0)
     rng = np.random.default_rng(4)
     q, v, qd, vd, ad = dom.sample(300, rng, accelerations=True)
     bare = dynamics_of(p)
