@@ -82,8 +82,11 @@ def test_failure_midway_through_the_write_keeps_the_old_file(tmp_path, monkeypat
 
 
 _CHILD = textwrap.dedent("""
-    import os, sys, time
+    import os, signal, sys, time
     from ctpdc import _io
+    # Ctrl-C raises KeyboardInterrupt even when this child inherits SIGINT ignored (a suite started in the
+    # background without job control): what is tested is the writer under the interrupt, not the disposition
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     real = os.fdopen
 
     class Slow:  # writes 1 MB at a time, so that the parent can interrupt it mid-way
