@@ -471,7 +471,7 @@ def _payload_words(sc, design) -> str:
 def _cmd_simulate(args) -> int:
     from rich.table import Table
 
-    from .scenario import (TAIL_START, bound_words, comparison_rate, domain_words, load_design_scenario, load_scenario,
+    from .scenario import (bound_words, comparison_rate, domain_words, load_design_scenario, load_scenario,
                            peak_ratio, run_comparison, run_design)
     from .simulation.plots import plot_errors, plot_joint_errors, plot_torques, plot_tracking
     from .simulation.simulator import rate_warning
@@ -530,7 +530,7 @@ def _cmd_simulate(args) -> int:
                               title=f"|e_i| and the design's ultimate bound: {what}{_payload_words(sc, design)}")
     table = Table(title=f"{sc.robot.name}: classical CT vs proposed PDC ({_noise_words(sc)}, "
                         f"plant masses x{cmp.mismatch:g}, {cmp.control_rate:g} Hz)")
-    tail = min(TAIL_START, 0.5 * cmp.t_final)
+    tail = cmp.tail
     limits = np.asarray(sc.true_robot.effort_limit, float)
     for col in ("controller", "RMS ‖e‖ [rad or m]", f"RMS ‖e‖ after {tail:g} s [rad or m]",
                 "∫‖τ‖² dt [N²·m²·s]", "peak |τ| [N·m or N]", "peak |τ| / effort limit (worst joint)",

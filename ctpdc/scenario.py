@@ -365,8 +365,8 @@ def domain_words(domain) -> str:
         return f"{x[0]:g}" if np.all(x == x[0]) else "[" + ", ".join(f"{v:g}" for v in x) + "]"
 
     if domain.is_tube:
-        around = ("the trajectory itself (q_d, v_d, a_d on it, within " + f"{float(domain.path_gap.max()):.2g}"
-                  + ")") if domain.is_path else "q_d, v_d's range"
+        around = (f"the trajectory itself (q_d, v_d, a_d on it, within {float(domain.path_gap.max()):.2g})"
+                  if domain.is_path else "q_d, v_d's range")
         return (f"{domain.kind} around the trajectory: |e| <= {vec(domain.e_max)} rad or m, |ė| <= "
                 f"{vec(domain.edot_max)} rad/s or m/s around {around} (within the limits)")
     return "box: q, q_d and v, v_d anywhere in the limits (or the [domain] overrides)"
@@ -470,6 +470,11 @@ def closed_loop_speed(sc: Scenario, design, *, points: int = 41) -> float:
 TAIL_START = 2.0
 
 
+def tail_start(t_final: float) -> float:
+    """Start [s] of the tail of a run of ``t_final`` [s]: :data:`TAIL_START`, at most half the run."""
+    return min(TAIL_START, 0.5 * float(t_final))
+
+
 @dataclass(frozen=True)
 class Comparison:
     """Classical vs proposed on one scenario: logs and metrics by controller name
@@ -497,6 +502,11 @@ class Comparison:
         """|λ|·T of the fastest closed-loop mode at the run's rate."""
         return self.fastest_mode / self.control_rate if self.control_rate else math.nan
 
+    @property
+    def tail(self) -> float:
+        """Start [s] of the tail the metrics' tail figures cover (:func:`tail_start` of the run)."""
+        return tail_start(self.t_final)
+
 
 def comparison_rate(sc: Scenario, design, rate=None) -> tuple[float, str]:
     """(control rate [Hz], where it comes from) of a run: ``rate`` when given (e.g. ``--rate``),
@@ -523,7 +533,7 @@ def bound_words(design, cmp: "Comparison", payload: float) -> str:
     pl = ps.payload
     in_set = (pl is None and m == 0.0) or (pl is not None and pl.mass_lo <= m <= pl.mass_hi)
     in_set = in_set and abs(cmp.mismatch - 1.0) <= (ps.relative or 0.0)
-    tail = min(TAIL_START, 0.5 * cmp.t_final)
+    tail = cmp.tail
     parts = []
     for name, log in cmp.logs.items():
         worst = np.abs(log.e[log.t >= tail]).max(axis=0)
@@ -540,7 +550,7 @@ def path_warning(domain, trajectory, t_final: float, samples: int = 2001) -> str
     """'' unless ``domain`` is a path tube whose path the ``trajectory``'s desired signals leave on
     [0, t_final] [s] (``samples`` times): then a sentence saying so, with the first time; a path
     design's certificate is for its own trajectory."""
-    if not getattr(domain, "is_path", False):
+    if not domain.is_path:
         return ""
     t = np.linspace(0.0, float(t_final), int(samples))
     qd, vd, _ = trajectory.evaluate(t)
@@ -606,6 +616,6 @@ def run_comparison(sc: Scenario, design, *, noise=None, mismatch: float | None =
             continue
         logs[name] = log
         metrics[name] = tracking_metrics(log, noise_start=getattr(noise, "start", None),
-                                         tail_start=min(TAIL_START, 0.5 * tf))
+                                         tail_start=tail_start(tf))
     return Comparison(logs, metrics, errors, "none" if noise is None else type(noise).__name__, mismatch,
                       time.perf_counter() - t0, control_rate, dt, tf, fastest, source, design_rate, tuple(notes))

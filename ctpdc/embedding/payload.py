@@ -289,7 +289,14 @@ def model_robot(robot, options):
     (bounds, the law, verification) takes this robot; its load options, stored in the design file,
     rebuild it."""
     o = options if isinstance(options, dict) else options.to_dict()
-    return payload_plant(robot, o["payload_model"], o) if o.get("payload_model") else robot
+    mass = o.get("payload_model")
+    if not mass:
+        return robot
+    now = robot.payload   # already the law's model (run_design hands design() its robot): not rebuilt
+    if now.mass == mass and now.link == (o.get("payload_link") or robot.flange) \
+            and np.array_equal(now.com, o.get("payload_com") or (0.0, 0.0, 0.0)):
+        return robot
+    return payload_plant(robot, mass, o)
 
 
 def true_plant(robot, parameters: ParameterSet, theta) -> object:
@@ -516,8 +523,8 @@ class DisturbanceFeatures:
         V = np.clip(p[:, n:2 * n] - X[:, n + 1:2 * n + 1], vl, vh)
         return Q, V, p[:, 2 * n:], np.broadcast_to(dom.path_gap[2 * n:], (len(X), n))
 
-    @classmethod
-    def search_box(cls, domain: Domain):
+    @staticmethod
+    def search_box(domain: Domain):
         """(lo, hi) of the state part of x over ``domain`` (module docstring of the class)."""
         n = domain.n
         if not domain.is_path:

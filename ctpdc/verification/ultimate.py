@@ -159,6 +159,14 @@ def check_bound(loops: ClosedLoops, robot, ultimate, *, parameters: ParameterSet
                       parameters=_describe(ps), within_design=within(ps, ultimate.parameters, n))
 
 
+def _errors(nominal: Dynamics, plant: Dynamics, q, v, A):
+    """(M0 (B, n, n), ΔM (B, n, n), ΔM a_d + ΔN (B, n)) at states (q, v) and a_d = A (B, n) each: the plant's
+    rigid-body terms less the nominal's (the armature cancels)."""
+    M0r, tau0 = nominal.rigid(q, v, A)
+    Mk, tauk = plant.rigid(q, v, A)
+    return M0r, Mk - M0r, tauk - tau0
+
+
 def _sphere_maximizer(H: np.ndarray, b: np.ndarray, r: np.ndarray) -> np.ndarray:
     """argmax of yᵀ H y + 2 bᵀ y over |y| = r, batched (H (B, m, m) symmetric, b (B, m), r (B,)): the
     trust-region subproblem's boundary solution y = (λI − H)⁻¹ b with λ ≥ λ_max(H) and |y| = r, by
@@ -195,9 +203,7 @@ def _adversarial(loops: ClosedLoops, level: float, count: int, accelerations, rn
     else:
         q, v, _, _ = dom.sample(count, rng)
         A = _accelerations(accelerations, count, n, rng)
-    M0r, tau0 = nominal.rigid(q, v, A)
-    Mk, tauk = plant.rigid(q, v, A)
-    dM, dN_a = Mk - M0r, tauk - tau0
+    M0r, dM, dN_a = _errors(nominal, plant, q, v, A)
     Mt = M0r + dM                                             # Pinocchio's crba has the armature
     d = np.linalg.solve(Mt, dN_a[..., None])[..., 0]
     f = loops.factors(robot, q, v, q.copy(), v.copy(), nodes)
@@ -214,9 +220,7 @@ def _adversarial(loops: ClosedLoops, level: float, count: int, accelerations, rn
     if dom.is_path:
         ql, qh, vl, vh = dom.state_box()
         q, v = np.clip(qd - E[:, :n], ql, qh), np.clip(vd - E[:, n:], vl, vh)
-        M0r, tau0 = nominal.rigid(q, v, A)
-        Mk, tauk = plant.rigid(q, v, A)
-        dM, dN_a = Mk - M0r, tauk - tau0
+        _, dM, dN_a = _errors(nominal, plant, q, v, A)
     else:
         qd, vd = q + E[:, :n], v + E[:, n:]
     keep = dom.contains(q, v, qd, vd)
